@@ -1,0 +1,60 @@
+//! Command-line parsing (clap), logging setup and dispatch. Progress bars and logging live in
+//! this layer only.
+
+mod simulate;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand, ValueEnum};
+
+use alignsim::Embodiment;
+
+#[derive(Parser)]
+#[command(
+    name = "alignsim",
+    version,
+    about = "Synthetic pick-and-place demonstrations for human/robot action alignment"
+)]
+struct Cli {
+    /// Log filter (tracing syntax, e.g. `info` or `alignsim=debug`); also read from RUST_LOG.
+    #[arg(long, global = true, default_value = "warn")]
+    log: String,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run scripted demonstrations without rendering and report success and label quality.
+    Simulate(simulate::SimulateArgs),
+}
+
+/// Which embodiments to run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum EmbodimentChoice {
+    Robot,
+    Human,
+    Both,
+}
+
+impl EmbodimentChoice {
+    pub fn embodiments(self) -> Vec<Embodiment> {
+        match self {
+            EmbodimentChoice::Robot => vec![Embodiment::Robot],
+            EmbodimentChoice::Human => vec![Embodiment::Human],
+            EmbodimentChoice::Both => Embodiment::ALL.to_vec(),
+        }
+    }
+}
+
+pub fn run() -> anyhow::Result<ExitCode> {
+    let cli = Cli::parse();
+    let filter = std::env::var("RUST_LOG").unwrap_or(cli.log);
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_new(&filter)?)
+        .with_writer(std::io::stderr)
+        .init();
+    match cli.command {
+        Command::Simulate(args) => simulate::run(&args),
+    }
+}

@@ -1,0 +1,123 @@
+//! One demonstration end to end: draw the layout and the script from the episode seed, run the
+//! physics, label the trace, judge success. The generator, the benchmarks and the tests all go
+//! through [`run_demo`].
+
+use serde::Serialize;
+
+use crate::label::{self, LabelParams};
+use crate::phase::Phase;
+use crate::scene::{Embodiment, Scene};
+use crate::script::Plan;
+use crate::seed::{self, Stream};
+use crate::sim::{EffectorGeometry, SceneInstance, TickRecord, Trace, World};
+
+/// Physics time given to the objects to settle on the table before the script starts.
+const SETTLE_S: f64 = 0.25;
+/// A placed object counts as at rest below this speed.
+const REST_SPEED_MPS: f64 = 0.01;
+
+/// A simulated, labelled demonstration.
+#[derive(Clone, Debug)]
+pub struct Demo {
+    pub episode_seed: u64,
+    pub embodiment: Embodiment,
+    pub layout: SceneInstance,
+    pub plan: Plan,
+    pub trace: Trace,
+    /// Auto-label of every recorded frame.
+    pub labels: Vec<Phase>,
+    pub outcome: Outcome,
+    /// Physics steps taken, settling included.
+    pub physics_steps: u64,
+}
+
+/// How the demonstration ended.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Outcome {
+    /// The object ends at rest, on the table, inside the place region, out of the digits.
+    pub success: bool,
+    pub final_object_position_m: [f64; 3],
+    pub final_object_speed_mps: f64,
+    pub inside_place_region: bool,
+}
+
+fn norm(v: &[f64; 3]) -> f64 {
+    (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+}
+
+fn judge(trace: &Trace) -> Outcome {
+    let Some(last) = trace.ticks.last() else {
+        return Outcome {
+            success: false,
+            final_object_position_m: [0.0; 3],
+            final_object_speed_mps: 0.0,
+            inside_place_region: false,
+        };
+    };
+    let position = last.object_position_m;
+    let speed = norm(&last.object_velocity_mps);
+    let inside = trace
+        .context
+        .place_region
+        .contains([position[0], position[1]]);
+    let released = !(last.digit_touch[0] || last.digit_touch[1]);
+    Outcome {
+        success: inside && released && last.object_on_table && speed < REST_SPEED_MPS,
+        final_object_position_m: position,
+        final_object_speed_mps: speed,
+        inside_place_region: inside,
+    }
+}
+
+impl Demo {
+    /// Fraction of frames whose auto-label equals the script's intended phase.
+    pub fn label_agreement(&self) -> f64 {
+        label::agreement(&self.labels, &self.trace.intended_frames())
+    }
+
+    pub fn frame_count(&self) -> usize {
+        self.labels.len()
+    }
+}
+
+/// Runs the demonstration of `embodiment` for episode seed `episode_seed`.
+pub fn run_demo(scene: &Scene, episode_seed: u64, embodiment: Embodiment) -> Demo {
+    let layout = SceneInstance::sample(scene, episode_seed);
+    let geometry = match embodiment {
+        Embodiment::Robot => EffectorGeometry::gripper(&scene.gripper),
+        Embodiment::Human => EffectorGeometry::hand(&scene.hand),
+    };
+    let stream = match embodiment {
+        Embodiment::Robot => Stream::RobotScript,
+        Embodiment::Human => Stream::HumanScript,
+    };
+    let plan = Plan::new(
+        scene,
+        &layout,
+        &geometry,
+        &mut seed::rng(episode_seed, stream),
+    );
+    let mut world = World::new(scene, &layout, embodiment, plan.start_tcp());
+    world.settle(SETTLE_S);
+    let dt_s = scene.dt_s();
+    let tick_count = plan.tick_count(dt_s);
+    let ticks: Vec<TickRecord> = (1..=tick_count)
+        .map(|i| world.step(&plan.command_at(i as f64 * dt_s, dt_s)))
+        .collect();
+    let trace = Trace {
+        context: world.context().clone(),
+        ticks,
+    };
+    let labels = label::label_frames(&trace, &LabelParams::default());
+    let outcome = judge(&trace);
+    Demo {
+        episode_seed,
+        embodiment,
+        layout,
+        plan,
+        physics_steps: world.steps(),
+        trace,
+        labels,
+        outcome,
+    }
+}

@@ -1,0 +1,22 @@
+//! alignsim: synthetic, physically labelled pick-and-place demonstrations for aligning human
+//! intentions (RGB) with robot actions (RGB-D).
+//!
+//! Layers, lowest first; a module only uses those above it in this list:
+//! - [`phase`], [`scene`], [`seed`]: the vocabulary (phase classes, validated scene specs, seed
+//!   derivation).
+//! - [`sim`], [`script`], [`label`]: the rapier world, scripted demonstrations, auto-labelling.
+//! - [`demo`]: one demonstration end to end (layout, script, physics, labels, outcome).
+//!
+//! The `alignsim` binary's command line lives in `src/cli/` and is not part of the library.
+
+pub mod demo;
+pub mod label;
+pub mod phase;
+pub mod scene;
+pub mod script;
+pub mod seed;
+pub mod sim;
+
+pub use demo::{Demo, Outcome, run_demo};
+pub use phase::Phase;
+pub use scene::{Embodiment, Scene};

@@ -1,0 +1,400 @@
+//! Scene specifications: what a TOML scene file may say, parsed with `deny_unknown_fields` and
+//! checked by [`Scene::validate`], whose errors name the field, the value and the allowed range.
+//!
+//! World frame: metres, z up, origin on the floor below the table's centre; the table top is the
+//! plane z = `table.height_m`. Horizontal positions on the table (`center_m`) are world x, y.
+//! Everything random in a scene is a [`Range`] or [`DurationDist`] sampled per episode from the
+//! episode's seed (see `crate::script::EpisodeSetup`).
+
+mod range;
+pub(crate) mod validate;
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+pub use range::{DurationDist, Range};
+pub use validate::{
+    FINGERTIP_CLEARANCE_M, GRASP_CLEARANCE_M, MIN_PAUSE_S, SceneError, ValidationError,
+};
+
+/// A complete scene file.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scene {
+    pub name: String,
+    /// Frames per second of the recorded (labelled, rendered) stream.
+    pub frame_rate_hz: f64,
+    /// Physics steps per second; an integer multiple of `frame_rate_hz`, at least 240.
+    pub physics_rate_hz: f64,
+    pub table: TableSpec,
+    pub target: ObjectSpec,
+    /// Objects that are not picked; they only have to stay out of the way. Default: none.
+    #[serde(default)]
+    pub distractors: Vec<ObjectSpec>,
+    pub place: RegionSpec,
+    pub gripper: GripperSpec,
+    pub hand: HandSpec,
+    pub motion: MotionSpec,
+    pub cameras: Vec<CameraSpec>,
+    /// Default: none (renderers then use a fixed overhead light).
+    #[serde(default)]
+    pub lights: Vec<LightSpec>,
+    pub timing: TimingProfiles,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TableSpec {
+    /// Top surface extent along world x and y.
+    pub size_m: [f64; 2],
+    /// Height of the top surface above the floor.
+    pub height_m: f64,
+    /// Slab thickness. Default 0.04.
+    #[serde(default = "default_table_thickness_m")]
+    pub thickness_m: f64,
+    pub friction: f64,
+    /// Linear RGB in [0, 1].
+    pub color: [f64; 3],
+    /// Procedural texture name or a PNG path relative to the scene file. Default: plain.
+    #[serde(default)]
+    pub texture: Option<String>,
+}
+
+fn default_table_thickness_m() -> f64 {
+    0.04
+}
+
+/// Primitive shapes an object may have.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ShapeKind {
+    Box,
+    Cylinder,
+    Sphere,
+}
+
+/// A pickable (or distractor) object; every physical quantity is a range sampled per episode.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObjectSpec {
+    pub shape: ShapeKind,
+    /// Box only: full extents along the object's x, y, z.
+    #[serde(default)]
+    pub size_m: Option<[Range; 3]>,
+    /// Cylinder and sphere.
+    #[serde(default)]
+    pub radius_m: Option<Range>,
+    /// Cylinder only: full height.
+    #[serde(default)]
+    pub height_m: Option<Range>,
+    pub mass_kg: Range,
+    pub friction: Range,
+    /// Linear RGB, each channel a range in [0, 1].
+    pub color: [Range; 3],
+    /// Where the object's centre may start on the table.
+    pub spawn: RegionSpec,
+    /// Rotation about world z. Default 0.
+    #[serde(default = "zero_range")]
+    pub yaw_rad: Range,
+}
+
+fn zero_range() -> Range {
+    Range::Fixed(0.0)
+}
+
+/// An axis-aligned rectangle on the table top.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RegionSpec {
+    pub center_m: [f64; 2],
+    pub half_extent_m: [f64; 2],
+}
+
+impl RegionSpec {
+    pub fn contains(&self, xy: [f64; 2]) -> bool {
+        (0..2).all(|i| (xy[i] - self.center_m[i]).abs() <= self.half_extent_m[i])
+    }
+
+    fn overlaps(&self, other: &RegionSpec) -> bool {
+        (0..2).all(|i| {
+            (self.center_m[i] - other.center_m[i]).abs()
+                < self.half_extent_m[i] + other.half_extent_m[i]
+        })
+    }
+}
+
+/// A parallel-jaw gripper: a palm and two box fingers on prismatic joints.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GripperSpec {
+    /// Palm box full extents (x = closing direction, y, z).
+    pub palm_size_m: [f64; 3],
+    /// Finger extent along z (downwards from the palm).
+    pub finger_length_m: f64,
+    /// Finger extent along y.
+    pub finger_width_m: f64,
+    /// Finger extent along the closing direction.
+    pub finger_thickness_m: f64,
+    /// Largest gap between the finger pads.
+    pub max_opening_m: f64,
+    /// Squeeze force of each finger's motor.
+    pub grip_force_n: f64,
+    /// Finger pad friction. Default 1.0 (rubber pads).
+    #[serde(default = "default_pad_friction")]
+    pub finger_friction: f64,
+    /// Mass of each finger. Default 0.05.
+    #[serde(default = "default_digit_mass_kg")]
+    pub finger_mass_kg: f64,
+}
+
+/// The human-hand stand-in: palm box, thumb and index capsules, forearm capsule.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HandSpec {
+    pub palm_size_m: [f64; 3],
+    pub digit_radius_m: f64,
+    pub thumb_length_m: f64,
+    pub index_length_m: f64,
+    pub forearm_radius_m: f64,
+    pub forearm_length_m: f64,
+    /// Largest thumb-index gap.
+    pub max_opening_m: f64,
+    pub grip_force_n: f64,
+    /// Default 1.0.
+    #[serde(default = "default_pad_friction")]
+    pub skin_friction: f64,
+    /// Mass of each digit. Default 0.05.
+    #[serde(default = "default_digit_mass_kg")]
+    pub digit_mass_kg: f64,
+}
+
+fn default_pad_friction() -> f64 {
+    1.0
+}
+
+fn default_digit_mass_kg() -> f64 {
+    0.05
+}
+
+/// Where the effector starts and how high it carries things.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MotionSpec {
+    /// Tool centre point at rest, world frame.
+    pub home_m: [f64; 3],
+    /// Uniform jitter of the home position per axis (half-width). Default 0.
+    #[serde(default)]
+    pub home_jitter_m: f64,
+    /// Height of the pre-grasp point above the grasp point.
+    pub approach_height_m: f64,
+    /// Lift of the object's bottom above the table while carrying.
+    pub lift_height_m: f64,
+    /// Jitter of the grasp yaw about the object's face normal (half-width). Default 0.
+    #[serde(default)]
+    pub grasp_yaw_jitter_rad: f64,
+}
+
+/// A pinhole camera. Give either `eye_m` + `look_at_m` (+ `up`), or `world_to_camera`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraSpec {
+    /// Camera name; RH20T serial numbers are used as names.
+    pub name: String,
+    pub width: u32,
+    pub height: u32,
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    #[serde(default)]
+    pub eye_m: Option<[f64; 3]>,
+    #[serde(default)]
+    pub look_at_m: Option<[f64; 3]>,
+    /// World direction that appears upwards in the image. Default [0, 0, 1]; for a camera
+    /// looking straight down give a horizontal one.
+    #[serde(default)]
+    pub up: Option<[f64; 3]>,
+    /// Row-major 4x4 rigid transform from world to the camera optical frame (x right, y down,
+    /// z forward).
+    #[serde(default)]
+    pub world_to_camera: Option<[[f64; 4]; 4]>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LightKind {
+    Directional,
+    Ambient,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LightSpec {
+    pub kind: LightKind,
+    /// Directional only: direction the light travels, world frame.
+    #[serde(default)]
+    pub direction: Option<[f64; 3]>,
+    pub intensity: Range,
+    /// Default white.
+    #[serde(default = "white")]
+    pub color: [f64; 3],
+}
+
+fn white() -> [f64; 3] {
+    [1.0, 1.0, 1.0]
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TimingProfiles {
+    pub robot: TimingProfile,
+    pub human: TimingProfile,
+}
+
+/// Duration distribution of every phase of one embodiment's demonstrations. `idle_s`, `pause_s`
+/// and `retreat_s` are the three places the Nothing phase occurs: before reaching, in the middle
+/// of reaching (with `pause_probability`), and after releasing.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TimingProfile {
+    pub idle_s: DurationDist,
+    pub reaching_s: DurationDist,
+    pub pause_s: DurationDist,
+    pub pause_probability: f64,
+    pub grasping_s: DurationDist,
+    pub lifting_s: DurationDist,
+    pub holding_s: DurationDist,
+    pub holding_probability: f64,
+    pub transporting_s: DurationDist,
+    pub placing_s: DurationDist,
+    pub releasing_s: DurationDist,
+    pub retreat_s: DurationDist,
+}
+
+impl TimingProfile {
+    /// (field name, distribution) for every duration, in phase order.
+    pub fn durations(&self) -> [(&'static str, &DurationDist); 10] {
+        [
+            ("idle_s", &self.idle_s),
+            ("reaching_s", &self.reaching_s),
+            ("pause_s", &self.pause_s),
+            ("grasping_s", &self.grasping_s),
+            ("lifting_s", &self.lifting_s),
+            ("holding_s", &self.holding_s),
+            ("transporting_s", &self.transporting_s),
+            ("placing_s", &self.placing_s),
+            ("releasing_s", &self.releasing_s),
+            ("retreat_s", &self.retreat_s),
+        ]
+    }
+}
+
+/// The two embodiments a scene scripts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Embodiment {
+    Robot,
+    Human,
+}
+
+impl Embodiment {
+    pub const ALL: [Embodiment; 2] = [Embodiment::Robot, Embodiment::Human];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Embodiment::Robot => "robot",
+            Embodiment::Human => "human",
+        }
+    }
+}
+
+impl std::fmt::Display for Embodiment {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl Scene {
+    /// Reads, parses and validates a scene file.
+    pub fn load(path: &Path) -> Result<Scene, SceneError> {
+        let text = std::fs::read_to_string(path).map_err(|source| SceneError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Scene::parse(&text).map_err(|error| error.in_file(path))
+    }
+
+    /// Parses and validates scene TOML.
+    pub fn parse(text: &str) -> Result<Scene, SceneError> {
+        let scene: Scene = toml::from_str(text).map_err(|error| SceneError::Parse {
+            path: None,
+            message: error.to_string(),
+        })?;
+        scene.validate()?;
+        Ok(scene)
+    }
+
+    /// Physics ticks between two recorded frames.
+    pub fn ticks_per_frame(&self) -> usize {
+        (self.physics_rate_hz / self.frame_rate_hz).round() as usize
+    }
+
+    /// Physics time step.
+    pub fn dt_s(&self) -> f64 {
+        1.0 / self.physics_rate_hz
+    }
+
+    pub fn timing(&self, embodiment: Embodiment) -> &TimingProfile {
+        match embodiment {
+            Embodiment::Robot => &self.timing.robot,
+            Embodiment::Human => &self.timing.human,
+        }
+    }
+
+    /// The largest gap an embodiment's digits open to.
+    pub fn max_opening_m(&self, embodiment: Embodiment) -> f64 {
+        match embodiment {
+            Embodiment::Robot => self.gripper.max_opening_m,
+            Embodiment::Human => self.hand.max_opening_m,
+        }
+    }
+}
+
+impl ObjectSpec {
+    /// Largest possible width the digits must close across (the narrower horizontal extent of a
+    /// box, a diameter otherwise).
+    pub fn max_grasp_width_m(&self) -> f64 {
+        match self.shape {
+            ShapeKind::Box => self
+                .size_m
+                .map(|size| size[0].max().min(size[1].max()))
+                .unwrap_or(0.0),
+            ShapeKind::Cylinder | ShapeKind::Sphere => {
+                2.0 * self.radius_m.map(|r| r.max()).unwrap_or(0.0)
+            }
+        }
+    }
+
+    /// Largest possible height.
+    pub fn max_height_m(&self) -> f64 {
+        match self.shape {
+            ShapeKind::Box => self.size_m.map(|size| size[2].max()).unwrap_or(0.0),
+            ShapeKind::Cylinder => self.height_m.map(|h| h.max()).unwrap_or(0.0),
+            ShapeKind::Sphere => 2.0 * self.radius_m.map(|r| r.max()).unwrap_or(0.0),
+        }
+    }
+
+    /// Largest possible horizontal half-diagonal (radius of the footprint's bounding circle).
+    pub fn max_footprint_radius_m(&self) -> f64 {
+        match self.shape {
+            ShapeKind::Box => self
+                .size_m
+                .map(|size| 0.5 * size[0].max().hypot(size[1].max()))
+                .unwrap_or(0.0),
+            ShapeKind::Cylinder | ShapeKind::Sphere => {
+                self.radius_m.map(|r| r.max()).unwrap_or(0.0)
+            }
+        }
+    }
+}

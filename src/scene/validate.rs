@@ -1,0 +1,719 @@
+//! Scene validation: every physically impossible or self-contradictory scene is rejected with
+//! errors that name the field, the value and what is allowed. All problems are reported at once.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Matrix3, Matrix4, Point3, Vector3};
+
+use super::{
+    CameraSpec, DurationDist, GripperSpec, HandSpec, LightKind, ObjectSpec, Range, RegionSpec,
+    Scene, ShapeKind, TimingProfile,
+};
+
+/// Shortest pause (holding still, waiting mid-reach) a scene may ask for. The auto-labeller
+/// treats stillness shorter than this as the end of one motion and the start of the next, so a
+/// shorter scripted pause could not be labelled as one.
+pub const MIN_PAUSE_S: f64 = 0.25;
+
+/// Clearance the open digits keep on each side of the object while descending around it.
+pub const GRASP_CLEARANCE_M: f64 = 0.005;
+
+/// Height of the fingertips above the table at the grasp.
+pub const FINGERTIP_CLEARANCE_M: f64 = 0.008;
+
+/// One thing wrong with a scene.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ValidationError {
+    /// Dotted path of the field, e.g. `timing.robot.holding_s.min_s`.
+    pub field: String,
+    /// The offending value as written.
+    pub value: String,
+    /// What would be accepted.
+    pub expected: String,
+}
+
+impl fmt::Display for ValidationError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "{} = {}: expected {}",
+            self.field, self.value, self.expected
+        )
+    }
+}
+
+/// Why a scene could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum SceneError {
+    #[error("cannot read scene file {}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{}{message}", path.as_ref().map(|p| format!("scene file {}: ", p.display())).unwrap_or_default())]
+    Parse {
+        path: Option<PathBuf>,
+        message: String,
+    },
+    #[error("{}invalid scene:\n  {}", path.as_ref().map(|p| format!("scene file {}: ", p.display())).unwrap_or_default(), errors.iter().map(ToString::to_string).collect::<Vec<_>>().join("\n  "))]
+    Invalid {
+        path: Option<PathBuf>,
+        errors: Vec<ValidationError>,
+    },
+}
+
+impl SceneError {
+    pub(super) fn in_file(self, file: &Path) -> SceneError {
+        match self {
+            SceneError::Parse { message, .. } => SceneError::Parse {
+                path: Some(file.to_path_buf()),
+                message,
+            },
+            SceneError::Invalid { errors, .. } => SceneError::Invalid {
+                path: Some(file.to_path_buf()),
+                errors,
+            },
+            io => io,
+        }
+    }
+
+    /// The validation problems, empty for I/O and parse errors.
+    pub fn validation_errors(&self) -> &[ValidationError] {
+        match self {
+            SceneError::Invalid { errors, .. } => errors,
+            _ => &[],
+        }
+    }
+}
+
+#[derive(Default)]
+struct Checker {
+    errors: Vec<ValidationError>,
+}
+
+impl Checker {
+    fn fail(
+        &mut self,
+        field: impl Into<String>,
+        value: impl fmt::Debug,
+        expected: impl Into<String>,
+    ) {
+        self.errors.push(ValidationError {
+            field: field.into(),
+            value: format!("{value:?}"),
+            expected: expected.into(),
+        });
+    }
+
+    /// `low < value <= high` (or `low <= value` when `low_inclusive`).
+    fn within(&mut self, field: &str, value: f64, low: f64, high: f64, low_inclusive: bool) {
+        let above = if low_inclusive {
+            value >= low
+        } else {
+            value > low
+        };
+        if !(above && value <= high) {
+            let bracket = if low_inclusive { '[' } else { '(' };
+            self.fail(field, value, format!("a value in {bracket}{low}, {high}]"));
+        }
+    }
+
+    fn positive(&mut self, field: &str, value: f64, high: f64) {
+        self.within(field, value, 0.0, high, false);
+    }
+
+    fn range(&mut self, field: &str, range: &Range, low: f64, high: f64, low_inclusive: bool) {
+        if range.min() > range.max() {
+            self.fail(field, range, "[min, max] with min <= max");
+        }
+        self.within(
+            &format!("{field}.min"),
+            range.min(),
+            low,
+            high,
+            low_inclusive,
+        );
+        self.within(
+            &format!("{field}.max"),
+            range.max(),
+            low,
+            high,
+            low_inclusive,
+        );
+    }
+
+    fn color(&mut self, field: &str, color: &[f64; 3]) {
+        for (i, &channel) in color.iter().enumerate() {
+            self.within(&format!("{field}[{i}]"), channel, 0.0, 1.0, true);
+        }
+    }
+
+    fn region_on_table(&mut self, field: &str, region: &RegionSpec, margin_m: f64, scene: &Scene) {
+        for i in 0..2 {
+            let half_extent = region.half_extent_m[i];
+            self.within(
+                &format!("{field}.half_extent_m[{i}]"),
+                half_extent,
+                0.0,
+                5.0,
+                true,
+            );
+            let reach = region.center_m[i].abs() + half_extent + margin_m;
+            let table_half = 0.5 * scene.table.size_m[i];
+            if reach > table_half {
+                self.fail(
+                    format!("{field}.center_m[{i}]"),
+                    region.center_m[i],
+                    format!(
+                        "a region (plus the object's {margin_m:.3} m footprint radius) inside the table, |center| + half_extent <= {:.3} m",
+                        table_half - margin_m
+                    ),
+                );
+            }
+        }
+    }
+}
+
+impl Scene {
+    /// Checks every field against its allowed range and the scene's own consistency.
+    pub fn validate(&self) -> Result<(), SceneError> {
+        let mut check = Checker::default();
+        if self.name.trim().is_empty() {
+            check.fail("name", &self.name, "a non-empty name");
+        }
+        check.positive("frame_rate_hz", self.frame_rate_hz, 120.0);
+        check.within("physics_rate_hz", self.physics_rate_hz, 240.0, 2000.0, true);
+        if self.frame_rate_hz > 0.0 {
+            let ratio = self.physics_rate_hz / self.frame_rate_hz;
+            if (ratio - ratio.round()).abs() > 1e-9 || ratio.round() < 1.0 {
+                check.fail(
+                    "physics_rate_hz",
+                    self.physics_rate_hz,
+                    format!(
+                        "an integer multiple of frame_rate_hz = {} so frames fall on physics ticks",
+                        self.frame_rate_hz
+                    ),
+                );
+            }
+        }
+        self.check_table(&mut check);
+        self.check_object("target", &self.target, &mut check);
+        for (i, distractor) in self.distractors.iter().enumerate() {
+            self.check_object(&format!("distractors[{i}]"), distractor, &mut check);
+        }
+        self.check_grasp_fits(&mut check);
+        check.region_on_table(
+            "place",
+            &self.place,
+            self.target.max_footprint_radius_m(),
+            self,
+        );
+        if self.place.overlaps(&self.target.spawn) {
+            check.fail(
+                "place",
+                self.place,
+                format!(
+                    "a place region that does not overlap target.spawn {:?}",
+                    self.target.spawn
+                ),
+            );
+        }
+        check_gripper(&self.gripper, &mut check);
+        check_hand(&self.hand, &mut check);
+        self.check_motion(&mut check);
+        if self.cameras.is_empty() {
+            check.fail("cameras", "[]", "at least one [[cameras]] entry");
+        }
+        for (i, camera) in self.cameras.iter().enumerate() {
+            self.check_camera(&format!("cameras[{i}]"), camera, &mut check);
+            if self.cameras[..i].iter().any(|c| c.name == camera.name) {
+                check.fail(
+                    format!("cameras[{i}].name"),
+                    &camera.name,
+                    "a name no other camera has",
+                );
+            }
+        }
+        for (i, light) in self.lights.iter().enumerate() {
+            let field = format!("lights[{i}]");
+            check.range(
+                &format!("{field}.intensity"),
+                &light.intensity,
+                0.0,
+                100.0,
+                true,
+            );
+            check.color(&format!("{field}.color"), &light.color);
+            match (light.kind, light.direction) {
+                (LightKind::Directional, Some(direction)) => {
+                    if Vector3::from(direction).norm() < 1e-9 {
+                        check.fail(format!("{field}.direction"), direction, "a non-zero vector");
+                    }
+                }
+                (LightKind::Directional, None) => check.fail(
+                    format!("{field}.direction"),
+                    "missing",
+                    "a direction for a directional light",
+                ),
+                (LightKind::Ambient, Some(direction)) => check.fail(
+                    format!("{field}.direction"),
+                    direction,
+                    "no direction for an ambient light",
+                ),
+                (LightKind::Ambient, None) => {}
+            }
+        }
+        check_timing("timing.robot", &self.timing.robot, &mut check);
+        check_timing("timing.human", &self.timing.human, &mut check);
+        if check.errors.is_empty() {
+            Ok(())
+        } else {
+            Err(SceneError::Invalid {
+                path: None,
+                errors: check.errors,
+            })
+        }
+    }
+
+    fn check_table(&self, check: &mut Checker) {
+        for i in 0..2 {
+            check.positive(&format!("table.size_m[{i}]"), self.table.size_m[i], 10.0);
+        }
+        check.within("table.height_m", self.table.height_m, 0.1, 2.0, true);
+        check.positive("table.thickness_m", self.table.thickness_m, 0.5);
+        check.within("table.friction", self.table.friction, 0.0, 2.0, true);
+        check.color("table.color", &self.table.color);
+    }
+
+    fn check_object(&self, field: &str, object: &ObjectSpec, check: &mut Checker) {
+        let (needs_size, needs_radius, needs_height) = match object.shape {
+            ShapeKind::Box => (true, false, false),
+            ShapeKind::Cylinder => (false, true, true),
+            ShapeKind::Sphere => (false, true, false),
+        };
+        let shape = format!("{:?}", object.shape).to_lowercase();
+        let present = [
+            ("size_m", object.size_m.is_some(), needs_size),
+            ("radius_m", object.radius_m.is_some(), needs_radius),
+            ("height_m", object.height_m.is_some(), needs_height),
+        ];
+        for (name, is_present, needed) in present {
+            match (is_present, needed) {
+                (false, true) => check.fail(
+                    format!("{field}.{name}"),
+                    "missing",
+                    format!("{name} for shape {shape}"),
+                ),
+                (true, false) => check.fail(
+                    format!("{field}.{name}"),
+                    "given",
+                    format!("no {name} for shape {shape}"),
+                ),
+                _ => {}
+            }
+        }
+        if let Some(size) = &object.size_m {
+            for (i, extent) in size.iter().enumerate() {
+                check.range(&format!("{field}.size_m[{i}]"), extent, 0.005, 0.5, true);
+            }
+        }
+        if let Some(radius) = &object.radius_m {
+            check.range(&format!("{field}.radius_m"), radius, 0.0025, 0.25, true);
+        }
+        if let Some(height) = &object.height_m {
+            check.range(&format!("{field}.height_m"), height, 0.005, 0.5, true);
+        }
+        check.range(
+            &format!("{field}.mass_kg"),
+            &object.mass_kg,
+            0.0,
+            10.0,
+            false,
+        );
+        check.range(
+            &format!("{field}.friction"),
+            &object.friction,
+            0.0,
+            2.0,
+            true,
+        );
+        for (i, channel) in object.color.iter().enumerate() {
+            check.range(&format!("{field}.color[{i}]"), channel, 0.0, 1.0, true);
+        }
+        check.range(
+            &format!("{field}.yaw_rad"),
+            &object.yaw_rad,
+            -std::f64::consts::TAU,
+            std::f64::consts::TAU,
+            true,
+        );
+        check.region_on_table(
+            &format!("{field}.spawn"),
+            &object.spawn,
+            object.max_footprint_radius_m(),
+            self,
+        );
+    }
+
+    fn check_grasp_fits(&self, check: &mut Checker) {
+        let width = self.target.max_grasp_width_m();
+        let field = match self.target.shape {
+            ShapeKind::Box => "target.size_m",
+            _ => "target.radius_m",
+        };
+        for (owner, opening) in [
+            ("gripper", self.gripper.max_opening_m),
+            ("hand", self.hand.max_opening_m),
+        ] {
+            if width + 2.0 * GRASP_CLEARANCE_M > opening {
+                check.fail(
+                    field,
+                    width,
+                    format!(
+                        "an object whose grasp width plus {:.0} mm clearance fits {owner}.max_opening_m = {opening} m",
+                        2000.0 * GRASP_CLEARANCE_M
+                    ),
+                );
+            }
+        }
+        let height = self.target.max_height_m();
+        let digit_lengths = [
+            ("gripper.finger_length_m", self.gripper.finger_length_m),
+            (
+                "hand.thumb_length_m",
+                self.hand.thumb_length_m.min(self.hand.index_length_m),
+            ),
+        ];
+        for (owner, length) in digit_lengths {
+            let limit = length + FINGERTIP_CLEARANCE_M - GRASP_CLEARANCE_M;
+            if height > limit {
+                check.fail(
+                    field.replace("radius_m", "height_m"),
+                    height,
+                    format!("an object no taller than {limit:.3} m so the palm clears it ({owner} = {length})"),
+                );
+            }
+        }
+    }
+
+    fn check_motion(&self, check: &mut Checker) {
+        let motion = &self.motion;
+        check.within(
+            "motion.approach_height_m",
+            motion.approach_height_m,
+            0.01,
+            0.5,
+            true,
+        );
+        check.within("motion.home_jitter_m", motion.home_jitter_m, 0.0, 0.2, true);
+        check.within(
+            "motion.grasp_yaw_jitter_rad",
+            motion.grasp_yaw_jitter_rad,
+            0.0,
+            0.5,
+            true,
+        );
+        let tallest_distractor = self
+            .distractors
+            .iter()
+            .map(ObjectSpec::max_height_m)
+            .fold(0.0, f64::max);
+        check.within(
+            "motion.lift_height_m",
+            motion.lift_height_m,
+            0.01,
+            0.5,
+            true,
+        );
+        if motion.lift_height_m < tallest_distractor + 0.01 {
+            check.fail(
+                "motion.lift_height_m",
+                motion.lift_height_m,
+                format!(
+                    "at least the tallest distractor's height + 1 cm = {:.3} m",
+                    tallest_distractor + 0.01
+                ),
+            );
+        }
+        let table_top = self.table.height_m;
+        let lowest_home = table_top
+            + self.target.max_height_m()
+            + motion.approach_height_m
+            + motion.home_jitter_m;
+        if motion.home_m[2] < lowest_home {
+            check.fail(
+                "motion.home_m[2]",
+                motion.home_m[2],
+                format!("a home above the pre-grasp point: >= {lowest_home:.3} m (table + object + approach height + jitter)"),
+            );
+        }
+        for i in 0..2 {
+            let limit = 0.5 * self.table.size_m[i] + 0.5;
+            if motion.home_m[i].abs() > limit {
+                check.fail(
+                    format!("motion.home_m[{i}]"),
+                    motion.home_m[i],
+                    format!("|value| <= {limit:.3} m (within 0.5 m of the table)"),
+                );
+            }
+        }
+    }
+
+    fn check_camera(&self, field: &str, camera: &CameraSpec, check: &mut Checker) {
+        let name_ok = !camera.name.is_empty()
+            && camera
+                .name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+        if !name_ok {
+            check.fail(
+                format!("{field}.name"),
+                &camera.name,
+                "a non-empty name of letters, digits, '_' or '-'",
+            );
+        }
+        check.within(
+            &format!("{field}.width"),
+            f64::from(camera.width),
+            16.0,
+            8192.0,
+            true,
+        );
+        check.within(
+            &format!("{field}.height"),
+            f64::from(camera.height),
+            16.0,
+            8192.0,
+            true,
+        );
+        check.positive(&format!("{field}.fx"), camera.fx, 1e5);
+        check.positive(&format!("{field}.fy"), camera.fy, 1e5);
+        check.within(
+            &format!("{field}.cx"),
+            camera.cx,
+            0.0,
+            f64::from(camera.width),
+            true,
+        );
+        check.within(
+            &format!("{field}.cy"),
+            camera.cy,
+            0.0,
+            f64::from(camera.height),
+            true,
+        );
+        let center = match (&camera.eye_m, &camera.look_at_m, &camera.world_to_camera) {
+            (Some(eye), Some(look_at), None) => {
+                let forward = Vector3::from(*look_at) - Vector3::from(*eye);
+                let up = Vector3::from(camera.up.unwrap_or([0.0, 0.0, 1.0]));
+                if forward.norm() < 1e-6 {
+                    check.fail(
+                        format!("{field}.look_at_m"),
+                        look_at,
+                        "a point different from eye_m",
+                    );
+                } else if up.norm() < 1e-9
+                    || forward.normalize().cross(&up.normalize()).norm() < 1e-3
+                {
+                    check.fail(
+                        format!("{field}.up"),
+                        up.as_slice(),
+                        "an up vector not parallel to the viewing direction",
+                    );
+                }
+                Some(Point3::from(*eye))
+            }
+            (None, None, Some(matrix)) => {
+                if camera.up.is_some() {
+                    check.fail(
+                        format!("{field}.up"),
+                        "given",
+                        "no up vector with world_to_camera",
+                    );
+                }
+                let m = Matrix4::from_fn(|r, c| matrix[r][c]);
+                let rotation: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
+                let orthonormal = (rotation * rotation.transpose() - Matrix3::identity())
+                    .abs()
+                    .max()
+                    < 1e-4
+                    && (rotation.determinant() - 1.0).abs() < 1e-4;
+                let last_row_ok = (m.row(3) - nalgebra::RowVector4::new(0.0, 0.0, 0.0, 1.0))
+                    .abs()
+                    .max()
+                    < 1e-9;
+                if !(orthonormal && last_row_ok) {
+                    check.fail(format!("{field}.world_to_camera"), matrix, "a rigid transform: orthonormal rotation with determinant 1, last row [0, 0, 0, 1]");
+                    None
+                } else {
+                    let translation = m.fixed_view::<3, 1>(0, 3).into_owned();
+                    Some(Point3::from(-(rotation.transpose() * translation)))
+                }
+            }
+            _ => {
+                check.fail(
+                    field,
+                    "pose",
+                    "either eye_m + look_at_m (+ up) or world_to_camera, not both or neither",
+                );
+                None
+            }
+        };
+        if let Some(center) = center {
+            let table = &self.table;
+            let inside_table = center.x.abs() <= 0.5 * table.size_m[0]
+                && center.y.abs() <= 0.5 * table.size_m[1]
+                && center.z <= table.height_m
+                && center.z >= table.height_m - table.thickness_m;
+            if inside_table {
+                check.fail(
+                    format!("{field}.eye_m"),
+                    center.coords.as_slice(),
+                    "a camera centre outside the table slab",
+                );
+            } else if center.z <= 0.0 {
+                check.fail(
+                    format!("{field}.eye_m"),
+                    center.coords.as_slice(),
+                    "a camera centre above the floor (z > 0)",
+                );
+            }
+        }
+    }
+}
+
+fn check_gripper(gripper: &GripperSpec, check: &mut Checker) {
+    for i in 0..3 {
+        check.positive(
+            &format!("gripper.palm_size_m[{i}]"),
+            gripper.palm_size_m[i],
+            0.5,
+        );
+    }
+    check.positive("gripper.finger_length_m", gripper.finger_length_m, 0.3);
+    check.positive("gripper.finger_width_m", gripper.finger_width_m, 0.2);
+    check.positive(
+        "gripper.finger_thickness_m",
+        gripper.finger_thickness_m,
+        0.1,
+    );
+    check.positive("gripper.max_opening_m", gripper.max_opening_m, 0.3);
+    check.positive("gripper.grip_force_n", gripper.grip_force_n, 500.0);
+    check.within(
+        "gripper.finger_friction",
+        gripper.finger_friction,
+        0.0,
+        2.0,
+        true,
+    );
+    check.positive("gripper.finger_mass_kg", gripper.finger_mass_kg, 2.0);
+    let span = gripper.max_opening_m + 2.0 * gripper.finger_thickness_m;
+    if gripper.palm_size_m[0] < span {
+        check.fail(
+            "gripper.palm_size_m[0]",
+            gripper.palm_size_m[0],
+            format!("a palm at least as wide as the open fingers, >= {span:.3} m"),
+        );
+    }
+}
+
+fn check_hand(hand: &HandSpec, check: &mut Checker) {
+    for i in 0..3 {
+        check.positive(&format!("hand.palm_size_m[{i}]"), hand.palm_size_m[i], 0.5);
+    }
+    check.positive("hand.digit_radius_m", hand.digit_radius_m, 0.05);
+    check.positive("hand.thumb_length_m", hand.thumb_length_m, 0.3);
+    check.positive("hand.index_length_m", hand.index_length_m, 0.3);
+    check.positive("hand.forearm_radius_m", hand.forearm_radius_m, 0.2);
+    check.positive("hand.forearm_length_m", hand.forearm_length_m, 1.0);
+    check.positive("hand.max_opening_m", hand.max_opening_m, 0.3);
+    check.positive("hand.grip_force_n", hand.grip_force_n, 500.0);
+    check.within("hand.skin_friction", hand.skin_friction, 0.0, 2.0, true);
+    check.positive("hand.digit_mass_kg", hand.digit_mass_kg, 2.0);
+    for (name, length) in [
+        ("thumb_length_m", hand.thumb_length_m),
+        ("index_length_m", hand.index_length_m),
+    ] {
+        if length < 2.0 * hand.digit_radius_m {
+            check.fail(
+                format!("hand.{name}"),
+                length,
+                format!(
+                    "a digit at least its diameter long, >= {:.3} m",
+                    2.0 * hand.digit_radius_m
+                ),
+            );
+        }
+    }
+}
+
+fn check_duration(field: &str, dist: &DurationDist, check: &mut Checker) {
+    check.positive(&format!("{field}.min_s"), dist.min_s, 600.0);
+    check.positive(&format!("{field}.max_s"), dist.max_s, 600.0);
+    check.positive(&format!("{field}.median_s"), dist.median_s, 600.0);
+    check.within(
+        &format!("{field}.log_sigma"),
+        dist.log_sigma,
+        0.0,
+        3.0,
+        true,
+    );
+    if !(dist.min_s <= dist.median_s && dist.median_s <= dist.max_s) {
+        check.fail(
+            format!("{field}.median_s"),
+            dist.median_s,
+            format!(
+                "min_s <= median_s <= max_s (min_s = {}, max_s = {})",
+                dist.min_s, dist.max_s
+            ),
+        );
+    }
+}
+
+fn check_timing(field: &str, profile: &TimingProfile, check: &mut Checker) {
+    for (name, dist) in profile.durations() {
+        check_duration(&format!("{field}.{name}"), dist, check);
+    }
+    check.within(
+        &format!("{field}.pause_probability"),
+        profile.pause_probability,
+        0.0,
+        1.0,
+        true,
+    );
+    check.within(
+        &format!("{field}.holding_probability"),
+        profile.holding_probability,
+        0.0,
+        1.0,
+        true,
+    );
+    let shortest = [
+        ("idle_s", MIN_PAUSE_S, "the labeller's shortest pause"),
+        ("pause_s", MIN_PAUSE_S, "the labeller's shortest pause"),
+        ("holding_s", MIN_PAUSE_S, "the labeller's shortest pause"),
+        ("grasping_s", 0.1, "time to close the digits"),
+        ("releasing_s", 0.08, "time to open the digits"),
+        ("lifting_s", 0.08, "time to lift"),
+        ("placing_s", 0.08, "time to lower"),
+        ("transporting_s", 0.1, "time to carry"),
+        ("reaching_s", 0.2, "time to reach"),
+        ("retreat_s", 0.1, "time to withdraw"),
+    ];
+    for (name, minimum, why) in shortest {
+        let dist = profile
+            .durations()
+            .into_iter()
+            .find(|(n, _)| *n == name)
+            .map(|(_, d)| *d)
+            .expect("every named duration exists");
+        if dist.min_s < minimum {
+            check.fail(
+                format!("{field}.{name}.min_s"),
+                dist.min_s,
+                format!(">= {minimum} s ({why})"),
+            );
+        }
+    }
+}

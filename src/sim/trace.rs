@@ -1,0 +1,131 @@
+//! The per-tick physical record of a demonstration: effector pose and velocity, digit aperture,
+//! contacts, object pose and velocity, and the script's intended phase (kept for evaluation
+//! only; the auto-labeller never reads it). Digests are computed per part so a determinism
+//! failure names the subsystem that diverged.
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::phase::Phase;
+use crate::scene::{Embodiment, RegionSpec};
+
+/// Physical state after one physics step.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TickRecord {
+    pub time_s: f64,
+    /// Tool centre point, world frame.
+    pub effector_position_m: [f64; 3],
+    pub effector_rotation_wxyz: [f64; 4],
+    pub effector_velocity_mps: [f64; 3],
+    /// Gap between the digits' inner surfaces.
+    pub aperture_m: f64,
+    /// Whether the left and right digit touch the target.
+    pub digit_touch: [bool; 2],
+    /// Normal force the digits press on the target with (sum over both).
+    pub grip_force_n: f64,
+    pub object_position_m: [f64; 3],
+    pub object_rotation_wxyz: [f64; 4],
+    pub object_velocity_mps: [f64; 3],
+    pub object_angular_velocity_radps: [f64; 3],
+    /// The target touches the table.
+    pub object_on_table: bool,
+    /// The target touches a distractor.
+    pub object_on_distractor: bool,
+    /// What the script meant to do at this tick. Ground truth for evaluation only.
+    pub intended: Phase,
+}
+
+/// Fixed facts about the episode that the labeller and the success check need.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TraceContext {
+    pub embodiment: Embodiment,
+    pub dt_s: f64,
+    pub ticks_per_frame: usize,
+    pub table_top_m: f64,
+    /// Height of the target's centre when it rests on the table.
+    pub object_rest_center_z_m: f64,
+    /// Horizontal radius of the target's footprint.
+    pub object_footprint_radius_m: f64,
+    pub max_opening_m: f64,
+    pub place_region: RegionSpec,
+}
+
+/// A whole demonstration's physical record.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Trace {
+    pub context: TraceContext,
+    pub ticks: Vec<TickRecord>,
+}
+
+/// SHA-256 digests of a trace, whole and per part (hex).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TraceDigest {
+    pub total: String,
+    pub effector: String,
+    pub digits: String,
+    pub object: String,
+    pub contacts: String,
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn feed(hasher: &mut Sha256, values: &[f64]) {
+    for value in values {
+        hasher.update(value.to_le_bytes());
+    }
+}
+
+impl Trace {
+    /// Frame indices are every `ticks_per_frame`-th tick, starting at tick 0.
+    pub fn frame_ticks(&self) -> impl Iterator<Item = usize> + '_ {
+        (0..self.ticks.len()).step_by(self.context.ticks_per_frame.max(1))
+    }
+
+    pub fn frame_count(&self) -> usize {
+        self.frame_ticks().count()
+    }
+
+    /// The script's intended phase at each frame.
+    pub fn intended_frames(&self) -> Vec<Phase> {
+        self.frame_ticks().map(|t| self.ticks[t].intended).collect()
+    }
+
+    pub fn digest(&self) -> TraceDigest {
+        let mut effector = Sha256::new();
+        let mut digits = Sha256::new();
+        let mut object = Sha256::new();
+        let mut contacts = Sha256::new();
+        for tick in &self.ticks {
+            feed(&mut effector, &[tick.time_s]);
+            feed(&mut effector, &tick.effector_position_m);
+            feed(&mut effector, &tick.effector_rotation_wxyz);
+            feed(&mut effector, &tick.effector_velocity_mps);
+            feed(&mut digits, &[tick.aperture_m, tick.grip_force_n]);
+            feed(&mut object, &tick.object_position_m);
+            feed(&mut object, &tick.object_rotation_wxyz);
+            feed(&mut object, &tick.object_velocity_mps);
+            feed(&mut object, &tick.object_angular_velocity_radps);
+            contacts.update([
+                u8::from(tick.digit_touch[0]),
+                u8::from(tick.digit_touch[1]),
+                u8::from(tick.object_on_table),
+                u8::from(tick.object_on_distractor),
+                tick.intended.index() as u8,
+            ]);
+        }
+        let parts = [effector, digits, object, contacts].map(|h| h.finalize());
+        let mut total = Sha256::new();
+        for part in &parts {
+            total.update(part);
+        }
+        TraceDigest {
+            total: hex(&total.finalize()),
+            effector: hex(&parts[0]),
+            digits: hex(&parts[1]),
+            object: hex(&parts[2]),
+            contacts: hex(&parts[3]),
+        }
+    }
+}

@@ -16,7 +16,8 @@
 //! # Phase definitions
 //! - **Nothing**: no object in hand and the effector still, or moving away from the object.
 //! - **Reaching**: no object in hand, effector moving and its distance to the object not
-//!   increasing.
+//!   increasing; stillness shorter than `min_pause_s` between a reach and the grasp (or the next
+//!   reach) is the reach coming to rest.
 //! - **Grasping**: from a closing onset with the object between the digits, through contact and
 //!   the aperture stalling on the object, until the effector starts to move (a still-to-moving
 //!   transition; a closing that begins while the reach is still decelerating waits for the
@@ -28,7 +29,9 @@
 //! - **Holding**: held, airborne, effector still for at least `min_pause_s`.
 //! - **Transporting**: held, airborne, effector moving horizontally.
 //! - **Placing**: held, effector moving down, and then resting on the surface until release.
-//! - **Releasing**: from an opening onset while held until the effector starts to move away.
+//! - **Releasing**: from an opening onset while a lifted object is held until the effector
+//!   starts to move away. Opening on an object that was never lifted aborts the grasp (Grasping
+//!   while the digits still touch it); it releases nothing.
 //!
 //! A slipping object is never Lifting or Transporting while it rests on the table: both need
 //! the object airborne (Lifting looks ahead only within one upward motion).
@@ -300,9 +303,7 @@ pub fn label_ticks(trace: &Trace, params: &LabelParams) -> Vec<Phase> {
             State::Free if event == Some(ApertureEvent::Closing) && object_between_digits(tick) => {
                 State::Grasping
             }
-            State::Grasping | State::Carrying { .. }
-                if event == Some(ApertureEvent::Opening) && held[t] =>
-            {
+            State::Carrying { .. } if event == Some(ApertureEvent::Opening) && held[t] => {
                 State::Releasing
             }
             State::Grasping if motion_onset(t) => {
@@ -314,7 +315,8 @@ pub fn label_ticks(trace: &Trace, params: &LabelParams) -> Vec<Phase> {
                     State::Free
                 }
             }
-            State::Grasping if event == Some(ApertureEvent::Opening) => State::Free,
+            // Opening before anything was lifted aborts the grasp; it is not a release.
+            State::Grasping if event == Some(ApertureEvent::Opening) && !held[t] => State::Free,
             State::Carrying { .. } if !held[t] => State::Free,
             State::Carrying { lowered } => State::Carrying {
                 lowered: lowered || classes[t] == Motion::Down,
@@ -348,7 +350,31 @@ pub fn label_ticks(trace: &Trace, params: &LabelParams) -> Vec<Phase> {
         };
         labels.push(label);
     }
+    absorb_reach_tails(
+        &mut labels,
+        (params.min_pause_s / context.dt_s).round() as usize,
+    );
     labels
+}
+
+/// A reach ends with the effector slowing to a stop; the still ticks before the digits start
+/// closing (or the next reach leg starts) are the end of Reaching, not a pause, unless they last
+/// at least `min_ticks`.
+fn absorb_reach_tails(labels: &mut [Phase], min_ticks: usize) {
+    let mut start = 0;
+    while start < labels.len() {
+        let end = (start..labels.len())
+            .find(|&t| labels[t] != labels[start])
+            .unwrap_or(labels.len());
+        let short_pause = labels[start] == Phase::Nothing && end - start < min_ticks;
+        let after_reach = start > 0 && labels[start - 1] == Phase::Reaching;
+        let before_grasp_or_reach =
+            end < labels.len() && matches!(labels[end], Phase::Grasping | Phase::Reaching);
+        if short_pause && after_reach && before_grasp_or_reach {
+            labels[start..end].fill(Phase::Reaching);
+        }
+        start = end;
+    }
 }
 
 /// Labels of the recorded frames (every `ticks_per_frame`-th tick).

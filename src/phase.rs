@@ -131,17 +131,20 @@ impl Phase {
 
     /// Whether a segment of `next` may directly follow a segment of `self` in a pick-and-place.
     ///
-    /// The grammar admits what real RH20T labels show (pauses while reaching, holding before or
-    /// after transporting, placing skipped) and forbids what is physically impossible (lifting
-    /// without grasping, placing without having carried the object, releasing what was never
-    /// held).
+    /// The grammar admits what real RH20T labels show (pauses while reaching or before closing,
+    /// holding before or after transporting, a lift too short to label, placing skipped) and
+    /// forbids what is physically impossible (lifting without grasping, placing without having
+    /// carried the object, releasing what was never held).
     pub fn may_precede(self, next: Phase) -> bool {
         use Phase::*;
         matches!(
             (self, next),
-            (Nothing, Reaching)
+            (Nothing, Reaching | Grasping)
                 | (Reaching, Nothing | Grasping)
-                | (Grasping, Lifting | Reaching | Nothing)
+                | (
+                    Grasping,
+                    Lifting | Holding | Transporting | Reaching | Nothing
+                )
                 | (Lifting, Holding | Transporting | Placing)
                 | (Holding, Transporting | Placing | Releasing)
                 | (Transporting, Holding | Placing | Releasing)

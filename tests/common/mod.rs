@@ -1,0 +1,47 @@
+//! Factories shared by the integration tests: the shipped scenes, and variants of them made by
+//! editing the TOML tree, so every variant goes through the real parser and validator.
+
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+
+use alignsim::Scene;
+use alignsim::scene::SceneError;
+
+pub fn scene_path(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("scenes")
+        .join(format!("{name}.toml"))
+}
+
+pub fn load(name: &str) -> Scene {
+    Scene::load(&scene_path(name)).unwrap_or_else(|e| panic!("shipped scene {name}: {e}"))
+}
+
+/// The TOML tree of a shipped scene.
+pub fn tree(name: &str) -> toml::Table {
+    let text = std::fs::read_to_string(scene_path(name)).expect("shipped scene is readable");
+    text.parse().expect("shipped scene is TOML")
+}
+
+/// Walks a dotted path (`target.spawn.center_m`) to a mutable value; numeric parts index arrays.
+pub fn at<'a>(table: &'a mut toml::Table, path: &str) -> &'a mut toml::Value {
+    let mut parts = path.split('.');
+    let first = parts.next().expect("non-empty path");
+    let mut value = table
+        .get_mut(first)
+        .unwrap_or_else(|| panic!("no field {first}"));
+    for part in parts {
+        value = match part.parse::<usize>() {
+            Ok(index) => &mut value.as_array_mut().expect("array")[index],
+            Err(_) => value
+                .get_mut(part)
+                .unwrap_or_else(|| panic!("no field {part} in {path}")),
+        };
+    }
+    value
+}
+
+pub fn parse(table: &toml::Table) -> Result<Scene, SceneError> {
+    Scene::parse(&toml::to_string(table).expect("tree serialises"))
+}

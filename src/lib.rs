@@ -6,12 +6,18 @@
 //!   derivation).
 //! - [`sim`], [`script`], [`label`]: the rapier world, scripted demonstrations, auto-labelling.
 //! - [`demo`]: one demonstration end to end (layout, script, physics, labels, outcome).
+//! - [`render`] (feature `render`): headless wgpu RGB + metric depth of demonstrations.
+//!
+//! [`camera`] (pinhole intrinsics and poses) sits with the vocabulary.
 //!
 //! The `alignsim` binary's command line lives in `src/cli/` and is not part of the library.
 
+pub mod camera;
 pub mod demo;
 pub mod label;
 pub mod phase;
+#[cfg(feature = "render")]
+pub mod render;
 pub mod scene;
 pub mod script;
 pub mod seed;

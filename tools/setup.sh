@@ -7,6 +7,7 @@ set -euo pipefail
 PACKAGES=(
   build-essential # cc for crates with C parts
   pkg-config
+  mesa-vulkan-drivers # lavapipe: software Vulkan for headless rendering (brings libvulkan1)
 )
 
 missing=()

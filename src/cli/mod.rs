@@ -1,6 +1,10 @@
 //! Command-line parsing (clap), logging setup and dispatch. Progress bars and logging live in
 //! this layer only.
 
+#[cfg(feature = "render")]
+mod bench;
+#[cfg(feature = "render")]
+mod render;
 mod simulate;
 
 use std::process::ExitCode;
@@ -27,6 +31,12 @@ struct Cli {
 enum Command {
     /// Run scripted demonstrations without rendering and report success and label quality.
     Simulate(simulate::SimulateArgs),
+    /// Render colour, depth and camera parameters of one frame of an episode.
+    #[cfg(feature = "render")]
+    Render(render::RenderArgs),
+    /// Print performance figures.
+    #[cfg(feature = "render")]
+    Bench(bench::BenchArgs),
 }
 
 /// Which embodiments to run.
@@ -56,5 +66,9 @@ pub fn run() -> anyhow::Result<ExitCode> {
         .init();
     match cli.command {
         Command::Simulate(args) => simulate::run(&args),
+        #[cfg(feature = "render")]
+        Command::Render(args) => render::run(&args),
+        #[cfg(feature = "render")]
+        Command::Bench(args) => bench::run(&args),
     }
 }

@@ -41,6 +41,9 @@ pub struct Scene {
     #[serde(default)]
     pub lights: Vec<LightSpec>,
     pub timing: TimingProfiles,
+    /// Default: no randomisation beyond the objects' colour ranges.
+    #[serde(default)]
+    pub appearance: AppearanceSpec,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -56,9 +59,65 @@ pub struct TableSpec {
     pub friction: f64,
     /// Linear RGB in [0, 1].
     pub color: [f64; 3],
-    /// Procedural texture name or a PNG path relative to the scene file. Default: plain.
+    /// Procedural texture. Default plain.
     #[serde(default)]
-    pub texture: Option<String>,
+    pub texture: TextureKind,
+}
+
+/// Procedural surface textures (multiplied with the surface colour).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TextureKind {
+    #[default]
+    Plain,
+    Wood,
+    Tiles,
+    Speckle,
+}
+
+impl TextureKind {
+    pub const ALL: [TextureKind; 4] = [
+        TextureKind::Plain,
+        TextureKind::Wood,
+        TextureKind::Tiles,
+        TextureKind::Speckle,
+    ];
+}
+
+/// Per-episode appearance randomisation, all drawn from the episode's `Appearance` stream.
+/// Every default leaves the appearance as the scene states it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AppearanceSpec {
+    /// Uniform jitter added to each channel of the table colour. Default 0.
+    pub table_color_jitter: f64,
+    /// Table textures to draw from. Default: empty, meaning the table's own `texture`.
+    pub table_textures: Vec<TextureKind>,
+    /// Floor textures to draw from. Default: tiles.
+    pub floor_textures: Vec<TextureKind>,
+    /// Largest tilt of each directional light away from its stated direction. Default 0.
+    pub light_direction_jitter_rad: f64,
+    /// Uniform jitter of each camera centre per axis (half-width). Default 0.
+    pub camera_position_jitter_m: f64,
+    /// Uniform jitter of each camera's rotation about each of its axes (half-width). Default 0.
+    pub camera_rotation_jitter_rad: f64,
+    /// Standard deviation of Gaussian depth noise at 1 m, growing with z squared like a stereo
+    /// sensor's. Default 0 (off).
+    pub depth_noise_at_1m_m: f64,
+}
+
+impl Default for AppearanceSpec {
+    fn default() -> Self {
+        AppearanceSpec {
+            table_color_jitter: 0.0,
+            table_textures: Vec::new(),
+            floor_textures: vec![TextureKind::Tiles],
+            light_direction_jitter_rad: 0.0,
+            camera_position_jitter_m: 0.0,
+            camera_rotation_jitter_rad: 0.0,
+            depth_noise_at_1m_m: 0.0,
+        }
+    }
 }
 
 fn default_table_thickness_m() -> f64 {

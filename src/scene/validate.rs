@@ -264,6 +264,45 @@ impl Scene {
                 (LightKind::Ambient, None) => {}
             }
         }
+        let appearance = &self.appearance;
+        check.within(
+            "appearance.table_color_jitter",
+            appearance.table_color_jitter,
+            0.0,
+            0.5,
+            true,
+        );
+        check.within(
+            "appearance.light_direction_jitter_rad",
+            appearance.light_direction_jitter_rad,
+            0.0,
+            1.0,
+            true,
+        );
+        check.within(
+            "appearance.camera_position_jitter_m",
+            appearance.camera_position_jitter_m,
+            0.0,
+            0.1,
+            true,
+        );
+        check.within(
+            "appearance.camera_rotation_jitter_rad",
+            appearance.camera_rotation_jitter_rad,
+            0.0,
+            0.1,
+            true,
+        );
+        check.within(
+            "appearance.depth_noise_at_1m_m",
+            appearance.depth_noise_at_1m_m,
+            0.0,
+            0.05,
+            true,
+        );
+        if appearance.floor_textures.is_empty() {
+            check.fail("appearance.floor_textures", "[]", "at least one texture");
+        }
         check_timing("timing.robot", &self.timing.robot, &mut check);
         check_timing("timing.human", &self.timing.human, &mut check);
         if check.errors.is_empty() {

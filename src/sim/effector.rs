@@ -277,11 +277,6 @@ impl Effector {
             digit.side * f64::from(local.x) - self.geometry.digit_half_thickness_m
         })
     }
-
-    /// Gap between the digits.
-    pub fn aperture_m(&self, bodies: &RigidBodySet) -> f64 {
-        self.digit_openings_m(bodies).iter().sum()
-    }
 }
 
 fn critical_damping(mass_kg: f64) -> f64 {

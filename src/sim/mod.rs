@@ -276,12 +276,14 @@ impl World {
         });
         let vec3 = |v: &Vector3<f32>| [v.x, v.y, v.z].map(f64::from);
         let quat = |q: &UnitQuaternion<f32>| [q.w, q.i, q.j, q.k].map(f64::from);
+        let openings = self.effector.digit_openings_m(&self.bodies);
         TickRecord {
             time_s: self.time_s,
             effector_position_m: vec3(palm.translation()),
             effector_rotation_wxyz: quat(palm.rotation()),
             effector_velocity_mps: vec3(palm.linvel()),
-            aperture_m: self.effector.aperture_m(&self.bodies),
+            aperture_m: openings[0] + openings[1],
+            digit_openings_m: openings,
             digit_touch,
             grip_force_n: grip_impulse / self.context.dt_s,
             object_position_m: vec3(object.translation()),
@@ -293,6 +295,14 @@ impl World {
                 .distractors
                 .iter()
                 .any(|d| self.touches(self.target.collider, d.collider)),
+            distractor_poses: self
+                .distractors
+                .iter()
+                .map(|d| {
+                    let body = &self.bodies[d.body];
+                    (vec3(body.translation()), quat(body.rotation()))
+                })
+                .collect(),
             intended,
         }
     }

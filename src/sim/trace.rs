@@ -19,6 +19,8 @@ pub struct TickRecord {
     pub effector_velocity_mps: [f64; 3],
     /// Gap between the digits' inner surfaces.
     pub aperture_m: f64,
+    /// Each digit's inner-surface distance from the TCP (left, right); they sum to the aperture.
+    pub digit_openings_m: [f64; 2],
     /// Whether the left and right digit touch the target.
     pub digit_touch: [bool; 2],
     /// Normal force the digits press on the target with (sum over both).
@@ -31,6 +33,8 @@ pub struct TickRecord {
     pub object_on_table: bool,
     /// The target touches a distractor.
     pub object_on_distractor: bool,
+    /// Distractor poses (position, rotation w x y z), in layout order.
+    pub distractor_poses: Vec<([f64; 3], [f64; 4])>,
     /// What the script meant to do at this tick. Ground truth for evaluation only.
     pub intended: Phase,
 }
@@ -103,10 +107,15 @@ impl Trace {
             feed(&mut effector, &tick.effector_rotation_wxyz);
             feed(&mut effector, &tick.effector_velocity_mps);
             feed(&mut digits, &[tick.aperture_m, tick.grip_force_n]);
+            feed(&mut digits, &tick.digit_openings_m);
             feed(&mut object, &tick.object_position_m);
             feed(&mut object, &tick.object_rotation_wxyz);
             feed(&mut object, &tick.object_velocity_mps);
             feed(&mut object, &tick.object_angular_velocity_radps);
+            for (position, rotation) in &tick.distractor_poses {
+                feed(&mut object, position);
+                feed(&mut object, rotation);
+            }
             contacts.update([
                 u8::from(tick.digit_touch[0]),
                 u8::from(tick.digit_touch[1]),

@@ -1,0 +1,175 @@
+//! Exact pinhole cameras: intrinsics (fx, fy, cx, cy at width x height) and a rigid
+//! world-to-camera transform into the optical frame (x right, y down, z forward, metres).
+//! Shared by the renderer (projection), the episode format (intrinsics/extrinsics files) and,
+//! later, back-projection of depth to points.
+//!
+//! Pixel convention (OpenCV's): pixel (i, j) has its centre at u = i, v = j, so a point projects
+//! to u = fx x / z + cx and lands in pixel round(u).
+
+use nalgebra::{
+    Isometry3, Matrix3, Matrix4, Point3, Rotation3, Translation3, UnitQuaternion, Vector3,
+};
+use serde::{Deserialize, Serialize};
+
+use crate::scene::CameraSpec;
+
+/// Pinhole intrinsics.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Intrinsics {
+    pub width: u32,
+    pub height: u32,
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+}
+
+impl Intrinsics {
+    /// The 3x3 matrix K.
+    pub fn matrix(&self) -> Matrix3<f64> {
+        Matrix3::new(self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0)
+    }
+
+    /// Pixel coordinates (u, v) of a point in the camera frame; `None` behind the camera.
+    pub fn project(&self, point_camera: &Point3<f64>) -> Option<[f64; 2]> {
+        (point_camera.z > 0.0).then(|| {
+            [
+                self.fx * point_camera.x / point_camera.z + self.cx,
+                self.fy * point_camera.y / point_camera.z + self.cy,
+            ]
+        })
+    }
+
+    /// The camera-frame point at pixel (u, v) with depth z (metres along the optical axis).
+    pub fn back_project(&self, u: f64, v: f64, z_m: f64) -> Point3<f64> {
+        Point3::new(
+            (u - self.cx) * z_m / self.fx,
+            (v - self.cy) * z_m / self.fy,
+            z_m,
+        )
+    }
+}
+
+/// A named camera: intrinsics and pose.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Camera {
+    pub name: String,
+    pub intrinsics: Intrinsics,
+    pub world_to_camera: Isometry3<f64>,
+}
+
+/// World to camera optical frame for a camera at `eye` looking at `target`, with `up` appearing
+/// upwards in the image.
+pub fn look_at(eye: &Point3<f64>, target: &Point3<f64>, up: &Vector3<f64>) -> Isometry3<f64> {
+    let z = (target - eye).normalize();
+    let x = z.cross(up).normalize();
+    let y = z.cross(&x);
+    // Rows of the world-to-camera rotation are the camera axes in world coordinates.
+    let rotation = Rotation3::from_matrix_unchecked(Matrix3::from_rows(&[
+        x.transpose(),
+        y.transpose(),
+        z.transpose(),
+    ]));
+    let rotation = UnitQuaternion::from_rotation_matrix(&rotation);
+    let translation = -(rotation * eye.coords);
+    Isometry3::from_parts(Translation3::from(translation), rotation)
+}
+
+impl Camera {
+    /// Builds the camera a validated scene entry describes.
+    pub fn from_spec(spec: &CameraSpec) -> Camera {
+        let world_to_camera = match (&spec.eye_m, &spec.look_at_m, &spec.world_to_camera) {
+            (Some(eye), Some(target), _) => look_at(
+                &Point3::from(*eye),
+                &Point3::from(*target),
+                &Vector3::from(spec.up.unwrap_or([0.0, 0.0, 1.0])),
+            ),
+            (_, _, Some(matrix)) => {
+                let m = Matrix4::from_fn(|r, c| matrix[r][c]);
+                let rotation = Rotation3::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned());
+                Isometry3::from_parts(
+                    Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
+                    UnitQuaternion::from_rotation_matrix(&rotation),
+                )
+            }
+            _ => unreachable!("validated scenes give a camera pose"),
+        };
+        Camera {
+            name: spec.name.clone(),
+            intrinsics: Intrinsics {
+                width: spec.width,
+                height: spec.height,
+                fx: spec.fx,
+                fy: spec.fy,
+                cx: spec.cx,
+                cy: spec.cy,
+            },
+            world_to_camera,
+        }
+    }
+
+    /// Camera centre in the world frame.
+    pub fn center(&self) -> Point3<f64> {
+        self.world_to_camera.inverse() * Point3::origin()
+    }
+
+    /// Pixel of a world point.
+    pub fn project_world(&self, point_world: &Point3<f64>) -> Option<[f64; 2]> {
+        self.intrinsics
+            .project(&(self.world_to_camera * point_world))
+    }
+
+    /// Row-major 4x4 world-to-camera matrix.
+    pub fn world_to_camera_rows(&self) -> [[f64; 4]; 4] {
+        let m = self.world_to_camera.to_homogeneous();
+        std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn look_at_puts_the_target_on_the_optical_axis() {
+        let eye = Point3::new(0.3, -0.9, 1.2);
+        let target = Point3::new(0.0, 0.0, 0.78);
+        let pose = look_at(&eye, &target, &Vector3::z());
+        let in_camera = pose * target;
+        assert!(in_camera.x.abs() < 1e-12 && in_camera.y.abs() < 1e-12);
+        assert!((in_camera.z - (target - eye).norm()).abs() < 1e-12);
+        // World up appears upwards: a point above the target has negative camera y.
+        assert!((pose * Point3::new(0.0, 0.0, 1.0)).y < 0.0);
+        let camera = Camera {
+            name: "c".into(),
+            intrinsics: Intrinsics {
+                width: 640,
+                height: 360,
+                fx: 454.0,
+                fy: 453.0,
+                cx: 320.3,
+                cy: 175.7,
+            },
+            world_to_camera: pose,
+        };
+        assert!((camera.center() - eye).norm() < 1e-12);
+        let [u, v] = camera.project_world(&target).unwrap();
+        assert!((u - 320.3).abs() < 1e-9 && (v - 175.7).abs() < 1e-9);
+    }
+
+    #[test]
+    fn back_projection_inverts_projection() {
+        let k = Intrinsics {
+            width: 640,
+            height: 360,
+            fx: 454.24841,
+            fy: 453.82758,
+            cx: 320.31549,
+            cy: 175.66505,
+        };
+        let point = Point3::new(0.12, -0.07, 0.93);
+        let [u, v] = k.project(&point).unwrap();
+        assert!((k.back_project(u, v, point.z) - point).norm() < 1e-12);
+        assert!(k.project(&Point3::new(0.0, 0.0, -1.0)).is_none());
+    }
+}

@@ -1,0 +1,122 @@
+//! `alignsim bench ...`: commands that print performance figures.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use clap::{Args, Subcommand};
+use serde::Serialize;
+
+use alignsim::render::{RenderScene, Renderer, View};
+use alignsim::{Embodiment, Scene, run_demo, seed};
+
+#[derive(Args)]
+pub struct BenchArgs {
+    #[command(subcommand)]
+    what: BenchCommand,
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Colour + depth rendered and read back to host memory, per camera view.
+    Render(RenderBenchArgs),
+}
+
+#[derive(Args)]
+struct RenderBenchArgs {
+    #[arg(long)]
+    scene: PathBuf,
+    /// Views timed per setting (after a short warm-up).
+    #[arg(long, default_value_t = 200)]
+    frames: usize,
+    /// Camera to render (default: the scene's first).
+    #[arg(long)]
+    camera: Option<String>,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Serialize)]
+struct RenderBench {
+    adapter: String,
+    camera: String,
+    width: u32,
+    height: u32,
+    frames: usize,
+    fps_rgbd: f64,
+    fps_rgbd_shadows_off: f64,
+}
+
+pub fn run(args: &BenchArgs) -> anyhow::Result<ExitCode> {
+    match &args.what {
+        BenchCommand::Render(args) => render(args),
+    }
+}
+
+fn render(args: &RenderBenchArgs) -> anyhow::Result<ExitCode> {
+    let scene = Scene::load(&args.scene)?;
+    let episode_seed = seed::episode_seed(0, 0);
+    let demo = run_demo(&scene, episode_seed, Embodiment::Robot);
+    let render_scene =
+        RenderScene::for_episode(&scene, &demo.layout, Embodiment::Robot, episode_seed);
+    let camera = match &args.camera {
+        Some(name) => render_scene
+            .cameras
+            .iter()
+            .find(|c| &c.name == name)
+            .ok_or_else(|| anyhow::anyhow!("--camera {name}: the scene has no such camera"))?,
+        None => &render_scene.cameras[0],
+    };
+    // The demonstration's frames, cycled: a realistic mix of poses.
+    let poses: Vec<_> = demo
+        .trace
+        .frame_ticks()
+        .map(|t| render_scene.poses(Some(&demo.trace.ticks[t])))
+        .collect();
+    let mut renderer = Renderer::new()?;
+    renderer.load(&render_scene);
+    let mut time = |shadows: bool| -> anyhow::Result<f64> {
+        let views: Vec<View<'_>> = (0..args.frames + 10)
+            .map(|i| View {
+                camera,
+                poses: &poses[i % poses.len()],
+                shadows,
+                noise_seed: i as u64,
+            })
+            .collect();
+        renderer.render(&render_scene, &views[..10])?;
+        let started = Instant::now();
+        let mut checksum = 0u64;
+        renderer.render_each(&render_scene, &views[10..], |_, image| {
+            checksum = checksum.wrapping_add(u64::from(image.color_rgb[image.color_rgb.len() / 2]));
+            Ok::<(), alignsim::render::RenderError>(())
+        })?;
+        std::hint::black_box(checksum);
+        Ok(args.frames as f64 / started.elapsed().as_secs_f64())
+    };
+    let fps_rgbd = time(true)?;
+    let fps_rgbd_shadows_off = time(false)?;
+    let report = RenderBench {
+        adapter: renderer.adapter_summary(),
+        camera: camera.name.clone(),
+        width: camera.intrinsics.width,
+        height: camera.intrinsics.height,
+        frames: args.frames,
+        fps_rgbd,
+        fps_rgbd_shadows_off,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "{} on {}: {}x{}, {:.1} frames/s colour + depth with shadows, {:.1} without",
+            report.camera,
+            report.adapter,
+            report.width,
+            report.height,
+            report.fps_rgbd,
+            report.fps_rgbd_shadows_off
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,417 @@
+//! What to draw: meshes with materials, attached to the world, the target, a distractor, the
+//! TCP or a digit, plus lighting and cameras. Built once per episode from the scene, the layout
+//! and the episode's appearance draw; posed per frame from a [`TickRecord`].
+
+use nalgebra::{Isometry3, Point3, Quaternion, Translation3, Unit, UnitQuaternion, Vector3};
+use rand::Rng;
+
+use super::mesh::Mesh;
+use crate::camera::Camera;
+use crate::scene::{Embodiment, LightKind, Scene, TextureKind};
+use crate::seed::{self, Stream};
+use crate::sim::effector::{EffectorGeometry, PartShape};
+use crate::sim::{SceneInstance, Shape, TickRecord};
+
+/// What an object's pose follows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Attachment {
+    World,
+    Target,
+    Distractor(usize),
+    /// The tool centre point (palm parts).
+    Tcp,
+    /// Digit 0 (left) or 1 (right), moving along the closing axis with its opening.
+    Digit(usize),
+}
+
+/// Surface appearance: Blinn-Phong with an optional procedural texture mapped from world x, y.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Material {
+    /// Linear RGB albedo.
+    pub color: [f64; 3],
+    pub texture: TextureKind,
+    /// Texture repeats per metre.
+    pub texture_scale_per_m: f64,
+    pub specular: f64,
+    pub shininess: f64,
+}
+
+impl Material {
+    pub fn plain(color: [f64; 3]) -> Material {
+        Material {
+            color,
+            texture: TextureKind::Plain,
+            texture_scale_per_m: 1.0,
+            specular: 0.15,
+            shininess: 32.0,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct RenderObject {
+    pub mesh: Mesh,
+    pub attachment: Attachment,
+    /// Pose relative to the attachment.
+    pub local: Isometry3<f64>,
+    pub material: Material,
+    /// Drawn into the shadow map. The floor only receives shadows: nothing lies below it.
+    pub casts_shadow: bool,
+}
+
+/// One shadow-casting directional light plus ambient light.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Lighting {
+    /// Direction the light travels (unit, world frame).
+    pub direction: Vector3<f64>,
+    pub intensity: f64,
+    pub color: [f64; 3],
+    pub ambient: f64,
+}
+
+/// Everything the renderer needs for one episode.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RenderScene {
+    /// Listed back to front (large background surfaces first); the renderer draws them in
+    /// reverse so that early depth rejection skips hidden fragments.
+    pub objects: Vec<RenderObject>,
+    pub lighting: Lighting,
+    /// The episode's (possibly jittered) cameras.
+    pub cameras: Vec<Camera>,
+    /// Region the shadow map covers: centre and radius.
+    pub shadow_center_m: Point3<f64>,
+    pub shadow_radius_m: f64,
+    /// Depth noise standard deviation at 1 m (0 = off).
+    pub depth_noise_at_1m_m: f64,
+    /// Digit geometry, to pose digits from their openings.
+    digits: Option<DigitLayout>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct DigitLayout {
+    half_thickness_m: f64,
+    center_z_m: [f64; 2],
+}
+
+fn pose(position: [f64; 3], rotation_wxyz: [f64; 4]) -> Isometry3<f64> {
+    let [w, i, j, k] = rotation_wxyz;
+    Isometry3::from_parts(
+        Translation3::from(Vector3::from(position)),
+        UnitQuaternion::from_quaternion(Quaternion::new(w, i, j, k)),
+    )
+}
+
+fn shape_mesh(shape: &Shape) -> Mesh {
+    match *shape {
+        Shape::Box { size_m } => Mesh::cuboid(size_m.map(|v| 0.5 * v)),
+        Shape::Cylinder { radius_m, height_m } => Mesh::cylinder(radius_m, 0.5 * height_m),
+        Shape::Sphere { radius_m } => Mesh::sphere(radius_m),
+    }
+}
+
+fn part_mesh(shape: PartShape) -> Mesh {
+    match shape {
+        PartShape::Cuboid(half) => Mesh::cuboid(half),
+        PartShape::Capsule {
+            half_height_m,
+            radius_m,
+        } => Mesh::capsule(radius_m, half_height_m),
+    }
+}
+
+fn jitter(rng: &mut impl Rng, half_width: f64) -> f64 {
+    if half_width > 0.0 {
+        rng.random_range(-half_width..=half_width)
+    } else {
+        0.0
+    }
+}
+
+/// Skin tones (linear RGB) the hand stand-in is drawn with.
+const SKIN_TONES: [[f64; 3]; 5] = [
+    [0.80, 0.55, 0.42],
+    [0.65, 0.42, 0.30],
+    [0.45, 0.28, 0.18],
+    [0.90, 0.70, 0.58],
+    [0.30, 0.18, 0.12],
+];
+
+impl RenderScene {
+    /// A scene with the given objects, light and cameras and no effector.
+    pub fn new(
+        objects: Vec<RenderObject>,
+        lighting: Lighting,
+        cameras: Vec<Camera>,
+        shadow_center_m: Point3<f64>,
+        shadow_radius_m: f64,
+    ) -> RenderScene {
+        RenderScene {
+            objects,
+            lighting,
+            cameras,
+            shadow_center_m,
+            shadow_radius_m,
+            depth_noise_at_1m_m: 0.0,
+            digits: None,
+        }
+    }
+
+    /// The scene of one episode and embodiment, appearance drawn from the episode's
+    /// `Appearance` stream (the same for both embodiments of an episode seed).
+    pub fn for_episode(
+        scene: &Scene,
+        layout: &SceneInstance,
+        embodiment: Embodiment,
+        episode_seed: u64,
+    ) -> RenderScene {
+        let mut rng = seed::rng(episode_seed, Stream::Appearance);
+        let appearance = &scene.appearance;
+        let table = &scene.table;
+        let table_color = table
+            .color
+            .map(|c| (c + jitter(&mut rng, appearance.table_color_jitter)).clamp(0.0, 1.0));
+        let pick =
+            |rng: &mut rand_chacha::ChaCha8Rng, choices: &[TextureKind], fallback: TextureKind| {
+                if choices.is_empty() {
+                    fallback
+                } else {
+                    choices[rng.random_range(0..choices.len())]
+                }
+            };
+        let table_texture = pick(&mut rng, &appearance.table_textures, table.texture);
+        let floor_texture = pick(&mut rng, &appearance.floor_textures, TextureKind::Tiles);
+        let floor_gray = rng.random_range(0.35..=0.6);
+        let skin = SKIN_TONES[rng.random_range(0..SKIN_TONES.len())];
+
+        // Lights: the first directional light casts shadows; ambient lights add up.
+        let mut lighting = Lighting {
+            direction: Vector3::new(0.0, 0.0, -1.0),
+            intensity: 0.8,
+            color: [1.0; 3],
+            ambient: 0.0,
+        };
+        let mut have_key = false;
+        for light in &scene.lights {
+            let intensity = light.intensity.sample(&mut rng);
+            match light.kind {
+                LightKind::Ambient => lighting.ambient += intensity,
+                LightKind::Directional if !have_key => {
+                    let stated = Vector3::from(light.direction.expect("validated")).normalize();
+                    lighting.direction =
+                        tilt(&stated, appearance.light_direction_jitter_rad, &mut rng);
+                    lighting.intensity = intensity;
+                    lighting.color = light.color;
+                    have_key = true;
+                }
+                LightKind::Directional => {}
+            }
+        }
+        if scene.lights.is_empty() {
+            lighting.ambient = 0.3;
+        }
+
+        let cameras = scene
+            .cameras
+            .iter()
+            .map(|spec| {
+                let mut camera = Camera::from_spec(spec);
+                let p = appearance.camera_position_jitter_m;
+                let r = appearance.camera_rotation_jitter_rad;
+                let shift = Vector3::new(
+                    jitter(&mut rng, p),
+                    jitter(&mut rng, p),
+                    jitter(&mut rng, p),
+                );
+                let turn = UnitQuaternion::from_euler_angles(
+                    jitter(&mut rng, r),
+                    jitter(&mut rng, r),
+                    jitter(&mut rng, r),
+                );
+                // Move the centre in the world, turn about the camera's own axes.
+                let center = camera.center() + shift;
+                let rotation = turn * camera.world_to_camera.rotation;
+                camera.world_to_camera = Isometry3::from_parts(
+                    Translation3::from(-(rotation * center.coords)),
+                    rotation,
+                );
+                camera
+            })
+            .collect();
+
+        let mut objects = Vec::new();
+        let world = Attachment::World;
+        objects.push(RenderObject {
+            mesh: Mesh::plane(4.0),
+            attachment: world,
+            local: Isometry3::identity(),
+            material: Material {
+                color: [floor_gray; 3],
+                texture: floor_texture,
+                texture_scale_per_m: 0.5,
+                specular: 0.05,
+                shininess: 8.0,
+            },
+            casts_shadow: false,
+        });
+        let top_z = table.height_m - 0.5 * table.thickness_m;
+        objects.push(RenderObject {
+            mesh: Mesh::cuboid([
+                0.5 * table.size_m[0],
+                0.5 * table.size_m[1],
+                0.5 * table.thickness_m,
+            ]),
+            attachment: world,
+            local: Isometry3::translation(0.0, 0.0, top_z),
+            material: Material {
+                color: table_color,
+                texture: table_texture,
+                texture_scale_per_m: 0.8,
+                specular: 0.2,
+                shininess: 24.0,
+            },
+            casts_shadow: true,
+        });
+        // Four legs, inset from the corners.
+        let leg_height = table.height_m - table.thickness_m;
+        for (sx, sy) in [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)] {
+            objects.push(RenderObject {
+                mesh: Mesh::cuboid([0.025, 0.025, 0.5 * leg_height]),
+                attachment: world,
+                local: Isometry3::translation(
+                    sx * (0.5 * table.size_m[0] - 0.06),
+                    sy * (0.5 * table.size_m[1] - 0.06),
+                    0.5 * leg_height,
+                ),
+                material: Material::plain(table_color.map(|c| 0.6 * c)),
+                casts_shadow: true,
+            });
+        }
+        objects.push(RenderObject {
+            mesh: shape_mesh(&layout.target.shape),
+            attachment: Attachment::Target,
+            local: Isometry3::identity(),
+            material: Material {
+                specular: 0.3,
+                ..Material::plain(layout.target.color)
+            },
+            casts_shadow: true,
+        });
+        for (i, distractor) in layout.distractors.iter().enumerate() {
+            objects.push(RenderObject {
+                mesh: shape_mesh(&distractor.shape),
+                attachment: Attachment::Distractor(i),
+                local: Isometry3::identity(),
+                material: Material::plain(distractor.color),
+                casts_shadow: true,
+            });
+        }
+        let geometry = match embodiment {
+            Embodiment::Robot => EffectorGeometry::gripper(&scene.gripper),
+            Embodiment::Human => EffectorGeometry::hand(&scene.hand),
+        };
+        let (palm_material, digit_material) = match embodiment {
+            Embodiment::Robot => (
+                Material {
+                    specular: 0.5,
+                    shininess: 64.0,
+                    ..Material::plain([0.18, 0.18, 0.2])
+                },
+                Material {
+                    specular: 0.6,
+                    shininess: 64.0,
+                    ..Material::plain([0.55, 0.56, 0.58])
+                },
+            ),
+            Embodiment::Human => (
+                Material::plain(skin),
+                Material::plain(skin.map(|c| 0.95 * c)),
+            ),
+        };
+        for part in &geometry.palm_parts {
+            objects.push(RenderObject {
+                mesh: part_mesh(part.shape),
+                attachment: Attachment::Tcp,
+                local: Isometry3::from_parts(
+                    Translation3::from(Vector3::from(part.position_m)),
+                    UnitQuaternion::from_axis_angle(&Vector3::x_axis(), part.tilt_x_rad),
+                ),
+                material: palm_material,
+                casts_shadow: true,
+            });
+        }
+        for (i, shape) in geometry.digit_shapes.iter().enumerate() {
+            objects.push(RenderObject {
+                mesh: part_mesh(*shape),
+                attachment: Attachment::Digit(i),
+                local: Isometry3::identity(),
+                material: digit_material,
+                casts_shadow: true,
+            });
+        }
+        RenderScene {
+            objects,
+            lighting,
+            cameras,
+            shadow_center_m: Point3::new(0.0, 0.0, table.height_m),
+            shadow_radius_m: 0.5 * table.size_m[0].hypot(table.size_m[1]) + 0.3,
+            depth_noise_at_1m_m: appearance.depth_noise_at_1m_m,
+            digits: Some(DigitLayout {
+                half_thickness_m: geometry.digit_half_thickness_m,
+                center_z_m: geometry.digit_center_z_m,
+            }),
+        }
+    }
+
+    /// World pose of every object at a recorded tick (`None`: the scene's static pose only,
+    /// for scenes without moving parts).
+    pub fn poses(&self, tick: Option<&TickRecord>) -> Vec<Isometry3<f64>> {
+        self.objects
+            .iter()
+            .map(|object| {
+                let base = match (object.attachment, tick) {
+                    (Attachment::World, _) | (_, None) => Isometry3::identity(),
+                    (Attachment::Target, Some(t)) => {
+                        pose(t.object_position_m, t.object_rotation_wxyz)
+                    }
+                    (Attachment::Distractor(i), Some(t)) => t
+                        .distractor_poses
+                        .get(i)
+                        .map(|(p, q)| pose(*p, *q))
+                        .unwrap_or_else(Isometry3::identity),
+                    (Attachment::Tcp, Some(t)) => {
+                        pose(t.effector_position_m, t.effector_rotation_wxyz)
+                    }
+                    (Attachment::Digit(i), Some(t)) => {
+                        let tcp = pose(t.effector_position_m, t.effector_rotation_wxyz);
+                        let layout = self.digits.expect("digits exist only in episode scenes");
+                        let side = if i == 0 { -1.0 } else { 1.0 };
+                        tcp * Isometry3::translation(
+                            side * (t.digit_openings_m[i] + layout.half_thickness_m),
+                            0.0,
+                            layout.center_z_m[i],
+                        )
+                    }
+                };
+                base * object.local
+            })
+            .collect()
+    }
+}
+
+/// `direction` tilted by a uniformly drawn angle up to `max_rad` about a random perpendicular
+/// axis.
+fn tilt(direction: &Vector3<f64>, max_rad: f64, rng: &mut impl Rng) -> Vector3<f64> {
+    if max_rad <= 0.0 {
+        return *direction;
+    }
+    let helper = if direction.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
+    let a = direction.cross(&helper).normalize();
+    let b = direction.cross(&a);
+    let phi = rng.random_range(0.0..std::f64::consts::TAU);
+    let axis = Unit::new_normalize(a * phi.cos() + b * phi.sin());
+    UnitQuaternion::from_axis_angle(&axis, rng.random_range(0.0..=max_rad)) * direction
+}

@@ -191,7 +191,11 @@ mod tests {
     #[test]
     fn closed_meshes_enclose_their_analytic_volume() {
         let cube = volume(&Mesh::cuboid([0.02, 0.03, 0.04]));
-        assert!((cube - 8.0 * 0.02 * 0.03 * 0.04).abs() < 1e-12, "{cube}");
+        // Single-precision vertices: exact to ~1e-7 relative.
+        assert!(
+            (cube / (8.0 * 0.02 * 0.03 * 0.04) - 1.0).abs() < 1e-6,
+            "{cube}"
+        );
         // Inscribed polygons: volume slightly below the analytic one (1 - sin(2pi/n)/(2pi/n)).
         let cylinder = volume(&Mesh::cylinder(0.02, 0.03));
         let exact = PI * 0.02 * 0.02 * 0.06;

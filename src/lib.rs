@@ -15,6 +15,7 @@
 pub mod camera;
 pub mod demo;
 pub mod label;
+pub mod npy;
 pub mod phase;
 #[cfg(feature = "render")]
 pub mod render;

@@ -24,6 +24,8 @@ pub struct Demo {
     pub layout: SceneInstance,
     pub plan: Plan,
     pub trace: Trace,
+    /// Tick index of every recorded frame.
+    pub frame_ticks: Vec<usize>,
     /// Auto-label of every recorded frame.
     pub labels: Vec<Phase>,
     pub outcome: Outcome,
@@ -70,9 +72,17 @@ fn judge(trace: &Trace) -> Outcome {
 }
 
 impl Demo {
+    /// The script's intended phase at every recorded frame (evaluation only).
+    pub fn intended(&self) -> Vec<Phase> {
+        self.frame_ticks
+            .iter()
+            .map(|&t| self.trace.ticks[t].intended)
+            .collect()
+    }
+
     /// Fraction of frames whose auto-label equals the script's intended phase.
     pub fn label_agreement(&self) -> f64 {
-        label::agreement(&self.labels, &self.trace.intended_frames())
+        label::agreement(&self.labels, &self.intended())
     }
 
     pub fn frame_count(&self) -> usize {
@@ -80,8 +90,80 @@ impl Demo {
     }
 }
 
-/// Runs the demonstration of `embodiment` for episode seed `episode_seed`.
+/// How densely frames are recorded in each phase: a factor F records F times the frames (the
+/// frame spacing inside that phase is `ticks_per_frame / F` physics ticks). Physically
+/// consistent: extra frames are real intermediate states, not duplicates.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FrameSampling {
+    pub factors: [f64; Phase::COUNT],
+}
+
+impl Default for FrameSampling {
+    fn default() -> Self {
+        FrameSampling {
+            factors: [1.0; Phase::COUNT],
+        }
+    }
+}
+
+/// A frame sampling that cannot be honoured.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error(
+    "oversampling {phase} by {factor}: expected a factor in [1, {max}] (physics ticks per frame)"
+)]
+pub struct SamplingError {
+    pub phase: Phase,
+    pub factor: f64,
+    pub max: usize,
+}
+
+impl FrameSampling {
+    pub fn is_uniform(&self) -> bool {
+        self.factors.iter().all(|&f| f == 1.0)
+    }
+
+    /// Checks every factor against the scene's ticks per frame.
+    pub fn check(&self, ticks_per_frame: usize) -> Result<(), SamplingError> {
+        for phase in Phase::ALL {
+            let factor = self.factors[phase.index()];
+            if !(1.0..=ticks_per_frame as f64).contains(&factor) {
+                return Err(SamplingError {
+                    phase,
+                    factor,
+                    max: ticks_per_frame,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Tick of every frame, given each tick's label. Uniform sampling gives exactly every
+    /// `ticks_per_frame`-th tick.
+    pub fn frame_ticks(&self, tick_labels: &[Phase], ticks_per_frame: usize) -> Vec<usize> {
+        let mut ticks = Vec::new();
+        let mut position = 0.0f64;
+        while (position.round() as usize) < tick_labels.len() {
+            let tick = position.round() as usize;
+            ticks.push(tick);
+            position += ticks_per_frame as f64 / self.factors[tick_labels[tick].index()];
+        }
+        ticks
+    }
+}
+
+/// Runs the demonstration of `embodiment` for episode seed `episode_seed`, uniform frames.
 pub fn run_demo(scene: &Scene, episode_seed: u64, embodiment: Embodiment) -> Demo {
+    run_demo_sampled(scene, episode_seed, embodiment, &FrameSampling::default())
+}
+
+/// Runs a demonstration and records frames with `sampling` (checked by the caller with
+/// [`FrameSampling::check`]).
+pub fn run_demo_sampled(
+    scene: &Scene,
+    episode_seed: u64,
+    embodiment: Embodiment,
+    sampling: &FrameSampling,
+) -> Demo {
     let layout = SceneInstance::sample(scene, episode_seed);
     let geometry = match embodiment {
         Embodiment::Robot => EffectorGeometry::gripper(&scene.gripper),
@@ -108,7 +190,9 @@ pub fn run_demo(scene: &Scene, episode_seed: u64, embodiment: Embodiment) -> Dem
         context: world.context().clone(),
         ticks,
     };
-    let labels = label::label_frames(&trace, &LabelParams::default());
+    let tick_labels = label::label_ticks(&trace, &LabelParams::default());
+    let frame_ticks = sampling.frame_ticks(&tick_labels, scene.ticks_per_frame());
+    let labels = frame_ticks.iter().map(|&t| tick_labels[t]).collect();
     let outcome = judge(&trace);
     Demo {
         episode_seed,
@@ -117,6 +201,7 @@ pub fn run_demo(scene: &Scene, episode_seed: u64, embodiment: Embodiment) -> Dem
         plan,
         physics_steps: world.steps(),
         trace,
+        frame_ticks,
         labels,
         outcome,
     }

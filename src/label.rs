@@ -377,12 +377,6 @@ fn absorb_reach_tails(labels: &mut [Phase], min_ticks: usize) {
     }
 }
 
-/// Labels of the recorded frames (every `ticks_per_frame`-th tick).
-pub fn label_frames(trace: &Trace, params: &LabelParams) -> Vec<Phase> {
-    let ticks = label_ticks(trace, params);
-    trace.frame_ticks().map(|t| ticks[t]).collect()
-}
-
 /// Fraction of positions where two label sequences agree (1 for two empty sequences).
 pub fn agreement(a: &[Phase], b: &[Phase]) -> f64 {
     let n = a.len().min(b.len());

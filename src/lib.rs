@@ -7,6 +7,9 @@
 //! - [`sim`], [`script`], [`label`]: the rapier world, scripted demonstrations, auto-labelling.
 //! - [`demo`]: one demonstration end to end (layout, script, physics, labels, outcome).
 //! - [`render`] (feature `render`): headless wgpu RGB + metric depth of demonstrations.
+//! - [`episode`] (on-disk RH20T layout: writer, reader, manifest) over [`npy`] (the pickle/npy
+//!   codec, vocabulary level).
+//! - [`generate`]: the parallel, resumable generator (demo -> render -> episode files).
 //!
 //! [`camera`] (pinhole intrinsics and poses) sits with the vocabulary.
 //!
@@ -14,6 +17,10 @@
 
 pub mod camera;
 pub mod demo;
+#[cfg(feature = "render")]
+pub mod episode;
+#[cfg(feature = "render")]
+pub mod generate;
 pub mod label;
 pub mod npy;
 pub mod phase;
@@ -24,6 +31,6 @@ pub mod script;
 pub mod seed;
 pub mod sim;
 
-pub use demo::{Demo, Outcome, run_demo};
+pub use demo::{Demo, FrameSampling, Outcome, run_demo, run_demo_sampled};
 pub use phase::Phase;
 pub use scene::{Embodiment, Scene};

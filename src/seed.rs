@@ -44,6 +44,15 @@ pub fn episode_seed(run_seed: u64, index: u64) -> u64 {
     mix(mix(run_seed) ^ index.wrapping_mul(0xD6E8_FEB8_6659_FD93))
 }
 
+/// Seed of a retry (`attempt` >= 1) of episode `index`; attempt 0 is [`episode_seed`].
+pub fn retry_seed(run_seed: u64, index: u64, attempt: u32) -> u64 {
+    if attempt == 0 {
+        episode_seed(run_seed, index)
+    } else {
+        episode_seed(mix(run_seed ^ mix(0xA77E_3197 ^ u64::from(attempt))), index)
+    }
+}
+
 /// A fresh generator for one stream of one episode.
 pub fn rng(episode_seed: u64, stream: Stream) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(mix(episode_seed ^ mix(stream.tag())))

@@ -24,9 +24,9 @@ struct Summary {
 
 fn summarise(demo: &Demo) -> Summary {
     let airborne = demo
-        .trace
-        .frame_ticks()
-        .map(|t| {
+        .frame_ticks
+        .iter()
+        .map(|&t| {
             let tick = &demo.trace.ticks[t];
             !(tick.object_on_table || tick.object_on_distractor)
         })
@@ -205,7 +205,7 @@ fn slipping_object_is_never_lifting_or_transporting() {
             "{name}: a dropped object is not a success"
         );
         // While it rests on the table, nothing is labelled as carrying it.
-        for (frame, tick) in demo.trace.frame_ticks().enumerate() {
+        for (frame, &tick) in demo.frame_ticks.iter().enumerate() {
             let on_table = demo.trace.ticks[tick].object_on_table;
             let label = demo.labels[frame];
             assert!(
@@ -242,7 +242,7 @@ fn slipping_object_is_never_lifting_or_transporting() {
             phase::segments(&demo.labels)
         );
         // The script meant to lift: the labeller disagrees with it exactly there.
-        assert!(demo.trace.intended_frames().contains(&Phase::Lifting));
+        assert!(demo.intended().contains(&Phase::Lifting));
     }
 }
 

@@ -270,7 +270,7 @@ fn render_tiny(episode_seed: u64) -> (RenderScene, Vec<RgbdImage>) {
         .iter()
         .position(|&p| p == Phase::Grasping)
         .unwrap();
-    let tick = demo.trace.frame_ticks().nth(frame).unwrap();
+    let tick = demo.frame_ticks[frame];
     let render_scene =
         RenderScene::for_episode(&scene, &demo.layout, Embodiment::Robot, episode_seed);
     let poses = render_scene.poses(Some(&demo.trace.ticks[tick]));

@@ -8,6 +8,7 @@ PACKAGES=(
   build-essential # cc for crates with C parts
   pkg-config
   mesa-vulkan-drivers # lavapipe: software Vulkan for headless rendering (brings libvulkan1)
+  python3-numpy # the NumPy interop tests load our .npy files with numpy.load
 )
 
 missing=()

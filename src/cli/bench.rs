@@ -69,9 +69,9 @@ fn render(args: &RenderBenchArgs) -> anyhow::Result<ExitCode> {
     };
     // The demonstration's frames, cycled: a realistic mix of poses.
     let poses: Vec<_> = demo
-        .trace
-        .frame_ticks()
-        .map(|t| render_scene.poses(Some(&demo.trace.ticks[t])))
+        .frame_ticks
+        .iter()
+        .map(|&t| render_scene.poses(Some(&demo.trace.ticks[t])))
         .collect();
     let mut renderer = Renderer::new()?;
     renderer.load(&render_scene);

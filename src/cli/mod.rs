@@ -4,6 +4,8 @@
 #[cfg(feature = "render")]
 mod bench;
 #[cfg(feature = "render")]
+mod generate;
+#[cfg(feature = "render")]
 mod render;
 mod simulate;
 
@@ -37,6 +39,18 @@ enum Command {
     /// Print performance figures.
     #[cfg(feature = "render")]
     Bench(bench::BenchArgs),
+    /// Write paired, labelled, rendered episodes in RH20T's layout.
+    #[cfg(feature = "render")]
+    Generate(generate::GenerateArgs),
+    /// Join the shard manifests of a sharded job into manifest.json.
+    #[cfg(feature = "render")]
+    Merge(generate::MergeArgs),
+    /// Summarise an episode folder: episodes, success, frames per phase, problems.
+    #[cfg(feature = "render")]
+    Inspect(generate::InspectArgs),
+    /// Re-hash every file against the manifest; exit 1 naming each mismatch.
+    #[cfg(feature = "render")]
+    Verify(generate::VerifyArgs),
 }
 
 /// Which embodiments to run.
@@ -70,5 +84,13 @@ pub fn run() -> anyhow::Result<ExitCode> {
         Command::Render(args) => render::run(&args),
         #[cfg(feature = "render")]
         Command::Bench(args) => bench::run(&args),
+        #[cfg(feature = "render")]
+        Command::Generate(args) => generate::run(&args),
+        #[cfg(feature = "render")]
+        Command::Merge(args) => generate::merge(&args),
+        #[cfg(feature = "render")]
+        Command::Inspect(args) => generate::inspect(&args),
+        #[cfg(feature = "render")]
+        Command::Verify(args) => generate::verify(&args),
     }
 }

@@ -85,11 +85,7 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<ExitCode> {
                 0
             }),
     };
-    let tick = demo
-        .trace
-        .frame_ticks()
-        .nth(frame)
-        .expect("frame index checked");
+    let tick = demo.frame_ticks[frame];
     let render_scene = RenderScene::for_episode(&scene, &demo.layout, embodiment, episode_seed);
     let poses = render_scene.poses(Some(&demo.trace.ticks[tick]));
     let mut renderer = Renderer::new()?;

@@ -408,7 +408,7 @@ impl<'a> Reader<'a> {
 
     fn set_items(&mut self, items: Vec<Value>) -> Result<(), NpyError> {
         let pos = self.pos;
-        if items.len() % 2 != 0 {
+        if !items.len().is_multiple_of(2) {
             return Err(self.error("odd number of dict items"));
         }
         match self.top_mut()? {

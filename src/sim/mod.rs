@@ -242,7 +242,7 @@ impl World {
             .set_digit_target(command.digit_target_m, &mut self.impulse_joints);
         self.physics_step();
         self.time_s += self.context.dt_s;
-        self.record(command.intended)
+        self.record(command)
     }
 
     /// Closest contact distance and summed normal impulse between two colliders.
@@ -265,7 +265,7 @@ impl World {
         self.contact(a, b).0 <= TOUCH_DISTANCE_M
     }
 
-    fn record(&self, intended: Phase) -> TickRecord {
+    fn record(&self, command: &Command) -> TickRecord {
         let palm = &self.bodies[self.effector.palm];
         let object = &self.bodies[self.target.body];
         let mut grip_impulse = 0.0;
@@ -284,6 +284,7 @@ impl World {
             effector_velocity_mps: vec3(palm.linvel()),
             aperture_m: openings[0] + openings[1],
             digit_openings_m: openings,
+            digit_target_m: command.digit_target_m,
             digit_touch,
             grip_force_n: grip_impulse / self.context.dt_s,
             object_position_m: vec3(object.translation()),
@@ -303,7 +304,7 @@ impl World {
                     (vec3(body.translation()), quat(body.rotation()))
                 })
                 .collect(),
-            intended,
+            intended: command.intended,
         }
     }
 }

@@ -21,6 +21,8 @@ pub struct TickRecord {
     pub aperture_m: f64,
     /// Each digit's inner-surface distance from the TCP (left, right); they sum to the aperture.
     pub digit_openings_m: [f64; 2],
+    /// Commanded digit position (inner surface from the TCP) during this tick.
+    pub digit_target_m: f64,
     /// Whether the left and right digit touch the target.
     pub digit_touch: [bool; 2],
     /// Normal force the digits press on the target with (sum over both).
@@ -82,20 +84,6 @@ fn feed(hasher: &mut Sha256, values: &[f64]) {
 }
 
 impl Trace {
-    /// Frame indices are every `ticks_per_frame`-th tick, starting at tick 0.
-    pub fn frame_ticks(&self) -> impl Iterator<Item = usize> + '_ {
-        (0..self.ticks.len()).step_by(self.context.ticks_per_frame.max(1))
-    }
-
-    pub fn frame_count(&self) -> usize {
-        self.frame_ticks().count()
-    }
-
-    /// The script's intended phase at each frame.
-    pub fn intended_frames(&self) -> Vec<Phase> {
-        self.frame_ticks().map(|t| self.ticks[t].intended).collect()
-    }
-
     pub fn digest(&self) -> TraceDigest {
         let mut effector = Sha256::new();
         let mut digits = Sha256::new();
@@ -108,6 +96,7 @@ impl Trace {
             feed(&mut effector, &tick.effector_velocity_mps);
             feed(&mut digits, &[tick.aperture_m, tick.grip_force_n]);
             feed(&mut digits, &tick.digit_openings_m);
+            feed(&mut digits, &[tick.digit_target_m]);
             feed(&mut object, &tick.object_position_m);
             feed(&mut object, &tick.object_rotation_wxyz);
             feed(&mut object, &tick.object_velocity_mps);

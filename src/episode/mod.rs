@@ -1,0 +1,73 @@
+//! The on-disk episode format: RH20T's configuration-folder layout plus alignsim's manifest.
+//! This module owns the path templates and format version ([`layout`]), the writer ([`write`]),
+//! the reader ([`read`]) and the manifest ([`manifest`]); `.npy` files go through
+//! [`crate::npy`].
+
+pub mod layout;
+pub mod manifest;
+pub mod read;
+mod trace_io;
+pub mod write;
+
+use std::path::Path;
+
+pub use layout::FORMAT_VERSION;
+pub use manifest::{EpisodeEntry, JobSettings, Manifest, PairEntry, Shard};
+pub use read::{CameraStream, Dataset, Episode, Frame};
+pub use write::{EpisodeInfo, PartialEpisode, write_calib};
+
+/// Colour frame encoding.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ImageFormat {
+    Jpg,
+    Png,
+}
+
+impl ImageFormat {
+    pub fn extension(self) -> &'static str {
+        match self {
+            ImageFormat::Jpg => "jpg",
+            ImageFormat::Png => "png",
+        }
+    }
+}
+
+/// Why an episode could not be written or read.
+#[derive(Debug, thiserror::Error)]
+pub enum EpisodeError {
+    #[error("{path}: {source}")]
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("{path}: {field}: expected {expected}")]
+    Invalid {
+        path: String,
+        field: String,
+        expected: String,
+    },
+    #[error(
+        "{path}: format version {found} is newer than this alignsim reads ({})",
+        FORMAT_VERSION
+    )]
+    Version { path: String, found: u32 },
+    #[error("{path}: {source}")]
+    Npy {
+        path: String,
+        source: crate::npy::NpyError,
+    },
+    #[error("{path}: cannot decode image: {message}")]
+    Decode { path: String, message: String },
+    #[error("cannot encode {0}")]
+    Encode(String),
+}
+
+impl EpisodeError {
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> EpisodeError {
+        EpisodeError::Io {
+            path: path.display().to_string(),
+            source,
+        }
+    }
+}

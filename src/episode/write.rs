@@ -1,0 +1,465 @@
+//! Writing episodes: everything goes into a `.partial-` folder that is renamed into place only
+//! when complete, so a crash at any moment leaves no partial episode visible.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use image::ImageEncoder;
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use serde_json::json;
+
+use super::layout::{self, CALIB_WIDTH};
+use super::manifest::{EpisodeEntry, sha256_hex};
+use super::trace_io::trace_to_value;
+use super::{EpisodeError, ImageFormat};
+use crate::camera::Camera;
+use crate::demo::{Demo, FrameSampling};
+use crate::npy::{self, Array, Value};
+use crate::phase::{self, Phase};
+use crate::render::RgbdImage;
+use crate::scene::Embodiment;
+
+/// JPEG quality of colour frames (RH20T's extracted frames are JPEG too).
+const JPEG_QUALITY: u8 = 90;
+
+/// Files written so far: relative path -> SHA-256.
+pub type FileHashes = BTreeMap<String, String>;
+
+fn write_file(
+    root: &Path,
+    relative: &str,
+    bytes: &[u8],
+    hashes: &mut FileHashes,
+    prefix: &str,
+) -> Result<(), EpisodeError> {
+    let path = root.join(relative);
+    if let Some(parent) = path.parent() {
+        std::fs::create_dir_all(parent).map_err(|e| EpisodeError::io(parent, e))?;
+    }
+    std::fs::write(&path, bytes).map_err(|e| EpisodeError::io(&path, e))?;
+    hashes.insert(format!("{prefix}{relative}"), sha256_hex(bytes));
+    Ok(())
+}
+
+/// Renames a finished `.partial-NAME` folder to `NAME`.
+fn publish(partial: &Path, final_path: &Path) -> Result<(), EpisodeError> {
+    if final_path.exists() {
+        std::fs::remove_dir_all(final_path).map_err(|e| EpisodeError::io(final_path, e))?;
+    }
+    std::fs::rename(partial, final_path).map_err(|e| EpisodeError::io(final_path, e))
+}
+
+fn partial_dir(root: &Path, name: &str) -> Result<PathBuf, EpisodeError> {
+    let partial = root.join(format!("{}{name}", layout::PARTIAL_PREFIX));
+    if partial.exists() {
+        std::fs::remove_dir_all(&partial).map_err(|e| EpisodeError::io(&partial, e))?;
+    }
+    std::fs::create_dir_all(&partial).map_err(|e| EpisodeError::io(&partial, e))?;
+    Ok(partial)
+}
+
+fn matrix_array(rows: &[[f64; 4]], shape: Vec<usize>) -> Value {
+    Value::Array(Array::f64(shape, rows.iter().flatten().copied().collect()))
+}
+
+/// Pose as RH20T's `tcp`: x, y, z, then quaternion w, x, y, z.
+fn pose_vector(pose: &Isometry3<f64>) -> Value {
+    let t = pose.translation.vector;
+    let q = pose.rotation;
+    Value::Array(Array::f64(vec![7], vec![t.x, t.y, t.z, q.w, q.i, q.j, q.k]))
+}
+
+fn tcp_pose(position: [f64; 3], rotation_wxyz: [f64; 4]) -> Isometry3<f64> {
+    let [w, i, j, k] = rotation_wxyz;
+    Isometry3::from_parts(
+        Translation3::from(Vector3::from(position)),
+        UnitQuaternion::from_quaternion(Quaternion::new(w, i, j, k)),
+    )
+}
+
+/// Writes `calib/<calib>/` (intrinsics at RH20T's 1280-wide scale, world-to-camera extrinsics,
+/// the TCP's home pose per camera) unless it exists. Returns the files' hashes.
+pub fn write_calib(
+    root: &Path,
+    index: u64,
+    cameras: &[Camera],
+    home_tcp: &Isometry3<f64>,
+) -> Result<FileHashes, EpisodeError> {
+    let name = layout::calib_name(index);
+    let prefix = format!("{}/{name}/", layout::CALIB_DIR);
+    let calib_root = root.join(layout::CALIB_DIR);
+    let final_path = calib_root.join(&name);
+    let mut hashes = FileHashes::new();
+    let intrinsics = Value::Dict(
+        cameras
+            .iter()
+            .map(|c| {
+                let k = &c.intrinsics;
+                let scale = CALIB_WIDTH / f64::from(k.width);
+                let rows = [
+                    [k.fx * scale, 0.0, k.cx * scale, 0.0],
+                    [0.0, k.fy * scale, k.cy * scale, 0.0],
+                    [0.0, 0.0, 1.0, 0.0],
+                ];
+                (
+                    Value::str(&c.name),
+                    Value::Array(Array::f64(
+                        vec![3, 4],
+                        rows.iter().flatten().copied().collect(),
+                    )),
+                )
+            })
+            .collect(),
+    );
+    let extrinsics = Value::Dict(
+        cameras
+            .iter()
+            .map(|c| {
+                (
+                    Value::str(&c.name),
+                    matrix_array(&c.world_to_camera_rows(), vec![1, 4, 4]),
+                )
+            })
+            .collect(),
+    );
+    let tcp = Value::Dict(
+        cameras
+            .iter()
+            .map(|c| {
+                (
+                    Value::str(&c.name),
+                    pose_vector(&(c.world_to_camera * home_tcp)),
+                )
+            })
+            .collect(),
+    );
+    let files = [
+        ("intrinsics.npy", intrinsics),
+        ("extrinsics.npy", extrinsics),
+        ("tcp.npy", tcp),
+    ];
+    if final_path.exists() {
+        // Written by an earlier (interrupted) run of the same job: same bytes, recompute hashes.
+        for (file, value) in &files {
+            hashes.insert(
+                format!("{prefix}{file}"),
+                sha256_hex(&npy::write_object(value)),
+            );
+        }
+        return Ok(hashes);
+    }
+    std::fs::create_dir_all(&calib_root).map_err(|e| EpisodeError::io(&calib_root, e))?;
+    let partial = partial_dir(&calib_root, &name)?;
+    for (file, value) in &files {
+        write_file(
+            &partial,
+            file,
+            &npy::write_object(value),
+            &mut hashes,
+            &prefix,
+        )?;
+    }
+    publish(&partial, &final_path)?;
+    Ok(hashes)
+}
+
+/// Everything about an episode the writer records besides its frames.
+pub struct EpisodeInfo<'a> {
+    pub index: u64,
+    pub attempt: u32,
+    pub demo: &'a Demo,
+    pub cameras: &'a [Camera],
+    pub sampling: &'a FrameSampling,
+}
+
+/// An episode being written.
+pub struct PartialEpisode {
+    root: PathBuf,
+    partial: PathBuf,
+    name: String,
+    format: ImageFormat,
+    start_ms: u64,
+    timestamps: Vec<u64>,
+    serials: Vec<String>,
+    hashes: FileHashes,
+}
+
+impl PartialEpisode {
+    /// Starts episode `index` of `embodiment` under `root`, frames at the given ticks.
+    pub fn begin(
+        root: &Path,
+        index: u64,
+        embodiment: Embodiment,
+        demo: &Demo,
+        cameras: &[Camera],
+        format: ImageFormat,
+    ) -> Result<PartialEpisode, EpisodeError> {
+        let name = layout::episode_dir_name(index, embodiment);
+        let partial = partial_dir(root, &name)?;
+        let start_ms = layout::episode_start_ms(index, embodiment);
+        let timestamps = demo
+            .frame_ticks
+            .iter()
+            .map(|&t| start_ms + (demo.trace.ticks[t].time_s * 1000.0).round() as u64)
+            .collect();
+        Ok(PartialEpisode {
+            root: root.to_path_buf(),
+            partial,
+            name,
+            format,
+            start_ms,
+            timestamps,
+            serials: cameras.iter().map(|c| c.name.clone()).collect(),
+            hashes: FileHashes::new(),
+        })
+    }
+
+    /// Timestamp (ms) of every frame.
+    pub fn timestamps(&self) -> &[u64] {
+        &self.timestamps
+    }
+
+    /// Encodes and writes one camera's colour and depth of one frame.
+    pub fn write_frame(
+        &mut self,
+        frame: usize,
+        camera: usize,
+        image: &RgbdImage,
+    ) -> Result<(), EpisodeError> {
+        let ts = self.timestamps[frame];
+        let cam = layout::camera_dir(&self.serials[camera]);
+        let color_name = format!("{cam}/color/{ts}.{}", self.format.extension());
+        let color = match self.format {
+            ImageFormat::Jpg => {
+                let mut out = Vec::new();
+                image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, JPEG_QUALITY)
+                    .write_image(
+                        &image.color_rgb,
+                        image.width,
+                        image.height,
+                        image::ExtendedColorType::Rgb8,
+                    )
+                    .map_err(|e| EpisodeError::Encode(format!("{color_name}: {e}")))?;
+                out
+            }
+            ImageFormat::Png => image
+                .color_png()
+                .map_err(|e| EpisodeError::Encode(format!("{color_name}: {e}")))?,
+        };
+        let prefix = format!("{}/", self.name);
+        write_file(
+            &self.partial,
+            &color_name,
+            &color,
+            &mut self.hashes,
+            &prefix,
+        )?;
+        let depth_name = format!("{cam}/depth/{ts}.png");
+        let depth = image
+            .depth_png_mm()
+            .map_err(|e| EpisodeError::Encode(format!("{depth_name}: {e}")))?;
+        write_file(
+            &self.partial,
+            &depth_name,
+            &depth,
+            &mut self.hashes,
+            &prefix,
+        )
+    }
+
+    /// Writes the per-episode files and publishes the folder.
+    pub fn finish(
+        mut self,
+        info: &EpisodeInfo<'_>,
+    ) -> Result<(EpisodeEntry, FileHashes), EpisodeError> {
+        let demo = info.demo;
+        let prefix = format!("{}/", self.name);
+        let ts = self.timestamps.clone();
+        let ts_values = || Value::List(ts.iter().map(|&t| Value::Int(t as i64)).collect());
+        // Per camera: timestamps.npy.
+        for serial in &self.serials.clone() {
+            let value = Value::dict([("color", ts_values()), ("depth", ts_values())]);
+            let file = format!("{}/{}", layout::camera_dir(serial), layout::TIMESTAMPS_FILE);
+            write_file(
+                &self.partial,
+                &file,
+                &npy::write_object(&value),
+                &mut self.hashes,
+                &prefix,
+            )?;
+        }
+        // labels.csv: header Timestamp,ID; lower-case phase names.
+        let mut labels = String::from("Timestamp,ID\n");
+        for (t, phase) in ts.iter().zip(&demo.labels) {
+            labels.push_str(&format!("{t},{}\n", phase.name()));
+        }
+        write_file(
+            &self.partial,
+            layout::LABELS_FILE,
+            labels.as_bytes(),
+            &mut self.hashes,
+            &prefix,
+        )?;
+        // transformed/tcp.npy: per camera, the TCP in that camera's frame.
+        let frame_tcp: Vec<Isometry3<f64>> = demo
+            .frame_ticks
+            .iter()
+            .map(|&t| {
+                tcp_pose(
+                    demo.trace.ticks[t].effector_position_m,
+                    demo.trace.ticks[t].effector_rotation_wxyz,
+                )
+            })
+            .collect();
+        let tcp = Value::Dict(
+            info.cameras
+                .iter()
+                .map(|c| {
+                    let list = ts
+                        .iter()
+                        .zip(&frame_tcp)
+                        .map(|(&t, pose)| {
+                            Value::dict([
+                                ("timestamp", Value::Int(t as i64)),
+                                ("tcp", pose_vector(&(c.world_to_camera * pose))),
+                            ])
+                        })
+                        .collect();
+                    (Value::str(&c.name), Value::List(list))
+                })
+                .collect(),
+        );
+        write_file(
+            &self.partial,
+            layout::TCP_FILE,
+            &npy::write_object(&tcp),
+            &mut self.hashes,
+            &prefix,
+        )?;
+        if demo.embodiment == Embodiment::Robot {
+            // transformed/gripper.npy: element 0 is the width in mm (measured; commanded).
+            let max_mm = demo.trace.context.max_opening_m * 1000.0;
+            let per_time = Value::Dict(
+                ts.iter()
+                    .zip(&demo.frame_ticks)
+                    .map(|(&t, &tick)| {
+                        let record = &demo.trace.ticks[tick];
+                        let command_mm = (2000.0 * record.digit_target_m).clamp(0.0, max_mm);
+                        (
+                            Value::Int(t as i64),
+                            Value::dict([
+                                (
+                                    "gripper_command",
+                                    Value::Array(Array::f64(vec![3], vec![command_mm, 0.0, 0.0])),
+                                ),
+                                (
+                                    "gripper_info",
+                                    Value::Array(Array::f64(
+                                        vec![3],
+                                        vec![record.aperture_m * 1000.0, 0.0, 0.0],
+                                    )),
+                                ),
+                            ]),
+                        )
+                    })
+                    .collect(),
+            );
+            let gripper = Value::Dict(
+                self.serials
+                    .iter()
+                    .map(|s| (Value::str(s), per_time.clone()))
+                    .collect(),
+            );
+            write_file(
+                &self.partial,
+                layout::GRIPPER_FILE,
+                &npy::write_object(&gripper),
+                &mut self.hashes,
+                &prefix,
+            )?;
+        }
+        let trace = trace_to_value(&demo.trace, &demo.frame_ticks);
+        write_file(
+            &self.partial,
+            layout::TRACE_FILE,
+            &npy::write_object(&trace),
+            &mut self.hashes,
+            &prefix,
+        )?;
+
+        let counts = phase::histogram(&demo.labels);
+        let phase_frames: BTreeMap<String, usize> = Phase::ALL
+            .iter()
+            .map(|p| (p.name().to_string(), counts[p.index()]))
+            .collect();
+        let start = ts.first().copied().unwrap_or(self.start_ms);
+        let end = ts.last().copied().unwrap_or(self.start_ms);
+        let finish = if demo.outcome.success {
+            demo.labels
+                .iter()
+                .rposition(|&p| p == Phase::Releasing)
+                .map_or(end, |i| ts[i])
+        } else {
+            end
+        };
+        let cameras: Vec<serde_json::Value> = info
+            .cameras
+            .iter()
+            .map(|c| {
+                let k = &c.intrinsics;
+                json!({"serial": c.name, "width": k.width, "height": k.height, "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "world_to_camera": c.world_to_camera_rows()})
+            })
+            .collect();
+        let oversample: BTreeMap<&str, f64> = Phase::ALL
+            .iter()
+            .filter(|p| info.sampling.factors[p.index()] != 1.0)
+            .map(|p| (p.name(), info.sampling.factors[p.index()]))
+            .collect();
+        let metadata = json!({
+            "calib": layout::calib_name(info.index).parse::<u64>().expect("numeric calib name"),
+            "calib_quality": 5,
+            "start_time": start,
+            "end_time": end,
+            "finish_time": finish,
+            "rating": if demo.outcome.success { 9 } else { 1 },
+            "alignsim": {
+                "format_version": layout::FORMAT_VERSION,
+                "index": info.index,
+                "episode_seed": demo.episode_seed,
+                "attempt": info.attempt,
+                "embodiment": demo.embodiment,
+                "success": demo.outcome.success,
+                "failed": !demo.outcome.success,
+                "frames": demo.labels.len(),
+                "label_agreement": demo.label_agreement(),
+                "phase_frames": phase_frames,
+                "oversample": oversample,
+                "pair": layout::episode_dir_name(info.index, match demo.embodiment { Embodiment::Robot => Embodiment::Human, Embodiment::Human => Embodiment::Robot }),
+                "cameras": cameras,
+                "outcome": demo.outcome,
+                "timing": demo.plan.timing,
+                "layout": demo.layout,
+            }
+        });
+        let mut text = serde_json::to_string_pretty(&metadata).expect("metadata serialises");
+        text.push('\n');
+        write_file(
+            &self.partial,
+            layout::METADATA_FILE,
+            text.as_bytes(),
+            &mut self.hashes,
+            &prefix,
+        )?;
+        let final_path = self.root.join(&self.name);
+        publish(&self.partial, &final_path)?;
+        let entry = EpisodeEntry {
+            dir: self.name.clone(),
+            embodiment: demo.embodiment,
+            success: demo.outcome.success,
+            frames: demo.labels.len(),
+            label_agreement: demo.label_agreement(),
+            phase_frames,
+        };
+        Ok((entry, self.hashes))
+    }
+}

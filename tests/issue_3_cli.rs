@@ -1,5 +1,6 @@
 //! Issue 3: `alignsim render` writes the contract files; without a Vulkan driver it fails with
 //! advice and writes nothing.
+#![cfg(feature = "render")]
 
 use std::process::Command;
 

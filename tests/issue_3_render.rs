@@ -1,6 +1,7 @@
 //! Issue 3: rendered depth is metric optical-frame z, exact against analytic geometry; the pinhole
 //! model matches the scene's intrinsics; golden images; determinism and randomisation.
 //! Runs on whatever Vulkan adapter exists (lavapipe on CPU machines; tools/setup.sh installs it).
+#![cfg(feature = "render")]
 
 mod common;
 

@@ -248,6 +248,7 @@ fn write_pair(
                     camera,
                     poses,
                     shadows: true,
+                    reuse_shadow_map: c > 0,
                     noise_seed: episode_seed ^ ((frame as u64) << 8) ^ c as u64,
                 })
             })

@@ -62,6 +62,7 @@ fn render_one(objects: Vec<RenderObject>, camera: Camera) -> RgbdImage {
         camera: &scene.cameras[0],
         poses: &poses,
         shadows: true,
+        reuse_shadow_map: false,
         noise_seed: 0,
     };
     renderer.render(&scene, &[view]).unwrap().remove(0)
@@ -284,6 +285,7 @@ fn render_tiny(episode_seed: u64) -> (RenderScene, Vec<RgbdImage>) {
             camera,
             poses: &poses,
             shadows: true,
+            reuse_shadow_map: false,
             noise_seed: 0,
         })
         .collect();

@@ -20,6 +20,95 @@ pub struct BenchArgs {
 enum BenchCommand {
     /// Colour + depth rendered and read back to host memory, per camera view.
     Render(RenderBenchArgs),
+    /// The whole generator (physics, rendering, JPEG + PNG encoding, writing) into a temporary
+    /// folder that is removed afterwards.
+    Generate(GenerateBenchArgs),
+}
+
+#[derive(Args)]
+struct GenerateBenchArgs {
+    #[arg(long)]
+    scene: PathBuf,
+    #[arg(long, default_value_t = 4)]
+    episodes: u64,
+    #[arg(long)]
+    workers: Option<usize>,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Serialize)]
+struct GenerateBench {
+    episode_pairs: usize,
+    workers: usize,
+    frames_written: usize,
+    bytes_written: u64,
+    wall_s: f64,
+    frames_per_s: f64,
+}
+
+fn generate(args: &GenerateBenchArgs) -> anyhow::Result<ExitCode> {
+    let out = std::env::temp_dir().join(format!("alignsim-bench-generate-{}", std::process::id()));
+    let generate_args = super::generate::GenerateArgs {
+        scene: args.scene.clone(),
+        episodes: args.episodes,
+        seed: 0,
+        out: out.clone(),
+        embodiment: super::EmbodimentChoice::Both,
+        workers: args.workers,
+        shard: None,
+        resume: false,
+        image_format: super::generate::FormatChoice::Jpg,
+        oversample: None,
+        retry_failed: false,
+    };
+    let options = super::generate::options(&generate_args)?;
+    let started = Instant::now();
+    let result = super::generate::run_job(&out, &options);
+    let wall_s = started.elapsed().as_secs_f64();
+    let bytes_written = dir_size(&out);
+    std::fs::remove_dir_all(&out).ok();
+    let (manifest, frames_written, frames_per_s) = result?;
+    let report = GenerateBench {
+        episode_pairs: manifest.episodes.len(),
+        workers: options.workers,
+        frames_written,
+        bytes_written,
+        wall_s,
+        frames_per_s,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "{} episode pairs, {} workers: {} camera frames ({:.1} MB) in {:.1} s = {:.1} frames/s written",
+            report.episode_pairs,
+            report.workers,
+            report.frames_written,
+            report.bytes_written as f64 / 1e6,
+            report.wall_s,
+            report.frames_per_s
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn dir_size(dir: &std::path::Path) -> u64 {
+    std::fs::read_dir(dir)
+        .map(|entries| {
+            entries
+                .flatten()
+                .map(|e| {
+                    let path = e.path();
+                    if path.is_dir() {
+                        dir_size(&path)
+                    } else {
+                        e.metadata().map_or(0, |m| m.len())
+                    }
+                })
+                .sum()
+        })
+        .unwrap_or(0)
 }
 
 #[derive(Args)]
@@ -50,6 +139,7 @@ struct RenderBench {
 pub fn run(args: &BenchArgs) -> anyhow::Result<ExitCode> {
     match &args.what {
         BenchCommand::Render(args) => render(args),
+        BenchCommand::Generate(args) => generate(args),
     }
 }
 
@@ -81,6 +171,7 @@ fn render(args: &RenderBenchArgs) -> anyhow::Result<ExitCode> {
                 camera,
                 poses: &poses[i % poses.len()],
                 shadows,
+                reuse_shadow_map: false,
                 noise_seed: i as u64,
             })
             .collect();

@@ -99,6 +99,7 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<ExitCode> {
             camera,
             poses: &poses,
             shadows: !args.no_shadows,
+            reuse_shadow_map: i > 0,
             noise_seed: episode_seed ^ ((frame as u64) << 8) ^ i as u64,
         })
         .collect();

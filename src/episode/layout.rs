@@ -70,6 +70,17 @@ pub fn calib_name(index: u64) -> String {
     episode_start_ms(index, Embodiment::Robot).to_string()
 }
 
+/// Depth PNG units per metre for a camera: RH20T's D400 cameras store millimetres, its L515
+/// cameras (serials starting with a letter) quarter-millimetres. The writer follows the same
+/// rule, so a camera named like `side` stores quarter-millimetres too.
+pub fn depth_units_per_m(serial: &str) -> f64 {
+    if serial.starts_with(|c: char| c.is_ascii_alphabetic()) {
+        4000.0
+    } else {
+        1000.0
+    }
+}
+
 pub fn camera_dir(serial: &str) -> String {
     format!("cam_{serial}")
 }

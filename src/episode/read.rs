@@ -96,14 +96,9 @@ pub struct CameraStream {
 }
 
 impl CameraStream {
-    /// Depth units: D400 cameras store millimetres; L515 cameras (serial starting with a letter)
-    /// quarter-millimetres.
+    /// Metres per stored depth unit (see [`layout::depth_units_per_m`]).
     pub fn depth_scale_m(&self) -> f64 {
-        if self.serial.starts_with(|c: char| c.is_ascii_alphabetic()) {
-            1.0 / 4000.0
-        } else {
-            1.0 / 1000.0
-        }
+        1.0 / layout::depth_units_per_m(&self.serial)
     }
 }
 

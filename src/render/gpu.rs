@@ -101,6 +101,9 @@ pub struct View<'a> {
     /// World pose of every object of the loaded scene, in order.
     pub poses: &'a [Isometry3<f64>],
     pub shadows: bool,
+    /// The previous view showed the same poses under the same light (another camera of the same
+    /// frame): its shadow map is reused instead of drawn again.
+    pub reuse_shadow_map: bool,
     /// Seed of this view's depth noise (used only when the scene enables noise).
     pub noise_seed: u64,
 }
@@ -676,7 +679,7 @@ impl Renderer {
                 pass.draw_indexed(first..first + count, 0, 0..1);
             }
         };
-        if view.shadows {
+        if view.shadows && !view.reuse_shadow_map {
             let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
                 label: Some("shadow"),
                 depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {

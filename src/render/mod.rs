@@ -65,9 +65,14 @@ impl RgbdImage {
 
     /// Depth in whole millimetres (0 = background, saturating at 65.535 m), as RH20T stores it.
     pub fn depth_mm(&self) -> Vec<u16> {
+        self.depth_units(1000.0)
+    }
+
+    /// Depth in whole units of 1 / `units_per_m` metres (0 = background, saturating).
+    pub fn depth_units(&self, units_per_m: f64) -> Vec<u16> {
         self.depth_m
             .iter()
-            .map(|&z| (f64::from(z) * 1000.0).round().clamp(0.0, 65535.0) as u16)
+            .map(|&z| (f64::from(z) * units_per_m).round().clamp(0.0, 65535.0) as u16)
             .collect()
     }
 
@@ -83,8 +88,13 @@ impl RgbdImage {
 
     /// PNG bytes of the depth image (16-bit grey, millimetres).
     pub fn depth_png_mm(&self) -> Result<Vec<u8>, RenderError> {
+        self.depth_png(1000.0)
+    }
+
+    /// PNG bytes of the depth image in units of 1 / `units_per_m` metres.
+    pub fn depth_png(&self, units_per_m: f64) -> Result<Vec<u8>, RenderError> {
         let bytes: Vec<u8> = self
-            .depth_mm()
+            .depth_units(units_per_m)
             .iter()
             .flat_map(|v| v.to_be_bytes())
             .collect();
@@ -113,12 +123,18 @@ fn encode_png(
     } else {
         data.to_vec()
     };
-    image::codecs::png::PngEncoder::new(&mut out)
-        .write_image(&samples, width, height, color)
-        .map_err(|error| RenderError::Encode {
-            path: "<memory>".into(),
-            message: error.to_string(),
-        })?;
+    // Fast deflate with the Up filter: a tenth of the default's time for 1.5-2x the bytes on
+    // depth maps, which keeps encoding off the generator's critical path.
+    image::codecs::png::PngEncoder::new_with_quality(
+        &mut out,
+        image::codecs::png::CompressionType::Fast,
+        image::codecs::png::FilterType::Up,
+    )
+    .write_image(&samples, width, height, color)
+    .map_err(|error| RenderError::Encode {
+        path: "<memory>".into(),
+        message: error.to_string(),
+    })?;
     Ok(out)
 }
 

@@ -429,3 +429,66 @@ fn episode_scene_poses_follow_the_trace() {
         }
     }
 }
+
+#[test]
+fn depth_noise_is_off_by_default_and_scales_with_depth_squared() {
+    let intrinsics = rh20t_intrinsics();
+    let camera = Camera {
+        name: "down".into(),
+        intrinsics,
+        world_to_camera: look_at(
+            &Point3::new(0.0, 0.0, 1.75),
+            &Point3::new(0.0, 0.0, 0.75),
+            &Vector3::y(),
+        ),
+    };
+    let table = || vec![object(Mesh::cuboid([1.0, 1.0, 0.02]), [0.0, 0.0, 0.73])];
+    let clean = render_one(table(), camera.clone());
+    let mut scene = RenderScene::new(
+        table(),
+        light(),
+        vec![camera],
+        Point3::new(0.0, 0.0, 0.75),
+        1.0,
+    );
+    scene.depth_noise_at_1m_m = 0.002;
+    let mut renderer = Renderer::new().unwrap();
+    renderer.load(&scene);
+    let poses = scene.poses(None);
+    let view = |seed| View {
+        camera: &scene.cameras[0],
+        poses: &poses,
+        shadows: true,
+        reuse_shadow_map: false,
+        noise_seed: seed,
+    };
+    let images = renderer
+        .render(&scene, &[view(1), view(1), view(2)])
+        .unwrap();
+    assert_eq!(
+        images[0].depth_m, images[1].depth_m,
+        "same noise seed, same noise"
+    );
+    assert_ne!(images[0].depth_m, images[2].depth_m);
+    // Table at z = 1.0 m: noise std 0.002 * 1.0^2 m.
+    let errors: Vec<f64> = images[0]
+        .depth_m
+        .iter()
+        .zip(&clean.depth_m)
+        .filter(|(_, c)| **c > 0.0)
+        .map(|(n, c)| f64::from(*n) - f64::from(*c))
+        .collect();
+    let mean = errors.iter().sum::<f64>() / errors.len() as f64;
+    let std = (errors.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / errors.len() as f64).sqrt();
+    assert!(
+        mean.abs() < 1e-4 && (std / 0.002 - 1.0).abs() < 0.05,
+        "noise mean {mean}, std {std}"
+    );
+    assert!(
+        clean
+            .depth_m
+            .iter()
+            .all(|&z| z == 0.0 || (z - 1.0).abs() < 1e-4),
+        "no noise unless asked"
+    );
+}

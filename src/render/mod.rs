@@ -123,12 +123,12 @@ fn encode_png(
     } else {
         data.to_vec()
     };
-    // Fast deflate with the Up filter: a tenth of the default's time for 1.5-2x the bytes on
-    // depth maps, which keeps encoding off the generator's critical path.
+    // Fast deflate with the Paeth filter: ~0.5 ms for a 640x360 depth map against ~3.7 ms for
+    // the default settings, at ~50 KB instead of ~10 KB for a far-reaching view.
     image::codecs::png::PngEncoder::new_with_quality(
         &mut out,
         image::codecs::png::CompressionType::Fast,
-        image::codecs::png::FilterType::Up,
+        image::codecs::png::FilterType::Paeth,
     )
     .write_image(&samples, width, height, color)
     .map_err(|error| RenderError::Encode {

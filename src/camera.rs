@@ -25,6 +25,18 @@ pub struct Intrinsics {
 }
 
 impl Intrinsics {
+    /// The intrinsics a scene's camera entry states.
+    pub fn from_spec(spec: &CameraSpec) -> Intrinsics {
+        Intrinsics {
+            width: spec.width,
+            height: spec.height,
+            fx: spec.fx,
+            fy: spec.fy,
+            cx: spec.cx,
+            cy: spec.cy,
+        }
+    }
+
     /// The 3x3 matrix K.
     pub fn matrix(&self) -> Matrix3<f64> {
         Matrix3::new(self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0)
@@ -96,14 +108,7 @@ impl Camera {
         };
         Camera {
             name: spec.name.clone(),
-            intrinsics: Intrinsics {
-                width: spec.width,
-                height: spec.height,
-                fx: spec.fx,
-                fy: spec.fy,
-                cx: spec.cx,
-                cy: spec.cy,
-            },
+            intrinsics: Intrinsics::from_spec(spec),
             world_to_camera,
         }
     }

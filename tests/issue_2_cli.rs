@@ -1,12 +1,8 @@
 //! Issue 2: the `simulate` command's JSON contract and its errors on bad input.
 
-use std::process::Command;
+mod common;
 
-fn alignsim() -> Command {
-    let mut command = Command::new(env!("CARGO_BIN_EXE_alignsim"));
-    command.current_dir(env!("CARGO_MANIFEST_DIR"));
-    command
-}
+use common::alignsim;
 
 #[test]
 fn simulate_json_has_the_contract_keys() {

@@ -2,19 +2,9 @@
 //! advice and writes nothing.
 #![cfg(feature = "render")]
 
-use std::process::Command;
+mod common;
 
-fn alignsim() -> Command {
-    let mut command = Command::new(env!("CARGO_BIN_EXE_alignsim"));
-    command.current_dir(env!("CARGO_MANIFEST_DIR"));
-    command
-}
-
-fn temp_dir(name: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("alignsim-{name}-{}", std::process::id()));
-    std::fs::remove_dir_all(&dir).ok();
-    dir
-}
+use common::{alignsim, temp_dir};
 
 #[test]
 fn render_writes_colour_depth_and_camera_files() {

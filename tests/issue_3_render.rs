@@ -17,14 +17,19 @@ use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
 
 /// The RH20T camera of the default scene (reference.md: 640x360).
 fn rh20t_intrinsics() -> Intrinsics {
-    let spec = &common::load("pick_place").cameras[0];
-    Intrinsics {
-        width: spec.width,
-        height: spec.height,
-        fx: spec.fx,
-        fy: spec.fy,
-        cx: spec.cx,
-        cy: spec.cy,
+    Intrinsics::from_spec(&common::load("pick_place").cameras[0])
+}
+
+/// The RH20T camera 1 m above the table plane z = 0.75, looking straight down.
+fn down_camera() -> Camera {
+    Camera {
+        name: "down".into(),
+        intrinsics: rh20t_intrinsics(),
+        world_to_camera: look_at(
+            &Point3::new(0.0, 0.0, 1.75),
+            &Point3::new(0.0, 0.0, 0.75),
+            &Vector3::y(),
+        ),
     }
 }
 
@@ -134,16 +139,8 @@ fn table_plane_depth_matches_ray_plane_intersection() {
 
 #[test]
 fn cube_silhouette_and_top_face_depth_match_the_pinhole_projection() {
-    let intrinsics = rh20t_intrinsics();
-    let camera = Camera {
-        name: "down".into(),
-        intrinsics,
-        world_to_camera: look_at(
-            &Point3::new(0.0, 0.0, 1.75),
-            &Point3::new(0.0, 0.0, 0.75),
-            &Vector3::y(),
-        ),
-    };
+    let camera = down_camera();
+    let intrinsics = camera.intrinsics;
     let (center, half) = ([0.06, -0.04, 0.80], 0.05);
     let image = render_one(
         vec![object(Mesh::cuboid([half; 3]), center)],
@@ -223,16 +220,8 @@ fn cube_silhouette_and_top_face_depth_match_the_pinhole_projection() {
 
 #[test]
 fn projected_point_lands_on_the_rendered_object() {
-    let intrinsics = rh20t_intrinsics();
-    let camera = Camera {
-        name: "down".into(),
-        intrinsics,
-        world_to_camera: look_at(
-            &Point3::new(0.0, 0.0, 1.75),
-            &Point3::new(0.0, 0.0, 0.75),
-            &Vector3::y(),
-        ),
-    };
+    let camera = down_camera();
+    let intrinsics = camera.intrinsics;
     let center = Point3::new(0.21, 0.13, 0.80);
     let image = render_one(
         vec![object(Mesh::sphere(0.01), [center.x, center.y, center.z])],
@@ -432,16 +421,7 @@ fn episode_scene_poses_follow_the_trace() {
 
 #[test]
 fn depth_noise_is_off_by_default_and_scales_with_depth_squared() {
-    let intrinsics = rh20t_intrinsics();
-    let camera = Camera {
-        name: "down".into(),
-        intrinsics,
-        world_to_camera: look_at(
-            &Point3::new(0.0, 0.0, 1.75),
-            &Point3::new(0.0, 0.0, 0.75),
-            &Vector3::y(),
-        ),
-    };
+    let camera = down_camera();
     let table = || vec![object(Mesh::cuboid([1.0, 1.0, 0.02]), [0.0, 0.0, 0.73])];
     let clean = render_one(table(), camera.clone());
     let mut scene = RenderScene::new(

@@ -4,8 +4,10 @@
 
 mod common;
 
+use common::{alignsim, temp_dir};
+
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -14,12 +16,6 @@ use alignsim::episode::{Dataset, ImageFormat, Shard, layout};
 use alignsim::generate::{self, GenerateOptions};
 use alignsim::render::{RenderScene, Renderer, View};
 use alignsim::{Embodiment, FrameSampling, Phase, Scene, run_demo_sampled};
-
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("alignsim-gen-{name}-{}", std::process::id()));
-    std::fs::remove_dir_all(&dir).ok();
-    dir
-}
 
 fn options(scene: Scene, episodes: u64, workers: usize) -> GenerateOptions {
     let text = std::fs::read(common::scene_path(&scene.name)).unwrap_or_default();
@@ -309,12 +305,6 @@ fn output_is_byte_identical_across_workers_and_shards() {
     for dir in [one, two, sharded] {
         std::fs::remove_dir_all(dir).ok();
     }
-}
-
-fn alignsim() -> Command {
-    let mut command = Command::new(env!("CARGO_BIN_EXE_alignsim"));
-    command.current_dir(env!("CARGO_MANIFEST_DIR"));
-    command
 }
 
 fn generate_command(out: &Path, resume: bool) -> Command {

@@ -1,7 +1,10 @@
 //! Issue 4: our pickle/npy codec and NumPy read each other's files. Skipped, with a printed
 //! reason, only when no python3 with numpy exists (tools/setup.sh installs python3-numpy).
 
-use std::path::PathBuf;
+mod common;
+
+use common::temp_dir;
+
 use std::process::Command;
 
 use alignsim::npy::{self, Array, ArrayData, Value};
@@ -22,12 +25,6 @@ pub fn numpy_python() -> Option<String> {
     None
 }
 
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("alignsim-npy-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
 fn python(interpreter: &str, script: &str) -> String {
     let output = Command::new(interpreter)
         .args(["-c", script])
@@ -45,7 +42,8 @@ fn python(interpreter: &str, script: &str) -> String {
 #[test]
 fn numpy_loads_what_we_write() {
     let Some(py) = numpy_python() else { return };
-    let dir = temp_dir("write");
+    let dir = temp_dir("npy-write");
+    std::fs::create_dir_all(&dir).unwrap();
     let value = Value::dict([
         (
             "color",
@@ -116,7 +114,8 @@ print("ok")
 #[test]
 fn we_read_what_numpy_writes_with_every_protocol() {
     let Some(py) = numpy_python() else { return };
-    let dir = temp_dir("read");
+    let dir = temp_dir("npy-read");
+    std::fs::create_dir_all(&dir).unwrap();
     python(
         &py,
         &format!(

@@ -4,6 +4,7 @@
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
+use std::process::Command;
 
 use alignsim::Scene;
 use alignsim::scene::SceneError;
@@ -44,4 +45,18 @@ pub fn at<'a>(table: &'a mut toml::Table, path: &str) -> &'a mut toml::Value {
 
 pub fn parse(table: &toml::Table) -> Result<Scene, SceneError> {
     Scene::parse(&toml::to_string(table).expect("tree serialises"))
+}
+
+/// The `alignsim` binary, run from the repository root.
+pub fn alignsim() -> Command {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_alignsim"));
+    command.current_dir(env!("CARGO_MANIFEST_DIR"));
+    command
+}
+
+/// A fresh, empty-to-be temporary folder unique to this test process.
+pub fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("alignsim-{name}-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    dir
 }

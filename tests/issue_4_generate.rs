@@ -624,3 +624,95 @@ fn inspect_and_verify_report_on_the_folder() {
     assert!(String::from_utf8_lossy(&again.stderr).contains("--resume"));
     std::fs::remove_dir_all(&out).ok();
 }
+
+#[test]
+fn shard_auto_reads_the_cluster_array_variables() {
+    let out = temp_dir("shard-auto");
+    let status = alignsim()
+        .args([
+            "generate",
+            "--scene",
+            "scenes/tiny.toml",
+            "--episodes",
+            "3",
+            "--shard",
+            "auto",
+            "--out",
+        ])
+        .arg(&out)
+        .env("SLURM_ARRAY_TASK_ID", "2")
+        .env("SLURM_ARRAY_TASK_MIN", "1")
+        .env("SLURM_ARRAY_TASK_COUNT", "2")
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(status.success());
+    // Task 2 of an array numbered from 1 is shard 1 of 2: episode 1 only.
+    let manifest =
+        alignsim::episode::Manifest::read(&out.join("manifest.shard-1-of-2.json")).unwrap();
+    assert_eq!(
+        manifest
+            .episodes
+            .iter()
+            .map(|p| p.index)
+            .collect::<Vec<_>>(),
+        vec![1]
+    );
+    assert_eq!(manifest.shard, Some(Shard { index: 1, count: 2 }));
+    let k8s = alignsim()
+        .args([
+            "generate",
+            "--scene",
+            "scenes/tiny.toml",
+            "--episodes",
+            "3",
+            "--shard",
+            "auto",
+            "--out",
+        ])
+        .arg(&out)
+        .env_remove("SLURM_ARRAY_TASK_ID")
+        .env("JOB_COMPLETION_INDEX", "0")
+        .env("ALIGNSIM_SHARD_COUNT", "2")
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(k8s.success());
+    generate::merge(&out).unwrap();
+    let merged = alignsim::episode::Manifest::read(&out.join("manifest.json")).unwrap();
+    assert_eq!(
+        merged.episodes.iter().map(|p| p.index).collect::<Vec<_>>(),
+        vec![0, 1, 2]
+    );
+    std::fs::remove_dir_all(&out).ok();
+}
+
+#[test]
+fn bad_generator_flags_are_named() {
+    let out = temp_dir("bad-flags");
+    for (flag, value, needle) in [
+        ("--oversample", "grab=3", "grab"),
+        ("--oversample", "grasping=100", "Grasping by 100"),
+        ("--shard", "2/2", "0 <= I < N"),
+        ("--shard", "auto", "SLURM_ARRAY_TASK_ID"),
+    ] {
+        let output = alignsim()
+            .args([
+                "generate",
+                "--scene",
+                "scenes/tiny.toml",
+                flag,
+                value,
+                "--out",
+            ])
+            .arg(&out)
+            .env_remove("SLURM_ARRAY_TASK_ID")
+            .env_remove("JOB_COMPLETION_INDEX")
+            .output()
+            .unwrap();
+        assert_eq!(output.status.code(), Some(1), "{flag} {value}");
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(stderr.contains(needle), "{flag} {value}: {stderr}");
+    }
+    assert!(!out.exists(), "nothing written for bad flags");
+}

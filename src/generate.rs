@@ -114,6 +114,7 @@ fn hash_tree(root: &Path, dir: &Path, hashes: &mut FileHashes) -> Result<(), Epi
 fn existing_pair(
     out: &Path,
     index: u64,
+    run_seed: u64,
     embodiments: &[Embodiment],
 ) -> Result<Option<(PairEntry, FileHashes)>, EpisodeError> {
     let calib = out.join(layout::CALIB_DIR).join(layout::calib_name(index));
@@ -165,6 +166,18 @@ fn existing_pair(
         });
     }
     let (seed, attempt) = seed_and_attempt.expect("at least one embodiment");
+    if seed != seed::retry_seed(run_seed, index, attempt) {
+        return Err(EpisodeError::Invalid {
+            path: out
+                .join(layout::episode_dir_name(index, embodiments[0]))
+                .display()
+                .to_string(),
+            field: "alignsim.episode_seed".into(),
+            expected: format!(
+                "the seed of episode {index} of run seed {run_seed} (the folder holds another job)"
+            ),
+        });
+    }
     Ok(Some((
         PairEntry {
             index,
@@ -340,7 +353,7 @@ pub fn generate(
     let mut done: BTreeMap<u64, (PairEntry, FileHashes)> = BTreeMap::new();
     if options.resume {
         for &index in &existing {
-            if let Some(pair) = existing_pair(out, index, &options.embodiments)? {
+            if let Some(pair) = existing_pair(out, index, options.seed, &options.embodiments)? {
                 done.insert(index, pair);
             }
         }

@@ -716,3 +716,26 @@ fn bad_generator_flags_are_named() {
     }
     assert!(!out.exists(), "nothing written for bad flags");
 }
+
+#[test]
+fn resume_refuses_another_jobs_folder() {
+    let out = temp_dir("other-job");
+    let first = options(common::load("tiny"), 1, 1);
+    run(&out, &first);
+    let other = GenerateOptions {
+        seed: 8,
+        resume: true,
+        ..first.clone()
+    };
+    let error = generate::generate(&out, &other, &|_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(error.contains("different settings"), "{error}");
+    // Even without the manifest (killed before writing it), the episodes say whose they are.
+    std::fs::remove_file(out.join("manifest.json")).unwrap();
+    let error = generate::generate(&out, &other, &|_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(error.contains("another job"), "{error}");
+    std::fs::remove_dir_all(&out).ok();
+}

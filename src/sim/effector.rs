@@ -103,10 +103,11 @@ impl EffectorGeometry {
                 half_height_m: (forearm_half - spec.forearm_radius_m).max(0.0),
                 radius_m: spec.forearm_radius_m,
             },
+            // The capsule's lower cap overlaps the palm's back edge, as a wrist would.
             position_m: [
                 0.0,
-                palm_half[1] + forearm_half * tilt.sin(),
-                palm_center_z + spec.forearm_radius_m + forearm_half * tilt.cos(),
+                palm_half[1] - spec.forearm_radius_m + forearm_half * tilt.sin(),
+                palm_center_z + forearm_half * tilt.cos(),
             ],
             // Rotating local z by +45 degrees about x tilts it towards −y; we want +y.
             tilt_x_rad: -tilt,

@@ -37,11 +37,6 @@ impl Intrinsics {
         }
     }
 
-    /// The 3x3 matrix K.
-    pub fn matrix(&self) -> Matrix3<f64> {
-        Matrix3::new(self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0)
-    }
-
     /// Pixel coordinates (u, v) of a point in the camera frame; `None` behind the camera.
     pub fn project(&self, point_camera: &Point3<f64>) -> Option<[f64; 2]> {
         (point_camera.z > 0.0).then(|| {

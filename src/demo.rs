@@ -118,10 +118,6 @@ pub struct SamplingError {
 }
 
 impl FrameSampling {
-    pub fn is_uniform(&self) -> bool {
-        self.factors.iter().all(|&f| f == 1.0)
-    }
-
     /// Checks every factor against the scene's ticks per frame.
     pub fn check(&self, ticks_per_frame: usize) -> Result<(), SamplingError> {
         for phase in Phase::ALL {

@@ -54,15 +54,6 @@ impl RgbdImage {
         self.depth_m[(v * self.width + u) as usize]
     }
 
-    pub fn color_at(&self, u: u32, v: u32) -> [u8; 3] {
-        let i = 3 * (v * self.width + u) as usize;
-        [
-            self.color_rgb[i],
-            self.color_rgb[i + 1],
-            self.color_rgb[i + 2],
-        ]
-    }
-
     /// Depth in whole millimetres (0 = background, saturating at 65.535 m), as RH20T stores it.
     pub fn depth_mm(&self) -> Vec<u16> {
         self.depth_units(1000.0)

@@ -198,10 +198,6 @@ impl World {
         &self.context
     }
 
-    pub fn effector(&self) -> &Effector {
-        &self.effector
-    }
-
     /// Physics steps taken so far.
     pub fn steps(&self) -> u64 {
         self.steps

@@ -1,6 +1,7 @@
 //! `alignsim generate`, `merge`, `inspect` and `verify`: writing and checking episode folders.
 
 use std::collections::BTreeMap;
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
@@ -164,6 +165,19 @@ pub fn run_job(out: &Path, options: &GenerateOptions) -> anyhow::Result<(Manifes
             p.frames_written as f64 / started.elapsed().as_secs_f64()
         ));
         *last.lock().expect("lock") = p.frames_written;
+        // Without a terminal (cluster logs, CI) the bar is hidden: log every tenth instead.
+        let tenth = (p.pairs_total / 10).max(1);
+        if !std::io::stderr().is_terminal()
+            && (p.pairs_done.is_multiple_of(tenth) || p.pairs_done == p.pairs_total)
+        {
+            eprintln!(
+                "{}/{} episode pairs, {} frames, {:.1} frames/s",
+                p.pairs_done,
+                p.pairs_total,
+                p.frames_written,
+                p.frames_written as f64 / started.elapsed().as_secs_f64()
+            );
+        }
     };
     let manifest = generate::generate(out, options, &report)?;
     bar.finish_and_clear();

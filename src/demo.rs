@@ -161,10 +161,7 @@ pub fn run_demo_sampled(
     sampling: &FrameSampling,
 ) -> Demo {
     let layout = SceneInstance::sample(scene, episode_seed);
-    let geometry = match embodiment {
-        Embodiment::Robot => EffectorGeometry::gripper(&scene.gripper),
-        Embodiment::Human => EffectorGeometry::hand(&scene.hand),
-    };
+    let geometry = EffectorGeometry::for_embodiment(scene, embodiment);
     let stream = match embodiment {
         Embodiment::Robot => Stream::RobotScript,
         Embodiment::Human => Stream::HumanScript,
@@ -175,7 +172,7 @@ pub fn run_demo_sampled(
         &geometry,
         &mut seed::rng(episode_seed, stream),
     );
-    let mut world = World::new(scene, &layout, embodiment, plan.start_tcp());
+    let mut world = World::new(scene, &layout, geometry, plan.start_tcp());
     world.settle(SETTLE_S);
     let dt_s = scene.dt_s();
     let tick_count = plan.tick_count(dt_s);

@@ -437,7 +437,7 @@ impl PartialEpisode {
                 "label_agreement": demo.label_agreement(),
                 "phase_frames": phase_frames,
                 "oversample": oversample,
-                "pair": layout::episode_dir_name(info.index, match demo.embodiment { Embodiment::Robot => Embodiment::Human, Embodiment::Human => Embodiment::Robot }),
+                "pair": layout::episode_dir_name(info.index, demo.embodiment.other()),
                 "cameras": cameras,
                 "outcome": demo.outcome,
                 "timing": demo.plan.timing,

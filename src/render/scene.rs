@@ -7,7 +7,7 @@ use rand::Rng;
 
 use super::mesh::Mesh;
 use crate::camera::Camera;
-use crate::scene::{Embodiment, LightKind, Scene, TextureKind};
+use crate::scene::{Embodiment, LightKind, Range, Scene, TextureKind};
 use crate::seed::{self, Stream};
 use crate::sim::effector::{EffectorGeometry, PartShape};
 use crate::sim::{SceneInstance, Shape, TickRecord};
@@ -119,14 +119,6 @@ fn part_mesh(shape: PartShape) -> Mesh {
     }
 }
 
-fn jitter(rng: &mut impl Rng, half_width: f64) -> f64 {
-    if half_width > 0.0 {
-        rng.random_range(-half_width..=half_width)
-    } else {
-        0.0
-    }
-}
-
 /// Skin tones (linear RGB) the hand stand-in is drawn with.
 const SKIN_TONES: [[f64; 3]; 5] = [
     [0.80, 0.55, 0.42],
@@ -167,9 +159,9 @@ impl RenderScene {
         let mut rng = seed::rng(episode_seed, Stream::Appearance);
         let appearance = &scene.appearance;
         let table = &scene.table;
-        let table_color = table
-            .color
-            .map(|c| (c + jitter(&mut rng, appearance.table_color_jitter)).clamp(0.0, 1.0));
+        let table_color = table.color.map(|c| {
+            (c + Range::symmetric(appearance.table_color_jitter).sample(&mut rng)).clamp(0.0, 1.0)
+        });
         let pick =
             |rng: &mut rand_chacha::ChaCha8Rng, choices: &[TextureKind], fallback: TextureKind| {
                 if choices.is_empty() {
@@ -218,14 +210,14 @@ impl RenderScene {
                 let p = appearance.camera_position_jitter_m;
                 let r = appearance.camera_rotation_jitter_rad;
                 let shift = Vector3::new(
-                    jitter(&mut rng, p),
-                    jitter(&mut rng, p),
-                    jitter(&mut rng, p),
+                    Range::symmetric(p).sample(&mut rng),
+                    Range::symmetric(p).sample(&mut rng),
+                    Range::symmetric(p).sample(&mut rng),
                 );
                 let turn = UnitQuaternion::from_euler_angles(
-                    jitter(&mut rng, r),
-                    jitter(&mut rng, r),
-                    jitter(&mut rng, r),
+                    Range::symmetric(r).sample(&mut rng),
+                    Range::symmetric(r).sample(&mut rng),
+                    Range::symmetric(r).sample(&mut rng),
                 );
                 // Move the centre in the world, turn about the camera's own axes.
                 let center = camera.center() + shift;
@@ -305,10 +297,7 @@ impl RenderScene {
                 casts_shadow: true,
             });
         }
-        let geometry = match embodiment {
-            Embodiment::Robot => EffectorGeometry::gripper(&scene.gripper),
-            Embodiment::Human => EffectorGeometry::hand(&scene.hand),
-        };
+        let geometry = EffectorGeometry::for_embodiment(scene, embodiment);
         let (palm_material, digit_material) = match embodiment {
             Embodiment::Robot => (
                 Material {

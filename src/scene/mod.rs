@@ -360,6 +360,14 @@ pub enum Embodiment {
 impl Embodiment {
     pub const ALL: [Embodiment; 2] = [Embodiment::Robot, Embodiment::Human];
 
+    /// The other embodiment of a pair.
+    pub fn other(self) -> Embodiment {
+        match self {
+            Embodiment::Robot => Embodiment::Human,
+            Embodiment::Human => Embodiment::Robot,
+        }
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             Embodiment::Robot => "robot",

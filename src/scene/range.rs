@@ -14,6 +14,11 @@ pub enum Range {
 }
 
 impl Range {
+    /// `[-half_width, half_width]`: a jitter around zero (no draw when `half_width` is 0).
+    pub fn symmetric(half_width: f64) -> Range {
+        Range::Between([-half_width, half_width])
+    }
+
     pub fn min(&self) -> f64 {
         match *self {
             Range::Fixed(value) => value,

@@ -13,7 +13,7 @@ use rand::Rng;
 
 use crate::phase::Phase;
 use crate::scene::FINGERTIP_CLEARANCE_M;
-use crate::scene::{DurationDist, Scene, TimingProfile};
+use crate::scene::{DurationDist, Range, Scene, TimingProfile};
 use crate::sim::{Command, EffectorGeometry, SceneInstance, Shape};
 
 /// Digits close this far past the object's surface so the motors saturate at the grip force.
@@ -157,18 +157,8 @@ impl Plan {
         let motion = &scene.motion;
         let jitter = motion.home_jitter_m;
         let home = Vector3::from(motion.home_m)
-            + Vector3::from_fn(|_, _| {
-                if jitter > 0.0 {
-                    rng.random_range(-jitter..=jitter)
-                } else {
-                    0.0
-                }
-            });
-        let yaw_jitter = if motion.grasp_yaw_jitter_rad > 0.0 {
-            rng.random_range(-motion.grasp_yaw_jitter_rad..=motion.grasp_yaw_jitter_rad)
-        } else {
-            0.0
-        };
+            + Vector3::from_fn(|_, _| Range::symmetric(jitter).sample(rng));
+        let yaw_jitter = Range::symmetric(motion.grasp_yaw_jitter_rad).sample(rng);
         let target = &layout.target;
         let (grasp_width_m, yaw) = grasp_axis(&target.shape, target.yaw_rad);
         let rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw + yaw_jitter);

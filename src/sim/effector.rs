@@ -11,7 +11,7 @@
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, UnitVector3, Vector3};
 use rapier3d::prelude::*;
 
-use crate::scene::{Embodiment, GripperSpec, HandSpec};
+use crate::scene::{Embodiment, GripperSpec, HandSpec, Scene};
 
 /// Digit motor stiffness. With force-based motors this is N/m: at 3 kN/m a 2 cm position error
 /// already asks for 60 N, so the squeeze saturates at `grip_force_n` once the digit stalls.
@@ -56,6 +56,14 @@ pub struct EffectorGeometry {
 }
 
 impl EffectorGeometry {
+    /// The geometry of `embodiment` as the scene describes it.
+    pub fn for_embodiment(scene: &Scene, embodiment: Embodiment) -> EffectorGeometry {
+        match embodiment {
+            Embodiment::Robot => EffectorGeometry::gripper(&scene.gripper),
+            Embodiment::Human => EffectorGeometry::hand(&scene.hand),
+        }
+    }
+
     pub fn gripper(spec: &GripperSpec) -> EffectorGeometry {
         let half_length = 0.5 * spec.finger_length_m;
         let finger = PartShape::Cuboid([

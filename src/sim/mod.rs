@@ -18,7 +18,7 @@ pub use instance::{ObjectInstance, SceneInstance, Shape};
 pub use trace::{TickRecord, Trace, TraceContext, TraceDigest};
 
 use crate::phase::Phase;
-use crate::scene::{Embodiment, Scene};
+use crate::scene::Scene;
 
 /// A contact point closer than this counts as touching.
 pub const TOUCH_DISTANCE_M: f64 = 0.001;
@@ -110,13 +110,14 @@ fn insert_object(
 }
 
 impl World {
-    /// Builds the world for one layout and embodiment, TCP at `tcp_start`, digits open.
+    /// Builds the world for one layout and embodiment geometry, TCP at `tcp_start`, digits open.
     pub fn new(
         scene: &Scene,
         layout: &SceneInstance,
-        embodiment: Embodiment,
+        geometry: EffectorGeometry,
         tcp_start: Isometry3<f64>,
     ) -> World {
+        let embodiment = geometry.embodiment;
         let mut bodies = RigidBodySet::new();
         let mut colliders = ColliderSet::new();
         let mut impulse_joints = ImpulseJointSet::new();
@@ -141,10 +142,6 @@ impl World {
             .iter()
             .map(|object| insert_object(object, &mut bodies, &mut colliders))
             .collect();
-        let geometry = match embodiment {
-            Embodiment::Robot => EffectorGeometry::gripper(&scene.gripper),
-            Embodiment::Human => EffectorGeometry::hand(&scene.hand),
-        };
         let effector = Effector::insert(
             geometry,
             f32_pose(&tcp_start),

@@ -728,25 +728,32 @@ fn check_timing(field: &str, profile: &TimingProfile, check: &mut Checker) {
         1.0,
         true,
     );
+    let pause = (MIN_PAUSE_S, "the labeller's shortest pause");
     let shortest = [
-        ("idle_s", MIN_PAUSE_S, "the labeller's shortest pause"),
-        ("pause_s", MIN_PAUSE_S, "the labeller's shortest pause"),
-        ("holding_s", MIN_PAUSE_S, "the labeller's shortest pause"),
-        ("grasping_s", 0.1, "time to close the digits"),
-        ("releasing_s", 0.08, "time to open the digits"),
-        ("lifting_s", 0.08, "time to lift"),
-        ("placing_s", 0.08, "time to lower"),
-        ("transporting_s", 0.1, "time to carry"),
-        ("reaching_s", 0.2, "time to reach"),
-        ("retreat_s", 0.1, "time to withdraw"),
+        ("idle_s", &profile.idle_s, pause),
+        ("pause_s", &profile.pause_s, pause),
+        ("holding_s", &profile.holding_s, pause),
+        (
+            "grasping_s",
+            &profile.grasping_s,
+            (0.1, "time to close the digits"),
+        ),
+        (
+            "releasing_s",
+            &profile.releasing_s,
+            (0.08, "time to open the digits"),
+        ),
+        ("lifting_s", &profile.lifting_s, (0.08, "time to lift")),
+        ("placing_s", &profile.placing_s, (0.08, "time to lower")),
+        (
+            "transporting_s",
+            &profile.transporting_s,
+            (0.1, "time to carry"),
+        ),
+        ("reaching_s", &profile.reaching_s, (0.2, "time to reach")),
+        ("retreat_s", &profile.retreat_s, (0.1, "time to withdraw")),
     ];
-    for (name, minimum, why) in shortest {
-        let dist = profile
-            .durations()
-            .into_iter()
-            .find(|(n, _)| *n == name)
-            .map(|(_, d)| *d)
-            .expect("every named duration exists");
+    for (name, dist, (minimum, why)) in shortest {
         if dist.min_s < minimum {
             check.fail(
                 format!("{field}.{name}.min_s"),

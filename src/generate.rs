@@ -14,8 +14,9 @@ use crate::episode::{
     EpisodeEntry, EpisodeError, EpisodeInfo, ImageFormat, JobSettings, Manifest, PairEntry,
     PartialEpisode, Shard, layout, write_calib,
 };
+use crate::fsio::{WriteError, write_atomic};
 use crate::phase::Phase;
-use crate::render::{RenderError, RenderScene, Renderer, View, write_atomic};
+use crate::render::{RenderError, RenderScene, Renderer, View};
 use crate::scene::{Embodiment, Scene};
 use crate::seed;
 
@@ -57,6 +58,8 @@ pub enum GenerateError {
     Episode(#[from] EpisodeError),
     #[error(transparent)]
     Render(#[from] RenderError),
+    #[error(transparent)]
+    Write(#[from] WriteError),
     #[error("{0}")]
     Usage(String),
 }

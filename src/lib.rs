@@ -17,15 +17,18 @@
 
 pub mod camera;
 pub mod demo;
-#[cfg(feature = "render")]
 pub mod episode;
+pub mod fsio;
 #[cfg(feature = "render")]
 pub mod generate;
+pub mod geometry;
 pub mod label;
+pub mod model;
 pub mod npy;
 pub mod phase;
 #[cfg(feature = "render")]
 pub mod render;
+pub mod rgbd;
 pub mod scene;
 pub mod script;
 pub mod seed;

@@ -1,7 +1,6 @@
 //! Command-line parsing (clap), logging setup and dispatch. Progress bars and logging live in
 //! this layer only.
 
-#[cfg(feature = "render")]
 mod bench;
 #[cfg(feature = "render")]
 mod generate;
@@ -37,7 +36,6 @@ enum Command {
     #[cfg(feature = "render")]
     Render(render::RenderArgs),
     /// Print performance figures.
-    #[cfg(feature = "render")]
     Bench(bench::BenchArgs),
     /// Write paired, labelled, rendered episodes in RH20T's layout.
     #[cfg(feature = "render")]
@@ -82,7 +80,6 @@ pub fn run() -> anyhow::Result<ExitCode> {
         Command::Simulate(args) => simulate::run(&args),
         #[cfg(feature = "render")]
         Command::Render(args) => render::run(&args),
-        #[cfg(feature = "render")]
         Command::Bench(args) => bench::run(&args),
         #[cfg(feature = "render")]
         Command::Generate(args) => generate::run(&args),

@@ -15,7 +15,7 @@ use crate::camera::Camera;
 use crate::demo::{Demo, FrameSampling};
 use crate::npy::{self, Array, Value};
 use crate::phase::{self, Phase};
-use crate::render::RgbdImage;
+use crate::rgbd::RgbdImage;
 use crate::scene::Embodiment;
 
 /// JPEG quality of colour frames (RH20T's extracted frames are JPEG too).

@@ -1,32 +1,17 @@
-//! `alignsim bench ...`: commands that print performance figures.
+//! `alignsim bench render` and `bench generate` (feature `render`).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 
-use clap::{Args, Subcommand};
+use clap::Args;
 use serde::Serialize;
 
 use alignsim::render::{RenderScene, Renderer, View};
 use alignsim::{Embodiment, Scene, run_demo, seed};
 
 #[derive(Args)]
-pub struct BenchArgs {
-    #[command(subcommand)]
-    what: BenchCommand,
-}
-
-#[derive(Subcommand)]
-enum BenchCommand {
-    /// Colour + depth rendered and read back to host memory, per camera view.
-    Render(RenderBenchArgs),
-    /// The whole generator (physics, rendering, JPEG + PNG encoding, writing) into a temporary
-    /// folder that is removed afterwards.
-    Generate(GenerateBenchArgs),
-}
-
-#[derive(Args)]
-struct GenerateBenchArgs {
+pub struct GenerateBenchArgs {
     #[arg(long)]
     scene: PathBuf,
     #[arg(long, default_value_t = 4)]
@@ -47,24 +32,24 @@ struct GenerateBench {
     frames_per_s: f64,
 }
 
-fn generate(args: &GenerateBenchArgs) -> anyhow::Result<ExitCode> {
+pub fn generate(args: &GenerateBenchArgs) -> anyhow::Result<ExitCode> {
     let out = std::env::temp_dir().join(format!("alignsim-bench-generate-{}", std::process::id()));
-    let generate_args = super::generate::GenerateArgs {
+    let generate_args = super::super::generate::GenerateArgs {
         scene: args.scene.clone(),
         episodes: args.episodes,
         seed: 0,
         out: out.clone(),
-        embodiment: super::EmbodimentChoice::Both,
+        embodiment: super::super::EmbodimentChoice::Both,
         workers: args.workers,
         shard: None,
         resume: false,
-        image_format: super::generate::FormatChoice::Jpg,
+        image_format: super::super::generate::FormatChoice::Jpg,
         oversample: None,
         retry_failed: false,
     };
-    let options = super::generate::options(&generate_args)?;
+    let options = super::super::generate::options(&generate_args)?;
     let started = Instant::now();
-    let result = super::generate::run_job(&out, &options);
+    let result = super::super::generate::run_job(&out, &options);
     let wall_s = started.elapsed().as_secs_f64();
     let bytes_written = dir_size(&out);
     std::fs::remove_dir_all(&out).ok();
@@ -112,7 +97,7 @@ fn dir_size(dir: &std::path::Path) -> u64 {
 }
 
 #[derive(Args)]
-struct RenderBenchArgs {
+pub struct RenderBenchArgs {
     #[arg(long)]
     scene: PathBuf,
     /// Views timed per setting (after a short warm-up).
@@ -136,14 +121,7 @@ struct RenderBench {
     fps_rgbd_shadows_off: f64,
 }
 
-pub fn run(args: &BenchArgs) -> anyhow::Result<ExitCode> {
-    match &args.what {
-        BenchCommand::Render(args) => render(args),
-        BenchCommand::Generate(args) => generate(args),
-    }
-}
-
-fn render(args: &RenderBenchArgs) -> anyhow::Result<ExitCode> {
+pub fn render(args: &RenderBenchArgs) -> anyhow::Result<ExitCode> {
     let scene = Scene::load(&args.scene)?;
     let episode_seed = seed::episode_seed(0, 0);
     let demo = run_demo(&scene, episode_seed, Embodiment::Robot);

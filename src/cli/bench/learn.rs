@@ -1,0 +1,225 @@
+//! `alignsim bench voxelize` and `bench perceiver`: the learning side's hot loops.
+
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::Context;
+use candle_core::{Device, Tensor};
+use clap::Args;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use alignsim::camera::Intrinsics;
+use alignsim::geometry::{DepthView, VoxelConfig, Voxelizer};
+use alignsim::model::{Adam, AdamConfig, AttentionPath, Perceiver, PerceiverConfig};
+
+#[derive(Args)]
+pub struct VoxelizeBenchArgs {
+    /// Frames voxelised per configuration.
+    #[arg(long, default_value_t = 200)]
+    frames: usize,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Serialize)]
+struct VoxelizeFigure {
+    cells: usize,
+    output: &'static str,
+    tokens: usize,
+    ms_per_frame: f64,
+}
+
+#[derive(Serialize)]
+struct VoxelizeBench {
+    width: u32,
+    height: u32,
+    points_in_bounds: usize,
+    threads: usize,
+    dense_v21: VoxelizeFigure,
+    sparse_v100: VoxelizeFigure,
+}
+
+/// A 640x360 view at the paper's intrinsics of a table plane tilted away from the camera
+/// (0.95-1.35 m) with a box standing on it, textured so colours vary per pixel; every pixel is
+/// inside the default bounds, the worst case for the voxeliser.
+pub fn synthetic_frame() -> (Intrinsics, Vec<u8>, Vec<f32>) {
+    let k = Intrinsics {
+        width: 640,
+        height: 360,
+        fx: 454.24841,
+        fy: 453.82758,
+        cx: 320.31549,
+        cy: 175.66505,
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut depth = Vec::with_capacity(640 * 360);
+    let mut color = Vec::with_capacity(3 * 640 * 360);
+    for v in 0..360u32 {
+        for u in 0..640u32 {
+            let in_box = (260..380).contains(&u) && (140..230).contains(&v);
+            let z = if in_box {
+                1.05
+            } else {
+                0.95 + 0.4 * f64::from(v) / 360.0
+            };
+            depth.push(z as f32 + rng.random_range(-0.002..0.002));
+            let shade = if in_box { 60 } else { 170 };
+            for _ in 0..3 {
+                color.push(shade + rng.random_range(0..40u8));
+            }
+        }
+    }
+    (k, color, depth)
+}
+
+pub fn voxelize(args: &VoxelizeBenchArgs) -> anyhow::Result<ExitCode> {
+    let (k, color, depth) = synthetic_frame();
+    let view = DepthView {
+        intrinsics: &k,
+        color_rgb: &color,
+        depth_m: &depth,
+        camera_to_world: None,
+    };
+    let frames = args.frames.max(1);
+    let dense_config = VoxelConfig::default();
+    let mut dense = Voxelizer::new(dense_config.clone())?;
+    let mut out = vec![0.0f32; dense_config.voxel_count() * alignsim::geometry::VOXEL_CHANNELS];
+    dense.dense_into(&view, &mut out)?;
+    let started = Instant::now();
+    for _ in 0..frames {
+        dense.dense_into(&view, &mut out)?;
+    }
+    let dense_ms = started.elapsed().as_secs_f64() * 1e3 / frames as f64;
+    let sparse_config = VoxelConfig {
+        cells: 100,
+        ..VoxelConfig::default()
+    };
+    let mut sparse = Voxelizer::new(sparse_config)?;
+    let mut tokens = sparse.sparse(&view, None, 0)?.len();
+    let started = Instant::now();
+    for i in 0..frames {
+        tokens = sparse.sparse(&view, None, i as u64)?.len();
+    }
+    let sparse_ms = started.elapsed().as_secs_f64() * 1e3 / frames as f64;
+    let report = VoxelizeBench {
+        width: k.width,
+        height: k.height,
+        points_in_bounds: alignsim::geometry::back_project(&view)?.xyz_m.len(),
+        threads: 1,
+        dense_v21: VoxelizeFigure {
+            cells: 21,
+            output: "dense",
+            tokens: 21usize.pow(3),
+            ms_per_frame: dense_ms,
+        },
+        sparse_v100: VoxelizeFigure {
+            cells: 100,
+            output: "sparse",
+            tokens,
+            ms_per_frame: sparse_ms,
+        },
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "640x360 frame, one core: V=21 dense {dense_ms:.3} ms/frame, V=100 sparse \
+             {sparse_ms:.3} ms/frame ({tokens} occupied voxels)"
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+#[derive(Args)]
+pub struct PerceiverBenchArgs {
+    /// Tokens per sample (9261 = 21^3, the paper's run).
+    #[arg(long, default_value_t = 9261)]
+    tokens: usize,
+    #[arg(long, default_value_t = 10)]
+    batch: usize,
+    /// Timed training steps (after one untimed warm-up step).
+    #[arg(long, default_value_t = 5)]
+    steps: usize,
+    /// Attention path: fused (the CPU training path), folded or reference.
+    #[arg(long, value_enum, default_value = "fused")]
+    path: PathChoice,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum PathChoice {
+    Fused,
+    Folded,
+    Reference,
+}
+
+#[derive(Serialize)]
+struct PerceiverBench {
+    tokens: usize,
+    batch: usize,
+    path: AttentionPath,
+    parameters: usize,
+    threads: usize,
+    samples_per_s: f64,
+    forward_samples_per_s: f64,
+}
+
+pub fn perceiver(args: &PerceiverBenchArgs) -> anyhow::Result<ExitCode> {
+    let path = match args.path {
+        PathChoice::Fused => AttentionPath::Fused,
+        PathChoice::Folded => AttentionPath::Folded,
+        PathChoice::Reference => AttentionPath::Reference,
+    };
+    let device = Device::Cpu;
+    let model = Perceiver::new(PerceiverConfig::default(), 0, &device)?;
+    let mut adam = Adam::new(&model.params, AdamConfig::default())?;
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let (b, n) = (args.batch.max(1), args.tokens.max(1));
+    let values: Vec<f32> = (0..b * n * 10)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let tokens = Tensor::from_vec(values, (b, n, 10), &device)?;
+    let targets: Vec<u32> = (0..b).map(|i| (i % 8) as u32).collect();
+    let targets = Tensor::new(targets.as_slice(), &device)?;
+    let mut step = || -> anyhow::Result<()> {
+        let logits = model.forward(&tokens, None, path)?;
+        let loss = candle_nn::loss::cross_entropy(&logits, &targets)?;
+        let grads = loss.backward()?;
+        adam.step(&grads)?;
+        Ok(())
+    };
+    step().context("warm-up step")?;
+    let started = Instant::now();
+    for _ in 0..args.steps.max(1) {
+        step()?;
+    }
+    let train_s = started.elapsed().as_secs_f64();
+    let started = Instant::now();
+    for _ in 0..args.steps.max(1) {
+        model.forward(&tokens, None, path)?;
+    }
+    let forward_s = started.elapsed().as_secs_f64();
+    let samples = (b * args.steps.max(1)) as f64;
+    let report = PerceiverBench {
+        tokens: n,
+        batch: b,
+        path,
+        parameters: model.params.count(),
+        threads: rayon::current_num_threads(),
+        samples_per_s: samples / train_s,
+        forward_samples_per_s: samples / forward_s,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "Perceiver ({} parameters, {n} tokens, batch {b}, {path:?} path): {:.1} training \
+             samples/s, {:.1} forward-only samples/s",
+            report.parameters, report.samples_per_s, report.forward_samples_per_s
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}

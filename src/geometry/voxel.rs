@@ -1,0 +1,302 @@
+//! ARM/PerAct voxel grids from RGB-D in one pass over the pixels.
+//!
+//! Cell (i, j, k) of a grid with V cells per axis over bounds [min, max) holds the points with
+//! i = floor((x - min_x) / ((max_x - min_x) / V)) (likewise j for y, k for z); points with an
+//! index outside 0..V on any axis are dropped. A token is the cell's 10 channels
+//! ([`super::VOXEL_CHANNELS`]). Dense grids list all V^3 cells with linear index
+//! (i V + j) V + k; empty cells keep their index channels and are 0 elsewhere.
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::{DepthView, RayTable, VOXEL_CHANNELS, color_unit};
+
+/// Why a view could not be voxelised.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum VoxelError {
+    #[error(
+        "image buffers do not match {width}x{height}: {depth} depth values, {color} colour bytes"
+    )]
+    Size {
+        width: u32,
+        height: u32,
+        depth: usize,
+        color: usize,
+    },
+    #[error("voxel grid: {field} = {value}: expected {expected}")]
+    Config {
+        field: &'static str,
+        value: String,
+        expected: &'static str,
+    },
+}
+
+/// Grid bounds and resolution.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VoxelConfig {
+    /// Lower corner (metres) in the frame the points are in. Default: the paper's
+    /// [-0.3, -0.5, 0.6] (camera frame).
+    pub bounds_min_m: [f64; 3],
+    /// Upper corner (metres), exclusive. Default: [0.7, 0.5, 1.6] (a 1 m cube).
+    pub bounds_max_m: [f64; 3],
+    /// Cells per axis. Default 21 (9261 tokens, the run behind the paper's numbers); the paper's
+    /// text says 100.
+    pub cells: usize,
+}
+
+impl Default for VoxelConfig {
+    fn default() -> VoxelConfig {
+        VoxelConfig {
+            bounds_min_m: [-0.3, -0.5, 0.6],
+            bounds_max_m: [0.7, 0.5, 1.6],
+            cells: 21,
+        }
+    }
+}
+
+impl VoxelConfig {
+    /// Largest V accepted: V^3 cells must index with u32 and fit the scratch buffers.
+    pub const MAX_CELLS: usize = 400;
+
+    pub fn validate(&self) -> Result<(), VoxelError> {
+        if self.cells == 0 || self.cells > Self::MAX_CELLS {
+            return Err(VoxelError::Config {
+                field: "cells",
+                value: self.cells.to_string(),
+                expected: "1 to 400 cells per axis",
+            });
+        }
+        for axis in 0..3 {
+            let (lo, hi) = (self.bounds_min_m[axis], self.bounds_max_m[axis]);
+            if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+                return Err(VoxelError::Config {
+                    field: [
+                        "bounds_min_m/bounds_max_m x",
+                        "bounds_min_m/bounds_max_m y",
+                        "bounds_min_m/bounds_max_m z",
+                    ][axis],
+                    value: format!("[{lo}, {hi}]"),
+                    expected: "finite bounds with min < max",
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// V^3.
+    pub fn voxel_count(&self) -> usize {
+        self.cells.pow(3)
+    }
+
+    /// Cell edge per axis (metres).
+    pub fn cell_m(&self) -> [f64; 3] {
+        std::array::from_fn(|a| (self.bounds_max_m[a] - self.bounds_min_m[a]) / self.cells as f64)
+    }
+
+    /// The cell of a point, `None` outside the bounds.
+    #[inline]
+    pub fn cell_of(&self, p: &[f64; 3], cell_m: &[f64; 3]) -> Option<[usize; 3]> {
+        let mut index = [0usize; 3];
+        for a in 0..3 {
+            let i = ((p[a] - self.bounds_min_m[a]) / cell_m[a]).floor();
+            if !(i >= 0.0 && i < self.cells as f64) {
+                return None;
+            }
+            index[a] = i as usize;
+        }
+        Some(index)
+    }
+
+    /// Linear token index of cell (i, j, k).
+    #[inline]
+    pub fn linear(&self, [i, j, k]: [usize; 3]) -> usize {
+        (i * self.cells + j) * self.cells + k
+    }
+
+    /// Cell (i, j, k) of a linear index.
+    #[inline]
+    pub fn cell(&self, linear: usize) -> [usize; 3] {
+        let v = self.cells;
+        [linear / (v * v), (linear / v) % v, linear % v]
+    }
+
+    /// The token of a cell with `count` points whose coordinate and colour sums are `sums`
+    /// (`count` 0: an empty cell).
+    pub fn token(&self, linear: usize, count: u32, sums: &[f64; 6]) -> [f32; VOXEL_CHANNELS] {
+        let [i, j, k] = self.cell(linear);
+        let v = self.cells as f32;
+        let mut token = [0.0f32; VOXEL_CHANNELS];
+        if count > 0 {
+            let n = f64::from(count);
+            for c in 0..6 {
+                token[c] = (sums[c] / n) as f32;
+            }
+            token[9] = 1.0;
+        }
+        token[6] = i as f32 / v;
+        token[7] = j as f32 / v;
+        token[8] = k as f32 / v;
+        token
+    }
+}
+
+/// Occupied cells only.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct SparseVoxels {
+    /// `len * VOXEL_CHANNELS` values, one token per occupied cell, by increasing linear index.
+    pub tokens: Vec<f32>,
+    /// Linear index of each token's cell.
+    pub voxel_index: Vec<u32>,
+    /// Occupied cells before subsampling.
+    pub occupied: usize,
+}
+
+impl SparseVoxels {
+    pub fn len(&self) -> usize {
+        self.voxel_index.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.voxel_index.is_empty()
+    }
+}
+
+/// A reusable voxeliser: its scratch buffers (per-cell counts and f64 sums) are allocated once
+/// and only the cells a frame touched are cleared, so V = 100 costs what its points cost.
+pub struct Voxelizer {
+    config: VoxelConfig,
+    counts: Vec<u32>,
+    sums: Vec<[f64; 6]>,
+    touched: Vec<u32>,
+}
+
+impl Voxelizer {
+    pub fn new(config: VoxelConfig) -> Result<Voxelizer, VoxelError> {
+        config.validate()?;
+        let n = config.voxel_count();
+        Ok(Voxelizer {
+            config,
+            counts: vec![0; n],
+            sums: vec![[0.0; 6]; n],
+            touched: Vec::new(),
+        })
+    }
+
+    pub fn config(&self) -> &VoxelConfig {
+        &self.config
+    }
+
+    /// Bins every valid pixel; fills `touched` with the occupied cells, sorted.
+    fn accumulate(&mut self, view: &DepthView<'_>) -> Result<(), VoxelError> {
+        view.check()?;
+        let rays = RayTable::new(view.intrinsics);
+        let cell_m = self.config.cell_m();
+        let width = view.intrinsics.width as usize;
+        for v in 0..view.intrinsics.height as usize {
+            let row = v * width;
+            for u in 0..width {
+                let p = row + u;
+                // Points are f32, as the reference's point cloud stores them; binning widens
+                // the f32 values so both bin identically at cell boundaries.
+                let Some(point) = rays.point(u, v, view.depth_m[p], view.camera_to_world) else {
+                    continue;
+                };
+                let point = point.map(f64::from);
+                let Some(cell) = self.config.cell_of(&point, &cell_m) else {
+                    continue;
+                };
+                let linear = self.config.linear(cell);
+                if self.counts[linear] == 0 {
+                    self.touched.push(linear as u32);
+                }
+                self.counts[linear] += 1;
+                let c = &view.color_rgb[3 * p..3 * p + 3];
+                let s = &mut self.sums[linear];
+                s[0] += point[0];
+                s[1] += point[1];
+                s[2] += point[2];
+                s[3] += f64::from(color_unit(c[0]));
+                s[4] += f64::from(color_unit(c[1]));
+                s[5] += f64::from(color_unit(c[2]));
+            }
+        }
+        self.touched.sort_unstable();
+        Ok(())
+    }
+
+    fn clear(&mut self) {
+        for &linear in &self.touched {
+            self.counts[linear as usize] = 0;
+            self.sums[linear as usize] = [0.0; 6];
+        }
+        self.touched.clear();
+    }
+
+    /// All V^3 tokens, `V^3 * VOXEL_CHANNELS` values (the paper's input).
+    pub fn dense(&mut self, view: &DepthView<'_>) -> Result<Vec<f32>, VoxelError> {
+        let mut out = vec![0.0f32; self.config.voxel_count() * VOXEL_CHANNELS];
+        self.dense_into(view, &mut out)?;
+        Ok(out)
+    }
+
+    /// [`Voxelizer::dense`] into a caller's buffer of `V^3 * VOXEL_CHANNELS` values.
+    pub fn dense_into(&mut self, view: &DepthView<'_>, out: &mut [f32]) -> Result<(), VoxelError> {
+        assert_eq!(out.len(), self.config.voxel_count() * VOXEL_CHANNELS);
+        let result = self.accumulate(view);
+        if result.is_ok() {
+            let v = self.config.cells;
+            let inv = 1.0 / v as f32;
+            for (linear, token) in out.chunks_exact_mut(VOXEL_CHANNELS).enumerate() {
+                token[..6].fill(0.0);
+                token[6] = (linear / (v * v)) as f32 * inv;
+                token[7] = ((linear / v) % v) as f32 * inv;
+                token[8] = (linear % v) as f32 * inv;
+                token[9] = 0.0;
+            }
+            for &linear in &self.touched {
+                let l = linear as usize;
+                let token = self.config.token(l, self.counts[l], &self.sums[l]);
+                out[l * VOXEL_CHANNELS..(l + 1) * VOXEL_CHANNELS].copy_from_slice(&token);
+            }
+        }
+        self.clear();
+        result
+    }
+
+    /// Occupied cells only; with `max_tokens`, a uniform subset of that many cells drawn with
+    /// `seed` (kept in linear-index order).
+    pub fn sparse(
+        &mut self,
+        view: &DepthView<'_>,
+        max_tokens: Option<usize>,
+        seed: u64,
+    ) -> Result<SparseVoxels, VoxelError> {
+        let result = self.accumulate(view);
+        let out = result.map(|()| {
+            let occupied = self.touched.len();
+            let chosen: Vec<u32> = match max_tokens {
+                Some(max) if max < occupied => {
+                    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                    let mut picks = rand::seq::index::sample(&mut rng, occupied, max).into_vec();
+                    picks.sort_unstable();
+                    picks.into_iter().map(|i| self.touched[i]).collect()
+                }
+                _ => self.touched.clone(),
+            };
+            let mut tokens = Vec::with_capacity(chosen.len() * VOXEL_CHANNELS);
+            for &linear in &chosen {
+                let l = linear as usize;
+                tokens.extend_from_slice(&self.config.token(l, self.counts[l], &self.sums[l]));
+            }
+            SparseVoxels {
+                tokens,
+                voxel_index: chosen,
+                occupied,
+            }
+        });
+        self.clear();
+        out
+    }
+}

@@ -1,0 +1,70 @@
+//! candle models of the two branches: the robot branch's Perceiver over voxel tokens
+//! ([`perceiver`], with its fused attention kernel in [`affine_attention`]), named parameters and
+//! checkpoints ([`params`]), the optimiser ([`adam`]), and device selection. Models take tensors
+//! and return logits; batches come from `data`, losses and loops live in `train`.
+//!
+//! Only differentiable ops are used in anything trained: candle's fused `softmax_last_dim`,
+//! `layer_norm` and `rms_norm` have no backward (gradients would be silently missing), so the
+//! models call `candle_nn::ops::softmax` and the tests check that every parameter gets a
+//! gradient.
+
+pub mod adam;
+pub mod affine_attention;
+pub mod params;
+pub mod perceiver;
+
+pub use adam::{Adam, AdamConfig};
+pub use params::{Init, Params};
+pub use perceiver::{AttentionPath, Perceiver, PerceiverConfig};
+
+use candle_core::Device;
+
+/// Why a model could not be built, loaded or run.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error("{field} = {value}: expected {expected}")]
+    Config {
+        field: String,
+        value: String,
+        expected: String,
+    },
+    #[error("checkpoint {path}: {message}")]
+    Checkpoint { path: String, message: String },
+    #[error("model input: {0}")]
+    Input(String),
+    #[error("{0}")]
+    Device(String),
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+}
+
+/// Where tensors live.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DeviceChoice {
+    #[default]
+    Cpu,
+    /// The first NVIDIA GPU (needs the `cuda` cargo feature).
+    Cuda,
+}
+
+impl DeviceChoice {
+    pub fn device(self) -> Result<Device, ModelError> {
+        match self {
+            DeviceChoice::Cpu => Ok(Device::Cpu),
+            DeviceChoice::Cuda if cfg!(feature = "cuda") => Device::new_cuda(0)
+                .map_err(|e| ModelError::Device(format!("cannot open CUDA device 0: {e}"))),
+            DeviceChoice::Cuda => Err(ModelError::Device(
+                "this alignsim was built without CUDA; rebuild with `--features cuda`".into(),
+            )),
+        }
+    }
+
+    /// The attention path that is fastest on this device (the fused kernel is CPU-only).
+    pub fn training_path(self) -> AttentionPath {
+        match self {
+            DeviceChoice::Cpu => AttentionPath::Fused,
+            DeviceChoice::Cuda => AttentionPath::Folded,
+        }
+    }
+}

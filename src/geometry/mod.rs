@@ -88,23 +88,21 @@ pub fn back_project(view: &DepthView<'_>) -> Result<PointCloud, VoxelError> {
     Ok(cloud)
 }
 
-/// Per-column (u - cx) and per-row (v - cy), so a point costs what
-/// [`Intrinsics::back_project`] costs without recomputing them; the arithmetic is the same, so
-/// both give bit-identical points (binning near a cell boundary depends on that).
+/// Per-column (u - cx) / fx and per-row (v - cy) / fy, so a point costs two multiplies. Every
+/// back-projection in this module goes through it, so the fused voxeliser and the reference see
+/// bit-identical points (binning at a cell boundary depends on that).
 pub(crate) struct RayTable {
-    fx: f64,
-    fy: f64,
-    du: Vec<f64>,
-    dv: Vec<f64>,
+    x_per_z: Vec<f64>,
+    y_per_z: Vec<f64>,
 }
 
 impl RayTable {
     pub(crate) fn new(k: &Intrinsics) -> RayTable {
         RayTable {
-            fx: k.fx,
-            fy: k.fy,
-            du: (0..k.width).map(|u| f64::from(u) - k.cx).collect(),
-            dv: (0..k.height).map(|v| f64::from(v) - k.cy).collect(),
+            x_per_z: (0..k.width).map(|u| (f64::from(u) - k.cx) / k.fx).collect(),
+            y_per_z: (0..k.height)
+                .map(|v| (f64::from(v) - k.cy) / k.fy)
+                .collect(),
         }
     }
 
@@ -122,7 +120,7 @@ impl RayTable {
             return None;
         }
         let z = f64::from(z_m);
-        let camera = nalgebra::Point3::new(self.du[u] * z / self.fx, self.dv[v] * z / self.fy, z);
+        let camera = nalgebra::Point3::new(self.x_per_z[u] * z, self.y_per_z[v] * z, z);
         let p = match camera_to_world {
             Some(pose) => pose * camera,
             None => camera,

@@ -7,11 +7,11 @@ use super::{DepthView, PointCloud, VOXEL_CHANNELS, VoxelConfig, VoxelError, back
 
 /// Per occupied cell (linear index): (count, sums of x, y, z, r, g, b).
 pub fn bin(cloud: &PointCloud, config: &VoxelConfig) -> BTreeMap<usize, (u32, [f64; 6])> {
-    let cell_m = config.cell_m();
+    let inverse_cell = config.inverse_cell_m();
     let mut cells: BTreeMap<usize, (u32, [f64; 6])> = BTreeMap::new();
     for (xyz, rgb) in cloud.xyz_m.iter().zip(&cloud.rgb) {
         let p = xyz.map(f64::from);
-        let Some(cell) = config.cell_of(&p, &cell_m) else {
+        let Some(cell) = config.cell_of(&p, &inverse_cell) else {
             continue;
         };
         let entry = cells.entry(config.linear(cell)).or_default();

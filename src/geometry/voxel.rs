@@ -1,10 +1,11 @@
 //! ARM/PerAct voxel grids from RGB-D in one pass over the pixels.
 //!
 //! Cell (i, j, k) of a grid with V cells per axis over bounds [min, max) holds the points with
-//! i = floor((x - min_x) / ((max_x - min_x) / V)) (likewise j for y, k for z); points with an
+//! i = floor((x - min_x) * V / (max_x - min_x)) (likewise j for y, k for z); points with an
 //! index outside 0..V on any axis are dropped. A token is the cell's 10 channels
 //! ([`super::VOXEL_CHANNELS`]). Dense grids list all V^3 cells with linear index
-//! (i V + j) V + k; empty cells keep their index channels and are 0 elsewhere.
+//! (k V + j) V + i (x fastest, so neighbouring pixels of an image row share cache lines; the
+//! model is permutation-invariant, positions live in the index channels); empty cells keep their index channels and are 0 elsewhere.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -90,36 +91,39 @@ impl VoxelConfig {
         self.cells.pow(3)
     }
 
-    /// Cell edge per axis (metres).
-    pub fn cell_m(&self) -> [f64; 3] {
-        std::array::from_fn(|a| (self.bounds_max_m[a] - self.bounds_min_m[a]) / self.cells as f64)
-    }
-
-    /// The cell of a point, `None` outside the bounds.
+    /// The cell of a point, `None` outside the bounds. `inverse_cell` is
+    /// [`VoxelConfig::inverse_cell_m`] (a multiply per axis instead of a divide).
     #[inline]
-    pub fn cell_of(&self, p: &[f64; 3], cell_m: &[f64; 3]) -> Option<[usize; 3]> {
+    pub fn cell_of(&self, p: &[f64; 3], inverse_cell: &[f64; 3]) -> Option<[usize; 3]> {
         let mut index = [0usize; 3];
+        let cells = self.cells as f64;
         for a in 0..3 {
-            let i = ((p[a] - self.bounds_min_m[a]) / cell_m[a]).floor();
-            if !(i >= 0.0 && i < self.cells as f64) {
+            let t = (p[a] - self.bounds_min_m[a]) * inverse_cell[a];
+            // Truncation is floor for t >= 0 (and avoids a libm `floor` call per axis).
+            if !(t >= 0.0 && t < cells) {
                 return None;
             }
-            index[a] = i as usize;
+            index[a] = t as usize;
         }
         Some(index)
+    }
+
+    /// Cells per metre along each axis, V / (max - min).
+    pub fn inverse_cell_m(&self) -> [f64; 3] {
+        std::array::from_fn(|a| self.cells as f64 / (self.bounds_max_m[a] - self.bounds_min_m[a]))
     }
 
     /// Linear token index of cell (i, j, k).
     #[inline]
     pub fn linear(&self, [i, j, k]: [usize; 3]) -> usize {
-        (i * self.cells + j) * self.cells + k
+        (k * self.cells + j) * self.cells + i
     }
 
     /// Cell (i, j, k) of a linear index.
     #[inline]
     pub fn cell(&self, linear: usize) -> [usize; 3] {
         let v = self.cells;
-        [linear / (v * v), (linear / v) % v, linear % v]
+        [linear % v, (linear / v) % v, linear / (v * v)]
     }
 
     /// The token of a cell with `count` points whose coordinate and colour sums are `sums`
@@ -167,8 +171,8 @@ impl SparseVoxels {
 /// and only the cells a frame touched are cleared, so V = 100 costs what its points cost.
 pub struct Voxelizer {
     config: VoxelConfig,
-    counts: Vec<u32>,
-    sums: Vec<[f64; 6]>,
+    /// Per cell: sums of x, y, z, r, g, b and the point count (as f64: one cache line per cell).
+    cells: Vec<[f64; 7]>,
     touched: Vec<u32>,
 }
 
@@ -178,8 +182,7 @@ impl Voxelizer {
         let n = config.voxel_count();
         Ok(Voxelizer {
             config,
-            counts: vec![0; n],
-            sums: vec![[0.0; 6]; n],
+            cells: vec![[0.0; 7]; n],
             touched: Vec::new(),
         })
     }
@@ -192,34 +195,36 @@ impl Voxelizer {
     fn accumulate(&mut self, view: &DepthView<'_>) -> Result<(), VoxelError> {
         view.check()?;
         let rays = RayTable::new(view.intrinsics);
-        let cell_m = self.config.cell_m();
+        let inverse_cell = self.config.inverse_cell_m();
         let width = view.intrinsics.width as usize;
-        for v in 0..view.intrinsics.height as usize {
-            let row = v * width;
-            for u in 0..width {
-                let p = row + u;
+        let unit: [f64; 256] = std::array::from_fn(|b| f64::from(color_unit(b as u8)));
+        let rows = view
+            .depth_m
+            .chunks_exact(width)
+            .zip(view.color_rgb.chunks_exact(3 * width));
+        for (v, (depth_row, color_row)) in rows.enumerate() {
+            for (u, (&z, c)) in depth_row.iter().zip(color_row.chunks_exact(3)).enumerate() {
                 // Points are f32, as the reference's point cloud stores them; binning widens
                 // the f32 values so both bin identically at cell boundaries.
-                let Some(point) = rays.point(u, v, view.depth_m[p], view.camera_to_world) else {
+                let Some(point) = rays.point(u, v, z, view.camera_to_world) else {
                     continue;
                 };
                 let point = point.map(f64::from);
-                let Some(cell) = self.config.cell_of(&point, &cell_m) else {
+                let Some(cell) = self.config.cell_of(&point, &inverse_cell) else {
                     continue;
                 };
                 let linear = self.config.linear(cell);
-                if self.counts[linear] == 0 {
+                let s = &mut self.cells[linear];
+                if s[6] == 0.0 {
                     self.touched.push(linear as u32);
                 }
-                self.counts[linear] += 1;
-                let c = &view.color_rgb[3 * p..3 * p + 3];
-                let s = &mut self.sums[linear];
                 s[0] += point[0];
                 s[1] += point[1];
                 s[2] += point[2];
-                s[3] += f64::from(color_unit(c[0]));
-                s[4] += f64::from(color_unit(c[1]));
-                s[5] += f64::from(color_unit(c[2]));
+                s[3] += unit[usize::from(c[0])];
+                s[4] += unit[usize::from(c[1])];
+                s[5] += unit[usize::from(c[2])];
+                s[6] += 1.0;
             }
         }
         self.touched.sort_unstable();
@@ -228,10 +233,15 @@ impl Voxelizer {
 
     fn clear(&mut self) {
         for &linear in &self.touched {
-            self.counts[linear as usize] = 0;
-            self.sums[linear as usize] = [0.0; 6];
+            self.cells[linear as usize] = [0.0; 7];
         }
         self.touched.clear();
+    }
+
+    fn token(&self, linear: usize) -> [f32; VOXEL_CHANNELS] {
+        let cell = &self.cells[linear];
+        let sums: &[f64; 6] = cell[..6].try_into().expect("six sums");
+        self.config.token(linear, cell[6] as u32, sums)
     }
 
     /// All V^3 tokens, `V^3 * VOXEL_CHANNELS` values (the paper's input).
@@ -250,14 +260,14 @@ impl Voxelizer {
             let inv = 1.0 / v as f32;
             for (linear, token) in out.chunks_exact_mut(VOXEL_CHANNELS).enumerate() {
                 token[..6].fill(0.0);
-                token[6] = (linear / (v * v)) as f32 * inv;
+                token[6] = (linear % v) as f32 * inv;
                 token[7] = ((linear / v) % v) as f32 * inv;
-                token[8] = (linear % v) as f32 * inv;
+                token[8] = (linear / (v * v)) as f32 * inv;
                 token[9] = 0.0;
             }
             for &linear in &self.touched {
                 let l = linear as usize;
-                let token = self.config.token(l, self.counts[l], &self.sums[l]);
+                let token = self.token(l);
                 out[l * VOXEL_CHANNELS..(l + 1) * VOXEL_CHANNELS].copy_from_slice(&token);
             }
         }
@@ -288,7 +298,7 @@ impl Voxelizer {
             let mut tokens = Vec::with_capacity(chosen.len() * VOXEL_CHANNELS);
             for &linear in &chosen {
                 let l = linear as usize;
-                tokens.extend_from_slice(&self.config.token(l, self.counts[l], &self.sums[l]));
+                tokens.extend_from_slice(&self.token(l));
             }
             SparseVoxels {
                 tokens,

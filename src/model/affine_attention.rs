@@ -3,9 +3,9 @@
 //!
 //! For one query column g (C values) and tokens x_n (C channels each) of one sample:
 //! s_n = g . x_n, p = softmax_n(s) over valid tokens, y = sum_n p_n x_n. With dy = dL/dy,
-//! dL/dg = sum_n p_n (dy . x_n) x_n - (dy . y) y. The backward recomputes p instead of storing
-//! it (an N x Q matrix per sample), which costs one extra pass of the cheap part. Tokens are data
-//! and get no gradient.
+//! dL/dg = sum_n p_n (dy . x_n) x_n - (dy . y) y. The forward keeps only the softmax maximum and
+//! sum per query (in two extra output channels); the backward recomputes p from them instead of
+//! storing an N x Q matrix per sample. Tokens are data and get no gradient.
 //!
 //! Shapes: tokens (B, N, C), queries G (C, Q), mask (B, N) with 1 for a real token and 0 for
 //! padding; output (B, Q, C). A sample without a valid token gives y = 0.
@@ -28,97 +28,282 @@ fn contiguous<'a>(
     }
 }
 
-/// C = A B with explicit strides (row stride, column stride) for A (m x k) and B (k x n);
-/// C (m x n) row-major, overwritten.
-#[allow(clippy::too_many_arguments)]
-fn matmul(
-    m: usize,
-    n: usize,
-    k: usize,
-    out: &mut [f32],
-    a: &[f32],
-    a_rs: isize,
-    a_cs: isize,
-    b: &[f32],
-    b_rs: isize,
-    b_cs: isize,
-) {
-    assert_eq!(out.len(), m * n);
-    let max_a = (m as isize - 1) * a_rs + (k as isize - 1) * a_cs;
-    let max_b = (k as isize - 1) * b_rs + (n as isize - 1) * b_cs;
-    assert!(
-        m == 0 || n == 0 || k == 0 || ((max_a as usize) < a.len() && (max_b as usize) < b.len())
-    );
-    // SAFETY: the asserts above keep every index the strides reach inside the slices; `out`
-    // is exclusively borrowed and holds m * n values in row-major order.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            out.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            a.as_ptr(),
-            a_cs,
-            a_rs,
-            b.as_ptr(),
-            b_cs,
-            b_rs,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
-    }
-}
+/// Tokens per block: a block's logits (BLOCK x Q) stay in L2 while they are used.
+const BLOCK: usize = 64;
 
-/// Softmax weights (N x Q, row-major) of one sample, normalised per column over valid tokens;
-/// returns false when no token is valid.
-fn weights(
+/// Forward of one sample. Online softmax over token blocks: per query column, the running
+/// maximum `max`, the running sum `sum` of exp(s - max) and the running weighted token sum
+/// `acc` (C x Q, column q = query q) are rescaled when a block raises the maximum. Every inner
+/// loop is an axpy along the Q contiguous query columns. Returns acc / sum transposed into `y`
+/// (Q x C) and the softmax statistics (max, sum) per query; with no valid token y = 0,
+/// sum = 0.
+#[inline(always)]
+fn forward_body(
     x: &[f32],
     g: &[f32],
     mask: &[f32],
-    n: usize,
     c: usize,
     q: usize,
-    p: &mut [f32],
-) -> bool {
-    matmul(n, q, c, p, x, c as isize, 1, g, q as isize, 1);
-    let mut max = vec![f32::NEG_INFINITY; q];
-    let mut any = false;
-    for (row, &valid) in p.chunks_exact(q).zip(mask) {
-        if valid > 0.0 {
+    y: &mut [f32],
+    max: &mut [f32],
+    sum: &mut [f32],
+) {
+    max.fill(f32::NEG_INFINITY);
+    sum.fill(0.0);
+    let mut acc = vec![0.0f32; c * q];
+    let mut s = vec![0.0f32; BLOCK * q];
+    let mut block_max = vec![0.0f32; q];
+    let mut scale = vec![0.0f32; q];
+    for (xb, mb) in x.chunks(BLOCK * c).zip(mask.chunks(BLOCK)) {
+        let rows = mb.len();
+        block_max.copy_from_slice(max);
+        let mut any = false;
+        for r in 0..rows {
+            if mb[r] <= 0.0 {
+                continue;
+            }
             any = true;
-            for (m, &s) in max.iter_mut().zip(row) {
-                *m = m.max(s);
+            let sr = &mut s[r * q..(r + 1) * q];
+            sr.fill(0.0);
+            for ch in 0..c {
+                let xv = xb[r * c + ch];
+                for (o, &gv) in sr.iter_mut().zip(&g[ch * q..(ch + 1) * q]) {
+                    *o += xv * gv;
+                }
+            }
+            for (m, &v) in block_max.iter_mut().zip(sr.iter()) {
+                *m = m.max(v);
+            }
+        }
+        if !any {
+            continue;
+        }
+        for ((sc, &old), &new) in scale.iter_mut().zip(max.iter()).zip(&block_max) {
+            *sc = fast_exp(old - new);
+        }
+        for ((total, &sc), _) in sum.iter_mut().zip(&scale).zip(0..q) {
+            *total *= sc;
+        }
+        for row in acc.chunks_exact_mut(q) {
+            for (a, &sc) in row.iter_mut().zip(&scale) {
+                *a *= sc;
+            }
+        }
+        max.copy_from_slice(&block_max);
+        for r in 0..rows {
+            if mb[r] <= 0.0 {
+                continue;
+            }
+            let sr = &mut s[r * q..(r + 1) * q];
+            for ((v, &m), total) in sr.iter_mut().zip(max.iter()).zip(sum.iter_mut()) {
+                *v = fast_exp(*v - m);
+                *total += *v;
+            }
+            for ch in 0..c {
+                let xv = xb[r * c + ch];
+                for (a, &p) in acc[ch * q..(ch + 1) * q].iter_mut().zip(sr.iter()) {
+                    *a += xv * p;
+                }
             }
         }
     }
-    if !any {
-        return false;
+    for col in 0..q {
+        let inv = if sum[col] > 0.0 { 1.0 / sum[col] } else { 0.0 };
+        for ch in 0..c {
+            y[col * c + ch] = acc[ch * q + col] * inv;
+        }
     }
-    let mut sum = vec![0.0f32; q];
-    for (row, &valid) in p.chunks_exact_mut(q).zip(mask) {
-        if valid > 0.0 {
-            for ((s, &m), total) in row.iter_mut().zip(&max).zip(sum.iter_mut()) {
-                *s = fast_exp(*s - m);
-                *total += *s;
+}
+
+/// Backward of one sample: with p_nq = exp(s_nq - max_q) / sum_q from the forward's
+/// statistics, dG[:, q] = sum_n p_nq (dy_q . x_n) x_n - (dy_q . y_q) y_q, accumulated into
+/// `dg` (C x Q).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn backward_body(
+    x: &[f32],
+    g: &[f32],
+    mask: &[f32],
+    c: usize,
+    q: usize,
+    y: &[f32],
+    dy: &[f32],
+    max: &[f32],
+    sum: &[f32],
+    dg: &mut [f32],
+) {
+    // dY transposed to C x Q so that dy_q . x_n is an axpy along q too.
+    let mut dyt = vec![0.0f32; c * q];
+    for col in 0..q {
+        for ch in 0..c {
+            dyt[ch * q + col] = dy[col * c + ch];
+        }
+    }
+    let inv: Vec<f32> = sum
+        .iter()
+        .map(|&s| if s > 0.0 { 1.0 / s } else { 0.0 })
+        .collect();
+    let mut s = vec![0.0f32; q];
+    let mut d = vec![0.0f32; q];
+    for (r, &valid) in mask.iter().enumerate() {
+        if valid <= 0.0 {
+            continue;
+        }
+        let xr = &x[r * c..(r + 1) * c];
+        s.fill(0.0);
+        d.fill(0.0);
+        for ch in 0..c {
+            let xv = xr[ch];
+            let gq = &g[ch * q..(ch + 1) * q];
+            let dq = &dyt[ch * q..(ch + 1) * q];
+            for ((sv, dv), (&gv, &dyv)) in s.iter_mut().zip(d.iter_mut()).zip(gq.iter().zip(dq)) {
+                *sv += xv * gv;
+                *dv += xv * dyv;
             }
-        } else {
-            row.fill(0.0);
+        }
+        // w = p o (dy . x).
+        for (((dv, &sv), &m), &i) in d.iter_mut().zip(&s).zip(max).zip(&inv) {
+            *dv *= fast_exp(sv - m) * i;
+        }
+        for ch in 0..c {
+            let xv = xr[ch];
+            for (o, &w) in dg[ch * q..(ch + 1) * q].iter_mut().zip(&d) {
+                *o += xv * w;
+            }
         }
     }
-    let inv: Vec<f32> = sum.iter().map(|s| 1.0 / s).collect();
-    for row in p.chunks_exact_mut(q) {
-        for (s, &i) in row.iter_mut().zip(&inv) {
-            *s *= i;
+    for col in 0..q {
+        let yq = &y[col * c..(col + 1) * c];
+        let dyq = &dy[col * c..(col + 1) * c];
+        let dot: f32 = yq.iter().zip(dyq).map(|(a, b)| a * b).sum();
+        for ch in 0..c {
+            dg[ch * q + col] -= dot * yq[ch];
         }
     }
-    true
+}
+
+// The bodies compiled for the widest vector unit the CPU has (checked at run time), so the
+// axpy loops run 16 (AVX-512) or 8 (AVX2) lanes wide on a binary built for baseline x86-64.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn forward_avx512(
+    x: &[f32],
+    g: &[f32],
+    mask: &[f32],
+    c: usize,
+    q: usize,
+    y: &mut [f32],
+    max: &mut [f32],
+    sum: &mut [f32],
+) {
+    forward_body(x, g, mask, c, q, y, max, sum)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn forward_avx2(
+    x: &[f32],
+    g: &[f32],
+    mask: &[f32],
+    c: usize,
+    q: usize,
+    y: &mut [f32],
+    max: &mut [f32],
+    sum: &mut [f32],
+) {
+    forward_body(x, g, mask, c, q, y, max, sum)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn backward_avx512(
+    x: &[f32],
+    g: &[f32],
+    mask: &[f32],
+    c: usize,
+    q: usize,
+    y: &[f32],
+    dy: &[f32],
+    max: &[f32],
+    sum: &[f32],
+    dg: &mut [f32],
+) {
+    backward_body(x, g, mask, c, q, y, dy, max, sum, dg)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn backward_avx2(
+    x: &[f32],
+    g: &[f32],
+    mask: &[f32],
+    c: usize,
+    q: usize,
+    y: &[f32],
+    dy: &[f32],
+    max: &[f32],
+    sum: &[f32],
+    dg: &mut [f32],
+) {
+    backward_body(x, g, mask, c, q, y, dy, max, sum, dg)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn forward_sample(
+    x: &[f32],
+    g: &[f32],
+    mask: &[f32],
+    c: usize,
+    q: usize,
+    y: &mut [f32],
+    max: &mut [f32],
+    sum: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the features the function is compiled for.
+            return unsafe { forward_avx512(x, g, mask, c, q, y, max, sum) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: as above.
+            return unsafe { forward_avx2(x, g, mask, c, q, y, max, sum) };
+        }
+    }
+    forward_body(x, g, mask, c, q, y, max, sum)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn backward_sample(
+    x: &[f32],
+    g: &[f32],
+    mask: &[f32],
+    c: usize,
+    q: usize,
+    y: &[f32],
+    dy: &[f32],
+    max: &[f32],
+    sum: &[f32],
+    dg: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the features the function is compiled for.
+            return unsafe { backward_avx512(x, g, mask, c, q, y, dy, max, sum, dg) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: as above.
+            return unsafe { backward_avx2(x, g, mask, c, q, y, dy, max, sum, dg) };
+        }
+    }
+    backward_body(x, g, mask, c, q, y, dy, max, sum, dg)
 }
 
 /// e^x for x <= 0 (softmax after subtracting the maximum), to ~2 ulp, written so the compiler
@@ -171,6 +356,8 @@ impl CustomOp3 for AffineAttention {
         "affine-attention"
     }
 
+    /// Output (B, Q, C + 2): per query the weighted token mean (C values), then the softmax
+    /// maximum and sum the backward reuses. [`affine_attention`] narrows to the first C.
     fn cpu_fwd(
         &self,
         s1: &CpuStorage,
@@ -184,16 +371,31 @@ impl CustomOp3 for AffineAttention {
         let x = contiguous(s1, l1, "tokens")?;
         let g = contiguous(s2, l2, "queries")?;
         let mask = contiguous(s3, l3, "mask")?;
-        let mut out = vec![0.0f32; b * q * c];
-        out.par_chunks_mut(q * c).enumerate().for_each(|(i, y)| {
-            let xs = &x[i * n * c..(i + 1) * n * c];
-            let mut p = vec![0.0f32; n * q];
-            if weights(xs, g, &mask[i * n..(i + 1) * n], n, c, q, &mut p) {
-                // y (Q x C) = P^T X.
-                matmul(q, c, n, y, &p, 1, q as isize, xs, c as isize, 1);
-            }
-        });
-        Ok((CpuStorage::F32(out), Shape::from((b, q, c))))
+        let width = c + 2;
+        let mut out = vec![0.0f32; b * q * width];
+        out.par_chunks_mut(q * width)
+            .enumerate()
+            .for_each(|(i, o)| {
+                let mut y = vec![0.0f32; q * c];
+                let mut max = vec![0.0f32; q];
+                let mut sum = vec![0.0f32; q];
+                forward_sample(
+                    &x[i * n * c..(i + 1) * n * c],
+                    g,
+                    &mask[i * n..(i + 1) * n],
+                    c,
+                    q,
+                    &mut y,
+                    &mut max,
+                    &mut sum,
+                );
+                for col in 0..q {
+                    o[col * width..col * width + c].copy_from_slice(&y[col * c..(col + 1) * c]);
+                    o[col * width + c] = max[col];
+                    o[col * width + c + 1] = sum[col];
+                }
+            });
+        Ok((CpuStorage::F32(out), Shape::from((b, q, width))))
     }
 
     fn bwd(
@@ -206,9 +408,10 @@ impl CustomOp3 for AffineAttention {
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (b, n, c) = tokens.dims3()?;
         let (_, q) = queries.dims2()?;
+        let width = c + 2;
         let host =
             |t: &Tensor| -> candle_core::Result<Vec<f32>> { t.flatten_all()?.to_vec1::<f32>() };
-        let (x, g, m, y, dy) = (
+        let (x, g, m, out, dout) = (
             host(tokens)?,
             host(queries)?,
             host(mask)?,
@@ -218,29 +421,31 @@ impl CustomOp3 for AffineAttention {
         let per_sample: Vec<Vec<f32>> = (0..b)
             .into_par_iter()
             .map(|i| {
-                let xs = &x[i * n * c..(i + 1) * n * c];
-                let ys = &y[i * q * c..(i + 1) * q * c];
-                let dys = &dy[i * q * c..(i + 1) * q * c];
-                let mut dg = vec![0.0f32; c * q];
-                let mut p = vec![0.0f32; n * q];
-                if !weights(xs, &g, &m[i * n..(i + 1) * n], n, c, q, &mut p) {
-                    return dg;
-                }
-                // D (N x Q) = X dY^T; W = P o D; dG (C x Q) = X^T W - y (dy . y) per column.
-                let mut d = vec![0.0f32; n * q];
-                matmul(n, q, c, &mut d, xs, c as isize, 1, dys, 1, c as isize);
-                for (w, &pv) in d.iter_mut().zip(&p) {
-                    *w *= pv;
-                }
-                matmul(c, q, n, &mut dg, xs, 1, c as isize, &d, q as isize, 1);
+                let o = &out[i * q * width..(i + 1) * q * width];
+                let d = &dout[i * q * width..(i + 1) * q * width];
+                let mut y = vec![0.0f32; q * c];
+                let mut dy = vec![0.0f32; q * c];
+                let mut max = vec![0.0f32; q];
+                let mut sum = vec![0.0f32; q];
                 for col in 0..q {
-                    let yq = &ys[col * c..(col + 1) * c];
-                    let dyq = &dys[col * c..(col + 1) * c];
-                    let dot: f32 = yq.iter().zip(dyq).map(|(a, b)| a * b).sum();
-                    for ch in 0..c {
-                        dg[ch * q + col] -= dot * yq[ch];
-                    }
+                    y[col * c..(col + 1) * c].copy_from_slice(&o[col * width..col * width + c]);
+                    dy[col * c..(col + 1) * c].copy_from_slice(&d[col * width..col * width + c]);
+                    max[col] = o[col * width + c];
+                    sum[col] = o[col * width + c + 1];
                 }
+                let mut dg = vec![0.0f32; c * q];
+                backward_sample(
+                    &x[i * n * c..(i + 1) * n * c],
+                    &g,
+                    &m[i * n..(i + 1) * n],
+                    c,
+                    q,
+                    &y,
+                    &dy,
+                    &max,
+                    &sum,
+                    &mut dg,
+                );
                 dg
             })
             .collect();
@@ -253,4 +458,18 @@ impl CustomOp3 for AffineAttention {
         let dg = Tensor::from_vec(total, (c, q), queries.device())?;
         Ok((None, Some(dg), None))
     }
+}
+
+/// Softmax-weighted token means (B, Q, C) of tokens (B, N, C) under query columns G (C, Q), with
+/// `mask` (B, N); differentiable in G.
+pub fn affine_attention(
+    tokens: &Tensor,
+    queries: &Tensor,
+    mask: &Tensor,
+) -> candle_core::Result<Tensor> {
+    let c = tokens.dim(2)?;
+    tokens
+        .contiguous()?
+        .apply_op3(&queries.contiguous()?, &mask.contiguous()?, AffineAttention)?
+        .narrow(2, 0, c)
 }

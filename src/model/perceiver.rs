@@ -27,7 +27,7 @@
 use candle_core::{D, DType, Device, Tensor};
 
 use super::ModelError;
-use super::affine_attention::AffineAttention;
+use super::affine_attention::affine_attention;
 use super::params::{Init, Params};
 
 /// Sizes; defaults are the paper's.
@@ -277,9 +277,7 @@ impl Perceiver {
             .t()?
             .contiguous()?;
         let weighted = if fused {
-            tokens
-                .contiguous()?
-                .apply_op3(&g, &mask.contiguous()?, AffineAttention)?
+            affine_attention(tokens, &g, mask)?
         } else {
             let bias = mask
                 .affine(-MASKED_LOGIT, MASKED_LOGIT)?

@@ -16,8 +16,10 @@
 //! The `alignsim` binary's command line lives in `src/cli/` and is not part of the library.
 
 pub mod camera;
+pub mod data;
 pub mod demo;
 pub mod episode;
+pub mod eval;
 pub mod fsio;
 #[cfg(feature = "render")]
 pub mod generate;
@@ -33,6 +35,7 @@ pub mod scene;
 pub mod script;
 pub mod seed;
 pub mod sim;
+pub mod train;
 
 pub use demo::{Demo, FrameSampling, Outcome, run_demo, run_demo_sampled};
 pub use phase::Phase;

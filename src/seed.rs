@@ -53,6 +53,12 @@ pub fn retry_seed(run_seed: u64, index: u64, attempt: u32) -> u64 {
     }
 }
 
+/// A seed for a named purpose (`tag`) of a run seeded with `seed`: training epochs, splits,
+/// model initialisation.
+pub fn derive(seed: u64, tag: u64) -> u64 {
+    mix(mix(seed) ^ mix(tag))
+}
+
 /// A fresh generator for one stream of one episode.
 pub fn rng(episode_seed: u64, stream: Stream) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(mix(episode_seed ^ mix(stream.tag())))

@@ -7,6 +7,7 @@ mod generate;
 #[cfg(feature = "render")]
 mod render;
 mod simulate;
+mod train;
 
 use std::process::ExitCode;
 
@@ -37,6 +38,10 @@ enum Command {
     Render(render::RenderArgs),
     /// Print performance figures.
     Bench(bench::BenchArgs),
+    /// Train a model on episodes (the robot branch now; human and joint later).
+    Train(train::TrainArgs),
+    /// Evaluate a trained run on its test split (or val, or all of other data); writes plots.
+    Eval(train::EvalArgs),
     /// Write paired, labelled, rendered episodes in RH20T's layout.
     #[cfg(feature = "render")]
     Generate(generate::GenerateArgs),
@@ -78,6 +83,8 @@ pub fn run() -> anyhow::Result<ExitCode> {
         .init();
     match cli.command {
         Command::Simulate(args) => simulate::run(&args),
+        Command::Train(args) => train::train(&args),
+        Command::Eval(args) => train::eval(&args),
         #[cfg(feature = "render")]
         Command::Render(args) => render::run(&args),
         Command::Bench(args) => bench::run(&args),

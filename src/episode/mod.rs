@@ -13,7 +13,7 @@ use std::path::Path;
 
 pub use layout::FORMAT_VERSION;
 pub use manifest::{EpisodeEntry, JobSettings, Manifest, PairEntry, Shard};
-pub use read::{CameraStream, Dataset, Episode, Frame};
+pub use read::{CameraStream, Dataset, Decode, Episode, Frame};
 pub use write::{EpisodeInfo, PartialEpisode, write_calib};
 
 /// Colour frame encoding.

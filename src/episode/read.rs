@@ -120,6 +120,24 @@ pub struct Frame {
     pub gripper_width_m: Option<f64>,
 }
 
+/// Which parts of a frame to decode (the robot branch needs both, the human branch colour).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Decode {
+    Both,
+    ColorOnly,
+    DepthOnly,
+}
+
+impl Decode {
+    pub fn color(self) -> bool {
+        self != Decode::DepthOnly
+    }
+
+    pub fn depth(self) -> bool {
+        self != Decode::ColorOnly
+    }
+}
+
 /// An episode folder, its small files read, frames decoded on demand.
 #[derive(Clone, Debug)]
 pub struct Episode {
@@ -363,8 +381,16 @@ impl Episode {
             .and_then(|i| self.labels[i].1)
     }
 
-    /// Decodes frame `index` of camera `camera`; depth is paired by timestamp.
+    /// Decodes frame `index` of camera `camera` (colour and depth); depth is paired by
+    /// timestamp.
     pub fn frame(&self, camera: usize, index: usize) -> Result<Frame, EpisodeError> {
+        self.decode(camera, index, Decode::Both)
+    }
+
+    /// Decodes what `what` asks for of frame `index` of camera `camera`; the part not asked for
+    /// is left empty. A missing depth file for a colour frame is an error naming both, never a
+    /// zero-filled frame.
+    pub fn decode(&self, camera: usize, index: usize, what: Decode) -> Result<Frame, EpisodeError> {
         let stream = self
             .cameras
             .get(camera)
@@ -386,30 +412,58 @@ impl Episode {
             path: path.display().to_string(),
             message: e.to_string(),
         };
-        let color = image::open(color_path)
-            .map_err(|e| decode_error(color_path, e))?
-            .to_rgb8();
-        let (width, height) = color.dimensions();
-        let depth_m = match stream.depth.binary_search_by_key(timestamp_ms, |(t, _)| *t) {
-            Ok(i) => {
-                let path = &stream.depth[i].1;
-                let depth = image::open(path)
-                    .map_err(|e| decode_error(path, e))?
-                    .to_luma16();
-                let scale = stream.depth_scale_m();
-                depth
-                    .pixels()
-                    .map(|p| (f64::from(p[0]) * scale) as f32)
-                    .collect()
+        let (mut width, mut height) = (stream.width, stream.height);
+        let color_rgb = if what.color() {
+            let color = image::open(color_path)
+                .map_err(|e| decode_error(color_path, e))?
+                .to_rgb8();
+            (width, height) = color.dimensions();
+            color.into_raw()
+        } else {
+            Vec::new()
+        };
+        let depth_m = if what.depth() {
+            let i = stream
+                .depth
+                .binary_search_by_key(timestamp_ms, |(t, _)| *t)
+                .map_err(|_| EpisodeError::Invalid {
+                    path: color_path.display().to_string(),
+                    field: "depth".into(),
+                    expected: format!(
+                        "a depth frame depth/{timestamp_ms}.png beside colour frame {}",
+                        color_path.display()
+                    ),
+                })?;
+            let path = &stream.depth[i].1;
+            let depth = image::open(path)
+                .map_err(|e| decode_error(path, e))?
+                .to_luma16();
+            if what.color() && depth.dimensions() != (width, height) {
+                return Err(EpisodeError::Invalid {
+                    path: path.display().to_string(),
+                    field: "size".into(),
+                    expected: format!(
+                        "{width}x{height} like its colour frame, found {}x{}",
+                        depth.width(),
+                        depth.height()
+                    ),
+                });
             }
-            Err(_) => vec![0.0; (width * height) as usize],
+            (width, height) = depth.dimensions();
+            let scale = stream.depth_scale_m();
+            depth
+                .pixels()
+                .map(|p| (f64::from(p[0]) * scale) as f32)
+                .collect()
+        } else {
+            Vec::new()
         };
         Ok(Frame {
             timestamp_ms: *timestamp_ms,
             label: self.label_at(*timestamp_ms),
             width,
             height,
-            color_rgb: color.into_raw(),
+            color_rgb,
             depth_m,
             intrinsics: stream.intrinsics,
             world_to_camera: stream.world_to_camera,
@@ -423,6 +477,53 @@ impl Episode {
                 .get(timestamp_ms)
                 .map(|mm| mm / 1000.0),
         })
+    }
+
+    /// Checks that every camera's colour (and depth, where present) frames match the
+    /// timestamps its `timestamps.npy` lists; an error names the episode and the file.
+    pub fn check_frames(&self) -> Result<(), EpisodeError> {
+        for stream in &self.cameras {
+            let path = self
+                .dir
+                .join(layout::camera_dir(&stream.serial))
+                .join(layout::TIMESTAMPS_FILE);
+            if !path.exists() {
+                continue;
+            }
+            let value = read_npy(&path)?;
+            for (key, files) in [("color", &stream.color), ("depth", &stream.depth)] {
+                let Some(list) = value.get(key).and_then(Value::as_list) else {
+                    continue;
+                };
+                let listed: Vec<u64> = list
+                    .iter()
+                    .filter_map(|v| v.as_i64())
+                    .map(|t| t as u64)
+                    .collect();
+                if key == "depth" && files.is_empty() {
+                    continue;
+                }
+                let found: Vec<u64> = files.iter().map(|(t, _)| *t).collect();
+                if listed != found {
+                    let missing = listed.iter().find(|t| !found.contains(t));
+                    return Err(EpisodeError::Invalid {
+                        path: path.display().to_string(),
+                        field: format!("{key} frames"),
+                        expected: format!(
+                            "{} {key} files as listed, found {} in {}{}",
+                            listed.len(),
+                            found.len(),
+                            self.dir
+                                .join(layout::camera_dir(&stream.serial))
+                                .join(key)
+                                .display(),
+                            missing.map_or(String::new(), |t| format!(" (first missing: {t})"))
+                        ),
+                    });
+                }
+            }
+        }
+        Ok(())
     }
 
     /// The simulated trace and its frame ticks (alignsim episodes only).

@@ -38,6 +38,7 @@ const BLOCK: usize = 64;
 /// (Q x C) and the softmax statistics (max, sum) per query; with no valid token y = 0,
 /// sum = 0.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn forward_body(
     x: &[f32],
     g: &[f32],

@@ -80,7 +80,7 @@ impl PerceiverConfig {
                 });
             }
         }
-        if self.width % self.heads != 0 {
+        if !self.width.is_multiple_of(self.heads) {
             return Err(ModelError::Config {
                 field: "model.heads".into(),
                 value: self.heads.to_string(),

@@ -1,0 +1,322 @@
+//! `alignsim train robot` and `alignsim eval`.
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Args, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use alignsim::data::{SamplerKind, SplitBy, SplitName};
+use alignsim::eval::{Evaluation, plots, predict_robot};
+use alignsim::model::DeviceChoice;
+use alignsim::phase::Phase;
+use alignsim::train::robot::{RobotRequest, load_robot_model, robot_index};
+use alignsim::train::{Progress, RobotConfig, run};
+
+#[derive(Args)]
+pub struct TrainArgs {
+    #[command(subcommand)]
+    branch: Branch,
+}
+
+#[derive(Subcommand)]
+enum Branch {
+    /// The robot branch: the paper's Perceiver (or the motion variant) on voxelised RGB-D.
+    Robot(RobotArgs),
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum SplitByChoice {
+    Episode,
+    Scene,
+    User,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum SamplerChoice {
+    Uniform,
+    Balanced,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum DeviceArg {
+    Cpu,
+    Cuda,
+}
+
+#[derive(Args)]
+struct RobotArgs {
+    /// Dataset folder (alignsim output or an RH20T configuration folder); repeat for several.
+    #[arg(long, required = true)]
+    data: Vec<PathBuf>,
+    /// Run folder to create (or continue with --resume).
+    #[arg(long)]
+    out: PathBuf,
+    /// TOML file with [data], [split], [model], [inputs] and [train] tables; flags override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Seed of initialisation and sampling (the split has its own, [split] seed).
+    #[arg(long)]
+    seed: Option<u64>,
+    #[arg(long)]
+    batch_size: Option<usize>,
+    #[arg(long, value_enum)]
+    split_by: Option<SplitByChoice>,
+    #[arg(long, value_enum)]
+    sampler: Option<SamplerChoice>,
+    /// Draws per epoch (default: one pass over the training frames).
+    #[arg(long)]
+    samples_per_epoch: Option<usize>,
+    #[arg(long, value_enum)]
+    device: Option<DeviceArg>,
+    /// Continue a stopped run from its last finished epoch.
+    #[arg(long)]
+    resume: bool,
+}
+
+pub fn train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
+    match &args.branch {
+        Branch::Robot(args) => train_robot(args),
+    }
+}
+
+fn train_robot(args: &RobotArgs) -> anyhow::Result<ExitCode> {
+    let mut config = match &args.config {
+        Some(path) => RobotConfig::load(path)?,
+        None => RobotConfig::default(),
+    };
+    let t = &mut config.train;
+    if let Some(e) = args.epochs {
+        t.epochs = e;
+    }
+    if let Some(s) = args.seed {
+        t.seed = s;
+    }
+    if let Some(b) = args.batch_size {
+        t.batch_size = b;
+    }
+    if let Some(n) = args.samples_per_epoch {
+        t.samples_per_epoch = Some(n);
+    }
+    if let Some(s) = args.sampler {
+        t.sampler = match s {
+            SamplerChoice::Uniform => SamplerKind::Uniform,
+            SamplerChoice::Balanced => SamplerKind::Balanced,
+        };
+    }
+    if let Some(d) = args.device {
+        t.device = match d {
+            DeviceArg::Cpu => DeviceChoice::Cpu,
+            DeviceArg::Cuda => DeviceChoice::Cuda,
+        };
+    }
+    if let Some(s) = args.split_by {
+        config.split.split_by = match s {
+            SplitByChoice::Episode => SplitBy::Episode,
+            SplitByChoice::Scene => SplitBy::Scene,
+            SplitByChoice::User => SplitBy::User,
+        };
+    }
+    let request = RobotRequest {
+        data: args.data.clone(),
+        out: args.out.clone(),
+        config,
+        resume: args.resume,
+    };
+    let terminal = std::io::stderr().is_terminal();
+    let bar = ProgressBar::hidden();
+    let mut report = |p: Progress| match p {
+        Progress::Info(message) => {
+            bar.suspend(|| eprintln!("{message}"));
+        }
+        Progress::EpochStart {
+            epoch,
+            epochs,
+            batches,
+        } => {
+            if terminal {
+                bar.set_draw_target(indicatif::ProgressDrawTarget::stderr());
+                bar.set_style(
+                    ProgressStyle::with_template(
+                        "epoch {prefix} {bar:30} {pos}/{len} batches  {msg}  {elapsed_precise}",
+                    )
+                    .expect("valid template"),
+                );
+                bar.set_prefix(format!("{epoch}/{epochs}"));
+                bar.set_length(batches as u64);
+                bar.set_position(0);
+            }
+        }
+        Progress::Batch { batch, loss, .. } => {
+            bar.set_position(batch as u64);
+            bar.set_message(format!("loss {loss:.4}"));
+        }
+        Progress::Validating { batch, batches } => {
+            bar.set_message(format!("validating {batch}/{batches}"));
+        }
+        Progress::EpochEnd(m) => {
+            bar.finish_and_clear();
+            eprintln!(
+                "epoch {:>3}: train loss {:.4} acc {:.3} | val loss {:.4} acc {:.3} macro {:.3} | lr {:.1e} | {:.0} s{}",
+                m.epoch,
+                m.train_loss,
+                m.train_accuracy,
+                m.val_loss,
+                m.val_accuracy,
+                m.val_macro_accuracy,
+                m.lr,
+                m.seconds,
+                if m.best { "  (best)" } else { "" }
+            );
+        }
+    };
+    let state = alignsim::train::train_robot(&request, &mut report)?;
+    eprintln!(
+        "run {}: {} epochs, best val loss {:.4} at epoch {}",
+        args.out.display(),
+        state.epochs_done,
+        state.best_val_loss,
+        state.best_epoch
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum SplitChoice {
+    Test,
+    Val,
+    All,
+}
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// A run folder written by `alignsim train`.
+    #[arg(long)]
+    run: PathBuf,
+    /// Dataset folder(s); by default the run's own data roots.
+    #[arg(long)]
+    data: Vec<PathBuf>,
+    /// Which episodes: the run's test or val split, or every episode of --data (use `all` for
+    /// data the run never saw, such as another scene).
+    #[arg(long, value_enum, default_value = "test")]
+    split: SplitChoice,
+    #[arg(long)]
+    json: bool,
+    #[arg(long, value_enum, default_value = "cpu")]
+    device: DeviceArg,
+}
+
+#[derive(serde::Serialize)]
+struct EvalReport<'a> {
+    run: String,
+    split: &'static str,
+    episodes: usize,
+    #[serde(flatten)]
+    evaluation: &'a Evaluation,
+}
+
+pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
+    let device_choice = match args.device {
+        DeviceArg::Cpu => DeviceChoice::Cpu,
+        DeviceArg::Cuda => DeviceChoice::Cuda,
+    };
+    let device = device_choice.device()?;
+    let (run_config, model) = load_robot_model(&args.run, &device)?;
+    let data: Vec<PathBuf> = if args.data.is_empty() {
+        run_config.data.iter().map(|r| r.path.clone()).collect()
+    } else {
+        args.data.clone()
+    };
+    let index = robot_index(&data, &run_config.robot.data)?;
+    let (episodes, split_name) = match args.split {
+        SplitChoice::All => ((0..index.episodes.len() as u32).collect(), "all"),
+        SplitChoice::Test | SplitChoice::Val => {
+            let split: alignsim::data::Split = run::read_json(&args.run, run::SPLIT_FILE)?;
+            let (name, label) = match args.split {
+                SplitChoice::Test => (SplitName::Test, "test"),
+                _ => (SplitName::Val, "val"),
+            };
+            (split.episodes_in(&index, name)?, label)
+        }
+    };
+    let samples = index.samples_of(&episodes);
+    anyhow::ensure!(
+        !samples.is_empty(),
+        "the {split_name} split has no labelled frames"
+    );
+    let terminal = std::io::stderr().is_terminal();
+    let bar = if terminal {
+        ProgressBar::new(0).with_style(
+            ProgressStyle::with_template(
+                "evaluating {bar:30} {pos}/{len} batches  {elapsed_precise}",
+            )
+            .expect("valid template"),
+        )
+    } else {
+        ProgressBar::hidden()
+    };
+    let probs = predict_robot(
+        &model,
+        &run_config.robot.inputs,
+        &index,
+        &samples,
+        run_config.robot.train.batch_size,
+        device_choice.training_path(),
+        |b, n| {
+            bar.set_length(n as u64);
+            bar.set_position(b as u64);
+        },
+    )?;
+    bar.finish_and_clear();
+    let labels: Vec<Phase> = samples.iter().map(|s| s.label).collect();
+    let evaluation = Evaluation::new(&labels, &probs, &run_config.class_weights);
+    let plots_dir = args.run.join(run::PLOTS_DIR);
+    std::fs::create_dir_all(&plots_dir)
+        .with_context(|| format!("cannot create {}", plots_dir.display()))?;
+    let what = format!("{} frames, {split_name} split", evaluation.frames);
+    plots::confusion(
+        &evaluation,
+        &plots_dir.join(format!("confusion_{split_name}.png")),
+        &format!("Confusion matrix ({what})"),
+    )?;
+    plots::mean_probability(
+        &evaluation,
+        &plots_dir.join(format!("probabilities_{split_name}.png")),
+        &format!("Mean softmax probability per true class ({what})"),
+    )?;
+    let history = run::read_metrics(&args.run)?;
+    plots::curves(&history, &plots_dir.join("curves.png"), "Training curves")?;
+    let report = EvalReport {
+        run: args.run.display().to_string(),
+        split: split_name,
+        episodes: episodes.len(),
+        evaluation: &evaluation,
+    };
+    let json = serde_json::to_string_pretty(&report)?;
+    alignsim::fsio::write_atomic(
+        &args.run.join(format!("eval_{split_name}.json")),
+        json.as_bytes(),
+    )?;
+    if args.json {
+        println!("{json}");
+    } else {
+        println!(
+            "{} frames of {} episodes ({split_name}): frame accuracy {:.4}, macro accuracy {:.4}",
+            evaluation.frames,
+            episodes.len(),
+            evaluation.frame_accuracy,
+            evaluation.macro_accuracy
+        );
+        for phase in Phase::ALL {
+            if let Some(a) = evaluation.per_class_accuracy.get(phase.name()) {
+                println!("  {:<13} {:.4}", phase.name(), a);
+            }
+        }
+        println!("plots in {}", plots_dir.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,152 @@
+//! Decoding samples into model inputs, in parallel (rayon), one voxeliser per worker.
+//!
+//! Robot inputs are voxel tokens of the sample's frame ([`RobotInput::Voxels`], the paper's
+//! 10 channels) or, for the motion variant, those 10 channels plus the mean x, y, z and
+//! occupancy of the same cell `frames_back` frames earlier ([`RobotInput::Motion`], 14
+//! channels): one frame alone cannot tell Holding from Transporting when only motion differs.
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::DataError;
+use super::index::{Sample, SampleIndex};
+use crate::episode::Decode;
+use crate::geometry::{DepthView, VOXEL_CHANNELS, VoxelConfig, Voxelizer};
+
+/// What the robot model sees per sample.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+pub enum RobotInput {
+    /// The paper's input: dense voxel tokens of one frame.
+    #[default]
+    Voxels,
+    /// Voxels plus the cell's mean position and occupancy `frames_back` frames earlier
+    /// (clamped to the episode's first frame).
+    Motion { frames_back: usize },
+}
+
+impl RobotInput {
+    pub fn channels(&self) -> usize {
+        match self {
+            RobotInput::Voxels => VOXEL_CHANNELS,
+            RobotInput::Motion { .. } => VOXEL_CHANNELS + 4,
+        }
+    }
+}
+
+/// Preprocessing of robot samples.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RobotInputs {
+    pub voxels: VoxelConfig,
+    pub input: RobotInput,
+}
+
+/// A decoded batch: tokens (batch, tokens, channels) row-major, labels in canonical order.
+#[derive(Clone, Debug, PartialEq)]
+pub struct VoxelBatch {
+    pub batch: usize,
+    pub tokens: usize,
+    pub channels: usize,
+    pub values: Vec<f32>,
+    pub labels: Vec<u32>,
+}
+
+fn voxelize_frame(
+    index: &SampleIndex,
+    voxelizer: &mut Voxelizer,
+    episode: u32,
+    frame: usize,
+    out: &mut [f32],
+) -> Result<(), DataError> {
+    let e = &index.episodes[episode as usize];
+    let frame_data = e.episode.decode(e.camera, frame, Decode::Both)?;
+    let stream = &e.episode.cameras[e.camera];
+    let intrinsics = stream.intrinsics.ok_or_else(|| DataError::Frame {
+        episode: e.episode.dir.display().to_string(),
+        frame,
+        message: format!(
+            "camera {} has no intrinsics (missing calib/<metadata.calib>/intrinsics.npy)",
+            stream.serial
+        ),
+    })?;
+    let intrinsics = crate::camera::Intrinsics {
+        width: frame_data.width,
+        height: frame_data.height,
+        ..intrinsics
+    };
+    let view = DepthView {
+        intrinsics: &intrinsics,
+        color_rgb: &frame_data.color_rgb,
+        depth_m: &frame_data.depth_m,
+        camera_to_world: None,
+    };
+    voxelizer
+        .dense_into(&view, out)
+        .map_err(|error| DataError::Frame {
+            episode: e.episode.dir.display().to_string(),
+            frame,
+            message: error.to_string(),
+        })
+}
+
+impl RobotInputs {
+    /// Decodes and voxelises `samples` in parallel into one batch.
+    pub fn batch(&self, index: &SampleIndex, samples: &[Sample]) -> Result<VoxelBatch, DataError> {
+        self.voxels
+            .validate()
+            .map_err(|e| DataError::Invalid(e.to_string()))?;
+        let n = self.voxels.voxel_count();
+        let channels = self.input.channels();
+        let mut values = vec![0.0f32; samples.len() * n * channels];
+        values
+            .par_chunks_mut(n * channels)
+            .zip(samples.par_iter())
+            .try_for_each_init(
+                || {
+                    (
+                        Voxelizer::new(self.voxels.clone()).expect("validated"),
+                        vec![0.0f32; n * VOXEL_CHANNELS],
+                    )
+                },
+                |(voxelizer, scratch), (out, sample)| -> Result<(), DataError> {
+                    match &self.input {
+                        RobotInput::Voxels => voxelize_frame(
+                            index,
+                            voxelizer,
+                            sample.episode,
+                            sample.frame as usize,
+                            out,
+                        ),
+                        RobotInput::Motion { frames_back } => {
+                            let frame = sample.frame as usize;
+                            voxelize_frame(index, voxelizer, sample.episode, frame, scratch)?;
+                            for (o, t) in out
+                                .chunks_exact_mut(channels)
+                                .zip(scratch.chunks_exact(VOXEL_CHANNELS))
+                            {
+                                o[..VOXEL_CHANNELS].copy_from_slice(t);
+                            }
+                            let earlier = frame.saturating_sub(*frames_back);
+                            voxelize_frame(index, voxelizer, sample.episode, earlier, scratch)?;
+                            for (o, t) in out
+                                .chunks_exact_mut(channels)
+                                .zip(scratch.chunks_exact(VOXEL_CHANNELS))
+                            {
+                                o[VOXEL_CHANNELS..VOXEL_CHANNELS + 3].copy_from_slice(&t[..3]);
+                                o[VOXEL_CHANNELS + 3] = t[9];
+                            }
+                            Ok(())
+                        }
+                    }
+                },
+            )?;
+        Ok(VoxelBatch {
+            batch: samples.len(),
+            tokens: n,
+            channels,
+            values,
+            labels: samples.iter().map(|s| s.label.index() as u32).collect(),
+        })
+    }
+}

@@ -1,0 +1,31 @@
+//! From episodes on disk to model inputs: the sample index over one or many dataset roots
+//! ([`index`]), splits that never cut an episode pair ([`split`]), samplers ([`sampler`]) and
+//! parallel batch decoding into voxel tokens ([`batch`]). Everything is deterministic given its
+//! seed.
+
+pub mod batch;
+pub mod index;
+pub mod sampler;
+pub mod split;
+
+pub use batch::{RobotInput, RobotInputs, VoxelBatch};
+pub use index::{EpisodeRef, Sample, SampleIndex};
+pub use sampler::SamplerKind;
+pub use split::{Split, SplitBy, SplitConfig, SplitName};
+
+use crate::episode::EpisodeError;
+
+/// Why data could not be indexed, split or decoded.
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    #[error(transparent)]
+    Episode(#[from] EpisodeError),
+    #[error("{0}")]
+    Invalid(String),
+    #[error("{episode}: frame {frame}: {message}")]
+    Frame {
+        episode: String,
+        frame: usize,
+        message: String,
+    },
+}

@@ -1,0 +1,210 @@
+//! Train/val/test splits by episode pair (default), scene or user. The unit of a split is a
+//! group of episodes that must not be separated: by episode, a robot episode and its `_human`
+//! twin form one group, so a pair never straddles two splits. Written to `RUN/split.json` and
+//! reused by `eval`, so test episodes are never seen in training.
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::DataError;
+use super::index::{RootInfo, SampleIndex};
+
+/// What a split keeps together.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SplitBy {
+    /// An episode and its human/robot twin (same root, task, user, scene, cfg).
+    #[default]
+    Episode,
+    /// All episodes of a scene number (within a root).
+    Scene,
+    /// All episodes of a user id (across roots).
+    User,
+}
+
+/// Which part of a split.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SplitName {
+    Train,
+    Val,
+    Test,
+}
+
+/// How to split. Defaults: by episode, seed 0, 70/20/10.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SplitConfig {
+    pub split_by: SplitBy,
+    pub seed: u64,
+    /// Fractions of groups for train, val and test; they must sum to 1.
+    pub train_fraction: f64,
+    pub val_fraction: f64,
+    pub test_fraction: f64,
+}
+
+impl Default for SplitConfig {
+    fn default() -> SplitConfig {
+        SplitConfig {
+            split_by: SplitBy::Episode,
+            seed: 0,
+            train_fraction: 0.7,
+            val_fraction: 0.2,
+            test_fraction: 0.1,
+        }
+    }
+}
+
+/// A split: episode ids ("ROOT_INDEX/NAME") per part, and the roots they refer to.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Split {
+    pub config: SplitConfig,
+    pub roots: Vec<RootInfo>,
+    pub train: Vec<String>,
+    pub val: Vec<String>,
+    pub test: Vec<String>,
+}
+
+fn group_key(index: &SampleIndex, e: usize, by: SplitBy) -> String {
+    let episode = &index.episodes[e];
+    match by {
+        SplitBy::Episode => episode.pair_key(),
+        SplitBy::Scene => format!("{}/scene_{:04}", episode.root, episode.scene),
+        SplitBy::User => format!("user_{:04}", episode.user),
+    }
+}
+
+impl Split {
+    /// Splits the index's episodes by groups, seeded.
+    pub fn new(index: &SampleIndex, config: &SplitConfig) -> Result<Split, DataError> {
+        let fractions = [
+            config.train_fraction,
+            config.val_fraction,
+            config.test_fraction,
+        ];
+        if fractions.iter().any(|f| !(0.0..=1.0).contains(f))
+            || (fractions.iter().sum::<f64>() - 1.0).abs() > 1e-9
+        {
+            return Err(DataError::Invalid(format!(
+                "split fractions {fractions:?}: expected values in [0, 1] summing to 1"
+            )));
+        }
+        let mut groups: BTreeMap<String, Vec<usize>> = BTreeMap::new();
+        for e in 0..index.episodes.len() {
+            groups
+                .entry(group_key(index, e, config.split_by))
+                .or_default()
+                .push(e);
+        }
+        let mut keys: Vec<String> = groups.keys().cloned().collect();
+        let n = keys.len();
+        let needed = fractions.iter().filter(|&&f| f > 0.0).count();
+        if n < needed {
+            return Err(DataError::Invalid(format!(
+                "split by {:?}: {n} group(s) found, at least {needed} needed (one per non-empty part)",
+                config.split_by
+            )));
+        }
+        keys.shuffle(&mut ChaCha8Rng::seed_from_u64(config.seed));
+        // Every part with a positive fraction gets at least one group; train takes the rest.
+        let count = |f: f64| {
+            if f > 0.0 {
+                ((f * n as f64).round() as usize).max(1)
+            } else {
+                0
+            }
+        };
+        let n_test = count(config.test_fraction);
+        let n_val =
+            count(config.val_fraction).min(n - n_test - usize::from(config.train_fraction > 0.0));
+        let ids = |range: &[String]| -> Vec<String> {
+            let mut out: Vec<String> = range
+                .iter()
+                .flat_map(|k| groups[k].iter().map(|&e| index.episodes[e].id()))
+                .collect();
+            out.sort();
+            out
+        };
+        Ok(Split {
+            config: config.clone(),
+            roots: index.roots.clone(),
+            test: ids(&keys[..n_test]),
+            val: ids(&keys[n_test..n_test + n_val]),
+            train: ids(&keys[n_test + n_val..]),
+        })
+    }
+
+    pub fn part(&self, name: SplitName) -> &[String] {
+        match name {
+            SplitName::Train => &self.train,
+            SplitName::Val => &self.val,
+            SplitName::Test => &self.test,
+        }
+    }
+
+    /// Episode indices of `index` in a part. `index` may be built over other root paths than
+    /// the split's (data moved, or listed in another order): roots are matched by manifest hash
+    /// where both have one, else by path. An episode of the split that the index lacks is an
+    /// error, so an evaluation never silently shrinks.
+    pub fn episodes_in(&self, index: &SampleIndex, name: SplitName) -> Result<Vec<u32>, DataError> {
+        let mut root_map = BTreeMap::new();
+        for (r, root) in self.roots.iter().enumerate() {
+            let found = index.roots.iter().position(|other| {
+                match (&root.manifest_sha256, &other.manifest_sha256) {
+                    (Some(a), Some(b)) => a == b,
+                    _ => other.path == root.path,
+                }
+            });
+            if let Some(found) = found {
+                root_map.insert(r, found);
+            }
+        }
+        let by_id: BTreeMap<String, u32> = index
+            .episodes
+            .iter()
+            .enumerate()
+            .map(|(i, e)| (e.id(), i as u32))
+            .collect();
+        let mut out = Vec::new();
+        for id in self.part(name) {
+            let (root, episode_name) = id.split_once('/').unwrap_or(("", id));
+            let mapped = root
+                .parse::<usize>()
+                .ok()
+                .and_then(|r| root_map.get(&r))
+                .map(|r| format!("{r}/{episode_name}"));
+            match mapped.as_ref().and_then(|m| by_id.get(m)) {
+                Some(&e) => out.push(e),
+                None => {
+                    let root_path = root
+                        .parse::<usize>()
+                        .ok()
+                        .and_then(|r| self.roots.get(r))
+                        .map_or_else(|| "?".to_string(), |r| r.path.display().to_string());
+                    return Err(DataError::Invalid(format!(
+                        "the run's {name:?} split lists {episode_name} of {root_path}, which the \
+                         given --data folders do not hold"
+                    )));
+                }
+            }
+        }
+        out.sort_unstable();
+        Ok(out)
+    }
+
+    /// Episode ids that occur in more than one part (empty for a valid split).
+    pub fn overlaps(&self) -> BTreeSet<String> {
+        let train: BTreeSet<&String> = self.train.iter().collect();
+        let val: BTreeSet<&String> = self.val.iter().collect();
+        self.test
+            .iter()
+            .filter(|e| train.contains(e) || val.contains(e))
+            .chain(self.val.iter().filter(|e| train.contains(e)))
+            .cloned()
+            .collect()
+    }
+}

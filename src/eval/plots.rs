@@ -1,0 +1,306 @@
+//! PNG plots of an evaluation and a run's curves (plotters' bitmap backend). Text uses DejaVu
+//! Sans, embedded from `assets/fonts`, so plots need no system fonts.
+
+use std::path::Path;
+use std::sync::Once;
+
+use plotters::prelude::*;
+use plotters::style::FontStyle;
+
+use super::Evaluation;
+use crate::train::EpochMetrics;
+
+const FONT: &str = "alignsim-sans";
+static FONT_BYTES: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
+
+#[derive(Debug, thiserror::Error)]
+#[error("cannot draw {path}: {message}")]
+pub struct PlotError {
+    pub path: String,
+    pub message: String,
+}
+
+fn register_font() {
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        plotters::style::register_font(FONT, FontStyle::Normal, FONT_BYTES)
+            .unwrap_or_else(|_| panic!("bug: the embedded font does not parse"));
+    });
+}
+
+fn error(path: &Path, e: impl std::fmt::Display) -> PlotError {
+    PlotError {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    }
+}
+
+/// White (0) to dark blue (1).
+fn heat(v: f64) -> RGBColor {
+    let v = v.clamp(0.0, 1.0);
+    let lerp = |a: f64, b: f64| (a + (b - a) * v) as u8;
+    RGBColor(lerp(255.0, 8.0), lerp(255.0, 48.0), lerp(255.0, 107.0))
+}
+
+/// A labelled 8x8 heat map: `cell(t, p)` gives the colour value in [0, 1] and the cell text.
+fn matrix_plot(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    names: &[String],
+    cell: impl Fn(usize, usize) -> (f64, Vec<String>),
+) -> Result<(), PlotError> {
+    register_font();
+    let k = names.len();
+    let (width, height) = (1100u32, 900u32);
+    // Draw to a temporary name, then rename: no half-written PNG under the final name.
+    let temporary = path.with_extension("partial.png");
+    {
+        let root = BitMapBackend::new(&temporary, (width, height)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| error(path, e))?;
+        let title_font = (FONT, 28).into_font();
+        let label_font = (FONT, 18).into_font();
+        root.draw(&Text::new(title.to_string(), (40, 20), title_font.clone()))
+            .map_err(|e| error(path, e))?;
+        let (left, top, size) = (190i32, 90i32, 640i32);
+        let step = size / k as i32;
+        for t in 0..k {
+            for p in 0..k {
+                let (value, lines) = cell(t, p);
+                let x0 = left + p as i32 * step;
+                let y0 = top + t as i32 * step;
+                root.draw(&Rectangle::new(
+                    [(x0, y0), (x0 + step, y0 + step)],
+                    heat(value).filled(),
+                ))
+                .map_err(|e| error(path, e))?;
+                root.draw(&Rectangle::new(
+                    [(x0, y0), (x0 + step, y0 + step)],
+                    BLACK.mix(0.2),
+                ))
+                .map_err(|e| error(path, e))?;
+                let color = if value > 0.55 { WHITE } else { BLACK };
+                let style = TextStyle::from((FONT, 17).into_font()).color(&color).pos(
+                    plotters::style::text_anchor::Pos::new(
+                        plotters::style::text_anchor::HPos::Center,
+                        plotters::style::text_anchor::VPos::Center,
+                    ),
+                );
+                let line_height = 20;
+                let first = y0 + step / 2 - (lines.len() as i32 - 1) * line_height / 2;
+                for (i, line) in lines.into_iter().enumerate() {
+                    root.draw(&Text::new(
+                        line,
+                        (x0 + step / 2, first + i as i32 * line_height),
+                        style.clone(),
+                    ))
+                    .map_err(|e| error(path, e))?;
+                }
+            }
+            // Row label (true class), right-aligned left of the grid.
+            let style =
+                TextStyle::from(label_font.clone()).pos(plotters::style::text_anchor::Pos::new(
+                    plotters::style::text_anchor::HPos::Right,
+                    plotters::style::text_anchor::VPos::Center,
+                ));
+            root.draw(&Text::new(
+                names[t].clone(),
+                (left - 10, top + t as i32 * step + step / 2),
+                style,
+            ))
+            .map_err(|e| error(path, e))?;
+        }
+        // Column labels (predicted class), rotated under the grid.
+        for (p, name) in names.iter().enumerate() {
+            let style = TextStyle::from(label_font.clone())
+                .transform(FontTransform::Rotate270)
+                .pos(plotters::style::text_anchor::Pos::new(
+                    plotters::style::text_anchor::HPos::Right,
+                    plotters::style::text_anchor::VPos::Center,
+                ));
+            root.draw(&Text::new(
+                name.clone(),
+                (left + p as i32 * step + step / 2, top + size + 10),
+                style,
+            ))
+            .map_err(|e| error(path, e))?;
+        }
+        let axis_font = (FONT, 20).into_font();
+        root.draw(&Text::new(
+            x_label.to_string(),
+            (left + size / 2 - 60, top + size + 140),
+            axis_font.clone(),
+        ))
+        .map_err(|e| error(path, e))?;
+        root.draw(&Text::new(
+            "true class".to_string(),
+            (30, top + size / 2 + 50),
+            TextStyle::from(axis_font).transform(FontTransform::Rotate270),
+        ))
+        .map_err(|e| error(path, e))?;
+        // Colour scale.
+        let (sx, sy, sh) = (left + size + 60, top, size);
+        for i in 0..sh {
+            let v = 1.0 - f64::from(i) / f64::from(sh);
+            root.draw(&Rectangle::new(
+                [(sx, sy + i), (sx + 30, sy + i + 1)],
+                heat(v).filled(),
+            ))
+            .map_err(|e| error(path, e))?;
+        }
+        for (v, label) in [(1.0, "1.0"), (0.5, "0.5"), (0.0, "0.0")] {
+            let y = sy + ((1.0 - v) * f64::from(sh)) as i32;
+            root.draw(&Text::new(
+                label.to_string(),
+                (sx + 38, y - 8),
+                label_font.clone(),
+            ))
+            .map_err(|e| error(path, e))?;
+        }
+        root.present().map_err(|e| error(path, e))?;
+    }
+    std::fs::rename(&temporary, path).map_err(|e| error(path, e))
+}
+
+/// Confusion matrix: cells coloured by row-normalised rate, showing count and percentage.
+pub fn confusion(evaluation: &Evaluation, path: &Path, title: &str) -> Result<(), PlotError> {
+    let rows: Vec<usize> = evaluation
+        .confusion
+        .iter()
+        .map(|r| r.iter().sum())
+        .collect();
+    matrix_plot(
+        path,
+        title,
+        "predicted class",
+        &evaluation.class_order,
+        |t, p| {
+            let count = evaluation.confusion[t][p];
+            let rate = if rows[t] > 0 {
+                count as f64 / rows[t] as f64
+            } else {
+                0.0
+            };
+            let lines = match (rows[t], count) {
+                (0, _) => vec!["-".to_string()],
+                (_, 0) => vec!["0".to_string()],
+                _ => vec![count.to_string(), format!("{:.1}%", 100.0 * rate)],
+            };
+            (rate, lines)
+        },
+    )
+}
+
+/// Mean softmax probability per true class (the paper's heat map).
+pub fn mean_probability(
+    evaluation: &Evaluation,
+    path: &Path,
+    title: &str,
+) -> Result<(), PlotError> {
+    let rows: Vec<usize> = evaluation
+        .confusion
+        .iter()
+        .map(|r| r.iter().sum())
+        .collect();
+    matrix_plot(
+        path,
+        title,
+        "mean predicted probability of class",
+        &evaluation.class_order,
+        |t, p| {
+            let v = evaluation.mean_probability[t][p];
+            (
+                v,
+                vec![if rows[t] == 0 {
+                    "-".into()
+                } else {
+                    format!("{v:.2}")
+                }],
+            )
+        },
+    )
+}
+
+/// Train/val loss and accuracy per epoch, two panels.
+pub fn curves(history: &[EpochMetrics], path: &Path, title: &str) -> Result<(), PlotError> {
+    register_font();
+    let temporary = path.with_extension("partial.png");
+    {
+        let root = BitMapBackend::new(&temporary, (1400, 600)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| error(path, e))?;
+        let root = root
+            .titled(title, (FONT, 28).into_font())
+            .map_err(|e| error(path, e))?;
+        let panels = root.split_evenly((1, 2));
+        let epochs = history.len().max(1) as f64;
+        let series = |m: &EpochMetrics, loss: bool| -> (f64, f64) {
+            if loss {
+                (m.train_loss, m.val_loss)
+            } else {
+                (m.train_accuracy, m.val_accuracy)
+            }
+        };
+        for (panel, loss) in panels.iter().zip([true, false]) {
+            let max_y = if loss {
+                history
+                    .iter()
+                    .flat_map(|m| [m.train_loss, m.val_loss])
+                    .filter(|v| v.is_finite())
+                    .fold(0.0f64, f64::max)
+                    * 1.1
+            } else {
+                1.0
+            };
+            let mut chart = ChartBuilder::on(panel)
+                .caption(
+                    if loss {
+                        "loss (weighted cross-entropy)"
+                    } else {
+                        "frame accuracy"
+                    },
+                    (FONT, 22).into_font(),
+                )
+                .margin(20)
+                .x_label_area_size(50)
+                .y_label_area_size(70)
+                .build_cartesian_2d(0.5f64..epochs + 0.5, 0.0f64..max_y.max(1e-6))
+                .map_err(|e| error(path, e))?;
+            chart
+                .configure_mesh()
+                .x_desc("epoch")
+                .y_desc(if loss { "loss" } else { "accuracy" })
+                .label_style((FONT, 16).into_font())
+                .axis_desc_style((FONT, 18).into_font())
+                .draw()
+                .map_err(|e| error(path, e))?;
+            for (is_val, color, name) in [(false, BLUE, "train"), (true, RED, "val")] {
+                let points: Vec<(f64, f64)> = history
+                    .iter()
+                    .map(|m| {
+                        let (tr, va) = series(m, loss);
+                        (m.epoch as f64, if is_val { va } else { tr })
+                    })
+                    .collect();
+                chart
+                    .draw_series(LineSeries::new(points.clone(), color.stroke_width(3)))
+                    .map_err(|e| error(path, e))?
+                    .label(name)
+                    .legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(3))
+                    });
+                chart
+                    .draw_series(points.iter().map(|&p| Circle::new(p, 4, color.filled())))
+                    .map_err(|e| error(path, e))?;
+            }
+            chart
+                .configure_series_labels()
+                .label_font((FONT, 18).into_font())
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .draw()
+                .map_err(|e| error(path, e))?;
+        }
+        root.present().map_err(|e| error(path, e))?;
+    }
+    std::fs::rename(&temporary, path).map_err(|e| error(path, e))
+}

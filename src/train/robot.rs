@@ -1,0 +1,403 @@
+//! Training the robot branch (Perceiver over voxel tokens): class-weighted cross-entropy, Adam,
+//! reduce-on-plateau, early stopping that keeps the best checkpoint, resumable at every epoch.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+
+use super::config::RobotConfig;
+use super::run::{self, EpochMetrics, RunConfig, RunState};
+use super::{TrainError, inverse_frequency_weights, weighted_cross_entropy};
+use crate::data::index::IndexOptions;
+use crate::data::sampler::epoch_order;
+use crate::data::{Sample, SampleIndex, Split, SplitName};
+use crate::eval::{Evaluation, predict_robot};
+use crate::model::params::{read_tensors, save_tensors};
+use crate::model::{Adam, ModelError, Perceiver};
+use crate::phase::Phase;
+use crate::scene::Embodiment;
+
+/// What the loop reports as it goes (the CLI draws bars or prints lines from these).
+#[derive(Clone, Debug)]
+pub enum Progress {
+    Info(String),
+    EpochStart {
+        epoch: usize,
+        epochs: usize,
+        batches: usize,
+    },
+    Batch {
+        batch: usize,
+        batches: usize,
+        loss: f64,
+    },
+    Validating {
+        batch: usize,
+        batches: usize,
+    },
+    EpochEnd(EpochMetrics),
+}
+
+/// A training request: the data roots, the run folder and its configuration.
+pub struct RobotRequest {
+    pub data: Vec<PathBuf>,
+    pub out: PathBuf,
+    pub config: RobotConfig,
+    pub resume: bool,
+}
+
+fn run_error(run: &Path, message: impl Into<String>) -> TrainError {
+    TrainError::Run {
+        path: run.display().to_string(),
+        message: message.into(),
+    }
+}
+
+/// The index of robot episodes of the run's data.
+pub fn robot_index(data: &[PathBuf], options: &IndexOptions) -> Result<SampleIndex, TrainError> {
+    let options = IndexOptions {
+        embodiments: vec![Embodiment::Robot],
+        ..options.clone()
+    };
+    Ok(SampleIndex::build(data, &options)?)
+}
+
+/// Evenly spaced subset of at most `max` samples (deterministic, covers every episode's span).
+pub fn spaced(samples: &[Sample], max: Option<usize>) -> Vec<Sample> {
+    match max {
+        Some(max) if max < samples.len() => {
+            (0..max).map(|i| samples[i * samples.len() / max]).collect()
+        }
+        _ => samples.to_vec(),
+    }
+}
+
+fn checkpoint_name(epoch: usize) -> String {
+    format!("{}/epoch-{epoch:04}.safetensors", run::CHECKPOINT_DIR)
+}
+
+/// Trains (or resumes) a run; returns its final state.
+pub fn train_robot(
+    request: &RobotRequest,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<RunState, TrainError> {
+    let out = &request.out;
+    let resuming = request.resume && out.join(run::STATE_FILE).exists();
+    let (run_config, split, mut state) = if resuming {
+        let run_config: RunConfig = run::read_json(out, run::CONFIG_FILE)?;
+        let split: Split = run::read_json(out, run::SPLIT_FILE)?;
+        let state: RunState = run::read_json(out, run::STATE_FILE)?;
+        if run_config.branch != "robot" {
+            return Err(run_error(
+                out,
+                format!("is a {} run, not a robot run", run_config.branch),
+            ));
+        }
+        (Some(run_config), Some(split), Some(state))
+    } else {
+        if out.exists()
+            && std::fs::read_dir(out)
+                .map_err(|e| run_error(out, e.to_string()))?
+                .next()
+                .is_some()
+            && !request.resume
+        {
+            return Err(run_error(
+                out,
+                "already holds files; pass --resume to continue that run or choose another --out",
+            ));
+        }
+        (None, None, None)
+    };
+    let mut config = match &run_config {
+        Some(rc) => {
+            let mut c = rc.robot.clone();
+            // A resumed run may be given more epochs; nothing else may change.
+            c.train.epochs = request.config.train.epochs.max(c.train.epochs);
+            c
+        }
+        None => request.config.clone(),
+    };
+    config.validate()?;
+    let device = config.train.device.device()?;
+    let path = config.train.device.training_path();
+    let index = robot_index(&request.data, &config.data)?;
+    if let Some(rc) = &run_config {
+        for (given, recorded) in index.roots.iter().zip(&rc.data) {
+            if given.manifest_sha256 != recorded.manifest_sha256 {
+                return Err(run_error(
+                    out,
+                    format!(
+                        "--data {} is not the data this run was trained on (manifest hash differs from {})",
+                        given.path.display(),
+                        recorded.path.display()
+                    ),
+                ));
+            }
+        }
+    }
+    let split = match split {
+        Some(s) => s,
+        None => Split::new(&index, &config.split)?,
+    };
+    let train_episodes = split.episodes_in(&index, SplitName::Train)?;
+    let val_episodes = split.episodes_in(&index, SplitName::Val)?;
+    let train_samples = index.samples_of(&train_episodes);
+    let val_samples = spaced(&index.samples_of(&val_episodes), config.train.val_samples);
+    if train_samples.is_empty() {
+        return Err(TrainError::Config(
+            "the train split has no labelled frames".into(),
+        ));
+    }
+    let counts = SampleIndex::class_counts(&train_samples);
+    let class_weights = inverse_frequency_weights(&counts);
+    let model = Perceiver::new(
+        config.model.clone(),
+        crate::seed::derive(config.train.seed, 1),
+        &device,
+    )?;
+    let mut adam = Adam::new(&model.params, config.train.optimizer.clone())?;
+    let run_config = match run_config {
+        Some(rc) => rc,
+        None => {
+            std::fs::create_dir_all(out.join(run::CHECKPOINT_DIR))
+                .map_err(|e| run_error(out, e.to_string()))?;
+            let rc = RunConfig {
+                branch: "robot".into(),
+                alignsim_version: env!("CARGO_PKG_VERSION").into(),
+                robot: config.clone(),
+                data: index.roots.clone(),
+                class_order: Phase::ALL.iter().map(|p| p.name().to_string()).collect(),
+                class_weights: class_weights.clone(),
+                train_class_counts: counts.to_vec(),
+                parameters: model.params.count(),
+            };
+            run::write_json(out, run::SPLIT_FILE, &split)?;
+            run::write_json(out, run::CONFIG_FILE, &rc)?;
+            rc
+        }
+    };
+    let mut state = match state.take() {
+        Some(s) => {
+            let tensors = read_tensors(&out.join(&s.checkpoint), &device)?;
+            let (params, moments) = split_checkpoint(&tensors);
+            model.params.load_from(&params, &s.checkpoint)?;
+            adam.load_state(&moments, s.adam_step, s.lr, &s.checkpoint)?;
+            progress(Progress::Info(format!(
+                "resuming after epoch {}",
+                s.epochs_done
+            )));
+            s
+        }
+        None => RunState {
+            epochs_done: 0,
+            checkpoint: String::new(),
+            adam_step: 0,
+            lr: config.train.optimizer.lr,
+            best_val_loss: f64::INFINITY,
+            best_epoch: 0,
+            plateau_bad_epochs: 0,
+            plateau_best: f64::INFINITY,
+            finished: false,
+            stop_reason: None,
+            history: Vec::new(),
+        },
+    };
+    if state.finished && state.epochs_done >= config.train.epochs {
+        return Ok(state);
+    }
+    state.finished = false;
+    progress(Progress::Info(format!(
+        "{} train frames ({} episodes), {} val frames ({} episodes); {} parameters",
+        train_samples.len(),
+        train_episodes.len(),
+        val_samples.len(),
+        val_episodes.len(),
+        run_config.parameters
+    )));
+    let weights = Tensor::new(
+        class_weights
+            .iter()
+            .map(|&w| w as f32)
+            .collect::<Vec<_>>()
+            .as_slice(),
+        &device,
+    )
+    .map_err(ModelError::from)?;
+    let t = &config.train;
+    for epoch in state.epochs_done + 1..=t.epochs {
+        let started = Instant::now();
+        let order = epoch_order(
+            &train_samples,
+            t.sampler,
+            t.samples_per_epoch,
+            t.seed,
+            epoch as u64,
+        );
+        let batches = order.len().div_ceil(t.batch_size);
+        progress(Progress::EpochStart {
+            epoch,
+            epochs: t.epochs,
+            batches,
+        });
+        let (mut loss_sum, mut correct, mut seen) = (0.0f64, 0usize, 0usize);
+        for (b, chunk) in order.chunks(t.batch_size).enumerate() {
+            let samples: Vec<Sample> = chunk.iter().map(|&i| train_samples[i]).collect();
+            let batch = config.inputs.batch(&index, &samples)?;
+            let tokens = Tensor::from_vec(
+                batch.values,
+                (batch.batch, batch.tokens, batch.channels),
+                &device,
+            )
+            .map_err(ModelError::from)?;
+            let labels = Tensor::new(batch.labels.as_slice(), &device).map_err(ModelError::from)?;
+            let logits = model.forward(&tokens, None, path)?;
+            let loss = weighted_cross_entropy(&logits, &labels, &weights)?;
+            let loss_value = f64::from(loss.to_scalar::<f32>()?);
+            if !loss_value.is_finite() {
+                return Err(TrainError::Diverged {
+                    epoch,
+                    batch: b + 1,
+                    loss: loss_value,
+                    checkpoint: if state.checkpoint.is_empty() {
+                        "none (first epoch)".into()
+                    } else {
+                        out.join(&state.checkpoint).display().to_string()
+                    },
+                });
+            }
+            let grads = loss.backward()?;
+            adam.step(&grads)?;
+            let predicted = logits.argmax(1)?.to_vec1::<u32>()?;
+            correct += predicted
+                .iter()
+                .zip(&batch.labels)
+                .filter(|(a, b)| a == b)
+                .count();
+            seen += samples.len();
+            loss_sum += loss_value * samples.len() as f64;
+            progress(Progress::Batch {
+                batch: b + 1,
+                batches,
+                loss: loss_value,
+            });
+        }
+        let probs = predict_robot(
+            &model,
+            &config.inputs,
+            &index,
+            &val_samples,
+            t.batch_size,
+            path,
+            |batch, batches| progress(Progress::Validating { batch, batches }),
+        )?;
+        let labels: Vec<Phase> = val_samples.iter().map(|s| s.label).collect();
+        let val = Evaluation::new(&labels, &probs, &class_weights);
+        let improved = val.loss < state.best_val_loss;
+        if improved {
+            state.best_val_loss = val.loss;
+            state.best_epoch = epoch;
+            model.params.save(&out.join(run::MODEL_FILE))?;
+        }
+        let metrics = EpochMetrics {
+            epoch,
+            train_loss: loss_sum / seen.max(1) as f64,
+            train_accuracy: correct as f64 / seen.max(1) as f64,
+            val_loss: val.loss,
+            val_accuracy: val.frame_accuracy,
+            val_macro_accuracy: val.macro_accuracy,
+            lr: adam.lr,
+            train_samples: seen,
+            val_samples: val.frames,
+            best: improved,
+            seconds: started.elapsed().as_secs_f64(),
+        };
+        // Reduce-on-plateau as PyTorch's default (relative threshold 1e-4).
+        if val.loss < state.plateau_best * (1.0 - 1e-4) {
+            state.plateau_best = val.loss;
+            state.plateau_bad_epochs = 0;
+        } else {
+            state.plateau_bad_epochs += 1;
+            if state.plateau_bad_epochs > t.plateau_patience {
+                adam.lr *= t.plateau_factor;
+                state.plateau_bad_epochs = 0;
+            }
+        }
+        // Checkpoint, then the state naming it, then drop the older checkpoint.
+        let name = checkpoint_name(epoch);
+        let mut tensors = BTreeMap::new();
+        for (k, v) in model.params.tensors() {
+            tensors.insert(format!("param.{k}"), v);
+        }
+        tensors.extend(adam.state());
+        save_tensors(&tensors, &out.join(&name))?;
+        let previous = std::mem::replace(&mut state.checkpoint, name);
+        state.epochs_done = epoch;
+        state.adam_step = adam.step;
+        state.lr = adam.lr;
+        state.history.push(metrics.clone());
+        let stop = if epoch - state.best_epoch >= t.early_stopping_patience {
+            Some(format!(
+                "early stopping: no better val loss for {} epochs (best: epoch {})",
+                t.early_stopping_patience, state.best_epoch
+            ))
+        } else if epoch == t.epochs {
+            Some(format!(
+                "finished {} epochs (best: epoch {})",
+                t.epochs, state.best_epoch
+            ))
+        } else {
+            None
+        };
+        state.finished = stop.is_some();
+        state.stop_reason = stop.clone();
+        run::write_json(out, run::STATE_FILE, &state)?;
+        if !previous.is_empty() && previous != state.checkpoint {
+            std::fs::remove_file(out.join(&previous)).ok();
+        }
+        run::write_metrics(out, &state.history)?;
+        progress(Progress::EpochEnd(metrics));
+        if let Some(reason) = stop {
+            progress(Progress::Info(reason));
+            break;
+        }
+    }
+    Ok(state)
+}
+
+/// Splits a checkpoint's tensors into parameters (`param.` prefix removed) and optimiser
+/// moments.
+fn split_checkpoint(
+    tensors: &BTreeMap<String, Tensor>,
+) -> (BTreeMap<String, Tensor>, BTreeMap<String, Tensor>) {
+    let mut params = BTreeMap::new();
+    let mut moments = BTreeMap::new();
+    for (k, v) in tensors {
+        match k.strip_prefix("param.") {
+            Some(name) => {
+                params.insert(name.to_string(), v.clone());
+            }
+            None => {
+                moments.insert(k.clone(), v.clone());
+            }
+        }
+    }
+    (params, moments)
+}
+
+/// Loads a finished (or running) run's best model.
+pub fn load_robot_model(run: &Path, device: &Device) -> Result<(RunConfig, Perceiver), TrainError> {
+    let rc: RunConfig = run::read_json(run, run::CONFIG_FILE)?;
+    let model = Perceiver::new(rc.robot.model.clone(), 0, device)?;
+    let model_path = run.join(run::MODEL_FILE);
+    if !model_path.exists() {
+        return Err(run_error(
+            run,
+            "has no model.safetensors yet (no epoch finished)",
+        ));
+    }
+    model.params.load_file(&model_path)?;
+    Ok((rc, model))
+}

@@ -1,0 +1,119 @@
+//! The run folder's files (layout in the `train` module docs).
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::TrainError;
+use super::config::RobotConfig;
+use crate::data::index::RootInfo;
+use crate::fsio::write_atomic;
+
+pub const CONFIG_FILE: &str = "config.json";
+pub const SPLIT_FILE: &str = "split.json";
+pub const METRICS_FILE: &str = "metrics.jsonl";
+pub const MODEL_FILE: &str = "model.safetensors";
+pub const CHECKPOINT_DIR: &str = "checkpoint";
+pub const STATE_FILE: &str = "checkpoint/state.json";
+pub const PLOTS_DIR: &str = "plots";
+
+/// `RUN/config.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunConfig {
+    /// "robot" (this issue), "human" and "joint" later.
+    pub branch: String,
+    pub alignsim_version: String,
+    pub robot: RobotConfig,
+    pub data: Vec<RootInfo>,
+    /// Canonical class order.
+    pub class_order: Vec<String>,
+    pub class_weights: Vec<f64>,
+    pub train_class_counts: Vec<usize>,
+    pub parameters: usize,
+}
+
+/// One line of `RUN/metrics.jsonl`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpochMetrics {
+    pub epoch: usize,
+    pub train_loss: f64,
+    pub train_accuracy: f64,
+    pub val_loss: f64,
+    pub val_accuracy: f64,
+    pub val_macro_accuracy: f64,
+    pub lr: f64,
+    pub train_samples: usize,
+    pub val_samples: usize,
+    pub best: bool,
+    pub seconds: f64,
+}
+
+/// `RUN/checkpoint/state.json`: where a resumed run continues.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunState {
+    /// Epochs finished (the next epoch is this number + 1).
+    pub epochs_done: usize,
+    /// Checkpoint of the last finished epoch, relative to the run folder.
+    pub checkpoint: String,
+    pub adam_step: u64,
+    pub lr: f64,
+    pub best_val_loss: f64,
+    pub best_epoch: usize,
+    /// Epochs since the val loss last improved on the plateau scheduler's best.
+    pub plateau_bad_epochs: usize,
+    pub plateau_best: f64,
+    pub finished: bool,
+    pub stop_reason: Option<String>,
+    pub history: Vec<EpochMetrics>,
+}
+
+pub fn path(run: &Path, file: &str) -> PathBuf {
+    run.join(file)
+}
+
+pub fn write_json<T: Serialize>(run: &Path, file: &str, value: &T) -> Result<(), TrainError> {
+    let text = serde_json::to_string_pretty(value).expect("serialisable");
+    write_atomic(&run.join(file), text.as_bytes())?;
+    Ok(())
+}
+
+pub fn read_json<T: for<'de> Deserialize<'de>>(run: &Path, file: &str) -> Result<T, TrainError> {
+    let p = run.join(file);
+    let bytes = std::fs::read(&p).map_err(|e| TrainError::Run {
+        path: run.display().to_string(),
+        message: format!("cannot read {file}: {e}"),
+    })?;
+    serde_json::from_slice(&bytes).map_err(|e| TrainError::Run {
+        path: run.display().to_string(),
+        message: format!("{file}: {e}"),
+    })
+}
+
+/// Rewrites metrics.jsonl from the history (atomically, so a kill never leaves a torn line).
+pub fn write_metrics(run: &Path, history: &[EpochMetrics]) -> Result<(), TrainError> {
+    let mut text = String::new();
+    for m in history {
+        text.push_str(&serde_json::to_string(m).expect("serialisable"));
+        text.push('\n');
+    }
+    write_atomic(&run.join(METRICS_FILE), text.as_bytes())?;
+    Ok(())
+}
+
+pub fn read_metrics(run: &Path) -> Result<Vec<EpochMetrics>, TrainError> {
+    let p = run.join(METRICS_FILE);
+    let text = std::fs::read_to_string(&p).map_err(|e| TrainError::Run {
+        path: run.display().to_string(),
+        message: format!("cannot read {METRICS_FILE}: {e}"),
+    })?;
+    text.lines()
+        .filter(|l| !l.trim().is_empty())
+        .enumerate()
+        .map(|(i, l)| {
+            serde_json::from_str(l).map_err(|e| TrainError::Run {
+                path: run.display().to_string(),
+                message: format!("{METRICS_FILE} line {}: {e}", i + 1),
+            })
+        })
+        .collect()
+}

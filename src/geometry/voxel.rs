@@ -176,6 +176,12 @@ pub struct Voxelizer {
     touched: Vec<u32>,
 }
 
+impl std::fmt::Debug for Voxelizer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Voxelizer").field("config", &self.config).finish_non_exhaustive()
+    }
+}
+
 impl Voxelizer {
     pub fn new(config: VoxelConfig) -> Result<Voxelizer, VoxelError> {
         config.validate()?;
@@ -256,14 +262,8 @@ impl Voxelizer {
         assert_eq!(out.len(), self.config.voxel_count() * VOXEL_CHANNELS);
         let result = self.accumulate(view);
         if result.is_ok() {
-            let v = self.config.cells;
-            let inv = 1.0 / v as f32;
             for (linear, token) in out.chunks_exact_mut(VOXEL_CHANNELS).enumerate() {
-                token[..6].fill(0.0);
-                token[6] = (linear % v) as f32 * inv;
-                token[7] = ((linear / v) % v) as f32 * inv;
-                token[8] = (linear / (v * v)) as f32 * inv;
-                token[9] = 0.0;
+                token.copy_from_slice(&self.config.token(linear, 0, &[0.0; 6]));
             }
             for &linear in &self.touched {
                 let l = linear as usize;

@@ -10,7 +10,9 @@ use std::time::{Duration, Instant};
 use alignsim::camera::Intrinsics;
 use alignsim::data::index::IndexOptions;
 use alignsim::data::sampler::epoch_order;
-use alignsim::data::{RobotInputs, SampleIndex, SamplerKind, Split, SplitBy, SplitConfig, SplitName};
+use alignsim::data::{
+    RobotInputs, SampleIndex, SamplerKind, Split, SplitBy, SplitConfig, SplitName,
+};
 use alignsim::geometry::{DepthView, VOXEL_CHANNELS, VoxelConfig, Voxelizer, reference};
 use alignsim::model::{Adam, AdamConfig, AttentionPath, Perceiver, PerceiverConfig};
 use alignsim::phase::Phase;
@@ -22,7 +24,14 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 fn paper_intrinsics() -> Intrinsics {
-    Intrinsics { width: 640, height: 360, fx: 454.24841, fy: 453.82758, cx: 320.31549, cy: 175.66505 }
+    Intrinsics {
+        width: 640,
+        height: 360,
+        fx: 454.24841,
+        fy: 453.82758,
+        cx: 320.31549,
+        cy: 175.66505,
+    }
 }
 
 /// Random depth (some 0, NaN and out of bounds) and colour.
@@ -45,20 +54,35 @@ fn assert_dense_matches(view: &DepthView<'_>, config: &VoxelConfig) {
     let fused = Voxelizer::new(config.clone()).unwrap().dense(view).unwrap();
     let slow = reference::dense(view, config).unwrap();
     assert_eq!(fused.len(), slow.len());
-    for (i, (a, b)) in fused.chunks(VOXEL_CHANNELS).zip(slow.chunks(VOXEL_CHANNELS)).enumerate() {
+    for (i, (a, b)) in fused
+        .chunks(VOXEL_CHANNELS)
+        .zip(slow.chunks(VOXEL_CHANNELS))
+        .enumerate()
+    {
         assert_eq!(a[9], b[9], "cell {i}: occupancy differs");
         assert_eq!(&a[6..9], &b[6..9], "cell {i}: index channels differ");
         for c in 0..6 {
-            assert!((a[c] - b[c]).abs() <= 1e-6, "cell {i} channel {c}: {} vs {}", a[c], b[c]);
+            assert!(
+                (a[c] - b[c]).abs() <= 1e-6,
+                "cell {i} channel {c}: {} vs {}",
+                a[c],
+                b[c]
+            );
         }
     }
 }
 
 fn assert_sparse_matches(view: &DepthView<'_>, config: &VoxelConfig) {
-    let sparse = Voxelizer::new(config.clone()).unwrap().sparse(view, None, 0).unwrap();
+    let sparse = Voxelizer::new(config.clone())
+        .unwrap()
+        .sparse(view, None, 0)
+        .unwrap();
     let cloud = alignsim::geometry::back_project(view).unwrap();
     let cells = reference::bin(&cloud, config);
-    assert_eq!(sparse.voxel_index, cells.keys().map(|&k| k as u32).collect::<Vec<_>>());
+    assert_eq!(
+        sparse.voxel_index,
+        cells.keys().map(|&k| k as u32).collect::<Vec<_>>()
+    );
     for (t, (&linear, (count, sums))) in sparse.tokens.chunks(VOXEL_CHANNELS).zip(&cells) {
         let expected = config.token(linear, *count, sums);
         for c in 0..VOXEL_CHANNELS {
@@ -77,10 +101,27 @@ fn fused_voxeliser_matches_the_reference_on_random_frames() {
     for seed in 0..3 {
         let (color, depth) = random_frame(&k, seed);
         for transform in [None, Some(&pose)] {
-            let view = DepthView { intrinsics: &k, color_rgb: &color, depth_m: &depth, camera_to_world: transform };
+            let view = DepthView {
+                intrinsics: &k,
+                color_rgb: &color,
+                depth_m: &depth,
+                camera_to_world: transform,
+            };
             assert_dense_matches(&view, &VoxelConfig::default());
-            assert_dense_matches(&view, &VoxelConfig { cells: 7, ..VoxelConfig::default() });
-            assert_sparse_matches(&view, &VoxelConfig { cells: 100, ..VoxelConfig::default() });
+            assert_dense_matches(
+                &view,
+                &VoxelConfig {
+                    cells: 7,
+                    ..VoxelConfig::default()
+                },
+            );
+            assert_sparse_matches(
+                &view,
+                &VoxelConfig {
+                    cells: 100,
+                    ..VoxelConfig::default()
+                },
+            );
         }
     }
 }
@@ -94,10 +135,21 @@ fn a_fronto_parallel_plane_fills_one_slab_with_analytic_means() {
     let n = (k.width * k.height) as usize;
     let depth = vec![1.05f32; n];
     let color: Vec<u8> = (0..n).flat_map(|_| [255u8, 0, 128]).collect();
-    let view = DepthView { intrinsics: &k, color_rgb: &color, depth_m: &depth, camera_to_world: None };
+    let view = DepthView {
+        intrinsics: &k,
+        color_rgb: &color,
+        depth_m: &depth,
+        camera_to_world: None,
+    };
     let config = VoxelConfig::default();
-    let tokens = Voxelizer::new(config.clone()).unwrap().dense(&view).unwrap();
-    let occupied: Vec<&[f32]> = tokens.chunks(VOXEL_CHANNELS).filter(|t| t[9] == 1.0).collect();
+    let tokens = Voxelizer::new(config.clone())
+        .unwrap()
+        .dense(&view)
+        .unwrap();
+    let occupied: Vec<&[f32]> = tokens
+        .chunks(VOXEL_CHANNELS)
+        .filter(|t| t[9] == 1.0)
+        .collect();
     assert!(!occupied.is_empty());
     for t in &occupied {
         assert!((t[2] - 1.05).abs() < 1e-6);
@@ -106,8 +158,14 @@ fn a_fronto_parallel_plane_fills_one_slab_with_analytic_means() {
     }
     // The image spans x = +-0.74 m at 1.05 m: x cells from -0.3 to 0.7 m are all covered
     // (21 cells), y from -0.5 m to 0.5 m: the image spans y = -0.41 .. 0.42 m, cells 1..=19.
-    let xs: std::collections::BTreeSet<u32> = occupied.iter().map(|t| (t[6] * 21.0).round() as u32).collect();
-    let ys: std::collections::BTreeSet<u32> = occupied.iter().map(|t| (t[7] * 21.0).round() as u32).collect();
+    let xs: std::collections::BTreeSet<u32> = occupied
+        .iter()
+        .map(|t| (t[6] * 21.0).round() as u32)
+        .collect();
+    let ys: std::collections::BTreeSet<u32> = occupied
+        .iter()
+        .map(|t| (t[7] * 21.0).round() as u32)
+        .collect();
     assert_eq!(xs.len(), 21);
     assert_eq!((*ys.first().unwrap(), *ys.last().unwrap()), (1, 19));
     assert_eq!(occupied.len(), 21 * 19);
@@ -122,8 +180,17 @@ fn a_fronto_parallel_plane_fills_one_slab_with_analytic_means() {
 fn sparse_subsampling_is_seeded_and_keeps_index_order() {
     let k = paper_intrinsics();
     let (color, depth) = random_frame(&k, 9);
-    let view = DepthView { intrinsics: &k, color_rgb: &color, depth_m: &depth, camera_to_world: None };
-    let mut v = Voxelizer::new(VoxelConfig { cells: 100, ..VoxelConfig::default() }).unwrap();
+    let view = DepthView {
+        intrinsics: &k,
+        color_rgb: &color,
+        depth_m: &depth,
+        camera_to_world: None,
+    };
+    let mut v = Voxelizer::new(VoxelConfig {
+        cells: 100,
+        ..VoxelConfig::default()
+    })
+    .unwrap();
     let a = v.sparse(&view, Some(500), 3).unwrap();
     let b = v.sparse(&view, Some(500), 3).unwrap();
     let c = v.sparse(&view, Some(500), 4).unwrap();
@@ -136,13 +203,36 @@ fn sparse_subsampling_is_seeded_and_keeps_index_order() {
 
 #[test]
 fn bad_voxel_configs_and_buffers_are_errors() {
-    let bad = VoxelConfig { cells: 0, ..VoxelConfig::default() };
-    assert!(Voxelizer::new(bad).unwrap_err().to_string().contains("cells = 0"));
-    let flipped = VoxelConfig { bounds_min_m: [1.0, -0.5, 0.6], ..VoxelConfig::default() };
+    let bad = VoxelConfig {
+        cells: 0,
+        ..VoxelConfig::default()
+    };
+    assert!(
+        Voxelizer::new(bad)
+            .unwrap_err()
+            .to_string()
+            .contains("cells = 0")
+    );
+    let flipped = VoxelConfig {
+        bounds_min_m: [1.0, -0.5, 0.6],
+        ..VoxelConfig::default()
+    };
     assert!(Voxelizer::new(flipped).is_err());
     let k = paper_intrinsics();
-    let view = DepthView { intrinsics: &k, color_rgb: &[0; 3], depth_m: &[1.0], camera_to_world: None };
-    assert!(Voxelizer::new(VoxelConfig::default()).unwrap().dense(&view).unwrap_err().to_string().contains("640x360"));
+    let view = DepthView {
+        intrinsics: &k,
+        color_rgb: &[0; 3],
+        depth_m: &[1.0],
+        camera_to_world: None,
+    };
+    assert!(
+        Voxelizer::new(VoxelConfig::default())
+            .unwrap()
+            .dense(&view)
+            .unwrap_err()
+            .to_string()
+            .contains("640x360")
+    );
 }
 
 fn fabricated(name: &str, spec: &Spec) -> PathBuf {
@@ -151,13 +241,25 @@ fn fabricated(name: &str, spec: &Spec) -> PathBuf {
 
 #[test]
 fn splits_never_leak_an_episode_and_keep_pairs_together() {
-    let root = fabricated("split", &Spec { episodes: 20, frames: 4, human: true, users: vec![1, 2, 3, 4, 5] });
+    let root = fabricated(
+        "split",
+        &Spec {
+            episodes: 20,
+            frames: 4,
+            human: true,
+            users: vec![1, 2, 3, 4, 5],
+        },
+    );
     let index = SampleIndex::build(&[root.clone()], &IndexOptions::default()).unwrap();
     assert_eq!(index.episodes.len(), 40);
     assert_eq!(index.samples.len(), 160);
     for split_by in [SplitBy::Episode, SplitBy::Scene, SplitBy::User] {
         for seed in 0..4 {
-            let config = SplitConfig { split_by, seed, ..SplitConfig::default() };
+            let config = SplitConfig {
+                split_by,
+                seed,
+                ..SplitConfig::default()
+            };
             let split = Split::new(&index, &config).unwrap();
             assert!(split.overlaps().is_empty());
             assert_eq!(split.train.len() + split.val.len() + split.test.len(), 40);
@@ -166,7 +268,10 @@ fn splits_never_leak_an_episode_and_keep_pairs_together() {
             for part in [SplitName::Train, SplitName::Val, SplitName::Test] {
                 let ids = split.part(part);
                 for id in ids.iter().filter(|id| !id.ends_with("_human")) {
-                    assert!(ids.contains(&format!("{id}_human")), "{id} without its twin");
+                    assert!(
+                        ids.contains(&format!("{id}_human")),
+                        "{id} without its twin"
+                    );
                 }
             }
             if split_by == SplitBy::User {
@@ -178,25 +283,62 @@ fn splits_never_leak_an_episode_and_keep_pairs_together() {
     }
     // By episode: 20 groups -> 14 / 4 / 2 pairs; seeded.
     let split = Split::new(&index, &SplitConfig::default()).unwrap();
-    assert_eq!((split.train.len(), split.val.len(), split.test.len()), (28, 8, 4));
+    assert_eq!(
+        (split.train.len(), split.val.len(), split.test.len()),
+        (28, 8, 4)
+    );
     assert_eq!(split, Split::new(&index, &SplitConfig::default()).unwrap());
     // The split maps back onto an index of the same data, and refuses data that lacks it.
     let test = split.episodes_in(&index, SplitName::Test).unwrap();
     assert_eq!(test.len(), 4);
-    let other = fabricated("split-other", &Spec { episodes: 3, frames: 4, human: true, users: vec![1] });
+    let other = fabricated(
+        "split-other",
+        &Spec {
+            episodes: 3,
+            frames: 4,
+            human: true,
+            users: vec![1],
+        },
+    );
     let other_index = SampleIndex::build(&[other], &IndexOptions::default()).unwrap();
-    let error = split.episodes_in(&other_index, SplitName::Train).unwrap_err().to_string();
+    let error = split
+        .episodes_in(&other_index, SplitName::Train)
+        .unwrap_err()
+        .to_string();
     assert!(error.contains("do not hold"), "{error}");
     // One user cannot be split three ways by user.
-    let one_user = fabricated("split-one-user", &Spec { episodes: 5, frames: 2, human: false, users: vec![1] });
+    let one_user = fabricated(
+        "split-one-user",
+        &Spec {
+            episodes: 5,
+            frames: 2,
+            human: false,
+            users: vec![1],
+        },
+    );
     let index = SampleIndex::build(&[one_user], &IndexOptions::default()).unwrap();
-    let error = Split::new(&index, &SplitConfig { split_by: SplitBy::User, ..SplitConfig::default() }).unwrap_err();
+    let error = Split::new(
+        &index,
+        &SplitConfig {
+            split_by: SplitBy::User,
+            ..SplitConfig::default()
+        },
+    )
+    .unwrap_err();
     assert!(error.to_string().contains("1 group(s)"), "{error}");
 }
 
 #[test]
 fn samplers_are_seeded_per_epoch_and_balanced_draws_even_classes_out() {
-    let root = fabricated("sampler", &Spec { episodes: 2, frames: 40, human: false, users: vec![1] });
+    let root = fabricated(
+        "sampler",
+        &Spec {
+            episodes: 2,
+            frames: 40,
+            human: false,
+            users: vec![1],
+        },
+    );
     let index = SampleIndex::build(&[root], &IndexOptions::default()).unwrap();
     // Make the classes unequal: keep every nothing frame, one in three of the rest.
     let samples: Vec<_> = index
@@ -213,73 +355,159 @@ fn samplers_are_seeded_per_epoch_and_balanced_draws_even_classes_out() {
     sorted.sort();
     assert_eq!(sorted, (0..samples.len()).collect::<Vec<_>>());
     let nothing = samples.iter().filter(|s| s.label == Phase::Nothing).count();
-    assert!(nothing * 5 > samples.len(), "nothing is over-represented before balancing");
+    assert!(
+        nothing * 5 > samples.len(),
+        "nothing is over-represented before balancing"
+    );
     let draws = epoch_order(&samples, SamplerKind::Balanced, Some(8000), 1, 1);
     let counts = SampleIndex::class_counts(&draws.iter().map(|&i| samples[i]).collect::<Vec<_>>());
     for (c, &n) in counts.iter().enumerate() {
-        assert!((n as f64 - 1000.0).abs() < 150.0, "class {c}: {n} of 8000 draws");
+        assert!(
+            (n as f64 - 1000.0).abs() < 150.0,
+            "class {c}: {n} of 8000 draws"
+        );
     }
 }
 
 #[test]
 fn bad_data_is_an_error_naming_the_episode_and_file() {
-    let spec = Spec { episodes: 2, frames: 4, human: false, users: vec![1] };
+    let spec = Spec {
+        episodes: 2,
+        frames: 4,
+        human: false,
+        users: vec![1],
+    };
     let episode = dataset::episode_name(0, 1, false);
     let cam = format!("cam_{}", dataset::SERIAL);
     // A colour frame missing against timestamps.npy.
     let root = fabricated("bad-missing", &spec);
     let color_dir = root.join(&episode).join(&cam).join("color");
-    let first = std::fs::read_dir(&color_dir).unwrap().map(|e| e.unwrap().path()).min().unwrap();
+    let first = std::fs::read_dir(&color_dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .min()
+        .unwrap();
     std::fs::remove_file(&first).unwrap();
-    let error = SampleIndex::build(&[root.clone()], &IndexOptions::default()).unwrap_err().to_string();
-    assert!(error.contains("timestamps.npy") && error.contains(&episode) && error.contains("first missing"), "{error}");
+    let error = SampleIndex::build(&[root.clone()], &IndexOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("timestamps.npy")
+            && error.contains(&episode)
+            && error.contains("first missing"),
+        "{error}"
+    );
     // A truncated colour image.
     let root = fabricated("bad-truncated", &spec);
     let color_dir = root.join(&episode).join(&cam).join("color");
-    let second = std::fs::read_dir(&color_dir).unwrap().map(|e| e.unwrap().path()).max().unwrap();
+    let second = std::fs::read_dir(&color_dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .max()
+        .unwrap();
     let bytes = std::fs::read(&second).unwrap();
     std::fs::write(&second, &bytes[..bytes.len() / 2]).unwrap();
     let index = SampleIndex::build(&[root.clone()], &IndexOptions::default()).unwrap();
     let inputs = RobotInputs::default();
-    let bad = index.samples.iter().find(|s| s.episode == 0 && s.frame == 3).copied().unwrap();
+    let bad = index
+        .samples
+        .iter()
+        .find(|s| s.episode == 0 && s.frame == 3)
+        .copied()
+        .unwrap();
     let error = inputs.batch(&index, &[bad]).unwrap_err().to_string();
     assert!(error.contains(&second.display().to_string()), "{error}");
     // A depth frame missing beside its colour frame: an error, not zeros.
     let root = fabricated("bad-depth", &spec);
     let depth_dir = root.join(&episode).join(&cam).join("depth");
-    let depth = std::fs::read_dir(&depth_dir).unwrap().map(|e| e.unwrap().path()).min().unwrap();
+    let depth = std::fs::read_dir(&depth_dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .min()
+        .unwrap();
     std::fs::remove_file(&depth).unwrap();
-    let error = SampleIndex::build(&[root], &IndexOptions::default()).unwrap_err().to_string();
-    assert!(error.contains("depth frames") && error.contains(&episode), "{error}");
+    let error = SampleIndex::build(&[root], &IndexOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("depth frames") && error.contains(&episode),
+        "{error}"
+    );
     // A camera that does not exist.
     let root = fabricated("bad-camera", &spec);
-    let options = IndexOptions { camera: Some("side".into()), ..IndexOptions::default() };
-    let error = SampleIndex::build(&[root], &options).unwrap_err().to_string();
-    assert!(error.contains("no camera side") && error.contains(dataset::SERIAL), "{error}");
+    let options = IndexOptions {
+        camera: Some("side".into()),
+        ..IndexOptions::default()
+    };
+    let error = SampleIndex::build(&[root], &options)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("no camera side") && error.contains(dataset::SERIAL),
+        "{error}"
+    );
 }
 
 fn tiny_inputs() -> RobotInputs {
     RobotInputs {
-        voxels: VoxelConfig { bounds_min_m: [-0.8, -0.5, 0.6], bounds_max_m: [0.8, 0.5, 1.6], cells: 8 },
+        voxels: VoxelConfig {
+            bounds_min_m: [-0.8, -0.5, 0.6],
+            bounds_max_m: [0.8, 0.5, 1.6],
+            cells: 8,
+        },
         ..RobotInputs::default()
     }
 }
 
 #[test]
 fn a_tiny_model_overfits_32_frames() {
-    let root = fabricated("overfit", &Spec { episodes: 2, frames: 16, human: false, users: vec![1] });
+    let root = fabricated(
+        "overfit",
+        &Spec {
+            episodes: 2,
+            frames: 16,
+            human: false,
+            users: vec![1],
+        },
+    );
     let index = SampleIndex::build(&[root], &IndexOptions::default()).unwrap();
     assert_eq!(index.samples.len(), 32);
     let inputs = tiny_inputs();
     let batch = inputs.batch(&index, &index.samples).unwrap();
     let device = Device::Cpu;
-    let tokens = Tensor::from_vec(batch.values, (batch.batch, batch.tokens, batch.channels), &device).unwrap();
+    let tokens = Tensor::from_vec(
+        batch.values,
+        (batch.batch, batch.tokens, batch.channels),
+        &device,
+    )
+    .unwrap();
     let labels = Tensor::new(batch.labels.as_slice(), &device).unwrap();
     let weights = inverse_frequency_weights(&SampleIndex::class_counts(&index.samples));
-    let weights = Tensor::new(weights.iter().map(|&w| w as f32).collect::<Vec<_>>().as_slice(), &device).unwrap();
-    let config = PerceiverConfig { width: 32, latents: 8, heads: 2, hidden: 32, ..PerceiverConfig::default() };
+    let weights = Tensor::new(
+        weights
+            .iter()
+            .map(|&w| w as f32)
+            .collect::<Vec<_>>()
+            .as_slice(),
+        &device,
+    )
+    .unwrap();
+    let config = PerceiverConfig {
+        width: 32,
+        latents: 8,
+        heads: 2,
+        hidden: 32,
+        ..PerceiverConfig::default()
+    };
     let model = Perceiver::new(config, 0, &device).unwrap();
-    let mut adam = Adam::new(&model.params, AdamConfig { lr: 3e-3, ..AdamConfig::default() }).unwrap();
+    let mut adam = Adam::new(
+        &model.params,
+        AdamConfig {
+            lr: 3e-3,
+            ..AdamConfig::default()
+        },
+    )
+    .unwrap();
     let mut first_loss = None;
     let mut accuracy = 0.0;
     for _ in 0..300 {
@@ -287,13 +515,21 @@ fn a_tiny_model_overfits_32_frames() {
         let loss = weighted_cross_entropy(&logits, &labels, &weights).unwrap();
         first_loss.get_or_insert(loss.to_scalar::<f32>().unwrap());
         let predicted = logits.argmax(1).unwrap().to_vec1::<u32>().unwrap();
-        accuracy = predicted.iter().zip(&batch.labels).filter(|(a, b)| a == b).count() as f64 / 32.0;
+        accuracy = predicted
+            .iter()
+            .zip(&batch.labels)
+            .filter(|(a, b)| a == b)
+            .count() as f64
+            / 32.0;
         if accuracy == 1.0 {
             break;
         }
         adam.step(&loss.backward().unwrap()).unwrap();
     }
-    assert_eq!(accuracy, 1.0, "train accuracy after 300 steps (first loss {first_loss:?})");
+    assert_eq!(
+        accuracy, 1.0,
+        "train accuracy after 300 steps (first loss {first_loss:?})"
+    );
 }
 
 const TINY_CONFIG: &str = r#"
@@ -324,7 +560,13 @@ fn write_config(dir: &Path) -> PathBuf {
 
 fn train_command(data: &Path, run: &Path, config: &Path, epochs: usize) -> std::process::Command {
     let mut command = common::alignsim();
-    command.args(["train", "robot", "--data"]).arg(data).arg("--out").arg(run).arg("--config").arg(config);
+    command
+        .args(["train", "robot", "--data"])
+        .arg(data)
+        .arg("--out")
+        .arg(run)
+        .arg("--config")
+        .arg(config);
     command.args(["--epochs", &epochs.to_string(), "--seed", "5"]);
     command
 }
@@ -350,31 +592,54 @@ fn epochs_done(run: &Path) -> Option<u64> {
 #[test]
 fn a_run_killed_with_sigkill_resumes_to_the_same_curve_and_eval_is_consistent() {
     let dir = common::temp_dir("resume");
-    let data = dataset::fabricate(&dir.join("data"), &Spec { episodes: 10, frames: 16, human: true, users: vec![1] });
+    let data = dataset::fabricate(
+        &dir.join("data"),
+        &Spec {
+            episodes: 10,
+            frames: 16,
+            human: true,
+            users: vec![1],
+        },
+    );
     let config = write_config(&dir);
     let epochs = 6;
     let straight = dir.join("straight");
-    let status = train_command(&data, &straight, &config, epochs).status().unwrap();
+    let status = train_command(&data, &straight, &config, epochs)
+        .status()
+        .unwrap();
     assert!(status.success());
     let expected = curve(&straight);
     assert_eq!(expected.len(), epochs);
 
     let killed = dir.join("killed");
-    let mut child = train_command(&data, &killed, &config, epochs).spawn().unwrap();
+    let mut child = train_command(&data, &killed, &config, epochs)
+        .spawn()
+        .unwrap();
     let started = Instant::now();
     while epochs_done(&killed).unwrap_or(0) < 2 {
-        assert!(started.elapsed() < Duration::from_secs(300), "no checkpoint appeared");
+        assert!(
+            started.elapsed() < Duration::from_secs(300),
+            "no checkpoint appeared"
+        );
         std::thread::sleep(Duration::from_millis(2));
     }
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();
     let at_kill = epochs_done(&killed).unwrap();
-    assert!(at_kill < epochs as u64, "the run finished before it could be killed");
+    assert!(
+        at_kill < epochs as u64,
+        "the run finished before it could be killed"
+    );
     // A plain rerun refuses the folder; --resume finishes it.
-    let refused = train_command(&data, &killed, &config, epochs).output().unwrap();
+    let refused = train_command(&data, &killed, &config, epochs)
+        .output()
+        .unwrap();
     assert!(!refused.status.success());
     assert!(String::from_utf8_lossy(&refused.stderr).contains("--resume"));
-    let status = train_command(&data, &killed, &config, epochs).arg("--resume").status().unwrap();
+    let status = train_command(&data, &killed, &config, epochs)
+        .arg("--resume")
+        .status()
+        .unwrap();
     assert!(status.success());
     assert_eq!(curve(&killed), expected, "resumed after epoch {at_kill}");
     assert_eq!(
@@ -383,17 +648,35 @@ fn a_run_killed_with_sigkill_resumes_to_the_same_curve_and_eval_is_consistent() 
     );
 
     // eval: figures follow from the confusion matrix; plots are written.
-    let output = common::alignsim().args(["eval", "--run"]).arg(&straight).args(["--split", "test", "--json"]).output().unwrap();
-    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let output = common::alignsim()
+        .args(["eval", "--run"])
+        .arg(&straight)
+        .args(["--split", "test", "--json"])
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
     let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
     let confusion: Vec<Vec<u64>> = serde_json::from_value(report["confusion"].clone()).unwrap();
     let order: Vec<String> = serde_json::from_value(report["class_order"].clone()).unwrap();
-    assert_eq!(order, Phase::ALL.iter().map(|p| p.name().to_string()).collect::<Vec<_>>());
+    assert_eq!(
+        order,
+        Phase::ALL
+            .iter()
+            .map(|p| p.name().to_string())
+            .collect::<Vec<_>>()
+    );
     let frames: u64 = confusion.iter().flatten().sum();
     assert_eq!(report["frames"].as_u64(), Some(frames));
     assert_eq!(frames, 16, "one test pair: its 16 robot frames");
     let diagonal: u64 = (0..8).map(|i| confusion[i][i]).sum();
-    assert!((report["frame_accuracy"].as_f64().unwrap() - diagonal as f64 / frames as f64).abs() < 1e-12);
+    assert!(
+        (report["frame_accuracy"].as_f64().unwrap() - diagonal as f64 / frames as f64).abs()
+            < 1e-12
+    );
     let mut recalls = Vec::new();
     for (i, name) in order.iter().enumerate() {
         let row: u64 = confusion[i].iter().sum();
@@ -414,7 +697,9 @@ fn a_run_killed_with_sigkill_resumes_to_the_same_curve_and_eval_is_consistent() 
         assert!(image.width() >= 800, "{plot}");
     }
     // The split file lists the test episodes and train never contains them.
-    let split: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(straight.join("split.json")).unwrap()).unwrap();
+    let split: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(straight.join("split.json")).unwrap())
+            .unwrap();
     let train: Vec<String> = serde_json::from_value(split["train"].clone()).unwrap();
     let test: Vec<String> = serde_json::from_value(split["test"].clone()).unwrap();
     assert!(test.iter().all(|t| !train.contains(t)));

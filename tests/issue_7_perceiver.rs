@@ -176,3 +176,90 @@ fn a_sample_with_no_real_tokens_gives_finite_logits_on_the_fused_path() {
             .all(|v| v.is_finite())
     );
 }
+
+#[test]
+fn adam_matches_pytorch_and_keeps_no_graph_between_steps() {
+    use alignsim::model::{Adam, AdamConfig, Init, Params};
+    // torch.optim.Adam([p], lr=0.1, weight_decay=0.1) with p = 1 and loss = 0.5 p^2 * 0 + 0.5 p:
+    // gradient 0.5, plus weight decay 0.1 * 1 = 0.6; the first step moves by lr: p = 0.9.
+    // Second step (gradient 0.5 + 0.09): p = 0.8000000..., as PyTorch prints 0.8000.
+    let params = Params::init(&[("p".into(), vec![1], Init::Zeros)], 0, &Device::Cpu).unwrap();
+    let var = params.vars().next().unwrap().1.clone();
+    var.set(&Tensor::new(&[1.0f32], &Device::Cpu).unwrap())
+        .unwrap();
+    let config = AdamConfig {
+        lr: 0.1,
+        weight_decay: 0.1,
+        ..AdamConfig::default()
+    };
+    let mut adam = Adam::new(&params, config).unwrap();
+    let mut values = Vec::new();
+    for _ in 0..2 {
+        let loss = (var.as_tensor() * 0.5).unwrap().sum_all().unwrap();
+        adam.step(&loss.backward().unwrap()).unwrap();
+        values.push(var.as_tensor().to_vec1::<f32>().unwrap()[0]);
+    }
+    assert!((values[0] - 0.9).abs() < 1e-6, "{values:?}");
+    assert!((values[1] - 0.8).abs() < 1e-4, "{values:?}");
+    // Moments carry no autograd history (a history would grow memory every step).
+    for (name, tensor) in adam.state() {
+        assert!(!tensor.track_op(), "{name} keeps a graph");
+    }
+    assert!(!var.as_tensor().detach().track_op());
+}
+
+#[test]
+fn pytorch_named_safetensors_load_and_bad_checkpoints_name_the_tensor() {
+    let dir = std::env::temp_dir().join(format!("alignsim-ckpt-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let model = Perceiver::new(small(), 1, &Device::Cpu).unwrap();
+    // A state dict as `safetensors.torch.save_file(model.state_dict(), path)` writes it.
+    let path = dir.join("state_dict.safetensors");
+    model.params.save(&path).unwrap();
+    let other = Perceiver::new(small(), 2, &Device::Cpu).unwrap();
+    let tokens = random_tokens(2, 30, 10, 1);
+    let a = model.forward(&tokens, None, AttentionPath::Fused).unwrap();
+    assert!(
+        relative(
+            &other.forward(&tokens, None, AttentionPath::Fused).unwrap(),
+            &a
+        ) > 1e-3
+    );
+    other.params.load_file(&path).unwrap();
+    assert_eq!(
+        relative(
+            &other.forward(&tokens, None, AttentionPath::Fused).unwrap(),
+            &a
+        ),
+        0.0
+    );
+    // Missing tensor and wrong shape: errors that name the tensor; nothing is half-loaded.
+    let mut tensors = model.params.tensors();
+    tensors.remove("head.2.bias");
+    let missing = dir.join("missing.safetensors");
+    alignsim::model::params::save_tensors(&tensors, &missing).unwrap();
+    let error = other.params.load_file(&missing).unwrap_err().to_string();
+    assert!(error.contains("missing tensor head.2.bias"), "{error}");
+    let mut tensors = model.params.tensors();
+    tensors.insert(
+        "latents".into(),
+        Tensor::zeros((3, 64), DType::F32, &Device::Cpu).unwrap(),
+    );
+    let wrong = dir.join("wrong.safetensors");
+    alignsim::model::params::save_tensors(&tensors, &wrong).unwrap();
+    let fresh = Perceiver::new(small(), 3, &Device::Cpu).unwrap();
+    let before = fresh.forward(&tokens, None, AttentionPath::Fused).unwrap();
+    let error = fresh.params.load_file(&wrong).unwrap_err().to_string();
+    assert!(
+        error.contains("latents") && error.contains("[3, 64]"),
+        "{error}"
+    );
+    assert_eq!(
+        relative(
+            &fresh.forward(&tokens, None, AttentionPath::Fused).unwrap(),
+            &before
+        ),
+        0.0
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

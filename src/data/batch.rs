@@ -34,15 +34,31 @@ impl RobotInput {
     }
 }
 
+/// Which voxel cells become tokens.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Tokens {
+    /// All V^3 cells (the paper).
+    #[default]
+    Dense,
+    /// Occupied cells only (with the motion input: occupied now or `frames_back` earlier),
+    /// padded to the batch's largest sample and masked. Empty cells carry only their index, so
+    /// dropping them changes what the latents average over: a different model from the paper's,
+    /// and ~25x cheaper on tabletop scenes.
+    Sparse,
+}
+
 /// Preprocessing of robot samples.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RobotInputs {
     pub voxels: VoxelConfig,
     pub input: RobotInput,
+    pub tokens: Tokens,
 }
 
-/// A decoded batch: tokens (batch, tokens, channels) row-major, labels in canonical order.
+/// A decoded batch: tokens (batch, tokens, channels) row-major, labels in canonical order, and
+/// for sparse tokens a mask (batch, tokens) with 1 for real tokens and 0 for padding.
 #[derive(Clone, Debug, PartialEq)]
 pub struct VoxelBatch {
     pub batch: usize,
@@ -50,6 +66,7 @@ pub struct VoxelBatch {
     pub channels: usize,
     pub values: Vec<f32>,
     pub labels: Vec<u32>,
+    pub mask: Option<Vec<f32>>,
 }
 
 fn voxelize_frame(
@@ -141,12 +158,51 @@ impl RobotInputs {
                     }
                 },
             )?;
+        let labels = samples.iter().map(|s| s.label.index() as u32).collect();
+        if self.tokens == Tokens::Dense {
+            return Ok(VoxelBatch {
+                batch: samples.len(),
+                tokens: n,
+                channels,
+                values,
+                labels,
+                mask: None,
+            });
+        }
+        // Keep occupied cells (channel 9, or the earlier frame's occupancy, the last channel).
+        let occupied =
+            |t: &[f32]| t[9] > 0.0 || (channels > VOXEL_CHANNELS && t[channels - 1] > 0.0);
+        let kept: Vec<Vec<f32>> = values
+            .par_chunks(n * channels)
+            .map(|sample| {
+                sample
+                    .chunks_exact(channels)
+                    .filter(|t| occupied(t))
+                    .flatten()
+                    .copied()
+                    .collect()
+            })
+            .collect();
+        let longest = kept
+            .iter()
+            .map(|k| k.len() / channels)
+            .max()
+            .unwrap_or(0)
+            .max(1);
+        let mut values = vec![0.0f32; samples.len() * longest * channels];
+        let mut mask = vec![0.0f32; samples.len() * longest];
+        for (i, k) in kept.iter().enumerate() {
+            let count = k.len() / channels;
+            values[i * longest * channels..i * longest * channels + k.len()].copy_from_slice(k);
+            mask[i * longest..i * longest + count].fill(1.0);
+        }
         Ok(VoxelBatch {
             batch: samples.len(),
-            tokens: n,
+            tokens: longest,
             channels,
             values,
-            labels: samples.iter().map(|s| s.label.index() as u32).collect(),
+            labels,
+            mask: Some(mask),
         })
     }
 }

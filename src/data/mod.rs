@@ -8,7 +8,7 @@ pub mod index;
 pub mod sampler;
 pub mod split;
 
-pub use batch::{RobotInput, RobotInputs, VoxelBatch};
+pub use batch::{RobotInput, RobotInputs, Tokens, VoxelBatch};
 pub use index::{EpisodeRef, Sample, SampleIndex};
 pub use sampler::SamplerKind;
 pub use split::{Split, SplitBy, SplitConfig, SplitName};

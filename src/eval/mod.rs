@@ -27,13 +27,14 @@ pub fn predict_robot(
     let batches = samples.len().div_ceil(batch_size.max(1));
     for (b, chunk) in samples.chunks(batch_size.max(1)).enumerate() {
         let batch = inputs.batch(index, chunk)?;
+        let mask = crate::train::robot::batch_mask(&batch, &device)?;
         let tokens = Tensor::from_vec(
             batch.values,
             (batch.batch, batch.tokens, batch.channels),
             &device,
         )
         .map_err(ModelError::from)?;
-        let logits = model.forward(&tokens, None, path)?;
+        let logits = model.forward(&tokens, mask.as_ref(), path)?;
         let probs = candle_nn::ops::softmax(&logits, 1)
             .and_then(|p| p.to_vec2::<f32>())
             .map_err(ModelError::from)?;

@@ -178,7 +178,9 @@ pub struct Voxelizer {
 
 impl std::fmt::Debug for Voxelizer {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Voxelizer").field("config", &self.config).finish_non_exhaustive()
+        f.debug_struct("Voxelizer")
+            .field("config", &self.config)
+            .finish_non_exhaustive()
     }
 }
 

@@ -77,6 +77,7 @@ impl Adam {
                 continue;
             };
             let theta = var.as_tensor();
+            let grad = grad.detach();
             let grad = if c.weight_decay != 0.0 {
                 (grad + theta.affine(c.weight_decay, 0.0)?)?
             } else {
@@ -86,9 +87,11 @@ impl Adam {
             let v = ((&self.v[i] * c.beta2)? + (grad.sqr()? * (1.0 - c.beta2))?)?;
             let denominator = ((&v / bias2)?.sqrt()? + c.eps)?;
             let update = ((&m / bias1)? / denominator)?;
-            var.set(&(theta - (update * self.lr)?)?)?;
-            self.m[i] = m;
-            self.v[i] = v;
+            var.set(&(theta - (update * self.lr)?)?.detach())?;
+            // Detached: otherwise each step's moments keep the previous step's graph alive and
+            // memory grows without bound.
+            self.m[i] = m.detach();
+            self.v[i] = v.detach();
         }
         Ok(())
     }

@@ -246,6 +246,7 @@ pub fn train_robot(
         for (b, chunk) in order.chunks(t.batch_size).enumerate() {
             let samples: Vec<Sample> = chunk.iter().map(|&i| train_samples[i]).collect();
             let batch = config.inputs.batch(&index, &samples)?;
+            let mask = batch_mask(&batch, &device)?;
             let tokens = Tensor::from_vec(
                 batch.values,
                 (batch.batch, batch.tokens, batch.channels),
@@ -253,7 +254,7 @@ pub fn train_robot(
             )
             .map_err(ModelError::from)?;
             let labels = Tensor::new(batch.labels.as_slice(), &device).map_err(ModelError::from)?;
-            let logits = model.forward(&tokens, None, path)?;
+            let logits = model.forward(&tokens, mask.as_ref(), path)?;
             let loss = weighted_cross_entropy(&logits, &labels, &weights)?;
             let loss_value = f64::from(loss.to_scalar::<f32>()?);
             if !loss_value.is_finite() {
@@ -365,6 +366,20 @@ pub fn train_robot(
         }
     }
     Ok(state)
+}
+
+/// The batch's padding mask as a tensor (sparse tokens only).
+pub fn batch_mask(
+    batch: &crate::data::VoxelBatch,
+    device: &Device,
+) -> Result<Option<Tensor>, TrainError> {
+    Ok(match &batch.mask {
+        Some(m) => Some(
+            Tensor::from_vec(m.clone(), (batch.batch, batch.tokens), device)
+                .map_err(ModelError::from)?,
+        ),
+        None => None,
+    })
 }
 
 /// Splits a checkpoint's tensors into parameters (`param.` prefix removed) and optimiser

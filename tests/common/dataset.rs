@@ -74,9 +74,25 @@ pub fn fabricate(root: &Path, spec: &Spec) -> PathBuf {
     std::fs::remove_dir_all(root).ok();
     let calib = "1700000000000";
     let scale = 1280.0 / f64::from(WIDTH);
-    let k = vec![FX * scale, 0.0, CX * scale, 0.0, 0.0, FY * scale, CY * scale, 0.0, 0.0, 0.0, 1.0, 0.0];
+    let k = vec![
+        FX * scale,
+        0.0,
+        CX * scale,
+        0.0,
+        0.0,
+        FY * scale,
+        CY * scale,
+        0.0,
+        0.0,
+        0.0,
+        1.0,
+        0.0,
+    ];
     let intrinsics = Value::dict([(SERIAL, Value::Array(Array::f64(vec![3, 4], k)))]);
-    write(&root.join("calib").join(calib).join("intrinsics.npy"), &npy::write_object(&intrinsics));
+    write(
+        &root.join("calib").join(calib).join("intrinsics.npy"),
+        &npy::write_object(&intrinsics),
+    );
     for e in 0..spec.episodes {
         let user = spec.users[e % spec.users.len()];
         for human in [false, true] {
@@ -84,8 +100,12 @@ pub fn fabricate(root: &Path, spec: &Spec) -> PathBuf {
                 continue;
             }
             let dir = root.join(episode_name(e, user, human));
-            write(&dir.join("metadata.json"), format!("{{\"calib\": {calib}}}").as_bytes());
-            let start = 1_700_000_000_000u64 + e as u64 * 3_600_000 + if human { 1_800_000 } else { 0 };
+            write(
+                &dir.join("metadata.json"),
+                format!("{{\"calib\": {calib}}}").as_bytes(),
+            );
+            let start =
+                1_700_000_000_000u64 + e as u64 * 3_600_000 + if human { 1_800_000 } else { 0 };
             let stamps: Vec<u64> = (0..spec.frames as u64).map(|f| start + 100 * f).collect();
             let mut labels = String::from("Timestamp,ID\n");
             let cam = dir.join(format!("cam_{SERIAL}"));
@@ -93,7 +113,8 @@ pub fn fabricate(root: &Path, spec: &Spec) -> PathBuf {
                 let class = label(f).index();
                 labels.push_str(&format!("{ts},{}\n", label(f).name()));
                 let mut color = image::RgbImage::new(WIDTH, HEIGHT);
-                let mut depth = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::new(WIDTH, HEIGHT);
+                let mut depth =
+                    image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::new(WIDTH, HEIGHT);
                 for v in 0..HEIGHT {
                     for u in 0..WIDTH {
                         let (z, c) = pixel(u, v, class, e);
@@ -103,8 +124,12 @@ pub fn fabricate(root: &Path, spec: &Spec) -> PathBuf {
                 }
                 std::fs::create_dir_all(cam.join("color")).unwrap();
                 std::fs::create_dir_all(cam.join("depth")).unwrap();
-                color.save(cam.join("color").join(format!("{ts}.png"))).unwrap();
-                depth.save(cam.join("depth").join(format!("{ts}.png"))).unwrap();
+                color
+                    .save(cam.join("color").join(format!("{ts}.png")))
+                    .unwrap();
+                depth
+                    .save(cam.join("depth").join(format!("{ts}.png")))
+                    .unwrap();
             }
             write(&dir.join("labels.csv"), labels.as_bytes());
             let list = Value::List(stamps.iter().map(|&t| Value::Int(t as i64)).collect());

@@ -250,7 +250,7 @@ fn splits_never_leak_an_episode_and_keep_pairs_together() {
             users: vec![1, 2, 3, 4, 5],
         },
     );
-    let index = SampleIndex::build(&[root.clone()], &IndexOptions::default()).unwrap();
+    let index = SampleIndex::build(std::slice::from_ref(&root), &IndexOptions::default()).unwrap();
     assert_eq!(index.episodes.len(), 40);
     assert_eq!(index.samples.len(), 160);
     for split_by in [SplitBy::Episode, SplitBy::Scene, SplitBy::User] {
@@ -388,7 +388,7 @@ fn bad_data_is_an_error_naming_the_episode_and_file() {
         .min()
         .unwrap();
     std::fs::remove_file(&first).unwrap();
-    let error = SampleIndex::build(&[root.clone()], &IndexOptions::default())
+    let error = SampleIndex::build(std::slice::from_ref(&root), &IndexOptions::default())
         .unwrap_err()
         .to_string();
     assert!(
@@ -407,7 +407,7 @@ fn bad_data_is_an_error_naming_the_episode_and_file() {
         .unwrap();
     let bytes = std::fs::read(&second).unwrap();
     std::fs::write(&second, &bytes[..bytes.len() / 2]).unwrap();
-    let index = SampleIndex::build(&[root.clone()], &IndexOptions::default()).unwrap();
+    let index = SampleIndex::build(std::slice::from_ref(&root), &IndexOptions::default()).unwrap();
     let inputs = RobotInputs::default();
     let bad = index
         .samples
@@ -703,5 +703,69 @@ fn a_run_killed_with_sigkill_resumes_to_the_same_curve_and_eval_is_consistent() 
     let train: Vec<String> = serde_json::from_value(split["train"].clone()).unwrap();
     let test: Vec<String> = serde_json::from_value(split["test"].clone()).unwrap();
     assert!(test.iter().all(|t| !train.contains(t)));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[cfg(feature = "render")]
+#[test]
+fn fused_voxeliser_matches_the_reference_on_rendered_frames() {
+    let dir = common::temp_dir("voxel-rendered");
+    let status = common::alignsim()
+        .args([
+            "generate",
+            "--scene",
+            "scenes/tiny.toml",
+            "--episodes",
+            "1",
+            "--embodiment",
+            "robot",
+            "--out",
+        ])
+        .arg(&dir)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let index = SampleIndex::build(std::slice::from_ref(&dir), &IndexOptions::default()).unwrap();
+    let episode = &index.episodes[0];
+    let frames = episode.episode.frame_count();
+    for k in [0, frames / 2, frames - 1] {
+        let frame = episode.episode.frame(episode.camera, k).unwrap();
+        let intrinsics = frame.intrinsics.unwrap();
+        let view = DepthView {
+            intrinsics: &intrinsics,
+            color_rgb: &frame.color_rgb,
+            depth_m: &frame.depth_m,
+            camera_to_world: None,
+        };
+        let dense = Voxelizer::new(VoxelConfig::default())
+            .unwrap()
+            .dense(&view)
+            .unwrap();
+        let occupied = dense.chunks(VOXEL_CHANNELS).filter(|t| t[9] > 0.0).count();
+        assert!(
+            occupied > 50,
+            "frame {k}: only {occupied} occupied cells in the paper's bounds"
+        );
+        assert_dense_matches(&view, &VoxelConfig::default());
+        assert_sparse_matches(
+            &view,
+            &VoxelConfig {
+                cells: 100,
+                ..VoxelConfig::default()
+            },
+        );
+        // World frame too (bounds around the table).
+        let pose = frame.world_to_camera.unwrap().inverse();
+        let world = DepthView {
+            camera_to_world: Some(&pose),
+            ..view
+        };
+        let table = VoxelConfig {
+            bounds_min_m: [-0.5, -0.5, 0.5],
+            bounds_max_m: [0.5, 0.5, 1.5],
+            cells: 21,
+        };
+        assert_dense_matches(&world, &table);
+    }
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -64,7 +64,7 @@ fn matrix_plot(
             .map_err(|e| error(path, e))?;
         let (left, top, size) = (190i32, 90i32, 640i32);
         let step = size / k as i32;
-        for t in 0..k {
+        for (t, name) in names.iter().enumerate() {
             for p in 0..k {
                 let (value, lines) = cell(t, p);
                 let x0 = left + p as i32 * step;
@@ -104,7 +104,7 @@ fn matrix_plot(
                     plotters::style::text_anchor::VPos::Center,
                 ));
             root.draw(&Text::new(
-                names[t].clone(),
+                name.clone(),
                 (left - 10, top + t as i32 * step + step / 2),
                 style,
             ))

@@ -2,6 +2,8 @@
 //! stock ops, fused kernel) are one function: same logits and same gradients for every
 //! parameter, every parameter gets a gradient, and PyTorch-named checkpoints load.
 
+mod common;
+
 use alignsim::model::{AttentionPath, Perceiver, PerceiverConfig};
 use candle_core::{DType, Device, Tensor};
 use rand::{Rng, SeedableRng};
@@ -260,6 +262,56 @@ fn pytorch_named_safetensors_load_and_bad_checkpoints_name_the_tensor() {
             &before
         ),
         0.0
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_pytorch_pth_state_dict_loads_and_bad_ones_name_the_tensor() {
+    let dir = common::temp_dir("pth");
+    std::fs::create_dir_all(&dir).unwrap();
+    let model = Perceiver::new(small(), 11, &Device::Cpu).unwrap();
+    let tensors: Vec<(String, Vec<usize>, Vec<f32>)> = model
+        .params
+        .tensors()
+        .into_iter()
+        .map(|(name, t)| {
+            (
+                name,
+                t.dims().to_vec(),
+                t.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            )
+        })
+        .collect();
+    let path = dir.join("perceiver.pth");
+    common::torch::write_pth(&path, &tensors);
+    let other = Perceiver::new(small(), 12, &Device::Cpu).unwrap();
+    other.params.load_file(&path).unwrap();
+    let tokens = random_tokens(2, 30, 10, 1);
+    let a = model.forward(&tokens, None, AttentionPath::Fused).unwrap();
+    assert_eq!(
+        relative(
+            &other.forward(&tokens, None, AttentionPath::Fused).unwrap(),
+            &a
+        ),
+        0.0
+    );
+    let wrong: Vec<_> = tensors
+        .iter()
+        .map(|(n, s, v)| {
+            if n == "head.0.weight" {
+                (n.clone(), vec![s[1], s[0]], v.clone())
+            } else {
+                (n.clone(), s.clone(), v.clone())
+            }
+        })
+        .collect();
+    let wrong_path = dir.join("wrong.pth");
+    common::torch::write_pth(&wrong_path, &wrong);
+    let error = other.params.load_file(&wrong_path).unwrap_err().to_string();
+    assert!(
+        error.contains("head.0.weight") && error.contains("[64, 32]"),
+        "{error}"
     );
     std::fs::remove_dir_all(&dir).ok();
 }

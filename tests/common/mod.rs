@@ -4,6 +4,7 @@
 #![allow(dead_code)]
 
 pub mod dataset;
+pub mod torch;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -769,3 +769,112 @@ fn fused_voxeliser_matches_the_reference_on_rendered_frames() {
     }
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn the_voxel_cache_returns_what_voxelising_returns_and_follows_file_changes() {
+    use alignsim::data::cache::VoxelCache;
+    let dir = common::temp_dir("cache");
+    let root = dataset::fabricate(
+        &dir.join("data"),
+        &Spec {
+            episodes: 2,
+            frames: 6,
+            human: false,
+            users: vec![1],
+        },
+    );
+    let index = SampleIndex::build(std::slice::from_ref(&root), &IndexOptions::default()).unwrap();
+    let inputs = RobotInputs {
+        input: alignsim::data::RobotInput::Motion { frames_back: 2 },
+        ..tiny_inputs()
+    };
+    let cache = VoxelCache::new(&dir.join("cache"), &inputs.voxels);
+    let plain = inputs.batch(&index, &index.samples).unwrap();
+    let stored = inputs
+        .batch_cached(&index, &index.samples, Some(&cache))
+        .unwrap();
+    let entries = || walk(&dir.join("cache"));
+    // Frames f and f + 1 show the same class and are byte-identical: content addressing stores
+    // 3 entries per episode.
+    assert_eq!(entries(), 6, "one entry per distinct frame");
+    let loaded = inputs
+        .batch_cached(&index, &index.samples, Some(&cache))
+        .unwrap();
+    assert_eq!(stored, plain);
+    assert_eq!(loaded, plain);
+    // Another grid is another key.
+    let other = VoxelCache::new(
+        &dir.join("cache"),
+        &VoxelConfig {
+            cells: 6,
+            ..tiny_inputs().voxels
+        },
+    );
+    let coarse = RobotInputs {
+        voxels: VoxelConfig {
+            cells: 6,
+            ..tiny_inputs().voxels
+        },
+        ..RobotInputs::default()
+    };
+    coarse
+        .batch_cached(&index, &index.samples[..1], Some(&other))
+        .unwrap();
+    assert_eq!(entries(), 7);
+    // A changed depth file misses the cache and gives the new voxels.
+    let episode = &index.episodes[0].episode;
+    let depth_path = episode.cameras[0].depth[0].1.clone();
+    let flat = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_pixel(
+        dataset::WIDTH,
+        dataset::HEIGHT,
+        image::Luma([1000]),
+    );
+    flat.save(&depth_path).unwrap();
+    let first = &index.samples[..1];
+    let fresh = inputs.batch(&index, first).unwrap();
+    assert_ne!(fresh.values, plain.values[..fresh.values.len()]);
+    assert_eq!(
+        inputs.batch_cached(&index, first, Some(&cache)).unwrap(),
+        fresh
+    );
+    // A corrupt entry is an error naming it.
+    let some_entry = first_file(&dir.join("cache"));
+    std::fs::write(&some_entry, b"junk").unwrap();
+    let error = (0..index.samples.len())
+        .find_map(|i| {
+            inputs
+                .batch_cached(&index, &index.samples[i..i + 1], Some(&cache))
+                .err()
+        })
+        .expect("one sample reads the corrupt entry")
+        .to_string();
+    assert!(error.contains(&some_entry.display().to_string()), "{error}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+fn walk(dir: &Path) -> usize {
+    std::fs::read_dir(dir)
+        .map(|entries| {
+            entries
+                .map(|e| e.unwrap().path())
+                .map(|p| {
+                    if p.is_dir() {
+                        walk(&p)
+                    } else {
+                        usize::from(p.extension().is_some_and(|x| x == "voxels"))
+                    }
+                })
+                .sum()
+        })
+        .unwrap_or(0)
+}
+
+fn first_file(dir: &Path) -> PathBuf {
+    let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    paths.sort();
+    let p = paths.into_iter().next().unwrap();
+    if p.is_dir() { first_file(&p) } else { p }
+}

@@ -76,6 +76,10 @@ struct RobotArgs {
     /// Continue a stopped run from its last finished epoch.
     #[arg(long)]
     resume: bool,
+    /// Keep voxelised frames in this folder and reuse them (shared by runs; keyed by file
+    /// contents and voxel settings).
+    #[arg(long)]
+    cache: Option<PathBuf>,
 }
 
 pub fn train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
@@ -126,6 +130,7 @@ fn train_robot(args: &RobotArgs) -> anyhow::Result<ExitCode> {
         out: args.out.clone(),
         config,
         resume: args.resume,
+        cache_dir: args.cache.clone(),
     };
     let terminal = std::io::stderr().is_terminal();
     let bar = ProgressBar::hidden();
@@ -208,6 +213,9 @@ pub struct EvalArgs {
     json: bool,
     #[arg(long, value_enum, default_value = "cpu")]
     device: DeviceArg,
+    /// Voxel cache folder (as for `train robot --cache`).
+    #[arg(long)]
+    cache: Option<PathBuf>,
 }
 
 #[derive(serde::Serialize)]
@@ -266,6 +274,10 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         &samples,
         run_config.robot.train.batch_size,
         device_choice.training_path(),
+        args.cache
+            .as_ref()
+            .map(|dir| alignsim::data::cache::VoxelCache::new(dir, &run_config.robot.inputs.voxels))
+            .as_ref(),
         |b, n| {
             bar.set_length(n as u64);
             bar.set_position(b as u64);

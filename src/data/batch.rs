@@ -9,6 +9,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::DataError;
+use super::cache::VoxelCache;
 use super::index::{Sample, SampleIndex};
 use crate::episode::Decode;
 use crate::geometry::{DepthView, VOXEL_CHANNELS, VoxelConfig, Voxelizer};
@@ -75,8 +76,33 @@ fn voxelize_frame(
     episode: u32,
     frame: usize,
     out: &mut [f32],
+    cache: Option<&VoxelCache>,
 ) -> Result<(), DataError> {
     let e = &index.episodes[episode as usize];
+    let entry = match cache {
+        Some(cache) => {
+            let stream = &e.episode.cameras[e.camera];
+            let (ts, color_path) = &stream.color[frame];
+            let depth_path = stream
+                .depth
+                .binary_search_by_key(ts, |(t, _)| *t)
+                .map(|i| stream.depth[i].1.clone())
+                .unwrap_or_default();
+            let read = |p: &std::path::Path| {
+                std::fs::read(p).map_err(|err| DataError::Frame {
+                    episode: e.episode.dir.display().to_string(),
+                    frame,
+                    message: format!("cannot read {}: {err}", p.display()),
+                })
+            };
+            let entry = cache.entry(&read(color_path)?, &read(&depth_path)?);
+            if cache.load(&entry, voxelizer.config(), out)? {
+                return Ok(());
+            }
+            Some((cache, entry))
+        }
+        None => None,
+    };
     let frame_data = e.episode.decode(e.camera, frame, Decode::Both)?;
     let stream = &e.episode.cameras[e.camera];
     let intrinsics = stream.intrinsics.ok_or_else(|| DataError::Frame {
@@ -104,12 +130,26 @@ fn voxelize_frame(
             episode: e.episode.dir.display().to_string(),
             frame,
             message: error.to_string(),
-        })
+        })?;
+    if let Some((cache, entry)) = entry {
+        cache.store(&entry, voxelizer.config(), out)?;
+    }
+    Ok(())
 }
 
 impl RobotInputs {
     /// Decodes and voxelises `samples` in parallel into one batch.
     pub fn batch(&self, index: &SampleIndex, samples: &[Sample]) -> Result<VoxelBatch, DataError> {
+        self.batch_cached(index, samples, None)
+    }
+
+    /// [`RobotInputs::batch`] through an on-disk cache of voxelised frames.
+    pub fn batch_cached(
+        &self,
+        index: &SampleIndex,
+        samples: &[Sample],
+        cache: Option<&VoxelCache>,
+    ) -> Result<VoxelBatch, DataError> {
         self.voxels
             .validate()
             .map_err(|e| DataError::Invalid(e.to_string()))?;
@@ -134,10 +174,18 @@ impl RobotInputs {
                             sample.episode,
                             sample.frame as usize,
                             out,
+                            cache,
                         ),
                         RobotInput::Motion { frames_back } => {
                             let frame = sample.frame as usize;
-                            voxelize_frame(index, voxelizer, sample.episode, frame, scratch)?;
+                            voxelize_frame(
+                                index,
+                                voxelizer,
+                                sample.episode,
+                                frame,
+                                scratch,
+                                cache,
+                            )?;
                             for (o, t) in out
                                 .chunks_exact_mut(channels)
                                 .zip(scratch.chunks_exact(VOXEL_CHANNELS))
@@ -145,7 +193,14 @@ impl RobotInputs {
                                 o[..VOXEL_CHANNELS].copy_from_slice(t);
                             }
                             let earlier = frame.saturating_sub(*frames_back);
-                            voxelize_frame(index, voxelizer, sample.episode, earlier, scratch)?;
+                            voxelize_frame(
+                                index,
+                                voxelizer,
+                                sample.episode,
+                                earlier,
+                                scratch,
+                                cache,
+                            )?;
                             for (o, t) in out
                                 .chunks_exact_mut(channels)
                                 .zip(scratch.chunks_exact(VOXEL_CHANNELS))

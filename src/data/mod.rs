@@ -1,9 +1,10 @@
 //! From episodes on disk to model inputs: the sample index over one or many dataset roots
 //! ([`index`]), splits that never cut an episode pair ([`split`]), samplers ([`sampler`]) and
 //! parallel batch decoding into voxel tokens ([`batch`]). Everything is deterministic given its
-//! seed.
+//! seed. [`cache`] optionally keeps voxelised frames on disk across runs.
 
 pub mod batch;
+pub mod cache;
 pub mod index;
 pub mod sampler;
 pub mod split;

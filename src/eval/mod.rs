@@ -8,6 +8,7 @@ pub use metrics::Evaluation;
 
 use candle_core::Tensor;
 
+use crate::data::cache::VoxelCache;
 use crate::data::{RobotInputs, Sample, SampleIndex};
 use crate::model::{AttentionPath, ModelError, Perceiver};
 use crate::phase::Phase;
@@ -20,13 +21,14 @@ pub fn predict_robot(
     samples: &[Sample],
     batch_size: usize,
     path: AttentionPath,
+    cache: Option<&VoxelCache>,
     mut on_batch: impl FnMut(usize, usize),
 ) -> Result<Vec<[f32; Phase::COUNT]>, crate::train::TrainError> {
     let device = model.params.get("latents").device().clone();
     let mut out = Vec::with_capacity(samples.len());
     let batches = samples.len().div_ceil(batch_size.max(1));
     for (b, chunk) in samples.chunks(batch_size.max(1)).enumerate() {
-        let batch = inputs.batch(index, chunk)?;
+        let batch = inputs.batch_cached(index, chunk, cache)?;
         let mask = crate::train::robot::batch_mask(&batch, &device)?;
         let tokens = Tensor::from_vec(
             batch.values,

@@ -10,6 +10,7 @@ use candle_core::{Device, Tensor};
 use super::config::RobotConfig;
 use super::run::{self, EpochMetrics, RunConfig, RunState};
 use super::{TrainError, inverse_frequency_weights, weighted_cross_entropy};
+use crate::data::cache::VoxelCache;
 use crate::data::index::IndexOptions;
 use crate::data::sampler::epoch_order;
 use crate::data::{Sample, SampleIndex, Split, SplitName};
@@ -46,6 +47,9 @@ pub struct RobotRequest {
     pub out: PathBuf,
     pub config: RobotConfig,
     pub resume: bool,
+    /// Folder of the voxel cache shared by runs (`None`: voxelise every time). Results do not
+    /// depend on it.
+    pub cache_dir: Option<PathBuf>,
 }
 
 fn run_error(run: &Path, message: impl Into<String>) -> TrainError {
@@ -226,6 +230,10 @@ pub fn train_robot(
         &device,
     )
     .map_err(ModelError::from)?;
+    let cache = request
+        .cache_dir
+        .as_ref()
+        .map(|dir| VoxelCache::new(dir, &config.inputs.voxels));
     let t = &config.train;
     for epoch in state.epochs_done + 1..=t.epochs {
         let started = Instant::now();
@@ -245,7 +253,9 @@ pub fn train_robot(
         let (mut loss_sum, mut correct, mut seen) = (0.0f64, 0usize, 0usize);
         for (b, chunk) in order.chunks(t.batch_size).enumerate() {
             let samples: Vec<Sample> = chunk.iter().map(|&i| train_samples[i]).collect();
-            let batch = config.inputs.batch(&index, &samples)?;
+            let batch = config
+                .inputs
+                .batch_cached(&index, &samples, cache.as_ref())?;
             let mask = batch_mask(&batch, &device)?;
             let tokens = Tensor::from_vec(
                 batch.values,
@@ -292,6 +302,7 @@ pub fn train_robot(
             &val_samples,
             t.batch_size,
             path,
+            cache.as_ref(),
             |batch, batches| progress(Progress::Validating { batch, batches }),
         )?;
         let labels: Vec<Phase> = val_samples.iter().map(|s| s.label).collect();

@@ -14,6 +14,7 @@ use crate::model::{AttentionPath, ModelError, Perceiver};
 use crate::phase::Phase;
 
 /// Softmax probabilities (canonical class order) of every sample, in `samples` order.
+#[allow(clippy::too_many_arguments)]
 pub fn predict_robot(
     model: &Perceiver,
     inputs: &RobotInputs,

@@ -253,6 +253,25 @@ fn splits_never_leak_an_episode_and_keep_pairs_together() {
     let index = SampleIndex::build(std::slice::from_ref(&root), &IndexOptions::default()).unwrap();
     assert_eq!(index.episodes.len(), 40);
     assert_eq!(index.samples.len(), 160);
+    // Frames say where they came from; colour-only decoding skips the depth file.
+    let human = index
+        .episodes
+        .iter()
+        .find(|e| e.embodiment == alignsim::Embodiment::Human)
+        .unwrap();
+    let frame = human
+        .episode
+        .decode(human.camera, 0, alignsim::episode::Decode::ColorOnly)
+        .unwrap();
+    assert_eq!(frame.embodiment, alignsim::Embodiment::Human);
+    assert!(frame.episode.ends_with("_human") && frame.episode == human.name);
+    assert_eq!(frame.camera, dataset::SERIAL);
+    assert!(frame.depth_m.is_empty());
+    assert_eq!(
+        frame.color_rgb.len(),
+        (3 * dataset::WIDTH * dataset::HEIGHT) as usize
+    );
+    assert_eq!(frame.label, Some(dataset::label(0)));
     for split_by in [SplitBy::Episode, SplitBy::Scene, SplitBy::User] {
         for seed in 0..4 {
             let config = SplitConfig {
@@ -730,6 +749,8 @@ fn fused_voxeliser_matches_the_reference_on_rendered_frames() {
     let frames = episode.episode.frame_count();
     for k in [0, frames / 2, frames - 1] {
         let frame = episode.episode.frame(episode.camera, k).unwrap();
+        assert_eq!(frame.episode, "task_0004_user_0001_scene_0001_cfg_0001");
+        assert_eq!(frame.embodiment, alignsim::Embodiment::Robot);
         let intrinsics = frame.intrinsics.unwrap();
         let view = DepthView {
             intrinsics: &intrinsics,

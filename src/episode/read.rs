@@ -14,6 +14,7 @@ use super::trace_io::trace_from_value;
 use crate::camera::Intrinsics;
 use crate::npy::{self, Value};
 use crate::phase::Phase;
+use crate::scene::Embodiment;
 use crate::sim::Trace;
 
 /// A folder of episodes (one RH20T configuration folder).
@@ -105,6 +106,11 @@ impl CameraStream {
 /// One decoded frame of one camera.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Frame {
+    /// The episode folder's name it came from, and its embodiment.
+    pub episode: String,
+    pub embodiment: Embodiment,
+    /// Serial of the camera.
+    pub camera: String,
     pub timestamp_ms: u64,
     pub label: Option<Phase>,
     pub width: u32,
@@ -459,6 +465,17 @@ impl Episode {
             Vec::new()
         };
         Ok(Frame {
+            episode: self
+                .dir
+                .file_name()
+                .map(|n| n.to_string_lossy().to_string())
+                .unwrap_or_default(),
+            embodiment: if self.name.human {
+                Embodiment::Human
+            } else {
+                Embodiment::Robot
+            },
+            camera: stream.serial.clone(),
             timestamp_ms: *timestamp_ms,
             label: self.label_at(*timestamp_ms),
             width,

@@ -25,6 +25,17 @@ pub struct Intrinsics {
 }
 
 impl Intrinsics {
+    /// RH20T camera 104122061850 at 640x360, the upstream robot branch's camera
+    /// (reference.md section 1).
+    pub const RH20T_104122061850_640X360: Intrinsics = Intrinsics {
+        width: 640,
+        height: 360,
+        fx: 454.24841,
+        fy: 453.82758,
+        cx: 320.31549,
+        cy: 175.66505,
+    };
+
     /// The intrinsics a scene's camera entry states.
     pub fn from_spec(spec: &CameraSpec) -> Intrinsics {
         Intrinsics {
@@ -159,14 +170,7 @@ mod tests {
 
     #[test]
     fn back_projection_inverts_projection() {
-        let k = Intrinsics {
-            width: 640,
-            height: 360,
-            fx: 454.24841,
-            fy: 453.82758,
-            cx: 320.31549,
-            cy: 175.66505,
-        };
+        let k = Intrinsics::RH20T_104122061850_640X360;
         let point = Point3::new(0.12, -0.07, 0.93);
         let [u, v] = k.project(&point).unwrap();
         assert!((k.back_project(u, v, point.z) - point).norm() < 1e-12);

@@ -24,14 +24,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 fn paper_intrinsics() -> Intrinsics {
-    Intrinsics {
-        width: 640,
-        height: 360,
-        fx: 454.24841,
-        fy: 453.82758,
-        cx: 320.31549,
-        cy: 175.66505,
-    }
+    Intrinsics::RH20T_104122061850_640X360
 }
 
 /// Random depth (some 0, NaN and out of bounds) and colour.

@@ -183,129 +183,50 @@ fn backward_body(
     }
 }
 
-// The bodies compiled for the widest vector unit the CPU has (checked at run time), so the
-// axpy loops run 16 (AVX-512) or 8 (AVX2) lanes wide on a binary built for baseline x86-64.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn forward_avx512(
-    x: &[f32],
-    g: &[f32],
-    mask: &[f32],
-    c: usize,
-    q: usize,
-    y: &mut [f32],
-    max: &mut [f32],
-    sum: &mut [f32],
-) {
-    forward_body(x, g, mask, c, q, y, max, sum)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn forward_avx2(
-    x: &[f32],
-    g: &[f32],
-    mask: &[f32],
-    c: usize,
-    q: usize,
-    y: &mut [f32],
-    max: &mut [f32],
-    sum: &mut [f32],
-) {
-    forward_body(x, g, mask, c, q, y, max, sum)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn backward_avx512(
-    x: &[f32],
-    g: &[f32],
-    mask: &[f32],
-    c: usize,
-    q: usize,
-    y: &[f32],
-    dy: &[f32],
-    max: &[f32],
-    sum: &[f32],
-    dg: &mut [f32],
-) {
-    backward_body(x, g, mask, c, q, y, dy, max, sum, dg)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn backward_avx2(
-    x: &[f32],
-    g: &[f32],
-    mask: &[f32],
-    c: usize,
-    q: usize,
-    y: &[f32],
-    dy: &[f32],
-    max: &[f32],
-    sum: &[f32],
-    dg: &mut [f32],
-) {
-    backward_body(x, g, mask, c, q, y, dy, max, sum, dg)
-}
-
-#[allow(clippy::too_many_arguments)]
-fn forward_sample(
-    x: &[f32],
-    g: &[f32],
-    mask: &[f32],
-    c: usize,
-    q: usize,
-    y: &mut [f32],
-    max: &mut [f32],
-    sum: &mut [f32],
-) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports the features the function is compiled for.
-            return unsafe { forward_avx512(x, g, mask, c, q, y, max, sum) };
+/// Defines `$name`, which runs `$body` compiled for the widest vector unit the CPU has
+/// (AVX-512, else AVX2 + FMA, checked at run time), so the axpy loops run 16 or 8 lanes wide in
+/// a binary built for baseline x86-64.
+macro_rules! widest_simd {
+    ($name:ident => $body:ident($($arg:ident: $ty:ty),* $(,)?)) => {
+        #[allow(clippy::too_many_arguments)]
+        fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn avx512($($arg: $ty),*) {
+                    $body($($arg),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn avx2($($arg: $ty),*) {
+                    $body($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU supports the features `avx512` is compiled for.
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
+                    // SAFETY: as above, for `avx2`.
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            $body($($arg),*)
         }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: as above.
-            return unsafe { forward_avx2(x, g, mask, c, q, y, max, sum) };
-        }
-    }
-    forward_body(x, g, mask, c, q, y, max, sum)
+    };
 }
 
-#[allow(clippy::too_many_arguments)]
-fn backward_sample(
-    x: &[f32],
-    g: &[f32],
-    mask: &[f32],
-    c: usize,
-    q: usize,
-    y: &[f32],
-    dy: &[f32],
-    max: &[f32],
-    sum: &[f32],
-    dg: &mut [f32],
-) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports the features the function is compiled for.
-            return unsafe { backward_avx512(x, g, mask, c, q, y, dy, max, sum, dg) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: as above.
-            return unsafe { backward_avx2(x, g, mask, c, q, y, dy, max, sum, dg) };
-        }
-    }
-    backward_body(x, g, mask, c, q, y, dy, max, sum, dg)
-}
+widest_simd!(forward_sample => forward_body(
+    x: &[f32], g: &[f32], mask: &[f32], c: usize, q: usize,
+    y: &mut [f32], max: &mut [f32], sum: &mut [f32],
+));
+
+widest_simd!(backward_sample => backward_body(
+    x: &[f32], g: &[f32], mask: &[f32], c: usize, q: usize,
+    y: &[f32], dy: &[f32], max: &[f32], sum: &[f32], dg: &mut [f32],
+));
 
 /// e^x for x <= 0 (softmax after subtracting the maximum), to ~2 ulp, written so the compiler
 /// vectorises the loops that call it (std's `exp` is a libm call per element).

@@ -45,14 +45,7 @@ struct VoxelizeBench {
 /// (0.95-1.35 m) with a box standing on it, textured so colours vary per pixel; every pixel is
 /// inside the default bounds, the worst case for the voxeliser.
 pub fn synthetic_frame() -> (Intrinsics, Vec<u8>, Vec<f32>) {
-    let k = Intrinsics {
-        width: 640,
-        height: 360,
-        fx: 454.24841,
-        fy: 453.82758,
-        cx: 320.31549,
-        cy: 175.66505,
-    };
+    let k = Intrinsics::RH20T_104122061850_640X360;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut depth = Vec::with_capacity(640 * 360);
     let mut color = Vec::with_capacity(3 * 640 * 360);

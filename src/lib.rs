@@ -8,9 +8,16 @@
 //! - [`demo`]: one demonstration end to end (layout, script, physics, labels, outcome).
 //! - [`render`] (feature `render`): headless wgpu RGB + metric depth of demonstrations.
 //! - [`episode`] (on-disk RH20T layout: writer, reader, manifest) over [`npy`] (the pickle/npy
-//!   codec, vocabulary level).
-//! - [`generate`]: the parallel, resumable generator (demo -> render -> episode files).
+//!   codec), [`rgbd`] (the RGB-D image buffer) and [`fsio`] (atomic writes), vocabulary level.
+//! - [`generate`] (feature `render`): the parallel, resumable generator (demo -> render ->
+//!   episode files).
+//! - [`geometry`]: back-projection and PerAct voxel grids.
+//! - [`data`]: sample index, splits, samplers, parallel voxel batches, voxel cache.
+//! - [`model`]: candle models (the paper's Perceiver, its fused attention kernel), parameters,
+//!   checkpoints, Adam.
+//! - [`eval`], [`train`]: metrics and plots; training loops and run folders.
 //!
+//! The reader and everything from [`geometry`] down build without the `render` feature.
 //! [`camera`] (pinhole intrinsics and poses) sits with the vocabulary.
 //!
 //! The `alignsim` binary's command line lives in `src/cli/` and is not part of the library.

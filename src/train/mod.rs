@@ -67,7 +67,7 @@ pub fn inverse_frequency_weights(counts: &[usize]) -> Vec<f64> {
 }
 
 /// Class-weighted cross-entropy as PyTorch's `CrossEntropyLoss(weight=w)` with mean reduction:
-/// sum_i w[y_i] (-log p_i[y_i]) / sum_i w[y_i].
+/// `sum_i w[y_i] (-log p_i[y_i]) / sum_i w[y_i]`.
 pub fn weighted_cross_entropy(
     logits: &candle_core::Tensor,
     labels: &candle_core::Tensor,

@@ -57,20 +57,26 @@ struct RobotArgs {
     /// TOML file with [data], [split], [model], [inputs] and [train] tables; flags override it.
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Maximum epochs (default 150; with --resume, a larger value extends the run).
     #[arg(long)]
     epochs: Option<usize>,
     /// Seed of initialisation and sampling (the split has its own, [split] seed).
     #[arg(long)]
     seed: Option<u64>,
+    /// Samples per optimiser step (default 60, the paper's).
     #[arg(long)]
     batch_size: Option<usize>,
+    /// What a train/val/test split keeps together (default episode: a robot episode and its
+    /// human twin).
     #[arg(long, value_enum)]
     split_by: Option<SplitByChoice>,
+    /// uniform (default) or balanced (each draw picks a class uniformly first).
     #[arg(long, value_enum)]
     sampler: Option<SamplerChoice>,
     /// Draws per epoch (default: one pass over the training frames).
     #[arg(long)]
     samples_per_epoch: Option<usize>,
+    /// cpu (default) or cuda (needs a build with `--features cuda`).
     #[arg(long, value_enum)]
     device: Option<DeviceArg>,
     /// Continue a stopped run from its last finished epoch.
@@ -209,8 +215,10 @@ pub struct EvalArgs {
     /// data the run never saw, such as another scene).
     #[arg(long, value_enum, default_value = "test")]
     split: SplitChoice,
+    /// Print the evaluation as JSON on stdout.
     #[arg(long)]
     json: bool,
+    /// cpu or cuda (needs a build with `--features cuda`).
     #[arg(long, value_enum, default_value = "cpu")]
     device: DeviceArg,
     /// Voxel cache folder (as for `train robot --cache`).

@@ -892,3 +892,32 @@ fn first_file(dir: &Path) -> PathBuf {
     let p = paths.into_iter().next().unwrap();
     if p.is_dir() { first_file(&p) } else { p }
 }
+
+#[test]
+fn concurrent_writers_of_one_cache_entry_all_succeed() {
+    // Regression: two workers storing the same frame's entry at once used one temporary name,
+    // and the second rename failed ("No such file or directory").
+    use alignsim::data::cache::VoxelCache;
+    let dir = common::temp_dir("cache-race");
+    let root = dataset::fabricate(
+        &dir.join("data"),
+        &Spec {
+            episodes: 1,
+            frames: 2,
+            human: false,
+            users: vec![1],
+        },
+    );
+    let index = SampleIndex::build(std::slice::from_ref(&root), &IndexOptions::default()).unwrap();
+    let inputs = tiny_inputs();
+    let cache = VoxelCache::new(&dir.join("cache"), &inputs.voxels);
+    // Frames 0 and 1 are byte-identical (same class): 64 copies of them in one batch all write
+    // the same entry in parallel.
+    let samples: Vec<_> = (0..64).map(|i| index.samples[i % 2]).collect();
+    for _ in 0..5 {
+        std::fs::remove_dir_all(dir.join("cache")).ok();
+        let batch = inputs.batch_cached(&index, &samples, Some(&cache)).unwrap();
+        assert_eq!(batch, inputs.batch(&index, &samples).unwrap());
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -1,7 +1,9 @@
 //! An optional on-disk cache of voxelised frames, shared by runs. An entry's key is the SHA-256
 //! of the voxel configuration and of the colour and depth files' bytes, so a changed file or a
 //! changed grid never hits a stale entry. Entries hold occupied cells only (index channels and
-//! occupancy are implied), written through a temporary name and a rename.
+//! occupancy are implied), written through a temporary name unique to the writer and a rename:
+//! two workers voxelising the same frame at once (frame t of one sample is frame t - K of
+//! another) both succeed.
 //!
 //! Entry layout: `ASVX` magic, u32 cell count V, u32 occupied count n, then n records of u32
 //! linear cell index and 6 f32 means (x, y, z, r, g, b), little-endian.
@@ -117,6 +119,7 @@ impl VoxelCache {
         let parent = path.parent().expect("entries live in a subfolder");
         std::fs::create_dir_all(parent)
             .map_err(|e| DataError::Invalid(format!("cannot create {}: {e}", parent.display())))?;
-        crate::fsio::write_atomic(path, &bytes).map_err(|e| DataError::Invalid(e.to_string()))
+        crate::fsio::write_atomic_shared(path, &bytes)
+            .map_err(|e| DataError::Invalid(e.to_string()))
     }
 }

@@ -13,17 +13,7 @@ pub struct WriteError {
 
 /// Writes `bytes` to `path` through a temporary file in the same folder and a rename.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), WriteError> {
-    let error = |source| WriteError {
-        path: path.display().to_string(),
-        source,
-    };
-    let file_name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().to_string())
-        .unwrap_or_default();
-    let temporary = path.with_file_name(format!(".{file_name}.partial"));
-    std::fs::write(&temporary, bytes).map_err(error)?;
-    std::fs::rename(&temporary, path).map_err(error)
+    write_via(path, bytes, "")
 }
 
 /// [`write_atomic`] for files several writers may produce at once with the same content (cache
@@ -31,6 +21,12 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), WriteError> {
 pub fn write_atomic_shared(path: &Path, bytes: &[u8]) -> Result<(), WriteError> {
     use std::sync::atomic::{AtomicU64, Ordering};
     static NEXT: AtomicU64 = AtomicU64::new(0);
+    let unique = NEXT.fetch_add(1, Ordering::Relaxed);
+    write_via(path, bytes, &format!(".{}-{unique}", std::process::id()))
+}
+
+/// Writes through `.NAME{tag}.partial` beside `path`, then renames.
+fn write_via(path: &Path, bytes: &[u8], tag: &str) -> Result<(), WriteError> {
     let error = |source| WriteError {
         path: path.display().to_string(),
         source,
@@ -39,11 +35,7 @@ pub fn write_atomic_shared(path: &Path, bytes: &[u8]) -> Result<(), WriteError> 
         .file_name()
         .map(|n| n.to_string_lossy().to_string())
         .unwrap_or_default();
-    let unique = NEXT.fetch_add(1, Ordering::Relaxed);
-    let temporary = path.with_file_name(format!(
-        ".{file_name}.{}-{unique}.partial",
-        std::process::id()
-    ));
+    let temporary = path.with_file_name(format!(".{file_name}{tag}.partial"));
     std::fs::write(&temporary, bytes).map_err(error)?;
     std::fs::rename(&temporary, path).map_err(error)
 }

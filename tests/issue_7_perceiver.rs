@@ -207,7 +207,6 @@ fn adam_matches_pytorch_and_keeps_no_graph_between_steps() {
     for (name, tensor) in adam.state() {
         assert!(!tensor.track_op(), "{name} keeps a graph");
     }
-    assert!(!var.as_tensor().detach().track_op());
 }
 
 #[test]

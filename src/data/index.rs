@@ -1,7 +1,7 @@
 //! The sample index: every labelled frame of the chosen camera of every episode under one or
 //! more dataset roots, with where it came from.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
@@ -208,9 +208,5 @@ impl SampleIndex {
             counts[s.label.index()] += 1;
         }
         counts
-    }
-
-    pub fn root_of(&self, path: &Path) -> Option<usize> {
-        self.roots.iter().position(|r| r.path == path)
     }
 }

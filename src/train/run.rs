@@ -1,6 +1,6 @@
 //! The run folder's files (layout in the `train` module docs).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
@@ -65,10 +65,6 @@ pub struct RunState {
     pub finished: bool,
     pub stop_reason: Option<String>,
     pub history: Vec<EpochMetrics>,
-}
-
-pub fn path(run: &Path, file: &str) -> PathBuf {
-    run.join(file)
 }
 
 pub fn write_json<T: Serialize>(run: &Path, file: &str, value: &T) -> Result<(), TrainError> {

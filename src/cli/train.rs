@@ -9,10 +9,11 @@ use clap::{Args, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use alignsim::data::{SamplerKind, SplitBy, SplitName};
-use alignsim::eval::{Evaluation, plots, predict_robot};
+use alignsim::eval::{Evaluation, plots, predict_robot, predict_sequence};
 use alignsim::model::DeviceChoice;
 use alignsim::phase::Phase;
 use alignsim::train::robot::{RobotRequest, load_robot_model, robot_index};
+use alignsim::train::sequence::load_sequence_model;
 use alignsim::train::{Progress, RobotConfig, run};
 
 #[derive(Args)]
@@ -169,6 +170,26 @@ fn train_robot(args: &RobotArgs) -> anyhow::Result<ExitCode> {
         Progress::Validating { batch, batches } => {
             bar.set_message(format!("validating {batch}/{batches}"));
         }
+        Progress::Features { batch, batches } => {
+            if terminal {
+                if batch == 1 {
+                    bar.set_draw_target(indicatif::ProgressDrawTarget::stderr());
+                    bar.set_style(
+                        ProgressStyle::with_template(
+                            "frame features {bar:30} {pos}/{len} batches  {elapsed_precise}",
+                        )
+                        .expect("valid template"),
+                    );
+                    bar.set_length(batches as u64);
+                }
+                bar.set_position(batch as u64);
+                if batch == batches {
+                    bar.finish_and_clear();
+                }
+            } else if batch == batches || (batch * 10 / batches) != ((batch - 1) * 10 / batches) {
+                eprintln!("frame features: {batch}/{batches} batches");
+            }
+        }
         Progress::EpochEnd(m) => {
             bar.finish_and_clear();
             eprintln!(
@@ -224,6 +245,10 @@ pub struct EvalArgs {
     /// Voxel cache folder (as for `train robot --cache`).
     #[arg(long)]
     cache: Option<PathBuf>,
+    /// Also write every frame's prediction as CSV (episode, frame, label, predicted, one
+    /// probability column per class).
+    #[arg(long, value_name = "FILE")]
+    predictions: Option<PathBuf>,
 }
 
 #[derive(serde::Serialize)]
@@ -241,7 +266,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         DeviceArg::Cuda => DeviceChoice::Cuda,
     };
     let device = device_choice.device()?;
-    let (run_config, model) = load_robot_model(&args.run, &device)?;
+    let run_config: alignsim::train::RunConfig = run::read_json(&args.run, run::CONFIG_FILE)?;
     let data: Vec<PathBuf> = if args.data.is_empty() {
         run_config.data.iter().map(|r| r.path.clone()).collect()
     } else {
@@ -275,22 +300,37 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
     } else {
         ProgressBar::hidden()
     };
-    let probs = predict_robot(
-        &model,
-        &run_config.robot.inputs,
-        &index,
-        &samples,
-        run_config.robot.train.batch_size,
-        device_choice.training_path(),
-        args.cache
-            .as_ref()
-            .map(|dir| alignsim::data::cache::VoxelCache::new(dir, &run_config.robot.inputs.voxels))
-            .as_ref(),
-        |b, n| {
-            bar.set_length(n as u64);
-            bar.set_position(b as u64);
-        },
-    )?;
+    let on_batch = |b: usize, n: usize| {
+        bar.set_length(n as u64);
+        bar.set_position(b as u64);
+    };
+    let probs = if run_config.sequence.is_some() {
+        let (frames, head) = load_sequence_model(&args.run, &run_config, &device)?;
+        let features = frames.features(&index, &samples, args.cache.as_deref(), on_batch)?;
+        predict_sequence(
+            &head,
+            &features,
+            &samples,
+            run_config.robot.train.batch_size,
+        )?
+    } else {
+        let (_, model) = load_robot_model(&args.run, &device)?;
+        predict_robot(
+            &model,
+            &run_config.robot.inputs,
+            &index,
+            &samples,
+            run_config.robot.train.batch_size,
+            device_choice.training_path(),
+            args.cache
+                .as_ref()
+                .map(|dir| {
+                    alignsim::data::cache::VoxelCache::new(dir, &run_config.robot.inputs.voxels)
+                })
+                .as_ref(),
+            on_batch,
+        )?
+    };
     bar.finish_and_clear();
     let labels: Vec<Phase> = samples.iter().map(|s| s.label).collect();
     let evaluation = Evaluation::new(&labels, &probs, &run_config.class_weights);
@@ -316,6 +356,9 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         episodes: episodes.len(),
         evaluation: &evaluation,
     };
+    if let Some(path) = &args.predictions {
+        alignsim::fsio::write_atomic(path, predictions_csv(&index, &samples, &probs).as_bytes())?;
+    }
     let json = serde_json::to_string_pretty(&report)?;
     alignsim::fsio::write_atomic(
         &args.run.join(format!("eval_{split_name}.json")),
@@ -339,4 +382,37 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         println!("plots in {}", plots_dir.display());
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// One CSV row per frame: where it came from, its label, the argmax and the probabilities.
+fn predictions_csv(
+    index: &alignsim::data::SampleIndex,
+    samples: &[alignsim::data::Sample],
+    probs: &[[f32; Phase::COUNT]],
+) -> String {
+    use std::fmt::Write;
+    let mut out = String::from("root,episode,frame,label,predicted");
+    for phase in Phase::ALL {
+        write!(out, ",p_{}", phase.name()).expect("write to String");
+    }
+    out.push('\n');
+    for (sample, p) in samples.iter().zip(probs) {
+        let episode = &index.episodes[sample.episode as usize];
+        let predicted = alignsim::eval::metrics::argmax(p);
+        write!(
+            out,
+            "{},{},{},{},{}",
+            episode.root,
+            episode.name,
+            sample.frame,
+            sample.label.name(),
+            Phase::ALL[predicted].name()
+        )
+        .expect("write to String");
+        for v in p {
+            write!(out, ",{v:.5}").expect("write to String");
+        }
+        out.push('\n');
+    }
+    out
 }

@@ -70,6 +70,34 @@ pub struct VoxelBatch {
     pub mask: Option<Vec<f32>>,
 }
 
+/// The bytes of a frame's colour and depth files (what cache keys hash).
+fn frame_bytes(
+    index: &SampleIndex,
+    episode: u32,
+    frame: usize,
+) -> Result<(Vec<u8>, Vec<u8>), DataError> {
+    let e = &index.episodes[episode as usize];
+    let stream = &e.episode.cameras[e.camera];
+    let (ts, color_path) = &stream.color[frame];
+    let depth_path = stream
+        .depth
+        .binary_search_by_key(ts, |(t, _)| *t)
+        .map(|i| stream.depth[i].1.clone())
+        .map_err(|_| DataError::Frame {
+            episode: e.episode.dir.display().to_string(),
+            frame,
+            message: format!("no depth image at timestamp {ts}"),
+        })?;
+    let read = |p: &std::path::Path| {
+        std::fs::read(p).map_err(|err| DataError::Frame {
+            episode: e.episode.dir.display().to_string(),
+            frame,
+            message: format!("cannot read {}: {err}", p.display()),
+        })
+    };
+    Ok((read(color_path)?, read(&depth_path)?))
+}
+
 fn voxelize_frame(
     index: &SampleIndex,
     voxelizer: &mut Voxelizer,
@@ -81,21 +109,8 @@ fn voxelize_frame(
     let e = &index.episodes[episode as usize];
     let entry = match cache {
         Some(cache) => {
-            let stream = &e.episode.cameras[e.camera];
-            let (ts, color_path) = &stream.color[frame];
-            let depth_path = stream
-                .depth
-                .binary_search_by_key(ts, |(t, _)| *t)
-                .map(|i| stream.depth[i].1.clone())
-                .unwrap_or_default();
-            let read = |p: &std::path::Path| {
-                std::fs::read(p).map_err(|err| DataError::Frame {
-                    episode: e.episode.dir.display().to_string(),
-                    frame,
-                    message: format!("cannot read {}: {err}", p.display()),
-                })
-            };
-            let entry = cache.entry(&read(color_path)?, &read(&depth_path)?);
+            let (color, depth) = frame_bytes(index, episode, frame)?;
+            let entry = cache.entry(&color, &depth);
             if cache.load(&entry, voxelizer.config(), out)? {
                 return Ok(());
             }
@@ -138,6 +153,29 @@ fn voxelize_frame(
 }
 
 impl RobotInputs {
+    /// SHA-256 of every file a sample's input is computed from (its colour and depth images,
+    /// and for the motion input those of the earlier frame too): a feature cache key that
+    /// changes whenever the input could.
+    pub fn frame_digest(
+        &self,
+        index: &SampleIndex,
+        sample: &Sample,
+    ) -> Result<[u8; 32], DataError> {
+        use sha2::{Digest, Sha256};
+        let frame = sample.frame as usize;
+        let mut frames = vec![frame];
+        if let RobotInput::Motion { frames_back } = self.input {
+            frames.push(frame.saturating_sub(frames_back));
+        }
+        let mut hasher = Sha256::new();
+        for f in frames {
+            let (color, depth) = frame_bytes(index, sample.episode, f)?;
+            hasher.update(Sha256::digest(&color));
+            hasher.update(Sha256::digest(&depth));
+        }
+        Ok(hasher.finalize().into())
+    }
+
     /// Decodes and voxelises `samples` in parallel into one batch.
     pub fn batch(&self, index: &SampleIndex, samples: &[Sample]) -> Result<VoxelBatch, DataError> {
         self.batch_cached(index, samples, None)

@@ -1,10 +1,12 @@
 //! From episodes on disk to model inputs: the sample index over one or many dataset roots
 //! ([`index`]), splits that never cut an episode pair ([`split`]), samplers ([`sampler`]) and
 //! parallel batch decoding into voxel tokens ([`batch`]). Everything is deterministic given its
-//! seed. [`cache`] optionally keeps voxelised frames on disk across runs.
+//! seed. [`cache`] optionally keeps voxelised frames on disk across runs; [`features`] keeps a
+//! frozen frame model's per-frame features and batches them as sequences.
 
 pub mod batch;
 pub mod cache;
+pub mod features;
 pub mod index;
 pub mod sampler;
 pub mod split;

@@ -1,4 +1,6 @@
-//! Evaluation: predictions of a trained model over a split ([`predict_robot`]), the metrics the
+//! Evaluation: predictions of a trained model over a split ([`predict_robot`]; a frozen frame
+//! model's features, [`robot_features`], and a sequence head over them, [`predict_sequence`]),
+//! the metrics the
 //! issue names ([`metrics::Evaluation`]) and readable PNG plots ([`plots`]).
 
 pub mod metrics;
@@ -9,8 +11,9 @@ pub use metrics::Evaluation;
 use candle_core::Tensor;
 
 use crate::data::cache::VoxelCache;
+use crate::data::features::{FeatureCache, SequenceBatch, sequences};
 use crate::data::{RobotInputs, Sample, SampleIndex};
-use crate::model::{AttentionPath, ModelError, Perceiver};
+use crate::model::{AttentionPath, ModelError, Perceiver, SequenceHead};
 use crate::phase::Phase;
 
 /// Softmax probabilities (canonical class order) of every sample, in `samples` order.
@@ -47,6 +50,107 @@ pub fn predict_robot(
             out.push(p);
         }
         on_batch(b + 1, batches);
+    }
+    Ok(out)
+}
+
+/// The frozen frame model's features (row-major, `samples.len()` x width) of every sample,
+/// read from `features` where it holds them and stored there otherwise.
+#[allow(clippy::too_many_arguments)]
+pub fn robot_features(
+    model: &Perceiver,
+    inputs: &RobotInputs,
+    index: &SampleIndex,
+    samples: &[Sample],
+    batch_size: usize,
+    path: AttentionPath,
+    cache: Option<&VoxelCache>,
+    features: Option<&FeatureCache>,
+    mut on_batch: impl FnMut(usize, usize),
+) -> Result<Vec<f32>, crate::train::TrainError> {
+    use rayon::prelude::*;
+    let device = model.params.get("latents").device().clone();
+    let width = model.config.width;
+    let mut out = vec![0.0f32; samples.len() * width];
+    let positions: Vec<usize> = (0..samples.len()).collect();
+    let batches = samples.len().div_ceil(batch_size.max(1));
+    for (b, chunk) in positions.chunks(batch_size.max(1)).enumerate() {
+        let entries: Vec<Option<std::path::PathBuf>> = match features {
+            Some(fc) => chunk
+                .par_iter()
+                .map(|&i| {
+                    inputs
+                        .frame_digest(index, &samples[i])
+                        .map(|d| Some(fc.entry(&d)))
+                })
+                .collect::<Result<_, _>>()?,
+            None => vec![None; chunk.len()],
+        };
+        let mut missing = Vec::new();
+        for (k, &i) in chunk.iter().enumerate() {
+            if let (Some(fc), Some(entry)) = (features, &entries[k])
+                && let Some(v) = fc.load(entry, width)?
+            {
+                out[i * width..(i + 1) * width].copy_from_slice(&v);
+                continue;
+            }
+            missing.push(k);
+        }
+        if !missing.is_empty() {
+            let wanted: Vec<Sample> = missing.iter().map(|&k| samples[chunk[k]]).collect();
+            let batch = inputs.batch_cached(index, &wanted, cache)?;
+            let mask = crate::train::robot::batch_mask(&batch, &device)?;
+            let tokens = Tensor::from_vec(
+                batch.values,
+                (batch.batch, batch.tokens, batch.channels),
+                &device,
+            )
+            .map_err(ModelError::from)?;
+            let rows = model
+                .features(&tokens, mask.as_ref(), path)?
+                .to_vec2::<f32>()
+                .map_err(ModelError::from)?;
+            for (row, &k) in rows.iter().zip(&missing) {
+                let i = chunk[k];
+                out[i * width..(i + 1) * width].copy_from_slice(row);
+                if let (Some(fc), Some(entry)) = (features, &entries[k]) {
+                    fc.store(entry, row)?;
+                }
+            }
+        }
+        on_batch(b + 1, batches);
+    }
+    Ok(out)
+}
+
+/// Softmax probabilities of a sequence head over whole episodes, in `samples` order;
+/// `features` is row-major (`samples.len()` x head input), aligned with `samples`.
+pub fn predict_sequence(
+    head: &SequenceHead,
+    features: &[f32],
+    samples: &[Sample],
+    batch_size: usize,
+) -> Result<Vec<[f32; Phase::COUNT]>, crate::train::TrainError> {
+    let device = head.params.get("head.4.bias").device().clone();
+    let dim = head.config.input;
+    let mut out = vec![[0.0f32; Phase::COUNT]; samples.len()];
+    let sequences = sequences(samples, None);
+    for group in sequences.chunks(batch_size.max(1)) {
+        let refs: Vec<&[usize]> = group.iter().map(Vec::as_slice).collect();
+        let batch = SequenceBatch::new(features, dim, samples, &refs);
+        let x = Tensor::from_vec(batch.features, (batch.batch, batch.steps, dim), &device)
+            .map_err(ModelError::from)?;
+        let mask = Tensor::from_vec(batch.mask, (batch.batch, batch.steps), &device)
+            .map_err(ModelError::from)?;
+        let logits = head.forward(&x, &mask, None)?;
+        let probs = candle_nn::ops::softmax(&logits, 2)
+            .and_then(|p| p.to_vec3::<f32>())
+            .map_err(ModelError::from)?;
+        for (seq, rows) in refs.iter().zip(&probs) {
+            for (&i, row) in seq.iter().zip(rows) {
+                out[i].copy_from_slice(&row[..Phase::COUNT]);
+            }
+        }
     }
     Ok(out)
 }

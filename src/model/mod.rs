@@ -1,5 +1,6 @@
 //! candle models of the two branches: the robot branch's Perceiver over voxel tokens
-//! ([`perceiver`], with its fused attention kernel in [`affine_attention`]), named parameters and
+//! ([`perceiver`], with its fused attention kernel in [`affine_attention`]), the LSTM sequence
+//! head over frozen per-frame features ([`sequence`]), named parameters and
 //! checkpoints ([`params`]), the optimiser ([`adam`]), and device selection. Models take tensors
 //! and return logits; batches come from `data`, losses and loops live in `train`.
 //!
@@ -8,14 +9,20 @@
 //! models call `candle_nn::ops::softmax` and the tests check that every parameter gets a
 //! gradient.
 
+#[macro_use]
+mod simd;
+
 pub mod adam;
 pub mod affine_attention;
+pub mod lstm_scan;
 pub mod params;
 pub mod perceiver;
+pub mod sequence;
 
 pub use adam::{Adam, AdamConfig};
 pub use params::{Init, Params};
 pub use perceiver::{AttentionPath, Perceiver, PerceiverConfig};
+pub use sequence::{RecurrencePath, SequenceHead, SequenceHeadConfig};
 
 use candle_core::Device;
 

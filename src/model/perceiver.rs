@@ -180,6 +180,24 @@ impl Perceiver {
         mask: Option<&Tensor>,
         path: AttentionPath,
     ) -> Result<Tensor, ModelError> {
+        let pooled = self.features(tokens, mask, path)?;
+        let hidden = pooled
+            .broadcast_matmul(&self.params.get("head.0.weight").t()?)?
+            .broadcast_add(self.params.get("head.0.bias"))?
+            .relu()?;
+        Ok(hidden
+            .broadcast_matmul(&self.params.get("head.2.weight").t()?)?
+            .broadcast_add(self.params.get("head.2.bias"))?)
+    }
+
+    /// The latent-mean attention output (B, width) that the classifier head reads: the
+    /// per-frame features a sequence head consumes.
+    pub fn features(
+        &self,
+        tokens: &Tensor,
+        mask: Option<&Tensor>,
+        path: AttentionPath,
+    ) -> Result<Tensor, ModelError> {
         let (b, n, c) = tokens.dims3()?;
         if c != self.config.channels {
             return Err(ModelError::Input(format!(
@@ -201,13 +219,7 @@ impl Perceiver {
                 self.pooled_folded(tokens, mask, path == AttentionPath::Fused)?
             }
         };
-        let hidden = pooled
-            .broadcast_matmul(&self.params.get("head.0.weight").t()?)?
-            .broadcast_add(self.params.get("head.0.bias"))?
-            .relu()?;
-        Ok(hidden
-            .broadcast_matmul(&self.params.get("head.2.weight").t()?)?
-            .broadcast_add(self.params.get("head.2.bias"))?)
+        Ok(pooled)
     }
 
     /// The latent-mean attention output (B, width) the straightforward way.

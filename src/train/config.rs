@@ -1,14 +1,14 @@
 //! Training configuration: a TOML file (`--config FILE`) with every default stated, overridden
 //! by command-line flags, validated with errors that name the field.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
 use super::TrainError;
 use crate::data::index::IndexOptions;
 use crate::data::{RobotInputs, SamplerKind, SplitConfig};
-use crate::model::{AdamConfig, DeviceChoice, PerceiverConfig};
+use crate::model::{AdamConfig, DeviceChoice, PerceiverConfig, SequenceHeadConfig};
 
 /// The optimisation loop. Defaults are the paper's robot branch where it states them.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -54,6 +54,57 @@ impl Default for TrainSettings {
     }
 }
 
+/// The temporal sequence variant of the robot branch: an LSTM head over the frozen per-frame
+/// features of a trained robot run (its data options, split, model and inputs are reused, so
+/// the head never trains on episodes the frame model was tested on).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SequenceSettings {
+    /// The per-frame robot run (required).
+    pub frames_run: PathBuf,
+    /// LSTM hidden size. Default 128.
+    pub hidden: usize,
+    /// LSTM layers. Default 1.
+    pub layers: usize,
+    /// Also run the LSTM backwards (each frame sees the whole episode: offline labelling).
+    /// Default false (causal).
+    pub bidirectional: bool,
+    /// Head dropout. Default 0.7.
+    pub dropout: f64,
+    /// Train on windows of this many frames; `None` (default): whole episodes. Evaluation
+    /// always runs whole episodes.
+    pub window: Option<usize>,
+}
+
+impl Default for SequenceSettings {
+    fn default() -> SequenceSettings {
+        let head = SequenceHeadConfig::default();
+        SequenceSettings {
+            frames_run: PathBuf::new(),
+            hidden: head.hidden,
+            layers: head.layers,
+            bidirectional: head.bidirectional,
+            dropout: head.dropout,
+            window: None,
+        }
+    }
+}
+
+impl SequenceSettings {
+    /// The head's configuration for frame features of `input` values.
+    pub fn head(&self, input: usize, classes: usize) -> SequenceHeadConfig {
+        SequenceHeadConfig {
+            input,
+            hidden: self.hidden,
+            layers: self.layers,
+            bidirectional: self.bidirectional,
+            dropout: self.dropout,
+            classes,
+            ..SequenceHeadConfig::default()
+        }
+    }
+}
+
 /// Everything a robot-branch run needs besides the data roots.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -63,6 +114,9 @@ pub struct RobotConfig {
     pub model: PerceiverConfig,
     pub inputs: RobotInputs,
     pub train: TrainSettings,
+    /// Present: train the temporal sequence head over the frames of `sequence.frames_run`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sequence: Option<SequenceSettings>,
 }
 
 impl RobotConfig {
@@ -85,6 +139,11 @@ impl RobotConfig {
             .validate()
             .map_err(|e| TrainError::Config(format!("inputs.voxels: {e}")))?;
         let t = &self.train;
+        let bad_top = |field: &str, value: &str, expected: &str| {
+            Err(TrainError::Config(format!(
+                "{field} = {value}: expected {expected}"
+            )))
+        };
         let bad = |field: &str, value: String, expected: &str| {
             Err(TrainError::Config(format!(
                 "train.{field} = {value}: expected {expected}"
@@ -112,6 +171,35 @@ impl RobotConfig {
                 t.plateau_factor.to_string(),
                 "a factor in (0, 1]",
             );
+        }
+        if let Some(sq) = &self.sequence {
+            if sq.frames_run.as_os_str().is_empty() {
+                return Err(TrainError::Config(
+                    "sequence.frames_run: required (the per-frame robot run whose features the \
+                     head reads)"
+                        .into(),
+                ));
+            }
+            if sq.window == Some(0) {
+                return bad_top("sequence.window", "0", "at least 1 frame (or absent)");
+            }
+            sq.head(self.model.width, self.model.classes)
+                .validate()
+                .map_err(|e| TrainError::Config(e.to_string()))?;
+            if t.sampler != crate::data::SamplerKind::Uniform {
+                return bad(
+                    "sampler",
+                    "balanced".into(),
+                    "uniform (the sequence head trains on whole episodes)",
+                );
+            }
+            if t.samples_per_epoch.is_some() {
+                return bad(
+                    "samples_per_epoch",
+                    format!("{:?}", t.samples_per_epoch),
+                    "absent (an epoch of the sequence head is one pass over the episodes)",
+                );
+            }
         }
         if let crate::data::RobotInput::Motion { frames_back: 0 } = self.inputs.input {
             return Err(TrainError::Config(

@@ -17,8 +17,10 @@
 //! random.
 
 pub mod config;
+pub mod epochs;
 pub mod robot;
 pub mod run;
+pub mod sequence;
 
 pub use config::{RobotConfig, TrainSettings};
 pub use robot::{Progress, train_robot};

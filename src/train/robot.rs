@@ -1,13 +1,13 @@
 //! Training the robot branch (Perceiver over voxel tokens): class-weighted cross-entropy, Adam,
 //! reduce-on-plateau, early stopping that keeps the best checkpoint, resumable at every epoch.
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 
 use super::config::RobotConfig;
+use super::epochs::{self, run_error};
 use super::run::{self, EpochMetrics, RunConfig, RunState};
 use super::{TrainError, inverse_frequency_weights, weighted_cross_entropy};
 use crate::data::cache::VoxelCache;
@@ -15,7 +15,6 @@ use crate::data::index::IndexOptions;
 use crate::data::sampler::epoch_order;
 use crate::data::{Sample, SampleIndex, Split, SplitName};
 use crate::eval::{Evaluation, predict_robot};
-use crate::model::params::{read_tensors, save_tensors};
 use crate::model::{Adam, ModelError, Perceiver};
 use crate::phase::Phase;
 use crate::scene::Embodiment;
@@ -38,6 +37,11 @@ pub enum Progress {
         batch: usize,
         batches: usize,
     },
+    /// Frame features computed (or read from the cache) so far.
+    Features {
+        batch: usize,
+        batches: usize,
+    },
     EpochEnd(EpochMetrics),
 }
 
@@ -50,13 +54,6 @@ pub struct RobotRequest {
     /// Folder of the voxel cache shared by runs (`None`: voxelise every time). Results do not
     /// depend on it.
     pub cache_dir: Option<PathBuf>,
-}
-
-fn run_error(run: &Path, message: impl Into<String>) -> TrainError {
-    TrainError::Run {
-        path: run.display().to_string(),
-        message: message.into(),
-    }
 }
 
 /// The index of robot episodes of the run's data.
@@ -78,42 +75,23 @@ pub fn spaced(samples: &[Sample], max: Option<usize>) -> Vec<Sample> {
     }
 }
 
-fn checkpoint_name(epoch: usize) -> String {
-    format!("{}/epoch-{epoch:04}.safetensors", run::CHECKPOINT_DIR)
-}
-
 /// Trains (or resumes) a run; returns its final state.
 pub fn train_robot(
     request: &RobotRequest,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<RunState, TrainError> {
+    let resuming_sequence = request.resume
+        && request.out.join(run::STATE_FILE).exists()
+        && run::read_json::<RunConfig>(&request.out, run::CONFIG_FILE)?
+            .sequence
+            .is_some();
+    if request.config.sequence.is_some() || resuming_sequence {
+        return super::sequence::train_robot_sequence(request, progress);
+    }
     let out = &request.out;
-    let resuming = request.resume && out.join(run::STATE_FILE).exists();
-    let (run_config, split, mut state) = if resuming {
-        let run_config: RunConfig = run::read_json(out, run::CONFIG_FILE)?;
-        let split: Split = run::read_json(out, run::SPLIT_FILE)?;
-        let state: RunState = run::read_json(out, run::STATE_FILE)?;
-        if run_config.branch != "robot" {
-            return Err(run_error(
-                out,
-                format!("is a {} run, not a robot run", run_config.branch),
-            ));
-        }
-        (Some(run_config), Some(split), Some(state))
-    } else {
-        if out.exists()
-            && std::fs::read_dir(out)
-                .map_err(|e| run_error(out, e.to_string()))?
-                .next()
-                .is_some()
-            && !request.resume
-        {
-            return Err(run_error(
-                out,
-                "already holds files; pass --resume to continue that run or choose another --out",
-            ));
-        }
-        (None, None, None)
+    let (run_config, split, mut state) = match epochs::open(out, request.resume, "robot")? {
+        Some((rc, split, state)) => (Some(rc), Some(split), Some(state)),
+        None => (None, None, None),
     };
     let mut config = match &run_config {
         Some(rc) => {
@@ -177,6 +155,7 @@ pub fn train_robot(
                 class_weights: class_weights.clone(),
                 train_class_counts: counts.to_vec(),
                 parameters: model.params.count(),
+                sequence: None,
             };
             run::write_json(out, run::SPLIT_FILE, &split)?;
             run::write_json(out, run::CONFIG_FILE, &rc)?;
@@ -185,29 +164,14 @@ pub fn train_robot(
     };
     let mut state = match state.take() {
         Some(s) => {
-            let tensors = read_tensors(&out.join(&s.checkpoint), &device)?;
-            let (params, moments) = split_checkpoint(&tensors);
-            model.params.load_from(&params, &s.checkpoint)?;
-            adam.load_state(&moments, s.adam_step, s.lr, &s.checkpoint)?;
+            epochs::restore(out, &s, &model.params, &mut adam)?;
             progress(Progress::Info(format!(
                 "resuming after epoch {}",
                 s.epochs_done
             )));
             s
         }
-        None => RunState {
-            epochs_done: 0,
-            checkpoint: String::new(),
-            adam_step: 0,
-            lr: config.train.optimizer.lr,
-            best_val_loss: f64::INFINITY,
-            best_epoch: 0,
-            plateau_bad_epochs: 0,
-            plateau_best: f64::INFINITY,
-            finished: false,
-            stop_reason: None,
-            history: Vec::new(),
-        },
+        None => RunState::fresh(config.train.optimizer.lr),
     };
     if state.finished && state.epochs_done >= config.train.epochs {
         return Ok(state);
@@ -267,18 +231,7 @@ pub fn train_robot(
             let logits = model.forward(&tokens, mask.as_ref(), path)?;
             let loss = weighted_cross_entropy(&logits, &labels, &weights)?;
             let loss_value = f64::from(loss.to_scalar::<f32>()?);
-            if !loss_value.is_finite() {
-                return Err(TrainError::Diverged {
-                    epoch,
-                    batch: b + 1,
-                    loss: loss_value,
-                    checkpoint: if state.checkpoint.is_empty() {
-                        "none (first epoch)".into()
-                    } else {
-                        out.join(&state.checkpoint).display().to_string()
-                    },
-                });
-            }
+            epochs::check_finite(out, &state, epoch, b + 1, loss_value)?;
             let grads = loss.backward()?;
             adam.step(&grads)?;
             let predicted = logits.argmax(1)?.to_vec1::<u32>()?;
@@ -307,69 +260,21 @@ pub fn train_robot(
         )?;
         let labels: Vec<Phase> = val_samples.iter().map(|s| s.label).collect();
         let val = Evaluation::new(&labels, &probs, &class_weights);
-        let improved = val.loss < state.best_val_loss;
-        if improved {
-            state.best_val_loss = val.loss;
-            state.best_epoch = epoch;
-            model.params.save(&out.join(run::MODEL_FILE))?;
-        }
-        let metrics = EpochMetrics {
-            epoch,
-            train_loss: loss_sum / seen.max(1) as f64,
-            train_accuracy: correct as f64 / seen.max(1) as f64,
-            val_loss: val.loss,
-            val_accuracy: val.frame_accuracy,
-            val_macro_accuracy: val.macro_accuracy,
-            lr: adam.lr,
-            train_samples: seen,
-            val_samples: val.frames,
-            best: improved,
-            seconds: started.elapsed().as_secs_f64(),
-        };
-        // Reduce-on-plateau as PyTorch's default (relative threshold 1e-4).
-        if val.loss < state.plateau_best * (1.0 - 1e-4) {
-            state.plateau_best = val.loss;
-            state.plateau_bad_epochs = 0;
-        } else {
-            state.plateau_bad_epochs += 1;
-            if state.plateau_bad_epochs > t.plateau_patience {
-                adam.lr *= t.plateau_factor;
-                state.plateau_bad_epochs = 0;
-            }
-        }
-        // Checkpoint, then the state naming it, then drop the older checkpoint.
-        let name = checkpoint_name(epoch);
-        let mut tensors = BTreeMap::new();
-        for (k, v) in model.params.tensors() {
-            tensors.insert(format!("param.{k}"), v);
-        }
-        tensors.extend(adam.state());
-        save_tensors(&tensors, &out.join(&name))?;
-        let previous = std::mem::replace(&mut state.checkpoint, name);
-        state.epochs_done = epoch;
-        state.adam_step = adam.step;
-        state.lr = adam.lr;
-        state.history.push(metrics.clone());
-        let stop = if epoch - state.best_epoch >= t.early_stopping_patience {
-            Some(format!(
-                "early stopping: no better val loss for {} epochs (best: epoch {})",
-                t.early_stopping_patience, state.best_epoch
-            ))
-        } else if epoch == t.epochs {
-            Some(format!(
-                "finished {} epochs (best: epoch {})",
-                t.epochs, state.best_epoch
-            ))
-        } else {
-            None
-        };
-        state.finished = stop.is_some();
-        state.stop_reason = stop.clone();
-        run::write_json(out, run::STATE_FILE, &state)?;
-        if !previous.is_empty() && previous != state.checkpoint {
-            std::fs::remove_file(out.join(&previous)).ok();
-        }
-        run::write_metrics(out, &state.history)?;
+        let (metrics, stop) = epochs::finish(
+            out,
+            &mut state,
+            &model.params,
+            &mut adam,
+            t,
+            epochs::EpochResult {
+                epoch,
+                val: &val,
+                train_loss: loss_sum / seen.max(1) as f64,
+                train_accuracy: correct as f64 / seen.max(1) as f64,
+                train_samples: seen,
+                seconds: started.elapsed().as_secs_f64(),
+            },
+        )?;
         progress(Progress::EpochEnd(metrics));
         if let Some(reason) = stop {
             progress(Progress::Info(reason));
@@ -391,26 +296,6 @@ pub fn batch_mask(
         ),
         None => None,
     })
-}
-
-/// Splits a checkpoint's tensors into parameters (`param.` prefix removed) and optimiser
-/// moments.
-fn split_checkpoint(
-    tensors: &BTreeMap<String, Tensor>,
-) -> (BTreeMap<String, Tensor>, BTreeMap<String, Tensor>) {
-    let mut params = BTreeMap::new();
-    let mut moments = BTreeMap::new();
-    for (k, v) in tensors {
-        match k.strip_prefix("param.") {
-            Some(name) => {
-                params.insert(name.to_string(), v.clone());
-            }
-            None => {
-                moments.insert(k.clone(), v.clone());
-            }
-        }
-    }
-    (params, moments)
 }
 
 /// Loads a finished (or running) run's best model.

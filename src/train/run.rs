@@ -30,6 +30,17 @@ pub struct RunConfig {
     pub class_weights: Vec<f64>,
     pub train_class_counts: Vec<usize>,
     pub parameters: usize,
+    /// Sequence runs: the head's sizes and the hash of the frozen frame model it reads.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sequence: Option<SequenceRun>,
+}
+
+/// What a sequence run adds to `RUN/config.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SequenceRun {
+    pub head: crate::model::SequenceHeadConfig,
+    /// SHA-256 of the frames run's `model.safetensors` when the head was trained.
+    pub frames_model_sha256: String,
 }
 
 /// One line of `RUN/metrics.jsonl`.
@@ -65,6 +76,25 @@ pub struct RunState {
     pub finished: bool,
     pub stop_reason: Option<String>,
     pub history: Vec<EpochMetrics>,
+}
+
+impl RunState {
+    /// The state of a run before its first epoch.
+    pub fn fresh(lr: f64) -> RunState {
+        RunState {
+            epochs_done: 0,
+            checkpoint: String::new(),
+            adam_step: 0,
+            lr,
+            best_val_loss: f64::INFINITY,
+            best_epoch: 0,
+            plateau_bad_epochs: 0,
+            plateau_best: f64::INFINITY,
+            finished: false,
+            stop_reason: None,
+            history: Vec::new(),
+        }
+    }
 }
 
 pub fn write_json<T: Serialize>(run: &Path, file: &str, value: &T) -> Result<(), TrainError> {

@@ -1,0 +1,294 @@
+//! The fused recurrence of one LSTM layer direction, with its own backward (back-propagation
+//! through time), for the CPU. The stock-op recurrence costs ~20 small candle ops per time step
+//! forward and as many backward, each allocating, so a 340-step episode batch is dominated by
+//! op overhead; here a step is a handful of axpy loops per sequence.
+//!
+//! Inputs: `xw` (B, T, 4H), the input part of the gates for every step (x W_ih^T + b_ih + b_hh,
+//! computed by ordinary ops, so W_ih and the biases get their gradients from autograd);
+//! `w_hh` (4H, H); `mask` (B, T), 1 for a real step and 0 for padding. Output: hidden states
+//! (B, T, H). Gate order i, f, g, o (PyTorch's). A padded step leaves the state unchanged and
+//! outputs it; `reverse` runs from the last step to the first.
+//!
+//! Backward: the forward is recomputed per sequence keeping the gates and cell states, then for
+//! each real step, latest first, with dh = dout + carried dh and dc the carried dc:
+//! do = dh tanh(c), dc += dh o (1 - tanh(c)^2), di = dc g, df = dc c_prev, dg = dc i; the
+//! pre-activation gradients dz (sigmoid' or tanh') are d(xw) at that step, dW_hh += dz h_prev^T,
+//! and the carries become dh = W_hh^T dz, dc = dc f.
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
+use rayon::prelude::*;
+
+/// The op; shapes come from the inputs.
+pub struct LstmScan {
+    pub reverse: bool,
+}
+
+fn contiguous<'a>(
+    storage: &'a CpuStorage,
+    layout: &Layout,
+    what: &str,
+) -> candle_core::Result<&'a [f32]> {
+    let data = storage.as_slice::<f32>()?;
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => candle_core::bail!("lstm scan: {what} must be contiguous"),
+    }
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+fn steps(t: usize, reverse: bool) -> Box<dyn Iterator<Item = usize>> {
+    if reverse {
+        Box::new((0..t).rev())
+    } else {
+        Box::new(0..t)
+    }
+}
+
+/// Gates of one step: `z` starts as the input part and gets W_hh h added (as axpys along the
+/// 4H contiguous columns of W_hh^T), then the activations in place: z = [i, f, g, o].
+#[inline(always)]
+fn gates_body(z: &mut [f32], w_hh_t: &[f32], h_prev: &[f32]) {
+    let g4 = z.len();
+    for (k, &hk) in h_prev.iter().enumerate() {
+        if hk == 0.0 {
+            continue;
+        }
+        for (o, &w) in z.iter_mut().zip(&w_hh_t[k * g4..(k + 1) * g4]) {
+            *o += w * hk;
+        }
+    }
+}
+
+widest_simd!(gates => gates_body(z: &mut [f32], w_hh_t: &[f32], h_prev: &[f32]));
+
+/// dW_hh += dz h_prev^T and dh_prev = W_hh^T dz, as axpys along rows of W_hh (H contiguous).
+#[inline(always)]
+fn backward_body(dz: &[f32], w_hh: &[f32], h_prev: &[f32], dw: &mut [f32], dh_prev: &mut [f32]) {
+    let h = h_prev.len();
+    dh_prev.fill(0.0);
+    for (j, &d) in dz.iter().enumerate() {
+        if d == 0.0 {
+            continue;
+        }
+        let row = &w_hh[j * h..(j + 1) * h];
+        for (o, &w) in dh_prev.iter_mut().zip(row) {
+            *o += w * d;
+        }
+        for (o, &hp) in dw[j * h..(j + 1) * h].iter_mut().zip(h_prev) {
+            *o += d * hp;
+        }
+    }
+}
+
+widest_simd!(backward_step => backward_body(
+    dz: &[f32], w_hh: &[f32], h_prev: &[f32], dw: &mut [f32], dh_prev: &mut [f32],
+));
+
+fn activate(z: &mut [f32], h: usize) {
+    for v in &mut z[..2 * h] {
+        *v = sigmoid(*v);
+    }
+    for v in &mut z[2 * h..3 * h] {
+        *v = v.tanh();
+    }
+    for v in &mut z[3 * h..] {
+        *v = sigmoid(*v);
+    }
+}
+
+/// What the backward needs of one real step.
+struct Saved {
+    z: Vec<f32>,
+    c_prev: Vec<f32>,
+    tanh_c: Vec<f32>,
+    h_prev: Vec<f32>,
+}
+
+/// Runs one sequence forward; writes hidden states into `out` (T x H) and, when `saved` is
+/// given, keeps every real step's activations (indexed by step).
+fn run_sequence(
+    xw: &[f32],
+    w_hh_t: &[f32],
+    mask: &[f32],
+    h: usize,
+    reverse: bool,
+    out: &mut [f32],
+    mut saved: Option<&mut Vec<Option<Saved>>>,
+) {
+    let t = mask.len();
+    let mut hs = vec![0.0f32; h];
+    let mut cs = vec![0.0f32; h];
+    let mut z = vec![0.0f32; 4 * h];
+    for s in steps(t, reverse) {
+        if mask[s] > 0.0 {
+            z.copy_from_slice(&xw[s * 4 * h..(s + 1) * 4 * h]);
+            gates(&mut z, w_hh_t, &hs);
+            activate(&mut z, h);
+            let c_prev = cs.clone();
+            let h_prev = hs.clone();
+            let mut tanh_c = vec![0.0f32; h];
+            for k in 0..h {
+                cs[k] = z[h + k] * cs[k] + z[k] * z[2 * h + k];
+                tanh_c[k] = cs[k].tanh();
+                hs[k] = z[3 * h + k] * tanh_c[k];
+            }
+            if let Some(saved) = saved.as_deref_mut() {
+                saved[s] = Some(Saved {
+                    z: z.clone(),
+                    c_prev,
+                    tanh_c,
+                    h_prev,
+                });
+            }
+        }
+        out[s * h..(s + 1) * h].copy_from_slice(&hs);
+    }
+}
+
+fn transpose(w: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    let mut t = vec![0.0f32; w.len()];
+    for r in 0..rows {
+        for c in 0..cols {
+            t[c * rows + r] = w[r * cols + c];
+        }
+    }
+    t
+}
+
+impl CustomOp3 for LstmScan {
+    fn name(&self) -> &'static str {
+        "lstm-scan"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (b, t, g4) = l1.shape().dims3()?;
+        let (w_rows, h) = l2.shape().dims2()?;
+        if w_rows != g4 || g4 != 4 * h || l3.shape().dims2()? != (b, t) {
+            candle_core::bail!(
+                "lstm scan: xw {:?}, w_hh {:?}, mask {:?} do not agree",
+                l1.shape(),
+                l2.shape(),
+                l3.shape()
+            );
+        }
+        let xw = contiguous(s1, l1, "xw")?;
+        let w_hh_t = transpose(contiguous(s2, l2, "w_hh")?, g4, h);
+        let mask = contiguous(s3, l3, "mask")?;
+        let mut out = vec![0.0f32; b * t * h];
+        out.par_chunks_mut(t * h).enumerate().for_each(|(i, o)| {
+            run_sequence(
+                &xw[i * t * g4..(i + 1) * t * g4],
+                &w_hh_t,
+                &mask[i * t..(i + 1) * t],
+                h,
+                self.reverse,
+                o,
+                None,
+            );
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b, t, h))))
+    }
+
+    fn bwd(
+        &self,
+        xw: &Tensor,
+        w_hh: &Tensor,
+        mask: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (b, t, g4) = xw.dims3()?;
+        let h = g4 / 4;
+        let host =
+            |x: &Tensor| -> candle_core::Result<Vec<f32>> { x.flatten_all()?.to_vec1::<f32>() };
+        let (xw_v, w, m, dout) = (host(xw)?, host(w_hh)?, host(mask)?, host(grad_res)?);
+        let w_t = transpose(&w, g4, h);
+        let per_sequence: Vec<(Vec<f32>, Vec<f32>)> = (0..b)
+            .into_par_iter()
+            .map(|i| {
+                let mask = &m[i * t..(i + 1) * t];
+                let mut out = vec![0.0f32; t * h];
+                let mut saved: Vec<Option<Saved>> = (0..t).map(|_| None).collect();
+                run_sequence(
+                    &xw_v[i * t * g4..(i + 1) * t * g4],
+                    &w_t,
+                    mask,
+                    h,
+                    self.reverse,
+                    &mut out,
+                    Some(&mut saved),
+                );
+                let dout = &dout[i * t * h..(i + 1) * t * h];
+                let mut dxw = vec![0.0f32; t * g4];
+                let mut dw = vec![0.0f32; g4 * h];
+                let mut dh_carry = vec![0.0f32; h];
+                let mut dc = vec![0.0f32; h];
+                let mut dz = vec![0.0f32; g4];
+                let mut dh_prev = vec![0.0f32; h];
+                for s in steps(t, !self.reverse) {
+                    for (d, &g) in dh_carry.iter_mut().zip(&dout[s * h..(s + 1) * h]) {
+                        *d += g;
+                    }
+                    let Some(step) = &saved[s] else {
+                        continue; // padding: the state (and its gradient) passes through
+                    };
+                    let z = &step.z;
+                    for k in 0..h {
+                        let (ig, fg, gg, og) = (z[k], z[h + k], z[2 * h + k], z[3 * h + k]);
+                        let tc = step.tanh_c[k];
+                        let dh = dh_carry[k];
+                        let d_o = dh * tc;
+                        let dck = dc[k] + dh * og * (1.0 - tc * tc);
+                        dz[k] = dck * gg * ig * (1.0 - ig);
+                        dz[h + k] = dck * step.c_prev[k] * fg * (1.0 - fg);
+                        dz[2 * h + k] = dck * ig * (1.0 - gg * gg);
+                        dz[3 * h + k] = d_o * og * (1.0 - og);
+                        dc[k] = dck * fg;
+                    }
+                    dxw[s * g4..(s + 1) * g4].copy_from_slice(&dz);
+                    backward_step(&dz, &w, &step.h_prev, &mut dw, &mut dh_prev);
+                    dh_carry.copy_from_slice(&dh_prev);
+                }
+                (dxw, dw)
+            })
+            .collect();
+        let mut dxw = Vec::with_capacity(b * t * g4);
+        let mut dw = vec![0.0f32; g4 * h];
+        for (dx, d) in per_sequence {
+            dxw.extend_from_slice(&dx);
+            for (a, v) in dw.iter_mut().zip(d) {
+                *a += v;
+            }
+        }
+        Ok((
+            Some(Tensor::from_vec(dxw, (b, t, g4), xw.device())?),
+            Some(Tensor::from_vec(dw, (g4, h), w_hh.device())?),
+            None,
+        ))
+    }
+}
+
+/// Hidden states (B, T, H) of one LSTM direction; differentiable in `xw` and `w_hh`.
+pub fn lstm_scan(
+    xw: &Tensor,
+    w_hh: &Tensor,
+    mask: &Tensor,
+    reverse: bool,
+) -> candle_core::Result<Tensor> {
+    xw.contiguous()?.apply_op3(
+        &w_hh.contiguous()?,
+        &mask.contiguous()?,
+        LstmScan { reverse },
+    )
+}

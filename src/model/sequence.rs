@@ -1,0 +1,288 @@
+//! A per-frame sequence classifier over frozen frame features: a (multi-layer, optionally
+//! bidirectional) LSTM, then the human branch's head from reference.md section 1:
+//!
+//! ```python
+//! class SequenceHead(nn.Module):        # f = feature size, h = hidden (128), classes = 8
+//!     def __init__(self, f, h, layers, bidirectional, classes, p=0.7):
+//!         super().__init__()
+//!         self.lstm = nn.LSTM(f, h, layers, batch_first=True, bidirectional=bidirectional)
+//!         self.head = nn.Sequential(nn.Dropout(p), nn.Linear(h * dirs, 64), nn.ReLU(),
+//!                                   nn.Dropout(p), nn.Linear(64, classes))
+//!     def forward(self, x):                               # x: (B, T, f)
+//!         return self.head(self.lstm(x)[0])               # (B, T, classes) logits
+//! ```
+//!
+//! Parameter names, shapes and gate order (input, forget, cell, output) are PyTorch's
+//! (`lstm.weight_ih_l0`, `lstm.weight_hh_l0_reverse`, ..., `head.1.weight`, `head.4.bias`), so
+//! its state dict loads. Padding is handled with a mask: a padded step leaves the state as it
+//! was, so the reverse direction of a short sequence starts at its own last frame. Dropout
+//! masks come from a seeded stream the caller passes, so training is reproducible.
+
+use candle_core::{D, DType, Device, Tensor};
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use super::ModelError;
+use super::lstm_scan::lstm_scan;
+use super::params::{Init, Params};
+
+/// Sizes of the sequence head. Defaults are the paper's human branch.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SequenceHeadConfig {
+    /// Features per frame (set from the frame model).
+    pub input: usize,
+    /// LSTM hidden size. Default 128 (the paper also tries 64 and 256).
+    pub hidden: usize,
+    /// Stacked LSTM layers. Default 1 (the paper tries 1-3).
+    pub layers: usize,
+    /// Run a second LSTM backwards in time and concatenate (offline labelling: each frame sees
+    /// the whole episode). Default false, the paper's causal model.
+    pub bidirectional: bool,
+    /// Hidden units between the two head layers. Default 64.
+    pub head_hidden: usize,
+    /// Dropout probability of both head dropouts. Default 0.7.
+    pub dropout: f64,
+    /// Output classes. Default 8.
+    pub classes: usize,
+}
+
+impl Default for SequenceHeadConfig {
+    fn default() -> SequenceHeadConfig {
+        SequenceHeadConfig {
+            input: 512,
+            hidden: 128,
+            layers: 1,
+            bidirectional: false,
+            head_hidden: 64,
+            dropout: 0.7,
+            classes: 8,
+        }
+    }
+}
+
+impl SequenceHeadConfig {
+    pub fn validate(&self) -> Result<(), ModelError> {
+        for (field, value) in [
+            ("input", self.input),
+            ("hidden", self.hidden),
+            ("layers", self.layers),
+            ("head_hidden", self.head_hidden),
+            ("classes", self.classes),
+        ] {
+            if value == 0 {
+                return Err(ModelError::Config {
+                    field: format!("sequence.{field}"),
+                    value: "0".into(),
+                    expected: "a positive count".into(),
+                });
+            }
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return Err(ModelError::Config {
+                field: "sequence.dropout".into(),
+                value: self.dropout.to_string(),
+                expected: "a probability in [0, 1)".into(),
+            });
+        }
+        Ok(())
+    }
+
+    fn directions(&self) -> usize {
+        if self.bidirectional { 2 } else { 1 }
+    }
+
+    fn suffixes(&self) -> &'static [&'static str] {
+        if self.bidirectional {
+            &["", "_reverse"]
+        } else {
+            &[""]
+        }
+    }
+
+    /// (name, shape, PyTorch's default initialisation) of every parameter.
+    pub fn parameter_specs(&self) -> Vec<(String, Vec<usize>, Init)> {
+        let h = self.hidden;
+        let recurrent = Init::Uniform(1.0 / (h as f64).sqrt());
+        let mut specs = Vec::new();
+        for layer in 0..self.layers {
+            let input = if layer == 0 {
+                self.input
+            } else {
+                h * self.directions()
+            };
+            for suffix in self.suffixes() {
+                let name = |what: &str| format!("lstm.{what}_l{layer}{suffix}");
+                specs.push((name("weight_ih"), vec![4 * h, input], recurrent));
+                specs.push((name("weight_hh"), vec![4 * h, h], recurrent));
+                specs.push((name("bias_ih"), vec![4 * h], recurrent));
+                specs.push((name("bias_hh"), vec![4 * h], recurrent));
+            }
+        }
+        let linear = |fan_in: usize| Init::Uniform(1.0 / (fan_in as f64).sqrt());
+        let (lstm_out, mid) = (h * self.directions(), self.head_hidden);
+        specs.push((
+            "head.1.weight".into(),
+            vec![mid, lstm_out],
+            linear(lstm_out),
+        ));
+        specs.push(("head.1.bias".into(), vec![mid], linear(lstm_out)));
+        specs.push(("head.4.weight".into(), vec![self.classes, mid], linear(mid)));
+        specs.push(("head.4.bias".into(), vec![self.classes], linear(mid)));
+        specs
+    }
+}
+
+/// How the recurrence runs; both are the same function.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RecurrencePath {
+    /// ~20 stock candle ops per time step (any device).
+    Stock,
+    /// The fused CPU scan with its own backward ([`super::lstm_scan`]).
+    Fused,
+}
+
+/// The model: configuration plus parameters.
+#[derive(Clone, Debug)]
+pub struct SequenceHead {
+    pub config: SequenceHeadConfig,
+    pub params: Params,
+}
+
+impl SequenceHead {
+    /// A freshly initialised head (seeded, PyTorch's default initialisers).
+    pub fn new(
+        config: SequenceHeadConfig,
+        seed: u64,
+        device: &Device,
+    ) -> Result<SequenceHead, ModelError> {
+        config.validate()?;
+        let params = Params::init(&config.parameter_specs(), seed, device)?;
+        Ok(SequenceHead { config, params })
+    }
+
+    /// Logits (B, T, classes) for features (B, T, input) with `mask` (B, T), 1 for real frames
+    /// and 0 for padding. `dropout`: the training stream for the head's dropout masks (`None`:
+    /// evaluation, no dropout).
+    pub fn forward(
+        &self,
+        features: &Tensor,
+        mask: &Tensor,
+        dropout: Option<&mut dyn rand::RngCore>,
+    ) -> Result<Tensor, ModelError> {
+        let path = if features.device().is_cpu() {
+            RecurrencePath::Fused
+        } else {
+            RecurrencePath::Stock
+        };
+        self.forward_with(features, mask, dropout, path)
+    }
+
+    /// [`SequenceHead::forward`] with the recurrence path chosen.
+    pub fn forward_with(
+        &self,
+        features: &Tensor,
+        mask: &Tensor,
+        dropout: Option<&mut dyn rand::RngCore>,
+        path: RecurrencePath,
+    ) -> Result<Tensor, ModelError> {
+        let (_, _, f) = features.dims3()?;
+        if f != self.config.input {
+            return Err(ModelError::Input(format!(
+                "features have {f} values per frame, the head takes {}",
+                self.config.input
+            )));
+        }
+        let mut x = features.clone();
+        for layer in 0..self.config.layers {
+            let outputs = self
+                .config
+                .suffixes()
+                .iter()
+                .map(|suffix| self.direction(&x, mask, layer, suffix, path))
+                .collect::<Result<Vec<_>, _>>()?;
+            x = Tensor::cat(&outputs, D::Minus1)?;
+        }
+        let mut rng = dropout;
+        let p = self.config.dropout;
+        let mut drop = |t: Tensor| -> Result<Tensor, ModelError> {
+            match rng.as_deref_mut() {
+                Some(rng) if p > 0.0 => {
+                    let keep = 1.0 - p;
+                    let scale = (1.0 / keep) as f32;
+                    let values: Vec<f32> = (0..t.elem_count())
+                        .map(|_| {
+                            if rng.random::<f64>() < keep {
+                                scale
+                            } else {
+                                0.0
+                            }
+                        })
+                        .collect();
+                    let m = Tensor::from_vec(values, t.dims(), t.device())?;
+                    Ok((t * m)?)
+                }
+                _ => Ok(t),
+            }
+        };
+        let hidden = drop(x)?
+            .broadcast_matmul(&self.params.get("head.1.weight").t()?)?
+            .broadcast_add(self.params.get("head.1.bias"))?
+            .relu()?;
+        Ok(drop(hidden)?
+            .broadcast_matmul(&self.params.get("head.4.weight").t()?)?
+            .broadcast_add(self.params.get("head.4.bias"))?)
+    }
+
+    /// One direction of one layer: hidden states (B, T, hidden).
+    fn direction(
+        &self,
+        x: &Tensor,
+        mask: &Tensor,
+        layer: usize,
+        suffix: &str,
+        path: RecurrencePath,
+    ) -> Result<Tensor, ModelError> {
+        let (b, t, _) = x.dims3()?;
+        let h = self.config.hidden;
+        let name = |what: &str| format!("lstm.{what}_l{layer}{suffix}");
+        let w_ih = self.params.get(&name("weight_ih"));
+        let w_hh_t = self.params.get(&name("weight_hh")).t()?;
+        let bias = (self.params.get(&name("bias_ih")) + self.params.get(&name("bias_hh")))?;
+        // The input part of every gate for all steps at once: (B, T, 4h).
+        let xw = x.broadcast_matmul(&w_ih.t()?)?.broadcast_add(&bias)?;
+        let mask = mask.to_dtype(DType::F32)?;
+        if path == RecurrencePath::Fused {
+            let w_hh = self.params.get(&name("weight_hh"));
+            return Ok(lstm_scan(&xw, w_hh, &mask, !suffix.is_empty())?);
+        }
+        let mut state_h = Tensor::zeros((b, h), DType::F32, x.device())?;
+        let mut state_c = state_h.clone();
+        let mut outputs: Vec<Option<Tensor>> = vec![None; t];
+        let steps: Vec<usize> = if suffix.is_empty() {
+            (0..t).collect()
+        } else {
+            (0..t).rev().collect()
+        };
+        for s in steps {
+            let gates = (xw.narrow(1, s, 1)?.squeeze(1)? + state_h.matmul(&w_hh_t)?)?;
+            let sig = candle_nn::ops::sigmoid(&gates)?;
+            let i = sig.narrow(1, 0, h)?;
+            let f = sig.narrow(1, h, h)?;
+            let o = sig.narrow(1, 3 * h, h)?;
+            let g = gates.narrow(1, 2 * h, h)?.tanh()?;
+            let c_new = ((f * &state_c)? + (i * g)?)?;
+            let h_new = (o * c_new.tanh()?)?;
+            // Padded steps keep the state: s' = s + m (s_new - s).
+            let m = mask.narrow(1, s, 1)?;
+            state_c = (&state_c + (c_new - &state_c)?.broadcast_mul(&m)?)?;
+            state_h = (&state_h + (h_new - &state_h)?.broadcast_mul(&m)?)?;
+            outputs[s] = Some(state_h.clone());
+        }
+        let outputs: Vec<Tensor> = outputs
+            .into_iter()
+            .map(|o| o.expect("every step"))
+            .collect();
+        Ok(Tensor::stack(&outputs, 1)?)
+    }
+}

@@ -1,0 +1,203 @@
+//! What every training loop does around its batches: open or resume a run folder, restore the
+//! last checkpoint, refuse a non-finite loss, and at the end of an epoch keep the best model,
+//! step the plateau scheduler, checkpoint, decide on stopping and rewrite the metrics. One
+//! place, so every branch resumes and stops the same way.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use candle_core::Tensor;
+
+use super::TrainError;
+use super::config::TrainSettings;
+use super::run::{self, EpochMetrics, RunConfig, RunState};
+use crate::data::Split;
+use crate::eval::Evaluation;
+use crate::model::params::{read_tensors, save_tensors};
+use crate::model::{Adam, Params};
+
+pub fn run_error(run: &Path, message: impl Into<String>) -> TrainError {
+    TrainError::Run {
+        path: run.display().to_string(),
+        message: message.into(),
+    }
+}
+
+/// The run to continue (`Some`, with `resume` and a state file) or `None` for a new run in an
+/// empty (or absent) folder. A run of another branch, or files without `--resume`, is an error.
+pub fn open(
+    out: &Path,
+    resume: bool,
+    branch: &str,
+) -> Result<Option<(RunConfig, Split, RunState)>, TrainError> {
+    if resume && out.join(run::STATE_FILE).exists() {
+        let run_config: RunConfig = run::read_json(out, run::CONFIG_FILE)?;
+        if run_config.branch != branch {
+            return Err(run_error(
+                out,
+                format!("is a {} run, not a {branch} run", run_config.branch),
+            ));
+        }
+        let split: Split = run::read_json(out, run::SPLIT_FILE)?;
+        let state: RunState = run::read_json(out, run::STATE_FILE)?;
+        return Ok(Some((run_config, split, state)));
+    }
+    let occupied = out.exists()
+        && std::fs::read_dir(out)
+            .map_err(|e| run_error(out, e.to_string()))?
+            .next()
+            .is_some();
+    if occupied && !resume {
+        return Err(run_error(
+            out,
+            "already holds files; pass --resume to continue that run or choose another --out",
+        ));
+    }
+    Ok(None)
+}
+
+/// Loads the parameters and optimiser moments of the checkpoint `state` names.
+pub fn restore(
+    out: &Path,
+    state: &RunState,
+    params: &Params,
+    adam: &mut Adam,
+) -> Result<(), TrainError> {
+    let tensors = read_tensors(&out.join(&state.checkpoint), params_device(params))?;
+    let mut model = BTreeMap::new();
+    let mut moments = BTreeMap::new();
+    for (k, v) in tensors {
+        match k.strip_prefix("param.") {
+            Some(name) => {
+                model.insert(name.to_string(), v);
+            }
+            None => {
+                moments.insert(k, v);
+            }
+        }
+    }
+    params.load_from(&model, &state.checkpoint)?;
+    adam.load_state(&moments, state.adam_step, state.lr, &state.checkpoint)?;
+    Ok(())
+}
+
+fn params_device(params: &Params) -> &candle_core::Device {
+    params
+        .vars()
+        .next()
+        .map_or(&candle_core::Device::Cpu, |(_, v)| v.device())
+}
+
+/// The NaN guard: a non-finite loss stops the run, naming the last good checkpoint.
+pub fn check_finite(
+    out: &Path,
+    state: &RunState,
+    epoch: usize,
+    batch: usize,
+    loss: f64,
+) -> Result<(), TrainError> {
+    if loss.is_finite() {
+        return Ok(());
+    }
+    Err(TrainError::Diverged {
+        epoch,
+        batch,
+        loss,
+        checkpoint: if state.checkpoint.is_empty() {
+            "none (first epoch)".into()
+        } else {
+            out.join(&state.checkpoint).display().to_string()
+        },
+    })
+}
+
+/// What one epoch measured.
+pub struct EpochResult<'a> {
+    pub epoch: usize,
+    pub val: &'a Evaluation,
+    pub train_loss: f64,
+    pub train_accuracy: f64,
+    /// Frames the loss was averaged over.
+    pub train_samples: usize,
+    pub seconds: f64,
+}
+
+/// Ends an epoch: saves the model if its val loss is the best so far, steps reduce-on-plateau,
+/// writes the checkpoint and then the state naming it (dropping the older checkpoint), and
+/// rewrites metrics.jsonl. Returns the epoch's metrics and, if the run stops, why.
+pub fn finish(
+    out: &Path,
+    state: &mut RunState,
+    params: &Params,
+    adam: &mut Adam,
+    t: &TrainSettings,
+    result: EpochResult<'_>,
+) -> Result<(EpochMetrics, Option<String>), TrainError> {
+    let EpochResult { epoch, val, .. } = result;
+    let improved = val.loss < state.best_val_loss;
+    if improved {
+        state.best_val_loss = val.loss;
+        state.best_epoch = epoch;
+        params.save(&out.join(run::MODEL_FILE))?;
+    }
+    let metrics = EpochMetrics {
+        epoch,
+        train_loss: result.train_loss,
+        train_accuracy: result.train_accuracy,
+        val_loss: val.loss,
+        val_accuracy: val.frame_accuracy,
+        val_macro_accuracy: val.macro_accuracy,
+        lr: adam.lr,
+        train_samples: result.train_samples,
+        val_samples: val.frames,
+        best: improved,
+        seconds: result.seconds,
+    };
+    // Reduce-on-plateau as PyTorch's default (relative threshold 1e-4).
+    if val.loss < state.plateau_best * (1.0 - 1e-4) {
+        state.plateau_best = val.loss;
+        state.plateau_bad_epochs = 0;
+    } else {
+        state.plateau_bad_epochs += 1;
+        if state.plateau_bad_epochs > t.plateau_patience {
+            adam.lr *= t.plateau_factor;
+            state.plateau_bad_epochs = 0;
+        }
+    }
+    let name = format!("{}/epoch-{epoch:04}.safetensors", run::CHECKPOINT_DIR);
+    let mut tensors: BTreeMap<String, Tensor> = params
+        .tensors()
+        .into_iter()
+        .map(|(k, v)| (format!("param.{k}"), v))
+        .collect();
+    tensors.extend(adam.state());
+    std::fs::create_dir_all(out.join(run::CHECKPOINT_DIR))
+        .map_err(|e| run_error(out, e.to_string()))?;
+    save_tensors(&tensors, &out.join(&name))?;
+    let previous = std::mem::replace(&mut state.checkpoint, name);
+    state.epochs_done = epoch;
+    state.adam_step = adam.step;
+    state.lr = adam.lr;
+    state.history.push(metrics.clone());
+    let stop = if epoch - state.best_epoch >= t.early_stopping_patience {
+        Some(format!(
+            "early stopping: no better val loss for {} epochs (best: epoch {})",
+            t.early_stopping_patience, state.best_epoch
+        ))
+    } else if epoch == t.epochs {
+        Some(format!(
+            "finished {} epochs (best: epoch {})",
+            t.epochs, state.best_epoch
+        ))
+    } else {
+        None
+    };
+    state.finished = stop.is_some();
+    state.stop_reason = stop.clone();
+    run::write_json(out, run::STATE_FILE, state)?;
+    if !previous.is_empty() && previous != state.checkpoint {
+        std::fs::remove_file(out.join(&previous)).ok();
+    }
+    run::write_metrics(out, &state.history)?;
+    Ok((metrics, stop))
+}

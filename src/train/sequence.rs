@@ -1,0 +1,361 @@
+//! The robot branch's temporal sequence variant: an LSTM head ([`SequenceHead`]) trained on
+//! the frozen per-frame features of a finished robot run. The frame run fixes the data options,
+//! the split (copied, so test episodes stay unseen by both stages), the model and the inputs;
+//! this run adds the head. Features are computed once per run (or read from the shared feature
+//! cache) and every epoch is one shuffled pass over the training episodes (or windows).
+
+use std::path::Path;
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+
+use super::epochs::{self, run_error};
+use super::robot::{Progress, RobotRequest, load_robot_model, robot_index};
+use super::run::{self, RunConfig, RunState, SequenceRun};
+use super::{TrainError, inverse_frequency_weights, weighted_cross_entropy};
+use crate::data::cache::VoxelCache;
+use crate::data::features::{FeatureCache, SequenceBatch, sequences};
+use crate::data::{Sample, SampleIndex, Split, SplitName};
+use crate::episode::manifest::sha256_hex;
+use crate::eval::{Evaluation, predict_sequence, robot_features};
+use crate::model::{Adam, ModelError, Perceiver, SequenceHead};
+use crate::phase::Phase;
+
+/// Subfolder of `--cache` holding frame features.
+pub const FEATURE_CACHE_DIR: &str = "features";
+
+/// The frozen frame model of a sequence run and what identifies it.
+pub struct FrameModel {
+    pub run_config: RunConfig,
+    pub model: Perceiver,
+    pub model_sha256: String,
+}
+
+impl FrameModel {
+    /// Loads the per-frame run a sequence run reads.
+    pub fn load(frames_run: &Path, device: &Device) -> Result<FrameModel, TrainError> {
+        let (run_config, model) = load_robot_model(frames_run, device)?;
+        if run_config.sequence.is_some() {
+            return Err(run_error(
+                frames_run,
+                "is itself a sequence run; sequence.frames_run must name a per-frame robot run",
+            ));
+        }
+        let path = frames_run.join(run::MODEL_FILE);
+        let bytes = std::fs::read(&path).map_err(|e| run_error(frames_run, e.to_string()))?;
+        Ok(FrameModel {
+            run_config,
+            model,
+            model_sha256: sha256_hex(&bytes),
+        })
+    }
+
+    /// The feature cache of this model under `cache_dir` (keyed by weights and inputs).
+    pub fn feature_cache(&self, cache_dir: &Path) -> FeatureCache {
+        let identity = format!(
+            "robot-perceiver-features/{}/{}",
+            self.model_sha256,
+            serde_json::to_string(&self.run_config.robot.inputs).expect("serialisable")
+        );
+        FeatureCache::new(&cache_dir.join(FEATURE_CACHE_DIR), identity.as_bytes())
+    }
+
+    /// Features of `samples` (row-major, samples x width).
+    pub fn features(
+        &self,
+        index: &SampleIndex,
+        samples: &[Sample],
+        cache_dir: Option<&Path>,
+        mut on_batch: impl FnMut(usize, usize),
+    ) -> Result<Vec<f32>, TrainError> {
+        let robot = &self.run_config.robot;
+        let voxels = cache_dir.map(|dir| VoxelCache::new(dir, &robot.inputs.voxels));
+        let features = cache_dir.map(|dir| self.feature_cache(dir));
+        robot_features(
+            &self.model,
+            &robot.inputs,
+            index,
+            samples,
+            robot.train.batch_size.max(16),
+            robot.train.device.training_path(),
+            voxels.as_ref(),
+            features.as_ref(),
+            &mut on_batch,
+        )
+    }
+}
+
+/// Trains (or resumes) a sequence run; `request.config.sequence` must be set.
+pub fn train_robot_sequence(
+    request: &RobotRequest,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<RunState, TrainError> {
+    let out = &request.out;
+    let existing = epochs::open(out, request.resume, "robot")?;
+    let mut config = match &existing {
+        Some((rc, _, _)) => {
+            if rc.sequence.is_none() {
+                return Err(run_error(
+                    out,
+                    "is a per-frame robot run; resume it without a [sequence] table",
+                ));
+            }
+            let mut c = rc.robot.clone();
+            c.train.epochs = request.config.train.epochs.max(c.train.epochs);
+            c
+        }
+        None => request.config.clone(),
+    };
+    let settings = config
+        .sequence
+        .clone()
+        .ok_or_else(|| TrainError::Config("no [sequence] table".into()))?;
+    // Field errors first (frames_run missing, bad head sizes), before touching the frames run.
+    config.validate()?;
+    let device = config.train.device.device()?;
+    let frames = FrameModel::load(&settings.frames_run, &device)?;
+    // The frame run decides what a frame is and which episodes are held out.
+    config.data = frames.run_config.robot.data.clone();
+    config.split = frames.run_config.robot.split.clone();
+    config.model = frames.run_config.robot.model.clone();
+    config.inputs = frames.run_config.robot.inputs.clone();
+    config.validate()?;
+    if let Some((rc, _, _)) = &existing {
+        let recorded = rc.sequence.as_ref().map(|s| s.frames_model_sha256.as_str());
+        if recorded != Some(frames.model_sha256.as_str()) {
+            return Err(run_error(
+                out,
+                format!(
+                    "the frames run {} has a different model.safetensors than when this run \
+                     started; start a new run",
+                    settings.frames_run.display()
+                ),
+            ));
+        }
+    }
+    let index = robot_index(&request.data, &config.data)?;
+    for (given, recorded) in index.roots.iter().zip(&frames.run_config.data) {
+        if given.manifest_sha256 != recorded.manifest_sha256 {
+            return Err(run_error(
+                out,
+                format!(
+                    "--data {} is not the data the frames run {} was trained on",
+                    given.path.display(),
+                    settings.frames_run.display()
+                ),
+            ));
+        }
+    }
+    let split: Split = run::read_json(&settings.frames_run, run::SPLIT_FILE)?;
+    let train_episodes = split.episodes_in(&index, SplitName::Train)?;
+    let val_episodes = split.episodes_in(&index, SplitName::Val)?;
+    let train_samples = index.samples_of(&train_episodes);
+    let val_samples = index.samples_of(&val_episodes);
+    if train_samples.is_empty() {
+        return Err(TrainError::Config(
+            "the train split has no labelled frames".into(),
+        ));
+    }
+    let counts = SampleIndex::class_counts(&train_samples);
+    let class_weights = inverse_frequency_weights(&counts);
+    let head_config = settings.head(config.model.width, config.model.classes);
+    let head = SequenceHead::new(
+        head_config.clone(),
+        crate::seed::derive(config.train.seed, 2),
+        &device,
+    )?;
+    let mut adam = Adam::new(&head.params, config.train.optimizer.clone())?;
+    let (run_config, mut state) = match existing {
+        Some((rc, _, s)) => {
+            epochs::restore(out, &s, &head.params, &mut adam)?;
+            progress(Progress::Info(format!(
+                "resuming after epoch {}",
+                s.epochs_done
+            )));
+            (rc, s)
+        }
+        None => {
+            std::fs::create_dir_all(out).map_err(|e| run_error(out, e.to_string()))?;
+            let rc = RunConfig {
+                branch: "robot".into(),
+                alignsim_version: env!("CARGO_PKG_VERSION").into(),
+                robot: config.clone(),
+                data: index.roots.clone(),
+                class_order: Phase::ALL.iter().map(|p| p.name().to_string()).collect(),
+                class_weights: class_weights.clone(),
+                train_class_counts: counts.to_vec(),
+                parameters: head.params.count(),
+                sequence: Some(SequenceRun {
+                    head: head_config,
+                    frames_model_sha256: frames.model_sha256.clone(),
+                }),
+            };
+            run::write_json(out, run::SPLIT_FILE, &split)?;
+            run::write_json(out, run::CONFIG_FILE, &rc)?;
+            (rc, RunState::fresh(config.train.optimizer.lr))
+        }
+    };
+    if state.finished && state.epochs_done >= config.train.epochs {
+        return Ok(state);
+    }
+    state.finished = false;
+    progress(Progress::Info(format!(
+        "{} train frames ({} episodes), {} val frames ({} episodes); head of {} parameters over \
+         frozen features of {}",
+        train_samples.len(),
+        train_episodes.len(),
+        val_samples.len(),
+        val_episodes.len(),
+        run_config.parameters,
+        settings.frames_run.display()
+    )));
+    let cache_dir = request.cache_dir.as_deref();
+    let mut all = train_samples.clone();
+    all.extend_from_slice(&val_samples);
+    progress(Progress::Info(format!(
+        "computing frame features of {} frames{}",
+        all.len(),
+        if cache_dir.is_some() {
+            " (through the feature cache)"
+        } else {
+            ""
+        }
+    )));
+    let features = frames.features(&index, &all, cache_dir, |batch, batches| {
+        progress(Progress::Features { batch, batches })
+    })?;
+    let dim = config.model.width;
+    let (train_features, val_features) = features.split_at(train_samples.len() * dim);
+    let weights = Tensor::new(
+        class_weights
+            .iter()
+            .map(|&w| w as f32)
+            .collect::<Vec<_>>()
+            .as_slice(),
+        &device,
+    )
+    .map_err(ModelError::from)?;
+    let train_sequences = sequences(&train_samples, settings.window);
+    let t = &config.train;
+    for epoch in state.epochs_done + 1..=t.epochs {
+        let started = Instant::now();
+        let mut rng =
+            ChaCha8Rng::seed_from_u64(crate::seed::derive(t.seed, 0x5E0_0000 + epoch as u64));
+        let mut order: Vec<usize> = (0..train_sequences.len()).collect();
+        order.shuffle(&mut rng);
+        let batches = order.len().div_ceil(t.batch_size);
+        progress(Progress::EpochStart {
+            epoch,
+            epochs: t.epochs,
+            batches,
+        });
+        let (mut loss_sum, mut correct, mut seen) = (0.0f64, 0usize, 0usize);
+        for (b, chunk) in order.chunks(t.batch_size).enumerate() {
+            let refs: Vec<&[usize]> = chunk
+                .iter()
+                .map(|&i| train_sequences[i].as_slice())
+                .collect();
+            let batch = SequenceBatch::new(train_features, dim, &train_samples, &refs);
+            let rows = batch.real_rows();
+            let x = Tensor::from_vec(
+                batch.features.clone(),
+                (batch.batch, batch.steps, dim),
+                &device,
+            )
+            .map_err(ModelError::from)?;
+            let mask = Tensor::from_vec(batch.mask.clone(), (batch.batch, batch.steps), &device)
+                .map_err(ModelError::from)?;
+            let logits = head.forward(&x, &mask, Some(&mut rng))?;
+            let rows_t = Tensor::new(rows.as_slice(), &device).map_err(ModelError::from)?;
+            let logits = logits
+                .reshape((batch.batch * batch.steps, head.config.classes))?
+                .index_select(&rows_t, 0)?;
+            let labels: Vec<u32> = rows.iter().map(|&r| batch.labels[r as usize]).collect();
+            let labels_t = Tensor::new(labels.as_slice(), &device).map_err(ModelError::from)?;
+            let loss = weighted_cross_entropy(&logits, &labels_t, &weights)?;
+            let loss_value = f64::from(loss.to_scalar::<f32>()?);
+            epochs::check_finite(out, &state, epoch, b + 1, loss_value)?;
+            let grads = loss.backward()?;
+            adam.step(&grads)?;
+            let predicted = logits.argmax(1)?.to_vec1::<u32>()?;
+            correct += predicted
+                .iter()
+                .zip(&labels)
+                .filter(|(a, b)| a == b)
+                .count();
+            seen += labels.len();
+            loss_sum += loss_value * labels.len() as f64;
+            progress(Progress::Batch {
+                batch: b + 1,
+                batches,
+                loss: loss_value,
+            });
+        }
+        let probs = predict_sequence(&head, val_features, &val_samples, t.batch_size)?;
+        let labels: Vec<Phase> = val_samples.iter().map(|s| s.label).collect();
+        let val = Evaluation::new(&labels, &probs, &class_weights);
+        let (metrics, stop) = epochs::finish(
+            out,
+            &mut state,
+            &head.params,
+            &mut adam,
+            t,
+            epochs::EpochResult {
+                epoch,
+                val: &val,
+                train_loss: loss_sum / seen.max(1) as f64,
+                train_accuracy: correct as f64 / seen.max(1) as f64,
+                train_samples: seen,
+                seconds: started.elapsed().as_secs_f64(),
+            },
+        )?;
+        progress(Progress::EpochEnd(metrics));
+        if let Some(reason) = stop {
+            progress(Progress::Info(reason));
+            break;
+        }
+    }
+    Ok(state)
+}
+
+/// Loads a sequence run's head and its frozen frame model; a frames run whose model changed
+/// since is an error.
+pub fn load_sequence_model(
+    run_dir: &Path,
+    run_config: &RunConfig,
+    device: &Device,
+) -> Result<(FrameModel, SequenceHead), TrainError> {
+    let sequence = run_config
+        .sequence
+        .as_ref()
+        .ok_or_else(|| run_error(run_dir, "is not a sequence run"))?;
+    let settings = run_config
+        .robot
+        .sequence
+        .as_ref()
+        .ok_or_else(|| run_error(run_dir, "config.json has no robot.sequence"))?;
+    let frames = FrameModel::load(&settings.frames_run, device)?;
+    if frames.model_sha256 != sequence.frames_model_sha256 {
+        return Err(run_error(
+            run_dir,
+            format!(
+                "its frames run {} was retrained after this head was trained (model hash \
+                 differs); retrain the head",
+                settings.frames_run.display()
+            ),
+        ));
+    }
+    let head = SequenceHead::new(sequence.head.clone(), 0, device)?;
+    let model_path = run_dir.join(run::MODEL_FILE);
+    if !model_path.exists() {
+        return Err(run_error(
+            run_dir,
+            "has no model.safetensors yet (no epoch finished)",
+        ));
+    }
+    head.params.load_file(&model_path)?;
+    Ok((frames, head))
+}

@@ -1,4 +1,4 @@
-//! `alignsim bench voxelize` and `bench perceiver`: the learning side's hot loops.
+//! `alignsim bench voxelize`, `bench perceiver` and `bench lstm`: the learning side's hot loops.
 
 use std::process::ExitCode;
 use std::time::Instant;
@@ -12,7 +12,10 @@ use serde::Serialize;
 
 use alignsim::camera::Intrinsics;
 use alignsim::geometry::{DepthView, VoxelConfig, Voxelizer};
-use alignsim::model::{Adam, AdamConfig, AttentionPath, Perceiver, PerceiverConfig};
+use alignsim::model::{
+    Adam, AdamConfig, AttentionPath, Perceiver, PerceiverConfig, RecurrencePath, SequenceHead,
+    SequenceHeadConfig,
+};
 
 #[derive(Args)]
 pub struct VoxelizeBenchArgs {
@@ -212,6 +215,107 @@ pub fn perceiver(args: &PerceiverBenchArgs) -> anyhow::Result<ExitCode> {
             "Perceiver ({} parameters, {n} tokens, batch {b}, {path:?} path): {:.1} training \
              samples/s, {:.1} forward-only samples/s",
             report.parameters, report.samples_per_s, report.forward_samples_per_s
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+#[derive(Args)]
+pub struct LstmBenchArgs {
+    /// Sequences per step.
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    /// Time steps per sequence.
+    #[arg(long, default_value_t = 32)]
+    steps: usize,
+    /// Features per frame (512: ResNet-18's pooled output).
+    #[arg(long, default_value_t = 512)]
+    input: usize,
+    #[arg(long, default_value_t = 64)]
+    hidden: usize,
+    /// Timed training steps (after one untimed warm-up step).
+    #[arg(long, default_value_t = 50)]
+    iterations: usize,
+    /// Recurrence: fused (the CPU path) or stock (candle ops per time step).
+    #[arg(long, value_enum, default_value = "fused")]
+    path: RecurrenceChoice,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum RecurrenceChoice {
+    Fused,
+    Stock,
+}
+
+#[derive(Serialize)]
+struct LstmBench {
+    batch: usize,
+    steps: usize,
+    input: usize,
+    hidden: usize,
+    path: &'static str,
+    parameters: usize,
+    threads: usize,
+    ms_per_step: f64,
+}
+
+/// One training step of the sequence head (LSTM + dropout head): forward, class-weighted loss
+/// on every frame, backward, Adam.
+pub fn lstm(args: &LstmBenchArgs) -> anyhow::Result<ExitCode> {
+    let device = Device::Cpu;
+    let (b, t) = (args.batch.max(1), args.steps.max(1));
+    let config = SequenceHeadConfig {
+        input: args.input.max(1),
+        hidden: args.hidden.max(1),
+        ..SequenceHeadConfig::default()
+    };
+    let head = SequenceHead::new(config, 0, &device)?;
+    let mut adam = Adam::new(&head.params, AdamConfig::default())?;
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let values: Vec<f32> = (0..b * t * args.input.max(1))
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let x = Tensor::from_vec(values, (b, t, args.input.max(1)), &device)?;
+    let mask = Tensor::ones((b, t), candle_core::DType::F32, &device)?;
+    let targets: Vec<u32> = (0..b * t).map(|i| (i % 8) as u32).collect();
+    let targets = Tensor::new(targets.as_slice(), &device)?;
+    let weights = Tensor::ones(8, candle_core::DType::F32, &device)?;
+    let (path, name) = match args.path {
+        RecurrenceChoice::Fused => (RecurrencePath::Fused, "fused"),
+        RecurrenceChoice::Stock => (RecurrencePath::Stock, "stock"),
+    };
+    let mut step = || -> anyhow::Result<()> {
+        let logits = head
+            .forward_with(&x, &mask, Some(&mut rng), path)?
+            .reshape((b * t, 8))?;
+        let loss = alignsim::train::weighted_cross_entropy(&logits, &targets, &weights)?;
+        adam.step(&loss.backward()?)?;
+        Ok(())
+    };
+    step().context("warm-up step")?;
+    let started = Instant::now();
+    for _ in 0..args.iterations.max(1) {
+        step()?;
+    }
+    let report = LstmBench {
+        batch: b,
+        steps: t,
+        input: args.input,
+        hidden: args.hidden,
+        path: name,
+        parameters: head.params.count(),
+        threads: rayon::current_num_threads(),
+        ms_per_step: 1e3 * started.elapsed().as_secs_f64() / args.iterations.max(1) as f64,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "LSTM head ({} parameters; batch {b}, {t} steps, {} -> {}, {name} recurrence): {:.2} ms \
+             per training step",
+            report.parameters, report.input, report.hidden, report.ms_per_step
         );
     }
     Ok(ExitCode::SUCCESS)

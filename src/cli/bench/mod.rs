@@ -28,6 +28,9 @@ enum BenchCommand {
     Voxelize(learn::VoxelizeBenchArgs),
     /// Training throughput of the paper's Perceiver (forward + backward + Adam step).
     Perceiver(learn::PerceiverBenchArgs),
+    /// Training step of the LSTM sequence head (forward + backward + Adam; default batch 16,
+    /// 32 steps, 512 -> 64).
+    Lstm(learn::LstmBenchArgs),
 }
 
 pub fn run(args: &BenchArgs) -> anyhow::Result<ExitCode> {
@@ -38,5 +41,6 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<ExitCode> {
         BenchCommand::Generate(args) => render::generate(args),
         BenchCommand::Voxelize(args) => learn::voxelize(args),
         BenchCommand::Perceiver(args) => learn::perceiver(args),
+        BenchCommand::Lstm(args) => learn::lstm(args),
     }
 }

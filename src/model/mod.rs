@@ -17,6 +17,7 @@ pub mod affine_attention;
 pub mod lstm_scan;
 pub mod params;
 pub mod perceiver;
+pub mod resnet;
 pub mod sequence;
 
 pub use adam::{Adam, AdamConfig};

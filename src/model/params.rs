@@ -19,6 +19,8 @@ pub enum Init {
     /// N(0, std^2).
     Normal(f64),
     Zeros,
+    /// Every element the same (BatchNorm's weight and running variance start at 1).
+    Constant(f64),
 }
 
 /// Parameters by name, in name order (so iteration, checkpoints and optimiser state are
@@ -52,6 +54,7 @@ impl Params {
                     })
                     .collect(),
                 Init::Zeros => vec![0.0; count],
+                Init::Constant(v) => vec![v as f32; count],
             };
             let tensor = Tensor::from_vec(values, shape.as_slice(), device)?;
             vars.insert(name.clone(), Var::from_tensor(&tensor)?);

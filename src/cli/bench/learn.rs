@@ -1,4 +1,5 @@
-//! `alignsim bench voxelize`, `bench perceiver` and `bench lstm`: the learning side's hot loops.
+//! `alignsim bench voxelize`, `bench perceiver`, `bench lstm` and `bench backbone`: the learning
+//! side's hot loops.
 
 use std::process::ExitCode;
 use std::time::Instant;
@@ -12,6 +13,7 @@ use serde::Serialize;
 
 use alignsim::camera::Intrinsics;
 use alignsim::geometry::{DepthView, VoxelConfig, Voxelizer};
+use alignsim::model::resnet::ResNet18;
 use alignsim::model::{
     Adam, AdamConfig, AttentionPath, Perceiver, PerceiverConfig, RecurrencePath, SequenceHead,
     SequenceHeadConfig,
@@ -316,6 +318,63 @@ pub fn lstm(args: &LstmBenchArgs) -> anyhow::Result<ExitCode> {
             "LSTM head ({} parameters; batch {b}, {t} steps, {} -> {}, {name} recurrence): {:.2} ms \
              per training step",
             report.parameters, report.input, report.hidden, report.ms_per_step
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+#[derive(Args)]
+pub struct BackboneBenchArgs {
+    /// Images per forward pass.
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    /// Side of the square input (224: the paper's).
+    #[arg(long, default_value_t = 224)]
+    size: usize,
+    /// Timed batches (after one untimed warm-up batch).
+    #[arg(long, default_value_t = 3)]
+    iterations: usize,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Serialize)]
+struct BackboneBench {
+    backbone: &'static str,
+    batch: usize,
+    size: usize,
+    threads: usize,
+    frames_per_s: f64,
+}
+
+/// Frozen ResNet-18 forward (BatchNorm folded) on random normalised images.
+pub fn backbone(args: &BackboneBenchArgs) -> anyhow::Result<ExitCode> {
+    let device = Device::Cpu;
+    let model = ResNet18::new(0, &device)?.frozen()?;
+    let (b, s) = (args.batch.max(1), args.size.max(32));
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let values: Vec<f32> = (0..b * 3 * s * s)
+        .map(|_| rng.random_range(-2.0..2.0))
+        .collect();
+    let images = Tensor::from_vec(values, (b, 3, s, s), &device)?;
+    model.forward(&images).context("warm-up batch")?;
+    let started = Instant::now();
+    for _ in 0..args.iterations.max(1) {
+        model.forward(&images)?;
+    }
+    let report = BackboneBench {
+        backbone: "resnet18",
+        batch: b,
+        size: s,
+        threads: rayon::current_num_threads(),
+        frames_per_s: (b * args.iterations.max(1)) as f64 / started.elapsed().as_secs_f64(),
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "ResNet-18 forward ({s}x{s}, batch {b}, BatchNorm folded): {:.1} frames/s",
+            report.frames_per_s
         );
     }
     Ok(ExitCode::SUCCESS)

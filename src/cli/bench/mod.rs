@@ -31,6 +31,8 @@ enum BenchCommand {
     /// Training step of the LSTM sequence head (forward + backward + Adam; default batch 16,
     /// 32 steps, 512 -> 64).
     Lstm(learn::LstmBenchArgs),
+    /// Frozen ResNet-18 forward at 224x224 (the human branch's backbone).
+    Backbone(learn::BackboneBenchArgs),
 }
 
 pub fn run(args: &BenchArgs) -> anyhow::Result<ExitCode> {
@@ -42,5 +44,6 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<ExitCode> {
         BenchCommand::Voxelize(args) => learn::voxelize(args),
         BenchCommand::Perceiver(args) => learn::perceiver(args),
         BenchCommand::Lstm(args) => learn::lstm(args),
+        BenchCommand::Backbone(args) => learn::backbone(args),
     }
 }

@@ -1,0 +1,221 @@
+//! Issue 8: the human branch's ResNet-18 backbone against an independent NumPy reference
+//! (`tools/resnet18_reference.py` wrote `tests/fixtures/resnet18_reference.json` from the same
+//! deterministic weights), torchvision's names and sizes, `.pth` and safetensors loading with
+//! errors that name the tensor, and the paper's preprocessing.
+
+mod common;
+
+use std::collections::BTreeMap;
+
+use alignsim::model::params::save_tensors;
+use alignsim::model::resnet::{ResNet18, parameter_specs, preprocess};
+use candle_core::{Device, Tensor};
+
+/// The fixture's values in [-1, 1): the same integer hash as the Python tool.
+fn uniform(n: usize, k: usize) -> Vec<f64> {
+    (0..n as u64)
+        .map(|i| {
+            let h = (i.wrapping_mul(2_654_435_761) + (k as u64 * 97_531 + 12_345)) % (1 << 32);
+            h as f64 / 2f64.powi(31) - 1.0
+        })
+        .collect()
+}
+
+/// The fixture's weights, built exactly as `tools/resnet18_reference.py` builds them.
+fn fixture_weights() -> Vec<(String, Vec<usize>, Vec<f32>)> {
+    parameter_specs()
+        .into_iter()
+        .enumerate()
+        .map(|(k, (name, shape, _))| {
+            let n: usize = shape.iter().product();
+            let s = uniform(n, k);
+            let values: Vec<f32> = s
+                .iter()
+                .map(|&s| {
+                    let v = if name.ends_with("running_var") {
+                        0.5 + 0.5 * s.abs()
+                    } else if name.ends_with("running_mean") || name.ends_with(".bias") {
+                        0.1 * s
+                    } else if shape.len() == 1 {
+                        0.6 + 0.2 * s
+                    } else {
+                        let fan_in = shape[1] * shape[2] * shape[3];
+                        (3.0 / fan_in as f64).sqrt() * s
+                    };
+                    v as f32
+                })
+                .collect();
+            (name, shape, values)
+        })
+        .collect()
+}
+
+fn as_map(weights: &[(String, Vec<usize>, Vec<f32>)]) -> BTreeMap<String, Tensor> {
+    weights
+        .iter()
+        .map(|(n, s, v)| {
+            (
+                n.clone(),
+                Tensor::from_vec(v.clone(), s.as_slice(), &Device::Cpu).unwrap(),
+            )
+        })
+        .collect()
+}
+
+fn fixture_input() -> Tensor {
+    let v: Vec<f32> = uniform(2 * 3 * 64 * 64, 1000)
+        .iter()
+        .map(|&x| (2.0 * x) as f32)
+        .collect();
+    Tensor::from_vec(v, (2, 3, 64, 64), &Device::Cpu).unwrap()
+}
+
+fn expected() -> Vec<Vec<f64>> {
+    let text = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures/resnet18_reference.json"),
+    )
+    .unwrap();
+    let json: serde_json::Value = serde_json::from_str(&text).unwrap();
+    serde_json::from_value(json["features"].clone()).unwrap()
+}
+
+fn assert_matches_reference(model: &ResNet18) {
+    let got = model
+        .forward(&fixture_input())
+        .unwrap()
+        .to_vec2::<f32>()
+        .unwrap();
+    let want = expected();
+    let scale = want.iter().flatten().fold(0.0f64, |a, &b| a.max(b.abs()));
+    assert!(scale > 0.1, "the fixture must not be degenerate");
+    let nonzero = want.iter().flatten().filter(|v| **v > 1e-3).count();
+    assert!(nonzero > 500, "most features are active ({nonzero})");
+    for (b, (g, w)) in got.iter().zip(&want).enumerate() {
+        assert_eq!(g.len(), 512);
+        for (c, (&g, &w)) in g.iter().zip(w).enumerate() {
+            assert!(
+                (f64::from(g) - w).abs() <= 1e-4 * scale,
+                "image {b} feature {c}: {g} vs NumPy {w}"
+            );
+        }
+    }
+}
+
+#[test]
+fn resnet18_matches_an_independent_numpy_forward() {
+    let model = ResNet18::new(0, &Device::Cpu).unwrap();
+    model
+        .params
+        .load_from(&as_map(&fixture_weights()), "fixture")
+        .unwrap();
+    assert_matches_reference(&model);
+    // Folding BatchNorm once and reusing it gives the same features.
+    assert_matches_reference(&model.frozen().unwrap());
+}
+
+#[test]
+fn resnet18_has_torchvisions_names_and_sizes() {
+    let model = ResNet18::new(3, &Device::Cpu).unwrap();
+    // sum(p.numel() for n, p in torchvision.models.resnet18().named_parameters()
+    //     if not n.startswith("fc")) == 11_176_512
+    assert_eq!(model.trainable_count(), 11_176_512);
+    let names: Vec<&String> = model.params.vars().map(|(n, _)| n).collect();
+    // 20 convolutions' weights + 20 BatchNorms x 4 tensors (no fc).
+    assert_eq!(names.len(), 20 + 20 * 4);
+    for name in [
+        "conv1.weight",
+        "bn1.running_var",
+        "layer1.0.conv1.weight",
+        "layer2.0.downsample.0.weight",
+        "layer4.1.bn2.bias",
+    ] {
+        assert!(names.iter().any(|n| *n == name), "{name}");
+    }
+    assert!(
+        !names
+            .iter()
+            .any(|n| n.starts_with("fc") || n.contains("layer1.0.downsample"))
+    );
+}
+
+#[test]
+fn torchvision_checkpoints_load_and_bad_ones_name_the_tensor() {
+    let dir = common::temp_dir("resnet-load");
+    std::fs::create_dir_all(&dir).unwrap();
+    // A torchvision-style .pth: the backbone plus the classifier, which is ignored.
+    let mut weights = fixture_weights();
+    weights.push(("fc.weight".into(), vec![1000, 512], vec![0.5; 512_000]));
+    weights.push(("fc.bias".into(), vec![1000], vec![0.0; 1000]));
+    let pth = dir.join("resnet18-fixture.pth");
+    common::torch::write_pth(&pth, &weights);
+    let model = ResNet18::load(&pth, &Device::Cpu).unwrap();
+    assert_matches_reference(&model);
+
+    let mut map = as_map(&fixture_weights());
+    map.remove("layer3.1.bn2.running_mean");
+    let missing = dir.join("missing.safetensors");
+    save_tensors(&map, &missing).unwrap();
+    let error = ResNet18::load(&missing, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("missing tensor layer3.1.bn2.running_mean"),
+        "{error}"
+    );
+
+    let mut map = as_map(&fixture_weights());
+    map.insert(
+        "layer2.0.conv1.weight".into(),
+        Tensor::zeros((128, 64, 1, 1), candle_core::DType::F32, &Device::Cpu).unwrap(),
+    );
+    let wrong = dir.join("wrong.safetensors");
+    save_tensors(&map, &wrong).unwrap();
+    let error = ResNet18::load(&wrong, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("layer2.0.conv1.weight has shape [128, 64, 1, 1]")
+            && error.contains("[128, 64, 3, 3]"),
+        "{error}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn preprocessing_squashes_to_224_and_normalises_with_imagenet_statistics() {
+    // A 640x360 frame, left half pure red, right half pure blue.
+    let (w, h) = (640u32, 360u32);
+    let mut rgb = vec![0u8; (w * h * 3) as usize];
+    for y in 0..h {
+        for x in 0..w {
+            let i = ((y * w + x) * 3) as usize;
+            if x < w / 2 {
+                rgb[i] = 255;
+            } else {
+                rgb[i + 2] = 255;
+            }
+        }
+    }
+    let out = preprocess(&rgb, w, h, 224).unwrap();
+    assert_eq!(out.len(), 3 * 224 * 224);
+    let at = |c: usize, y: usize, x: usize| out[c * 224 * 224 + y * 224 + x];
+    let red = [
+        (1.0 - 0.485) / 0.229,
+        (0.0 - 0.456) / 0.224,
+        (0.0 - 0.406) / 0.225,
+    ];
+    let blue = [
+        (0.0 - 0.485) / 0.229,
+        (0.0 - 0.456) / 0.224,
+        (1.0 - 0.406) / 0.225,
+    ];
+    for c in 0..3 {
+        // Aspect squashed: the colour edge stays at the middle column in every row.
+        for y in [0, 100, 223] {
+            assert!((at(c, y, 10) - red[c]).abs() < 1e-5, "channel {c}");
+            assert!((at(c, y, 213) - blue[c]).abs() < 1e-5, "channel {c}");
+        }
+    }
+    assert!(preprocess(&rgb[..100], w, h, 224).is_err());
+}

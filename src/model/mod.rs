@@ -14,7 +14,9 @@ mod simd;
 
 pub mod adam;
 pub mod affine_attention;
+pub mod conv;
 pub mod lstm_scan;
+pub mod mobilenet;
 pub mod params;
 pub mod perceiver;
 pub mod resnet;

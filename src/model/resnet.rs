@@ -13,9 +13,8 @@
 use candle_core::{Device, Tensor};
 
 use super::ModelError;
+use super::conv::FoldedConv;
 use super::params::{Init, Params};
-
-const BN_EPS: f64 = 1e-5;
 
 /// (prefix, in channels, out channels, stride) of every basic block, in order.
 fn blocks() -> Vec<(String, usize, usize, usize)> {
@@ -67,23 +66,6 @@ pub fn parameter_specs() -> Vec<(String, Vec<usize>, Init)> {
     specs
 }
 
-/// A convolution with BatchNorm folded in.
-#[derive(Clone, Debug)]
-struct FoldedConv {
-    weight: Tensor,
-    /// (1, C, 1, 1).
-    bias: Tensor,
-    stride: usize,
-    padding: usize,
-}
-
-impl FoldedConv {
-    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?
-            .broadcast_add(&self.bias)
-    }
-}
-
 /// The backbone: its tensors (trainable or not) and, once frozen, the folded convolutions.
 #[derive(Clone, Debug)]
 pub struct ResNet18 {
@@ -120,28 +102,8 @@ impl ResNet18 {
 
     /// Folds every BatchNorm into its convolution for eval-mode inference.
     pub fn frozen(mut self) -> Result<ResNet18, ModelError> {
-        let fold = |conv: &str,
-                    bn: &str,
-                    stride: usize,
-                    padding: usize|
-         -> candle_core::Result<FoldedConv> {
-            let p = |n: &str| self.params.get(&format!("{bn}.{n}")).detach();
-            let scale = p("weight").div(&p("running_var").affine(1.0, BN_EPS)?.sqrt()?)?;
-            let c = scale.dim(0)?;
-            let weight = self
-                .params
-                .get(&format!("{conv}.weight"))
-                .detach()
-                .broadcast_mul(&scale.reshape((c, 1, 1, 1))?)?;
-            let bias = p("bias")
-                .sub(&p("running_mean").mul(&scale)?)?
-                .reshape((1, c, 1, 1))?;
-            Ok(FoldedConv {
-                weight,
-                bias,
-                stride,
-                padding,
-            })
+        let fold = |conv: &str, bn: &str, stride: usize, padding: usize| {
+            FoldedConv::new(&self.params, conv, bn, stride, padding, 1)
         };
         let mut convs = vec![fold("conv1", "bn1", 2, 3)?];
         for (prefix, c_in, c_out, stride) in blocks() {

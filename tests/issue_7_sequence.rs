@@ -539,7 +539,7 @@ fn train_robot_with_a_sequence_table_reuses_the_split_resumes_and_evaluates() {
             .unwrap();
     assert_eq!(config["sequence"]["head"]["bidirectional"], true);
     assert_eq!(config["sequence"]["head"]["input"], 32);
-    assert!(config["sequence"]["frames_model_sha256"].is_string());
+    assert!(config["sequence"]["frozen_sha256"].is_string());
     assert!(
         std::fs::read_dir(cache.join("features")).unwrap().count() > 0,
         "features were cached"

@@ -159,3 +159,15 @@ impl SequenceBatch {
             .collect()
     }
 }
+
+/// SHA-256 of a sample's colour image file (the human branch's feature cache key).
+pub fn color_digest(index: &super::SampleIndex, sample: &Sample) -> Result<[u8; 32], DataError> {
+    let e = &index.episodes[sample.episode as usize];
+    let (_, path) = &e.episode.cameras[e.camera].color[sample.frame as usize];
+    let bytes = std::fs::read(path).map_err(|err| DataError::Frame {
+        episode: e.episode.dir.display().to_string(),
+        frame: sample.frame as usize,
+        message: format!("cannot read {}: {err}", path.display()),
+    })?;
+    Ok(Sha256::digest(&bytes).into())
+}

@@ -154,3 +154,87 @@ pub fn predict_sequence(
     }
     Ok(out)
 }
+
+/// A frozen image backbone's features (row-major, `samples.len()` x dim) of every sample's
+/// colour frame, resized to `image_size` and ImageNet-normalised; read from `features` where
+/// it holds them and stored there otherwise.
+pub fn image_features(
+    backbone: &crate::model::Backbone,
+    image_size: u32,
+    index: &SampleIndex,
+    samples: &[Sample],
+    batch_size: usize,
+    features: Option<&FeatureCache>,
+    mut on_batch: impl FnMut(usize, usize),
+) -> Result<Vec<f32>, crate::train::TrainError> {
+    use rayon::prelude::*;
+    let dim = backbone.dim();
+    let side = image_size as usize;
+    let mut out = vec![0.0f32; samples.len() * dim];
+    let positions: Vec<usize> = (0..samples.len()).collect();
+    let batches = samples.len().div_ceil(batch_size.max(1));
+    for (b, chunk) in positions.chunks(batch_size.max(1)).enumerate() {
+        let entries: Vec<Option<std::path::PathBuf>> = match features {
+            Some(fc) => chunk
+                .par_iter()
+                .map(|&i| {
+                    crate::data::features::color_digest(index, &samples[i])
+                        .map(|d| Some(fc.entry(&d)))
+                })
+                .collect::<Result<_, _>>()?,
+            None => vec![None; chunk.len()],
+        };
+        let mut missing = Vec::new();
+        for (k, &i) in chunk.iter().enumerate() {
+            if let (Some(fc), Some(entry)) = (features, &entries[k])
+                && let Some(v) = fc.load(entry, dim)?
+            {
+                out[i * dim..(i + 1) * dim].copy_from_slice(&v);
+                continue;
+            }
+            missing.push(k);
+        }
+        if !missing.is_empty() {
+            let images: Vec<Vec<f32>> = missing
+                .par_iter()
+                .map(|&k| -> Result<Vec<f32>, crate::train::TrainError> {
+                    let s = samples[chunk[k]];
+                    let e = &index.episodes[s.episode as usize];
+                    let frame = e
+                        .episode
+                        .decode(
+                            e.camera,
+                            s.frame as usize,
+                            crate::episode::Decode::ColorOnly,
+                        )
+                        .map_err(crate::data::DataError::from)?;
+                    Ok(crate::model::resnet::preprocess(
+                        &frame.color_rgb,
+                        frame.width,
+                        frame.height,
+                        image_size,
+                    )?)
+                })
+                .collect::<Result<_, _>>()?;
+            let tensor = Tensor::from_vec(
+                images.concat(),
+                (missing.len(), 3, side, side),
+                backbone.device(),
+            )
+            .map_err(ModelError::from)?;
+            let rows = backbone
+                .forward(&tensor)?
+                .to_vec2::<f32>()
+                .map_err(ModelError::from)?;
+            for (row, &k) in rows.iter().zip(&missing) {
+                let i = chunk[k];
+                out[i * dim..(i + 1) * dim].copy_from_slice(row);
+                if let (Some(fc), Some(entry)) = (features, &entries[k]) {
+                    fc.store(entry, row)?;
+                }
+            }
+        }
+        on_batch(b + 1, batches);
+    }
+    Ok(out)
+}

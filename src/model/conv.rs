@@ -49,7 +49,89 @@ impl FoldedConv {
     }
 
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (c_out, _, kh, kw) = self.weight.dims4()?;
+        let depthwise = self.groups > 1 && self.groups == c_out && (kh, kw) == (3, 3);
+        if depthwise && self.padding == 1 && x.device().is_cpu() {
+            let op = Depthwise3x3 {
+                weight: self.weight.flatten_all()?.to_vec1::<f32>()?,
+                bias: self.bias.flatten_all()?.to_vec1::<f32>()?,
+                stride: self.stride,
+            };
+            return x.contiguous()?.apply_op1(op);
+        }
         x.conv2d(&self.weight, self.padding, self.stride, 1, self.groups)?
             .broadcast_add(&self.bias)
+    }
+
+    /// [`FoldedConv::forward`] with candle's own convolution, whatever the groups (the
+    /// reference the depthwise kernel is tested against).
+    pub fn forward_stock(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        x.conv2d(&self.weight, self.padding, self.stride, 1, self.groups)?
+            .broadcast_add(&self.bias)
+    }
+}
+
+/// Depthwise 3x3 convolution (one filter per channel) for frozen inference on the CPU: candle
+/// runs a grouped convolution as one convolution per group, ~1000 tiny ones per MobileNetV2
+/// block. Weights (C, 1, 3, 3) and bias (C) are constants of the op (no gradient).
+struct Depthwise3x3 {
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+    stride: usize,
+}
+
+impl candle_core::CustomOp1 for Depthwise3x3 {
+    fn name(&self) -> &'static str {
+        "depthwise-3x3"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let (b, c, h, w) = layout.shape().dims4()?;
+        let x = match layout.contiguous_offsets() {
+            Some((start, end)) => &storage.as_slice::<f32>()?[start..end],
+            None => candle_core::bail!("depthwise conv: input must be contiguous"),
+        };
+        if self.bias.len() != c {
+            candle_core::bail!("depthwise conv: {c} channels, {} filters", self.bias.len());
+        }
+        let s = self.stride;
+        let (oh, ow) = ((h + 2 - 3) / s + 1, (w + 2 - 3) / s + 1);
+        let mut out = vec![0.0f32; b * c * oh * ow];
+        out.par_chunks_mut(oh * ow)
+            .enumerate()
+            .for_each(|(plane, o)| {
+                let ch = plane % c;
+                let src = &x[plane * h * w..(plane + 1) * h * w];
+                let k = &self.weight[ch * 9..ch * 9 + 9];
+                o.fill(self.bias[ch]);
+                for oy in 0..oh {
+                    for dy in 0..3 {
+                        let iy = (oy * s + dy) as isize - 1;
+                        if iy < 0 || iy >= h as isize {
+                            continue;
+                        }
+                        let row = &src[iy as usize * w..(iy as usize + 1) * w];
+                        let orow = &mut o[oy * ow..(oy + 1) * ow];
+                        for dx in 0..3 {
+                            let kv = k[dy * 3 + dx];
+                            for (ox, ov) in orow.iter_mut().enumerate() {
+                                let ix = (ox * s + dx) as isize - 1;
+                                if ix >= 0 && (ix as usize) < w {
+                                    *ov += kv * row[ix as usize];
+                                }
+                            }
+                        }
+                    }
+                }
+            });
+        Ok((
+            candle_core::CpuStorage::F32(out),
+            candle_core::Shape::from((b, c, oh, ow)),
+        ))
     }
 }

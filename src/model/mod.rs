@@ -14,6 +14,7 @@ mod simd;
 
 pub mod adam;
 pub mod affine_attention;
+pub mod backbone;
 pub mod conv;
 pub mod lstm_scan;
 pub mod mobilenet;
@@ -23,6 +24,7 @@ pub mod resnet;
 pub mod sequence;
 
 pub use adam::{Adam, AdamConfig};
+pub use backbone::Backbone;
 pub use params::{Init, Params};
 pub use perceiver::{AttentionPath, Perceiver, PerceiverConfig};
 pub use sequence::{RecurrencePath, SequenceHead, SequenceHeadConfig};

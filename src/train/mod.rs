@@ -18,11 +18,12 @@
 
 pub mod config;
 pub mod epochs;
+pub mod human;
 pub mod robot;
 pub mod run;
 pub mod sequence;
 
-pub use config::{RobotConfig, TrainSettings};
+pub use config::{HumanConfig, RobotConfig, TrainSettings};
 pub use robot::{Progress, train_robot};
 pub use run::{EpochMetrics, RunConfig, RunState};
 

@@ -95,7 +95,7 @@ pub fn train_robot(
     };
     let mut config = match &run_config {
         Some(rc) => {
-            let mut c = rc.robot.clone();
+            let mut c = rc.robot_config(out)?.clone();
             // A resumed run may be given more epochs; nothing else may change.
             c.train.epochs = request.config.train.epochs.max(c.train.epochs);
             c
@@ -149,7 +149,8 @@ pub fn train_robot(
             let rc = RunConfig {
                 branch: "robot".into(),
                 alignsim_version: env!("CARGO_PKG_VERSION").into(),
-                robot: config.clone(),
+                robot: Some(config.clone()),
+                human: None,
                 data: index.roots.clone(),
                 class_order: Phase::ALL.iter().map(|p| p.name().to_string()).collect(),
                 class_weights: class_weights.clone(),
@@ -301,7 +302,7 @@ pub fn batch_mask(
 /// Loads a finished (or running) run's best model.
 pub fn load_robot_model(run: &Path, device: &Device) -> Result<(RunConfig, Perceiver), TrainError> {
     let rc: RunConfig = run::read_json(run, run::CONFIG_FILE)?;
-    let model = Perceiver::new(rc.robot.model.clone(), 0, device)?;
+    let model = Perceiver::new(rc.robot_config(run)?.model.clone(), 0, device)?;
     let model_path = run.join(run::MODEL_FILE);
     if !model_path.exists() {
         return Err(run_error(

@@ -20,10 +20,15 @@ pub const PLOTS_DIR: &str = "plots";
 /// `RUN/config.json`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RunConfig {
-    /// "robot" (this issue), "human" and "joint" later.
+    /// "robot" or "human" ("joint" later).
     pub branch: String,
     pub alignsim_version: String,
-    pub robot: RobotConfig,
+    /// Robot runs: the configuration they were trained with.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robot: Option<RobotConfig>,
+    /// Human runs: the configuration they were trained with.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub human: Option<super::config::HumanConfig>,
     pub data: Vec<RootInfo>,
     /// Canonical class order.
     pub class_order: Vec<String>,
@@ -39,8 +44,10 @@ pub struct RunConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SequenceRun {
     pub head: crate::model::SequenceHeadConfig,
-    /// SHA-256 of the frames run's `model.safetensors` when the head was trained.
-    pub frames_model_sha256: String,
+    /// SHA-256 of the frozen model the head reads, when it was trained: the frames run's
+    /// `model.safetensors` (robot) or the backbone weights file (human).
+    #[serde(alias = "frames_model_sha256")]
+    pub frozen_sha256: String,
 }
 
 /// One line of `RUN/metrics.jsonl`.
@@ -76,6 +83,24 @@ pub struct RunState {
     pub finished: bool,
     pub stop_reason: Option<String>,
     pub history: Vec<EpochMetrics>,
+}
+
+impl RunConfig {
+    /// The robot configuration, or an error naming the run when it is another branch's.
+    pub fn robot_config(&self, run: &Path) -> Result<&RobotConfig, TrainError> {
+        self.robot.as_ref().ok_or_else(|| TrainError::Run {
+            path: run.display().to_string(),
+            message: format!("is a {} run, not a robot run", self.branch),
+        })
+    }
+
+    /// The human configuration, or an error naming the run when it is another branch's.
+    pub fn human_config(&self, run: &Path) -> Result<&super::config::HumanConfig, TrainError> {
+        self.human.as_ref().ok_or_else(|| TrainError::Run {
+            path: run.display().to_string(),
+            message: format!("is a {} run, not a human run", self.branch),
+        })
+    }
 }
 
 impl RunState {

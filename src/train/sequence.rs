@@ -12,6 +12,7 @@ use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 
+use super::config::TrainSettings;
 use super::epochs::{self, run_error};
 use super::robot::{Progress, RobotRequest, load_robot_model, robot_index};
 use super::run::{self, RunConfig, RunState, SequenceRun};
@@ -30,6 +31,8 @@ pub const FEATURE_CACHE_DIR: &str = "features";
 /// The frozen frame model of a sequence run and what identifies it.
 pub struct FrameModel {
     pub run_config: RunConfig,
+    /// The frames run's robot configuration.
+    pub robot: crate::train::RobotConfig,
     pub model: Perceiver,
     pub model_sha256: String,
 }
@@ -46,7 +49,9 @@ impl FrameModel {
         }
         let path = frames_run.join(run::MODEL_FILE);
         let bytes = std::fs::read(&path).map_err(|e| run_error(frames_run, e.to_string()))?;
+        let robot = run_config.robot_config(frames_run)?.clone();
         Ok(FrameModel {
+            robot,
             run_config,
             model,
             model_sha256: sha256_hex(&bytes),
@@ -58,7 +63,7 @@ impl FrameModel {
         let identity = format!(
             "robot-perceiver-features/{}/{}",
             self.model_sha256,
-            serde_json::to_string(&self.run_config.robot.inputs).expect("serialisable")
+            serde_json::to_string(&self.robot.inputs).expect("serialisable")
         );
         FeatureCache::new(&cache_dir.join(FEATURE_CACHE_DIR), identity.as_bytes())
     }
@@ -71,7 +76,7 @@ impl FrameModel {
         cache_dir: Option<&Path>,
         mut on_batch: impl FnMut(usize, usize),
     ) -> Result<Vec<f32>, TrainError> {
-        let robot = &self.run_config.robot;
+        let robot = &self.robot;
         let voxels = cache_dir.map(|dir| VoxelCache::new(dir, &robot.inputs.voxels));
         let features = cache_dir.map(|dir| self.feature_cache(dir));
         robot_features(
@@ -103,7 +108,7 @@ pub fn train_robot_sequence(
                     "is a per-frame robot run; resume it without a [sequence] table",
                 ));
             }
-            let mut c = rc.robot.clone();
+            let mut c = rc.robot_config(out)?.clone();
             c.train.epochs = request.config.train.epochs.max(c.train.epochs);
             c
         }
@@ -118,13 +123,13 @@ pub fn train_robot_sequence(
     let device = config.train.device.device()?;
     let frames = FrameModel::load(&settings.frames_run, &device)?;
     // The frame run decides what a frame is and which episodes are held out.
-    config.data = frames.run_config.robot.data.clone();
-    config.split = frames.run_config.robot.split.clone();
-    config.model = frames.run_config.robot.model.clone();
-    config.inputs = frames.run_config.robot.inputs.clone();
+    config.data = frames.robot.data.clone();
+    config.split = frames.robot.split.clone();
+    config.model = frames.robot.model.clone();
+    config.inputs = frames.robot.inputs.clone();
     config.validate()?;
     if let Some((rc, _, _)) = &existing {
-        let recorded = rc.sequence.as_ref().map(|s| s.frames_model_sha256.as_str());
+        let recorded = rc.sequence.as_ref().map(|s| s.frozen_sha256.as_str());
         if recorded != Some(frames.model_sha256.as_str()) {
             return Err(run_error(
                 out,
@@ -182,7 +187,8 @@ pub fn train_robot_sequence(
             let rc = RunConfig {
                 branch: "robot".into(),
                 alignsim_version: env!("CARGO_PKG_VERSION").into(),
-                robot: config.clone(),
+                robot: Some(config.clone()),
+                human: None,
                 data: index.roots.clone(),
                 class_order: Phase::ALL.iter().map(|p| p.name().to_string()).collect(),
                 class_weights: class_weights.clone(),
@@ -190,7 +196,7 @@ pub fn train_robot_sequence(
                 parameters: head.params.count(),
                 sequence: Some(SequenceRun {
                     head: head_config,
-                    frames_model_sha256: frames.model_sha256.clone(),
+                    frozen_sha256: frames.model_sha256.clone(),
                 }),
             };
             run::write_json(out, run::SPLIT_FILE, &split)?;
@@ -229,6 +235,62 @@ pub fn train_robot_sequence(
     })?;
     let dim = config.model.width;
     let (train_features, val_features) = features.split_at(train_samples.len() * dim);
+    fit_head(
+        SequenceFit {
+            out,
+            head: &head,
+            adam: &mut adam,
+            train: &config.train,
+            window: settings.window,
+            class_weights: &class_weights,
+            train_samples: &train_samples,
+            train_features,
+            val_samples: &val_samples,
+            val_features,
+        },
+        &mut state,
+        progress,
+    )?;
+    Ok(state)
+}
+
+/// What one sequence head trains on.
+pub struct SequenceFit<'a> {
+    pub out: &'a Path,
+    pub head: &'a SequenceHead,
+    pub adam: &'a mut Adam,
+    pub train: &'a TrainSettings,
+    pub window: Option<usize>,
+    pub class_weights: &'a [f64],
+    pub train_samples: &'a [Sample],
+    /// Row-major (train_samples.len(), head input).
+    pub train_features: &'a [f32],
+    pub val_samples: &'a [Sample],
+    pub val_features: &'a [f32],
+}
+
+/// The epochs of a sequence head from `state` on: each a seeded shuffled pass over the training
+/// sequences (episodes or windows), dropout from the same seeded stream, loss on real frames
+/// only, validation on whole episodes, bookkeeping by [`epochs::finish`].
+pub fn fit_head(
+    fit: SequenceFit<'_>,
+    state: &mut RunState,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<(), TrainError> {
+    let SequenceFit {
+        out,
+        head,
+        adam,
+        train: t,
+        class_weights,
+        train_samples,
+        train_features,
+        val_samples,
+        val_features,
+        ..
+    } = fit;
+    let device = head.params.get("head.4.bias").device().clone();
+    let dim = head.config.input;
     let weights = Tensor::new(
         class_weights
             .iter()
@@ -238,8 +300,7 @@ pub fn train_robot_sequence(
         &device,
     )
     .map_err(ModelError::from)?;
-    let train_sequences = sequences(&train_samples, settings.window);
-    let t = &config.train;
+    let train_sequences = sequences(train_samples, fit.window);
     for epoch in state.epochs_done + 1..=t.epochs {
         let started = Instant::now();
         let mut rng =
@@ -258,7 +319,7 @@ pub fn train_robot_sequence(
                 .iter()
                 .map(|&i| train_sequences[i].as_slice())
                 .collect();
-            let batch = SequenceBatch::new(train_features, dim, &train_samples, &refs);
+            let batch = SequenceBatch::new(train_features, dim, train_samples, &refs);
             let rows = batch.real_rows();
             let x = Tensor::from_vec(
                 batch.features.clone(),
@@ -277,7 +338,7 @@ pub fn train_robot_sequence(
             let labels_t = Tensor::new(labels.as_slice(), &device).map_err(ModelError::from)?;
             let loss = weighted_cross_entropy(&logits, &labels_t, &weights)?;
             let loss_value = f64::from(loss.to_scalar::<f32>()?);
-            epochs::check_finite(out, &state, epoch, b + 1, loss_value)?;
+            epochs::check_finite(out, state, epoch, b + 1, loss_value)?;
             let grads = loss.backward()?;
             adam.step(&grads)?;
             let predicted = logits.argmax(1)?.to_vec1::<u32>()?;
@@ -294,14 +355,14 @@ pub fn train_robot_sequence(
                 loss: loss_value,
             });
         }
-        let probs = predict_sequence(&head, val_features, &val_samples, t.batch_size)?;
+        let probs = predict_sequence(head, val_features, val_samples, t.batch_size)?;
         let labels: Vec<Phase> = val_samples.iter().map(|s| s.label).collect();
-        let val = Evaluation::new(&labels, &probs, &class_weights);
+        let val = Evaluation::new(&labels, &probs, class_weights);
         let (metrics, stop) = epochs::finish(
             out,
-            &mut state,
+            state,
             &head.params,
-            &mut adam,
+            adam,
             t,
             epochs::EpochResult {
                 epoch,
@@ -318,7 +379,7 @@ pub fn train_robot_sequence(
             break;
         }
     }
-    Ok(state)
+    Ok(())
 }
 
 /// Loads a sequence run's head and its frozen frame model; a frames run whose model changed
@@ -333,12 +394,12 @@ pub fn load_sequence_model(
         .as_ref()
         .ok_or_else(|| run_error(run_dir, "is not a sequence run"))?;
     let settings = run_config
-        .robot
+        .robot_config(run_dir)?
         .sequence
         .as_ref()
         .ok_or_else(|| run_error(run_dir, "config.json has no robot.sequence"))?;
     let frames = FrameModel::load(&settings.frames_run, device)?;
-    if frames.model_sha256 != sequence.frames_model_sha256 {
+    if frames.model_sha256 != sequence.frozen_sha256 {
         return Err(run_error(
             run_dir,
             format!(

@@ -323,8 +323,18 @@ pub fn lstm(args: &LstmBenchArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum BackboneBenchChoice {
+    Resnet18,
+    #[value(name = "mobilenet_v2")]
+    MobilenetV2,
+}
+
 #[derive(Args)]
 pub struct BackboneBenchArgs {
+    /// Which backbone (random weights; speed does not depend on them).
+    #[arg(long, value_enum, default_value = "resnet18")]
+    backbone: BackboneBenchChoice,
     /// Images per forward pass.
     #[arg(long, default_value_t = 16)]
     batch: usize,
@@ -347,10 +357,21 @@ struct BackboneBench {
     frames_per_s: f64,
 }
 
-/// Frozen ResNet-18 forward (BatchNorm folded) on random normalised images.
+/// Frozen backbone forward (BatchNorm folded) on random normalised images.
 pub fn backbone(args: &BackboneBenchArgs) -> anyhow::Result<ExitCode> {
     let device = Device::Cpu;
-    let model = ResNet18::new(0, &device)?.frozen()?;
+    let (model, name) = match args.backbone {
+        BackboneBenchChoice::Resnet18 => (
+            alignsim::model::Backbone::ResNet18(ResNet18::new(0, &device)?.frozen()?),
+            "resnet18",
+        ),
+        BackboneBenchChoice::MobilenetV2 => (
+            alignsim::model::Backbone::MobileNetV2(alignsim::model::mobilenet::MobileNetV2::new(
+                0, &device,
+            )?),
+            "mobilenet_v2",
+        ),
+    };
     let (b, s) = (args.batch.max(1), args.size.max(32));
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let values: Vec<f32> = (0..b * 3 * s * s)
@@ -363,7 +384,7 @@ pub fn backbone(args: &BackboneBenchArgs) -> anyhow::Result<ExitCode> {
         model.forward(&images)?;
     }
     let report = BackboneBench {
-        backbone: "resnet18",
+        backbone: name,
         batch: b,
         size: s,
         threads: rayon::current_num_threads(),
@@ -373,7 +394,7 @@ pub fn backbone(args: &BackboneBenchArgs) -> anyhow::Result<ExitCode> {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         println!(
-            "ResNet-18 forward ({s}x{s}, batch {b}, BatchNorm folded): {:.1} frames/s",
+            "{name} forward ({s}x{s}, batch {b}, BatchNorm folded): {:.1} frames/s",
             report.frames_per_s
         );
     }

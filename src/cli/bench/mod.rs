@@ -31,7 +31,7 @@ enum BenchCommand {
     /// Training step of the LSTM sequence head (forward + backward + Adam; default batch 16,
     /// 32 steps, 512 -> 64).
     Lstm(learn::LstmBenchArgs),
-    /// Frozen ResNet-18 forward at 224x224 (the human branch's backbone).
+    /// Frozen backbone forward at 224x224 (the human branch's ResNet-18 or MobileNetV2).
     Backbone(learn::BackboneBenchArgs),
 }
 

@@ -1,0 +1,232 @@
+//! Issue 8: `alignsim train human` end to end on a fabricated dataset: the paper's class
+//! weights, the run layout and split rule of the robot branch, resume to the same curve, the
+//! feature cache, eval JSON, and clear errors when no weights are given.
+
+mod common;
+
+use std::path::Path;
+
+use alignsim::model::params::save_tensors;
+use alignsim::model::resnet::ResNet18;
+use alignsim::train::human::human_class_weights;
+use candle_core::Device;
+use common::dataset::{self, Spec};
+
+#[test]
+fn human_class_weights_are_total_over_eight_counts() {
+    let counts = [10, 30, 0, 20, 20, 10, 5, 5];
+    let w = human_class_weights(&counts);
+    let total = 100.0;
+    for (c, (&n, &v)) in counts.iter().zip(&w).enumerate() {
+        let expected = if n == 0 {
+            0.0
+        } else {
+            total / (8.0 * n as f64)
+        };
+        assert!((v - expected).abs() < 1e-12, "class {c}: {v} vs {expected}");
+    }
+}
+
+const CONFIG: &str = r#"
+[backbone]
+kind = "resnet18"
+image_size = 32
+
+[head]
+hidden = 16
+dropout = 0.2
+
+[train]
+batch_size = 4
+optimizer = { lr = 0.003 }
+"#;
+
+fn train(
+    data: &Path,
+    out: &Path,
+    config: &Path,
+    weights: &Path,
+    epochs: usize,
+    extra: &[&str],
+) -> std::process::Output {
+    common::alignsim()
+        .args(["train", "human", "--data"])
+        .arg(data)
+        .arg("--out")
+        .arg(out)
+        .arg("--config")
+        .arg(config)
+        .arg("--backbone-weights")
+        .arg(weights)
+        .args(["--epochs", &epochs.to_string()])
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+fn curve(run: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            v.as_object_mut().unwrap().remove("seconds");
+            v
+        })
+        .collect()
+}
+
+fn ok(output: &std::process::Output) {
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+}
+
+#[test]
+fn train_human_runs_resumes_caches_and_evaluates() {
+    let dir = common::temp_dir("human-run");
+    let data = dataset::fabricate(
+        &dir.join("data"),
+        &Spec {
+            episodes: 10,
+            frames: 16,
+            human: true,
+            users: vec![1],
+        },
+    );
+    let config = dir.join("human.toml");
+    std::fs::write(&config, CONFIG).unwrap();
+    let weights = dir.join("resnet18-random.safetensors");
+    save_tensors(
+        &ResNet18::new(7, &Device::Cpu).unwrap().params.tensors(),
+        &weights,
+    )
+    .unwrap();
+    let cache = dir.join("cache");
+    let straight = dir.join("straight");
+    ok(&train(
+        &data,
+        &straight,
+        &config,
+        &weights,
+        4,
+        &["--cache", cache.to_str().unwrap()],
+    ));
+    let rc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(straight.join("config.json")).unwrap())
+            .unwrap();
+    assert_eq!(rc["branch"], "human");
+    assert!(
+        rc.get("robot").is_none(),
+        "a human run has no robot section"
+    );
+    assert_eq!(rc["human"]["backbone"]["kind"], "resnet18");
+    assert_eq!(rc["sequence"]["head"]["input"], 512);
+    // The paper's weights total / (8 count) over the training frames.
+    let counts: Vec<f64> = serde_json::from_value(rc["train_class_counts"].clone()).unwrap();
+    let total: f64 = counts.iter().sum();
+    let w: Vec<f64> = serde_json::from_value(rc["class_weights"].clone()).unwrap();
+    for (n, v) in counts.iter().zip(&w) {
+        assert!((v - total / (8.0 * n)).abs() < 1e-9);
+    }
+    // Content-addressed: identical frames share an entry (the fabricated episodes repeat).
+    let entries = walk(&cache.join("features"));
+    assert!(entries > 0, "features were cached");
+    // The split keeps pairs together: the human test episodes are the twins of the robot ones.
+    let split: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(straight.join("split.json")).unwrap())
+            .unwrap();
+    let test: Vec<String> = serde_json::from_value(split["test"].clone()).unwrap();
+    assert!(!test.is_empty());
+
+    // Resumed from epoch 2 (features from the cache, which changes nothing): the same curve.
+    let resumed = dir.join("resumed");
+    ok(&train(
+        &data,
+        &resumed,
+        &config,
+        &weights,
+        2,
+        &["--cache", cache.to_str().unwrap()],
+    ));
+    ok(&train(&data, &resumed, &config, &weights, 4, &["--resume"]));
+    assert_eq!(
+        walk(&cache.join("features")),
+        entries,
+        "every feature came from the cache"
+    );
+    assert_eq!(curve(&resumed), curve(&straight));
+    assert_eq!(
+        std::fs::read(resumed.join("model.safetensors")).unwrap(),
+        std::fs::read(straight.join("model.safetensors")).unwrap()
+    );
+
+    let output = common::alignsim()
+        .args(["eval", "--run"])
+        .arg(&straight)
+        .args(["--split", "test", "--json"])
+        .output()
+        .unwrap();
+    ok(&output);
+    let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert_eq!(
+        report["frames"].as_u64(),
+        Some(16),
+        "one test pair: 16 human frames"
+    );
+    for key in [
+        "frame_accuracy",
+        "per_class_accuracy",
+        "macro_accuracy",
+        "confusion",
+        "class_order",
+    ] {
+        assert!(report.get(key).is_some(), "{key}");
+    }
+    assert!(straight.join("plots/confusion_test.png").exists());
+
+    // Other weights than the run's: refused.
+    let other = dir.join("resnet18-other.safetensors");
+    save_tensors(
+        &ResNet18::new(8, &Device::Cpu).unwrap().params.tensors(),
+        &other,
+    )
+    .unwrap();
+    let output = train(&data, &resumed, &config, &other, 6, &["--resume"]);
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("keeps its backbone"));
+    // The run's own weights file changed on disk: refused too.
+    std::fs::copy(&other, &weights).unwrap();
+    let output = train(&data, &resumed, &config, &weights, 6, &["--resume"]);
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("differ"));
+
+    // resnet18 without weights: an error that says what to do, never random features.
+    let output = common::alignsim()
+        .args(["train", "human", "--data"])
+        .arg(&data)
+        .arg("--out")
+        .arg(dir.join("no-weights"))
+        .args(["--backbone", "resnet18"])
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("--backbone-weights"), "{stderr}");
+    assert!(!dir.join("no-weights").join("config.json").exists());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+fn walk(dir: &Path) -> usize {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return 0;
+    };
+    entries
+        .map(|e| {
+            let p = e.unwrap().path();
+            if p.is_dir() { walk(&p) } else { 1 }
+        })
+        .sum()
+}

@@ -583,19 +583,6 @@ fn train_command(data: &Path, run: &Path, config: &Path, epochs: usize) -> std::
     command
 }
 
-/// metrics.jsonl without the wall-clock field.
-fn curve(run: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| {
-            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
-            v.as_object_mut().unwrap().remove("seconds");
-            v
-        })
-        .collect()
-}
-
 fn epochs_done(run: &Path) -> Option<u64> {
     let text = std::fs::read_to_string(run.join("checkpoint/state.json")).ok()?;
     serde_json::from_str::<serde_json::Value>(&text).ok()?["epochs_done"].as_u64()
@@ -620,7 +607,7 @@ fn a_run_killed_with_sigkill_resumes_to_the_same_curve_and_eval_is_consistent() 
         .status()
         .unwrap();
     assert!(status.success());
-    let expected = curve(&straight);
+    let expected = common::curve(&straight);
     assert_eq!(expected.len(), epochs);
 
     let killed = dir.join("killed");
@@ -653,7 +640,11 @@ fn a_run_killed_with_sigkill_resumes_to_the_same_curve_and_eval_is_consistent() 
         .status()
         .unwrap();
     assert!(status.success());
-    assert_eq!(curve(&killed), expected, "resumed after epoch {at_kill}");
+    assert_eq!(
+        common::curve(&killed),
+        expected,
+        "resumed after epoch {at_kill}"
+    );
     assert_eq!(
         std::fs::read(killed.join("model.safetensors")).unwrap(),
         std::fs::read(straight.join("model.safetensors")).unwrap()

@@ -482,23 +482,7 @@ fn run_train(data: &Path, out: &Path, config: &Path, epochs: usize, extra: &[&st
         .args(extra)
         .output()
         .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-}
-
-fn curve(run: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| {
-            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
-            v.as_object_mut().unwrap().remove("seconds");
-            v
-        })
-        .collect()
+    common::assert_success(&output);
 }
 
 #[test]
@@ -555,7 +539,7 @@ fn train_robot_with_a_sequence_table_reuses_the_split_resumes_and_evaluates() {
         &["--cache", cache.to_str().unwrap()],
     );
     run_train(&data, &resumed, &seq_config, 4, &["--resume"]);
-    assert_eq!(curve(&resumed), curve(&straight));
+    assert_eq!(common::curve(&resumed), common::curve(&straight));
     assert_eq!(
         std::fs::read(resumed.join("model.safetensors")).unwrap(),
         std::fs::read(straight.join("model.safetensors")).unwrap()
@@ -568,11 +552,7 @@ fn train_robot_with_a_sequence_table_reuses_the_split_resumes_and_evaluates() {
         .arg(dir.join("predictions.csv"))
         .output()
         .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    common::assert_success(&output);
     let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
     assert_eq!(report["frames"].as_u64(), Some(16));
     let csv = std::fs::read_to_string(dir.join("predictions.csv")).unwrap();

@@ -64,26 +64,6 @@ fn train(
         .unwrap()
 }
 
-fn curve(run: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| {
-            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
-            v.as_object_mut().unwrap().remove("seconds");
-            v
-        })
-        .collect()
-}
-
-fn ok(output: &std::process::Output) {
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-}
-
 #[test]
 fn train_human_runs_resumes_caches_and_evaluates() {
     let dir = common::temp_dir("human-run");
@@ -106,7 +86,7 @@ fn train_human_runs_resumes_caches_and_evaluates() {
     .unwrap();
     let cache = dir.join("cache");
     let straight = dir.join("straight");
-    ok(&train(
+    common::assert_success(&train(
         &data,
         &straight,
         &config,
@@ -143,7 +123,7 @@ fn train_human_runs_resumes_caches_and_evaluates() {
 
     // Resumed from epoch 2 (features from the cache, which changes nothing): the same curve.
     let resumed = dir.join("resumed");
-    ok(&train(
+    common::assert_success(&train(
         &data,
         &resumed,
         &config,
@@ -151,13 +131,13 @@ fn train_human_runs_resumes_caches_and_evaluates() {
         2,
         &["--cache", cache.to_str().unwrap()],
     ));
-    ok(&train(&data, &resumed, &config, &weights, 4, &["--resume"]));
+    common::assert_success(&train(&data, &resumed, &config, &weights, 4, &["--resume"]));
     assert_eq!(
         walk(&cache.join("features")),
         entries,
         "every feature came from the cache"
     );
-    assert_eq!(curve(&resumed), curve(&straight));
+    assert_eq!(common::curve(&resumed), common::curve(&straight));
     assert_eq!(
         std::fs::read(resumed.join("model.safetensors")).unwrap(),
         std::fs::read(straight.join("model.safetensors")).unwrap()
@@ -169,7 +149,7 @@ fn train_human_runs_resumes_caches_and_evaluates() {
         .args(["--split", "test", "--json"])
         .output()
         .unwrap();
-    ok(&output);
+    common::assert_success(&output);
     let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
     assert_eq!(
         report["frames"].as_u64(),

@@ -147,6 +147,35 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
     }
 }
 
+/// The flags every branch shares, over the config file's values.
+fn common_flags(
+    t: &mut alignsim::train::TrainSettings,
+    epochs: Option<usize>,
+    seed: Option<u64>,
+    batch_size: Option<usize>,
+) {
+    if let Some(e) = epochs {
+        t.epochs = e;
+    }
+    if let Some(s) = seed {
+        t.seed = s;
+    }
+    if let Some(b) = batch_size {
+        t.batch_size = b;
+    }
+}
+
+fn finished(out: &std::path::Path, state: &alignsim::train::RunState) -> anyhow::Result<ExitCode> {
+    eprintln!(
+        "run {}: {} epochs, best val loss {:.4} at epoch {}",
+        out.display(),
+        state.epochs_done,
+        state.best_val_loss,
+        state.best_epoch
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
 fn split_by(choice: SplitByChoice) -> SplitBy {
     match choice {
         SplitByChoice::Episode => SplitBy::Episode,
@@ -170,15 +199,7 @@ fn train_human(args: &HumanArgs) -> anyhow::Result<ExitCode> {
         config.backbone.weights = Some(w.clone());
     }
     let t = &mut config.train;
-    if let Some(e) = args.epochs {
-        t.epochs = e;
-    }
-    if let Some(s) = args.seed {
-        t.seed = s;
-    }
-    if let Some(b) = args.batch_size {
-        t.batch_size = b;
-    }
+    common_flags(t, args.epochs, args.seed, args.batch_size);
     if let Some(s) = args.split_by {
         config.split.split_by = split_by(s);
     }
@@ -193,14 +214,7 @@ fn train_human(args: &HumanArgs) -> anyhow::Result<ExitCode> {
     let bar = ProgressBar::hidden();
     let mut report = reporter(&bar, terminal);
     let state = alignsim::train::human::train_human(&request, &mut report)?;
-    eprintln!(
-        "run {}: {} epochs, best val loss {:.4} at epoch {}",
-        args.out.display(),
-        state.epochs_done,
-        state.best_val_loss,
-        state.best_epoch
-    );
-    Ok(ExitCode::SUCCESS)
+    finished(&args.out, &state)
 }
 
 fn train_robot(args: &RobotArgs) -> anyhow::Result<ExitCode> {
@@ -209,15 +223,7 @@ fn train_robot(args: &RobotArgs) -> anyhow::Result<ExitCode> {
         None => RobotConfig::default(),
     };
     let t = &mut config.train;
-    if let Some(e) = args.epochs {
-        t.epochs = e;
-    }
-    if let Some(s) = args.seed {
-        t.seed = s;
-    }
-    if let Some(b) = args.batch_size {
-        t.batch_size = b;
-    }
+    common_flags(t, args.epochs, args.seed, args.batch_size);
     if let Some(n) = args.samples_per_epoch {
         t.samples_per_epoch = Some(n);
     }
@@ -247,14 +253,7 @@ fn train_robot(args: &RobotArgs) -> anyhow::Result<ExitCode> {
     let bar = ProgressBar::hidden();
     let mut report = reporter(&bar, terminal);
     let state = alignsim::train::train_robot(&request, &mut report)?;
-    eprintln!(
-        "run {}: {} epochs, best val loss {:.4} at epoch {}",
-        args.out.display(),
-        state.epochs_done,
-        state.best_val_loss,
-        state.best_epoch
-    );
-    Ok(ExitCode::SUCCESS)
+    finished(&args.out, &state)
 }
 
 /// Progress of a training loop: a bar per epoch (and for frame features) on a terminal, plain

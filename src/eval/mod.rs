@@ -54,75 +54,6 @@ pub fn predict_robot(
     Ok(out)
 }
 
-/// The frozen frame model's features (row-major, `samples.len()` x width) of every sample,
-/// read from `features` where it holds them and stored there otherwise.
-#[allow(clippy::too_many_arguments)]
-pub fn robot_features(
-    model: &Perceiver,
-    inputs: &RobotInputs,
-    index: &SampleIndex,
-    samples: &[Sample],
-    batch_size: usize,
-    path: AttentionPath,
-    cache: Option<&VoxelCache>,
-    features: Option<&FeatureCache>,
-    mut on_batch: impl FnMut(usize, usize),
-) -> Result<Vec<f32>, crate::train::TrainError> {
-    use rayon::prelude::*;
-    let device = model.params.get("latents").device().clone();
-    let width = model.config.width;
-    let mut out = vec![0.0f32; samples.len() * width];
-    let positions: Vec<usize> = (0..samples.len()).collect();
-    let batches = samples.len().div_ceil(batch_size.max(1));
-    for (b, chunk) in positions.chunks(batch_size.max(1)).enumerate() {
-        let entries: Vec<Option<std::path::PathBuf>> = match features {
-            Some(fc) => chunk
-                .par_iter()
-                .map(|&i| {
-                    inputs
-                        .frame_digest(index, &samples[i])
-                        .map(|d| Some(fc.entry(&d)))
-                })
-                .collect::<Result<_, _>>()?,
-            None => vec![None; chunk.len()],
-        };
-        let mut missing = Vec::new();
-        for (k, &i) in chunk.iter().enumerate() {
-            if let (Some(fc), Some(entry)) = (features, &entries[k])
-                && let Some(v) = fc.load(entry, width)?
-            {
-                out[i * width..(i + 1) * width].copy_from_slice(&v);
-                continue;
-            }
-            missing.push(k);
-        }
-        if !missing.is_empty() {
-            let wanted: Vec<Sample> = missing.iter().map(|&k| samples[chunk[k]]).collect();
-            let batch = inputs.batch_cached(index, &wanted, cache)?;
-            let mask = crate::train::robot::batch_mask(&batch, &device)?;
-            let tokens = Tensor::from_vec(
-                batch.values,
-                (batch.batch, batch.tokens, batch.channels),
-                &device,
-            )
-            .map_err(ModelError::from)?;
-            let rows = model
-                .features(&tokens, mask.as_ref(), path)?
-                .to_vec2::<f32>()
-                .map_err(ModelError::from)?;
-            for (row, &k) in rows.iter().zip(&missing) {
-                let i = chunk[k];
-                out[i * width..(i + 1) * width].copy_from_slice(row);
-                if let (Some(fc), Some(entry)) = (features, &entries[k]) {
-                    fc.store(entry, row)?;
-                }
-            }
-        }
-        on_batch(b + 1, batches);
-    }
-    Ok(out)
-}
-
 /// Softmax probabilities of a sequence head over whole episodes, in `samples` order;
 /// `features` is row-major (`samples.len()` x head input), aligned with `samples`.
 pub fn predict_sequence(
@@ -155,6 +86,96 @@ pub fn predict_sequence(
     Ok(out)
 }
 
+/// Feature rows (row-major, `n` x `dim`) computed batch by batch: rows whose cache entry (from
+/// `digest` of position i) exists are read, the others come from `compute` (given the missing
+/// positions, returning their rows in order) and are stored.
+fn cached_rows(
+    n: usize,
+    dim: usize,
+    batch_size: usize,
+    cache: Option<&FeatureCache>,
+    digest: impl Fn(usize) -> Result<[u8; 32], crate::data::DataError> + Sync,
+    mut compute: impl FnMut(&[usize]) -> Result<Vec<Vec<f32>>, crate::train::TrainError>,
+    mut on_batch: impl FnMut(usize, usize),
+) -> Result<Vec<f32>, crate::train::TrainError> {
+    use rayon::prelude::*;
+    let mut out = vec![0.0f32; n * dim];
+    let positions: Vec<usize> = (0..n).collect();
+    let batches = n.div_ceil(batch_size.max(1));
+    for (b, chunk) in positions.chunks(batch_size.max(1)).enumerate() {
+        let entries: Vec<Option<std::path::PathBuf>> = match cache {
+            Some(fc) => chunk
+                .par_iter()
+                .map(|&i| digest(i).map(|d| Some(fc.entry(&d))))
+                .collect::<Result<_, _>>()?,
+            None => vec![None; chunk.len()],
+        };
+        let mut missing = Vec::new();
+        for (k, &i) in chunk.iter().enumerate() {
+            if let (Some(fc), Some(entry)) = (cache, &entries[k])
+                && let Some(v) = fc.load(entry, dim)?
+            {
+                out[i * dim..(i + 1) * dim].copy_from_slice(&v);
+                continue;
+            }
+            missing.push(k);
+        }
+        if !missing.is_empty() {
+            let wanted: Vec<usize> = missing.iter().map(|&k| chunk[k]).collect();
+            let rows = compute(&wanted)?;
+            for (row, &k) in rows.iter().zip(&missing) {
+                let i = chunk[k];
+                out[i * dim..(i + 1) * dim].copy_from_slice(row);
+                if let (Some(fc), Some(entry)) = (cache, &entries[k]) {
+                    fc.store(entry, row)?;
+                }
+            }
+        }
+        on_batch(b + 1, batches);
+    }
+    Ok(out)
+}
+
+/// The frozen frame model's features (row-major, `samples.len()` x width) of every sample,
+/// read from `features` where it holds them and stored there otherwise.
+#[allow(clippy::too_many_arguments)]
+pub fn robot_features(
+    model: &Perceiver,
+    inputs: &RobotInputs,
+    index: &SampleIndex,
+    samples: &[Sample],
+    batch_size: usize,
+    path: AttentionPath,
+    cache: Option<&VoxelCache>,
+    features: Option<&FeatureCache>,
+    on_batch: impl FnMut(usize, usize),
+) -> Result<Vec<f32>, crate::train::TrainError> {
+    let device = model.params.get("latents").device().clone();
+    cached_rows(
+        samples.len(),
+        model.config.width,
+        batch_size,
+        features,
+        |i| inputs.frame_digest(index, &samples[i]),
+        |wanted| {
+            let wanted: Vec<Sample> = wanted.iter().map(|&i| samples[i]).collect();
+            let batch = inputs.batch_cached(index, &wanted, cache)?;
+            let mask = crate::train::robot::batch_mask(&batch, &device)?;
+            let tokens = Tensor::from_vec(
+                batch.values,
+                (batch.batch, batch.tokens, batch.channels),
+                &device,
+            )
+            .map_err(ModelError::from)?;
+            Ok(model
+                .features(&tokens, mask.as_ref(), path)?
+                .to_vec2::<f32>()
+                .map_err(ModelError::from)?)
+        },
+        on_batch,
+    )
+}
+
 /// A frozen image backbone's features (row-major, `samples.len()` x dim) of every sample's
 /// colour frame, resized to `image_size` and ImageNet-normalised; read from `features` where
 /// it holds them and stored there otherwise.
@@ -165,40 +186,21 @@ pub fn image_features(
     samples: &[Sample],
     batch_size: usize,
     features: Option<&FeatureCache>,
-    mut on_batch: impl FnMut(usize, usize),
+    on_batch: impl FnMut(usize, usize),
 ) -> Result<Vec<f32>, crate::train::TrainError> {
     use rayon::prelude::*;
-    let dim = backbone.dim();
     let side = image_size as usize;
-    let mut out = vec![0.0f32; samples.len() * dim];
-    let positions: Vec<usize> = (0..samples.len()).collect();
-    let batches = samples.len().div_ceil(batch_size.max(1));
-    for (b, chunk) in positions.chunks(batch_size.max(1)).enumerate() {
-        let entries: Vec<Option<std::path::PathBuf>> = match features {
-            Some(fc) => chunk
+    cached_rows(
+        samples.len(),
+        backbone.dim(),
+        batch_size,
+        features,
+        |i| crate::data::features::color_digest(index, &samples[i]),
+        |wanted| {
+            let images: Vec<Vec<f32>> = wanted
                 .par_iter()
-                .map(|&i| {
-                    crate::data::features::color_digest(index, &samples[i])
-                        .map(|d| Some(fc.entry(&d)))
-                })
-                .collect::<Result<_, _>>()?,
-            None => vec![None; chunk.len()],
-        };
-        let mut missing = Vec::new();
-        for (k, &i) in chunk.iter().enumerate() {
-            if let (Some(fc), Some(entry)) = (features, &entries[k])
-                && let Some(v) = fc.load(entry, dim)?
-            {
-                out[i * dim..(i + 1) * dim].copy_from_slice(&v);
-                continue;
-            }
-            missing.push(k);
-        }
-        if !missing.is_empty() {
-            let images: Vec<Vec<f32>> = missing
-                .par_iter()
-                .map(|&k| -> Result<Vec<f32>, crate::train::TrainError> {
-                    let s = samples[chunk[k]];
+                .map(|&i| -> Result<Vec<f32>, crate::train::TrainError> {
+                    let s = samples[i];
                     let e = &index.episodes[s.episode as usize];
                     let frame = e
                         .episode
@@ -218,23 +220,15 @@ pub fn image_features(
                 .collect::<Result<_, _>>()?;
             let tensor = Tensor::from_vec(
                 images.concat(),
-                (missing.len(), 3, side, side),
+                (wanted.len(), 3, side, side),
                 backbone.device(),
             )
             .map_err(ModelError::from)?;
-            let rows = backbone
+            Ok(backbone
                 .forward(&tensor)?
                 .to_vec2::<f32>()
-                .map_err(ModelError::from)?;
-            for (row, &k) in rows.iter().zip(&missing) {
-                let i = chunk[k];
-                out[i * dim..(i + 1) * dim].copy_from_slice(row);
-                if let (Some(fc), Some(entry)) = (features, &entries[k]) {
-                    fc.store(entry, row)?;
-                }
-            }
-        }
-        on_batch(b + 1, batches);
-    }
-    Ok(out)
+                .map_err(ModelError::from)?)
+        },
+        on_batch,
+    )
 }

@@ -16,18 +16,6 @@ use rayon::prelude::*;
 /// The op (stateless; shapes come from the inputs).
 pub struct AffineAttention;
 
-fn contiguous<'a>(
-    storage: &'a CpuStorage,
-    layout: &Layout,
-    what: &str,
-) -> candle_core::Result<&'a [f32]> {
-    let data = storage.as_slice::<f32>()?;
-    match layout.contiguous_offsets() {
-        Some((start, end)) => Ok(&data[start..end]),
-        None => candle_core::bail!("affine attention: {what} must be contiguous"),
-    }
-}
-
 /// Tokens per block: a block's logits (BLOCK x Q) stay in L2 while they are used.
 const BLOCK: usize = 64;
 
@@ -255,9 +243,9 @@ impl CustomOp3 for AffineAttention {
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let Dims { b, n, c, q } = dims(l1, l2, l3)?;
-        let x = contiguous(s1, l1, "tokens")?;
-        let g = contiguous(s2, l2, "queries")?;
-        let mask = contiguous(s3, l3, "mask")?;
+        let x = super::contiguous_f32(s1, l1, "affine attention", "tokens")?;
+        let g = super::contiguous_f32(s2, l2, "affine attention", "queries")?;
+        let mask = super::contiguous_f32(s3, l3, "affine attention", "mask")?;
         let width = c + 2;
         let mut out = vec![0.0f32; b * q * width];
         out.par_chunks_mut(q * width)

@@ -2,7 +2,28 @@
 
 use candle_core::Tensor;
 
-use super::params::Params;
+use super::params::{Init, Params};
+
+/// `{name}.weight` of shape (out, in / groups, k, k), initialised as torchvision does
+/// (Kaiming normal, fan out): N(0, 2 / (out k k)).
+pub fn conv_spec(name: &str, shape: [usize; 4]) -> (String, Vec<usize>, Init) {
+    let fan_out = shape[0] * shape[2] * shape[3];
+    (
+        format!("{name}.weight"),
+        shape.to_vec(),
+        Init::Normal((2.0 / fan_out as f64).sqrt()),
+    )
+}
+
+/// A BatchNorm's four tensors at their initial values (weight 1, bias 0, mean 0, var 1).
+pub fn bn_specs(name: &str, c: usize) -> Vec<(String, Vec<usize>, Init)> {
+    vec![
+        (format!("{name}.weight"), vec![c], Init::Constant(1.0)),
+        (format!("{name}.bias"), vec![c], Init::Zeros),
+        (format!("{name}.running_mean"), vec![c], Init::Zeros),
+        (format!("{name}.running_var"), vec![c], Init::Constant(1.0)),
+    ]
+}
 
 /// PyTorch's BatchNorm epsilon.
 pub const BN_EPS: f64 = 1e-5;
@@ -92,10 +113,7 @@ impl candle_core::CustomOp1 for Depthwise3x3 {
     ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
         use rayon::prelude::*;
         let (b, c, h, w) = layout.shape().dims4()?;
-        let x = match layout.contiguous_offsets() {
-            Some((start, end)) => &storage.as_slice::<f32>()?[start..end],
-            None => candle_core::bail!("depthwise conv: input must be contiguous"),
-        };
+        let x = super::contiguous_f32(storage, layout, "depthwise conv", "input")?;
         if self.bias.len() != c {
             candle_core::bail!("depthwise conv: {c} channels, {} filters", self.bias.len());
         }

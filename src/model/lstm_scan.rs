@@ -23,18 +23,6 @@ pub struct LstmScan {
     pub reverse: bool,
 }
 
-fn contiguous<'a>(
-    storage: &'a CpuStorage,
-    layout: &Layout,
-    what: &str,
-) -> candle_core::Result<&'a [f32]> {
-    let data = storage.as_slice::<f32>()?;
-    match layout.contiguous_offsets() {
-        Some((start, end)) => Ok(&data[start..end]),
-        None => candle_core::bail!("lstm scan: {what} must be contiguous"),
-    }
-}
-
 fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
@@ -182,9 +170,9 @@ impl CustomOp3 for LstmScan {
                 l3.shape()
             );
         }
-        let xw = contiguous(s1, l1, "xw")?;
-        let w_hh_t = transpose(contiguous(s2, l2, "w_hh")?, g4, h);
-        let mask = contiguous(s3, l3, "mask")?;
+        let xw = super::contiguous_f32(s1, l1, "lstm scan", "xw")?;
+        let w_hh_t = transpose(super::contiguous_f32(s2, l2, "lstm scan", "w_hh")?, g4, h);
+        let mask = super::contiguous_f32(s3, l3, "lstm scan", "mask")?;
         let mut out = vec![0.0f32; b * t * h];
         out.par_chunks_mut(t * h).enumerate().for_each(|(i, o)| {
             run_sequence(

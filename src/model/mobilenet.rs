@@ -8,7 +8,7 @@
 use candle_core::{Device, Tensor};
 
 use super::ModelError;
-use super::conv::FoldedConv;
+use super::conv::{FoldedConv, bn_specs, conv_spec};
 use super::params::{Init, Params};
 
 /// One inverted-residual block: (index in `features`, in, out, stride, expansion).
@@ -37,24 +37,6 @@ fn blocks() -> Vec<(usize, usize, usize, usize, usize)> {
 
 /// Output features per image.
 pub const FEATURES: usize = 1280;
-
-fn conv_spec(name: &str, shape: [usize; 4]) -> (String, Vec<usize>, Init) {
-    let n = shape[0] * shape[2] * shape[3];
-    (
-        format!("{name}.weight"),
-        shape.to_vec(),
-        Init::Normal((2.0 / n as f64).sqrt()),
-    )
-}
-
-fn bn_specs(name: &str, c: usize) -> Vec<(String, Vec<usize>, Init)> {
-    vec![
-        (format!("{name}.weight"), vec![c], Init::Constant(1.0)),
-        (format!("{name}.bias"), vec![c], Init::Zeros),
-        (format!("{name}.running_mean"), vec![c], Init::Zeros),
-        (format!("{name}.running_var"), vec![c], Init::Constant(1.0)),
-    ]
-}
 
 /// (conv name, bn name, stride, padding, groups) of every convolution of a block, in order.
 fn block_convs(

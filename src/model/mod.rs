@@ -31,6 +31,20 @@ pub use sequence::{RecurrencePath, SequenceHead, SequenceHeadConfig};
 
 use candle_core::Device;
 
+/// The f32 data of a custom op's contiguous input, or an error naming the op and the input.
+pub(crate) fn contiguous_f32<'a>(
+    storage: &'a candle_core::CpuStorage,
+    layout: &candle_core::Layout,
+    op: &str,
+    what: &str,
+) -> candle_core::Result<&'a [f32]> {
+    let data = storage.as_slice::<f32>()?;
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => candle_core::bail!("{op}: {what} must be contiguous"),
+    }
+}
+
 /// Why a model could not be built, loaded or run.
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {

@@ -13,7 +13,7 @@
 use candle_core::{Device, Tensor};
 
 use super::ModelError;
-use super::conv::FoldedConv;
+use super::conv::{FoldedConv, bn_specs, conv_spec};
 use super::params::{Init, Params};
 
 /// (prefix, in channels, out channels, stride) of every basic block, in order.
@@ -30,36 +30,20 @@ fn blocks() -> Vec<(String, usize, usize, usize)> {
     out
 }
 
-fn conv_spec(name: &str, c_out: usize, c_in: usize, k: usize) -> (String, Vec<usize>, Init) {
-    // torchvision: kaiming_normal_(mode="fan_out", nonlinearity="relu").
-    let std = (2.0 / (c_out * k * k) as f64).sqrt();
-    (
-        format!("{name}.weight"),
-        vec![c_out, c_in, k, k],
-        Init::Normal(std),
-    )
-}
-
-fn bn_specs(name: &str, c: usize) -> Vec<(String, Vec<usize>, Init)> {
-    vec![
-        (format!("{name}.weight"), vec![c], Init::Constant(1.0)),
-        (format!("{name}.bias"), vec![c], Init::Zeros),
-        (format!("{name}.running_mean"), vec![c], Init::Zeros),
-        (format!("{name}.running_var"), vec![c], Init::Constant(1.0)),
-    ]
-}
-
 /// Every tensor of the backbone (name, shape, torchvision's initialisation).
 pub fn parameter_specs() -> Vec<(String, Vec<usize>, Init)> {
-    let mut specs = vec![conv_spec("conv1", 64, 3, 7)];
+    let mut specs = vec![conv_spec("conv1", [64, 3, 7, 7])];
     specs.extend(bn_specs("bn1", 64));
     for (prefix, c_in, c_out, stride) in blocks() {
-        specs.push(conv_spec(&format!("{prefix}.conv1"), c_out, c_in, 3));
+        specs.push(conv_spec(&format!("{prefix}.conv1"), [c_out, c_in, 3, 3]));
         specs.extend(bn_specs(&format!("{prefix}.bn1"), c_out));
-        specs.push(conv_spec(&format!("{prefix}.conv2"), c_out, c_out, 3));
+        specs.push(conv_spec(&format!("{prefix}.conv2"), [c_out, c_out, 3, 3]));
         specs.extend(bn_specs(&format!("{prefix}.bn2"), c_out));
         if stride != 1 || c_in != c_out {
-            specs.push(conv_spec(&format!("{prefix}.downsample.0"), c_out, c_in, 1));
+            specs.push(conv_spec(
+                &format!("{prefix}.downsample.0"),
+                [c_out, c_in, 1, 1],
+            ));
             specs.extend(bn_specs(&format!("{prefix}.downsample.1"), c_out));
         }
     }

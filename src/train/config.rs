@@ -36,6 +36,59 @@ pub struct TrainSettings {
     pub device: DeviceChoice,
 }
 
+impl TrainSettings {
+    /// Checks every field (errors name it as `train.FIELD`).
+    pub fn validate(&self) -> Result<(), TrainError> {
+        let bad = |field: &str, value: String, expected: &str| {
+            Err(TrainError::Config(format!(
+                "train.{field} = {value}: expected {expected}"
+            )))
+        };
+        if self.epochs == 0 {
+            return bad("epochs", "0".into(), "at least 1");
+        }
+        if self.batch_size == 0 {
+            return bad("batch_size", "0".into(), "at least 1");
+        }
+        if self.samples_per_epoch == Some(0) {
+            return bad("samples_per_epoch", "0".into(), "at least 1 (or absent)");
+        }
+        if !(self.optimizer.lr > 0.0 && self.optimizer.lr.is_finite()) {
+            return bad(
+                "optimizer.lr",
+                self.optimizer.lr.to_string(),
+                "a positive learning rate",
+            );
+        }
+        if !(self.plateau_factor > 0.0 && self.plateau_factor <= 1.0) {
+            return bad(
+                "plateau_factor",
+                self.plateau_factor.to_string(),
+                "a factor in (0, 1]",
+            );
+        }
+        Ok(())
+    }
+
+    /// A sequence head trains on whole episodes: uniform order, no epoch size.
+    pub fn check_whole_episodes(&self) -> Result<(), TrainError> {
+        if self.sampler != crate::data::SamplerKind::Uniform {
+            return Err(TrainError::Config(
+                "train.sampler = balanced: expected uniform (a sequence head trains on whole \
+                 episodes)"
+                    .into(),
+            ));
+        }
+        if let Some(n) = self.samples_per_epoch {
+            return Err(TrainError::Config(format!(
+                "train.samples_per_epoch = {n}: expected absent (an epoch of a sequence head is \
+                 one pass over the episodes)"
+            )));
+        }
+        Ok(())
+    }
+}
+
 impl Default for TrainSettings {
     fn default() -> TrainSettings {
         TrainSettings {
@@ -138,40 +191,13 @@ impl RobotConfig {
             .voxels
             .validate()
             .map_err(|e| TrainError::Config(format!("inputs.voxels: {e}")))?;
+        self.train.validate()?;
         let t = &self.train;
         let bad_top = |field: &str, value: &str, expected: &str| {
             Err(TrainError::Config(format!(
                 "{field} = {value}: expected {expected}"
             )))
         };
-        let bad = |field: &str, value: String, expected: &str| {
-            Err(TrainError::Config(format!(
-                "train.{field} = {value}: expected {expected}"
-            )))
-        };
-        if t.epochs == 0 {
-            return bad("epochs", "0".into(), "at least 1");
-        }
-        if t.batch_size == 0 {
-            return bad("batch_size", "0".into(), "at least 1");
-        }
-        if t.samples_per_epoch == Some(0) {
-            return bad("samples_per_epoch", "0".into(), "at least 1 (or absent)");
-        }
-        if !(t.optimizer.lr > 0.0 && t.optimizer.lr.is_finite()) {
-            return bad(
-                "optimizer.lr",
-                t.optimizer.lr.to_string(),
-                "a positive learning rate",
-            );
-        }
-        if !(t.plateau_factor > 0.0 && t.plateau_factor <= 1.0) {
-            return bad(
-                "plateau_factor",
-                t.plateau_factor.to_string(),
-                "a factor in (0, 1]",
-            );
-        }
         if let Some(sq) = &self.sequence {
             if sq.frames_run.as_os_str().is_empty() {
                 return Err(TrainError::Config(
@@ -186,20 +212,7 @@ impl RobotConfig {
             sq.head(self.model.width, self.model.classes)
                 .validate()
                 .map_err(|e| TrainError::Config(e.to_string()))?;
-            if t.sampler != crate::data::SamplerKind::Uniform {
-                return bad(
-                    "sampler",
-                    "balanced".into(),
-                    "uniform (the sequence head trains on whole episodes)",
-                );
-            }
-            if t.samples_per_epoch.is_some() {
-                return bad(
-                    "samples_per_epoch",
-                    format!("{:?}", t.samples_per_epoch),
-                    "absent (an epoch of the sequence head is one pass over the episodes)",
-                );
-            }
+            t.check_whole_episodes()?;
         }
         if let crate::data::RobotInput::Motion { frames_back: 0 } = self.inputs.input {
             return Err(TrainError::Config(
@@ -353,35 +366,8 @@ impl HumanConfig {
             .head(1)
             .validate()
             .map_err(|e| TrainError::Config(e.to_string().replace("sequence.", "head.")))?;
-        let t = &self.train;
-        if t.epochs == 0 || t.batch_size == 0 {
-            return bad(
-                "train.epochs / train.batch_size",
-                format!("{} / {}", t.epochs, t.batch_size),
-                "at least 1",
-            );
-        }
-        if !(t.optimizer.lr > 0.0 && t.optimizer.lr.is_finite()) {
-            return bad(
-                "train.optimizer.lr",
-                t.optimizer.lr.to_string(),
-                "a positive learning rate",
-            );
-        }
-        if !(t.plateau_factor > 0.0 && t.plateau_factor <= 1.0) {
-            return bad(
-                "train.plateau_factor",
-                t.plateau_factor.to_string(),
-                "a factor in (0, 1]",
-            );
-        }
-        if t.sampler != crate::data::SamplerKind::Uniform || t.samples_per_epoch.is_some() {
-            return bad(
-                "train.sampler / train.samples_per_epoch",
-                format!("{:?} / {:?}", t.sampler, t.samples_per_epoch),
-                "uniform / absent (an epoch is one pass over the episodes)",
-            );
-        }
+        self.train.validate()?;
+        self.train.check_whole_episodes()?;
         Ok(())
     }
 }

@@ -56,6 +56,42 @@ pub fn open(
     Ok(None)
 }
 
+/// Starts a new run folder: its split and config (atomically), and the state before epoch 1.
+pub fn create(
+    out: &Path,
+    split: &Split,
+    run_config: &RunConfig,
+    lr: f64,
+) -> Result<RunState, TrainError> {
+    std::fs::create_dir_all(out.join(run::CHECKPOINT_DIR))
+        .map_err(|e| run_error(out, e.to_string()))?;
+    run::write_json(out, run::SPLIT_FILE, split)?;
+    run::write_json(out, run::CONFIG_FILE, run_config)?;
+    Ok(RunState::fresh(lr))
+}
+
+/// True when the run already finished all `epochs`; otherwise marks it unfinished so the loop
+/// continues.
+pub fn already_done(state: &mut RunState, epochs: usize) -> bool {
+    if state.finished && state.epochs_done >= epochs {
+        return true;
+    }
+    state.finished = false;
+    false
+}
+
+/// The run's best model file, or an error when no epoch has finished yet.
+pub fn best_model(run_dir: &Path) -> Result<std::path::PathBuf, TrainError> {
+    let path = run_dir.join(run::MODEL_FILE);
+    if !path.exists() {
+        return Err(run_error(
+            run_dir,
+            "has no model.safetensors yet (no epoch finished)",
+        ));
+    }
+    Ok(path)
+}
+
 /// Loads the parameters and optimiser moments of the checkpoint `state` names.
 pub fn restore(
     out: &Path,

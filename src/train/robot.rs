@@ -141,43 +141,33 @@ pub fn train_robot(
         &device,
     )?;
     let mut adam = Adam::new(&model.params, config.train.optimizer.clone())?;
-    let run_config = match run_config {
-        Some(rc) => rc,
-        None => {
-            std::fs::create_dir_all(out.join(run::CHECKPOINT_DIR))
-                .map_err(|e| run_error(out, e.to_string()))?;
-            let rc = RunConfig {
-                branch: "robot".into(),
-                alignsim_version: env!("CARGO_PKG_VERSION").into(),
-                robot: Some(config.clone()),
-                human: None,
-                data: index.roots.clone(),
-                class_order: Phase::ALL.iter().map(|p| p.name().to_string()).collect(),
-                class_weights: class_weights.clone(),
-                train_class_counts: counts.to_vec(),
-                parameters: model.params.count(),
-                sequence: None,
-            };
-            run::write_json(out, run::SPLIT_FILE, &split)?;
-            run::write_json(out, run::CONFIG_FILE, &rc)?;
-            rc
-        }
-    };
-    let mut state = match state.take() {
-        Some(s) => {
+    let (run_config, mut state) = match (run_config, state.take()) {
+        (Some(rc), Some(s)) => {
             epochs::restore(out, &s, &model.params, &mut adam)?;
             progress(Progress::Info(format!(
                 "resuming after epoch {}",
                 s.epochs_done
             )));
-            s
+            (rc, s)
         }
-        None => RunState::fresh(config.train.optimizer.lr),
+        _ => {
+            let rc = RunConfig {
+                robot: Some(config.clone()),
+                ..RunConfig::new(
+                    "robot",
+                    index.roots.clone(),
+                    class_weights.clone(),
+                    &counts,
+                    model.params.count(),
+                )
+            };
+            let state = epochs::create(out, &split, &rc, config.train.optimizer.lr)?;
+            (rc, state)
+        }
     };
-    if state.finished && state.epochs_done >= config.train.epochs {
+    if epochs::already_done(&mut state, config.train.epochs) {
         return Ok(state);
     }
-    state.finished = false;
     progress(Progress::Info(format!(
         "{} train frames ({} episodes), {} val frames ({} episodes); {} parameters",
         train_samples.len(),
@@ -303,13 +293,6 @@ pub fn batch_mask(
 pub fn load_robot_model(run: &Path, device: &Device) -> Result<(RunConfig, Perceiver), TrainError> {
     let rc: RunConfig = run::read_json(run, run::CONFIG_FILE)?;
     let model = Perceiver::new(rc.robot_config(run)?.model.clone(), 0, device)?;
-    let model_path = run.join(run::MODEL_FILE);
-    if !model_path.exists() {
-        return Err(run_error(
-            run,
-            "has no model.safetensors yet (no epoch finished)",
-        ));
-    }
-    model.params.load_file(&model_path)?;
+    model.params.load_file(&epochs::best_model(run)?)?;
     Ok((rc, model))
 }

@@ -86,6 +86,31 @@ pub struct RunState {
 }
 
 impl RunConfig {
+    /// A run's record with the branch-specific parts (`robot`, `human`, `sequence`) unset.
+    pub fn new(
+        branch: &str,
+        data: Vec<RootInfo>,
+        class_weights: Vec<f64>,
+        train_class_counts: &[usize],
+        parameters: usize,
+    ) -> RunConfig {
+        RunConfig {
+            branch: branch.into(),
+            alignsim_version: env!("CARGO_PKG_VERSION").into(),
+            robot: None,
+            human: None,
+            data,
+            class_order: crate::phase::Phase::ALL
+                .iter()
+                .map(|p| p.name().to_string())
+                .collect(),
+            class_weights,
+            train_class_counts: train_class_counts.to_vec(),
+            parameters,
+            sequence: None,
+        }
+    }
+
     /// The robot configuration, or an error naming the run when it is another branch's.
     pub fn robot_config(&self, run: &Path) -> Result<&RobotConfig, TrainError> {
         self.robot.as_ref().ok_or_else(|| TrainError::Run {

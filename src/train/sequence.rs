@@ -183,31 +183,27 @@ pub fn train_robot_sequence(
             (rc, s)
         }
         None => {
-            std::fs::create_dir_all(out).map_err(|e| run_error(out, e.to_string()))?;
             let rc = RunConfig {
-                branch: "robot".into(),
-                alignsim_version: env!("CARGO_PKG_VERSION").into(),
                 robot: Some(config.clone()),
-                human: None,
-                data: index.roots.clone(),
-                class_order: Phase::ALL.iter().map(|p| p.name().to_string()).collect(),
-                class_weights: class_weights.clone(),
-                train_class_counts: counts.to_vec(),
-                parameters: head.params.count(),
                 sequence: Some(SequenceRun {
                     head: head_config,
                     frozen_sha256: frames.model_sha256.clone(),
                 }),
+                ..RunConfig::new(
+                    "robot",
+                    index.roots.clone(),
+                    class_weights.clone(),
+                    &counts,
+                    head.params.count(),
+                )
             };
-            run::write_json(out, run::SPLIT_FILE, &split)?;
-            run::write_json(out, run::CONFIG_FILE, &rc)?;
-            (rc, RunState::fresh(config.train.optimizer.lr))
+            let state = epochs::create(out, &split, &rc, config.train.optimizer.lr)?;
+            (rc, state)
         }
     };
-    if state.finished && state.epochs_done >= config.train.epochs {
+    if epochs::already_done(&mut state, config.train.epochs) {
         return Ok(state);
     }
-    state.finished = false;
     progress(Progress::Info(format!(
         "{} train frames ({} episodes), {} val frames ({} episodes); head of {} parameters over \
          frozen features of {}",
@@ -410,13 +406,6 @@ pub fn load_sequence_model(
         ));
     }
     let head = SequenceHead::new(sequence.head.clone(), 0, device)?;
-    let model_path = run_dir.join(run::MODEL_FILE);
-    if !model_path.exists() {
-        return Err(run_error(
-            run_dir,
-            "has no model.safetensors yet (no epoch finished)",
-        ));
-    }
-    head.params.load_file(&model_path)?;
+    head.params.load_file(&epochs::best_model(run_dir)?)?;
     Ok((frames, head))
 }

@@ -210,3 +210,86 @@ fn walk(dir: &Path) -> usize {
         })
         .sum()
 }
+
+#[test]
+fn sweep_trains_every_grid_point_tabulates_and_continues() {
+    let dir = common::temp_dir("human-sweep");
+    let data = dataset::fabricate(
+        &dir.join("data"),
+        &Spec {
+            episodes: 10,
+            frames: 16,
+            human: true,
+            users: vec![1],
+        },
+    );
+    let weights = dir.join("resnet18-random.safetensors");
+    save_tensors(
+        &ResNet18::new(7, &Device::Cpu).unwrap().params.tensors(),
+        &weights,
+    )
+    .unwrap();
+    let file = dir.join("sweep.toml");
+    std::fs::write(
+        &file,
+        format!(
+            "data = [{:?}]\ncache = {:?}\n\n[base]\nbackbone = {{ kind = \"resnet18\", weights = {:?}, image_size = 32 }}\n\
+             train = {{ epochs = 2, optimizer = {{ lr = 0.003 }} }}\n\n[grid]\nhidden = [8, 16]\nbatch_size = [2, 4]\n",
+            data.display().to_string(),
+            dir.join("cache").display().to_string(),
+            weights.display().to_string()
+        ),
+    )
+    .unwrap();
+    let out = dir.join("sweep");
+    let run = || {
+        common::alignsim()
+            .args(["sweep", "--config"])
+            .arg(&file)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap()
+    };
+    let first = run();
+    common::assert_success(&first);
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("sweep.json")).unwrap()).unwrap();
+    let rows = report["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 4, "2 hidden sizes x 2 batch sizes");
+    let points: Vec<(u64, u64)> = rows
+        .iter()
+        .map(|r| {
+            (
+                r["hidden"].as_u64().unwrap(),
+                r["batch_size"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(points, vec![(8, 2), (8, 4), (16, 2), (16, 4)]);
+    let best = report["best"].as_u64().unwrap() as usize;
+    let best_macro = rows[best]["val_macro_accuracy"].as_f64().unwrap();
+    assert!(
+        rows.iter()
+            .all(|r| r["val_macro_accuracy"].as_f64().unwrap() <= best_macro)
+    );
+    assert_eq!(report["best_run"], rows[best]["run"]);
+    for r in rows {
+        let name = r["run"].as_str().unwrap();
+        assert_eq!(r["epochs"].as_u64(), Some(2));
+        assert!(out.join(name).join("model.safetensors").exists());
+        let t = r["test_frame_accuracy"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&t));
+    }
+    let md = std::fs::read_to_string(out.join("sweep.md")).unwrap();
+    assert!(md.contains(&format!("**{}**", report["best_run"].as_str().unwrap())));
+    assert_eq!(md.lines().filter(|l| l.starts_with("| ")).count(), 1 + 4);
+    // Run again: the finished runs are kept as they are and the table is the same.
+    let before = common::curve(&out.join("run-001"));
+    common::assert_success(&run());
+    assert_eq!(common::curve(&out.join("run-001")), before);
+    let again: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("sweep.json")).unwrap()).unwrap();
+    assert_eq!(again, report);
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -38,8 +38,10 @@ enum Command {
     Render(render::RenderArgs),
     /// Print performance figures.
     Bench(bench::BenchArgs),
-    /// Train a model on episodes (the robot branch now; human and joint later).
+    /// Train a model on episodes: the robot branch or the human branch.
     Train(train::TrainArgs),
+    /// Run a hyperparameter grid of the human branch and tabulate val/test accuracy.
+    Sweep(train::SweepArgs),
     /// Evaluate a trained run on its test split (or val, or all of other data); writes plots.
     Eval(train::EvalArgs),
     /// Write paired, labelled, rendered episodes in RH20T's layout.
@@ -85,6 +87,7 @@ pub fn run() -> anyhow::Result<ExitCode> {
         Command::Simulate(args) => simulate::run(&args),
         Command::Train(args) => train::train(&args),
         Command::Eval(args) => train::eval(&args),
+        Command::Sweep(args) => train::sweep(&args),
         #[cfg(feature = "render")]
         Command::Render(args) => render::run(&args),
         Command::Bench(args) => bench::run(&args),

@@ -529,3 +529,29 @@ fn predictions_csv(
     }
     out
 }
+
+#[derive(Args)]
+pub struct SweepArgs {
+    /// Sweep file: `data = [...]`, optional `cache`, a `[base]` human configuration and a
+    /// `[grid]` of hidden / lr / batch_size / layers lists.
+    #[arg(long)]
+    config: PathBuf,
+    /// Folder for the runs (`run-NNN`), `sweep.json` and `sweep.md`; run again to continue.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn sweep(args: &SweepArgs) -> anyhow::Result<ExitCode> {
+    let config = alignsim::train::sweep::SweepConfig::load(&args.config)?;
+    let terminal = std::io::stderr().is_terminal();
+    let bar = ProgressBar::hidden();
+    let mut report = reporter(&bar, terminal);
+    let result = alignsim::train::sweep::run_sweep(&config, &args.out, &mut report)?;
+    print!("{}", alignsim::train::sweep::markdown(&result));
+    eprintln!(
+        "table in {} and {}",
+        args.out.join("sweep.md").display(),
+        args.out.join("sweep.json").display()
+    );
+    Ok(ExitCode::SUCCESS)
+}

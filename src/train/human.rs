@@ -22,6 +22,7 @@ use crate::eval::image_features;
 use crate::model::mobilenet::MobileNetV2;
 use crate::model::resnet::ResNet18;
 use crate::model::{Adam, Backbone, SequenceHead};
+use crate::phase::Phase;
 use crate::scene::Embodiment;
 
 /// A human-branch training request.
@@ -331,4 +332,31 @@ pub fn load_human_model(
     let head = SequenceHead::new(sequence.head.clone(), 0, device)?;
     head.params.load_file(&epochs::best_model(run_dir)?)?;
     Ok((backbone, head))
+}
+
+/// A human run's evaluation on its `split` of `data` (the run's own split file).
+pub fn evaluate_human(
+    run_dir: &Path,
+    data: &[PathBuf],
+    split: SplitName,
+    cache_dir: Option<&Path>,
+) -> Result<crate::eval::Evaluation, TrainError> {
+    let run_config: RunConfig = super::run::read_json(run_dir, super::run::CONFIG_FILE)?;
+    let config = run_config.human_config(run_dir)?;
+    let device = config.train.device.device()?;
+    let index = human_index(data, &config.data)?;
+    let split_file: Split = super::run::read_json(run_dir, super::run::SPLIT_FILE)?;
+    let samples = index.samples_of(&split_file.episodes_in(&index, split)?);
+    if samples.is_empty() {
+        return Err(run_error(run_dir, "the split has no labelled frames"));
+    }
+    let (backbone, head) = load_human_model(run_dir, &run_config, &device)?;
+    let features = backbone.features(&index, &samples, cache_dir, |_, _| {})?;
+    let probs = crate::eval::predict_sequence(&head, &features, &samples, 16)?;
+    let labels: Vec<Phase> = samples.iter().map(|s| s.label).collect();
+    Ok(crate::eval::Evaluation::new(
+        &labels,
+        &probs,
+        &run_config.class_weights,
+    ))
 }

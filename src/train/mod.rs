@@ -22,6 +22,7 @@ pub mod human;
 pub mod robot;
 pub mod run;
 pub mod sequence;
+pub mod sweep;
 
 pub use config::{HumanConfig, RobotConfig, TrainSettings};
 pub use robot::{Progress, train_robot};

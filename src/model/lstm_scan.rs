@@ -18,13 +18,26 @@
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::affine_attention::fast_exp;
+
 /// The op; shapes come from the inputs.
 pub struct LstmScan {
     pub reverse: bool,
 }
 
+/// 1 / (1 + e^-x) through [`fast_exp`] of a non-positive argument (vectorisable; within a few
+/// ulp of std's).
+#[inline(always)]
 fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+    let e = fast_exp(-x.abs());
+    let p = 1.0 / (1.0 + e);
+    if x >= 0.0 { p } else { e * p }
+}
+
+/// tanh x = 2 sigmoid(2x) - 1.
+#[inline(always)]
+fn tanh(x: f32) -> f32 {
+    2.0 * sigmoid(2.0 * x) - 1.0
 }
 
 fn steps(t: usize, reverse: bool) -> Box<dyn Iterator<Item = usize>> {
@@ -75,17 +88,20 @@ widest_simd!(backward_step => backward_body(
     dz: &[f32], w_hh: &[f32], h_prev: &[f32], dw: &mut [f32], dh_prev: &mut [f32],
 ));
 
-fn activate(z: &mut [f32], h: usize) {
+#[inline(always)]
+fn activate_body(z: &mut [f32], h: usize) {
     for v in &mut z[..2 * h] {
         *v = sigmoid(*v);
     }
     for v in &mut z[2 * h..3 * h] {
-        *v = v.tanh();
+        *v = tanh(*v);
     }
     for v in &mut z[3 * h..] {
         *v = sigmoid(*v);
     }
 }
+
+widest_simd!(activate => activate_body(z: &mut [f32], h: usize));
 
 /// What the backward needs of one real step.
 struct Saved {
@@ -120,7 +136,7 @@ fn run_sequence(
             let mut tanh_c = vec![0.0f32; h];
             for k in 0..h {
                 cs[k] = z[h + k] * cs[k] + z[k] * z[2 * h + k];
-                tanh_c[k] = cs[k].tanh();
+                tanh_c[k] = tanh(cs[k]);
                 hs[k] = z[3 * h + k] * tanh_c[k];
             }
             if let Some(saved) = saved.as_deref_mut() {

@@ -133,6 +133,17 @@ impl SequenceHeadConfig {
     }
 }
 
+/// `x W^T + b` over the last axis of (B, T, F), as one (B T, F) matrix product: one GEMM and a
+/// plain weight gradient instead of B broadcast products whose gradients are then summed.
+fn linear(x: &Tensor, w: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    let (batch, steps, f) = x.dims3()?;
+    let out = w.dim(0)?;
+    x.reshape((batch * steps, f))?
+        .matmul(&w.t()?)?
+        .broadcast_add(b)?
+        .reshape((batch, steps, out))
+}
+
 /// How the recurrence runs; both are the same function.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum RecurrencePath {
@@ -225,13 +236,17 @@ impl SequenceHead {
                 _ => Ok(t),
             }
         };
-        let hidden = drop(x)?
-            .broadcast_matmul(&self.params.get("head.1.weight").t()?)?
-            .broadcast_add(self.params.get("head.1.bias"))?
-            .relu()?;
-        Ok(drop(hidden)?
-            .broadcast_matmul(&self.params.get("head.4.weight").t()?)?
-            .broadcast_add(self.params.get("head.4.bias"))?)
+        let hidden = linear(
+            &drop(x)?,
+            self.params.get("head.1.weight"),
+            self.params.get("head.1.bias"),
+        )?
+        .relu()?;
+        Ok(linear(
+            &drop(hidden)?,
+            self.params.get("head.4.weight"),
+            self.params.get("head.4.bias"),
+        )?)
     }
 
     /// One direction of one layer: hidden states (B, T, hidden).
@@ -250,7 +265,7 @@ impl SequenceHead {
         let w_hh_t = self.params.get(&name("weight_hh")).t()?;
         let bias = (self.params.get(&name("bias_ih")) + self.params.get(&name("bias_hh")))?;
         // The input part of every gate for all steps at once: (B, T, 4h).
-        let xw = x.broadcast_matmul(&w_ih.t()?)?.broadcast_add(&bias)?;
+        let xw = linear(x, w_ih, &bias)?;
         let mask = mask.to_dtype(DType::F32)?;
         if path == RecurrencePath::Fused {
             let w_hh = self.params.get(&name("weight_hh"));

@@ -70,6 +70,37 @@ pub fn create(
     Ok(RunState::fresh(lr))
 }
 
+/// The run's record and state: continued from its last checkpoint (restoring the parameters
+/// and optimiser moments) when `existing` is given, else a new run whose record `new_config`
+/// builds.
+#[allow(clippy::too_many_arguments)]
+pub fn resume_or_create(
+    out: &Path,
+    existing: Option<(RunConfig, RunState)>,
+    params: &Params,
+    adam: &mut Adam,
+    split: &Split,
+    lr: f64,
+    new_config: impl FnOnce() -> RunConfig,
+    progress: &mut dyn FnMut(super::robot::Progress),
+) -> Result<(RunConfig, RunState), TrainError> {
+    match existing {
+        Some((rc, state)) => {
+            restore(out, &state, params, adam)?;
+            progress(super::robot::Progress::Info(format!(
+                "resuming after epoch {}",
+                state.epochs_done
+            )));
+            Ok((rc, state))
+        }
+        None => {
+            let rc = new_config();
+            let state = create(out, split, &rc, lr)?;
+            Ok((rc, state))
+        }
+    }
+}
+
 /// True when the run already finished all `epochs`; otherwise marks it unfinished so the loop
 /// continues.
 pub fn already_done(state: &mut RunState, epochs: usize) -> bool {

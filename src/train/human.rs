@@ -237,34 +237,29 @@ pub fn train_human(
         &device,
     )?;
     let mut adam = Adam::new(&head.params, config.train.optimizer.clone())?;
-    let (run_config, mut state) = match existing {
-        Some((rc, _, s)) => {
-            epochs::restore(out, &s, &head.params, &mut adam)?;
-            progress(Progress::Info(format!(
-                "resuming after epoch {}",
-                s.epochs_done
-            )));
-            (rc, s)
-        }
-        None => {
-            let rc = RunConfig {
-                human: Some(config.clone()),
-                sequence: Some(SequenceRun {
-                    head: head_config,
-                    frozen_sha256: backbone.weights_sha256.clone(),
-                }),
-                ..RunConfig::new(
-                    "human",
-                    index.roots.clone(),
-                    class_weights.clone(),
-                    &counts,
-                    head.params.count(),
-                )
-            };
-            let state = epochs::create(out, &split, &rc, config.train.optimizer.lr)?;
-            (rc, state)
-        }
-    };
+    let (run_config, mut state) = epochs::resume_or_create(
+        out,
+        existing.map(|(rc, _, s)| (rc, s)),
+        &head.params,
+        &mut adam,
+        &split,
+        config.train.optimizer.lr,
+        || RunConfig {
+            human: Some(config.clone()),
+            sequence: Some(SequenceRun {
+                head: head_config,
+                frozen_sha256: backbone.weights_sha256.clone(),
+            }),
+            ..RunConfig::new(
+                "human",
+                index.roots.clone(),
+                class_weights.clone(),
+                &counts,
+                head.params.count(),
+            )
+        },
+        progress,
+    )?;
     if epochs::already_done(&mut state, config.train.epochs) {
         return Ok(state);
     }

@@ -141,30 +141,25 @@ pub fn train_robot(
         &device,
     )?;
     let mut adam = Adam::new(&model.params, config.train.optimizer.clone())?;
-    let (run_config, mut state) = match (run_config, state.take()) {
-        (Some(rc), Some(s)) => {
-            epochs::restore(out, &s, &model.params, &mut adam)?;
-            progress(Progress::Info(format!(
-                "resuming after epoch {}",
-                s.epochs_done
-            )));
-            (rc, s)
-        }
-        _ => {
-            let rc = RunConfig {
-                robot: Some(config.clone()),
-                ..RunConfig::new(
-                    "robot",
-                    index.roots.clone(),
-                    class_weights.clone(),
-                    &counts,
-                    model.params.count(),
-                )
-            };
-            let state = epochs::create(out, &split, &rc, config.train.optimizer.lr)?;
-            (rc, state)
-        }
-    };
+    let (run_config, mut state) = epochs::resume_or_create(
+        out,
+        run_config.zip(state.take()),
+        &model.params,
+        &mut adam,
+        &split,
+        config.train.optimizer.lr,
+        || RunConfig {
+            robot: Some(config.clone()),
+            ..RunConfig::new(
+                "robot",
+                index.roots.clone(),
+                class_weights.clone(),
+                &counts,
+                model.params.count(),
+            )
+        },
+        progress,
+    )?;
     if epochs::already_done(&mut state, config.train.epochs) {
         return Ok(state);
     }

@@ -293,3 +293,34 @@ fn sweep_trains_every_grid_point_tabulates_and_continues() {
     assert_eq!(again, report);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_partial_config_keeps_the_human_defaults_and_unknown_keys_are_named() {
+    let dir = common::temp_dir("human-config");
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("h.toml");
+    std::fs::write(
+        &path,
+        "[head]\nbidirectional = true\n[train]\noptimizer = { lr = 0.001 }\n",
+    )
+    .unwrap();
+    let c = alignsim::train::HumanConfig::load(&path).unwrap();
+    assert!(c.head.bidirectional);
+    assert_eq!(c.head.hidden, 128);
+    assert_eq!(c.train.optimizer.lr, 0.001);
+    // Left out, so the human branch's values (not the robot branch's 60 / 1e-5 / 30 / 0.5).
+    assert_eq!(c.train.batch_size, 16);
+    assert_eq!(c.train.optimizer.weight_decay, 1e-3);
+    assert_eq!(c.train.early_stopping_patience, 50);
+    assert_eq!(c.train.plateau_factor, 1.0);
+    assert_eq!(c.train.epochs, 500);
+    std::fs::write(&path, "[head]\nhiden = 64\n").unwrap();
+    let error = alignsim::train::HumanConfig::load(&path)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("hiden") && error.contains("h.toml"),
+        "{error}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -342,7 +342,24 @@ impl HumanConfig {
     pub fn load(path: &Path) -> Result<HumanConfig, TrainError> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| TrainError::Config(format!("cannot read {}: {e}", path.display())))?;
-        toml::from_str(&text).map_err(|e| TrainError::Config(format!("{}: {e}", path.display())))
+        let table: toml::Table = toml::from_str(&text)
+            .map_err(|e| TrainError::Config(format!("{}: {e}", path.display())))?;
+        HumanConfig::from_table(table).map_err(|e| match e {
+            TrainError::Config(m) => TrainError::Config(format!("{}: {m}", path.display())),
+            other => other,
+        })
+    }
+
+    /// The human defaults with `table` laid over them key by key: a partial `[train]` table
+    /// keeps the human branch's defaults (batch 16, lr 1e-4, ...) for the keys it leaves out,
+    /// not the robot branch's. Unknown keys are still errors naming them.
+    pub fn from_table(table: toml::Table) -> Result<HumanConfig, TrainError> {
+        let mut merged = toml::Table::try_from(HumanConfig::default())
+            .map_err(|e| TrainError::Config(e.to_string()))?;
+        overlay(&mut merged, table);
+        merged
+            .try_into()
+            .map_err(|e: toml::de::Error| TrainError::Config(e.to_string()))
     }
 
     /// Checks every field.
@@ -369,5 +386,17 @@ impl HumanConfig {
         self.train.validate()?;
         self.train.check_whole_episodes()?;
         Ok(())
+    }
+}
+
+/// Lays `top` over `base`: tables merge recursively, anything else replaces.
+fn overlay(base: &mut toml::Table, top: toml::Table) {
+    for (key, value) in top {
+        match (base.get_mut(&key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(t)) => overlay(b, t),
+            (_, v) => {
+                base.insert(key, v);
+            }
+        }
     }
 }

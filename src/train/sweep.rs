@@ -44,8 +44,9 @@ pub struct SweepConfig {
     pub data: Vec<PathBuf>,
     #[serde(default)]
     pub cache: Option<PathBuf>,
+    /// Laid over the human defaults key by key (as `train human --config` files are).
     #[serde(default)]
-    pub base: HumanConfig,
+    pub base: toml::Table,
     #[serde(default)]
     pub grid: Grid,
 }
@@ -68,7 +69,8 @@ impl SweepConfig {
     /// Every combination, in grid order (hidden slowest, layers fastest), validated.
     pub fn combinations(&self) -> Result<Vec<HumanConfig>, TrainError> {
         let or = |v: &Vec<usize>, base: usize| if v.is_empty() { vec![base] } else { v.clone() };
-        let b = &self.base;
+        let b = &HumanConfig::from_table(self.base.clone())
+            .map_err(|e| TrainError::Config(format!("[base]: {e}")))?;
         let lrs = if self.grid.lr.is_empty() {
             vec![b.train.optimizer.lr]
         } else {

@@ -13,7 +13,7 @@ use alignsim::eval::{Evaluation, plots, predict_robot, predict_sequence};
 use alignsim::model::DeviceChoice;
 use alignsim::phase::Phase;
 use alignsim::train::config::BackboneKind;
-use alignsim::train::human::{HumanRequest, human_index, load_human_model};
+use alignsim::train::human::{HumanRequest, human_index, predict_human};
 use alignsim::train::robot::{RobotRequest, load_robot_model, robot_index};
 use alignsim::train::sequence::load_sequence_model;
 use alignsim::train::{HumanConfig, Progress, RobotConfig, run};
@@ -419,9 +419,14 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         bar.set_position(b as u64);
     };
     let probs = if human {
-        let (backbone, head) = load_human_model(&args.run, &run_config, &device)?;
-        let features = backbone.features(&index, &samples, args.cache.as_deref(), on_batch)?;
-        predict_sequence(&head, &features, &samples, 16)?
+        predict_human(
+            &args.run,
+            &run_config,
+            &index,
+            &samples,
+            args.cache.as_deref(),
+            on_batch,
+        )?
     } else if run_config.sequence.is_some() {
         let robot = run_config.robot_config(&args.run)?;
         let (frames, head) = load_sequence_model(&args.run, &run_config, &device)?;

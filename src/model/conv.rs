@@ -28,6 +28,9 @@ pub fn bn_specs(name: &str, c: usize) -> Vec<(String, Vec<usize>, Init)> {
 /// PyTorch's BatchNorm epsilon.
 pub const BN_EPS: f64 = 1e-5;
 
+/// Host f32 values shared between a layer and the ops it launches.
+type HostValues = std::sync::Arc<[f32]>;
+
 /// conv(x, W s) + (beta - mean s) with s = gamma / sqrt(var + eps): a convolution followed by
 /// eval-mode BatchNorm, as one convolution with a bias.
 #[derive(Clone, Debug)]
@@ -38,6 +41,9 @@ pub struct FoldedConv {
     stride: usize,
     padding: usize,
     groups: usize,
+    /// Host copies of the folded weight and bias when this is a depthwise 3x3 convolution on
+    /// the CPU (taken once here, not per forward).
+    depthwise: Option<(HostValues, HostValues)>,
 }
 
 impl FoldedConv {
@@ -60,22 +66,37 @@ impl FoldedConv {
         let bias = p("bias")
             .sub(&p("running_mean").mul(&scale)?)?
             .reshape((1, c, 1, 1))?;
+        let (_, _, kh, kw) = weight.dims4()?;
+        let depthwise = if groups > 1
+            && groups == c
+            && (kh, kw) == (3, 3)
+            && padding == 1
+            && weight.device().is_cpu()
+        {
+            Some((
+                weight.flatten_all()?.to_vec1::<f32>()?.into(),
+                bias.flatten_all()?.to_vec1::<f32>()?.into(),
+            ))
+        } else {
+            None
+        };
         Ok(FoldedConv {
             weight,
             bias,
             stride,
             padding,
             groups,
+            depthwise,
         })
     }
 
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let (c_out, _, kh, kw) = self.weight.dims4()?;
-        let depthwise = self.groups > 1 && self.groups == c_out && (kh, kw) == (3, 3);
-        if depthwise && self.padding == 1 && x.device().is_cpu() {
+        if let Some((weight, bias)) = &self.depthwise
+            && x.device().is_cpu()
+        {
             let op = Depthwise3x3 {
-                weight: self.weight.flatten_all()?.to_vec1::<f32>()?,
-                bias: self.bias.flatten_all()?.to_vec1::<f32>()?,
+                weight: weight.clone(),
+                bias: bias.clone(),
                 stride: self.stride,
             };
             return x.contiguous()?.apply_op1(op);
@@ -96,8 +117,8 @@ impl FoldedConv {
 /// runs a grouped convolution as one convolution per group, ~1000 tiny ones per MobileNetV2
 /// block. Weights (C, 1, 3, 3) and bias (C) are constants of the op (no gradient).
 struct Depthwise3x3 {
-    weight: Vec<f32>,
-    bias: Vec<f32>,
+    weight: HostValues,
+    bias: HostValues,
     stride: usize,
 }
 

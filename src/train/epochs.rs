@@ -123,6 +123,30 @@ pub fn best_model(run_dir: &Path) -> Result<std::path::PathBuf, TrainError> {
     Ok(path)
 }
 
+/// Refuses data roots whose manifest hashes differ from those `recorded` for `what` (this
+/// run, or the frozen run it reads).
+pub fn check_same_data(
+    out: &Path,
+    given: &[crate::data::index::RootInfo],
+    recorded: &[crate::data::index::RootInfo],
+    what: &str,
+) -> Result<(), TrainError> {
+    for (g, r) in given.iter().zip(recorded) {
+        if g.manifest_sha256 != r.manifest_sha256 {
+            return Err(run_error(
+                out,
+                format!(
+                    "--data {} is not the data {what} was trained on (manifest hash differs \
+                     from {})",
+                    g.path.display(),
+                    r.path.display()
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// Loads the parameters and optimiser moments of the checkpoint `state` names.
 pub fn restore(
     out: &Path,

@@ -190,17 +190,7 @@ pub fn train_human(
     let device = config.train.device.device()?;
     let index = human_index(&request.data, &config.data)?;
     if let Some((rc, _, _)) = &existing {
-        for (given, recorded) in index.roots.iter().zip(&rc.data) {
-            if given.manifest_sha256 != recorded.manifest_sha256 {
-                return Err(run_error(
-                    out,
-                    format!(
-                        "--data {} is not the data this run was trained on",
-                        given.path.display()
-                    ),
-                ));
-            }
-        }
+        epochs::check_same_data(out, &index.roots, &rc.data, "this run")?;
     }
     let backbone = FrozenBackbone::load(&config, &device)?;
     if let Some((rc, _, _)) = &existing {
@@ -338,20 +328,32 @@ pub fn evaluate_human(
 ) -> Result<crate::eval::Evaluation, TrainError> {
     let run_config: RunConfig = super::run::read_json(run_dir, super::run::CONFIG_FILE)?;
     let config = run_config.human_config(run_dir)?;
-    let device = config.train.device.device()?;
     let index = human_index(data, &config.data)?;
     let split_file: Split = super::run::read_json(run_dir, super::run::SPLIT_FILE)?;
     let samples = index.samples_of(&split_file.episodes_in(&index, split)?);
     if samples.is_empty() {
         return Err(run_error(run_dir, "the split has no labelled frames"));
     }
-    let (backbone, head) = load_human_model(run_dir, &run_config, &device)?;
-    let features = backbone.features(&index, &samples, cache_dir, |_, _| {})?;
-    let probs = crate::eval::predict_sequence(&head, &features, &samples, 16)?;
+    let probs = predict_human(run_dir, &run_config, &index, &samples, cache_dir, |_, _| {})?;
     let labels: Vec<Phase> = samples.iter().map(|s| s.label).collect();
     Ok(crate::eval::Evaluation::new(
         &labels,
         &probs,
         &run_config.class_weights,
     ))
+}
+
+/// Softmax probabilities of a human run's model for `samples` (whole episodes), in order.
+pub fn predict_human(
+    run_dir: &Path,
+    run_config: &RunConfig,
+    index: &SampleIndex,
+    samples: &[Sample],
+    cache_dir: Option<&Path>,
+    on_batch: impl FnMut(usize, usize),
+) -> Result<Vec<[f32; Phase::COUNT]>, TrainError> {
+    let device = run_config.human_config(run_dir)?.train.device.device()?;
+    let (backbone, head) = load_human_model(run_dir, run_config, &device)?;
+    let features = backbone.features(index, samples, cache_dir, on_batch)?;
+    crate::eval::predict_sequence(&head, &features, samples, 16)
 }

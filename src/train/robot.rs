@@ -7,7 +7,7 @@ use std::time::Instant;
 use candle_core::{Device, Tensor};
 
 use super::config::RobotConfig;
-use super::epochs::{self, run_error};
+use super::epochs;
 use super::run::{self, EpochMetrics, RunConfig, RunState};
 use super::{TrainError, inverse_frequency_weights, weighted_cross_entropy};
 use crate::data::cache::VoxelCache;
@@ -107,18 +107,7 @@ pub fn train_robot(
     let path = config.train.device.training_path();
     let index = robot_index(&request.data, &config.data)?;
     if let Some(rc) = &run_config {
-        for (given, recorded) in index.roots.iter().zip(&rc.data) {
-            if given.manifest_sha256 != recorded.manifest_sha256 {
-                return Err(run_error(
-                    out,
-                    format!(
-                        "--data {} is not the data this run was trained on (manifest hash differs from {})",
-                        given.path.display(),
-                        recorded.path.display()
-                    ),
-                ));
-            }
-        }
+        epochs::check_same_data(out, &index.roots, &rc.data, "this run")?;
     }
     let split = match split {
         Some(s) => s,

@@ -142,18 +142,12 @@ pub fn train_robot_sequence(
         }
     }
     let index = robot_index(&request.data, &config.data)?;
-    for (given, recorded) in index.roots.iter().zip(&frames.run_config.data) {
-        if given.manifest_sha256 != recorded.manifest_sha256 {
-            return Err(run_error(
-                out,
-                format!(
-                    "--data {} is not the data the frames run {} was trained on",
-                    given.path.display(),
-                    settings.frames_run.display()
-                ),
-            ));
-        }
-    }
+    epochs::check_same_data(
+        out,
+        &index.roots,
+        &frames.run_config.data,
+        &format!("the frames run {}", settings.frames_run.display()),
+    )?;
     let split: Split = run::read_json(&settings.frames_run, run::SPLIT_FILE)?;
     let train_episodes = split.episodes_in(&index, SplitName::Train)?;
     let val_episodes = split.episodes_in(&index, SplitName::Val)?;

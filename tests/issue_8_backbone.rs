@@ -7,8 +7,9 @@ mod common;
 
 use std::collections::BTreeMap;
 
+use alignsim::data::images::preprocess;
 use alignsim::model::params::save_tensors;
-use alignsim::model::resnet::{ResNet18, parameter_specs, preprocess};
+use alignsim::model::resnet::{ResNet18, parameter_specs};
 use candle_core::{Device, Tensor};
 
 /// The fixture's values in [-1, 1): the same integer hash as the Python tool.

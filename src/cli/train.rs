@@ -28,7 +28,8 @@ pub struct TrainArgs {
 enum Branch {
     /// The robot branch: the paper's Perceiver (or the motion variant) on voxelised RGB-D.
     Robot(RobotArgs),
-    /// The human branch: a frozen image backbone's per-frame features into an LSTM head.
+    /// The human branch: an image backbone's per-frame features (frozen, or trained end to
+    /// end) into an LSTM head.
     Human(HumanArgs),
 }
 
@@ -39,6 +40,12 @@ enum BackboneChoice {
     MobilenetV2,
     /// torchvision's ResNet-18, the paper's; needs --backbone-weights.
     Resnet18,
+    /// ResNet-18 trained end to end with the head from a seeded start (or --backbone-weights).
+    #[value(name = "resnet18-scratch", alias = "resnet18_scratch")]
+    Resnet18Scratch,
+    /// A small 4-layer CNN trained end to end with the head (64x64 input by default).
+    #[value(name = "small-cnn", alias = "small_cnn")]
+    SmallCnn,
 }
 
 #[derive(Args)]
@@ -52,9 +59,12 @@ struct HumanArgs {
     /// TOML file with [data], [split], [backbone], [head] and [train] tables; flags override it.
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Frozen backbone (default mobilenet_v2).
+    /// Image backbone (default mobilenet_v2, frozen).
     #[arg(long, value_enum)]
     backbone: Option<BackboneChoice>,
+    /// Square input side in pixels (default 224; 64 for small-cnn).
+    #[arg(long)]
+    image_size: Option<u32>,
     /// Backbone weights (safetensors or a PyTorch .pth such as torchvision's resnet18-*.pth).
     #[arg(long)]
     backbone_weights: Option<PathBuf>,
@@ -193,7 +203,12 @@ fn train_human(args: &HumanArgs) -> anyhow::Result<ExitCode> {
         config.backbone.kind = match b {
             BackboneChoice::MobilenetV2 => BackboneKind::MobilenetV2,
             BackboneChoice::Resnet18 => BackboneKind::Resnet18,
+            BackboneChoice::Resnet18Scratch => BackboneKind::Resnet18Scratch,
+            BackboneChoice::SmallCnn => BackboneKind::SmallCnn,
         };
+    }
+    if let Some(size) = args.image_size {
+        config.backbone.image_size = Some(size);
     }
     if let Some(w) = &args.backbone_weights {
         config.backbone.weights = Some(w.clone());

@@ -7,6 +7,7 @@
 pub mod batch;
 pub mod cache;
 pub mod features;
+pub mod images;
 pub mod index;
 pub mod sampler;
 pub mod split;

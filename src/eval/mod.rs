@@ -200,22 +200,12 @@ pub fn image_features(
             let images: Vec<Vec<f32>> = wanted
                 .par_iter()
                 .map(|&i| -> Result<Vec<f32>, crate::train::TrainError> {
-                    let s = samples[i];
-                    let e = &index.episodes[s.episode as usize];
-                    let frame = e
-                        .episode
-                        .decode(
-                            e.camera,
-                            s.frame as usize,
-                            crate::episode::Decode::ColorOnly,
-                        )
-                        .map_err(crate::data::DataError::from)?;
-                    Ok(crate::model::resnet::preprocess(
-                        &frame.color_rgb,
-                        frame.width,
-                        frame.height,
-                        image_size,
-                    )?)
+                    let mut out = Vec::new();
+                    crate::data::images::normalize_into(
+                        &crate::data::images::resized_frame(index, &samples[i], image_size)?,
+                        &mut out,
+                    );
+                    Ok(out)
                 })
                 .collect::<Result<_, _>>()?;
             let tensor = Tensor::from_vec(

@@ -174,3 +174,72 @@ impl candle_core::CustomOp1 for Depthwise3x3 {
         ))
     }
 }
+
+/// How BatchNorm runs in a trainable forward.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BnMode {
+    /// Batch statistics; the running statistics move towards them (PyTorch's `train()`).
+    Train,
+    /// Running statistics (PyTorch's `eval()`).
+    Eval,
+}
+
+/// PyTorch's BatchNorm momentum: running = (1 - m) running + m batch.
+pub const BN_MOMENTUM: f64 = 0.1;
+
+/// A convolution (bias-free, groups 1) followed by BatchNorm in `mode`, on live parameters
+/// (gradients reach `{conv}.weight`, `{bn}.weight` and `{bn}.bias`). In train mode the running
+/// statistics are updated as PyTorch does: the unbiased batch variance (n / (n - 1)) with
+/// momentum [`BN_MOMENTUM`].
+pub fn conv_bn(
+    params: &Params,
+    conv: &str,
+    bn: &str,
+    x: &Tensor,
+    stride: usize,
+    padding: usize,
+    mode: BnMode,
+) -> candle_core::Result<Tensor> {
+    let y = super::im2col::conv2d(x, params.get(&format!("{conv}.weight")), stride, padding)?;
+    let p = |n: &str| params.get(&format!("{bn}.{n}"));
+    match mode {
+        BnMode::Train => {
+            let stats = super::im2col::BatchStats::default();
+            let out = super::im2col::batch_norm_train(&y, p("weight"), p("bias"), BN_EPS, &stats)?;
+            let (b, _, h, w) = y.dims4()?;
+            let n = (b * h * w) as f64;
+            let (mean, var) = stats
+                .lock()
+                .expect("stats lock")
+                .take()
+                .expect("a train-mode forward records its statistics");
+            let device = y.device();
+            let update = |name: &str, batch: Vec<f32>, correction: f64| {
+                let var = params
+                    .var(&format!("{bn}.{name}"))
+                    .expect("BatchNorm running statistics are parameters");
+                let batch = Tensor::from_vec(batch, var.dims(), device)?;
+                let next = ((var.as_tensor() * (1.0 - BN_MOMENTUM))?
+                    + (batch * (BN_MOMENTUM * correction))?)?;
+                var.set(&next)
+            };
+            update("running_mean", mean, 1.0)?;
+            update(
+                "running_var",
+                var,
+                if n > 1.0 { n / (n - 1.0) } else { 1.0 },
+            )?;
+            Ok(out)
+        }
+        BnMode::Eval => {
+            let c = y.dim(1)?;
+            let shape = (1, c, 1, 1);
+            let scale = p("weight")
+                .div(&p("running_var").detach().affine(1.0, BN_EPS)?.sqrt()?)?
+                .reshape(shape)?;
+            y.broadcast_sub(&p("running_mean").detach().reshape(shape)?)?
+                .broadcast_mul(&scale)?
+                .broadcast_add(&p("bias").reshape(shape)?)
+        }
+    }
+}

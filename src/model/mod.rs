@@ -16,12 +16,14 @@ pub mod adam;
 pub mod affine_attention;
 pub mod backbone;
 pub mod conv;
+pub mod im2col;
 pub mod lstm_scan;
 pub mod mobilenet;
 pub mod params;
 pub mod perceiver;
 pub mod resnet;
 pub mod sequence;
+pub mod small_cnn;
 
 pub use adam::{Adam, AdamConfig};
 pub use backbone::Backbone;

@@ -69,6 +69,26 @@ impl Params {
             .as_tensor()
     }
 
+    /// The parameter itself (to update it in place), if present.
+    pub fn var(&self, name: &str) -> Option<&Var> {
+        self.vars.get(name)
+    }
+
+    /// One set over several models' parameters, each name prefixed by its part's prefix; the
+    /// variables are shared (an update through either set is seen by both).
+    pub fn merged(parts: &[(&str, &Params)]) -> Result<Params, ModelError> {
+        let mut vars = BTreeMap::new();
+        for (prefix, params) in parts {
+            for (name, var) in &params.vars {
+                let full = format!("{prefix}{name}");
+                if vars.insert(full.clone(), var.clone()).is_some() {
+                    return Err(ModelError::Input(format!("parameter {full} appears twice")));
+                }
+            }
+        }
+        Ok(Params { vars })
+    }
+
     pub fn vars(&self) -> impl Iterator<Item = (&String, &Var)> {
         self.vars.iter()
     }

@@ -13,7 +13,7 @@
 use candle_core::{Device, Tensor};
 
 use super::ModelError;
-use super::conv::{FoldedConv, bn_specs, conv_spec};
+use super::conv::{BnMode, FoldedConv, bn_specs, conv_bn, conv_spec};
 use super::params::{Init, Params};
 
 /// (prefix, in channels, out channels, stride) of every basic block, in order.
@@ -118,13 +118,7 @@ impl ResNet18 {
 
     /// Pooled features (B, 512) of normalised images (B, 3, H, W), BatchNorm in eval mode.
     pub fn forward(&self, images: &Tensor) -> Result<Tensor, ModelError> {
-        let (_, c, h, w) = images.dims4()?;
-        if c != 3 || h < 32 || w < 32 {
-            return Err(ModelError::Input(format!(
-                "images must be (B, 3, H >= 32, W >= 32), got {:?}",
-                images.dims()
-            )));
-        }
+        check_images(images)?;
         let owned;
         let convs = match &self.folded {
             Some(f) => f,
@@ -134,51 +128,134 @@ impl ResNet18 {
             }
         };
         let mut next = convs.iter();
-        let mut conv = |x: &Tensor| -> candle_core::Result<Tensor> {
+        body(images, false, |x, _| {
             next.next()
                 .expect("one folded conv per convolution")
                 .forward(x)
-        };
-        let x = conv(images)?.relu()?;
-        // Max pool 3x3, stride 2, padding 1: after the ReLU every value is >= 0, so zero
-        // padding never wins a window that holds a real value.
-        let mut x = x
-            .pad_with_zeros(2, 1, 1)?
-            .pad_with_zeros(3, 1, 1)?
-            .max_pool2d_with_stride(3, 2)?;
-        for (_, c_in, c_out, stride) in blocks() {
-            let y = conv(&x)?.relu()?;
-            let y = conv(&y)?;
-            let shortcut = if stride != 1 || c_in != c_out {
-                conv(&x)?
-            } else {
-                x.clone()
-            };
-            x = (y + shortcut)?.relu()?;
-        }
-        Ok(x.mean(3)?.mean(2)?)
+        })
+    }
+
+    /// Pooled features with live parameters (gradients reach every convolution and BatchNorm
+    /// affine), BatchNorm in `mode`: the path of `--backbone resnet18-scratch`.
+    pub fn forward_t(&self, images: &Tensor, mode: BnMode) -> Result<Tensor, ModelError> {
+        check_images(images)?;
+        body(images, true, |x, c| {
+            conv_bn(&self.params, c.conv, c.bn, x, c.stride, c.padding, mode)
+        })
     }
 }
 
-/// ImageNet normalisation of RGB bytes (H, W, 3) resized (aspect squashed, bilinear) to
-/// `size` x `size`: the tensor (3, size, size) the backbone reads.
-pub fn preprocess(rgb: &[u8], width: u32, height: u32, size: u32) -> Result<Vec<f32>, ModelError> {
-    let image = image::RgbImage::from_raw(width, height, rgb.to_vec()).ok_or_else(|| {
-        ModelError::Input(format!(
-            "colour buffer of {} bytes is not {width}x{height} RGB",
-            rgb.len()
-        ))
-    })?;
-    let resized =
-        image::imageops::resize(&image, size, size, image::imageops::FilterType::Triangle);
-    const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
-    const STD: [f32; 3] = [0.229, 0.224, 0.225];
-    let plane = (size * size) as usize;
-    let mut out = vec![0.0f32; 3 * plane];
-    for (i, p) in resized.pixels().enumerate() {
-        for c in 0..3 {
-            out[c * plane + i] = (f32::from(p[c]) / 255.0 - MEAN[c]) / STD[c];
+fn check_images(images: &Tensor) -> Result<(), ModelError> {
+    let (_, c, h, w) = images.dims4()?;
+    if c != 3 || h < 32 || w < 32 {
+        return Err(ModelError::Input(format!(
+            "images must be (B, 3, H >= 32, W >= 32), got {:?}",
+            images.dims()
+        )));
+    }
+    Ok(())
+}
+
+/// The stem's max pool (3x3, stride 2, padding 1) of non-negative x as the maximum of nine
+/// strided views, so it has a gradient (candle's pooling backward needs kernel = stride). Zero
+/// padding is exact after the ReLU: every window holds a real value >= 0.
+fn max_pool_3x3_s2_differentiable(x: &Tensor) -> candle_core::Result<Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    let (oh, ow) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
+    // Padded to 2 oh + 2 rows (>= h + 2), so each offset's strided view is a reshape.
+    let padded = x
+        .pad_with_zeros(2, 1, 2 * oh + 1 - h)?
+        .pad_with_zeros(3, 1, 2 * ow + 1 - w)?;
+    let mut out: Option<Tensor> = None;
+    for dy in 0..3 {
+        let rows = padded
+            .narrow(2, dy, 2 * oh)?
+            .reshape((b, c, oh, 2, 2 * ow + 2))?
+            .narrow(3, 0, 1)?
+            .squeeze(3)?;
+        for dx in 0..3 {
+            let view = rows
+                .narrow(3, dx, 2 * ow)?
+                .reshape((b, c, oh, ow, 2))?
+                .narrow(4, 0, 1)?
+                .squeeze(4)?;
+            out = Some(match out {
+                None => view,
+                Some(m) => m.maximum(&view)?,
+            });
         }
     }
-    Ok(out)
+    Ok(out.expect("nine views"))
+}
+
+/// One convolution + BatchNorm of the network, as [`body`] asks for it.
+struct ConvRef<'a> {
+    conv: &'a str,
+    bn: &'a str,
+    stride: usize,
+    padding: usize,
+}
+
+/// ResNet-18's topology: `conv` runs one convolution + BatchNorm (folded or live), in the
+/// order of [`ResNet18::frozen`]'s list; returns the global average pool.
+fn body(
+    images: &Tensor,
+    differentiable: bool,
+    mut conv: impl FnMut(&Tensor, ConvRef<'_>) -> candle_core::Result<Tensor>,
+) -> Result<Tensor, ModelError> {
+    let stem = ConvRef {
+        conv: "conv1",
+        bn: "bn1",
+        stride: 2,
+        padding: 3,
+    };
+    let x = conv(images, stem)?.relu()?;
+    let mut x = if differentiable {
+        max_pool_3x3_s2_differentiable(&x)?
+    } else {
+        // Max pool 3x3, stride 2, padding 1: after the ReLU every value is >= 0, so zero
+        // padding never wins a window that holds a real value.
+        x.pad_with_zeros(2, 1, 1)?
+            .pad_with_zeros(3, 1, 1)?
+            .max_pool2d_with_stride(3, 2)?
+    };
+    for (prefix, c_in, c_out, stride) in blocks() {
+        let names = |a: &str| format!("{prefix}.{a}");
+        let (c1, b1, c2, b2) = (names("conv1"), names("bn1"), names("conv2"), names("bn2"));
+        let y = conv(
+            &x,
+            ConvRef {
+                conv: &c1,
+                bn: &b1,
+                stride,
+                padding: 1,
+            },
+        )?
+        .relu()?;
+        let y = conv(
+            &y,
+            ConvRef {
+                conv: &c2,
+                bn: &b2,
+                stride: 1,
+                padding: 1,
+            },
+        )?;
+        let shortcut = if stride != 1 || c_in != c_out {
+            let (cd, bd) = (names("downsample.0"), names("downsample.1"));
+            conv(
+                &x,
+                ConvRef {
+                    conv: &cd,
+                    bn: &bd,
+                    stride,
+                    padding: 0,
+                },
+            )?
+        } else {
+            x.clone()
+        };
+        x = (y + shortcut)?.relu()?;
+    }
+    Ok(x.mean(3)?.mean(2)?)
 }

@@ -19,10 +19,13 @@ use super::run::{self, RunConfig, RunState, SequenceRun};
 use super::{TrainError, inverse_frequency_weights, weighted_cross_entropy};
 use crate::data::cache::VoxelCache;
 use crate::data::features::{FeatureCache, SequenceBatch, sequences};
+use crate::data::images::ImageStore;
 use crate::data::{Sample, SampleIndex, Split, SplitName};
 use crate::episode::manifest::sha256_hex;
 use crate::eval::{Evaluation, predict_sequence, robot_features};
-use crate::model::{Adam, ModelError, Perceiver, SequenceHead};
+use crate::model::conv::BnMode;
+use crate::model::params::Params;
+use crate::model::{Adam, Backbone, ModelError, Perceiver, SequenceHead};
 use crate::phase::Phase;
 
 /// Subfolder of `--cache` holding frame features.
@@ -228,10 +231,13 @@ pub fn train_robot_sequence(
             train: &config.train,
             window: settings.window,
             class_weights: &class_weights,
+            params: &head.params,
             train_samples: &train_samples,
-            train_features,
             val_samples: &val_samples,
-            val_features,
+            inputs: FrameInputs::Features {
+                train: train_features,
+                val: val_features,
+            },
         },
         &mut state,
         progress,
@@ -247,11 +253,108 @@ pub struct SequenceFit<'a> {
     pub train: &'a TrainSettings,
     pub window: Option<usize>,
     pub class_weights: &'a [f64],
+    /// What the optimiser updates and the checkpoints hold: the head's parameters, or the head
+    /// and an end-to-end backbone's.
+    pub params: &'a Params,
     pub train_samples: &'a [Sample],
-    /// Row-major (train_samples.len(), head input).
-    pub train_features: &'a [f32],
     pub val_samples: &'a [Sample],
-    pub val_features: &'a [f32],
+    pub inputs: FrameInputs<'a>,
+}
+
+/// Where a sequence head's per-frame inputs come from.
+pub enum FrameInputs<'a> {
+    /// Frozen features computed beforehand, row-major (samples, head input), aligned with the
+    /// train and val samples.
+    Features { train: &'a [f32], val: &'a [f32] },
+    /// Images (aligned with the samples) through a backbone trained with the head: each step
+    /// runs it in train mode (batch-statistics BatchNorm) on the batch's real frames;
+    /// validation runs it in eval mode.
+    Images {
+        backbone: &'a Backbone,
+        train: &'a ImageStore,
+        val: &'a ImageStore,
+    },
+}
+
+impl FrameInputs<'_> {
+    /// Inputs (B, T, dim) of a padded batch; padding rows are zero.
+    fn batch(
+        &self,
+        batch: &SequenceBatch,
+        sequences: &[&[usize]],
+        dim: usize,
+        device: &Device,
+    ) -> Result<Tensor, TrainError> {
+        let shape = (batch.batch, batch.steps, dim);
+        match self {
+            FrameInputs::Features { .. } => {
+                Ok(Tensor::from_vec(batch.features.clone(), shape, device)
+                    .map_err(ModelError::from)?)
+            }
+            FrameInputs::Images {
+                backbone, train, ..
+            } => {
+                // Real frames in batch-major order, as `real_rows` lists them.
+                let positions: Vec<usize> =
+                    sequences.iter().flat_map(|s| s.iter().copied()).collect();
+                let n = positions.len();
+                let side = train.side() as usize;
+                let images =
+                    Tensor::from_vec(train.normalized(&positions), (n, 3, side, side), device)
+                        .map_err(ModelError::from)?;
+                let features = backbone.forward_t(&images, BnMode::Train)?;
+                let zero =
+                    Tensor::zeros((1, dim), features.dtype(), device).map_err(ModelError::from)?;
+                let mut next = 0u32;
+                let gather: Vec<u32> = batch
+                    .mask
+                    .iter()
+                    .map(|&m| {
+                        if m > 0.0 {
+                            next += 1;
+                            next - 1
+                        } else {
+                            n as u32
+                        }
+                    })
+                    .collect();
+                let gather = Tensor::new(gather.as_slice(), device).map_err(ModelError::from)?;
+                Ok(Tensor::cat(&[&features, &zero], 0)?
+                    .index_select(&gather, 0)?
+                    .reshape(shape)?)
+            }
+        }
+    }
+
+    /// Validation features (val samples, dim), row-major.
+    fn val_features(&self, batch_size: usize) -> Result<std::borrow::Cow<'_, [f32]>, TrainError> {
+        match self {
+            FrameInputs::Features { val, .. } => Ok(std::borrow::Cow::Borrowed(val)),
+            FrameInputs::Images { backbone, val, .. } => {
+                let side = val.side() as usize;
+                let device = backbone.device();
+                let mut out = Vec::with_capacity(val.len() * backbone.dim());
+                let rows: Vec<usize> = (0..val.len()).collect();
+                for chunk in rows.chunks(batch_size.max(1) * 16) {
+                    let images = Tensor::from_vec(
+                        val.normalized(chunk),
+                        (chunk.len(), 3, side, side),
+                        device,
+                    )
+                    .map_err(ModelError::from)?;
+                    out.extend(backbone.forward(&images)?.flatten_all()?.to_vec1::<f32>()?);
+                }
+                Ok(std::borrow::Cow::Owned(out))
+            }
+        }
+    }
+
+    fn train_features(&self) -> &[f32] {
+        match self {
+            FrameInputs::Features { train, .. } => train,
+            FrameInputs::Images { .. } => &[],
+        }
+    }
 }
 
 /// The epochs of a sequence head from `state` on: each a seeded shuffled pass over the training
@@ -268,12 +371,18 @@ pub fn fit_head(
         adam,
         train: t,
         class_weights,
+        params,
         train_samples,
-        train_features,
         val_samples,
-        val_features,
+        inputs,
         ..
     } = fit;
+    let train_features = inputs.train_features();
+    let feature_dim = if train_features.is_empty() {
+        0
+    } else {
+        head.config.input
+    };
     let device = head.params.get("head.4.bias").device().clone();
     let dim = head.config.input;
     let weights = Tensor::new(
@@ -304,14 +413,9 @@ pub fn fit_head(
                 .iter()
                 .map(|&i| train_sequences[i].as_slice())
                 .collect();
-            let batch = SequenceBatch::new(train_features, dim, train_samples, &refs);
+            let batch = SequenceBatch::new(train_features, feature_dim, train_samples, &refs);
             let rows = batch.real_rows();
-            let x = Tensor::from_vec(
-                batch.features.clone(),
-                (batch.batch, batch.steps, dim),
-                &device,
-            )
-            .map_err(ModelError::from)?;
+            let x = inputs.batch(&batch, &refs, dim, &device)?;
             let mask = Tensor::from_vec(batch.mask.clone(), (batch.batch, batch.steps), &device)
                 .map_err(ModelError::from)?;
             let logits = head.forward(&x, &mask, Some(&mut rng))?;
@@ -340,13 +444,14 @@ pub fn fit_head(
                 loss: loss_value,
             });
         }
-        let probs = predict_sequence(head, val_features, val_samples, t.batch_size)?;
+        let val_features = inputs.val_features(t.batch_size)?;
+        let probs = predict_sequence(head, &val_features, val_samples, t.batch_size)?;
         let labels: Vec<Phase> = val_samples.iter().map(|s| s.label).collect();
         let val = Evaluation::new(&labels, &probs, class_weights);
         let (metrics, stop) = epochs::finish(
             out,
             state,
-            &head.params,
+            params,
             adam,
             t,
             epochs::EpochResult {

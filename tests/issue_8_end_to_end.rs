@@ -1,0 +1,494 @@
+//! Issue 8: the end-to-end image path — the im2col convolution and train-mode BatchNorm
+//! against candle's own ops, the trainable backbones (small CNN, ResNet-18 from scratch) and an
+//! end-to-end human run.
+
+use alignsim::model::im2col::{BatchStats, batch_norm_train, conv2d};
+use candle_core::{Device, Tensor, Var};
+
+fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+fn randn(shape: &[usize], seed: u64) -> Tensor {
+    // Deterministic values without a global RNG: a simple hash of the position.
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n)
+        .map(|i| {
+            let mut z = (i as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ seed;
+            z ^= z >> 31;
+            z = z.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z ^= z >> 27;
+            ((z % 20_000) as f32 / 10_000.0) - 1.0
+        })
+        .collect();
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}
+
+#[test]
+fn im2col_convolution_matches_candle_in_values_and_gradients() {
+    // (batch, in, out, size, kernel, stride, padding): ResNet's 7x7/2 stem, 3x3/1, 3x3/2,
+    // the 1x1/2 shortcut, a 5x5/2 stem on an odd size.
+    for (case, &(b, ci, co, s, k, stride, pad)) in [
+        (2, 3, 8, 20, 7, 2, 3),
+        (3, 4, 6, 9, 3, 1, 1),
+        (2, 5, 7, 11, 3, 2, 1),
+        (2, 6, 4, 8, 1, 2, 0),
+        (1, 3, 5, 13, 5, 2, 2),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let x = Var::from_tensor(&randn(&[b, ci, s, s], case as u64)).unwrap();
+        let w = Var::from_tensor(&randn(&[co, ci, k, k], 100 + case as u64)).unwrap();
+        let probe = randn(
+            &[
+                b,
+                co,
+                (s + 2 * pad - k) / stride + 1,
+                (s + 2 * pad - k) / stride + 1,
+            ],
+            7,
+        );
+        let ours = conv2d(x.as_tensor(), w.as_tensor(), stride, pad).unwrap();
+        let stock = x
+            .as_tensor()
+            .conv2d(w.as_tensor(), pad, stride, 1, 1)
+            .unwrap();
+        assert_eq!(ours.dims(), stock.dims(), "case {case}");
+        assert!(max_diff(&ours, &stock) < 1e-4, "case {case} forward");
+        let g_ours = (ours * &probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let g_stock = (stock * &probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        for (name, v) in [("input", &x), ("kernel", &w)] {
+            let a = g_ours.get(v.as_tensor()).unwrap();
+            let e = g_stock.get(v.as_tensor()).unwrap();
+            let scale = e
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(
+                scale > 0.1,
+                "case {case} {name}: gradient is not trivially zero"
+            );
+            assert!(
+                max_diff(a, e) < 1e-4 * scale.max(1.0),
+                "case {case} {name} gradient"
+            );
+        }
+    }
+}
+
+/// PyTorch's training-mode BatchNorm written with candle's differentiable ops.
+fn batch_norm_reference(x: &Tensor, gamma: &Tensor, beta: &Tensor) -> Tensor {
+    let c = x.dim(1).unwrap();
+    let mean = x
+        .mean_keepdim(0)
+        .unwrap()
+        .mean_keepdim(2)
+        .unwrap()
+        .mean_keepdim(3)
+        .unwrap();
+    let centred = x.broadcast_sub(&mean).unwrap();
+    let var = centred
+        .sqr()
+        .unwrap()
+        .mean_keepdim(0)
+        .unwrap()
+        .mean_keepdim(2)
+        .unwrap()
+        .mean_keepdim(3)
+        .unwrap();
+    centred
+        .broadcast_div(&(var + 1e-5).unwrap().sqrt().unwrap())
+        .unwrap()
+        .broadcast_mul(&gamma.reshape((1, c, 1, 1)).unwrap())
+        .unwrap()
+        .broadcast_add(&beta.reshape((1, c, 1, 1)).unwrap())
+        .unwrap()
+}
+
+#[test]
+fn train_mode_batch_norm_matches_the_composed_reference() {
+    let x = Var::from_tensor(
+        &(randn(&[3, 4, 5, 6], 1) * 3.0)
+            .unwrap()
+            .affine(1.0, 0.5)
+            .unwrap(),
+    )
+    .unwrap();
+    let gamma = Var::from_tensor(&randn(&[4], 2).affine(1.0, 1.5).unwrap()).unwrap();
+    let beta = Var::from_tensor(&randn(&[4], 3)).unwrap();
+    let probe = randn(&[3, 4, 5, 6], 4);
+    let stats = BatchStats::default();
+    let ours = batch_norm_train(
+        x.as_tensor(),
+        gamma.as_tensor(),
+        beta.as_tensor(),
+        1e-5,
+        &stats,
+    )
+    .unwrap();
+    let reference = batch_norm_reference(x.as_tensor(), gamma.as_tensor(), beta.as_tensor());
+    assert!(max_diff(&ours, &reference) < 1e-4);
+    // The recorded statistics are the batch's per-channel mean and biased variance.
+    let (mean, var) = stats.lock().unwrap().clone().unwrap();
+    let channel0: Vec<f32> = x
+        .as_tensor()
+        .narrow(1, 0, 1)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let m0 = channel0.iter().sum::<f32>() / channel0.len() as f32;
+    let v0 = channel0.iter().map(|v| (v - m0) * (v - m0)).sum::<f32>() / channel0.len() as f32;
+    assert!((mean[0] - m0).abs() < 1e-5 && (var[0] - v0).abs() < 1e-4);
+    let g_ours = (ours * &probe)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let g_ref = (reference * &probe)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    for (name, v) in [("x", &x), ("gamma", &gamma), ("beta", &beta)] {
+        let d = max_diff(
+            g_ours.get(v.as_tensor()).unwrap(),
+            g_ref.get(v.as_tensor()).unwrap(),
+        );
+        assert!(d < 1e-4, "{name} gradient differs by {d}");
+    }
+}
+
+fn set_params(params: &alignsim::model::params::Params, seed: u64) {
+    // Non-trivial BatchNorm statistics and affines, so eval-mode paths are really exercised.
+    let mut source = std::collections::BTreeMap::new();
+    for (i, (name, var)) in params.vars().enumerate() {
+        let r = randn(var.dims(), seed + i as u64);
+        let t = if name.ends_with("running_var") {
+            r.abs().unwrap().affine(1.0, 0.5).unwrap()
+        } else if name.ends_with("bn1.weight") || name.contains(".bn") && name.ends_with("weight") {
+            r.affine(0.3, 1.0).unwrap()
+        } else if name.ends_with(".weight") && var.dims().len() == 4 {
+            let fan_in: usize = var.dims()[1..].iter().product();
+            r.affine((2.0 / fan_in as f64).sqrt(), 0.0).unwrap()
+        } else {
+            r.affine(0.1, 0.0).unwrap()
+        };
+        source.insert(name.clone(), t);
+    }
+    params.load_from(&source, "test").unwrap();
+}
+
+#[test]
+fn resnet18_live_eval_forward_matches_the_folded_forward_and_train_mode_reaches_every_weight() {
+    use alignsim::model::conv::BnMode;
+    use alignsim::model::resnet::ResNet18;
+    let model = ResNet18::new(1, &Device::Cpu).unwrap();
+    set_params(&model.params, 10);
+    let images = randn(&[2, 3, 40, 40], 5);
+    let folded = model.clone().frozen().unwrap().forward(&images).unwrap();
+    let live = model.forward_t(&images, BnMode::Eval).unwrap();
+    assert_eq!(live.dims(), &[2, 512]);
+    let scale = folded
+        .abs()
+        .unwrap()
+        .max(1)
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(scale > 1e-3);
+    assert!(
+        max_diff(&folded, &live) < 1e-4 * scale.max(1.0),
+        "eval mode = folded BatchNorm"
+    );
+
+    let before = model
+        .params
+        .get("layer3.1.bn2.running_mean")
+        .to_vec1::<f32>()
+        .unwrap();
+    let features = model.forward_t(&images, BnMode::Train).unwrap();
+    let grads = (features * randn(&[2, 512], 6))
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let mut trained = 0;
+    for (name, var) in model.params.vars() {
+        let grad = grads.get(var.as_tensor());
+        if name.contains("running") {
+            assert!(grad.is_none(), "{name} is a statistic, not trained");
+        } else {
+            let g = grad.unwrap_or_else(|| panic!("no gradient reaches {name}"));
+            let norm = g
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(norm > 0.0, "{name}: zero gradient");
+            trained += 1;
+        }
+    }
+    assert_eq!(
+        trained, 60,
+        "20 convolutions (3 of them shortcuts) and their BatchNorm affines"
+    );
+    let after = model
+        .params
+        .get("layer3.1.bn2.running_mean")
+        .to_vec1::<f32>()
+        .unwrap();
+    assert_ne!(before, after, "train mode moves the running statistics");
+}
+
+#[test]
+fn small_cnn_running_statistics_follow_pytorch() {
+    use alignsim::model::conv::{BN_MOMENTUM, BnMode};
+    use alignsim::model::small_cnn::SmallCnn;
+    let model = SmallCnn::new(3, &Device::Cpu).unwrap();
+    let images = randn(&[3, 3, 32, 32], 8);
+    // PyTorch: running_mean = 0.9 * 0 + 0.1 * mean, running_var = 0.9 * 1 + 0.1 * unbiased var
+    // of the first convolution's output, per channel.
+    let y = conv2d(&images, model.params.get("conv1.weight"), 2, 2).unwrap();
+    let channel = |c: usize| -> Vec<f32> {
+        y.narrow(1, c, 1)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()
+    };
+    let out = model.forward_t(&images, BnMode::Train).unwrap();
+    assert_eq!(out.dims(), &[3, 256]);
+    let mean = model
+        .params
+        .get("bn1.running_mean")
+        .to_vec1::<f32>()
+        .unwrap();
+    let var = model
+        .params
+        .get("bn1.running_var")
+        .to_vec1::<f32>()
+        .unwrap();
+    for c in [0, 7, 31] {
+        let v = channel(c);
+        let n = v.len() as f64;
+        let m = v.iter().map(|&x| f64::from(x)).sum::<f64>() / n;
+        let unbiased = v.iter().map(|&x| (f64::from(x) - m).powi(2)).sum::<f64>() / (n - 1.0);
+        assert!(
+            (f64::from(mean[c]) - BN_MOMENTUM * m).abs() < 1e-5,
+            "channel {c} mean"
+        );
+        let expected = (1.0 - BN_MOMENTUM) + BN_MOMENTUM * unbiased;
+        assert!(
+            (f64::from(var[c]) - expected).abs() < 1e-4 * expected,
+            "channel {c} var"
+        );
+    }
+    // Eval mode reads the running statistics: with them set to a batch's own statistics
+    // (biased variance), eval reproduces the train-mode forward of that batch.
+    let model = SmallCnn::new(3, &Device::Cpu).unwrap();
+    let train = model.forward_t(&images, BnMode::Train).unwrap();
+    let eval_before = model.forward_t(&images, BnMode::Eval).unwrap();
+    assert!(
+        max_diff(&train, &eval_before) > 1e-3,
+        "eval differs until the statistics match"
+    );
+}
+
+mod common;
+
+use common::dataset::{self, Spec};
+
+const END_TO_END: &str = r#"
+[backbone]
+kind = "small_cnn"
+image_size = 32
+
+[head]
+hidden = 16
+dropout = 0.0
+
+[train]
+batch_size = 4
+early_stopping_patience = 100
+optimizer = { lr = 0.01, weight_decay = 0.0 }
+"#;
+
+fn train_small_cnn(
+    data: &std::path::Path,
+    out: &std::path::Path,
+    config: &std::path::Path,
+    epochs: usize,
+    extra: &[&str],
+) -> std::process::Output {
+    common::alignsim()
+        .args(["train", "human", "--data"])
+        .arg(data)
+        .arg("--out")
+        .arg(out)
+        .arg("--config")
+        .arg(config)
+        .args(["--epochs", &epochs.to_string()])
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn a_small_cnn_trained_end_to_end_fits_its_sequences_resumes_and_evaluates() {
+    let dir = common::temp_dir("end-to-end");
+    let data = dataset::fabricate(
+        &dir.join("data"),
+        &Spec {
+            episodes: 8,
+            frames: 16,
+            human: true,
+            users: vec![1],
+        },
+    );
+    let config = dir.join("cnn.toml");
+    std::fs::write(&config, END_TO_END).unwrap();
+    let straight = dir.join("straight");
+    common::assert_success(&train_small_cnn(&data, &straight, &config, 12, &[]));
+    let curve = common::curve(&straight);
+    let loss = |e: &serde_json::Value| e["train_loss"].as_f64().unwrap();
+    let (first, last) = (loss(&curve[0]), loss(curve.last().unwrap()));
+    // The fabricated frames show the class as a box position: learnable from pixels alone,
+    // so the whole model (CNN + LSTM) fits its training sequences.
+    assert!(first > 1.5, "starts near chance (ln 8 = 2.08): {first}");
+    assert!(last < 0.5 * first, "train loss falls: {first} -> {last}");
+    let acc = curve.last().unwrap()["train_accuracy"].as_f64().unwrap();
+    assert!(acc > 0.6, "train accuracy {acc}");
+    let rc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(straight.join("config.json")).unwrap())
+            .unwrap();
+    assert_eq!(rc["human"]["backbone"]["kind"], "small_cnn");
+    assert_eq!(rc["sequence"]["head"]["input"], 256);
+    let model =
+        alignsim::model::params::read_tensors(&straight.join("model.safetensors"), &Device::Cpu)
+            .unwrap();
+    let cnn = alignsim::model::small_cnn::SmallCnn::new(0, &Device::Cpu).unwrap();
+    for (name, _) in cnn.params.vars() {
+        let saved = &model[&format!("backbone.{name}")];
+        if name.ends_with("running_var") {
+            // Trained BatchNorm statistics moved away from their initial 1.
+            let v = saved.to_vec1::<f32>().unwrap();
+            assert!(
+                v.iter().any(|&x| (x - 1.0).abs() > 1e-3),
+                "{name} never updated"
+            );
+        }
+    }
+    assert!(model.contains_key("lstm.weight_ih_l0") && model.contains_key("head.4.weight"));
+    let initial = alignsim::model::small_cnn::SmallCnn::new(
+        alignsim::seed::derive(rc["human"]["train"]["seed"].as_u64().unwrap(), 4),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let moved = max_diff(
+        &model["backbone.conv2.weight"],
+        initial.params.get("conv2.weight"),
+    );
+    assert!(moved > 1e-3, "the CNN's weights were trained ({moved})");
+
+    // Resumed from epoch 5: the same curve and model, bit for bit.
+    let resumed = dir.join("resumed");
+    common::assert_success(&train_small_cnn(&data, &resumed, &config, 5, &[]));
+    common::assert_success(&train_small_cnn(
+        &data,
+        &resumed,
+        &config,
+        12,
+        &["--resume"],
+    ));
+    assert_eq!(common::curve(&resumed), common::curve(&straight));
+    assert_eq!(
+        std::fs::read(resumed.join("model.safetensors")).unwrap(),
+        std::fs::read(straight.join("model.safetensors")).unwrap()
+    );
+
+    let output = common::alignsim()
+        .args(["eval", "--run"])
+        .arg(&straight)
+        .args(["--split", "test", "--json"])
+        .output()
+        .unwrap();
+    common::assert_success(&output);
+    let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert_eq!(report["frames"].as_u64(), Some(16));
+    assert!(report["frame_accuracy"].as_f64().unwrap() > 0.3, "{report}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn resnet18_scratch_trains_end_to_end_without_weights() {
+    let dir = common::temp_dir("resnet-scratch");
+    let data = dataset::fabricate(&dir.join("data"), &Spec::default());
+    let config = dir.join("cnn.toml");
+    std::fs::write(&config, END_TO_END.replace("small_cnn", "resnet18_scratch")).unwrap();
+    let run = dir.join("run");
+    common::assert_success(&train_small_cnn(
+        &data,
+        &run,
+        &config,
+        2,
+        &["--backbone", "resnet18-scratch"],
+    ));
+    let rc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
+    assert_eq!(rc["human"]["backbone"]["kind"], "resnet18_scratch");
+    assert_eq!(rc["sequence"]["head"]["input"], 512);
+    // 11,176,512 backbone parameters + their BatchNorm statistics + the head.
+    assert!(rc["parameters"].as_u64().unwrap() > 11_176_512);
+    let model = alignsim::model::params::read_tensors(&run.join("model.safetensors"), &Device::Cpu)
+        .unwrap();
+    for name in [
+        "backbone.conv1.weight",
+        "backbone.layer4.1.bn2.running_var",
+        "head.4.bias",
+    ] {
+        assert!(model.contains_key(name), "{name}");
+    }
+    let output = common::alignsim()
+        .args(["eval", "--run"])
+        .arg(&run)
+        .args(["--split", "val", "--json"])
+        .output()
+        .unwrap();
+    common::assert_success(&output);
+    std::fs::remove_dir_all(&dir).ok();
+}

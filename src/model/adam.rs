@@ -77,6 +77,30 @@ impl Adam {
                 continue;
             };
             let theta = var.as_tensor();
+            if theta.device().is_cpu() && theta.dtype() == candle_core::DType::F32 {
+                // One pass on host buffers: candle's element-wise ops would each allocate and,
+                // above 64k elements, hand their work to a spinning thread pool (most of a
+                // small model's step on two cores).
+                let shape = theta.shape().clone();
+                let host = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+                let (g, mut th) = (host(grad)?, host(theta)?);
+                let (mut m, mut v) = (host(&self.m[i])?, host(&self.v[i])?);
+                let f = |x: f64| x as f32;
+                let (wd, b1, b2) = (f(c.weight_decay), f(c.beta1), f(c.beta2));
+                let (ob1, ob2) = (f(1.0 - c.beta1), f(1.0 - c.beta2));
+                let (bias1, bias2, eps, lr) = (f(bias1), f(bias2), f(c.eps), f(self.lr));
+                for k in 0..th.len() {
+                    let grad = if wd != 0.0 { g[k] + th[k] * wd } else { g[k] };
+                    m[k] = m[k] * b1 + grad * ob1;
+                    v[k] = v[k] * b2 + grad * grad * ob2;
+                    th[k] -= (m[k] / bias1) / ((v[k] / bias2).sqrt() + eps) * lr;
+                }
+                let device = theta.device();
+                var.set(&Tensor::from_vec(th, shape.clone(), device)?)?;
+                self.m[i] = Tensor::from_vec(m, shape.clone(), device)?;
+                self.v[i] = Tensor::from_vec(v, shape, device)?;
+                continue;
+            }
             let grad = grad.detach();
             let grad = if c.weight_decay != 0.0 {
                 (grad + theta.affine(c.weight_decay, 0.0)?)?

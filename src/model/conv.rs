@@ -101,6 +101,10 @@ impl FoldedConv {
             };
             return x.contiguous()?.apply_op1(op);
         }
+        if self.groups == 1 {
+            return super::im2col::conv2d(x, &self.weight, self.stride, self.padding)?
+                .broadcast_add(&self.bias);
+        }
         x.conv2d(&self.weight, self.padding, self.stride, 1, self.groups)?
             .broadcast_add(&self.bias)
     }

@@ -328,6 +328,8 @@ enum BackboneBenchChoice {
     Resnet18,
     #[value(name = "mobilenet_v2")]
     MobilenetV2,
+    #[value(name = "small-cnn", alias = "small_cnn")]
+    SmallCnn,
 }
 
 #[derive(Args)]
@@ -341,6 +343,10 @@ pub struct BackboneBenchArgs {
     /// Side of the square input (224: the paper's).
     #[arg(long, default_value_t = 224)]
     size: usize,
+    /// Time an end-to-end training pass instead: forward with train-mode BatchNorm and the
+    /// backward to every weight (resnet18, small-cnn).
+    #[arg(long)]
+    train: bool,
     /// Timed batches (after one untimed warm-up batch).
     #[arg(long, default_value_t = 3)]
     iterations: usize,
@@ -354,16 +360,30 @@ struct BackboneBench {
     batch: usize,
     size: usize,
     threads: usize,
+    /// "frozen" (eval forward, BatchNorm folded where the model allows) or "train" (forward
+    /// and backward).
+    mode: &'static str,
     frames_per_s: f64,
 }
 
-/// Frozen backbone forward (BatchNorm folded) on random normalised images.
+/// Frozen backbone forward (BatchNorm folded) on random normalised images, or with `--train`
+/// an end-to-end training pass.
 pub fn backbone(args: &BackboneBenchArgs) -> anyhow::Result<ExitCode> {
     let device = Device::Cpu;
     let (model, name) = match args.backbone {
+        BackboneBenchChoice::Resnet18 if args.train => (
+            alignsim::model::Backbone::ResNet18(ResNet18::new(0, &device)?),
+            "resnet18",
+        ),
         BackboneBenchChoice::Resnet18 => (
             alignsim::model::Backbone::ResNet18(ResNet18::new(0, &device)?.frozen()?),
             "resnet18",
+        ),
+        BackboneBenchChoice::SmallCnn => (
+            alignsim::model::Backbone::SmallCnn(alignsim::model::small_cnn::SmallCnn::new(
+                0, &device,
+            )?),
+            "small_cnn",
         ),
         BackboneBenchChoice::MobilenetV2 => (
             alignsim::model::Backbone::MobileNetV2(alignsim::model::mobilenet::MobileNetV2::new(
@@ -378,23 +398,38 @@ pub fn backbone(args: &BackboneBenchArgs) -> anyhow::Result<ExitCode> {
         .map(|_| rng.random_range(-2.0..2.0))
         .collect();
     let images = Tensor::from_vec(values, (b, 3, s, s), &device)?;
-    model.forward(&images).context("warm-up batch")?;
+    let pass = || -> anyhow::Result<()> {
+        if args.train {
+            let features = model.forward_t(&images, alignsim::model::conv::BnMode::Train)?;
+            features.sum_all()?.backward()?;
+        } else {
+            model.forward(&images)?;
+        }
+        Ok(())
+    };
+    pass().context("warm-up batch")?;
     let started = Instant::now();
     for _ in 0..args.iterations.max(1) {
-        model.forward(&images)?;
+        pass()?;
     }
     let report = BackboneBench {
         backbone: name,
         batch: b,
         size: s,
         threads: rayon::current_num_threads(),
+        mode: if args.train { "train" } else { "frozen" },
         frames_per_s: (b * args.iterations.max(1)) as f64 / started.elapsed().as_secs_f64(),
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
+        let what = if args.train {
+            "training pass (forward + backward, train-mode BatchNorm)"
+        } else {
+            "forward (eval mode; BatchNorm folded for the pretrained models)"
+        };
         println!(
-            "{name} forward ({s}x{s}, batch {b}, BatchNorm folded): {:.1} frames/s",
+            "{name} {what}, {s}x{s}, batch {b}: {:.1} frames/s",
             report.frames_per_s
         );
     }

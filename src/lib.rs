@@ -12,6 +12,8 @@
 //! - [`generate`] (feature `render`): the parallel, resumable generator (demo -> render ->
 //!   episode files).
 //! - [`geometry`]: back-projection and PerAct voxel grids.
+//! - [`align`]: common timelines of a human and a robot sequence (phase progress, DTW) and the
+//!   alignment score on them (vocabulary level: phases and probabilities only).
 //! - [`data`]: sample index, splits, samplers, parallel voxel batches, voxel cache.
 //! - [`model`]: candle models (the paper's Perceiver, its fused attention kernel), parameters,
 //!   checkpoints, Adam.
@@ -22,6 +24,7 @@
 //!
 //! The `alignsim` binary's command line lives in `src/cli/` and is not part of the library.
 
+pub mod align;
 pub mod camera;
 pub mod data;
 pub mod demo;

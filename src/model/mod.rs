@@ -14,6 +14,7 @@ mod simd;
 
 pub mod adam;
 pub mod affine_attention;
+pub mod alignment;
 pub mod backbone;
 pub mod conv;
 pub mod im2col;

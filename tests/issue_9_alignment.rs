@@ -269,3 +269,57 @@ fn dtw_recovers_a_known_warp() {
     let (mean_rev, _) = timeline_error(&reference, &dtw_probabilities(&human, &reversed).unwrap());
     assert!(mean_rev > 10.0 * mean.max(1.0), "{mean_rev}");
 }
+
+mod common;
+
+#[test]
+fn aligned_pairs_stay_within_one_split_and_follow_the_labels() {
+    use alignsim::data::index::IndexOptions;
+    use alignsim::data::pairs::{AlignmentMethod, aligned_pairs};
+    use alignsim::data::{SampleIndex, Split, SplitConfig, SplitName};
+    use alignsim::scene::Embodiment;
+    let dir = common::temp_dir("pairs");
+    let data = common::dataset::fabricate(
+        &dir.join("data"),
+        &common::dataset::Spec {
+            episodes: 10,
+            frames: 16,
+            human: true,
+            users: vec![1, 2],
+        },
+    );
+    let index = SampleIndex::build(&[data], &IndexOptions::default()).unwrap();
+    let split = Split::new(&index, &SplitConfig::default()).unwrap();
+    let mut seen = std::collections::BTreeSet::new();
+    let mut total = 0;
+    for part in [SplitName::Train, SplitName::Val, SplitName::Test] {
+        let episodes = split.episodes_in(&index, part).unwrap();
+        let pairs = aligned_pairs(&index, &split, part, AlignmentMethod::Progress).unwrap();
+        assert!(!pairs.is_empty(), "{part:?}");
+        for p in &pairs {
+            assert!(seen.insert(p.key.clone()), "pair {} in two parts", p.key);
+            assert!(episodes.contains(&p.human_episode) && episodes.contains(&p.robot_episode));
+            assert_eq!(
+                index.episodes[p.human_episode as usize].embodiment,
+                Embodiment::Human
+            );
+            assert_eq!(
+                index.episodes[p.robot_episode as usize].embodiment,
+                Embodiment::Robot
+            );
+            // Equal-length twins with the same labels: the identity timeline.
+            assert_eq!(p.timeline, (0..16).map(|i| (i, i)).collect::<Vec<_>>());
+            for &(i, j) in &p.timeline {
+                assert_eq!(p.human[i].label, p.robot[j].label);
+            }
+        }
+        total += pairs.len();
+        let dtw = aligned_pairs(&index, &split, part, AlignmentMethod::Dtw).unwrap();
+        assert!(
+            dtw.iter().all(|p| p.timeline.is_empty()),
+            "DTW timelines come from predictions"
+        );
+    }
+    assert_eq!(total, 10, "every episode pair is in exactly one part");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -9,6 +9,7 @@ pub mod cache;
 pub mod features;
 pub mod images;
 pub mod index;
+pub mod pairs;
 pub mod sampler;
 pub mod split;
 

@@ -31,6 +31,69 @@ enum Branch {
     /// The human branch: an image backbone's per-frame features (frozen, or trained end to
     /// end) into an LSTM head.
     Human(HumanArgs),
+    /// Both branches together on paired episodes: CE_human + CE_robot - lambda S_soft.
+    Joint(JointArgs),
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum AlignmentChoice {
+    /// Synthetic pairs: physical phase segments by progress.
+    Progress,
+    /// Labelled pairs: label segments by progress.
+    Labels,
+    /// Unlabelled pairs: DTW between the branches' predictions, re-estimated every epoch.
+    Dtw,
+}
+
+#[derive(Args)]
+struct JointArgs {
+    /// Dataset folder holding both embodiments (`generate --embodiment both`); repeat for
+    /// several.
+    #[arg(long, required = true)]
+    data: Vec<PathBuf>,
+    /// Run folder to create (or continue with --resume).
+    #[arg(long)]
+    out: PathBuf,
+    /// TOML file: lambda, alignment, init_human, init_robot and [data], [split], [human]
+    /// (backbone, head), [robot] (frames_run, head), [train]; flags override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Weight of the alignment term (default 1).
+    #[arg(long = "lambda")]
+    lambda: Option<f64>,
+    /// Where each pair's common timeline comes from (default progress).
+    #[arg(long, value_enum)]
+    alignment: Option<AlignmentChoice>,
+    /// Start the human branch from this human run (its backbone and head).
+    #[arg(long)]
+    init_human: Option<PathBuf>,
+    /// Start the robot branch from this robot sequence run (its frames run and head).
+    #[arg(long)]
+    init_robot: Option<PathBuf>,
+    /// The per-frame robot run whose frozen Perceiver features the robot head reads.
+    #[arg(long)]
+    frames_run: Option<PathBuf>,
+    /// Frozen human backbone (default mobilenet_v2).
+    #[arg(long, value_enum)]
+    backbone: Option<BackboneChoice>,
+    /// Human backbone weights (safetensors or .pth).
+    #[arg(long)]
+    backbone_weights: Option<PathBuf>,
+    /// Maximum epochs (default 500; with --resume, a larger value extends the run).
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Seed of initialisation, shuffling and dropout (the split has its own, [split] seed).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Pairs per optimiser step (default 16).
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Continue a stopped run from its last finished epoch.
+    #[arg(long)]
+    resume: bool,
+    /// Feature (and voxel) cache folder shared with the single-branch runs.
+    #[arg(long)]
+    cache: Option<PathBuf>,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -154,7 +217,64 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
     match &args.branch {
         Branch::Robot(args) => train_robot(args),
         Branch::Human(args) => train_human(args),
+        Branch::Joint(args) => train_joint(args),
     }
+}
+
+fn backbone_kind(choice: BackboneChoice) -> BackboneKind {
+    match choice {
+        BackboneChoice::MobilenetV2 => BackboneKind::MobilenetV2,
+        BackboneChoice::Resnet18 => BackboneKind::Resnet18,
+        BackboneChoice::Resnet18Scratch => BackboneKind::Resnet18Scratch,
+        BackboneChoice::SmallCnn => BackboneKind::SmallCnn,
+    }
+}
+
+fn train_joint(args: &JointArgs) -> anyhow::Result<ExitCode> {
+    use alignsim::data::pairs::AlignmentMethod;
+    use alignsim::train::joint::{JointConfig, JointRequest};
+    let mut config = match &args.config {
+        Some(path) => JointConfig::load(path)?,
+        None => JointConfig::default(),
+    };
+    if let Some(l) = args.lambda {
+        config.lambda = l;
+    }
+    if let Some(a) = args.alignment {
+        config.alignment = match a {
+            AlignmentChoice::Progress => AlignmentMethod::Progress,
+            AlignmentChoice::Labels => AlignmentMethod::Labels,
+            AlignmentChoice::Dtw => AlignmentMethod::Dtw,
+        };
+    }
+    if let Some(r) = &args.init_human {
+        config.init_human = Some(r.clone());
+    }
+    if let Some(r) = &args.init_robot {
+        config.init_robot = Some(r.clone());
+    }
+    if let Some(r) = &args.frames_run {
+        config.robot.frames_run = Some(r.clone());
+    }
+    if let Some(b) = args.backbone {
+        config.human.backbone.kind = backbone_kind(b);
+    }
+    if let Some(w) = &args.backbone_weights {
+        config.human.backbone.weights = Some(w.clone());
+    }
+    common_flags(&mut config.train, args.epochs, args.seed, args.batch_size);
+    let request = JointRequest {
+        data: args.data.clone(),
+        out: args.out.clone(),
+        config,
+        resume: args.resume,
+        cache_dir: args.cache.clone(),
+    };
+    let terminal = std::io::stderr().is_terminal();
+    let bar = ProgressBar::hidden();
+    let mut report = reporter(&bar, terminal);
+    let state = alignsim::train::joint::train_joint(&request, &mut report)?;
+    finished(&args.out, &state)
 }
 
 /// The flags every branch shares, over the config file's values.
@@ -200,12 +320,7 @@ fn train_human(args: &HumanArgs) -> anyhow::Result<ExitCode> {
         None => HumanConfig::default(),
     };
     if let Some(b) = args.backbone {
-        config.backbone.kind = match b {
-            BackboneChoice::MobilenetV2 => BackboneKind::MobilenetV2,
-            BackboneChoice::Resnet18 => BackboneKind::Resnet18,
-            BackboneChoice::Resnet18Scratch => BackboneKind::Resnet18Scratch,
-            BackboneChoice::SmallCnn => BackboneKind::SmallCnn,
-        };
+        config.backbone.kind = backbone_kind(b);
     }
     if let Some(size) = args.image_size {
         config.backbone.image_size = Some(size);
@@ -396,6 +511,9 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
     } else {
         args.data.clone()
     };
+    if run_config.branch == "joint" {
+        return eval_joint(args, &data);
+    }
     let human = run_config.branch == "human";
     let index = if human {
         human_index(&data, &run_config.human_config(&args.run)?.data)?
@@ -511,6 +629,89 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
             if let Some(a) = evaluation.per_class_accuracy.get(phase.name()) {
                 println!("  {:<13} {:.4}", phase.name(), a);
             }
+        }
+        println!("plots in {}", plots_dir.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `alignsim eval` of a joint run: both branches' metrics (under `human` and `robot`, the
+/// single-branch keys) and the alignment on the split's pairs.
+fn eval_joint(args: &EvalArgs, data: &[PathBuf]) -> anyhow::Result<ExitCode> {
+    let (split, split_name) = match args.split {
+        SplitChoice::Test => (Some(SplitName::Test), "test"),
+        SplitChoice::Val => (Some(SplitName::Val), "val"),
+        SplitChoice::All => (None, "all"),
+    };
+    let terminal = std::io::stderr().is_terminal();
+    let bar = ProgressBar::hidden();
+    let mut report = reporter(&bar, terminal);
+    let evaluation = alignsim::train::joint::evaluate_joint(
+        &args.run,
+        data,
+        split,
+        args.cache.as_deref(),
+        &mut report,
+    )?;
+    let plots_dir = args.run.join(run::PLOTS_DIR);
+    std::fs::create_dir_all(&plots_dir)
+        .with_context(|| format!("cannot create {}", plots_dir.display()))?;
+    for (name, e) in [("human", &evaluation.human), ("robot", &evaluation.robot)] {
+        plots::confusion(
+            e,
+            &plots_dir.join(format!("confusion_{name}_{split_name}.png")),
+            &format!(
+                "{name} confusion matrix ({} frames, {split_name} split)",
+                e.frames
+            ),
+        )?;
+    }
+    let history = run::read_metrics(&args.run)?;
+    plots::curves(&history, &plots_dir.join("curves.png"), "Training curves")?;
+    #[derive(serde::Serialize)]
+    struct JointReport<'a> {
+        run: String,
+        split: &'static str,
+        #[serde(flatten)]
+        evaluation: &'a alignsim::train::joint::JointEvaluation,
+    }
+    let json = serde_json::to_string_pretty(&JointReport {
+        run: args.run.display().to_string(),
+        split: split_name,
+        evaluation: &evaluation,
+    })?;
+    alignsim::fsio::write_atomic(
+        &args.run.join(format!("eval_{split_name}.json")),
+        json.as_bytes(),
+    )?;
+    if args.json {
+        println!("{json}");
+    } else {
+        let s = &evaluation.scores;
+        println!(
+            "{} pairs ({split_name}, {:?} alignment, {} steps): alignment score {:.4}, soft \
+             {:.4}, agreement {:.4}",
+            evaluation.pairs,
+            evaluation.alignment,
+            s.steps,
+            s.alignment_score,
+            s.alignment_soft,
+            s.agreement
+        );
+        if let Some(d) = &evaluation.dtw_error {
+            println!(
+                "  DTW on the predictions vs that timeline: {:.2} robot frames on average ({:.1} % \
+                 of a sequence), worst {}",
+                d.mean_robot_frames,
+                100.0 * d.mean_fraction_of_length,
+                d.worst_robot_frames
+            );
+        }
+        for (name, e) in [("human", &evaluation.human), ("robot", &evaluation.robot)] {
+            println!(
+                "  {name}: {} frames, frame accuracy {:.4}, macro accuracy {:.4}",
+                e.frames, e.frame_accuracy, e.macro_accuracy
+            );
         }
         println!("plots in {}", plots_dir.display());
     }

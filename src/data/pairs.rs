@@ -11,10 +11,11 @@ use crate::phase::Phase;
 use crate::scene::Embodiment;
 
 /// Where a pair's common timeline comes from.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum AlignmentMethod {
     /// Synthetic pairs: the physical phase segments (the generator's labels) by progress.
+    #[default]
     Progress,
     /// Labelled real pairs: the label segments by progress.
     Labels,

@@ -427,7 +427,7 @@ impl HumanConfig {
 }
 
 /// Lays `top` over `base`: tables merge recursively, anything else replaces.
-fn overlay(base: &mut toml::Table, top: toml::Table) {
+pub(crate) fn overlay(base: &mut toml::Table, top: toml::Table) {
     for (key, value) in top {
         match (base.get_mut(&key), value) {
             (Some(toml::Value::Table(b)), toml::Value::Table(t)) => overlay(b, t),

@@ -202,10 +202,34 @@ pub fn check_finite(
     })
 }
 
+/// What the validation pass of an epoch measured: `loss` decides the best model, the plateau
+/// and early stopping.
+#[derive(Clone, Copy, Debug)]
+pub struct ValSummary {
+    pub loss: f64,
+    pub accuracy: f64,
+    pub macro_accuracy: f64,
+    pub frames: usize,
+    /// Joint runs: the val pairs' alignment figures.
+    pub alignment: Option<crate::align::Scores>,
+}
+
+impl ValSummary {
+    pub fn of(val: &Evaluation) -> ValSummary {
+        ValSummary {
+            loss: val.loss,
+            accuracy: val.frame_accuracy,
+            macro_accuracy: val.macro_accuracy,
+            frames: val.frames,
+            alignment: None,
+        }
+    }
+}
+
 /// What one epoch measured.
-pub struct EpochResult<'a> {
+pub struct EpochResult {
     pub epoch: usize,
-    pub val: &'a Evaluation,
+    pub val: ValSummary,
     pub train_loss: f64,
     pub train_accuracy: f64,
     /// Frames the loss was averaged over.
@@ -222,7 +246,7 @@ pub fn finish(
     params: &Params,
     adam: &mut Adam,
     t: &TrainSettings,
-    result: EpochResult<'_>,
+    result: EpochResult,
 ) -> Result<(EpochMetrics, Option<String>), TrainError> {
     let EpochResult { epoch, val, .. } = result;
     let improved = val.loss < state.best_val_loss;
@@ -236,13 +260,15 @@ pub fn finish(
         train_loss: result.train_loss,
         train_accuracy: result.train_accuracy,
         val_loss: val.loss,
-        val_accuracy: val.frame_accuracy,
+        val_accuracy: val.accuracy,
         val_macro_accuracy: val.macro_accuracy,
         lr: adam.lr,
         train_samples: result.train_samples,
         val_samples: val.frames,
         best: improved,
         seconds: result.seconds,
+        val_alignment_soft: val.alignment.map(|a| a.alignment_soft),
+        val_agreement: val.alignment.map(|a| a.agreement),
     };
     // Reduce-on-plateau as PyTorch's default (relative threshold 1e-4).
     if val.loss < state.plateau_best * (1.0 - 1e-4) {

@@ -19,6 +19,7 @@
 pub mod config;
 pub mod epochs;
 pub mod human;
+pub mod joint;
 pub mod robot;
 pub mod run;
 pub mod sequence;

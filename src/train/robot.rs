@@ -243,7 +243,7 @@ pub fn train_robot(
             t,
             epochs::EpochResult {
                 epoch,
-                val: &val,
+                val: epochs::ValSummary::of(&val),
                 train_loss: loss_sum / seen.max(1) as f64,
                 train_accuracy: correct as f64 / seen.max(1) as f64,
                 train_samples: seen,

@@ -20,7 +20,7 @@ pub const PLOTS_DIR: &str = "plots";
 /// `RUN/config.json`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RunConfig {
-    /// "robot" or "human" ("joint" later).
+    /// "robot", "human" or "joint".
     pub branch: String,
     pub alignsim_version: String,
     /// Robot runs: the configuration they were trained with.
@@ -38,6 +38,9 @@ pub struct RunConfig {
     /// Sequence runs: the head's sizes and the hash of the frozen frame model it reads.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sequence: Option<SequenceRun>,
+    /// Joint runs: both branches, the pairing and the alignment.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub joint: Option<super::joint::JointRecord>,
 }
 
 /// What a sequence run adds to `RUN/config.json`.
@@ -64,6 +67,11 @@ pub struct EpochMetrics {
     pub val_samples: usize,
     pub best: bool,
     pub seconds: f64,
+    /// Joint runs: the val pairs' soft alignment score and argmax agreement.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_alignment_soft: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_agreement: Option<f64>,
 }
 
 /// `RUN/checkpoint/state.json`: where a resumed run continues.
@@ -108,6 +116,7 @@ impl RunConfig {
             train_class_counts: train_class_counts.to_vec(),
             parameters,
             sequence: None,
+            joint: None,
         }
     }
 

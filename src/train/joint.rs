@@ -1,0 +1,888 @@
+//! Joint training of the two branches on paired demonstrations: loss = CE_human + CE_robot -
+//! lambda S_soft over aligned pairs (`data::pairs`, `model::alignment`). Both branches are
+//! sequence heads over frozen features (the human branch's image backbone, the robot branch's
+//! per-frame Perceiver from a frames run), so the frozen parts stay frozen and their features
+//! come through the shared feature cache. A joint run starts from seeded heads, or from two
+//! independently trained runs (`init_human`: a human run, `init_robot`: a robot sequence run).
+//! Same run layout, resume, NaN guard and progress as the single branches; the val objective
+//! (CE_h + CE_r - lambda S_soft on the val pairs) picks the best model.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::config::{BackboneConfig, HeadSettings, HumanConfig, TrainSettings, overlay};
+use super::epochs::{self, run_error};
+use super::human::{ImageBackbone, human_class_weights, load_human_model};
+use super::robot::Progress;
+use super::run::{self, RunConfig, RunState};
+use super::sequence::{FrameModel, load_sequence_model};
+use super::{TrainError, inverse_frequency_weights, weighted_cross_entropy};
+use crate::align::{self, Scores};
+use crate::data::features::SequenceBatch;
+use crate::data::index::IndexOptions;
+use crate::data::pairs::{AlignedPair, AlignmentMethod, aligned_pairs};
+use crate::data::{Sample, SampleIndex, Split, SplitConfig, SplitName};
+use crate::eval::{Evaluation, predict_sequence};
+use crate::model::alignment::soft_alignment;
+use crate::model::{Adam, ModelError, Params, SequenceHead, SequenceHeadConfig};
+use crate::phase::Phase;
+
+/// `[human]`: the frozen backbone and the head (ignored with `init_human`, which brings its own).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct JointHuman {
+    pub backbone: BackboneConfig,
+    pub head: HeadSettings,
+}
+
+/// `[robot]`: the per-frame robot run whose frozen features the head reads, and the head
+/// (both taken from `init_robot` when given).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct JointRobot {
+    pub frames_run: Option<PathBuf>,
+    pub head: HeadSettings,
+}
+
+/// A joint run's configuration (TOML: top-level keys plus `[data]`, `[split]`, `[human]`,
+/// `[robot]`, `[train]`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct JointConfig {
+    pub data: IndexOptions,
+    pub split: SplitConfig,
+    pub human: JointHuman,
+    pub robot: JointRobot,
+    /// Where each pair's common timeline comes from. Default progress.
+    pub alignment: AlignmentMethod,
+    /// Weight of the alignment term. Default 1.
+    pub lambda: f64,
+    pub init_human: Option<PathBuf>,
+    pub init_robot: Option<PathBuf>,
+    /// Defaults: the human branch's (Adam lr 1e-4, weight decay 1e-3, 16 pairs per step, up to
+    /// 500 epochs, early stopping after 50).
+    pub train: TrainSettings,
+}
+
+impl Default for JointConfig {
+    fn default() -> JointConfig {
+        JointConfig {
+            data: IndexOptions::default(),
+            split: SplitConfig::default(),
+            human: JointHuman::default(),
+            robot: JointRobot::default(),
+            alignment: AlignmentMethod::Progress,
+            lambda: 1.0,
+            init_human: None,
+            init_robot: None,
+            train: HumanConfig::default().train,
+        }
+    }
+}
+
+impl JointConfig {
+    pub fn load(path: &Path) -> Result<JointConfig, TrainError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| TrainError::Config(format!("cannot read {}: {e}", path.display())))?;
+        let table: toml::Table = toml::from_str(&text)
+            .map_err(|e| TrainError::Config(format!("{}: {e}", path.display())))?;
+        let mut merged = toml::Table::try_from(JointConfig::default())
+            .map_err(|e| TrainError::Config(e.to_string()))?;
+        overlay(&mut merged, table);
+        merged
+            .try_into()
+            .map_err(|e: toml::de::Error| TrainError::Config(format!("{}: {e}", path.display())))
+    }
+
+    /// Checks every field that does not need the init or frames runs.
+    pub fn validate(&self) -> Result<(), TrainError> {
+        if !self.lambda.is_finite() || self.lambda < 0.0 {
+            return Err(TrainError::Config(format!(
+                "lambda = {}: expected a finite value >= 0",
+                self.lambda
+            )));
+        }
+        if self.robot.frames_run.is_none() && self.init_robot.is_none() {
+            return Err(TrainError::Config(
+                "robot.frames_run: the robot branch reads a per-frame robot run's frozen \
+                 features; name one (or pass --init-robot with a robot sequence run)"
+                    .into(),
+            ));
+        }
+        if self.human.backbone.kind.end_to_end() {
+            return Err(TrainError::Config(format!(
+                "human.backbone.kind = {}: joint training reads frozen human features \
+                 (mobilenet_v2 or resnet18)",
+                self.human.backbone.kind.name()
+            )));
+        }
+        for (name, head) in [
+            ("human.head", &self.human.head),
+            ("robot.head", &self.robot.head),
+        ] {
+            if head.window.is_some() {
+                return Err(TrainError::Config(format!(
+                    "{name}.window: joint training aligns whole episodes"
+                )));
+            }
+            head.head(1).validate().map_err(|e| {
+                TrainError::Config(e.to_string().replace("sequence.", &format!("{name}.")))
+            })?;
+        }
+        self.train.validate()?;
+        self.train.check_whole_episodes()?;
+        Ok(())
+    }
+}
+
+/// What a joint run adds to `RUN/config.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct JointRecord {
+    /// The configuration as trained: `robot.frames_run`, `[human]` and the heads resolved from
+    /// the init runs when they were given.
+    pub config: JointConfig,
+    pub human_head: SequenceHeadConfig,
+    pub robot_head: SequenceHeadConfig,
+    /// SHA-256 of the frozen human backbone weights and of the frames run's model.
+    pub human_backbone_sha256: String,
+    pub robot_frames_sha256: String,
+    pub human_class_weights: Vec<f64>,
+    pub robot_class_weights: Vec<f64>,
+    pub human_class_counts: Vec<usize>,
+    pub robot_class_counts: Vec<usize>,
+    pub train_pairs: usize,
+    pub val_pairs: usize,
+}
+
+/// Both branches: frozen parts, heads, and the parameters that train (`human.*`, `robot.*`).
+pub struct JointModel {
+    pub backbone: ImageBackbone,
+    pub human_head: SequenceHead,
+    pub frames: FrameModel,
+    pub robot_head: SequenceHead,
+    pub params: Params,
+}
+
+impl JointModel {
+    /// Builds the branches of `config`. With `from_init`, the heads start from the init runs
+    /// (and `config` is completed from them); otherwise from seeds (a resumed run then restores
+    /// its checkpoint, an evaluation its best model).
+    pub fn build(
+        config: &mut JointConfig,
+        from_init: bool,
+        device: &Device,
+    ) -> Result<JointModel, TrainError> {
+        let seed = config.train.seed;
+        let (backbone, human_head) = match (&config.init_human, from_init) {
+            (Some(run_h), true) => {
+                let rc: RunConfig = run::read_json(run_h, run::CONFIG_FILE)?;
+                if rc.branch != "human" {
+                    return Err(run_error(run_h, "init_human must be a human run"));
+                }
+                let h = rc.human_config(run_h)?;
+                config.human = JointHuman {
+                    backbone: h.backbone.clone(),
+                    head: h.head.clone(),
+                };
+                config.validate()?;
+                load_human_model(run_h, &rc, device)?
+            }
+            _ => {
+                let human = HumanConfig {
+                    backbone: config.human.backbone.clone(),
+                    ..HumanConfig::default()
+                };
+                let backbone = ImageBackbone::load(&human, 0, device)?;
+                let head = SequenceHead::new(
+                    config.human.head.head(backbone.backbone.dim()),
+                    crate::seed::derive(seed, 0x101),
+                    device,
+                )?;
+                (backbone, head)
+            }
+        };
+        let (frames, robot_head) = match (&config.init_robot, from_init) {
+            (Some(run_r), true) => {
+                let rc: RunConfig = run::read_json(run_r, run::CONFIG_FILE)?;
+                let settings = rc.robot_config(run_r)?.sequence.clone().ok_or_else(|| {
+                    run_error(
+                        run_r,
+                        "init_robot must be a robot sequence run ([sequence])",
+                    )
+                })?;
+                config.robot = JointRobot {
+                    frames_run: Some(settings.frames_run.clone()),
+                    head: HeadSettings {
+                        hidden: settings.hidden,
+                        layers: settings.layers,
+                        bidirectional: settings.bidirectional,
+                        dropout: settings.dropout,
+                        window: None,
+                    },
+                };
+                load_sequence_model(run_r, &rc, device)?
+            }
+            _ => {
+                let frames_run = config
+                    .robot
+                    .frames_run
+                    .clone()
+                    .ok_or_else(|| TrainError::Config("robot.frames_run is not set".into()))?;
+                let frames = FrameModel::load(&frames_run, device)?;
+                let head = SequenceHead::new(
+                    config.robot.head.head(frames.robot.model.width),
+                    crate::seed::derive(seed, 0x102),
+                    device,
+                )?;
+                (frames, head)
+            }
+        };
+        let params = Params::merged(&[
+            ("human.", &human_head.params),
+            ("robot.", &robot_head.params),
+        ])?;
+        Ok(JointModel {
+            backbone,
+            human_head,
+            frames,
+            robot_head,
+            params,
+        })
+    }
+
+    /// Features of the pairs' human and robot frames (concatenated in pair order).
+    fn features(
+        &self,
+        index: &SampleIndex,
+        pairs: &[AlignedPair],
+        cache_dir: Option<&Path>,
+        progress: &mut dyn FnMut(Progress),
+    ) -> Result<Branches<Vec<f32>>, TrainError> {
+        let (human, robot) = concat(pairs);
+        let identity = self.backbone.weights_sha256.clone();
+        let h = self.backbone.features(
+            index,
+            &human,
+            cache_dir.map(|d| (d, identity.as_str())),
+            |batch, batches| progress(Progress::Features { batch, batches }),
+        )?;
+        let r = self
+            .frames
+            .features(index, &robot, cache_dir, |batch, batches| {
+                progress(Progress::Features { batch, batches })
+            })?;
+        Ok(Branches { human: h, robot: r })
+    }
+}
+
+/// A value per branch.
+#[derive(Clone, Debug)]
+pub struct Branches<T> {
+    pub human: T,
+    pub robot: T,
+}
+
+/// The pairs' human and robot samples, each concatenated in pair order.
+fn concat(pairs: &[AlignedPair]) -> (Vec<Sample>, Vec<Sample>) {
+    let human = pairs.iter().flat_map(|p| p.human.iter().copied()).collect();
+    let robot = pairs.iter().flat_map(|p| p.robot.iter().copied()).collect();
+    (human, robot)
+}
+
+/// Start positions of each pair's frames in the concatenation, per branch.
+fn offsets(pairs: &[AlignedPair]) -> (Vec<usize>, Vec<usize>) {
+    let (mut h, mut r, mut oh, mut or) = (Vec::new(), Vec::new(), 0, 0);
+    for p in pairs {
+        h.push(oh);
+        r.push(or);
+        oh += p.human.len();
+        or += p.robot.len();
+    }
+    (h, r)
+}
+
+/// Probabilities of both heads on the pairs (whole episodes, no dropout).
+fn predict(
+    model: &JointModel,
+    features: &Branches<Vec<f32>>,
+    pairs: &[AlignedPair],
+    batch_size: usize,
+) -> Result<Branches<Vec<[f32; Phase::COUNT]>>, TrainError> {
+    let (human, robot) = concat(pairs);
+    Ok(Branches {
+        human: predict_sequence(&model.human_head, &features.human, &human, batch_size)?,
+        robot: predict_sequence(&model.robot_head, &features.robot, &robot, batch_size)?,
+    })
+}
+
+/// DTW timelines of every pair from the branches' current predictions.
+fn dtw_timelines(
+    pairs: &mut [AlignedPair],
+    probs: &Branches<Vec<[f32; Phase::COUNT]>>,
+) -> Result<(), TrainError> {
+    let (oh, or) = offsets(pairs);
+    for (k, p) in pairs.iter_mut().enumerate() {
+        let h = &probs.human[oh[k]..oh[k] + p.human.len()];
+        let r = &probs.robot[or[k]..or[k] + p.robot.len()];
+        p.timeline = align::dtw_probabilities(h, r)
+            .map_err(|e| TrainError::Config(format!("pair {}: {e}", p.key)))?;
+    }
+    Ok(())
+}
+
+/// Alignment scores of the pairs' timelines under `probs`.
+fn pair_scores(pairs: &[AlignedPair], probs: &Branches<Vec<[f32; Phase::COUNT]>>) -> Scores {
+    let (oh, or) = offsets(pairs);
+    let all: Vec<Scores> = pairs
+        .iter()
+        .enumerate()
+        .map(|(k, p)| {
+            Scores::new(
+                &probs.human[oh[k]..oh[k] + p.human.len()],
+                &probs.robot[or[k]..or[k] + p.robot.len()],
+                &p.timeline,
+            )
+        })
+        .collect();
+    Scores::merge(&all)
+}
+
+/// A joint training request.
+pub struct JointRequest {
+    pub data: Vec<PathBuf>,
+    pub out: PathBuf,
+    pub config: JointConfig,
+    pub resume: bool,
+    pub cache_dir: Option<PathBuf>,
+}
+
+/// The index of a joint run: both embodiments, the frames run's camera unless the config names
+/// one.
+fn joint_index(
+    data: &[PathBuf],
+    config: &JointConfig,
+    frames: &FrameModel,
+) -> Result<SampleIndex, TrainError> {
+    let options = IndexOptions {
+        camera: config
+            .data
+            .camera
+            .clone()
+            .or_else(|| frames.robot.data.camera.clone()),
+        embodiments: Vec::new(),
+    };
+    Ok(SampleIndex::build(data, &options)?)
+}
+
+/// Refuses a joint split whose test pairs a source run (frames run, init runs) trained or
+/// validated on: their models would have seen the joint run's test episodes.
+fn check_no_leak(
+    index: &SampleIndex,
+    split: &Split,
+    source: &Path,
+    what: &str,
+) -> Result<(), TrainError> {
+    let theirs: Split = run::read_json(source, run::SPLIT_FILE)?;
+    let mut seen = std::collections::BTreeSet::new();
+    for part in [SplitName::Train, SplitName::Val] {
+        for e in theirs.episodes_in(index, part).map_err(|e| {
+            run_error(
+                source,
+                format!("{what}: its split does not match the joint data ({e})"),
+            )
+        })? {
+            seen.insert(index.episodes[e as usize].pair_key());
+        }
+    }
+    for e in split.episodes_in(index, SplitName::Test)? {
+        let episode = &index.episodes[e as usize];
+        if seen.contains(&episode.pair_key()) {
+            return Err(run_error(
+                source,
+                format!(
+                    "{what} trained or validated on {}, a test episode of this joint split; use \
+                     its split seed and fractions ([split]) so the test pairs stay unseen",
+                    episode.name
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Trains (or resumes) a joint run; returns its final state.
+pub fn train_joint(
+    request: &JointRequest,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<RunState, TrainError> {
+    let out = &request.out;
+    let existing = epochs::open(out, request.resume, "joint")?;
+    let mut config = match &existing {
+        Some((rc, _, _)) => {
+            let mut c = joint_record(out, rc)?.config.clone();
+            c.train.epochs = request.config.train.epochs.max(c.train.epochs);
+            c
+        }
+        None => request.config.clone(),
+    };
+    config.validate()?;
+    let device = config.train.device.device()?;
+    let model = JointModel::build(&mut config, existing.is_none(), &device)?;
+    let index = joint_index(&request.data, &config, &model.frames)?;
+    if let Some((rc, _, _)) = &existing {
+        epochs::check_same_data(out, &index.roots, &rc.data, "this run")?;
+        let record = joint_record(out, rc)?;
+        if record.human_backbone_sha256 != model.backbone.weights_sha256
+            || record.robot_frames_sha256 != model.frames.model_sha256
+        {
+            return Err(run_error(
+                out,
+                "its frozen human backbone or robot frames model changed since it started",
+            ));
+        }
+    }
+    let split = match &existing {
+        Some((_, split, _)) => split.clone(),
+        None => Split::new(&index, &config.split)?,
+    };
+    let frames_run = config.robot.frames_run.clone().expect("resolved by build");
+    let mut sources = vec![(frames_run, "the robot frames run")];
+    if let Some(r) = &config.init_human {
+        sources.push((r.clone(), "init_human"));
+    }
+    if let Some(r) = &config.init_robot {
+        sources.push((r.clone(), "init_robot"));
+    }
+    for (source, what) in &sources {
+        check_no_leak(&index, &split, source, what)?;
+    }
+    let mut train_pairs = aligned_pairs(&index, &split, SplitName::Train, config.alignment)?;
+    let mut val_pairs = aligned_pairs(&index, &split, SplitName::Val, config.alignment)?;
+    if train_pairs.is_empty() || val_pairs.is_empty() {
+        return Err(TrainError::Config(format!(
+            "joint training needs human/robot twin pairs in the train and val splits (found {} \
+             and {}); generate both embodiments into one folder (`alignsim generate \
+             --embodiment both`)",
+            train_pairs.len(),
+            val_pairs.len()
+        )));
+    }
+    let (train_h, train_r) = concat(&train_pairs);
+    let counts_h = SampleIndex::class_counts(&train_h);
+    let counts_r = SampleIndex::class_counts(&train_r);
+    let weights = Branches {
+        human: human_class_weights(&counts_h),
+        robot: inverse_frequency_weights(&counts_r),
+    };
+    let mut adam = Adam::new(&model.params, config.train.optimizer.clone())?;
+    let record = JointRecord {
+        config: config.clone(),
+        human_head: model.human_head.config.clone(),
+        robot_head: model.robot_head.config.clone(),
+        human_backbone_sha256: model.backbone.weights_sha256.clone(),
+        robot_frames_sha256: model.frames.model_sha256.clone(),
+        human_class_weights: weights.human.clone(),
+        robot_class_weights: weights.robot.clone(),
+        human_class_counts: counts_h.to_vec(),
+        robot_class_counts: counts_r.to_vec(),
+        train_pairs: train_pairs.len(),
+        val_pairs: val_pairs.len(),
+    };
+    let (run_config, mut state) = epochs::resume_or_create(
+        out,
+        existing.map(|(rc, _, s)| (rc, s)),
+        &model.params,
+        &mut adam,
+        &split,
+        config.train.optimizer.lr,
+        || RunConfig {
+            joint: Some(record),
+            ..RunConfig::new(
+                "joint",
+                index.roots.clone(),
+                Vec::new(),
+                &[],
+                model.params.count(),
+            )
+        },
+        progress,
+    )?;
+    if epochs::already_done(&mut state, config.train.epochs) {
+        return Ok(state);
+    }
+    progress(Progress::Info(format!(
+        "{} train pairs, {} val pairs ({:?} alignment, lambda {}); {} parameters: heads over \
+         frozen {} features and the Perceiver features of {}",
+        train_pairs.len(),
+        val_pairs.len(),
+        config.alignment,
+        config.lambda,
+        run_config.parameters,
+        model.backbone.kind.name(),
+        model
+            .frames
+            .run_config
+            .data
+            .first()
+            .map_or_else(String::new, |r| r.path.display().to_string())
+    )));
+    let cache = request.cache_dir.as_deref();
+    let train_features = model.features(&index, &train_pairs, cache, progress)?;
+    let val_features = model.features(&index, &val_pairs, cache, progress)?;
+    fit_joint(
+        JointFit {
+            out,
+            model: &model,
+            adam: &mut adam,
+            config: &config,
+            weights: &weights,
+            train_pairs: &mut train_pairs,
+            train_features: &train_features,
+            val_pairs: &mut val_pairs,
+            val_features: &val_features,
+        },
+        &mut state,
+        progress,
+    )?;
+    Ok(state)
+}
+
+struct JointFit<'a> {
+    out: &'a Path,
+    model: &'a JointModel,
+    adam: &'a mut Adam,
+    config: &'a JointConfig,
+    weights: &'a Branches<Vec<f64>>,
+    train_pairs: &'a mut [AlignedPair],
+    train_features: &'a Branches<Vec<f32>>,
+    val_pairs: &'a mut [AlignedPair],
+    val_features: &'a Branches<Vec<f32>>,
+}
+
+fn weights_tensor(w: &[f64], device: &Device) -> Result<Tensor, TrainError> {
+    let v: Vec<f32> = w.iter().map(|&x| x as f32).collect();
+    Ok(Tensor::new(v.as_slice(), device).map_err(ModelError::from)?)
+}
+
+/// One branch's padded batch: logits of the real frames (rows in batch-major order), their
+/// labels, and the flat row of each (sequence, position).
+struct BranchStep {
+    logits: Tensor,
+    labels: Vec<u32>,
+    steps: usize,
+}
+
+fn branch_step(
+    head: &SequenceHead,
+    features: &[f32],
+    samples: &[Sample],
+    sequences: &[Vec<usize>],
+    rng: &mut ChaCha8Rng,
+) -> Result<BranchStep, TrainError> {
+    let device = head.params.get("head.4.bias").device().clone();
+    let dim = head.config.input;
+    let refs: Vec<&[usize]> = sequences.iter().map(Vec::as_slice).collect();
+    let batch = SequenceBatch::new(features, dim, samples, &refs);
+    let x = Tensor::from_vec(
+        batch.features.clone(),
+        (batch.batch, batch.steps, dim),
+        &device,
+    )
+    .map_err(ModelError::from)?;
+    let mask = Tensor::from_vec(batch.mask.clone(), (batch.batch, batch.steps), &device)
+        .map_err(ModelError::from)?;
+    let logits = head
+        .forward(&x, &mask, Some(rng))?
+        .reshape((batch.batch * batch.steps, head.config.classes))?;
+    Ok(BranchStep {
+        logits,
+        labels: batch.labels,
+        steps: batch.steps,
+    })
+}
+
+/// Weighted CE over the real rows of a branch step, and the number of correct argmaxes.
+fn branch_loss(
+    step: &BranchStep,
+    rows: &[u32],
+    weights: &Tensor,
+) -> Result<(Tensor, usize), TrainError> {
+    let device = weights.device();
+    let rows_t = Tensor::new(rows, device).map_err(ModelError::from)?;
+    let logits = step.logits.index_select(&rows_t, 0)?;
+    let labels: Vec<u32> = rows.iter().map(|&r| step.labels[r as usize]).collect();
+    let labels_t = Tensor::new(labels.as_slice(), device).map_err(ModelError::from)?;
+    let loss = weighted_cross_entropy(&logits, &labels_t, weights)?;
+    let predicted = logits.argmax(1)?.to_vec1::<u32>()?;
+    let correct = predicted
+        .iter()
+        .zip(&labels)
+        .filter(|(a, b)| a == b)
+        .count();
+    Ok((loss, correct))
+}
+
+fn fit_joint(
+    fit: JointFit<'_>,
+    state: &mut RunState,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<(), TrainError> {
+    let JointFit {
+        out,
+        model,
+        adam,
+        config,
+        weights,
+        train_pairs,
+        train_features,
+        val_pairs,
+        val_features,
+    } = fit;
+    let t = &config.train;
+    let device = model.params.get("human.head.4.bias").device().clone();
+    let w_h = weights_tensor(&weights.human, &device)?;
+    let w_r = weights_tensor(&weights.robot, &device)?;
+    let (train_h, train_r) = concat(train_pairs);
+    let (off_h, off_r) = offsets(train_pairs);
+    let lambda = config.lambda;
+    for epoch in state.epochs_done + 1..=t.epochs {
+        let started = Instant::now();
+        if config.alignment == AlignmentMethod::Dtw {
+            let probs = predict(model, train_features, train_pairs, t.batch_size)?;
+            dtw_timelines(train_pairs, &probs)?;
+        }
+        let mut rng =
+            ChaCha8Rng::seed_from_u64(crate::seed::derive(t.seed, 0x701_0000 + epoch as u64));
+        let mut order: Vec<usize> = (0..train_pairs.len()).collect();
+        order.shuffle(&mut rng);
+        let batches = order.len().div_ceil(t.batch_size);
+        progress(Progress::EpochStart {
+            epoch,
+            epochs: t.epochs,
+            batches,
+        });
+        let (mut loss_sum, mut correct, mut seen) = (0.0f64, 0usize, 0usize);
+        for (b, chunk) in order.chunks(t.batch_size).enumerate() {
+            let seqs_h: Vec<Vec<usize>> = chunk
+                .iter()
+                .map(|&p| (off_h[p]..off_h[p] + train_pairs[p].human.len()).collect())
+                .collect();
+            let seqs_r: Vec<Vec<usize>> = chunk
+                .iter()
+                .map(|&p| (off_r[p]..off_r[p] + train_pairs[p].robot.len()).collect())
+                .collect();
+            let h = branch_step(
+                &model.human_head,
+                &train_features.human,
+                &train_h,
+                &seqs_h,
+                &mut rng,
+            )?;
+            let r = branch_step(
+                &model.robot_head,
+                &train_features.robot,
+                &train_r,
+                &seqs_r,
+                &mut rng,
+            )?;
+            let real = |seqs: &[Vec<usize>], steps: usize| -> Vec<u32> {
+                seqs.iter()
+                    .enumerate()
+                    .flat_map(|(k, s)| (0..s.len()).map(move |i| (k * steps + i) as u32))
+                    .collect()
+            };
+            let (rows_h, rows_r) = (real(&seqs_h, h.steps), real(&seqs_r, r.steps));
+            let (ce_h, ok_h) = branch_loss(&h, &rows_h, &w_h)?;
+            let (ce_r, ok_r) = branch_loss(&r, &rows_r, &w_r)?;
+            let timeline: Vec<(usize, usize)> = chunk
+                .iter()
+                .enumerate()
+                .flat_map(|(k, &p)| {
+                    let (sh, sr) = (h.steps, r.steps);
+                    train_pairs[p]
+                        .timeline
+                        .iter()
+                        .map(move |&(i, j)| (k * sh + i, k * sr + j))
+                })
+                .collect();
+            let soft = soft_alignment(&h.logits, &r.logits, &timeline)?;
+            let loss = ((&ce_h + &ce_r)? - (&soft * lambda)?)?;
+            let loss_value = f64::from(loss.to_scalar::<f32>()?);
+            epochs::check_finite(out, state, epoch, b + 1, loss_value)?;
+            let grads = loss.backward()?;
+            adam.step(&grads)?;
+            correct += ok_h + ok_r;
+            let frames = rows_h.len() + rows_r.len();
+            seen += frames;
+            loss_sum += loss_value * frames as f64;
+            progress(Progress::Batch {
+                batch: b + 1,
+                batches,
+                loss: loss_value,
+            });
+        }
+        let val = evaluate_pairs(model, val_features, val_pairs, config, weights)?;
+        let summary = epochs::ValSummary {
+            loss: val.human.loss + val.robot.loss - lambda * val.scores.alignment_soft,
+            accuracy: 0.5 * (val.human.frame_accuracy + val.robot.frame_accuracy),
+            macro_accuracy: 0.5 * (val.human.macro_accuracy + val.robot.macro_accuracy),
+            frames: val.human.frames + val.robot.frames,
+            alignment: Some(val.scores),
+        };
+        let (metrics, stop) = epochs::finish(
+            out,
+            state,
+            &model.params,
+            adam,
+            t,
+            epochs::EpochResult {
+                epoch,
+                val: summary,
+                train_loss: loss_sum / seen.max(1) as f64,
+                train_accuracy: correct as f64 / seen.max(1) as f64,
+                train_samples: seen,
+                seconds: started.elapsed().as_secs_f64(),
+            },
+        )?;
+        progress(Progress::EpochEnd(metrics));
+        if let Some(reason) = stop {
+            progress(Progress::Info(reason));
+            break;
+        }
+    }
+    Ok(())
+}
+
+/// Both branches' metrics and the alignment on a set of pairs.
+#[derive(Clone, Debug, Serialize)]
+pub struct JointEvaluation {
+    pub pairs: usize,
+    pub alignment: AlignmentMethod,
+    #[serde(flatten)]
+    pub scores: Scores,
+    /// With a label-based alignment: how far DTW on the branches' predictions lands from it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub dtw_error: Option<DtwError>,
+    pub human: Evaluation,
+    pub robot: Evaluation,
+}
+
+/// DTW timelines (from predictions) against the label-based ones, in robot frames: per
+/// reference step, the distance to the nearest robot frame DTW pairs with that human frame.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct DtwError {
+    pub mean_robot_frames: f64,
+    pub worst_robot_frames: usize,
+    /// The mean as a fraction of the pairs' mean robot sequence length.
+    pub mean_fraction_of_length: f64,
+}
+
+fn evaluate_pairs(
+    model: &JointModel,
+    features: &Branches<Vec<f32>>,
+    pairs: &mut [AlignedPair],
+    config: &JointConfig,
+    weights: &Branches<Vec<f64>>,
+) -> Result<JointEvaluation, TrainError> {
+    let probs = predict(model, features, pairs, config.train.batch_size)?;
+    if config.alignment == AlignmentMethod::Dtw {
+        dtw_timelines(pairs, &probs)?;
+    }
+    let dtw_error = if config.alignment == AlignmentMethod::Dtw {
+        None
+    } else {
+        let mut estimated = pairs.to_vec();
+        dtw_timelines(&mut estimated, &probs)?;
+        let (mut sum, mut steps, mut worst) = (0.0, 0usize, 0usize);
+        for (reference, estimate) in pairs.iter().zip(&estimated) {
+            let (mean, w) = align::timeline_error(&reference.timeline, &estimate.timeline);
+            sum += mean * reference.timeline.len() as f64;
+            steps += reference.timeline.len();
+            worst = worst.max(w);
+        }
+        let mean = sum / steps.max(1) as f64;
+        let length = pairs.iter().map(|p| p.robot.len()).sum::<usize>() as f64 / pairs.len() as f64;
+        Some(DtwError {
+            mean_robot_frames: mean,
+            worst_robot_frames: worst,
+            mean_fraction_of_length: mean / length.max(1.0),
+        })
+    };
+    let (human, robot) = concat(pairs);
+    let labels = |s: &[Sample]| s.iter().map(|x| x.label).collect::<Vec<Phase>>();
+    Ok(JointEvaluation {
+        pairs: pairs.len(),
+        alignment: config.alignment,
+        scores: pair_scores(pairs, &probs),
+        dtw_error,
+        human: Evaluation::new(&labels(&human), &probs.human, &weights.human),
+        robot: Evaluation::new(&labels(&robot), &probs.robot, &weights.robot),
+    })
+}
+
+fn joint_record<'a>(run_dir: &Path, rc: &'a RunConfig) -> Result<&'a JointRecord, TrainError> {
+    rc.joint
+        .as_ref()
+        .ok_or_else(|| run_error(run_dir, format!("is a {} run, not a joint run", rc.branch)))
+}
+
+/// A joint run's evaluation on the pairs of its `split` of `data` (`None`: every pair of
+/// `data`, for data the run never saw).
+pub fn evaluate_joint(
+    run_dir: &Path,
+    data: &[PathBuf],
+    split: Option<SplitName>,
+    cache_dir: Option<&Path>,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<JointEvaluation, TrainError> {
+    let rc: RunConfig = run::read_json(run_dir, run::CONFIG_FILE)?;
+    let record = joint_record(run_dir, &rc)?;
+    let mut config = record.config.clone();
+    let device = config.train.device.device()?;
+    let model = JointModel::build(&mut config, false, &device)?;
+    if record.human_backbone_sha256 != model.backbone.weights_sha256
+        || record.robot_frames_sha256 != model.frames.model_sha256
+    {
+        return Err(run_error(
+            run_dir,
+            "its frozen human backbone or robot frames model changed since it was trained",
+        ));
+    }
+    model.params.load_file(&epochs::best_model(run_dir)?)?;
+    let index = joint_index(data, &config, &model.frames)?;
+    let split_file = match split {
+        Some(_) => run::read_json(run_dir, run::SPLIT_FILE)?,
+        // Every episode in one part: a split with all of them in test.
+        None => Split {
+            config: config.split.clone(),
+            roots: index.roots.clone(),
+            train: Vec::new(),
+            val: Vec::new(),
+            test: index.episodes.iter().map(|e| e.id()).collect(),
+        },
+    };
+    let mut pairs = aligned_pairs(
+        &index,
+        &split_file,
+        split.unwrap_or(SplitName::Test),
+        config.alignment,
+    )?;
+    if pairs.is_empty() {
+        return Err(run_error(
+            run_dir,
+            "the chosen episodes hold no human/robot pairs",
+        ));
+    }
+    let features = model.features(&index, &pairs, cache_dir, progress)?;
+    let weights = Branches {
+        human: record.human_class_weights.clone(),
+        robot: record.robot_class_weights.clone(),
+    };
+    evaluate_pairs(&model, &features, &mut pairs, &config, &weights)
+}

@@ -1,0 +1,207 @@
+//! Issue 9: `alignsim train joint` on a fabricated paired dataset: both heads train on
+//! CE_human + CE_robot - lambda S_soft, the run records the pairing and alignment, resumes to
+//! the same curve, refuses leaking source runs, and `eval` reports both branches and the
+//! alignment.
+
+mod common;
+
+use std::path::Path;
+
+use alignsim::model::params::save_tensors;
+use alignsim::model::resnet::ResNet18;
+use candle_core::Device;
+use common::dataset::{self, Spec};
+
+const FRAME_CONFIG: &str = r#"
+[model]
+width = 32
+latents = 8
+heads = 2
+hidden = 32
+
+[inputs]
+tokens = "sparse"
+
+[inputs.voxels]
+bounds_min_m = [-0.8, -0.5, 0.6]
+bounds_max_m = [0.8, 0.5, 1.6]
+cells = 8
+
+[train]
+batch_size = 8
+samples_per_epoch = 48
+optimizer = { lr = 0.003 }
+"#;
+
+const JOINT_CONFIG: &str = r#"
+lambda = 2.0
+
+[human]
+backbone = { kind = "resnet18", image_size = 32 }
+head = { hidden = 16, dropout = 0.1 }
+
+[robot]
+head = { hidden = 16, dropout = 0.1 }
+
+[train]
+batch_size = 4
+optimizer = { lr = 0.01, weight_decay = 0.0 }
+"#;
+
+fn alignsim(args: &[&str], paths: &[(&str, &Path)]) -> std::process::Output {
+    let mut cmd = common::alignsim();
+    cmd.args(args);
+    for (flag, path) in paths {
+        cmd.arg(flag).arg(path);
+    }
+    cmd.output().unwrap()
+}
+
+#[test]
+fn train_joint_fits_both_branches_aligns_resumes_and_evaluates() {
+    let dir = common::temp_dir("joint-run");
+    let data = dataset::fabricate(
+        &dir.join("data"),
+        &Spec {
+            episodes: 10,
+            frames: 16,
+            human: true,
+            users: vec![1],
+        },
+    );
+    std::fs::write(dir.join("frames.toml"), FRAME_CONFIG).unwrap();
+    let frames = dir.join("frames");
+    common::assert_success(&alignsim(
+        &["train", "robot", "--epochs", "2"],
+        &[
+            ("--data", &data),
+            ("--out", &frames),
+            ("--config", &dir.join("frames.toml")),
+        ],
+    ));
+    let weights = dir.join("resnet18-random.safetensors");
+    save_tensors(
+        &ResNet18::new(7, &Device::Cpu).unwrap().params.tensors(),
+        &weights,
+    )
+    .unwrap();
+    std::fs::write(dir.join("joint.toml"), JOINT_CONFIG).unwrap();
+    let cache = dir.join("cache");
+    let joint = |out: &Path, epochs: &str, extra: &[&str]| {
+        let mut args = vec!["train", "joint", "--epochs", epochs];
+        args.extend_from_slice(extra);
+        alignsim(
+            &args,
+            &[
+                ("--data", &data),
+                ("--out", out),
+                ("--config", &dir.join("joint.toml")),
+                ("--frames-run", &frames),
+                ("--backbone-weights", &weights),
+                ("--cache", &cache),
+            ],
+        )
+    };
+    let straight = dir.join("straight");
+    common::assert_success(&joint(&straight, "8", &[]));
+    let rc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(straight.join("config.json")).unwrap())
+            .unwrap();
+    assert_eq!(rc["branch"], "joint");
+    let record = &rc["joint"];
+    assert_eq!(record["config"]["alignment"], "progress");
+    assert_eq!(record["config"]["lambda"], 2.0);
+    assert_eq!(record["human_head"]["input"], 512);
+    assert_eq!(record["robot_head"]["input"], 32);
+    assert_eq!(record["train_pairs"], 7);
+    let curve = common::curve(&straight);
+    let loss = |e: &serde_json::Value| e["train_loss"].as_f64().unwrap();
+    let (first, last) = (loss(&curve[0]), loss(curve.last().unwrap()));
+    assert!(
+        last < first - 0.5,
+        "the joint loss falls: {first} -> {last}"
+    );
+    let soft = |e: &serde_json::Value| e["val_alignment_soft"].as_f64().unwrap();
+    assert!(
+        soft(curve.last().unwrap()) > soft(&curve[0]),
+        "the val pairs' soft alignment rises"
+    );
+    // One parameter set holds both heads.
+    let model =
+        alignsim::model::params::read_tensors(&straight.join("model.safetensors"), &Device::Cpu)
+            .unwrap();
+    assert!(
+        model.contains_key("human.head.4.bias") && model.contains_key("robot.lstm.weight_ih_l0")
+    );
+
+    // Resumed after 3 epochs (features from the cache): the same curve and model.
+    let resumed = dir.join("resumed");
+    common::assert_success(&joint(&resumed, "3", &[]));
+    common::assert_success(&joint(&resumed, "8", &["--resume"]));
+    assert_eq!(common::curve(&resumed), curve);
+    assert_eq!(
+        std::fs::read(resumed.join("model.safetensors")).unwrap(),
+        std::fs::read(straight.join("model.safetensors")).unwrap()
+    );
+
+    let output = alignsim(
+        &["eval", "--split", "test", "--json"],
+        &[("--run", &straight)],
+    );
+    common::assert_success(&output);
+    let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    for key in ["alignment_score", "alignment_soft", "agreement"] {
+        let v = report[key]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{key}: {report}"));
+        assert!((0.0..=1.0).contains(&v), "{key} = {v}");
+    }
+    assert_eq!(report["pairs"], 1);
+    // DTW on the predictions, measured against the progress timeline.
+    let dtw_error = report["dtw_error"]["mean_robot_frames"].as_f64().unwrap();
+    assert!((0.0..16.0).contains(&dtw_error), "{dtw_error}");
+    for branch in ["human", "robot"] {
+        for key in [
+            "frame_accuracy",
+            "macro_accuracy",
+            "per_class_accuracy",
+            "confusion",
+        ] {
+            assert!(report[branch].get(key).is_some(), "{branch}.{key}");
+        }
+        assert_eq!(report[branch]["frames"], 16);
+    }
+    assert!(straight.join("plots/confusion_human_test.png").exists());
+
+    // DTW alignment trains too (timelines from the branches' own predictions).
+    let dtw = dir.join("dtw");
+    common::assert_success(&joint(&dtw, "2", &["--alignment", "dtw"]));
+    let rc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dtw.join("config.json")).unwrap()).unwrap();
+    assert_eq!(rc["joint"]["config"]["alignment"], "dtw");
+
+    // A frames run trained on another split would leak the joint test pair: refused.
+    let leaky = dir.join("leaky");
+    std::fs::write(
+        dir.join("leaky.toml"),
+        format!("{JOINT_CONFIG}\n[split]\nseed = 99\n"),
+    )
+    .unwrap();
+    let output = alignsim(
+        &["train", "joint", "--epochs", "1"],
+        &[
+            ("--data", &data),
+            ("--out", &leaky),
+            ("--config", &dir.join("leaky.toml")),
+            ("--frames-run", &frames),
+            ("--backbone-weights", &weights),
+        ],
+    );
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("test episode of this joint split"),
+        "{stderr}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -57,9 +57,15 @@ fn alignsim(args: &[&str], paths: &[(&str, &Path)]) -> std::process::Output {
     cmd.output().unwrap()
 }
 
-#[test]
-fn train_joint_fits_both_branches_aligns_resumes_and_evaluates() {
-    let dir = common::temp_dir("joint-run");
+/// A fabricated paired dataset, a robot frames run on it and random ResNet-18 weights.
+struct Setup {
+    data: std::path::PathBuf,
+    frames: std::path::PathBuf,
+    weights: std::path::PathBuf,
+    config: std::path::PathBuf,
+}
+
+fn setup(dir: &Path) -> Setup {
     let data = dataset::fabricate(
         &dir.join("data"),
         &Spec {
@@ -85,7 +91,25 @@ fn train_joint_fits_both_branches_aligns_resumes_and_evaluates() {
         &weights,
     )
     .unwrap();
-    std::fs::write(dir.join("joint.toml"), JOINT_CONFIG).unwrap();
+    let config = dir.join("joint.toml");
+    std::fs::write(&config, JOINT_CONFIG).unwrap();
+    Setup {
+        data,
+        frames,
+        weights,
+        config,
+    }
+}
+
+#[test]
+fn train_joint_fits_both_branches_aligns_resumes_and_evaluates() {
+    let dir = common::temp_dir("joint-run");
+    let Setup {
+        data,
+        frames,
+        weights,
+        ..
+    } = setup(&dir);
     let cache = dir.join("cache");
     let joint = |out: &Path, epochs: &str, extra: &[&str]| {
         let mut args = vec!["train", "joint", "--epochs", epochs];
@@ -203,5 +227,83 @@ fn train_joint_fits_both_branches_aligns_resumes_and_evaluates() {
         stderr.contains("test episode of this joint split"),
         "{stderr}"
     );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn experiment_joint_vs_independent_tabulates_both_variants_over_seeds() {
+    let dir = common::temp_dir("joint-vs-independent");
+    let s = setup(&dir);
+    let out = dir.join("experiment");
+    let output = alignsim(
+        &[
+            "experiment",
+            "joint-vs-independent",
+            "--seeds",
+            "2",
+            "--epochs",
+            "3",
+        ],
+        &[
+            ("--data", &s.data),
+            ("--out", &out),
+            ("--config", &s.config),
+            ("--frames-run", &s.frames),
+            ("--backbone-weights", &s.weights),
+        ],
+    );
+    common::assert_success(&output);
+    let table: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("joint_vs_independent.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(table["seeds"], 2);
+    assert_eq!(table["runs"].as_array().unwrap().len(), 4);
+    for variant in ["independent", "joint"] {
+        let agreement = &table["metrics"]["agreement"][variant];
+        assert!(agreement["mean"].as_f64().unwrap() >= 0.0, "{variant}");
+        assert!(agreement["std"].as_f64().unwrap() >= 0.0, "{variant}");
+        assert!(table["metrics"]["robot grasping"][variant]["mean"].is_number());
+    }
+    // The independent variant really ran with lambda 0, the joint one with the config's 2.
+    for run in table["runs"].as_array().unwrap() {
+        let path = run["run"].as_str().unwrap();
+        let rc: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(Path::new(path).join("config.json")).unwrap(),
+        )
+        .unwrap();
+        let expected = if run["variant"] == "joint" { 2.0 } else { 0.0 };
+        assert_eq!(rc["joint"]["config"]["lambda"], expected, "{path}");
+    }
+    let md = std::fs::read_to_string(out.join("joint_vs_independent.md")).unwrap();
+    assert!(
+        md.contains("| alignment_score |") && md.contains("| human reaching |"),
+        "{md}"
+    );
+    assert!(out.join("per_class_accuracy.png").exists());
+    // Run again: every run is already finished and is only re-evaluated.
+    let again = alignsim(
+        &[
+            "experiment",
+            "joint-vs-independent",
+            "--seeds",
+            "2",
+            "--epochs",
+            "3",
+        ],
+        &[
+            ("--data", &s.data),
+            ("--out", &out),
+            ("--config", &s.config),
+            ("--frames-run", &s.frames),
+            ("--backbone-weights", &s.weights),
+        ],
+    );
+    common::assert_success(&again);
+    let again: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("joint_vs_independent.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(again, table, "the same table");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -44,6 +44,8 @@ enum Command {
     Sweep(train::SweepArgs),
     /// Evaluate a trained run on its test split (or val, or all of other data); writes plots.
     Eval(train::EvalArgs),
+    /// Experiments over joint runs, written as Markdown + JSON tables and PNGs.
+    Experiment(train::ExperimentArgs),
     /// Write paired, labelled, rendered episodes in RH20T's layout.
     #[cfg(feature = "render")]
     Generate(generate::GenerateArgs),
@@ -88,6 +90,7 @@ pub fn run() -> anyhow::Result<ExitCode> {
         Command::Train(args) => train::train(&args),
         Command::Eval(args) => train::eval(&args),
         Command::Sweep(args) => train::sweep(&args),
+        Command::Experiment(args) => train::experiment(&args),
         #[cfg(feature = "render")]
         Command::Render(args) => render::run(&args),
         Command::Bench(args) => bench::run(&args),

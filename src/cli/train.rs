@@ -46,6 +46,74 @@ enum AlignmentChoice {
 }
 
 #[derive(Args)]
+pub struct ExperimentArgs {
+    #[command(subcommand)]
+    experiment: ExperimentCommand,
+}
+
+#[derive(Subcommand)]
+enum ExperimentCommand {
+    /// The same data, split and seeds: independently trained branches (lambda 0) vs joint
+    /// training; per-class accuracy of both branches, S and agreement on the test pairs.
+    JointVsIndependent(JointVsIndependentArgs),
+}
+
+#[derive(Args)]
+struct JointVsIndependentArgs {
+    #[command(flatten)]
+    joint: JointArgs,
+    /// Seeds per variant (seed, seed + 1, ...; default 3).
+    #[arg(long, default_value_t = 3)]
+    seeds: usize,
+}
+
+pub fn experiment(args: &ExperimentArgs) -> anyhow::Result<ExitCode> {
+    match &args.experiment {
+        ExperimentCommand::JointVsIndependent(a) => {
+            let config = joint_config(&a.joint)?;
+            let request = alignsim::train::experiment::JointVsIndependent {
+                data: a.joint.data.clone(),
+                out: a.joint.out.clone(),
+                config,
+                seeds: a.seeds,
+                cache_dir: a.joint.cache.clone(),
+            };
+            let terminal = std::io::stderr().is_terminal();
+            let bar = ProgressBar::hidden();
+            let mut report = reporter(&bar, terminal);
+            let table = alignsim::train::experiment::joint_vs_independent(&request, &mut report)?;
+            drop(report);
+            let cell = |name: &str, variant: &str| {
+                table.metrics[name]
+                    .get(variant)
+                    .map_or("-".to_string(), |s| format!("{:.3} ± {:.3}", s.mean, s.std))
+            };
+            println!(
+                "joint vs independent ({} seeds, lambda {}, {} test pairs):",
+                table.seeds, table.lambda, table.test_pairs
+            );
+            for name in [
+                "alignment_score",
+                "agreement",
+                "human frame_accuracy",
+                "robot frame_accuracy",
+            ] {
+                println!(
+                    "  {name:<22} independent {}  joint {}",
+                    cell(name, "independent"),
+                    cell(name, "joint")
+                );
+            }
+            println!(
+                "table: {}",
+                a.joint.out.join("joint_vs_independent.md").display()
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}
+
+#[derive(Args)]
 struct JointArgs {
     /// Dataset folder holding both embodiments (`generate --embodiment both`); repeat for
     /// several.
@@ -231,8 +299,25 @@ fn backbone_kind(choice: BackboneChoice) -> BackboneKind {
 }
 
 fn train_joint(args: &JointArgs) -> anyhow::Result<ExitCode> {
+    let config = joint_config(args)?;
+    let request = alignsim::train::joint::JointRequest {
+        data: args.data.clone(),
+        out: args.out.clone(),
+        config,
+        resume: args.resume,
+        cache_dir: args.cache.clone(),
+    };
+    let terminal = std::io::stderr().is_terminal();
+    let bar = ProgressBar::hidden();
+    let mut report = reporter(&bar, terminal);
+    let state = alignsim::train::joint::train_joint(&request, &mut report)?;
+    finished(&args.out, &state)
+}
+
+/// The joint configuration: the config file (or defaults) with the flags over it.
+fn joint_config(args: &JointArgs) -> anyhow::Result<alignsim::train::joint::JointConfig> {
     use alignsim::data::pairs::AlignmentMethod;
-    use alignsim::train::joint::{JointConfig, JointRequest};
+    use alignsim::train::joint::JointConfig;
     let mut config = match &args.config {
         Some(path) => JointConfig::load(path)?,
         None => JointConfig::default(),
@@ -263,18 +348,7 @@ fn train_joint(args: &JointArgs) -> anyhow::Result<ExitCode> {
         config.human.backbone.weights = Some(w.clone());
     }
     common_flags(&mut config.train, args.epochs, args.seed, args.batch_size);
-    let request = JointRequest {
-        data: args.data.clone(),
-        out: args.out.clone(),
-        config,
-        resume: args.resume,
-        cache_dir: args.cache.clone(),
-    };
-    let terminal = std::io::stderr().is_terminal();
-    let bar = ProgressBar::hidden();
-    let mut report = reporter(&bar, terminal);
-    let state = alignsim::train::joint::train_joint(&request, &mut report)?;
-    finished(&args.out, &state)
+    Ok(config)
 }
 
 /// The flags every branch shares, over the config file's values.

@@ -114,8 +114,10 @@ impl SampleIndex {
             } else {
                 None
             };
+            // Absolute, so a run recorded with `--data data` matches `--data /abs/data` later
+            // (roots without a manifest are matched by path).
             index.roots.push(RootInfo {
-                path: root.clone(),
+                path: root.canonicalize().unwrap_or_else(|_| root.clone()),
                 manifest_sha256,
             });
             let dataset = Dataset::open(root)?;

@@ -156,7 +156,10 @@ impl Split {
             let found = index.roots.iter().position(|other| {
                 match (&root.manifest_sha256, &other.manifest_sha256) {
                     (Some(a), Some(b)) => a == b,
-                    _ => other.path == root.path,
+                    _ => {
+                        other.path == root.path
+                            || root.path.canonicalize().is_ok_and(|p| p == other.path)
+                    }
                 }
             });
             if let Some(found) = found {

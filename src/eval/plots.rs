@@ -304,3 +304,100 @@ pub fn curves(history: &[EpochMetrics], path: &Path, title: &str) -> Result<(), 
     }
     std::fs::rename(&temporary, path).map_err(|e| error(path, e))
 }
+
+/// Per-class accuracy as grouped bars: one group per class (canonical order), one bar per
+/// series (name, accuracy per class; NaN for a class without frames, drawn as no bar).
+pub fn class_bars(
+    series: &[(String, [f64; crate::phase::Phase::COUNT])],
+    path: &Path,
+    title: &str,
+) -> Result<(), PlotError> {
+    use crate::phase::Phase;
+    register_font();
+    let temporary = path.with_extension("partial.png");
+    let colors = [
+        RGBColor(31, 119, 180),
+        RGBColor(255, 127, 14),
+        RGBColor(44, 160, 44),
+        RGBColor(214, 39, 40),
+        RGBColor(148, 103, 189),
+        RGBColor(140, 86, 75),
+    ];
+    {
+        let root = BitMapBackend::new(&temporary, (1400, 650)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| error(path, e))?;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, (FONT, 26).into_font())
+            .margin(20)
+            .x_label_area_size(60)
+            .y_label_area_size(70)
+            // Headroom above 1 for the legend, so it never covers a bar.
+            .build_cartesian_2d(0.0f64..Phase::COUNT as f64, 0.0f64..1.3)
+            .map_err(|e| error(path, e))?;
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .x_labels(Phase::COUNT * 2 + 1)
+            .x_label_formatter(&|x| {
+                let k = (x - 0.5).round();
+                if (x - 0.5 - k).abs() < 1e-6 && (0.0..Phase::COUNT as f64).contains(&k) {
+                    Phase::ALL[k as usize].name().to_string()
+                } else {
+                    String::new()
+                }
+            })
+            .y_labels(14)
+            .y_label_formatter(&|y| {
+                if *y <= 1.0 + 1e-9 {
+                    format!("{y:.1}")
+                } else {
+                    String::new()
+                }
+            })
+            .x_desc("phase (a 0 marks an accuracy of zero; no bar: no frames of that class)")
+            .y_desc("accuracy")
+            .label_style((FONT, 16).into_font())
+            .axis_desc_style((FONT, 18).into_font())
+            .draw()
+            .map_err(|e| error(path, e))?;
+        let n = series.len().max(1) as f64;
+        let width = 0.8 / n;
+        for (s, (name, values)) in series.iter().enumerate() {
+            let color = colors[s % colors.len()];
+            let bars = values
+                .iter()
+                .enumerate()
+                .filter(|(_, v)| v.is_finite())
+                .map(move |(c, &v)| {
+                    let x0 = c as f64 + 0.1 + s as f64 * width;
+                    Rectangle::new([(x0, 0.0), (x0 + width * 0.92, v)], color.filled())
+                });
+            chart
+                .draw_series(bars)
+                .map_err(|e| error(path, e))?
+                .label(name.clone())
+                .legend(move |(x, y)| {
+                    Rectangle::new([(x, y - 6), (x + 16, y + 6)], color.filled())
+                });
+            let zeros = values
+                .iter()
+                .enumerate()
+                .filter(|(_, v)| **v == 0.0)
+                .map(move |(c, _)| {
+                    let x = c as f64 + 0.1 + (s as f64 + 0.3) * width;
+                    Text::new("0", (x, 0.04), (FONT, 15).into_font().color(&color))
+                });
+            chart.draw_series(zeros).map_err(|e| error(path, e))?;
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .label_font((FONT, 16).into_font())
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|e| error(path, e))?;
+        root.present().map_err(|e| error(path, e))?;
+    }
+    std::fs::rename(&temporary, path).map_err(|e| error(path, e))
+}

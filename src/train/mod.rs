@@ -18,6 +18,7 @@
 
 pub mod config;
 pub mod epochs;
+pub mod experiment;
 pub mod human;
 pub mod joint;
 pub mod robot;
@@ -44,6 +45,8 @@ pub enum TrainError {
     Candle(#[from] candle_core::Error),
     #[error(transparent)]
     Write(#[from] crate::fsio::WriteError),
+    #[error(transparent)]
+    Plot(#[from] crate::eval::plots::PlotError),
     #[error("run {path}: {message}")]
     Run { path: String, message: String },
     #[error(

@@ -240,7 +240,16 @@ pub fn curves(history: &[EpochMetrics], path: &Path, title: &str) -> Result<(), 
                 (m.train_accuracy, m.val_accuracy)
             }
         };
+        // A joint run's objective (CE_h + CE_r - lambda S_soft) can go below zero.
+        let joint = history.iter().any(|m| m.val_alignment_soft.is_some());
+        let min_loss = history
+            .iter()
+            .flat_map(|m| [m.train_loss, m.val_loss])
+            .filter(|v| v.is_finite())
+            .fold(0.0f64, f64::min)
+            * 1.1;
         for (panel, loss) in panels.iter().zip([true, false]) {
+            let min_y = if loss { min_loss } else { 0.0 };
             let max_y = if loss {
                 history
                     .iter()
@@ -253,8 +262,12 @@ pub fn curves(history: &[EpochMetrics], path: &Path, title: &str) -> Result<(), 
             };
             let mut chart = ChartBuilder::on(panel)
                 .caption(
-                    if loss {
+                    if loss && joint {
+                        "objective: CE human + CE robot - lambda S_soft"
+                    } else if loss {
                         "loss (weighted cross-entropy)"
+                    } else if joint {
+                        "frame accuracy (mean of the two branches)"
                     } else {
                         "frame accuracy"
                     },
@@ -263,10 +276,18 @@ pub fn curves(history: &[EpochMetrics], path: &Path, title: &str) -> Result<(), 
                 .margin(20)
                 .x_label_area_size(50)
                 .y_label_area_size(70)
-                .build_cartesian_2d(0.5f64..epochs + 0.5, 0.0f64..max_y.max(1e-6))
+                .build_cartesian_2d(0.5f64..epochs + 0.5, min_y..max_y.max(min_y + 1e-6))
                 .map_err(|e| error(path, e))?;
             chart
                 .configure_mesh()
+                .x_label_formatter(&|x| {
+                    // Whole epochs only ("10", not "10.0"; no labels between epochs).
+                    if (x - x.round()).abs() < 1e-6 {
+                        format!("{}", x.round() as i64)
+                    } else {
+                        String::new()
+                    }
+                })
                 .x_desc("epoch")
                 .y_desc(if loss { "loss" } else { "accuracy" })
                 .label_style((FONT, 16).into_font())

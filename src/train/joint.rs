@@ -667,7 +667,9 @@ fn fit_joint(
             epochs: t.epochs,
             batches,
         });
-        let (mut loss_sum, mut correct, mut seen) = (0.0f64, 0usize, 0usize);
+        let (mut loss_sum, mut seen) = (0.0f64, 0usize);
+        // Correct and seen frames per branch; the epoch's accuracy is their mean (as for val).
+        let (mut ok, mut frames_seen) = ([0usize; 2], [0usize; 2]);
         for (b, chunk) in order.chunks(t.batch_size).enumerate() {
             let seqs_h: Vec<Vec<usize>> = chunk
                 .iter()
@@ -717,7 +719,10 @@ fn fit_joint(
             epochs::check_finite(out, state, epoch, b + 1, loss_value)?;
             let grads = loss.backward()?;
             adam.step(&grads)?;
-            correct += ok_h + ok_r;
+            ok[0] += ok_h;
+            ok[1] += ok_r;
+            frames_seen[0] += rows_h.len();
+            frames_seen[1] += rows_r.len();
             let frames = rows_h.len() + rows_r.len();
             seen += frames;
             loss_sum += loss_value * frames as f64;
@@ -745,7 +750,9 @@ fn fit_joint(
                 epoch,
                 val: summary,
                 train_loss: loss_sum / seen.max(1) as f64,
-                train_accuracy: correct as f64 / seen.max(1) as f64,
+                train_accuracy: 0.5
+                    * (ok[0] as f64 / frames_seen[0].max(1) as f64
+                        + ok[1] as f64 / frames_seen[1].max(1) as f64),
                 train_samples: seen,
                 seconds: started.elapsed().as_secs_f64(),
             },

@@ -307,3 +307,33 @@ fn experiment_joint_vs_independent_tabulates_both_variants_over_seeds() {
     assert_eq!(again, table, "the same table");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn an_early_stopped_run_is_done_and_a_run_short_of_its_epochs_is_not() {
+    use alignsim::train::epochs::already_done;
+    use alignsim::train::{RunState, TrainSettings};
+    let t = TrainSettings {
+        epochs: 60,
+        early_stopping_patience: 30,
+        ..TrainSettings::default()
+    };
+    // Stopped early at epoch 57 (best 27): resuming must not train epoch 58.
+    let mut state = RunState::fresh(1e-3);
+    state.epochs_done = 57;
+    state.best_epoch = 27;
+    state.finished = true;
+    assert!(already_done(&mut state, &t));
+    // Finished all epochs: done.
+    let mut full = RunState::fresh(1e-3);
+    full.epochs_done = 60;
+    full.best_epoch = 50;
+    full.finished = true;
+    assert!(already_done(&mut full, &t));
+    // Finished its earlier 60 epochs, now extended to 80 and still improving: continues.
+    let longer = TrainSettings {
+        epochs: 80,
+        ..t.clone()
+    };
+    assert!(!already_done(&mut full, &longer));
+    assert!(!full.finished, "marked unfinished so the loop continues");
+}

@@ -101,10 +101,13 @@ pub fn resume_or_create(
     }
 }
 
-/// True when the run already finished all `epochs`; otherwise marks it unfinished so the loop
-/// continues.
-pub fn already_done(state: &mut RunState, epochs: usize) -> bool {
-    if state.finished && state.epochs_done >= epochs {
+/// True when the run already finished: all `t.epochs`, or stopped early (no better val loss for
+/// `t.early_stopping_patience` epochs; more epochs would stop again at once). Otherwise marks
+/// it unfinished so the loop continues.
+pub fn already_done(state: &mut RunState, t: &TrainSettings) -> bool {
+    let stopped_early = state.epochs_done > 0
+        && state.epochs_done.saturating_sub(state.best_epoch) >= t.early_stopping_patience;
+    if state.finished && (state.epochs_done >= t.epochs || stopped_early) {
         return true;
     }
     state.finished = false;

@@ -290,7 +290,7 @@ pub fn train_human(
         },
         progress,
     )?;
-    if epochs::already_done(&mut state, config.train.epochs) {
+    if epochs::already_done(&mut state, &config.train) {
         return Ok(state);
     }
     progress(Progress::Info(format!(

@@ -513,7 +513,7 @@ pub fn train_joint(
         },
         progress,
     )?;
-    if epochs::already_done(&mut state, config.train.epochs) {
+    if epochs::already_done(&mut state, &config.train) {
         return Ok(state);
     }
     progress(Progress::Info(format!(

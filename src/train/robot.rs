@@ -149,7 +149,7 @@ pub fn train_robot(
         },
         progress,
     )?;
-    if epochs::already_done(&mut state, config.train.epochs) {
+    if epochs::already_done(&mut state, &config.train) {
         return Ok(state);
     }
     progress(Progress::Info(format!(

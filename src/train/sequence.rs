@@ -193,7 +193,7 @@ pub fn train_robot_sequence(
         },
         progress,
     )?;
-    if epochs::already_done(&mut state, config.train.epochs) {
+    if epochs::already_done(&mut state, &config.train) {
         return Ok(state);
     }
     progress(Progress::Info(format!(

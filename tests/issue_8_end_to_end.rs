@@ -318,14 +318,21 @@ fn small_cnn_running_statistics_follow_pytorch() {
             "channel {c} var"
         );
     }
-    // Eval mode reads the running statistics: with them set to a batch's own statistics
-    // (biased variance), eval reproduces the train-mode forward of that batch.
+    // Eval mode reads the running statistics: they start at 0 / 1, so eval differs from the
+    // train-mode forward; after many train-mode passes over the same batch they converge to its
+    // statistics (up to the unbiased-variance factor) and eval nearly reproduces it.
     let model = SmallCnn::new(3, &Device::Cpu).unwrap();
     let train = model.forward_t(&images, BnMode::Train).unwrap();
     let eval_before = model.forward_t(&images, BnMode::Eval).unwrap();
+    let before = max_diff(&train, &eval_before);
+    assert!(before > 1e-3, "eval differs until the statistics match");
+    for _ in 0..120 {
+        model.forward_t(&images, BnMode::Train).unwrap();
+    }
+    let after = max_diff(&train, &model.forward_t(&images, BnMode::Eval).unwrap());
     assert!(
-        max_diff(&train, &eval_before) > 1e-3,
-        "eval differs until the statistics match"
+        after < 0.1 * before,
+        "eval after convergence: {after} vs {before} before"
     );
 }
 

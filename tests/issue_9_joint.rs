@@ -235,23 +235,26 @@ fn experiment_joint_vs_independent_tabulates_both_variants_over_seeds() {
     let dir = common::temp_dir("joint-vs-independent");
     let s = setup(&dir);
     let out = dir.join("experiment");
-    let output = alignsim(
-        &[
-            "experiment",
-            "joint-vs-independent",
-            "--seeds",
-            "2",
-            "--epochs",
-            "3",
-        ],
-        &[
-            ("--data", &s.data),
-            ("--out", &out),
-            ("--config", &s.config),
-            ("--frames-run", &s.frames),
-            ("--backbone-weights", &s.weights),
-        ],
-    );
+    let experiment = || {
+        alignsim(
+            &[
+                "experiment",
+                "joint-vs-independent",
+                "--seeds",
+                "2",
+                "--epochs",
+                "3",
+            ],
+            &[
+                ("--data", &s.data),
+                ("--out", &out),
+                ("--config", &s.config),
+                ("--frames-run", &s.frames),
+                ("--backbone-weights", &s.weights),
+            ],
+        )
+    };
+    let output = experiment();
     common::assert_success(&output);
     let table: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(out.join("joint_vs_independent.json")).unwrap(),
@@ -282,23 +285,7 @@ fn experiment_joint_vs_independent_tabulates_both_variants_over_seeds() {
     );
     assert!(out.join("per_class_accuracy.png").exists());
     // Run again: every run is already finished and is only re-evaluated.
-    let again = alignsim(
-        &[
-            "experiment",
-            "joint-vs-independent",
-            "--seeds",
-            "2",
-            "--epochs",
-            "3",
-        ],
-        &[
-            ("--data", &s.data),
-            ("--out", &out),
-            ("--config", &s.config),
-            ("--frames-run", &s.frames),
-            ("--backbone-weights", &s.weights),
-        ],
-    );
+    let again = experiment();
     common::assert_success(&again);
     let again: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(out.join("joint_vs_independent.json")).unwrap(),

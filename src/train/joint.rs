@@ -21,8 +21,8 @@ use super::epochs::{self, run_error};
 use super::human::{ImageBackbone, human_class_weights, load_human_model};
 use super::robot::Progress;
 use super::run::{self, RunConfig, RunState};
-use super::sequence::{FrameModel, load_sequence_model};
-use super::{TrainError, inverse_frequency_weights, weighted_cross_entropy};
+use super::sequence::{FrameModel, load_sequence_model, real_row_loss};
+use super::{TrainError, inverse_frequency_weights};
 use crate::align::{self, Scores};
 use crate::data::features::SequenceBatch;
 use crate::data::index::IndexOptions;
@@ -570,12 +570,10 @@ fn weights_tensor(w: &[f64], device: &Device) -> Result<Tensor, TrainError> {
     Ok(Tensor::new(v.as_slice(), device).map_err(ModelError::from)?)
 }
 
-/// One branch's padded batch: logits of the real frames (rows in batch-major order), their
-/// labels, and the flat row of each (sequence, position).
+/// One branch's padded batch and its flat logits (batch * steps, classes).
 struct BranchStep {
     logits: Tensor,
-    labels: Vec<u32>,
-    steps: usize,
+    batch: SequenceBatch,
 }
 
 fn branch_step(
@@ -600,32 +598,7 @@ fn branch_step(
     let logits = head
         .forward(&x, &mask, Some(rng))?
         .reshape((batch.batch * batch.steps, head.config.classes))?;
-    Ok(BranchStep {
-        logits,
-        labels: batch.labels,
-        steps: batch.steps,
-    })
-}
-
-/// Weighted CE over the real rows of a branch step, and the number of correct argmaxes.
-fn branch_loss(
-    step: &BranchStep,
-    rows: &[u32],
-    weights: &Tensor,
-) -> Result<(Tensor, usize), TrainError> {
-    let device = weights.device();
-    let rows_t = Tensor::new(rows, device).map_err(ModelError::from)?;
-    let logits = step.logits.index_select(&rows_t, 0)?;
-    let labels: Vec<u32> = rows.iter().map(|&r| step.labels[r as usize]).collect();
-    let labels_t = Tensor::new(labels.as_slice(), device).map_err(ModelError::from)?;
-    let loss = weighted_cross_entropy(&logits, &labels_t, weights)?;
-    let predicted = logits.argmax(1)?.to_vec1::<u32>()?;
-    let correct = predicted
-        .iter()
-        .zip(&labels)
-        .filter(|(a, b)| a == b)
-        .count();
-    Ok((loss, correct))
+    Ok(BranchStep { logits, batch })
 }
 
 fn fit_joint(
@@ -693,20 +666,13 @@ fn fit_joint(
                 &seqs_r,
                 &mut rng,
             )?;
-            let real = |seqs: &[Vec<usize>], steps: usize| -> Vec<u32> {
-                seqs.iter()
-                    .enumerate()
-                    .flat_map(|(k, s)| (0..s.len()).map(move |i| (k * steps + i) as u32))
-                    .collect()
-            };
-            let (rows_h, rows_r) = (real(&seqs_h, h.steps), real(&seqs_r, r.steps));
-            let (ce_h, ok_h) = branch_loss(&h, &rows_h, &w_h)?;
-            let (ce_r, ok_r) = branch_loss(&r, &rows_r, &w_r)?;
+            let (ce_h, ok_h, n_h) = real_row_loss(&h.logits, &h.batch, &w_h)?;
+            let (ce_r, ok_r, n_r) = real_row_loss(&r.logits, &r.batch, &w_r)?;
             let timeline: Vec<(usize, usize)> = chunk
                 .iter()
                 .enumerate()
                 .flat_map(|(k, &p)| {
-                    let (sh, sr) = (h.steps, r.steps);
+                    let (sh, sr) = (h.batch.steps, r.batch.steps);
                     train_pairs[p]
                         .timeline
                         .iter()
@@ -721,9 +687,9 @@ fn fit_joint(
             adam.step(&grads)?;
             ok[0] += ok_h;
             ok[1] += ok_r;
-            frames_seen[0] += rows_h.len();
-            frames_seen[1] += rows_r.len();
-            let frames = rows_h.len() + rows_r.len();
+            frames_seen[0] += n_h;
+            frames_seen[1] += n_r;
+            let frames = n_h + n_r;
             seen += frames;
             loss_sum += loss_value * frames as f64;
             progress(Progress::Batch {

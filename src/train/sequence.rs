@@ -414,30 +414,20 @@ pub fn fit_head(
                 .map(|&i| train_sequences[i].as_slice())
                 .collect();
             let batch = SequenceBatch::new(train_features, feature_dim, train_samples, &refs);
-            let rows = batch.real_rows();
             let x = inputs.batch(&batch, &refs, dim, &device)?;
             let mask = Tensor::from_vec(batch.mask.clone(), (batch.batch, batch.steps), &device)
                 .map_err(ModelError::from)?;
-            let logits = head.forward(&x, &mask, Some(&mut rng))?;
-            let rows_t = Tensor::new(rows.as_slice(), &device).map_err(ModelError::from)?;
-            let logits = logits
-                .reshape((batch.batch * batch.steps, head.config.classes))?
-                .index_select(&rows_t, 0)?;
-            let labels: Vec<u32> = rows.iter().map(|&r| batch.labels[r as usize]).collect();
-            let labels_t = Tensor::new(labels.as_slice(), &device).map_err(ModelError::from)?;
-            let loss = weighted_cross_entropy(&logits, &labels_t, &weights)?;
+            let logits = head
+                .forward(&x, &mask, Some(&mut rng))?
+                .reshape((batch.batch * batch.steps, head.config.classes))?;
+            let (loss, ok, frames) = real_row_loss(&logits, &batch, &weights)?;
             let loss_value = f64::from(loss.to_scalar::<f32>()?);
             epochs::check_finite(out, state, epoch, b + 1, loss_value)?;
             let grads = loss.backward()?;
             adam.step(&grads)?;
-            let predicted = logits.argmax(1)?.to_vec1::<u32>()?;
-            correct += predicted
-                .iter()
-                .zip(&labels)
-                .filter(|(a, b)| a == b)
-                .count();
-            seen += labels.len();
-            loss_sum += loss_value * labels.len() as f64;
+            correct += ok;
+            seen += frames;
+            loss_sum += loss_value * frames as f64;
             progress(Progress::Batch {
                 batch: b + 1,
                 batches,
@@ -470,6 +460,29 @@ pub fn fit_head(
         }
     }
     Ok(())
+}
+
+/// Weighted cross-entropy of a padded batch's flat logits (batch * steps, classes) over its
+/// real frames only, with the number of correct argmaxes and of real frames.
+pub(super) fn real_row_loss(
+    logits: &Tensor,
+    batch: &SequenceBatch,
+    weights: &Tensor,
+) -> Result<(Tensor, usize, usize), TrainError> {
+    let device = weights.device();
+    let rows = batch.real_rows();
+    let rows_t = Tensor::new(rows.as_slice(), device).map_err(ModelError::from)?;
+    let logits = logits.index_select(&rows_t, 0)?;
+    let labels: Vec<u32> = rows.iter().map(|&r| batch.labels[r as usize]).collect();
+    let labels_t = Tensor::new(labels.as_slice(), device).map_err(ModelError::from)?;
+    let loss = weighted_cross_entropy(&logits, &labels_t, weights)?;
+    let predicted = logits.argmax(1)?.to_vec1::<u32>()?;
+    let correct = predicted
+        .iter()
+        .zip(&labels)
+        .filter(|(a, b)| a == b)
+        .count();
+    Ok((loss, correct, labels.len()))
 }
 
 /// Loads a sequence run's head and its frozen frame model; a frames run whose model changed

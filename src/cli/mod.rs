@@ -5,6 +5,8 @@ mod bench;
 #[cfg(feature = "render")]
 mod generate;
 #[cfg(feature = "render")]
+mod quickstart;
+#[cfg(feature = "render")]
 mod render;
 mod simulate;
 mod train;
@@ -31,6 +33,10 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The main job end to end: generate a paired dataset, train both branches jointly (and
+    /// independently, the baseline), evaluate on held-out pairs and write the report.
+    #[cfg(feature = "render")]
+    Quickstart(quickstart::QuickstartArgs),
     /// Run scripted demonstrations without rendering and report success and label quality.
     Simulate(simulate::SimulateArgs),
     /// Render colour, depth and camera parameters of one frame of an episode.
@@ -86,6 +92,8 @@ pub fn run() -> anyhow::Result<ExitCode> {
         .with_writer(std::io::stderr)
         .init();
     match cli.command {
+        #[cfg(feature = "render")]
+        Command::Quickstart(args) => quickstart::run(&args),
         Command::Simulate(args) => simulate::run(&args),
         Command::Train(args) => train::train(&args),
         Command::Eval(args) => train::eval(&args),

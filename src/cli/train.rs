@@ -4,12 +4,11 @@ use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use alignsim::data::{SamplerKind, SplitBy, SplitName};
-use alignsim::eval::{Evaluation, plots, predict_robot, predict_sequence};
+use alignsim::eval::{Evaluation, predict_robot, predict_sequence};
 use alignsim::model::DeviceChoice;
 use alignsim::phase::Phase;
 use alignsim::train::config::BackboneKind;
@@ -462,7 +461,7 @@ fn train_robot(args: &RobotArgs) -> anyhow::Result<ExitCode> {
 
 /// Progress of a training loop: a bar per epoch (and for frame features) on a terminal, plain
 /// lines otherwise.
-fn reporter(bar: &ProgressBar, terminal: bool) -> impl FnMut(Progress) + '_ {
+pub fn reporter(bar: &ProgressBar, terminal: bool) -> impl FnMut(Progress) + '_ {
     move |p: Progress| match p {
         Progress::Info(message) => {
             bar.suspend(|| eprintln!("{message}"));
@@ -659,22 +658,14 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
     bar.finish_and_clear();
     let labels: Vec<Phase> = samples.iter().map(|s| s.label).collect();
     let evaluation = Evaluation::new(&labels, &probs, &run_config.class_weights);
-    let plots_dir = args.run.join(run::PLOTS_DIR);
-    std::fs::create_dir_all(&plots_dir)
-        .with_context(|| format!("cannot create {}", plots_dir.display()))?;
-    let what = format!("{} frames, {split_name} split", evaluation.frames);
-    plots::confusion(
-        &evaluation,
-        &plots_dir.join(format!("confusion_{split_name}.png")),
-        &format!("Confusion matrix ({what})"),
-    )?;
-    plots::mean_probability(
-        &evaluation,
-        &plots_dir.join(format!("probabilities_{split_name}.png")),
-        &format!("Mean softmax probability per true class ({what})"),
-    )?;
     let history = run::read_metrics(&args.run)?;
-    plots::curves(&history, &plots_dir.join("curves.png"), "Training curves")?;
+    let files = alignsim::eval::report::branch_report(
+        &args.run,
+        &run_config.branch,
+        split_name,
+        &evaluation,
+        &history,
+    )?;
     let report = EvalReport {
         run: args.run.display().to_string(),
         split: split_name,
@@ -704,7 +695,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
                 println!("  {:<13} {:.4}", phase.name(), a);
             }
         }
-        println!("plots in {}", plots_dir.display());
+        println!("report: {}", files.report.display());
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -720,28 +711,23 @@ fn eval_joint(args: &EvalArgs, data: &[PathBuf]) -> anyhow::Result<ExitCode> {
     let terminal = std::io::stderr().is_terminal();
     let bar = ProgressBar::hidden();
     let mut report = reporter(&bar, terminal);
-    let evaluation = alignsim::train::joint::evaluate_joint(
+    let result = alignsim::train::joint::evaluate_joint(
         &args.run,
         data,
         split,
         args.cache.as_deref(),
         &mut report,
     )?;
-    let plots_dir = args.run.join(run::PLOTS_DIR);
-    std::fs::create_dir_all(&plots_dir)
-        .with_context(|| format!("cannot create {}", plots_dir.display()))?;
-    for (name, e) in [("human", &evaluation.human), ("robot", &evaluation.robot)] {
-        plots::confusion(
-            e,
-            &plots_dir.join(format!("confusion_{name}_{split_name}.png")),
-            &format!(
-                "{name} confusion matrix ({} frames, {split_name} split)",
-                e.frames
-            ),
-        )?;
-    }
+    drop(report);
+    let evaluation = &result.evaluation;
+    let run_config: alignsim::train::RunConfig = run::read_json(&args.run, run::CONFIG_FILE)?;
+    let describe = run_config
+        .joint
+        .as_ref()
+        .map_or_else(String::new, |j| j.describe());
     let history = run::read_metrics(&args.run)?;
-    plots::curves(&history, &plots_dir.join("curves.png"), "Training curves")?;
+    let files =
+        alignsim::eval::report::joint_report(&args.run, split_name, &describe, &result, &history)?;
     #[derive(serde::Serialize)]
     struct JointReport<'a> {
         run: String,
@@ -752,7 +738,7 @@ fn eval_joint(args: &EvalArgs, data: &[PathBuf]) -> anyhow::Result<ExitCode> {
     let json = serde_json::to_string_pretty(&JointReport {
         run: args.run.display().to_string(),
         split: split_name,
-        evaluation: &evaluation,
+        evaluation,
     })?;
     alignsim::fsio::write_atomic(
         &args.run.join(format!("eval_{split_name}.json")),
@@ -787,7 +773,7 @@ fn eval_joint(args: &EvalArgs, data: &[PathBuf]) -> anyhow::Result<ExitCode> {
                 e.frames, e.frame_accuracy, e.macro_accuracy
             );
         }
-        println!("plots in {}", plots_dir.display());
+        println!("report: {}", files.report.display());
     }
     Ok(ExitCode::SUCCESS)
 }

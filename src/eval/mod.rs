@@ -5,6 +5,7 @@
 
 pub mod metrics;
 pub mod plots;
+pub mod report;
 
 pub use metrics::Evaluation;
 

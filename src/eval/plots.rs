@@ -42,6 +42,27 @@ fn heat(v: f64) -> RGBColor {
     RGBColor(lerp(255.0, 8.0), lerp(255.0, 48.0), lerp(255.0, 107.0))
 }
 
+/// Size of one heat-map panel.
+const MATRIX_PANEL: (u32, u32) = (1100, 900);
+
+/// Draws a PNG through a temporary name, renamed when complete: no half-written PNG ever sits
+/// under the final name.
+fn draw_png(
+    path: &Path,
+    size: (u32, u32),
+    draw: impl FnOnce(&DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>) -> Result<(), PlotError>,
+) -> Result<(), PlotError> {
+    register_font();
+    let temporary = path.with_extension("partial.png");
+    {
+        let root = BitMapBackend::new(&temporary, size).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| error(path, e))?;
+        draw(&root)?;
+        root.present().map_err(|e| error(path, e))?;
+    }
+    std::fs::rename(&temporary, path).map_err(|e| error(path, e))
+}
+
 /// A labelled 8x8 heat map: `cell(t, p)` gives the colour value in [0, 1] and the cell text.
 fn matrix_plot(
     path: &Path,
@@ -50,14 +71,22 @@ fn matrix_plot(
     names: &[String],
     cell: impl Fn(usize, usize) -> (f64, Vec<String>),
 ) -> Result<(), PlotError> {
-    register_font();
+    draw_png(path, MATRIX_PANEL, |root| {
+        draw_matrix(root, path, title, x_label, names, cell)
+    })
+}
+
+/// [`matrix_plot`]'s panel on `root` (coordinates relative to it).
+fn draw_matrix(
+    root: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    names: &[String],
+    cell: impl Fn(usize, usize) -> (f64, Vec<String>),
+) -> Result<(), PlotError> {
     let k = names.len();
-    let (width, height) = (1100u32, 900u32);
-    // Draw to a temporary name, then rename: no half-written PNG under the final name.
-    let temporary = path.with_extension("partial.png");
     {
-        let root = BitMapBackend::new(&temporary, (width, height)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| error(path, e))?;
         let title_font = (FONT, 28).into_font();
         let label_font = (FONT, 18).into_font();
         root.draw(&Text::new(title.to_string(), (40, 20), title_font.clone()))
@@ -157,38 +186,66 @@ fn matrix_plot(
             ))
             .map_err(|e| error(path, e))?;
         }
-        root.present().map_err(|e| error(path, e))?;
     }
-    std::fs::rename(&temporary, path).map_err(|e| error(path, e))
+    Ok(())
 }
 
-/// Confusion matrix: cells coloured by row-normalised rate, showing count and percentage.
-pub fn confusion(evaluation: &Evaluation, path: &Path, title: &str) -> Result<(), PlotError> {
+/// A confusion-matrix cell: the row-normalised rate, and count and percentage as text.
+fn confusion_cell(evaluation: &Evaluation) -> impl Fn(usize, usize) -> (f64, Vec<String>) + '_ {
     let rows: Vec<usize> = evaluation
         .confusion
         .iter()
         .map(|r| r.iter().sum())
         .collect();
+    move |t, p| {
+        let count = evaluation.confusion[t][p];
+        let rate = if rows[t] > 0 {
+            count as f64 / rows[t] as f64
+        } else {
+            0.0
+        };
+        let lines = match (rows[t], count) {
+            (0, _) => vec!["-".to_string()],
+            (_, 0) => vec!["0".to_string()],
+            _ => vec![count.to_string(), format!("{:.1}%", 100.0 * rate)],
+        };
+        (rate, lines)
+    }
+}
+
+/// Confusion matrix: cells coloured by row-normalised rate, showing count and percentage.
+pub fn confusion(evaluation: &Evaluation, path: &Path, title: &str) -> Result<(), PlotError> {
     matrix_plot(
         path,
         title,
         "predicted class",
         &evaluation.class_order,
-        |t, p| {
-            let count = evaluation.confusion[t][p];
-            let rate = if rows[t] > 0 {
-                count as f64 / rows[t] as f64
-            } else {
-                0.0
-            };
-            let lines = match (rows[t], count) {
-                (0, _) => vec!["-".to_string()],
-                (_, 0) => vec!["0".to_string()],
-                _ => vec![count.to_string(), format!("{:.1}%", 100.0 * rate)],
-            };
-            (rate, lines)
-        },
+        confusion_cell(evaluation),
     )
+}
+
+/// Two confusion matrices side by side (the paper's figure: human left, robot right), each
+/// panel with its own title.
+pub fn confusion_pair(
+    left: (&Evaluation, &str),
+    right: (&Evaluation, &str),
+    path: &Path,
+) -> Result<(), PlotError> {
+    let (w, h) = MATRIX_PANEL;
+    draw_png(path, (2 * w, h), |root| {
+        let (a, b) = root.split_horizontally(w);
+        for (area, (evaluation, title)) in [(a, left), (b, right)] {
+            draw_matrix(
+                &area,
+                path,
+                title,
+                "predicted class",
+                &evaluation.class_order,
+                confusion_cell(evaluation),
+            )?;
+        }
+        Ok(())
+    })
 }
 
 /// Mean softmax probability per true class (the paper's heat map).
@@ -336,13 +393,14 @@ pub fn class_bars(
     use crate::phase::Phase;
     register_font();
     let temporary = path.with_extension("partial.png");
+    // Pairs of dark and light shades: series 2k and 2k + 1 are a variant and its reference.
     let colors = [
         RGBColor(31, 119, 180),
-        RGBColor(255, 127, 14),
+        RGBColor(158, 190, 224),
         RGBColor(44, 160, 44),
+        RGBColor(152, 223, 138),
         RGBColor(214, 39, 40),
-        RGBColor(148, 103, 189),
-        RGBColor(140, 86, 75),
+        RGBColor(255, 152, 150),
     ];
     {
         let root = BitMapBackend::new(&temporary, (1400, 650)).into_drawing_area();
@@ -421,4 +479,155 @@ pub fn class_bars(
         root.present().map_err(|e| error(path, e))?;
     }
     std::fs::rename(&temporary, path).map_err(|e| error(path, e))
+}
+
+/// One colour per phase (canonical order), shared by every per-class line and band.
+pub const PHASE_COLORS: [RGBColor; crate::phase::Phase::COUNT] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(255, 127, 14),
+    RGBColor(148, 103, 189),
+    RGBColor(44, 160, 44),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+];
+
+/// One pair's alignment trace: per class, P_H and P_R over the common timeline (two panels),
+/// and under them bands of the true human and robot phases and of where the two argmax
+/// classes agree. `steps[t]` = (P_H, P_R, true human phase, true robot phase) at step t.
+pub fn alignment_trace(
+    steps: &[(
+        [f32; crate::phase::Phase::COUNT],
+        [f32; crate::phase::Phase::COUNT],
+        crate::phase::Phase,
+        crate::phase::Phase,
+    )],
+    path: &Path,
+    title: &str,
+) -> Result<(), PlotError> {
+    use crate::phase::Phase;
+    let n = steps.len().max(1) as f64;
+    draw_png(path, (1500, 1000), |root| {
+        let root = root
+            .titled(title, (FONT, 26).into_font())
+            .map_err(|e| error(path, e))?;
+        let (charts, legend) = root.split_horizontally(1290);
+        let (panels, bands) = charts.split_vertically(700);
+        let panels = panels.split_evenly((2, 1));
+        for (panel, (branch, pick)) in panels.iter().zip([("human", 0usize), ("robot", 1)]) {
+            let mut chart = ChartBuilder::on(panel)
+                .caption(
+                    format!("{branch} branch: P(class) at each timeline step"),
+                    (FONT, 20).into_font(),
+                )
+                .margin(12)
+                .x_label_area_size(40)
+                .y_label_area_size(190)
+                .build_cartesian_2d(0.0f64..n, 0.0f64..1.05)
+                .map_err(|e| error(path, e))?;
+            chart
+                .configure_mesh()
+                .x_desc("common timeline step")
+                .x_label_formatter(&|x| format!("{}", x.round() as i64))
+                .y_desc("probability")
+                .y_labels(6)
+                .label_style((FONT, 15).into_font())
+                .axis_desc_style((FONT, 17).into_font())
+                .draw()
+                .map_err(|e| error(path, e))?;
+            for (c, color) in PHASE_COLORS.iter().enumerate() {
+                let points = steps.iter().enumerate().map(|(t, s)| {
+                    let p = if pick == 0 { s.0[c] } else { s.1[c] };
+                    (t as f64 + 0.5, f64::from(p))
+                });
+                chart
+                    .draw_series(LineSeries::new(points, color.stroke_width(2)))
+                    .map_err(|e| error(path, e))?;
+            }
+        }
+        // Bands: rows 2 (human truth), 1 (robot truth), 0 (argmax agreement).
+        let rows = ["argmax agree", "robot: true phase", "human: true phase"];
+        let mut chart = ChartBuilder::on(&bands)
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(190)
+            .build_cartesian_2d(0.0f64..n, 0.0f64..3.0)
+            .map_err(|e| error(path, e))?;
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .x_desc("common timeline step")
+            .x_label_formatter(&|x| format!("{}", x.round() as i64))
+            .y_labels(7)
+            .y_label_formatter(&|y| {
+                let k = (y - 0.5).round();
+                if (y - 0.5 - k).abs() < 1e-6 && (0.0..3.0).contains(&k) {
+                    rows[k as usize].to_string()
+                } else {
+                    String::new()
+                }
+            })
+            .label_style((FONT, 15).into_font())
+            .axis_desc_style((FONT, 17).into_font())
+            .draw()
+            .map_err(|e| error(path, e))?;
+        let argmax = |p: &[f32; Phase::COUNT]| super::metrics::argmax(p);
+        let cells = steps.iter().enumerate().flat_map(|(t, s)| {
+            let x0 = t as f64;
+            let agree = argmax(&s.0) == argmax(&s.1);
+            [
+                (2.0, PHASE_COLORS[s.2.index()]),
+                (1.0, PHASE_COLORS[s.3.index()]),
+                (
+                    0.0,
+                    if agree {
+                        RGBColor(40, 40, 40)
+                    } else {
+                        RGBColor(235, 235, 235)
+                    },
+                ),
+            ]
+            .map(|(y, color)| {
+                Rectangle::new([(x0, y + 0.1), (x0 + 1.0, y + 0.9)], color.filled())
+            })
+        });
+        chart.draw_series(cells).map_err(|e| error(path, e))?;
+        // Legend: the class colours, and what the agreement band's colours mean.
+        let font = (FONT, 18).into_font();
+        legend
+            .draw(&Text::new("class", (10, 60), font.clone()))
+            .map_err(|e| error(path, e))?;
+        for (k, phase) in Phase::ALL.iter().enumerate() {
+            let y = 95 + 34 * k as i32;
+            legend
+                .draw(&Rectangle::new(
+                    [(10, y), (40, y + 18)],
+                    PHASE_COLORS[k].filled(),
+                ))
+                .map_err(|e| error(path, e))?;
+            legend
+                .draw(&Text::new(phase.name(), (50, y), font.clone()))
+                .map_err(|e| error(path, e))?;
+        }
+        for (k, (color, text)) in [
+            (RGBColor(40, 40, 40), "argmax equal"),
+            (RGBColor(235, 235, 235), "argmax differ"),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let y = 420 + 34 * k as i32;
+            legend
+                .draw(&Rectangle::new([(10, y), (40, y + 18)], color.filled()))
+                .map_err(|e| error(path, e))?;
+            legend
+                .draw(&Rectangle::new([(10, y), (40, y + 18)], BLACK.mix(0.4)))
+                .map_err(|e| error(path, e))?;
+            legend
+                .draw(&Text::new(text, (50, y), font.clone()))
+                .map_err(|e| error(path, e))?;
+        }
+        Ok(())
+    })
 }

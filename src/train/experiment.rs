@@ -169,7 +169,8 @@ pub fn joint_vs_independent(
                 Some(SplitName::Test),
                 request.cache_dir.as_deref(),
                 progress,
-            )?;
+            )?
+            .evaluation;
             runs.push(ExperimentRun {
                 variant: variant.into(),
                 seed,

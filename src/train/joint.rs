@@ -160,6 +160,31 @@ pub struct JointRecord {
     pub val_pairs: usize,
 }
 
+impl JointRecord {
+    /// One line on how the run was trained, for reports.
+    pub fn describe(&self) -> String {
+        let c = &self.config;
+        format!(
+            "Trained jointly with lambda {} ({:?} timelines) on {} train / {} val pairs: an LSTM \
+             head ({} hidden{}) over frozen {} features for the human branch, an LSTM head ({} \
+             hidden{}) over the frozen Perceiver of `{}` for the robot branch.",
+            c.lambda,
+            c.alignment,
+            self.train_pairs,
+            self.val_pairs,
+            self.human_head.hidden,
+            if self.human_head.bidirectional { ", bidirectional" } else { "" },
+            c.human.backbone.kind.name(),
+            self.robot_head.hidden,
+            if self.robot_head.bidirectional { ", bidirectional" } else { "" },
+            c.robot
+                .frames_run
+                .as_deref()
+                .map_or_else(String::new, |p| p.display().to_string()),
+        )
+    }
+}
+
 /// Both branches: frozen parts, heads, and the parameters that train (`human.*`, `robot.*`).
 pub struct JointModel {
     pub backbone: ImageBackbone,
@@ -698,7 +723,7 @@ fn fit_joint(
                 loss: loss_value,
             });
         }
-        let val = evaluate_pairs(model, val_features, val_pairs, config, weights)?;
+        let (val, _) = evaluate_pairs(model, val_features, val_pairs, config, weights)?;
         let summary = epochs::ValSummary {
             loss: val.human.loss + val.robot.loss - lambda * val.scores.alignment_soft,
             accuracy: 0.5 * (val.human.frame_accuracy + val.robot.frame_accuracy),
@@ -756,13 +781,49 @@ pub struct DtwError {
     pub mean_fraction_of_length: f64,
 }
 
+/// One evaluated pair as the report draws it: both branches' labels and probabilities per
+/// frame, and the common timeline (human frame, robot frame) they were scored on.
+#[derive(Clone, Debug)]
+pub struct PairTrace {
+    pub key: String,
+    pub human_labels: Vec<Phase>,
+    pub robot_labels: Vec<Phase>,
+    pub human_probs: Vec<[f32; Phase::COUNT]>,
+    pub robot_probs: Vec<[f32; Phase::COUNT]>,
+    pub timeline: align::Timeline,
+}
+
+/// A joint run's evaluation and, per pair, what it was computed from.
+#[derive(Clone, Debug)]
+pub struct JointResult {
+    pub evaluation: JointEvaluation,
+    pub traces: Vec<PairTrace>,
+}
+
+fn traces(pairs: &[AlignedPair], probs: &Branches<Vec<[f32; Phase::COUNT]>>) -> Vec<PairTrace> {
+    let (oh, or) = offsets(pairs);
+    let labels = |s: &[Sample]| s.iter().map(|x| x.label).collect::<Vec<Phase>>();
+    pairs
+        .iter()
+        .enumerate()
+        .map(|(k, p)| PairTrace {
+            key: p.key.clone(),
+            human_labels: labels(&p.human),
+            robot_labels: labels(&p.robot),
+            human_probs: probs.human[oh[k]..oh[k] + p.human.len()].to_vec(),
+            robot_probs: probs.robot[or[k]..or[k] + p.robot.len()].to_vec(),
+            timeline: p.timeline.clone(),
+        })
+        .collect()
+}
+
 fn evaluate_pairs(
     model: &JointModel,
     features: &Branches<Vec<f32>>,
     pairs: &mut [AlignedPair],
     config: &JointConfig,
     weights: &Branches<Vec<f64>>,
-) -> Result<JointEvaluation, TrainError> {
+) -> Result<(JointEvaluation, Branches<Vec<[f32; Phase::COUNT]>>), TrainError> {
     let probs = predict(model, features, pairs, config.train.batch_size)?;
     if config.alignment == AlignmentMethod::Dtw {
         dtw_timelines(pairs, &probs)?;
@@ -789,14 +850,15 @@ fn evaluate_pairs(
     };
     let (human, robot) = concat(pairs);
     let labels = |s: &[Sample]| s.iter().map(|x| x.label).collect::<Vec<Phase>>();
-    Ok(JointEvaluation {
+    let evaluation = JointEvaluation {
         pairs: pairs.len(),
         alignment: config.alignment,
         scores: pair_scores(pairs, &probs),
         dtw_error,
         human: Evaluation::new(&labels(&human), &probs.human, &weights.human),
         robot: Evaluation::new(&labels(&robot), &probs.robot, &weights.robot),
-    })
+    };
+    Ok((evaluation, probs))
 }
 
 fn joint_record<'a>(run_dir: &Path, rc: &'a RunConfig) -> Result<&'a JointRecord, TrainError> {
@@ -806,14 +868,14 @@ fn joint_record<'a>(run_dir: &Path, rc: &'a RunConfig) -> Result<&'a JointRecord
 }
 
 /// A joint run's evaluation on the pairs of its `split` of `data` (`None`: every pair of
-/// `data`, for data the run never saw).
+/// `data`, for data the run never saw), with the per-pair traces.
 pub fn evaluate_joint(
     run_dir: &Path,
     data: &[PathBuf],
     split: Option<SplitName>,
     cache_dir: Option<&Path>,
     progress: &mut dyn FnMut(Progress),
-) -> Result<JointEvaluation, TrainError> {
+) -> Result<JointResult, TrainError> {
     let rc: RunConfig = run::read_json(run_dir, run::CONFIG_FILE)?;
     let record = joint_record(run_dir, &rc)?;
     let mut config = record.config.clone();
@@ -857,5 +919,9 @@ pub fn evaluate_joint(
         human: record.human_class_weights.clone(),
         robot: record.robot_class_weights.clone(),
     };
-    evaluate_pairs(&model, &features, &mut pairs, &config, &weights)
+    let (evaluation, probs) = evaluate_pairs(&model, &features, &mut pairs, &config, &weights)?;
+    Ok(JointResult {
+        evaluation,
+        traces: traces(&pairs, &probs),
+    })
 }

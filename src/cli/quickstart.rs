@@ -1,0 +1,328 @@
+//! `alignsim quickstart`: the main job end to end on one machine. Generates a paired dataset,
+//! trains the robot branch's per-frame model, trains both branches jointly (and, as the
+//! baseline, independently: lambda 0) on the same split, evaluates on held-out pairs and writes
+//! the report. Every stage resumes: a second run reuses the data, the caches and finished runs.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::Args;
+use indicatif::ProgressBar;
+use serde::Serialize;
+
+use alignsim::data::SplitName;
+use alignsim::train::joint::{JointConfig, JointEvaluation, JointRequest};
+use alignsim::train::{RobotConfig, run};
+
+use super::EmbodimentChoice;
+use super::generate::{FormatChoice, GenerateArgs};
+use super::train::reporter;
+
+#[derive(Args)]
+pub struct QuickstartArgs {
+    /// Folder for everything it writes (data, caches, runs, report).
+    #[arg(long, default_value = "runs/quickstart")]
+    out: PathBuf,
+    /// Scene to generate.
+    #[arg(long, default_value = "scenes/pick_place.toml")]
+    scene: PathBuf,
+    /// Episode pairs (a robot demonstration and its human twin each).
+    #[arg(long, default_value_t = 30)]
+    episodes: u64,
+    /// Generator seed (the data) and training seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Robot frames drawn per epoch of the per-frame model.
+    #[arg(long, default_value_t = 5000)]
+    robot_samples: usize,
+    /// Epochs of the per-frame robot model.
+    #[arg(long, default_value_t = 4)]
+    robot_epochs: usize,
+    /// Epochs (at most; early stopping) of the joint and the independent run.
+    #[arg(long, default_value_t = 60)]
+    joint_epochs: usize,
+    /// Parallel generator workers (default: one per core).
+    #[arg(long)]
+    workers: Option<usize>,
+}
+
+/// One stage's wall time.
+#[derive(Serialize)]
+struct Stage {
+    stage: &'static str,
+    seconds: f64,
+}
+
+/// Headline numbers of one variant on the test pairs.
+#[derive(Serialize)]
+struct Headline {
+    run: PathBuf,
+    lambda: f64,
+    alignment_score: f64,
+    alignment_soft: f64,
+    agreement: f64,
+    human_frame_accuracy: f64,
+    human_macro_accuracy: f64,
+    robot_frame_accuracy: f64,
+    robot_macro_accuracy: f64,
+}
+
+impl Headline {
+    fn new(run: &Path, lambda: f64, e: &JointEvaluation) -> Headline {
+        Headline {
+            run: run.to_path_buf(),
+            lambda,
+            alignment_score: e.scores.alignment_score,
+            alignment_soft: e.scores.alignment_soft,
+            agreement: e.scores.agreement,
+            human_frame_accuracy: e.human.frame_accuracy,
+            human_macro_accuracy: e.human.macro_accuracy,
+            robot_frame_accuracy: e.robot.frame_accuracy,
+            robot_macro_accuracy: e.robot.macro_accuracy,
+        }
+    }
+}
+
+/// `OUT/summary.json`.
+#[derive(Serialize)]
+struct Summary {
+    out: PathBuf,
+    scene: PathBuf,
+    episodes: u64,
+    seed: u64,
+    human_backbone: String,
+    test_pairs: usize,
+    joint: Headline,
+    independent: Headline,
+    report: PathBuf,
+    stages: Vec<Stage>,
+    seconds: f64,
+}
+
+/// The split every stage shares: 60/20/20 by episode pair, so a small dataset still holds a
+/// few test pairs, and the joint runs' test pairs are never seen by the robot frames run.
+const SPLIT: &str = "[split]\ntrain_fraction = 0.6\nval_fraction = 0.2\ntest_fraction = 0.2\n";
+
+fn robot_toml(args: &QuickstartArgs) -> String {
+    format!(
+        "# alignsim quickstart: the robot branch's per-frame model, the temporal variant \
+         (occupied voxels now and 0.5 s earlier).\n{SPLIT}\
+         [inputs]\ntokens = \"sparse\"\ninput = {{ kind = \"motion\", frames_back = 5 }}\n\
+         [train]\nseed = {}\nepochs = {}\nbatch_size = 10\nsamples_per_epoch = {}\n\
+         val_samples = 400\nplateau_patience = 3\nearly_stopping_patience = 10\n\
+         optimizer = {{ lr = 0.001 }}\n",
+        args.seed, args.robot_epochs, args.robot_samples
+    )
+}
+
+fn joint_toml(args: &QuickstartArgs, frames_run: &Path, backbone: &str, lambda: f64) -> String {
+    let frames = toml::Value::String(frames_run.display().to_string());
+    format!(
+        "# alignsim quickstart: both branches as LSTM heads over frozen features, trained \
+         together on aligned pairs (loss CE_h + CE_r - lambda S_soft).\n\
+         lambda = {lambda:?}\nalignment = \"progress\"\n{SPLIT}\
+         [human]\nbackbone = {{ kind = \"{backbone}\" }}\nhead = {{ bidirectional = true, dropout = 0.5 }}\n\
+         [robot]\nframes_run = {frames}\nhead = {{ hidden = 256, bidirectional = true, dropout = 0.3 }}\n\
+         [train]\nseed = {}\nepochs = {}\nearly_stopping_patience = 30\noptimizer = {{ lr = 0.001 }}\n",
+        args.seed, args.joint_epochs
+    )
+}
+
+fn stage(name: &str) {
+    eprintln!("\n== {name}");
+}
+
+pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
+    let started = Instant::now();
+    let mut stages = Vec::new();
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let out = args
+        .out
+        .canonicalize()
+        .with_context(|| format!("cannot resolve {}", args.out.display()))?;
+    let data = out.join("data");
+    let cache = out.join("cache");
+    let terminal = std::io::stderr().is_terminal();
+
+    // 1. Data: both embodiments of every episode, one folder.
+    let t = Instant::now();
+    let complete = data.join(alignsim::episode::layout::MANIFEST_FILE).exists();
+    stage(&format!(
+        "1/4 data: {} episode pairs of {} into {}{}",
+        args.episodes,
+        args.scene.display(),
+        data.display(),
+        if complete { " (checking the existing job)" } else { "" }
+    ));
+    let generate = GenerateArgs {
+        scene: args.scene.clone(),
+        episodes: args.episodes,
+        seed: args.seed,
+        out: data.clone(),
+        embodiment: EmbodimentChoice::Both,
+        workers: args.workers,
+        shard: None,
+        resume: data.exists(),
+        image_format: FormatChoice::Jpg,
+        oversample: None,
+        retry_failed: true,
+    };
+    let options = super::generate::options(&generate)?;
+    let (manifest, frames, _) = super::generate::run_job(&data, &options)?;
+    eprintln!(
+        "{} episode pairs, {frames} camera frames written this time",
+        manifest.episodes.len()
+    );
+    stages.push(Stage {
+        stage: "generate",
+        seconds: t.elapsed().as_secs_f64(),
+    });
+
+    // 2. The robot branch's per-frame model (its frozen features feed the robot head).
+    let t = Instant::now();
+    let frames_run = out.join("robot_frames");
+    stage(&format!(
+        "2/4 robot per-frame model: {}",
+        frames_run.display()
+    ));
+    let robot_config_path = out.join("robot.toml");
+    alignsim::fsio::write_atomic(&robot_config_path, robot_toml(args).as_bytes())?;
+    let bar = ProgressBar::hidden();
+    {
+        let mut report = reporter(&bar, terminal);
+        alignsim::train::train_robot(
+            &alignsim::train::robot::RobotRequest {
+                data: vec![data.clone()],
+                out: frames_run.clone(),
+                config: RobotConfig::load(&robot_config_path)?,
+                resume: true,
+                cache_dir: Some(cache.clone()),
+            },
+            &mut report,
+        )?;
+    }
+    stages.push(Stage {
+        stage: "robot frames run",
+        seconds: t.elapsed().as_secs_f64(),
+    });
+
+    // 3-4. Joint (lambda 1) and independent (lambda 0) runs on the same split and seed.
+    let weights = alignsim::train::human::default_mobilenet_weights().filter(|p| p.exists());
+    let Some(weights) = weights else {
+        anyhow::bail!(
+            "no pretrained human backbone: the offline MobileNetV2 is not in the user cache; \
+             run tools/setup.sh (or `python3 tools/fetch_mobilenet_v2.py`) first"
+        );
+    };
+    let human_backbone = format!("mobilenet_v2 (ImageNet-pretrained, {})", weights.display());
+    eprintln!("human backbone: {human_backbone}");
+    let mut headlines = Vec::new();
+    let mut results = Vec::new();
+    for (k, (name, lambda)) in [("joint", 1.0), ("independent", 0.0)].into_iter().enumerate() {
+        let t = Instant::now();
+        let run_dir = out.join(name);
+        stage(&format!(
+            "{}/4 {name} run (lambda {lambda}): {}",
+            3 + k,
+            run_dir.display()
+        ));
+        let config_path = out.join(format!("{name}.toml"));
+        alignsim::fsio::write_atomic(
+            &config_path,
+            joint_toml(args, &frames_run, "mobilenet_v2", lambda).as_bytes(),
+        )?;
+        let bar = ProgressBar::hidden();
+        let mut report = reporter(&bar, terminal);
+        alignsim::train::joint::train_joint(
+            &JointRequest {
+                data: vec![data.clone()],
+                out: run_dir.clone(),
+                config: JointConfig::load(&config_path)?,
+                resume: true,
+                cache_dir: Some(cache.clone()),
+            },
+            &mut report,
+        )?;
+        let result = alignsim::train::joint::evaluate_joint(
+            &run_dir,
+            std::slice::from_ref(&data),
+            Some(SplitName::Test),
+            Some(&cache),
+            &mut report,
+        )?;
+        drop(report);
+        let rc: alignsim::train::RunConfig = run::read_json(&run_dir, run::CONFIG_FILE)?;
+        let describe = rc.joint.as_ref().map_or_else(String::new, |j| j.describe());
+        let history = run::read_metrics(&run_dir)?;
+        let files = alignsim::eval::report::joint_report(
+            &run_dir,
+            "test",
+            &describe,
+            &result,
+            &history,
+        )?;
+        let json = serde_json::to_string_pretty(&result.evaluation)?;
+        alignsim::fsio::write_atomic(&run_dir.join("eval_test.json"), json.as_bytes())?;
+        headlines.push(Headline::new(&run_dir, lambda, &result.evaluation));
+        results.push((files, result.evaluation));
+        stages.push(Stage {
+            stage: if k == 0 { "joint run" } else { "independent run" },
+            seconds: t.elapsed().as_secs_f64(),
+        });
+    }
+    let independent = headlines.pop().expect("two runs");
+    let joint = headlines.pop().expect("two runs");
+    let report = results[0].0.report.clone();
+    let test_pairs = results[0].1.pairs;
+    let summary = Summary {
+        out: out.clone(),
+        scene: args.scene.clone(),
+        episodes: args.episodes,
+        seed: args.seed,
+        human_backbone: human_backbone.clone(),
+        test_pairs,
+        joint,
+        independent,
+        report: report.clone(),
+        stages,
+        seconds: started.elapsed().as_secs_f64(),
+    };
+    alignsim::fsio::write_atomic(
+        &out.join("summary.json"),
+        serde_json::to_string_pretty(&summary)?.as_bytes(),
+    )?;
+    println!(
+        "\nquickstart done in {:.1} min: {}",
+        summary.seconds / 60.0,
+        out.display()
+    );
+    println!("  human backbone: {human_backbone}");
+    println!(
+        "  {test_pairs} held-out test pairs ({} human, {} robot frames)",
+        results[0].1.human.frames, results[0].1.robot.frames
+    );
+    for h in [&summary.joint, &summary.independent] {
+        println!(
+            "  {:<28} S {:.3}  agreement {:.3}  human acc {:.3} (macro {:.3})  robot acc {:.3} \
+             (macro {:.3})",
+            if h.lambda > 0.0 {
+                format!("joint (lambda {}):", h.lambda)
+            } else {
+                "independent (lambda 0):".to_string()
+            },
+            h.alignment_score,
+            h.agreement,
+            h.human_frame_accuracy,
+            h.human_macro_accuracy,
+            h.robot_frame_accuracy,
+            h.robot_macro_accuracy
+        );
+    }
+    println!("  report: {}", report.display());
+    println!("  summary: {}", out.join("summary.json").display());
+    Ok(ExitCode::SUCCESS)
+}

@@ -694,11 +694,25 @@ fn a_run_killed_with_sigkill_resumes_to_the_same_curve_and_eval_is_consistent() 
     }
     let macro_mean = recalls.iter().sum::<f64>() / recalls.len() as f64;
     assert!((report["macro_accuracy"].as_f64().unwrap() - macro_mean).abs() < 1e-12);
-    for plot in ["confusion_test.png", "probabilities_test.png", "curves.png"] {
-        let bytes = std::fs::read(straight.join("plots").join(plot)).unwrap();
-        let image = image::load_from_memory(&bytes).unwrap();
-        assert!(image.width() >= 800, "{plot}");
+    // The report links every plot (confusion, mean softmax, per-class bars against the
+    // paper, curves) and states this evaluation's numbers.
+    let (text, linked) = common::assert_report(&straight);
+    for plot in [
+        "confusion_test.png",
+        "probabilities_test.png",
+        "class_accuracy_test.png",
+        "curves.png",
+    ] {
+        assert!(
+            linked.contains(&straight.join("plots").join(plot)),
+            "{plot}"
+        );
     }
+    let accuracy = report["frame_accuracy"].as_f64().unwrap();
+    assert!(
+        text.contains(&format!("| frame accuracy | {accuracy:.3} | 0.760 |")),
+        "{text}"
+    );
     // The split file lists the test episodes and train never contains them.
     let split: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(straight.join("split.json")).unwrap())

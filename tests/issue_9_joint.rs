@@ -196,6 +196,34 @@ fn train_joint_fits_both_branches_aligns_resumes_and_evaluates() {
         assert_eq!(report[branch]["frames"], 16);
     }
     assert!(straight.join("plots/confusion_human_test.png").exists());
+    // The report: headline numbers from this evaluation, the paper's next to them, and every
+    // picture it links (side-by-side confusions, mean softmax, per-class bars, curves, the
+    // test pair's alignment trace).
+    let (text, linked) = common::assert_report(&straight);
+    let names: Vec<String> = linked
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().to_string())
+        .collect();
+    for expected in [
+        "confusion_pair_test.png",
+        "probabilities_human_test.png",
+        "probabilities_robot_test.png",
+        "class_accuracy_test.png",
+        "curves.png",
+        "alignment_test_1.png",
+    ] {
+        assert!(names.iter().any(|n| n == expected), "{expected}: {names:?}");
+    }
+    let s = report["alignment_score"].as_f64().unwrap();
+    assert!(
+        text.contains(&format!("| alignment score S | {s:.3} |")),
+        "{text}"
+    );
+    let h = report["human"]["frame_accuracy"].as_f64().unwrap();
+    assert!(
+        text.contains(&format!("| human frame accuracy | {h:.3} | 0.639 |")),
+        "{text}"
+    );
 
     // DTW alignment trains too (timelines from the branches' own predictions).
     let dtw = dir.join("dtw");
@@ -292,6 +320,69 @@ fn experiment_joint_vs_independent_tabulates_both_variants_over_seeds() {
     )
     .unwrap();
     assert_eq!(again, table, "the same table");
+
+    // Cross-scene in the same folder: the trained runs are reused (no further epoch), the
+    // train-scene columns are the table above, and the other scene is evaluated whole.
+    let other = dataset::fabricate(
+        &dir.join("other"),
+        &Spec {
+            episodes: 3,
+            frames: 12,
+            human: true,
+            users: vec![2],
+        },
+    );
+    let curves_before = common::curve(&out.join("seed-0-joint"));
+    let output = alignsim(
+        &["experiment", "cross-scene", "--seeds", "2", "--epochs", "3"],
+        &[
+            ("--train", &s.data),
+            ("--test", &other),
+            ("--out", &out),
+            ("--config", &s.config),
+            ("--frames-run", &s.frames),
+            ("--backbone-weights", &s.weights),
+        ],
+    );
+    common::assert_success(&output);
+    assert_eq!(common::curve(&out.join("seed-0-joint")), curves_before);
+    let cross: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("cross_scene.json")).unwrap())
+            .unwrap();
+    assert_eq!(cross["experiment"], "cross-scene");
+    let columns: Vec<String> = serde_json::from_value(cross["columns"].clone()).unwrap();
+    assert_eq!(
+        columns,
+        [
+            "independent, train scene",
+            "joint, train scene",
+            "independent, other scene",
+            "joint, other scene"
+        ]
+    );
+    for variant in ["independent", "joint"] {
+        assert_eq!(
+            cross["metrics"]["agreement"][format!("{variant}, train scene")],
+            table["metrics"]["agreement"][variant],
+            "{variant}"
+        );
+    }
+    let runs = cross["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 8, "2 seeds x 2 variants x 2 evaluation sets");
+    for run in runs {
+        let expected = if run["column"].as_str().unwrap().ends_with("other scene") {
+            3
+        } else {
+            1
+        };
+        assert_eq!(run["evaluation"]["pairs"], expected, "{}", run["column"]);
+    }
+    let md = std::fs::read_to_string(out.join("cross_scene.md")).unwrap();
+    assert!(
+        md.contains("| metric | independent, train scene | joint, train scene |"),
+        "{md}"
+    );
+    assert!(out.join("cross_scene_per_class.png").exists());
     std::fs::remove_dir_all(&dir).ok();
 }
 

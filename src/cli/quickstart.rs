@@ -118,16 +118,49 @@ fn robot_toml(args: &QuickstartArgs) -> String {
     )
 }
 
-fn joint_toml(args: &QuickstartArgs, frames_run: &Path, backbone: &str, lambda: f64) -> String {
-    let frames = toml::Value::String(frames_run.display().to_string());
+/// How the joint runs get their human branch.
+enum HumanSource {
+    /// The pretrained MobileNetV2, frozen.
+    Pretrained,
+    /// An end-to-end human run (small CNN), its trained backbone frozen.
+    Run(PathBuf),
+}
+
+fn human_toml(args: &QuickstartArgs) -> String {
+    format!(
+        "# alignsim quickstart: no pretrained backbone in the user cache, so the human branch's \
+         small CNN is trained end to end first; the joint runs freeze it.\n{SPLIT}\
+         [backbone]\nkind = \"small_cnn\"\n[head]\nbidirectional = true\ndropout = 0.5\n\
+         [train]\nseed = {}\nepochs = {}\nearly_stopping_patience = 15\noptimizer = {{ lr = 0.001 }}\n",
+        args.seed, args.joint_epochs
+    )
+}
+
+fn joint_toml(
+    args: &QuickstartArgs,
+    frames_run: &Path,
+    human: &HumanSource,
+    lambda: f64,
+) -> String {
+    let path = |p: &Path| toml::Value::String(p.display().to_string());
+    let (top, table) = match human {
+        HumanSource::Pretrained => (
+            String::new(),
+            "[human]\nbackbone = { kind = \"mobilenet_v2\" }\n\
+             head = { bidirectional = true, dropout = 0.5 }\n"
+                .to_string(),
+        ),
+        HumanSource::Run(run) => (format!("init_human = {}\n", path(run)), String::new()),
+    };
     format!(
         "# alignsim quickstart: both branches as LSTM heads over frozen features, trained \
          together on aligned pairs (loss CE_h + CE_r - lambda S_soft).\n\
-         lambda = {lambda:?}\nalignment = \"progress\"\n{SPLIT}\
-         [human]\nbackbone = {{ kind = \"{backbone}\" }}\nhead = {{ bidirectional = true, dropout = 0.5 }}\n\
-         [robot]\nframes_run = {frames}\nhead = {{ hidden = 256, bidirectional = true, dropout = 0.3 }}\n\
+         lambda = {lambda:?}\nalignment = \"progress\"\n{top}{SPLIT}{table}\
+         [robot]\nframes_run = {}\nhead = {{ hidden = 256, bidirectional = true, dropout = 0.3 }}\n\
          [train]\nseed = {}\nepochs = {}\nearly_stopping_patience = 30\noptimizer = {{ lr = 0.001 }}\n",
-        args.seed, args.joint_epochs
+        path(frames_run),
+        args.seed,
+        args.joint_epochs
     )
 }
 
@@ -152,11 +185,15 @@ pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
     let t = Instant::now();
     let complete = data.join(alignsim::episode::layout::MANIFEST_FILE).exists();
     stage(&format!(
-        "1/4 data: {} episode pairs of {} into {}{}",
+        "1/5 data: {} episode pairs of {} into {}{}",
         args.episodes,
         args.scene.display(),
         data.display(),
-        if complete { " (checking the existing job)" } else { "" }
+        if complete {
+            " (checking the existing job)"
+        } else {
+            ""
+        }
     ));
     let generate = GenerateArgs {
         scene: args.scene.clone(),
@@ -186,7 +223,7 @@ pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
     let t = Instant::now();
     let frames_run = out.join("robot_frames");
     stage(&format!(
-        "2/4 robot per-frame model: {}",
+        "2/5 robot per-frame model: {}",
         frames_run.display()
     ));
     let robot_config_path = out.join("robot.toml");
@@ -210,30 +247,71 @@ pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
         seconds: t.elapsed().as_secs_f64(),
     });
 
-    // 3-4. Joint (lambda 1) and independent (lambda 0) runs on the same split and seed.
+    // 3. The human branch: the pretrained backbone if tools/setup.sh fetched it, else a small
+    // CNN trained end to end (then frozen).
     let weights = alignsim::train::human::default_mobilenet_weights().filter(|p| p.exists());
-    let Some(weights) = weights else {
-        anyhow::bail!(
-            "no pretrained human backbone: the offline MobileNetV2 is not in the user cache; \
-             run tools/setup.sh (or `python3 tools/fetch_mobilenet_v2.py`) first"
-        );
+    let (human, human_backbone) = match weights {
+        Some(w) => {
+            stage("3/5 human branch: the ImageNet-pretrained MobileNetV2, frozen");
+            (
+                HumanSource::Pretrained,
+                format!("mobilenet_v2 (ImageNet-pretrained, {})", w.display()),
+            )
+        }
+        None => {
+            let t = Instant::now();
+            let human_run = out.join("human");
+            stage(&format!(
+                "3/5 human small CNN, trained end to end: {} (no pretrained MobileNetV2 in the \
+                 user cache; tools/setup.sh fetches it)",
+                human_run.display()
+            ));
+            let config_path = out.join("human.toml");
+            alignsim::fsio::write_atomic(&config_path, human_toml(args).as_bytes())?;
+            let bar = ProgressBar::hidden();
+            let mut report = reporter(&bar, terminal);
+            alignsim::train::human::train_human(
+                &alignsim::train::human::HumanRequest {
+                    data: vec![data.clone()],
+                    out: human_run.clone(),
+                    config: alignsim::train::HumanConfig::load(&config_path)?,
+                    resume: true,
+                    cache_dir: Some(cache.clone()),
+                },
+                &mut report,
+            )?;
+            stages.push(Stage {
+                stage: "human small-CNN run",
+                seconds: t.elapsed().as_secs_f64(),
+            });
+            (
+                HumanSource::Run(human_run.clone()),
+                format!(
+                    "small_cnn trained end to end in {} (no pretrained weights found; run \
+                     tools/setup.sh for the ImageNet-pretrained MobileNetV2)",
+                    human_run.display()
+                ),
+            )
+        }
     };
-    let human_backbone = format!("mobilenet_v2 (ImageNet-pretrained, {})", weights.display());
     eprintln!("human backbone: {human_backbone}");
     let mut headlines = Vec::new();
     let mut results = Vec::new();
-    for (k, (name, lambda)) in [("joint", 1.0), ("independent", 0.0)].into_iter().enumerate() {
+    for (k, (name, lambda)) in [("joint", 1.0), ("independent", 0.0)]
+        .into_iter()
+        .enumerate()
+    {
         let t = Instant::now();
         let run_dir = out.join(name);
         stage(&format!(
-            "{}/4 {name} run (lambda {lambda}): {}",
-            3 + k,
+            "{}/5 {name} run (lambda {lambda}): {}",
+            4 + k,
             run_dir.display()
         ));
         let config_path = out.join(format!("{name}.toml"));
         alignsim::fsio::write_atomic(
             &config_path,
-            joint_toml(args, &frames_run, "mobilenet_v2", lambda).as_bytes(),
+            joint_toml(args, &frames_run, &human, lambda).as_bytes(),
         )?;
         let bar = ProgressBar::hidden();
         let mut report = reporter(&bar, terminal);
@@ -258,19 +336,18 @@ pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
         let rc: alignsim::train::RunConfig = run::read_json(&run_dir, run::CONFIG_FILE)?;
         let describe = rc.joint.as_ref().map_or_else(String::new, |j| j.describe());
         let history = run::read_metrics(&run_dir)?;
-        let files = alignsim::eval::report::joint_report(
-            &run_dir,
-            "test",
-            &describe,
-            &result,
-            &history,
-        )?;
+        let files =
+            alignsim::eval::report::joint_report(&run_dir, "test", &describe, &result, &history)?;
         let json = serde_json::to_string_pretty(&result.evaluation)?;
         alignsim::fsio::write_atomic(&run_dir.join("eval_test.json"), json.as_bytes())?;
         headlines.push(Headline::new(&run_dir, lambda, &result.evaluation));
         results.push((files, result.evaluation));
         stages.push(Stage {
-            stage: if k == 0 { "joint run" } else { "independent run" },
+            stage: if k == 0 {
+                "joint run"
+            } else {
+                "independent run"
+            },
             seconds: t.elapsed().as_secs_f64(),
         });
     }

@@ -55,6 +55,8 @@ enum ExperimentCommand {
     /// The same data, split and seeds: independently trained branches (lambda 0) vs joint
     /// training; per-class accuracy of both branches, S and agreement on the test pairs.
     JointVsIndependent(JointVsIndependentArgs),
+    /// Both variants trained on one scene, evaluated on its test pairs and on another scene.
+    CrossScene(CrossSceneArgs),
 }
 
 #[derive(Args)]
@@ -66,50 +68,84 @@ struct JointVsIndependentArgs {
     seeds: usize,
 }
 
+#[derive(Args)]
+struct CrossSceneArgs {
+    /// Paired dataset of the training scene (repeat for several folders).
+    #[arg(long, required = true)]
+    train: Vec<PathBuf>,
+    /// Paired dataset of the other scene, evaluated whole.
+    #[arg(long, required = true)]
+    test: Vec<PathBuf>,
+    #[command(flatten)]
+    flags: JointFlags,
+    /// Seeds per variant (seed, seed + 1, ...; default 3).
+    #[arg(long, default_value_t = 3)]
+    seeds: usize,
+}
+
+/// Prints an experiment table's headline rows and where it is.
+fn print_table(table: &alignsim::train::experiment::ExperimentTable, file: &std::path::Path) {
+    println!(
+        "{} ({} seeds, lambda {}, {} test pairs):",
+        table.experiment, table.seeds, table.lambda, table.test_pairs
+    );
+    for name in [
+        "alignment_score",
+        "agreement",
+        "human frame_accuracy",
+        "robot frame_accuracy",
+    ] {
+        let cells: Vec<String> = table
+            .columns
+            .iter()
+            .map(|c| {
+                table.metrics[name].get(c).map_or(format!("{c} -"), |s| {
+                    format!("{c} {:.3} ± {:.3}", s.mean, s.std)
+                })
+            })
+            .collect();
+        println!("  {name:<22} {}", cells.join("  "));
+    }
+    println!("table: {}", file.display());
+}
+
 pub fn experiment(args: &ExperimentArgs) -> anyhow::Result<ExitCode> {
+    use alignsim::train::experiment::{self, CrossScene, JointVsIndependent};
+    let terminal = std::io::stderr().is_terminal();
+    let bar = ProgressBar::hidden();
+    let mut report = reporter(&bar, terminal);
     match &args.experiment {
         ExperimentCommand::JointVsIndependent(a) => {
-            let config = joint_config(&a.joint)?;
-            let request = alignsim::train::experiment::JointVsIndependent {
+            let flags = &a.joint.flags;
+            let request = JointVsIndependent {
                 data: a.joint.data.clone(),
-                out: a.joint.out.clone(),
-                config,
+                out: flags.out.clone(),
+                config: joint_config(flags)?,
                 seeds: a.seeds,
-                cache_dir: a.joint.cache.clone(),
+                cache_dir: flags.cache.clone(),
             };
-            let terminal = std::io::stderr().is_terminal();
-            let bar = ProgressBar::hidden();
-            let mut report = reporter(&bar, terminal);
-            let table = alignsim::train::experiment::joint_vs_independent(&request, &mut report)?;
+            let table = experiment::joint_vs_independent(&request, &mut report)?;
             drop(report);
-            let cell = |name: &str, variant: &str| {
-                table.metrics[name]
-                    .get(variant)
-                    .map_or("-".to_string(), |s| format!("{:.3} ± {:.3}", s.mean, s.std))
+            print_table(&table, &flags.out.join("joint_vs_independent.md"));
+        }
+        ExperimentCommand::CrossScene(a) => {
+            let flags = &a.flags;
+            let request = CrossScene {
+                train: JointVsIndependent {
+                    data: a.train.clone(),
+                    out: flags.out.clone(),
+                    config: joint_config(flags)?,
+                    seeds: a.seeds,
+                    cache_dir: flags.cache.clone(),
+                },
+                test: a.test.clone(),
             };
-            println!(
-                "joint vs independent ({} seeds, lambda {}, {} test pairs):",
-                table.seeds, table.lambda, table.test_pairs
-            );
-            for name in [
-                "alignment_score",
-                "agreement",
-                "human frame_accuracy",
-                "robot frame_accuracy",
-            ] {
-                println!(
-                    "  {name:<22} independent {}  joint {}",
-                    cell(name, "independent"),
-                    cell(name, "joint")
-                );
-            }
-            println!(
-                "table: {}",
-                a.joint.out.join("joint_vs_independent.md").display()
-            );
-            Ok(ExitCode::SUCCESS)
+            let table = experiment::cross_scene(&request, &mut report)?;
+            drop(report);
+            print_table(&table, &flags.out.join("cross_scene.md"));
         }
     }
+    Ok(ExitCode::SUCCESS)
 }
 
 #[derive(Args)]
@@ -118,7 +154,14 @@ struct JointArgs {
     /// several.
     #[arg(long, required = true)]
     data: Vec<PathBuf>,
-    /// Run folder to create (or continue with --resume).
+    #[command(flatten)]
+    flags: JointFlags,
+}
+
+/// The joint run's flags besides its data.
+#[derive(Args)]
+struct JointFlags {
+    /// Run folder to create (or continue with --resume); an experiment's output folder.
     #[arg(long)]
     out: PathBuf,
     /// TOML file: lambda, alignment, init_human, init_robot and [data], [split], [human]
@@ -298,23 +341,24 @@ fn backbone_kind(choice: BackboneChoice) -> BackboneKind {
 }
 
 fn train_joint(args: &JointArgs) -> anyhow::Result<ExitCode> {
-    let config = joint_config(args)?;
+    let flags = &args.flags;
+    let config = joint_config(flags)?;
     let request = alignsim::train::joint::JointRequest {
         data: args.data.clone(),
-        out: args.out.clone(),
+        out: flags.out.clone(),
         config,
-        resume: args.resume,
-        cache_dir: args.cache.clone(),
+        resume: flags.resume,
+        cache_dir: flags.cache.clone(),
     };
     let terminal = std::io::stderr().is_terminal();
     let bar = ProgressBar::hidden();
     let mut report = reporter(&bar, terminal);
     let state = alignsim::train::joint::train_joint(&request, &mut report)?;
-    finished(&args.out, &state)
+    finished(&flags.out, &state)
 }
 
 /// The joint configuration: the config file (or defaults) with the flags over it.
-fn joint_config(args: &JointArgs) -> anyhow::Result<alignsim::train::joint::JointConfig> {
+fn joint_config(args: &JointFlags) -> anyhow::Result<alignsim::train::joint::JointConfig> {
     use alignsim::data::pairs::AlignmentMethod;
     use alignsim::train::joint::JointConfig;
     let mut config = match &args.config {

@@ -588,9 +588,7 @@ pub fn alignment_trace(
                     },
                 ),
             ]
-            .map(|(y, color)| {
-                Rectangle::new([(x0, y + 0.1), (x0 + 1.0, y + 0.9)], color.filled())
-            })
+            .map(|(y, color)| Rectangle::new([(x0, y + 0.1), (x0 + 1.0, y + 0.9)], color.filled()))
         });
         chart.draw_series(cells).map_err(|e| error(path, e))?;
         // Legend: the class colours, and what the agreement band's colours mean.

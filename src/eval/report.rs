@@ -96,8 +96,13 @@ fn class_table(out: &mut String, branches: &[(&str, &Evaluation, &[f64; Phase::C
     for (k, phase) in Phase::ALL.iter().enumerate() {
         write!(out, "| {} |", phase.name()).expect("write to String");
         for (_, evaluation, paper) in branches {
-            write!(out, " {} | {} |", cell(per_class(evaluation)[k]), cell(paper[k]))
-                .expect("write to String");
+            write!(
+                out,
+                " {} | {} |",
+                cell(per_class(evaluation)[k]),
+                cell(paper[k])
+            )
+            .expect("write to String");
         }
         out.push('\n');
     }
@@ -121,7 +126,11 @@ pub fn branch_report(
     };
     let mut files = Vec::new();
     let path = dir.join(format!("confusion_{split}.png"));
-    plots::confusion(evaluation, &path, &format!("{branch}: confusion matrix ({what})"))?;
+    plots::confusion(
+        evaluation,
+        &path,
+        &format!("{branch}: confusion matrix ({what})"),
+    )?;
     files.push(path);
     let path = dir.join(format!("probabilities_{split}.png"));
     plots::mean_probability(
@@ -142,8 +151,12 @@ pub fn branch_report(
     files.push(path);
     files.extend(curves(&dir, history)?);
     let mut out = String::new();
-    writeln!(out, "# {branch} run `{}`: {split} split\n", run_dir.display())
-        .expect("write to String");
+    writeln!(
+        out,
+        "# {branch} run `{}`: {split} split\n",
+        run_dir.display()
+    )
+    .expect("write to String");
     writeln!(
         out,
         "| | this run | paper |\n|---|---|---|\n| frames | {} | |\n| frame accuracy | {} | {} |\n\
@@ -207,11 +220,18 @@ pub fn joint_report(
     let e = &result.evaluation;
     let mut files = Vec::new();
     let title = |branch: &str, ev: &Evaluation| {
-        format!("{branch} confusion matrix ({} frames, {split} split)", ev.frames)
+        format!(
+            "{branch} confusion matrix ({} frames, {split} split)",
+            ev.frames
+        )
     };
     // The single panels keep their names (other tools read them); the pair is the paper's figure.
     for (branch, ev) in [("human", &e.human), ("robot", &e.robot)] {
-        plots::confusion(ev, &dir.join(format!("confusion_{branch}_{split}.png")), &title(branch, ev))?;
+        plots::confusion(
+            ev,
+            &dir.join(format!("confusion_{branch}_{split}.png")),
+            &title(branch, ev),
+        )?;
     }
     let path = dir.join(format!("confusion_pair_{split}.png"));
     plots::confusion_pair(
@@ -225,7 +245,10 @@ pub fn joint_report(
         plots::mean_probability(
             ev,
             &path,
-            &format!("{branch}: mean softmax per true class ({} frames, {split})", ev.frames),
+            &format!(
+                "{branch}: mean softmax per true class ({} frames, {split})",
+                ev.frames
+            ),
         )?;
         files.push(path);
     }
@@ -246,7 +269,8 @@ pub fn joint_report(
     for (k, trace) in result.traces.iter().take(TRACES).enumerate() {
         let path = dir.join(format!("alignment_{split}_{}.png", k + 1));
         let steps = trace_steps(trace);
-        let agree = crate::align::Scores::new(&trace.human_probs, &trace.robot_probs, &trace.timeline);
+        let agree =
+            crate::align::Scores::new(&trace.human_probs, &trace.robot_probs, &trace.timeline);
         plots::alignment_trace(
             &steps,
             &path,

@@ -5,6 +5,9 @@
 //! whose parameters are disjoint, so each head gets exactly its own branch's gradient) against
 //! joint training (lambda > 0). Both are evaluated on the held-out test pairs; the table holds
 //! each branch's per-class accuracy, S and the agreement, as mean and spread over seeds.
+//!
+//! `cross-scene`: the same two variants trained on one scene, evaluated on its held-out test
+//! pairs and on every pair of another scene the runs never saw.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -28,12 +31,21 @@ pub struct JointVsIndependent {
     pub cache_dir: Option<PathBuf>,
 }
 
-/// One trained and evaluated run of the experiment.
+/// A cross-scene request: both variants trained on `train` (one scene), evaluated on the
+/// held-out test pairs of `train` and on every pair of `test` (another scene).
+pub struct CrossScene {
+    pub train: JointVsIndependent,
+    pub test: Vec<PathBuf>,
+}
+
+/// One trained and evaluated run of an experiment.
 #[derive(Clone, Debug, Serialize)]
 pub struct ExperimentRun {
     pub variant: String,
     pub seed: u64,
     pub run: PathBuf,
+    /// The table column it counts in: the variant, or variant and evaluation set.
+    pub column: String,
     pub evaluation: JointEvaluation,
 }
 
@@ -58,13 +70,15 @@ fn spread(values: &[f64]) -> Spread {
     }
 }
 
-/// The experiment's table: metric name -> variant -> spread over seeds.
+/// An experiment's table: metric name -> column -> spread over seeds.
 #[derive(Clone, Debug, Serialize)]
 pub struct ExperimentTable {
     pub experiment: String,
     pub seeds: usize,
     pub lambda: f64,
+    /// Test pairs of the first column (the held-out pairs of the training data).
     pub test_pairs: usize,
+    pub columns: Vec<String>,
     pub metrics: BTreeMap<String, BTreeMap<String, Spread>>,
     pub runs: Vec<ExperimentRun>,
 }
@@ -124,12 +138,12 @@ fn metric_rows() -> Vec<(String, Metric)> {
     rows
 }
 
-/// Trains (or continues) every run of the experiment under `out`, evaluates them on the test
-/// pairs and writes `out/joint_vs_independent.{json,md}` and `out/per_class_accuracy.png`.
-pub fn joint_vs_independent(
+/// Trains (or continues) both variants over the seeds under `request.out`
+/// (`seed-S-independent`, `seed-S-joint`); returns (variant, seed, run folder).
+fn train_variants(
     request: &JointVsIndependent,
     progress: &mut dyn FnMut(Progress),
-) -> Result<ExperimentTable, TrainError> {
+) -> Result<Vec<(&'static str, u64, PathBuf)>, TrainError> {
     if request.seeds == 0 {
         return Err(TrainError::Config("--seeds must be at least 1".into()));
     }
@@ -163,95 +177,217 @@ pub fn joint_vs_independent(
                 },
                 progress,
             )?;
-            let evaluation = evaluate_joint(
-                &run,
-                &request.data,
-                Some(SplitName::Test),
-                request.cache_dir.as_deref(),
-                progress,
-            )?
-            .evaluation;
-            runs.push(ExperimentRun {
-                variant: variant.into(),
-                seed,
-                run,
-                evaluation,
-            });
+            runs.push((variant, seed, run));
         }
     }
+    Ok(runs)
+}
+
+/// Metric name -> column -> spread over the runs of that column.
+fn tabulate(
+    runs: &[ExperimentRun],
+    columns: &[String],
+) -> BTreeMap<String, BTreeMap<String, Spread>> {
     let mut metrics = BTreeMap::new();
     for (name, value) in metric_rows() {
-        let mut by_variant = BTreeMap::new();
-        for variant in VARIANTS {
+        let mut by_column = BTreeMap::new();
+        for column in columns {
             let values: Vec<f64> = runs
                 .iter()
-                .filter(|r| r.variant == variant)
+                .filter(|r| &r.column == column)
                 .map(|r| value(&r.evaluation))
                 .filter(|v| v.is_finite())
                 .collect();
             if !values.is_empty() {
-                by_variant.insert(variant.to_string(), spread(&values));
+                by_column.insert(column.clone(), spread(&values));
             }
         }
-        metrics.insert(name, by_variant);
+        metrics.insert(name, by_column);
     }
+    metrics
+}
+
+/// Trains (or continues) every run of the experiment under `out`, evaluates them on the test
+/// pairs and writes `out/joint_vs_independent.{json,md}` and `out/per_class_accuracy.png`.
+pub fn joint_vs_independent(
+    request: &JointVsIndependent,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<ExperimentTable, TrainError> {
+    let trained = train_variants(request, progress)?;
+    let mut runs = Vec::new();
+    for (variant, seed, run) in trained {
+        let evaluation = evaluate_joint(
+            &run,
+            &request.data,
+            Some(SplitName::Test),
+            request.cache_dir.as_deref(),
+            progress,
+        )?
+        .evaluation;
+        runs.push(ExperimentRun {
+            variant: variant.into(),
+            seed,
+            run,
+            column: variant.into(),
+            evaluation,
+        });
+    }
+    let columns: Vec<String> = VARIANTS.iter().map(|v| v.to_string()).collect();
     let table = ExperimentTable {
         experiment: "joint-vs-independent".into(),
         seeds: request.seeds,
-        lambda,
+        lambda: request.config.lambda,
         test_pairs: runs.first().map_or(0, |r| r.evaluation.pairs),
-        metrics,
+        metrics: tabulate(&runs, &columns),
+        columns,
         runs,
     };
-    write_table(&table, &request.out)?;
-    Ok(table)
-}
-
-fn write_table(table: &ExperimentTable, out: &Path) -> Result<(), TrainError> {
-    use std::fmt::Write;
-    let json = serde_json::to_string_pretty(table).expect("serialisable");
-    crate::fsio::write_atomic(&out.join("joint_vs_independent.json"), json.as_bytes())?;
-    let mut md = format!(
-        "# Joint vs independent training\n\n{} seed(s), lambda {} for the joint variant (0 for \
-         the independent one), {} held-out test pairs. Mean ± standard deviation over seeds.\n\n\
-         | metric | independent | joint |\n|---|---|---|\n",
-        table.seeds, table.lambda, table.test_pairs
-    );
-    for (name, _) in metric_rows() {
-        let cell = |variant: &str| {
-            table.metrics[&name]
-                .get(variant)
-                .map_or("-".to_string(), |s| format!("{:.3} ± {:.3}", s.mean, s.std))
-        };
-        writeln!(
-            md,
-            "| {name} | {} | {} |",
-            cell("independent"),
-            cell("joint")
-        )
-        .expect("write to String");
-    }
-    md.push_str("\n![per-class accuracy](per_class_accuracy.png)\n");
-    crate::fsio::write_atomic(&out.join("joint_vs_independent.md"), md.as_bytes())?;
-    let mut series = Vec::new();
-    for branch in ["human", "robot"] {
-        for variant in VARIANTS {
-            let mut values = [f64::NAN; Phase::COUNT];
-            for (c, phase) in Phase::ALL.iter().enumerate() {
-                if let Some(s) = table.metrics[&format!("{branch} {}", phase.name())].get(variant) {
-                    values[c] = s.mean;
-                }
-            }
-            series.push((format!("{branch}, {variant}"), values));
-        }
-    }
-    plots::class_bars(
-        &series,
-        &out.join("per_class_accuracy.png"),
+    write_table(
+        &table,
+        &request.out,
+        "joint_vs_independent",
+        &format!(
+            "# Joint vs independent training\n\n{} seed(s), lambda {} for the joint variant (0 \
+             for the independent one), {} held-out test pairs. Mean ± standard deviation over \
+             seeds.\n",
+            table.seeds, table.lambda, table.test_pairs
+        ),
         &format!(
             "Per-class test accuracy, mean over {} seed(s): independent vs joint (lambda {})",
             table.seeds, table.lambda
         ),
     )?;
+    Ok(table)
+}
+
+/// The cross-scene columns: each variant on the training scene's test pairs, then on the
+/// other scene.
+const CROSS_COLUMNS: [&str; 4] = [
+    "independent, train scene",
+    "joint, train scene",
+    "independent, other scene",
+    "joint, other scene",
+];
+
+/// Both variants trained on one scene (`request.train`, as joint-vs-independent) and evaluated
+/// on its held-out test pairs and on every pair of another scene (`request.test`); writes
+/// `out/cross_scene.{json,md}` and `out/cross_scene_per_class.png`. Runs already trained by a
+/// joint-vs-independent experiment in the same folder are reused.
+pub fn cross_scene(
+    request: &CrossScene,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<ExperimentTable, TrainError> {
+    let train = &request.train;
+    let trained = train_variants(train, progress)?;
+    let mut runs = Vec::new();
+    for (variant, seed, run) in trained {
+        for (k, (data, split)) in [(&train.data, Some(SplitName::Test)), (&request.test, None)]
+            .into_iter()
+            .enumerate()
+        {
+            let evaluation =
+                evaluate_joint(&run, data, split, train.cache_dir.as_deref(), progress)?.evaluation;
+            runs.push(ExperimentRun {
+                variant: variant.into(),
+                seed,
+                run: run.clone(),
+                column: CROSS_COLUMNS[2 * k + usize::from(variant == "joint")].into(),
+                evaluation,
+            });
+        }
+    }
+    let columns: Vec<String> = CROSS_COLUMNS.iter().map(|c| c.to_string()).collect();
+    let other_pairs = runs.get(1).map_or(0, |r| r.evaluation.pairs);
+    let names = |d: &[PathBuf]| {
+        d.iter()
+            .map(|p| format!("`{}`", p.display()))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let table = ExperimentTable {
+        experiment: "cross-scene".into(),
+        seeds: train.seeds,
+        lambda: train.config.lambda,
+        test_pairs: runs.first().map_or(0, |r| r.evaluation.pairs),
+        metrics: tabulate(&runs, &columns),
+        columns,
+        runs,
+    };
+    write_table(
+        &table,
+        &train.out,
+        "cross_scene",
+        &format!(
+            "# Cross-scene: trained on one scene, evaluated on another\n\nTrained on {} \
+             ({} held-out test pairs: \"train scene\"); evaluated as well on every pair of {} \
+             ({other_pairs} pairs, never seen in training: \"other scene\"). {} seed(s), lambda \
+             {} for the joint variant, 0 for the independent one. Mean ± standard deviation \
+             over seeds.\n",
+            names(&train.data),
+            table.test_pairs,
+            names(&request.test),
+            table.seeds,
+            table.lambda
+        ),
+        &format!(
+            "Per-class accuracy on the other scene, mean over {} seed(s): independent vs joint",
+            table.seeds
+        ),
+    )?;
+    Ok(table)
+}
+
+/// Writes `out/STEM.{json,md}` and the per-class bars of the table's last two columns
+/// (`out/per_class_accuracy.png` for joint-vs-independent, `out/STEM_per_class.png` otherwise).
+fn write_table(
+    table: &ExperimentTable,
+    out: &Path,
+    stem: &str,
+    intro: &str,
+    plot_title: &str,
+) -> Result<(), TrainError> {
+    use std::fmt::Write;
+    let json = serde_json::to_string_pretty(table).expect("serialisable");
+    crate::fsio::write_atomic(&out.join(format!("{stem}.json")), json.as_bytes())?;
+    let plot = if stem == "joint_vs_independent" {
+        "per_class_accuracy.png".to_string()
+    } else {
+        format!("{stem}_per_class.png")
+    };
+    let mut md = format!("{intro}\n| metric |");
+    for c in &table.columns {
+        write!(md, " {c} |").expect("write to String");
+    }
+    md.push_str("\n|---|");
+    for _ in &table.columns {
+        md.push_str("---|");
+    }
+    md.push('\n');
+    for (name, _) in metric_rows() {
+        write!(md, "| {name} |").expect("write to String");
+        for c in &table.columns {
+            let cell = table.metrics[&name]
+                .get(c)
+                .map_or("-".to_string(), |s| format!("{:.3} ± {:.3}", s.mean, s.std));
+            write!(md, " {cell} |").expect("write to String");
+        }
+        md.push('\n');
+    }
+    writeln!(md, "\n![per-class accuracy]({plot})").expect("write to String");
+    crate::fsio::write_atomic(&out.join(format!("{stem}.md")), md.as_bytes())?;
+    let shown = &table.columns[table.columns.len().saturating_sub(2)..];
+    let mut series = Vec::new();
+    for branch in ["human", "robot"] {
+        for column in shown {
+            let mut values = [f64::NAN; Phase::COUNT];
+            for (c, phase) in Phase::ALL.iter().enumerate() {
+                if let Some(s) = table.metrics[&format!("{branch} {}", phase.name())].get(column) {
+                    values[c] = s.mean;
+                }
+            }
+            series.push((format!("{branch}, {column}"), values));
+        }
+    }
+    plots::class_bars(&series, &out.join(plot), plot_title)?;
     Ok(())
 }

@@ -387,7 +387,17 @@ pub fn load_human_model(
         // needed (or checked) any more.
         config.backbone.weights = None;
     }
-    let backbone = ImageBackbone::load(&config, 0, device)?;
+    let mut backbone = ImageBackbone::load(&config, 0, device)?;
+    if end_to_end {
+        // A trained backbone is identified by the run's model file (feature caches, joint runs
+        // that freeze it).
+        let model = epochs::best_model(run_dir)?;
+        backbone.weights_sha256 = sha256_hex(
+            &std::fs::read(&model)
+                .map_err(|e| run_error(run_dir, format!("cannot read its best model: {e}")))?,
+        );
+        backbone.weights = Some(model);
+    }
     if !end_to_end && backbone.weights_sha256 != sequence.frozen_sha256 {
         return Err(run_error(
             run_dir,
@@ -438,14 +448,7 @@ pub fn predict_human(
     let device = run_config.human_config(run_dir)?.train.device.device()?;
     let (backbone, head) = load_human_model(run_dir, run_config, &device)?;
     // A trained backbone's features are keyed by the run's model file.
-    let identity = if backbone.kind.end_to_end() {
-        sha256_hex(
-            &std::fs::read(epochs::best_model(run_dir)?)
-                .map_err(|e| run_error(run_dir, format!("cannot read its best model: {e}")))?,
-        )
-    } else {
-        backbone.weights_sha256.clone()
-    };
+    let identity = backbone.weights_sha256.clone();
     let features = backbone.features(
         index,
         samples,

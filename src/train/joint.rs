@@ -1,6 +1,7 @@
 //! Joint training of the two branches on paired demonstrations: loss = CE_human + CE_robot -
 //! lambda S_soft over aligned pairs (`data::pairs`, `model::alignment`). Both branches are
-//! sequence heads over frozen features (the human branch's image backbone, the robot branch's
+//! sequence heads over frozen features (the human branch's pretrained image backbone, or the
+//! trained backbone of an end-to-end human run given as `init_human`; the robot branch's
 //! per-frame Perceiver from a frames run), so the frozen parts stay frozen and their features
 //! come through the shared feature cache. A joint run starts from seeded heads, or from two
 //! independently trained runs (`init_human`: a human run, `init_robot`: a robot sequence run).
@@ -115,11 +116,14 @@ impl JointConfig {
                     .into(),
             ));
         }
-        if self.human.backbone.kind.end_to_end() {
+        if self.human.backbone.kind.end_to_end() && self.init_human.is_none() {
             return Err(TrainError::Config(format!(
                 "human.backbone.kind = {}: joint training reads frozen human features \
-                 (mobilenet_v2 or resnet18)",
-                self.human.backbone.kind.name()
+                 (mobilenet_v2 or resnet18); an end-to-end backbone must be trained first \
+                 (`alignsim train human --backbone {}`) and given as init_human, whose trained \
+                 backbone is then frozen",
+                self.human.backbone.kind.name(),
+                self.human.backbone.kind.name().replace('_', "-")
             )));
         }
         for (name, head) in [
@@ -173,10 +177,18 @@ impl JointRecord {
             self.train_pairs,
             self.val_pairs,
             self.human_head.hidden,
-            if self.human_head.bidirectional { ", bidirectional" } else { "" },
+            if self.human_head.bidirectional {
+                ", bidirectional"
+            } else {
+                ""
+            },
             c.human.backbone.kind.name(),
             self.robot_head.hidden,
-            if self.robot_head.bidirectional { ", bidirectional" } else { "" },
+            if self.robot_head.bidirectional {
+                ", bidirectional"
+            } else {
+                ""
+            },
             c.robot
                 .frames_run
                 .as_deref()
@@ -219,11 +231,20 @@ impl JointModel {
                 load_human_model(run_h, &rc, device)?
             }
             _ => {
-                let human = HumanConfig {
-                    backbone: config.human.backbone.clone(),
-                    ..HumanConfig::default()
+                let backbone = match &config.init_human {
+                    // A trained end-to-end backbone lives in the init run, frozen from now on.
+                    Some(run_h) if config.human.backbone.kind.end_to_end() => {
+                        let rc: RunConfig = run::read_json(run_h, run::CONFIG_FILE)?;
+                        load_human_model(run_h, &rc, device)?.0
+                    }
+                    _ => {
+                        let human = HumanConfig {
+                            backbone: config.human.backbone.clone(),
+                            ..HumanConfig::default()
+                        };
+                        ImageBackbone::load(&human, 0, device)?
+                    }
                 };
-                let backbone = ImageBackbone::load(&human, 0, device)?;
                 let head = SequenceHead::new(
                     config.human.head.head(backbone.backbone.dim()),
                     crate::seed::derive(seed, 0x101),
@@ -331,6 +352,9 @@ fn offsets(pairs: &[AlignedPair]) -> (Vec<usize>, Vec<usize>) {
     }
     (h, r)
 }
+
+/// Per-frame class probabilities of both branches.
+type Probabilities = Branches<Vec<[f32; Phase::COUNT]>>;
 
 /// Probabilities of both heads on the pairs (whole episodes, no dropout).
 fn predict(
@@ -823,7 +847,7 @@ fn evaluate_pairs(
     pairs: &mut [AlignedPair],
     config: &JointConfig,
     weights: &Branches<Vec<f64>>,
-) -> Result<(JointEvaluation, Branches<Vec<[f32; Phase::COUNT]>>), TrainError> {
+) -> Result<(JointEvaluation, Probabilities), TrainError> {
     let probs = predict(model, features, pairs, config.train.batch_size)?;
     if config.alignment == AlignmentMethod::Dtw {
         dtw_timelines(pairs, &probs)?;

@@ -85,3 +85,29 @@ pub fn assert_success(output: &std::process::Output) {
         String::from_utf8_lossy(&output.stderr)
     );
 }
+
+/// Checks `RUN/report.md`: every image it links exists, decodes as a PNG of a readable size
+/// and is not blank; returns the report's text and the linked paths.
+pub fn assert_report(run: &Path) -> (String, Vec<PathBuf>) {
+    let text = std::fs::read_to_string(run.join("report.md")).unwrap();
+    let mut linked = Vec::new();
+    for part in text.split("](").skip(1) {
+        let target = &part[..part.find(')').expect("closed link")];
+        let path = run.join(target);
+        let image = image::open(&path)
+            .unwrap_or_else(|e| panic!("{} does not decode: {e}", path.display()))
+            .to_rgb8();
+        assert!(
+            image.width() >= 800 && image.height() >= 500,
+            "{}: {}x{}",
+            path.display(),
+            image.width(),
+            image.height()
+        );
+        let distinct: std::collections::BTreeSet<[u8; 3]> =
+            image.pixels().step_by(7).map(|p| p.0).collect();
+        assert!(distinct.len() > 8, "{} looks blank", path.display());
+        linked.push(path);
+    }
+    (text, linked)
+}

@@ -312,12 +312,42 @@ fn splits_never_leak_an_episode_and_keep_pairs_together() {
             users: vec![1],
         },
     );
-    let other_index = SampleIndex::build(&[other], &IndexOptions::default()).unwrap();
+    let other_index =
+        SampleIndex::build(std::slice::from_ref(&other), &IndexOptions::default()).unwrap();
     let error = split
         .episodes_in(&other_index, SplitName::Train)
         .unwrap_err()
         .to_string();
     assert!(error.contains("do not hold"), "{error}");
+    // A train-only root (augmentation data): all its episodes go to train, and the first
+    // root splits exactly as it does alone.
+    let both =
+        SampleIndex::build(&[root.clone(), other.clone()], &IndexOptions::default()).unwrap();
+    let train_only = |split_by, roots: Vec<usize>| SplitConfig {
+        split_by,
+        train_only_roots: roots,
+        ..SplitConfig::default()
+    };
+    let augmented = Split::new(&both, &train_only(SplitBy::Episode, vec![1])).unwrap();
+    assert_eq!((&augmented.test, &augmented.val), (&split.test, &split.val));
+    assert_eq!(augmented.train.len(), split.train.len() + 6);
+    assert_eq!(
+        augmented
+            .train
+            .iter()
+            .filter(|id| id.starts_with("1/"))
+            .count(),
+        6
+    );
+    let error = Split::new(&both, &train_only(SplitBy::Episode, vec![2]))
+        .unwrap_err()
+        .to_string();
+    assert!(error.contains("split.train_only_roots: root 2"), "{error}");
+    // By user, user 1 has episodes in both kinds of root: refused, not silently tested on.
+    let error = Split::new(&both, &train_only(SplitBy::User, vec![1]))
+        .unwrap_err()
+        .to_string();
+    assert!(error.contains("train-only"), "{error}");
     // One user cannot be split three ways by user.
     let one_user = fabricated(
         "split-one-user",

@@ -415,3 +415,115 @@ fn an_early_stopped_run_is_done_and_a_run_short_of_its_epochs_is_not() {
     assert!(!already_done(&mut full, &longer));
     assert!(!full.finished, "marked unfinished so the loop continues");
 }
+
+#[test]
+fn experiment_augment_adds_train_only_synthetic_pairs_and_tests_on_the_target() {
+    let dir = common::temp_dir("augment");
+    let s = setup(&dir);
+    let synthetic = dataset::fabricate(
+        &dir.join("synthetic"),
+        &Spec {
+            episodes: 6,
+            frames: 16,
+            human: true,
+            users: vec![3],
+        },
+    );
+    let out = dir.join("augment");
+    let output = alignsim(
+        &["experiment", "augment", "--seeds", "1", "--epochs", "2"],
+        &[
+            ("--target", &s.data),
+            ("--synthetic", &synthetic),
+            ("--out", &out),
+            ("--config", &s.config),
+            ("--robot-config", &dir.join("frames.toml")),
+            ("--backbone-weights", &s.weights),
+        ],
+    );
+    common::assert_success(&output);
+    let table: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("augment.json")).unwrap()).unwrap();
+    assert_eq!(
+        table["columns"],
+        serde_json::json!(["target only", "target + synthetic"])
+    );
+    let runs = table["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2);
+    let json = |p: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+    // Each variant trained its own frames run; the synthetic root (1) is train-only there and
+    // in the joint run, and both variants test on the same target pair.
+    let target_split = json(&out.join("seed-0-target/split.json"));
+    let augmented_split = json(&out.join("seed-0-augmented/split.json"));
+    assert_eq!(target_split["test"], augmented_split["test"]);
+    assert_eq!(
+        augmented_split["config"]["train_only_roots"],
+        serde_json::json!([1])
+    );
+    let synthetic_ids = |split: &serde_json::Value, part: &str| {
+        split[part]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|id| id.as_str().unwrap().starts_with("1/"))
+            .count()
+    };
+    assert_eq!(
+        synthetic_ids(&augmented_split, "train"),
+        12,
+        "6 pairs, both embodiments"
+    );
+    assert_eq!(synthetic_ids(&augmented_split, "val"), 0);
+    assert_eq!(synthetic_ids(&augmented_split, "test"), 0);
+    let frames_split = json(&out.join("frames-augmented/split.json"));
+    assert_eq!(
+        synthetic_ids(&frames_split, "train"),
+        6,
+        "robot episodes only"
+    );
+    let rc = json(&out.join("seed-0-augmented/config.json"));
+    assert_eq!(
+        Path::new(
+            rc["joint"]["config"]["robot"]["frames_run"]
+                .as_str()
+                .unwrap()
+        ),
+        out.join("frames-augmented")
+    );
+    let pairs =
+        |run: &str| json(&out.join(run).join("config.json"))["joint"]["train_pairs"].clone();
+    assert_eq!(pairs("seed-0-target"), 7);
+    assert_eq!(pairs("seed-0-augmented"), 13);
+    for run in runs {
+        assert_eq!(run["evaluation"]["pairs"], 1, "{}", run["column"]);
+    }
+    let md = std::fs::read_to_string(out.join("augment.md")).unwrap();
+    for expected in [
+        "| metric | target only | target + synthetic |",
+        "domain-shifted scene",
+        "train-only",
+        "target + synthetic: 13 train pairs",
+    ] {
+        assert!(md.contains(expected), "{expected}: {md}");
+    }
+    assert!(out.join("augment_per_class.png").exists());
+    // The frames run must come from the experiment itself.
+    let output = alignsim(
+        &["experiment", "augment", "--seeds", "1"],
+        &[
+            ("--target", &s.data),
+            ("--synthetic", &synthetic),
+            ("--out", &dir.join("refused")),
+            ("--frames-run", &s.frames),
+        ],
+    );
+    assert!(!output.status.success());
+    assert!(
+        String::from_utf8_lossy(&output.stderr).contains("leave robot.frames_run"),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -106,16 +106,12 @@ struct Summary {
 /// few test pairs, and the joint runs' test pairs are never seen by the robot frames run.
 const SPLIT: &str = "[split]\ntrain_fraction = 0.6\nval_fraction = 0.2\ntest_fraction = 0.2\n";
 
-fn robot_toml(args: &QuickstartArgs) -> String {
-    format!(
-        "# alignsim quickstart: the robot branch's per-frame model, the temporal variant \
-         (occupied voxels now and 0.5 s earlier).\n{SPLIT}\
-         [inputs]\ntokens = \"sparse\"\ninput = {{ kind = \"motion\", frames_back = 5 }}\n\
-         [train]\nseed = {}\nepochs = {}\nbatch_size = 10\nsamples_per_epoch = {}\n\
-         val_samples = 400\nplateau_patience = 3\nearly_stopping_patience = 10\n\
-         optimizer = {{ lr = 0.001 }}\n",
-        args.seed, args.robot_epochs, args.robot_samples
-    )
+/// The robot frames run's configuration: the shared per-frame recipe on the quickstart's split.
+fn robot_config(args: &QuickstartArgs) -> anyhow::Result<RobotConfig> {
+    let mut config = RobotConfig::motion_recipe(args.seed, args.robot_epochs, args.robot_samples);
+    let split: toml::Table = toml::from_str(SPLIT)?;
+    config.split = split["split"].clone().try_into()?;
+    Ok(config)
 }
 
 /// How the joint runs get their human branch.
@@ -226,8 +222,15 @@ pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
         "2/5 robot per-frame model: {}",
         frames_run.display()
     ));
-    let robot_config_path = out.join("robot.toml");
-    alignsim::fsio::write_atomic(&robot_config_path, robot_toml(args).as_bytes())?;
+    let robot_config = robot_config(args)?;
+    alignsim::fsio::write_atomic(
+        &out.join("robot.toml"),
+        format!(
+            "# alignsim quickstart: the robot branch's per-frame model (RobotConfig::motion_recipe).\n{}",
+            toml::to_string(&robot_config)?
+        )
+        .as_bytes(),
+    )?;
     let bar = ProgressBar::hidden();
     {
         let mut report = reporter(&bar, terminal);
@@ -235,7 +238,7 @@ pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
             &alignsim::train::robot::RobotRequest {
                 data: vec![data.clone()],
                 out: frames_run.clone(),
-                config: RobotConfig::load(&robot_config_path)?,
+                config: robot_config,
                 resume: true,
                 cache_dir: Some(cache.clone()),
             },

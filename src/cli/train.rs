@@ -57,6 +57,28 @@ enum ExperimentCommand {
     JointVsIndependent(JointVsIndependentArgs),
     /// Both variants trained on one scene, evaluated on its test pairs and on another scene.
     CrossScene(CrossSceneArgs),
+    /// A small target set alone vs target + synthetic (train-only), on the target's test pairs.
+    Augment(AugmentArgs),
+}
+
+#[derive(Args)]
+struct AugmentArgs {
+    /// The small target dataset (paired; repeat for several folders). Its pairs are split.
+    #[arg(long, required = true)]
+    target: Vec<PathBuf>,
+    /// Synthetic paired data added to train only (generate it with `--oversample
+    /// grasping=3,lifting=3` to oversample the scarce phases).
+    #[arg(long, required = true)]
+    synthetic: Vec<PathBuf>,
+    /// The per-frame robot model each variant trains (RobotConfig TOML); default the
+    /// quickstart's recipe (temporal variant, 4 epochs of 5000 draws).
+    #[arg(long)]
+    robot_config: Option<PathBuf>,
+    #[command(flatten)]
+    flags: JointFlags,
+    /// Seeds per variant (seed, seed + 1, ...; default 3).
+    #[arg(long, default_value_t = 3)]
+    seeds: usize,
 }
 
 #[derive(Args)]
@@ -143,6 +165,26 @@ pub fn experiment(args: &ExperimentArgs) -> anyhow::Result<ExitCode> {
             let table = experiment::cross_scene(&request, &mut report)?;
             drop(report);
             print_table(&table, &flags.out.join("cross_scene.md"));
+        }
+        ExperimentCommand::Augment(a) => {
+            let flags = &a.flags;
+            let config = joint_config(flags)?;
+            let robot = match &a.robot_config {
+                Some(path) => RobotConfig::load(path)?,
+                None => RobotConfig::motion_recipe(config.train.seed, 4, 5000),
+            };
+            let request = experiment::Augment {
+                target: a.target.clone(),
+                synthetic: a.synthetic.clone(),
+                out: flags.out.clone(),
+                config,
+                robot,
+                seeds: a.seeds,
+                cache_dir: flags.cache.clone(),
+            };
+            let table = experiment::augment(&request, &mut report)?;
+            drop(report);
+            print_table(&table, &flags.out.join("augment.md"));
         }
     }
     Ok(ExitCode::SUCCESS)

@@ -45,6 +45,11 @@ pub struct SplitConfig {
     pub train_fraction: f64,
     pub val_fraction: f64,
     pub test_fraction: f64,
+    /// Data roots (positions in the `--data` list, from 0) whose episodes all go to train:
+    /// augmentation data that must never be validated or tested on. The fractions split the
+    /// other roots' groups, exactly as they would without these roots. Default none.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub train_only_roots: Vec<usize>,
 }
 
 impl Default for SplitConfig {
@@ -55,6 +60,7 @@ impl Default for SplitConfig {
             train_fraction: 0.7,
             val_fraction: 0.2,
             test_fraction: 0.1,
+            train_only_roots: Vec::new(),
         }
     }
 }
@@ -93,12 +99,33 @@ impl Split {
                 "split fractions {fractions:?}: expected values in [0, 1] summing to 1"
             )));
         }
+        if let Some(&r) = config
+            .train_only_roots
+            .iter()
+            .find(|&&r| r >= index.roots.len())
+        {
+            return Err(DataError::Invalid(format!(
+                "split.train_only_roots: root {r} does not exist ({} data folder(s), counted from 0)",
+                index.roots.len()
+            )));
+        }
+        let train_only = |e: usize| config.train_only_roots.contains(&index.episodes[e].root);
         let mut groups: BTreeMap<String, Vec<usize>> = BTreeMap::new();
+        let mut forced: BTreeMap<String, Vec<usize>> = BTreeMap::new();
         for e in 0..index.episodes.len() {
-            groups
-                .entry(group_key(index, e, config.split_by))
-                .or_default()
-                .push(e);
+            let key = group_key(index, e, config.split_by);
+            if train_only(e) {
+                forced.entry(key).or_default().push(e);
+            } else {
+                groups.entry(key).or_default().push(e);
+            }
+        }
+        if let Some(key) = forced.keys().find(|k| groups.contains_key(*k)) {
+            return Err(DataError::Invalid(format!(
+                "split by {:?}: group {key} has episodes in train-only and in other roots; split \
+                 by episode, or keep that group in one kind of root",
+                config.split_by
+            )));
         }
         let mut keys: Vec<String> = groups.keys().cloned().collect();
         let n = keys.len();
@@ -129,12 +156,19 @@ impl Split {
             out.sort();
             out
         };
+        let mut train = ids(&keys[n_test + n_val..]);
+        train.extend(
+            forced
+                .values()
+                .flat_map(|g| g.iter().map(|&e| index.episodes[e].id())),
+        );
+        train.sort();
         Ok(Split {
             config: config.clone(),
             roots: index.roots.clone(),
             test: ids(&keys[..n_test]),
             val: ids(&keys[n_test..n_test + n_val]),
-            train: ids(&keys[n_test + n_val..]),
+            train,
         })
     }
 

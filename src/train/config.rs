@@ -181,6 +181,26 @@ impl RobotConfig {
         Ok(config)
     }
 
+    /// The per-frame recipe the quickstart and the augment experiment train for the robot
+    /// branch's frozen features on a 2-core machine: the temporal variant (sparse occupied
+    /// voxels now and 0.5 s earlier), batch 10, lr 1e-3, `samples_per_epoch` uniform draws
+    /// per epoch, 400 val frames, plateau after 3 and early stopping after 10 epochs.
+    pub fn motion_recipe(seed: u64, epochs: usize, samples_per_epoch: usize) -> RobotConfig {
+        let mut config = RobotConfig::default();
+        config.inputs.tokens = crate::data::Tokens::Sparse;
+        config.inputs.input = crate::data::RobotInput::Motion { frames_back: 5 };
+        let t = &mut config.train;
+        t.seed = seed;
+        t.epochs = epochs;
+        t.batch_size = 10;
+        t.samples_per_epoch = Some(samples_per_epoch);
+        t.val_samples = Some(400);
+        t.plateau_patience = 3;
+        t.early_stopping_patience = 10;
+        t.optimizer.lr = 1e-3;
+        config
+    }
+
     /// Checks every field; the model's channel count follows the input kind.
     pub fn validate(&mut self) -> Result<(), TrainError> {
         self.model.channels = self.inputs.input.channels();

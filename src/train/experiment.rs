@@ -8,15 +8,18 @@
 //!
 //! `cross-scene`: the same two variants trained on one scene, evaluated on its held-out test
 //! pairs and on every pair of another scene the runs never saw.
+//!
+//! `augment`: a small target set alone vs the target plus train-only synthetic data, each
+//! variant with its own per-frame robot model and heads, on the target's held-out pairs.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use super::TrainError;
 use super::joint::{JointConfig, JointEvaluation, JointRequest, evaluate_joint, train_joint};
 use super::robot::Progress;
+use super::{RobotConfig, TrainError};
 use crate::data::SplitName;
 use crate::eval::plots;
 use crate::phase::Phase;
@@ -390,4 +393,217 @@ fn write_table(
     }
     plots::class_bars(&series, &out.join(plot), plot_title)?;
     Ok(())
+}
+
+/// An augment request: a small target set alone vs the target plus synthetic data.
+pub struct Augment {
+    pub target: Vec<PathBuf>,
+    pub synthetic: Vec<PathBuf>,
+    pub out: PathBuf,
+    /// The heads' configuration (its `robot.frames_run` and init runs must be unset: each
+    /// variant trains its own per-frame robot model on its own data).
+    pub config: JointConfig,
+    /// The per-frame robot model each variant trains (`out/frames-VARIANT`).
+    pub robot: RobotConfig,
+    pub seeds: usize,
+    pub cache_dir: Option<PathBuf>,
+}
+
+/// The augment columns.
+const AUGMENT_COLUMNS: [&str; 2] = ["target only", "target + synthetic"];
+
+/// What the augment table says about its data: the target's scenes and the synthetic set's
+/// generator oversampling, from the manifests.
+fn manifest_scenes(roots: &[PathBuf]) -> (Vec<String>, Vec<String>) {
+    let mut scenes = Vec::new();
+    let mut oversample = Vec::new();
+    for root in roots {
+        let path = root.join(crate::episode::layout::MANIFEST_FILE);
+        let job = std::fs::read_to_string(&path)
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .map(|m| m["job"].clone());
+        match job {
+            Some(job) => {
+                scenes.push(format!(
+                    "`{}` (scene {})",
+                    root.display(),
+                    job["scene_name"].as_str().unwrap_or("?")
+                ));
+                let factors: Vec<String> = job["oversample"]
+                    .as_object()
+                    .map(|o| o.iter().map(|(k, v)| format!("{k} x{v}")).collect())
+                    .unwrap_or_default();
+                oversample.push(if factors.is_empty() {
+                    "none".to_string()
+                } else {
+                    factors.join(", ")
+                });
+            }
+            None => {
+                scenes.push(format!("`{}` (no alignsim manifest)", root.display()));
+                oversample.push("unknown".into());
+            }
+        }
+    }
+    (scenes, oversample)
+}
+
+/// Trains, per variant, a per-frame robot model on that variant's data, then joint runs over
+/// the seeds; evaluates every run on the target's held-out test pairs (the same pairs for both
+/// variants: the synthetic roots are train-only) and writes `out/augment.{json,md}` and
+/// `out/augment_per_class.png`.
+pub fn augment(
+    request: &Augment,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<ExperimentTable, TrainError> {
+    if request.seeds == 0 {
+        return Err(TrainError::Config("--seeds must be at least 1".into()));
+    }
+    if request.target.is_empty() || request.synthetic.is_empty() {
+        return Err(TrainError::Config(
+            "augment needs --target and --synthetic data".into(),
+        ));
+    }
+    let c = &request.config;
+    if c.robot.frames_run.is_some() || c.init_robot.is_some() || c.init_human.is_some() {
+        return Err(TrainError::Config(
+            "augment trains each variant's robot frames run and heads on that variant's own \
+             data: leave robot.frames_run, init_human and init_robot unset"
+                .into(),
+        ));
+    }
+    let mut runs = Vec::new();
+    let mut notes = Vec::new();
+    let mut test_sets = Vec::new();
+    for (k, column) in AUGMENT_COLUMNS.iter().enumerate() {
+        let slug = if k == 0 { "target" } else { "augmented" };
+        let mut data = request.target.clone();
+        let mut split = c.split.clone();
+        if k == 1 {
+            data.extend(request.synthetic.iter().cloned());
+            split.train_only_roots = (request.target.len()..data.len()).collect();
+        }
+        let frames_run = request.out.join(format!("frames-{slug}"));
+        progress(Progress::Info(format!(
+            "{column}: per-frame robot model {}",
+            frames_run.display()
+        )));
+        let mut robot = request.robot.clone();
+        robot.split = split.clone();
+        super::train_robot(
+            &super::robot::RobotRequest {
+                data: data.clone(),
+                out: frames_run.clone(),
+                config: robot,
+                resume: true,
+                cache_dir: request.cache_dir.clone(),
+            },
+            progress,
+        )?;
+        for s in 0..request.seeds as u64 {
+            let seed = c.train.seed + s;
+            let mut config = c.clone();
+            config.train.seed = seed;
+            config.split = split.clone();
+            config.robot.frames_run = Some(frames_run.clone());
+            let run = request.out.join(format!("seed-{seed}-{slug}"));
+            progress(Progress::Info(format!(
+                "{column}, seed {seed}: {}",
+                run.display()
+            )));
+            train_joint(
+                &JointRequest {
+                    data: data.clone(),
+                    out: run.clone(),
+                    config,
+                    resume: true,
+                    cache_dir: request.cache_dir.clone(),
+                },
+                progress,
+            )?;
+            let result = evaluate_joint(
+                &run,
+                &data,
+                Some(SplitName::Test),
+                request.cache_dir.as_deref(),
+                progress,
+            )?;
+            let rc: super::RunConfig = super::run::read_json(&run, super::run::CONFIG_FILE)?;
+            if s == 0
+                && let Some(j) = &rc.joint
+            {
+                let count = |counts: &[usize], p: Phase| counts[p.index()];
+                notes.push(format!(
+                    "{column}: {} train pairs; train frames grasping / lifting: human {} / {}, \
+                     robot {} / {}",
+                    j.train_pairs,
+                    count(&j.human_class_counts, Phase::Grasping),
+                    count(&j.human_class_counts, Phase::Lifting),
+                    count(&j.robot_class_counts, Phase::Grasping),
+                    count(&j.robot_class_counts, Phase::Lifting),
+                ));
+                let mut keys: Vec<String> = result.traces.iter().map(|t| t.key.clone()).collect();
+                keys.sort();
+                test_sets.push(keys);
+            }
+            runs.push(ExperimentRun {
+                variant: column.to_string(),
+                seed,
+                run,
+                column: column.to_string(),
+                evaluation: result.evaluation,
+            });
+        }
+    }
+    if test_sets.len() == 2 && test_sets[0] != test_sets[1] {
+        return Err(TrainError::Config(format!(
+            "the two variants' test pairs differ ({} vs {}): the synthetic roots must be \
+             train-only and the target listed first",
+            test_sets[0].len(),
+            test_sets[1].len()
+        )));
+    }
+    let columns: Vec<String> = AUGMENT_COLUMNS.iter().map(|c| c.to_string()).collect();
+    let (target_scenes, _) = manifest_scenes(&request.target);
+    let (synthetic_scenes, oversample) = manifest_scenes(&request.synthetic);
+    let table = ExperimentTable {
+        experiment: "augment".into(),
+        seeds: request.seeds,
+        lambda: c.lambda,
+        test_pairs: runs.first().map_or(0, |r| r.evaluation.pairs),
+        metrics: tabulate(&runs, &columns),
+        columns,
+        runs,
+    };
+    let mut intro = format!(
+        "# Augment: a small target set alone vs target + synthetic\n\nTarget: {}. Until real \
+         RH20T frames are read, the target is itself synthetic: a domain-shifted scene (other \
+         objects, colours, distractors), standing in for the real data. Synthetic: {} \
+         (generator oversampling: {}), train-only: never validated or tested on. Both variants \
+         are evaluated on the same {} held-out target test pairs; each trains its own per-frame \
+         robot model and both heads (lambda {}) on its own data. {} seed(s); mean ± standard \
+         deviation over seeds.\n\n",
+        target_scenes.join(", "),
+        synthetic_scenes.join(", "),
+        oversample.join("; "),
+        table.test_pairs,
+        table.lambda,
+        table.seeds
+    );
+    for note in &notes {
+        intro.push_str(&format!("- {note}\n"));
+    }
+    write_table(
+        &table,
+        &request.out,
+        "augment",
+        &intro,
+        &format!(
+            "Per-class accuracy on the target's test pairs, mean over {} seed(s): target only \
+             vs target + synthetic",
+            table.seeds
+        ),
+    )?;
+    Ok(table)
 }

@@ -86,6 +86,28 @@ pub struct ExperimentTable {
     pub runs: Vec<ExperimentRun>,
 }
 
+impl ExperimentTable {
+    /// The table of `runs` over `columns` (each column's metrics as mean and spread).
+    fn new(
+        experiment: &str,
+        seeds: usize,
+        lambda: f64,
+        columns: &[&str],
+        runs: Vec<ExperimentRun>,
+    ) -> ExperimentTable {
+        let columns: Vec<String> = columns.iter().map(|c| c.to_string()).collect();
+        ExperimentTable {
+            experiment: experiment.into(),
+            seeds,
+            lambda,
+            test_pairs: runs.first().map_or(0, |r| r.evaluation.pairs),
+            metrics: tabulate(&runs, &columns),
+            columns,
+            runs,
+        }
+    }
+}
+
 const VARIANTS: [&str; 2] = ["independent", "joint"];
 
 /// One metric of an evaluation (NaN where it does not apply).
@@ -235,16 +257,13 @@ pub fn joint_vs_independent(
             evaluation,
         });
     }
-    let columns: Vec<String> = VARIANTS.iter().map(|v| v.to_string()).collect();
-    let table = ExperimentTable {
-        experiment: "joint-vs-independent".into(),
-        seeds: request.seeds,
-        lambda: request.config.lambda,
-        test_pairs: runs.first().map_or(0, |r| r.evaluation.pairs),
-        metrics: tabulate(&runs, &columns),
-        columns,
+    let table = ExperimentTable::new(
+        "joint-vs-independent",
+        request.seeds,
+        request.config.lambda,
+        &VARIANTS,
         runs,
-    };
+    );
     write_table(
         &table,
         &request.out,
@@ -299,7 +318,6 @@ pub fn cross_scene(
             });
         }
     }
-    let columns: Vec<String> = CROSS_COLUMNS.iter().map(|c| c.to_string()).collect();
     let other_pairs = runs.get(1).map_or(0, |r| r.evaluation.pairs);
     let names = |d: &[PathBuf]| {
         d.iter()
@@ -307,15 +325,13 @@ pub fn cross_scene(
             .collect::<Vec<_>>()
             .join(", ")
     };
-    let table = ExperimentTable {
-        experiment: "cross-scene".into(),
-        seeds: train.seeds,
-        lambda: train.config.lambda,
-        test_pairs: runs.first().map_or(0, |r| r.evaluation.pairs),
-        metrics: tabulate(&runs, &columns),
-        columns,
+    let table = ExperimentTable::new(
+        "cross-scene",
+        train.seeds,
+        train.config.lambda,
+        &CROSS_COLUMNS,
         runs,
-    };
+    );
     write_table(
         &table,
         &train.out,
@@ -564,18 +580,9 @@ pub fn augment(
             test_sets[1].len()
         )));
     }
-    let columns: Vec<String> = AUGMENT_COLUMNS.iter().map(|c| c.to_string()).collect();
     let (target_scenes, _) = manifest_scenes(&request.target);
     let (synthetic_scenes, oversample) = manifest_scenes(&request.synthetic);
-    let table = ExperimentTable {
-        experiment: "augment".into(),
-        seeds: request.seeds,
-        lambda: c.lambda,
-        test_pairs: runs.first().map_or(0, |r| r.evaluation.pairs),
-        metrics: tabulate(&runs, &columns),
-        columns,
-        runs,
-    };
+    let table = ExperimentTable::new("augment", request.seeds, c.lambda, &AUGMENT_COLUMNS, runs);
     let mut intro = format!(
         "# Augment: a small target set alone vs target + synthetic\n\nTarget: {}. Until real \
          RH20T frames are read, the target is itself synthetic: a domain-shifted scene (other \

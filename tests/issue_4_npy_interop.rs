@@ -1,5 +1,6 @@
 //! Issue 4: our pickle/npy codec and NumPy read each other's files. Skipped, with a printed
-//! reason, only when no python3 with numpy exists (tools/setup.sh installs python3-numpy).
+//! reason, only when no python3 with numpy exists (tools/setup.sh installs python3-numpy);
+//! under CI=true that is a failure.
 
 mod common;
 
@@ -21,7 +22,9 @@ pub fn numpy_python() -> Option<String> {
             return Some(candidate.to_string());
         }
     }
-    println!("skipped: no python3 with numpy (run tools/setup.sh)");
+    let reason = "no python3 with numpy (run tools/setup.sh)";
+    assert!(std::env::var("CI").as_deref() != Ok("true"), "{reason}");
+    println!("skipped: {reason}");
     None
 }
 
@@ -215,5 +218,90 @@ np.save({dir:?} + "/plain.npy", np.arange(10, dtype=np.float64).reshape(2, 5))
     let plain = plain.as_array().unwrap();
     assert_eq!(plain.shape, vec![2, 5]);
     assert_eq!(plain.data, ArrayData::F64((0..10).map(f64::from).collect()));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Issue 10: every numeric dtype NumPy writes, both byte orders, as plain arrays and inside an
+/// object pickle, reads back with the same values (narrow integers widened losslessly).
+#[test]
+fn every_numeric_dtype_numpy_writes_reads_back() {
+    let Some(py) = numpy_python() else { return };
+    let dir = temp_dir("npy-dtypes");
+    std::fs::create_dir_all(&dir).unwrap();
+    let kinds = [
+        "i1", "i2", "i4", "i8", "u1", "u2", "u4", "u8", "f2", "f4", "f8", "b1",
+    ];
+    python(
+        &py,
+        &format!(
+            r#"
+import numpy as np
+values = [0, 1, 5, 100, 3, 0, 7, 1]
+signed = [-3, 0, 5, 100, -128 // 2, 2, 7, -1]
+d = {{}}
+for kind in {kinds:?}:
+    for order in "<>":
+        dtype = np.dtype(("?" if kind == "b1" else order + kind))
+        v = signed if kind[0] in "if" else values
+        a = np.array(v).astype(dtype).reshape(2, 4)
+        np.save("{dir}/" + kind + ("le" if order == "<" else "be") + ".npy", a)
+        d[kind + order] = a
+np.save("{dir}/all.npy", np.array(d, dtype=object))
+"#,
+            dir = dir.display()
+        ),
+    );
+    let expected = |kind: &str| -> Vec<f64> {
+        let v: Vec<f64> = if kind.starts_with('i') || kind.starts_with('f') {
+            vec![-3.0, 0.0, 5.0, 100.0, -64.0, 2.0, 7.0, -1.0]
+        } else {
+            vec![0.0, 1.0, 5.0, 100.0, 3.0, 0.0, 7.0, 1.0]
+        };
+        if kind == "b1" {
+            v.iter().map(|&x| f64::from(u8::from(x != 0.0))).collect()
+        } else {
+            v
+        }
+    };
+    let numbers = |data: &ArrayData| -> Vec<f64> {
+        match data {
+            ArrayData::F64(v) => v.clone(),
+            ArrayData::F32(v) => v.iter().map(|&x| f64::from(x)).collect(),
+            ArrayData::I64(v) => v.iter().map(|&x| x as f64).collect(),
+            ArrayData::I32(v) => v.iter().map(|&x| f64::from(x)).collect(),
+            ArrayData::U16(v) => v.iter().map(|&x| f64::from(x)).collect(),
+            ArrayData::U8(v) => v.iter().map(|&x| f64::from(x)).collect(),
+            ArrayData::Bool(v) => v.iter().map(|&x| f64::from(u8::from(x))).collect(),
+            ArrayData::Object(_) => panic!("object data"),
+        }
+    };
+    let all = npy::read(&std::fs::read(dir.join("all.npy")).unwrap()).unwrap();
+    for kind in kinds {
+        for (order, suffix) in [("<", "le"), (">", "be")] {
+            let file = npy::read(&std::fs::read(dir.join(format!("{kind}{suffix}.npy"))).unwrap())
+                .unwrap_or_else(|e| panic!("{kind}{suffix}: {e}"));
+            let a = file.as_array().unwrap();
+            assert_eq!(a.shape, vec![2, 4], "{kind}{suffix}");
+            assert_eq!(numbers(&a.data), expected(kind), "{kind}{suffix}");
+            let pickled = all
+                .get(&format!("{kind}{order}"))
+                .unwrap_or_else(|| panic!("{kind}{order} in the pickle"))
+                .as_array()
+                .unwrap();
+            assert_eq!(pickled, a, "{kind}{order}: pickle and plain file agree");
+        }
+    }
+    // A u8 value beyond i64::MAX cannot widen: an error naming it, not a wrapped number.
+    python(
+        &py,
+        &format!(
+            "import numpy as np; np.save('{}/huge.npy', np.array([2**63], dtype=np.uint64))",
+            dir.display()
+        ),
+    );
+    let error = npy::read(&std::fs::read(dir.join("huge.npy")).unwrap())
+        .unwrap_err()
+        .to_string();
+    assert!(error.contains("exceeds i64::MAX"), "{error}");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -267,40 +267,73 @@ fn parse_header(text: &str) -> Result<Header, NpyError> {
     })
 }
 
-/// Decodes raw little-endian (or single-byte) array data of NumPy type `descr`.
+/// The element count of `shape`, or an error when the product overflows.
+pub(crate) fn element_count(shape: &[usize]) -> Result<usize, String> {
+    shape.iter().try_fold(1usize, |n, &d| {
+        n.checked_mul(d)
+            .ok_or_else(|| format!("shape {shape:?} has more elements than memory can address"))
+    })
+}
+
+/// Decodes raw array data of NumPy type `descr`: every numeric dtype NumPy writes (booleans,
+/// signed and unsigned integers of 1-8 bytes, half, single and double floats), little or big
+/// endian. Narrow integers widen losslessly (i1, i2 to i32; u4 to i64); u8 values above
+/// i64::MAX are an error; f2 widens to f32.
 pub(crate) fn decode_raw(descr: &str, bytes: &[u8], count: usize) -> Result<ArrayData, String> {
+    let (order, kind) = match descr.as_bytes().first() {
+        Some(b'<' | b'>' | b'|' | b'=') => (descr.as_bytes()[0], &descr[1..]),
+        _ => (b'<', descr),
+    };
+    let big = order == b'>';
     let need = |size: usize| {
-        if bytes.len() < size * count {
+        let total = size
+            .checked_mul(count)
+            .ok_or_else(|| format!("{descr}: {count} elements overflow the byte count"))?;
+        if bytes.len() < total {
             Err(format!(
-                "{descr} data has {} bytes, {} elements need {}",
-                bytes.len(),
-                count,
-                size * count
+                "{descr} data has {} bytes, {count} elements need {total}",
+                bytes.len()
             ))
         } else {
-            Ok(&bytes[..size * count])
+            Ok(&bytes[..total])
         }
     };
     macro_rules! numbers {
-        ($t:ty, $variant:ident, $size:expr, $from:ident) => {
-            ArrayData::$variant(
-                need($size)?
-                    .chunks_exact($size)
-                    .map(|c| <$t>::$from(c.try_into().expect("chunk size")))
-                    .collect(),
-            )
+        ($t:ty, $size:expr) => {
+            need($size)?.chunks_exact($size).map(|c| {
+                let c: [u8; $size] = c.try_into().expect("chunk size");
+                if big {
+                    <$t>::from_be_bytes(c)
+                } else {
+                    <$t>::from_le_bytes(c)
+                }
+            })
         };
     }
-    Ok(match descr {
-        "<f8" | "f8" => numbers!(f64, F64, 8, from_le_bytes),
-        ">f8" => numbers!(f64, F64, 8, from_be_bytes),
-        "<f4" | "f4" => numbers!(f32, F32, 4, from_le_bytes),
-        "<i8" | "i8" => numbers!(i64, I64, 8, from_le_bytes),
-        "<i4" | "i4" => numbers!(i32, I32, 4, from_le_bytes),
-        "<u2" | "u2" => numbers!(u16, U16, 2, from_le_bytes),
-        "|u1" | "u1" => ArrayData::U8(need(1)?.to_vec()),
-        "|b1" | "b1" | "?" => ArrayData::Bool(need(1)?.iter().map(|&b| b != 0).collect()),
-        other => return Err(format!("unsupported dtype {other}")),
+    Ok(match kind {
+        "f8" => ArrayData::F64(numbers!(f64, 8).collect()),
+        "f4" => ArrayData::F32(numbers!(f32, 4).collect()),
+        "f2" => ArrayData::F32(
+            numbers!(u16, 2)
+                .map(|b| half::f16::from_bits(b).to_f32())
+                .collect(),
+        ),
+        "i8" => ArrayData::I64(numbers!(i64, 8).collect()),
+        "i4" => ArrayData::I32(numbers!(i32, 4).collect()),
+        "i2" => ArrayData::I32(numbers!(i16, 2).map(i32::from).collect()),
+        "i1" => ArrayData::I32(need(1)?.iter().map(|&b| i32::from(b as i8)).collect()),
+        "u8" => ArrayData::I64(
+            numbers!(u64, 8)
+                .map(|v| {
+                    i64::try_from(v).map_err(|_| format!("{descr} value {v} exceeds i64::MAX"))
+                })
+                .collect::<Result<_, _>>()?,
+        ),
+        "u4" => ArrayData::I64(numbers!(u32, 4).map(i64::from).collect()),
+        "u2" => ArrayData::U16(numbers!(u16, 2).collect()),
+        "u1" => ArrayData::U8(need(1)?.to_vec()),
+        "b1" | "?" => ArrayData::Bool(need(1)?.iter().map(|&b| b != 0).collect()),
+        _ => return Err(format!("unsupported dtype {descr}")),
     })
 }
 
@@ -311,7 +344,10 @@ pub fn read(bytes: &[u8]) -> Result<Value, NpyError> {
         return Err(NpyError::Format("missing the \\x93NUMPY magic".into()));
     }
     let (header_len, start) = match bytes[6] {
-        1 => (usize::from(u16::from_le_bytes([bytes[8], bytes[9]])), 10),
+        1 => (
+            usize::from(u16::from_le_bytes([bytes[8], bytes[9]])),
+            10usize,
+        ),
         2 | 3 if bytes.len() >= 12 => (
             u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
             12,
@@ -322,7 +358,7 @@ pub fn read(bytes: &[u8]) -> Result<Value, NpyError> {
             )));
         }
     };
-    let end = start + header_len;
+    let end = start.saturating_add(header_len);
     if bytes.len() < end {
         return Err(NpyError::Format("truncated header".into()));
     }
@@ -335,7 +371,7 @@ pub fn read(bytes: &[u8]) -> Result<Value, NpyError> {
             Value::Array(Array {
                 data: ArrayData::Object(mut items),
                 shape,
-            }) if shape.iter().product::<usize>() == 1 && items.len() == 1 => items.remove(0),
+            }) if element_count(&shape) == Ok(1) && items.len() == 1 => items.remove(0),
             other => other,
         });
     }
@@ -344,7 +380,7 @@ pub fn read(bytes: &[u8]) -> Result<Value, NpyError> {
             "Fortran-ordered arrays are not supported".into(),
         ));
     }
-    let count = header.shape.iter().product();
+    let count = element_count(&header.shape).map_err(NpyError::Format)?;
     let data = decode_raw(&header.descr, payload, count).map_err(NpyError::Format)?;
     Ok(Value::Array(Array {
         shape: header.shape,

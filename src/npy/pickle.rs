@@ -276,6 +276,47 @@ struct Reader<'a> {
     /// Ids for objects that BUILD completes later; memo entries of them are completed too, as
     /// Python's memo holds references.
     next_id: usize,
+    /// Memo keys holding each not-yet-built object id (so BUILD touches only those).
+    unbuilt: std::collections::HashMap<usize, Vec<usize>>,
+    /// Bytes the reader may still materialise by copying memo entries or the stack top: a
+    /// limit proportional to the input, so a small file cannot expand exponentially.
+    budget: usize,
+}
+
+/// Bytes a reader may materialise per input byte, on top of [`BUDGET_BASE`].
+const BUDGET_PER_BYTE: usize = 64;
+/// Bytes a reader may always materialise.
+const BUDGET_BASE: usize = 16 << 20;
+
+/// Approximate heap bytes of a value (what copying it costs).
+fn approx_bytes(value: &Value) -> usize {
+    const NODE: usize = 32;
+    NODE + match value {
+        Value::Str(s) => s.len(),
+        Value::Bytes(b) => b.len(),
+        Value::List(items) | Value::Tuple(items) => items.iter().map(approx_bytes).sum(),
+        Value::Dict(entries) => entries
+            .iter()
+            .map(|(k, v)| approx_bytes(k) + approx_bytes(v))
+            .sum(),
+        Value::Array(a) => {
+            8 * a.shape.len()
+                + match &a.data {
+                    ArrayData::Object(items) => items.iter().map(approx_bytes).sum(),
+                    other => other.len() * 8,
+                }
+        }
+        _ => 0,
+    }
+}
+
+fn item_bytes(item: &Item) -> usize {
+    match item {
+        Item::Value(v) => approx_bytes(v),
+        Item::Global(m, n) => 32 + m.len() + n.len(),
+        Item::Dtype(d, _) => 32 + d.len(),
+        Item::Mark | Item::EmptyArray(_) => 32,
+    }
 }
 
 fn is_numpy_multiarray(module: &str) -> bool {
@@ -309,7 +350,7 @@ impl<'a> Reader<'a> {
     }
 
     fn take(&mut self, n: usize) -> Result<&'a [u8], NpyError> {
-        if self.pos + n > self.data.len() {
+        if n > self.data.len() - self.pos {
             return Err(self.error(format!("truncated: {n} more bytes expected")));
         }
         let bytes = &self.data[self.pos..self.pos + n];
@@ -345,6 +386,36 @@ impl<'a> Reader<'a> {
 
     fn push(&mut self, value: Value) {
         self.stack.push(Item::Value(value));
+    }
+
+    /// A copy of `item` (a memo entry or the stack top), paid from the budget.
+    fn copy(&mut self, item: &Item) -> Result<Item, NpyError> {
+        let cost = item_bytes(item);
+        if cost > self.budget {
+            return Err(self.error(format!(
+                "copying a memoised object of ~{cost} bytes exceeds the memory limit for a \
+                 {}-byte pickle",
+                self.data.len()
+            )));
+        }
+        self.budget -= cost;
+        Ok(item.clone())
+    }
+
+    /// A shape from a pickled list: non-negative entries whose product fits in memory.
+    fn shape(&self, value: &Value) -> Result<(Vec<usize>, usize), NpyError> {
+        let shape: Vec<usize> = value
+            .as_list()
+            .ok_or_else(|| self.error("ndarray shape is not a tuple"))?
+            .iter()
+            .map(|d| match d.as_i64() {
+                Some(n) if n >= 0 => usize::try_from(n).map_err(|_| self.error("shape entry")),
+                Some(n) => Err(self.error(format!("negative dimension {n} in an array shape"))),
+                None => Err(self.error("ndarray shape entry is not an integer")),
+            })
+            .collect::<Result<_, _>>()?;
+        let count = super::element_count(&shape).map_err(|m| self.error(m))?;
+        Ok((shape, count))
     }
 
     fn pop(&mut self) -> Result<Item, NpyError> {
@@ -476,17 +547,12 @@ impl<'a> Reader<'a> {
                 ) else {
                     return Err(self.error("_frombuffer needs (buffer, dtype, shape, order)"));
                 };
-                let shape: Vec<usize> = shape
-                    .iter()
-                    .filter_map(Value::as_i64)
-                    .map(|n| n as usize)
-                    .collect();
+                let (shape, count) = self.shape(&Value::List(shape.to_vec()))?;
                 if matches!(args.get(3), Some(Value::Str(order)) if order == "F") && shape.len() > 1
                 {
                     return Err(self.error("Fortran-ordered arrays are not supported"));
                 }
-                let data =
-                    decode_raw(descr, raw, shape.iter().product()).map_err(|m| self.error(m))?;
+                let data = decode_raw(descr, raw, count).map_err(|m| self.error(m))?;
                 Item::Value(Value::Array(Array { shape, data }))
             }
             // Protocol-2 pickles spell bytes as _codecs.encode(text, 'latin1').
@@ -538,23 +604,13 @@ impl<'a> Reader<'a> {
                         fields.len()
                     )));
                 };
-                let shape: Vec<usize> = shape
-                    .as_list()
-                    .ok_or_else(|| self.error("ndarray shape"))?
-                    .iter()
-                    .map(|d| {
-                        d.as_i64()
-                            .map(|n| n as usize)
-                            .ok_or_else(|| self.error("ndarray shape entry"))
-                    })
-                    .collect::<Result<_, _>>()?;
+                let (shape, count) = self.shape(shape)?;
                 let descr = dtype_descr(dtype)
                     .ok_or_else(|| self.error("ndarray dtype"))?
                     .to_string();
                 if matches!(fortran, Value::Bool(true)) && shape.len() > 1 {
                     return Err(self.error("Fortran-ordered arrays are not supported"));
                 }
-                let count = shape.iter().product();
                 let data = match data {
                     Value::List(items) if descr.ends_with('O') => ArrayData::Object(items.clone()),
                     Value::Bytes(raw) => {
@@ -566,12 +622,28 @@ impl<'a> Reader<'a> {
             }
             other => return Err(self.error(format!("BUILD on {other:?}"))),
         };
-        for entry in self.memo.values_mut() {
-            if matches!(entry, Item::Dtype(_, i) | Item::EmptyArray(i) if Some(*i) == id) {
-                *entry = item.clone();
-            }
+        for key in id
+            .and_then(|id| self.unbuilt.remove(&id))
+            .unwrap_or_default()
+        {
+            self.memo.insert(key, item.clone());
         }
         self.stack.push(item);
+        Ok(())
+    }
+
+    /// Stores the stack top under `key` (a memo entry costs what copying it would).
+    fn memoize(&mut self, key: usize) -> Result<(), NpyError> {
+        let top = self
+            .stack
+            .last()
+            .cloned()
+            .ok_or_else(|| self.error("stack underflow"))?;
+        let top = self.copy(&top)?;
+        if let Item::Dtype(_, id) | Item::EmptyArray(id) = top {
+            self.unbuilt.entry(id).or_default().push(key);
+        }
+        self.memo.insert(key, top);
         Ok(())
     }
 
@@ -604,6 +676,7 @@ impl<'a> Reader<'a> {
                         .last()
                         .cloned()
                         .ok_or_else(|| self.error("stack underflow"))?;
+                    let top = self.copy(&top)?;
                     self.stack.push(top);
                 }
                 NONE => self.push(Value::None),
@@ -770,21 +843,9 @@ impl<'a> Reader<'a> {
                             .parse()
                             .map_err(|_| self.error("bad memo key"))?,
                     };
-                    let top = self
-                        .stack
-                        .last()
-                        .cloned()
-                        .ok_or_else(|| self.error("stack underflow"))?;
-                    self.memo.insert(key, top);
+                    self.memoize(key)?;
                 }
-                MEMOIZE => {
-                    let top = self
-                        .stack
-                        .last()
-                        .cloned()
-                        .ok_or_else(|| self.error("stack underflow"))?;
-                    self.memo.insert(self.memo.len(), top);
-                }
+                MEMOIZE => self.memoize(self.memo.len())?,
                 BINGET | LONG_BINGET | GET => {
                     let key = match op {
                         BINGET => usize::from(self.u8()?),
@@ -794,11 +855,12 @@ impl<'a> Reader<'a> {
                             .parse()
                             .map_err(|_| self.error("bad memo key"))?,
                     };
-                    let item = self
+                    let entry = self
                         .memo
                         .get(&key)
                         .cloned()
                         .ok_or_else(|| self.error(format!("memo {key} missing")))?;
+                    let item = self.copy(&entry)?;
                     self.stack.push(item);
                 }
                 // Any other opcode would build or call something this reader does not model
@@ -829,6 +891,8 @@ pub fn from_pickle(data: &[u8]) -> Result<Value, NpyError> {
         stack: Vec::new(),
         memo: Default::default(),
         next_id: 0,
+        unbuilt: Default::default(),
+        budget: BUDGET_BASE.saturating_add(BUDGET_PER_BYTE.saturating_mul(data.len())),
     }
     .run()
 }

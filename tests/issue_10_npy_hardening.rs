@@ -10,6 +10,7 @@ const STOP: u8 = b'.';
 const MARK: u8 = b'(';
 const EMPTY_LIST: u8 = b']';
 const LIST: u8 = b'l';
+const APPEND: u8 = b'a';
 const BINPUT: u8 = b'q';
 const BINGET: u8 = b'h';
 const BINBYTES8: u8 = 0x8e;
@@ -140,6 +141,24 @@ fn exponential_memo_expansion_is_refused() {
         expected = Value::List(vec![expected.clone(), expected]);
     }
     assert_eq!(npy::from_pickle(&p).unwrap(), expected);
+}
+
+#[test]
+fn deep_nesting_is_refused_before_it_can_overflow_the_stack() {
+    // [[[[...]]]] 200,000 levels deep from 400 kB: dropping it recursively would overflow.
+    let n = 200_000;
+    let mut p = vec![PROTO, 4];
+    p.extend(std::iter::repeat_n(EMPTY_LIST, n));
+    p.extend(std::iter::repeat_n(APPEND, n - 1));
+    p.push(STOP);
+    let error = npy::from_pickle(&p).unwrap_err().to_string();
+    assert!(error.contains("nested deeper than 256"), "{error}");
+    // RH20T's own depth reads fine.
+    let mut p = vec![PROTO, 4];
+    p.extend(std::iter::repeat_n(EMPTY_LIST, 5));
+    p.extend(std::iter::repeat_n(APPEND, 4));
+    p.push(STOP);
+    assert!(npy::from_pickle(&p).is_ok());
 }
 
 /// Approximate heap bytes of a decoded value.

@@ -288,6 +288,29 @@ const BUDGET_PER_BYTE: usize = 64;
 /// Bytes a reader may always materialise.
 const BUDGET_BASE: usize = 16 << 20;
 
+/// Containers may nest this deep (RH20T files nest 3-4 levels); deeper input is refused, so
+/// neither the reader nor dropping its result can exhaust the call stack.
+const MAX_DEPTH: usize = 256;
+
+/// Whether `value` nests deeper than `limit` containers (stops looking at the limit).
+fn deeper_than(value: &Value, limit: usize) -> bool {
+    match value {
+        Value::List(items)
+        | Value::Tuple(items)
+        | Value::Array(Array {
+            data: ArrayData::Object(items),
+            ..
+        }) => limit == 0 || items.iter().any(|c| deeper_than(c, limit - 1)),
+        Value::Dict(entries) => {
+            limit == 0
+                || entries
+                    .iter()
+                    .any(|(k, v)| deeper_than(k, limit - 1) || deeper_than(v, limit - 1))
+        }
+        _ => false,
+    }
+}
+
 /// Approximate heap bytes of a value (what copying it costs).
 fn approx_bytes(value: &Value) -> usize {
     const NODE: usize = 32;
@@ -433,6 +456,9 @@ impl<'a> Reader<'a> {
     /// `_reconstruct(ndarray, ...)`) become their dotted name.
     fn as_value(&self, item: Item) -> Result<Value, NpyError> {
         match item {
+            Item::Value(v) if deeper_than(&v, MAX_DEPTH) => {
+                Err(self.error(format!("containers nested deeper than {MAX_DEPTH} levels")))
+            }
             Item::Value(v) => Ok(v),
             Item::Global(module, name) => Ok(Value::Str(format!("{module}.{name}"))),
             other => Err(self.error(format!("expected a value, found {other:?}"))),

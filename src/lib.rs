@@ -9,6 +9,7 @@
 //! - [`render`] (feature `render`): headless wgpu RGB + metric depth of demonstrations.
 //! - [`episode`] (on-disk RH20T layout: writer, reader, manifest) over [`npy`] (the pickle/npy
 //!   codec), [`rgbd`] (the RGB-D image buffer) and [`fsio`] (atomic writes), vocabulary level.
+//! - [`rh20t`]: real RH20T data (so far its phase label CSVs), format level.
 //! - [`generate`] (feature `render`): the parallel, resumable generator (demo -> render ->
 //!   episode files).
 //! - [`geometry`]: back-projection and PerAct voxel grids.
@@ -41,6 +42,7 @@ pub mod phase;
 #[cfg(feature = "render")]
 pub mod render;
 pub mod rgbd;
+pub mod rh20t;
 pub mod scene;
 pub mod script;
 pub mod seed;

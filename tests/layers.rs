@@ -33,7 +33,7 @@ fn uses(path: &Path, needle: &str) -> Vec<String> {
 fn the_reader_and_the_learning_side_do_not_depend_on_rendering() {
     let mut files = Vec::new();
     for module in [
-        "episode", "geometry", "data", "model", "train", "eval", "npy",
+        "episode", "geometry", "data", "model", "train", "eval", "npy", "rh20t",
     ] {
         sources(&src().join(module), &mut files);
     }

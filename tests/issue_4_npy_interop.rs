@@ -263,18 +263,7 @@ np.save("{dir}/all.npy", np.array(d, dtype=object))
             v
         }
     };
-    let numbers = |data: &ArrayData| -> Vec<f64> {
-        match data {
-            ArrayData::F64(v) => v.clone(),
-            ArrayData::F32(v) => v.iter().map(|&x| f64::from(x)).collect(),
-            ArrayData::I64(v) => v.iter().map(|&x| x as f64).collect(),
-            ArrayData::I32(v) => v.iter().map(|&x| f64::from(x)).collect(),
-            ArrayData::U16(v) => v.iter().map(|&x| f64::from(x)).collect(),
-            ArrayData::U8(v) => v.iter().map(|&x| f64::from(x)).collect(),
-            ArrayData::Bool(v) => v.iter().map(|&x| f64::from(u8::from(x))).collect(),
-            ArrayData::Object(_) => panic!("object data"),
-        }
-    };
+    let numbers = |data: &ArrayData| data.to_f64().expect("a numeric array");
     let all = npy::read(&std::fs::read(dir.join("all.npy")).unwrap()).unwrap();
     for kind in kinds {
         for (order, suffix) in [("<", "le"), (">", "be")] {

@@ -425,6 +425,16 @@ impl<'a> Reader<'a> {
         Ok(item.clone())
     }
 
+    /// A copy of the stack top, paid from the budget.
+    fn copy_top(&mut self) -> Result<Item, NpyError> {
+        let top = self
+            .stack
+            .last()
+            .cloned()
+            .ok_or_else(|| self.error("stack underflow"))?;
+        self.copy(&top)
+    }
+
     /// A shape from a pickled list: non-negative entries whose product fits in memory.
     fn shape(&self, value: &Value) -> Result<(Vec<usize>, usize), NpyError> {
         let shape: Vec<usize> = value
@@ -660,12 +670,7 @@ impl<'a> Reader<'a> {
 
     /// Stores the stack top under `key` (a memo entry costs what copying it would).
     fn memoize(&mut self, key: usize) -> Result<(), NpyError> {
-        let top = self
-            .stack
-            .last()
-            .cloned()
-            .ok_or_else(|| self.error("stack underflow"))?;
-        let top = self.copy(&top)?;
+        let top = self.copy_top()?;
         if let Item::Dtype(_, id) | Item::EmptyArray(id) = top {
             self.unbuilt.entry(id).or_default().push(key);
         }
@@ -697,12 +702,7 @@ impl<'a> Reader<'a> {
                     self.pop_to_mark()?;
                 }
                 DUP => {
-                    let top = self
-                        .stack
-                        .last()
-                        .cloned()
-                        .ok_or_else(|| self.error("stack underflow"))?;
-                    let top = self.copy(&top)?;
+                    let top = self.copy_top()?;
                     self.stack.push(top);
                 }
                 NONE => self.push(Value::None),

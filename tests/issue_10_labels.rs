@@ -180,9 +180,11 @@ fn every_real_label_file_parses() {
         if name.ends_with("_0004.csv") {
             assert_eq!(file.sequences().len(), 50, "{name}: 50 demonstrations");
         }
+        // The published files hold only known phase names and no conflicting duplicates:
+        // their one kind of problem is blank IDs.
         for p in &file.problems {
             assert!(
-                !p.reason.contains("not a phase") || p.reason.contains("unlabelled"),
+                p.reason.contains("with a blank ID"),
                 "{}: {}",
                 p.path,
                 p.reason

@@ -68,6 +68,9 @@ fn check_outputs(out: &Path, stdout: &str) -> serde_json::Value {
         let h = &summary[variant];
         let run = out.join(variant);
         let eval = json(&run.join("eval_test.json"));
+        // The same file `alignsim eval` writes.
+        assert_eq!(eval["split"], "test", "{variant}");
+        assert_eq!(Path::new(eval["run"].as_str().unwrap()), run, "{variant}");
         assert_eq!(h["alignment_score"], eval["alignment_score"], "{variant}");
         assert_eq!(
             h["human_frame_accuracy"], eval["human"]["frame_accuracy"],

@@ -14,12 +14,12 @@ use indicatif::ProgressBar;
 use serde::Serialize;
 
 use alignsim::data::SplitName;
+use alignsim::train::RobotConfig;
 use alignsim::train::joint::{JointConfig, JointEvaluation, JointRequest};
-use alignsim::train::{RobotConfig, run};
 
 use super::EmbodimentChoice;
 use super::generate::{FormatChoice, GenerateArgs};
-use super::train::reporter;
+use super::train::{evaluate_joint_run, reporter};
 
 #[derive(Args)]
 pub struct QuickstartArgs {
@@ -328,21 +328,15 @@ pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
             },
             &mut report,
         )?;
-        let result = alignsim::train::joint::evaluate_joint(
+        let (result, files, _) = evaluate_joint_run(
             &run_dir,
             std::slice::from_ref(&data),
             Some(SplitName::Test),
+            "test",
             Some(&cache),
             &mut report,
         )?;
         drop(report);
-        let rc: alignsim::train::RunConfig = run::read_json(&run_dir, run::CONFIG_FILE)?;
-        let describe = rc.joint.as_ref().map_or_else(String::new, |j| j.describe());
-        let history = run::read_metrics(&run_dir)?;
-        let files =
-            alignsim::eval::report::joint_report(&run_dir, "test", &describe, &result, &history)?;
-        let json = serde_json::to_string_pretty(&result.evaluation)?;
-        alignsim::fsio::write_atomic(&run_dir.join("eval_test.json"), json.as_bytes())?;
         headlines.push(Headline::new(&run_dir, lambda, &result.evaluation));
         results.push((files, result.evaluation));
         stages.push(Stage {

@@ -75,19 +75,42 @@ struct AugmentArgs {
     #[arg(long)]
     robot_config: Option<PathBuf>,
     #[command(flatten)]
+    experiment: ExperimentFlags,
+}
+
+#[derive(Args)]
+struct JointVsIndependentArgs {
+    /// Paired dataset folder(s) (`generate --embodiment both`).
+    #[arg(long, required = true)]
+    data: Vec<PathBuf>,
+    #[command(flatten)]
+    experiment: ExperimentFlags,
+}
+
+/// What every experiment takes besides its data: the joint flags and the seeds.
+#[derive(Args)]
+struct ExperimentFlags {
+    #[command(flatten)]
     flags: JointFlags,
     /// Seeds per variant (seed, seed + 1, ...; default 3).
     #[arg(long, default_value_t = 3)]
     seeds: usize,
 }
 
-#[derive(Args)]
-struct JointVsIndependentArgs {
-    #[command(flatten)]
-    joint: JointArgs,
-    /// Seeds per variant (seed, seed + 1, ...; default 3).
-    #[arg(long, default_value_t = 3)]
-    seeds: usize,
+impl ExperimentFlags {
+    /// Both variants over the seeds on `data`, as the flags configure them.
+    fn variants(
+        &self,
+        data: &[PathBuf],
+    ) -> anyhow::Result<alignsim::train::experiment::JointVsIndependent> {
+        Ok(alignsim::train::experiment::JointVsIndependent {
+            data: data.to_vec(),
+            out: self.flags.out.clone(),
+            config: joint_config(&self.flags)?,
+            seeds: self.seeds,
+            cache_dir: self.flags.cache.clone(),
+        })
+    }
 }
 
 #[derive(Args)]
@@ -99,10 +122,7 @@ struct CrossSceneArgs {
     #[arg(long, required = true)]
     test: Vec<PathBuf>,
     #[command(flatten)]
-    flags: JointFlags,
-    /// Seeds per variant (seed, seed + 1, ...; default 3).
-    #[arg(long, default_value_t = 3)]
-    seeds: usize,
+    experiment: ExperimentFlags,
 }
 
 /// Prints an experiment table's headline rows and where it is.
@@ -132,59 +152,44 @@ fn print_table(table: &alignsim::train::experiment::ExperimentTable, file: &std:
 }
 
 pub fn experiment(args: &ExperimentArgs) -> anyhow::Result<ExitCode> {
-    use alignsim::train::experiment::{self, CrossScene, JointVsIndependent};
+    use alignsim::train::experiment::{self, CrossScene};
     let terminal = std::io::stderr().is_terminal();
     let bar = ProgressBar::hidden();
     let mut report = reporter(&bar, terminal);
     match &args.experiment {
         ExperimentCommand::JointVsIndependent(a) => {
-            let flags = &a.joint.flags;
-            let request = JointVsIndependent {
-                data: a.joint.data.clone(),
-                out: flags.out.clone(),
-                config: joint_config(flags)?,
-                seeds: a.seeds,
-                cache_dir: flags.cache.clone(),
-            };
+            let request = a.experiment.variants(&a.data)?;
             let table = experiment::joint_vs_independent(&request, &mut report)?;
             drop(report);
-            print_table(&table, &flags.out.join("joint_vs_independent.md"));
+            print_table(&table, &request.out.join("joint_vs_independent.md"));
         }
         ExperimentCommand::CrossScene(a) => {
-            let flags = &a.flags;
             let request = CrossScene {
-                train: JointVsIndependent {
-                    data: a.train.clone(),
-                    out: flags.out.clone(),
-                    config: joint_config(flags)?,
-                    seeds: a.seeds,
-                    cache_dir: flags.cache.clone(),
-                },
+                train: a.experiment.variants(&a.train)?,
                 test: a.test.clone(),
             };
             let table = experiment::cross_scene(&request, &mut report)?;
             drop(report);
-            print_table(&table, &flags.out.join("cross_scene.md"));
+            print_table(&table, &request.train.out.join("cross_scene.md"));
         }
         ExperimentCommand::Augment(a) => {
-            let flags = &a.flags;
-            let config = joint_config(flags)?;
+            let variants = a.experiment.variants(&a.target)?;
             let robot = match &a.robot_config {
                 Some(path) => RobotConfig::load(path)?,
-                None => RobotConfig::motion_recipe(config.train.seed, 4, 5000),
+                None => RobotConfig::motion_recipe(variants.config.train.seed, 4, 5000),
             };
             let request = experiment::Augment {
-                target: a.target.clone(),
+                target: variants.data,
                 synthetic: a.synthetic.clone(),
-                out: flags.out.clone(),
-                config,
+                out: variants.out,
+                config: variants.config,
                 robot,
-                seeds: a.seeds,
-                cache_dir: flags.cache.clone(),
+                seeds: variants.seeds,
+                cache_dir: variants.cache_dir,
             };
             let table = experiment::augment(&request, &mut report)?;
             drop(report);
-            print_table(&table, &flags.out.join("augment.md"));
+            print_table(&table, &request.out.join("augment.md"));
         }
     }
     Ok(ExitCode::SUCCESS)
@@ -786,6 +791,49 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// Evaluates a joint run on `split` of `data` (`None`: all of it) and writes what `eval`
+/// writes: `RUN/eval_SPLIT.json` (`run`, `split` and the evaluation's keys) and the report.
+/// Returns the result, the report's files and the JSON.
+pub fn evaluate_joint_run(
+    run_dir: &std::path::Path,
+    data: &[PathBuf],
+    split: Option<SplitName>,
+    split_name: &str,
+    cache: Option<&std::path::Path>,
+    progress: &mut dyn FnMut(Progress),
+) -> anyhow::Result<(
+    alignsim::train::joint::JointResult,
+    alignsim::eval::report::ReportFiles,
+    String,
+)> {
+    let result = alignsim::train::joint::evaluate_joint(run_dir, data, split, cache, progress)?;
+    let run_config: alignsim::train::RunConfig = run::read_json(run_dir, run::CONFIG_FILE)?;
+    let describe = run_config
+        .joint
+        .as_ref()
+        .map_or_else(String::new, |j| j.describe());
+    let history = run::read_metrics(run_dir)?;
+    let files =
+        alignsim::eval::report::joint_report(run_dir, split_name, &describe, &result, &history)?;
+    #[derive(serde::Serialize)]
+    struct JointReport<'a> {
+        run: String,
+        split: &'a str,
+        #[serde(flatten)]
+        evaluation: &'a alignsim::train::joint::JointEvaluation,
+    }
+    let json = serde_json::to_string_pretty(&JointReport {
+        run: run_dir.display().to_string(),
+        split: split_name,
+        evaluation: &result.evaluation,
+    })?;
+    alignsim::fsio::write_atomic(
+        &run_dir.join(format!("eval_{split_name}.json")),
+        json.as_bytes(),
+    )?;
+    Ok((result, files, json))
+}
+
 /// `alignsim eval` of a joint run: both branches' metrics (under `human` and `robot`, the
 /// single-branch keys) and the alignment on the split's pairs.
 fn eval_joint(args: &EvalArgs, data: &[PathBuf]) -> anyhow::Result<ExitCode> {
@@ -797,39 +845,16 @@ fn eval_joint(args: &EvalArgs, data: &[PathBuf]) -> anyhow::Result<ExitCode> {
     let terminal = std::io::stderr().is_terminal();
     let bar = ProgressBar::hidden();
     let mut report = reporter(&bar, terminal);
-    let result = alignsim::train::joint::evaluate_joint(
+    let (result, files, json) = evaluate_joint_run(
         &args.run,
         data,
         split,
+        split_name,
         args.cache.as_deref(),
         &mut report,
     )?;
     drop(report);
     let evaluation = &result.evaluation;
-    let run_config: alignsim::train::RunConfig = run::read_json(&args.run, run::CONFIG_FILE)?;
-    let describe = run_config
-        .joint
-        .as_ref()
-        .map_or_else(String::new, |j| j.describe());
-    let history = run::read_metrics(&args.run)?;
-    let files =
-        alignsim::eval::report::joint_report(&args.run, split_name, &describe, &result, &history)?;
-    #[derive(serde::Serialize)]
-    struct JointReport<'a> {
-        run: String,
-        split: &'static str,
-        #[serde(flatten)]
-        evaluation: &'a alignsim::train::joint::JointEvaluation,
-    }
-    let json = serde_json::to_string_pretty(&JointReport {
-        run: args.run.display().to_string(),
-        split: split_name,
-        evaluation,
-    })?;
-    alignsim::fsio::write_atomic(
-        &args.run.join(format!("eval_{split_name}.json")),
-        json.as_bytes(),
-    )?;
     if args.json {
         println!("{json}");
     } else {

@@ -199,3 +199,83 @@ pub fn run_demo_sampled(
         outcome,
     }
 }
+
+/// Agreement of the proprioception labeller ([`crate::proprio`]) with the full-state labels
+/// at one noise level.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ProprioAgreement {
+    pub noise: crate::proprio::ProprioNoise,
+    /// Samples compared (all episodes).
+    pub samples: usize,
+    /// Fraction of samples whose labels agree.
+    pub agreement: f64,
+    /// Per full-state phase (canonical order): samples of it, and the fraction labelled alike.
+    pub phase_samples: Vec<usize>,
+    pub phase_agreement: Vec<Option<f64>>,
+}
+
+/// Runs the robot demonstrations of episodes `0..episodes` (seeds from `seed`), samples each
+/// trace as noisy proprioception at every noise level (the noise seeded per episode and by the
+/// level's position jitter)
+/// and compares [`crate::proprio::label_proprio`] with the full-state labels at the same ticks.
+pub fn proprio_agreement(
+    scene: &Scene,
+    episodes: u64,
+    seed: u64,
+    noises: &[crate::proprio::ProprioNoise],
+    params: &crate::proprio::ProprioParams,
+) -> Vec<ProprioAgreement> {
+    use rayon::prelude::*;
+    let per_episode: Vec<Vec<[Vec<Phase>; 2]>> = (0..episodes)
+        .into_par_iter()
+        .map(|e| {
+            let episode_seed = seed::episode_seed(seed, e);
+            let demo = run_demo(scene, episode_seed, Embodiment::Robot);
+            let truth = label::label_ticks(&demo.trace, &LabelParams::default());
+            noises
+                .iter()
+                .map(|noise| {
+                    // Seeded by the level itself (in micrometres), so a level's figures do not
+                    // depend on which other levels are asked for.
+                    let level = (noise.position_sd_m * 1e6).round() as u64;
+                    let (ticks, samples) = crate::proprio::samples_from_trace(
+                        &demo.trace,
+                        noise,
+                        seed::derive(episode_seed, 0x9B0_0000 + level),
+                    );
+                    let got = crate::proprio::label_proprio(&samples, params);
+                    [ticks.iter().map(|&t| truth[t]).collect(), got]
+                })
+                .collect()
+        })
+        .collect();
+    noises
+        .iter()
+        .enumerate()
+        .map(|(n, noise)| {
+            let (mut total, mut agree) = (0usize, 0usize);
+            let mut per = [(0usize, 0usize); Phase::COUNT];
+            for episode in &per_episode {
+                let [truth, got] = &episode[n];
+                for (t, g) in truth.iter().zip(got) {
+                    total += 1;
+                    per[t.index()].0 += 1;
+                    if t == g {
+                        agree += 1;
+                        per[t.index()].1 += 1;
+                    }
+                }
+            }
+            ProprioAgreement {
+                noise: *noise,
+                samples: total,
+                agreement: agree as f64 / total.max(1) as f64,
+                phase_samples: per.iter().map(|p| p.0).collect(),
+                phase_agreement: per
+                    .iter()
+                    .map(|&(n, a)| (n > 0).then(|| a as f64 / n as f64))
+                    .collect(),
+            }
+        })
+        .collect()
+}

@@ -39,6 +39,7 @@ pub mod label;
 pub mod model;
 pub mod npy;
 pub mod phase;
+pub mod proprio;
 #[cfg(feature = "render")]
 pub mod render;
 pub mod rgbd;
@@ -48,6 +49,7 @@ pub mod script;
 pub mod seed;
 pub mod sim;
 pub mod train;
+pub mod video;
 
 pub use demo::{Demo, FrameSampling, Outcome, run_demo, run_demo_sampled};
 pub use phase::Phase;

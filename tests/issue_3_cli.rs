@@ -24,7 +24,7 @@ fn render_writes_colour_depth_and_camera_files() {
         .status()
         .unwrap();
     assert!(status.success());
-    for camera in ["104122061850", "side"] {
+    for camera in ["104122061850", "036422060215"] {
         let color = image::open(out.join(format!("{camera}_color.png"))).unwrap();
         assert_eq!(color.color(), image::ColorType::Rgb8);
         assert_eq!((color.width(), color.height()), (96, 54));

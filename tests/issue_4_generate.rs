@@ -116,7 +116,8 @@ fn round_trip_reads_back_what_was_rendered() {
             .position(|&p| p == Phase::Lifting)
             .unwrap();
         let poses = render_scene.poses(Some(&demo.trace.ticks[demo.frame_ticks[frame_index]]));
-        for (c, camera) in render_scene.cameras.iter().enumerate() {
+        for camera in &render_scene.cameras {
+            let c = episode.camera_index(&camera.name).unwrap();
             let stream = &episode.cameras[c];
             assert_eq!(stream.serial, camera.name);
             let k = stream.intrinsics.unwrap();
@@ -210,6 +211,14 @@ import numpy as np
 root = sys.argv[1]
 checked = 0
 for path in sorted(glob.glob(os.path.join(root, "**", "*.npy"), recursive=True)):
+    name = os.path.basename(path)
+    if name == "tcp.npy" and os.sep + "calib" + os.sep in path:
+        # RH20T's calib_tcp: a plain array, loaded without allow_pickle.
+        v = np.load(path)
+        assert v.shape == (7,) and v.dtype == np.float64, (v.shape, v.dtype)
+        assert abs(np.linalg.norm(v[3:]) - 1.0) < 1e-9
+        checked += 1
+        continue
     d = np.load(path, allow_pickle=True).item()
     assert isinstance(d, dict), path
     name = os.path.basename(path)
@@ -234,9 +243,16 @@ for path in sorted(glob.glob(os.path.join(root, "**", "*.npy"), recursive=True))
             assert isinstance(items[0]["timestamp"], int) and items[0]["tcp"].shape == (7,)
             q = items[0]["tcp"][3:]
             assert abs(np.linalg.norm(q) - 1.0) < 1e-9
-    elif name == "tcp.npy":
-        for serial, v in d.items():
-            assert v.shape == (7,)
+    elif name == "tcp_base.npy":
+        for serial, items in d.items():
+            assert isinstance(items, list) and items and items[0]["tcp"].shape == (7,)
+            assert isinstance(items[0]["timestamp"], int)
+    elif name in ("force_torque.npy", "force_torque_base.npy"):
+        for serial, items in d.items():
+            assert isinstance(items, list) and items
+            for item in items:
+                assert item["zeroed"].shape == (6,) and item["raw"].shape == (6,)
+                assert item["zeroed"].dtype == np.float64 and isinstance(item["timestamp"], int)
     elif name == "gripper.npy":
         for serial, by_time in d.items():
             for ts, state in by_time.items():
@@ -268,8 +284,9 @@ print(checked)
         .trim()
         .parse()
         .unwrap();
-    // calib (3) + per episode: 2 cameras' timestamps, tcp, trace; + robot gripper.
-    assert_eq!(checked, 3 + 2 * 4 + 1, "npy files checked");
+    // calib (3) + per episode: 2 cameras' timestamps, tcp, tcp_base, trace; + robot gripper
+    // and both force/torque files.
+    assert_eq!(checked, 3 + 2 * 5 + 3, "npy files checked");
     std::fs::remove_dir_all(&out).ok();
 }
 
@@ -604,7 +621,7 @@ fn inspect_and_verify_report_on_the_folder() {
     assert_eq!(bad.status.code(), Some(1));
     let stdout = String::from_utf8_lossy(&bad.stdout);
     assert!(
-        stdout.contains("task_0004_user_0001_scene_0002_cfg_0001_human/labels.csv"),
+        stdout.contains("task_0004_user_0001_scene_0002_cfg_0002_human/labels.csv"),
         "{stdout}"
     );
     // A second plain run into the folder is refused.

@@ -4,29 +4,11 @@
 
 mod common;
 
-use common::temp_dir;
+use common::{numpy_python, temp_dir};
 
 use std::process::Command;
 
 use alignsim::npy::{self, Array, ArrayData, Value};
-
-/// A python3 that can import numpy.
-pub fn numpy_python() -> Option<String> {
-    for candidate in ["python3", "/usr/bin/python3"] {
-        let ok = Command::new(candidate)
-            .args(["-c", "import numpy"])
-            .output()
-            .map(|o| o.status.success())
-            .unwrap_or(false);
-        if ok {
-            return Some(candidate.to_string());
-        }
-    }
-    let reason = "no python3 with numpy (run tools/setup.sh)";
-    assert!(std::env::var("CI").as_deref() != Ok("true"), "{reason}");
-    println!("skipped: {reason}");
-    None
-}
 
 fn python(interpreter: &str, script: &str) -> String {
     let output = Command::new(interpreter)

@@ -574,29 +574,10 @@ fn a_tiny_model_overfits_32_frames() {
     );
 }
 
-const TINY_CONFIG: &str = r#"
-[model]
-width = 32
-latents = 8
-heads = 2
-hidden = 32
-
-[inputs.voxels]
-bounds_min_m = [-0.8, -0.5, 0.6]
-bounds_max_m = [0.8, 0.5, 1.6]
-cells = 8
-
-[train]
-batch_size = 8
-samples_per_epoch = 48
-early_stopping_patience = 100
-optimizer = { lr = 0.003 }
-"#;
-
 fn write_config(dir: &Path) -> PathBuf {
     std::fs::create_dir_all(dir).unwrap();
     let path = dir.join("tiny.toml");
-    std::fs::write(&path, TINY_CONFIG).unwrap();
+    std::fs::write(&path, dataset::TINY_ROBOT_CONFIG).unwrap();
     path
 }
 
@@ -777,7 +758,7 @@ fn fused_voxeliser_matches_the_reference_on_rendered_frames() {
     let frames = episode.episode.frame_count();
     for k in [0, frames / 2, frames - 1] {
         let frame = episode.episode.frame(episode.camera, k).unwrap();
-        assert_eq!(frame.episode, "task_0004_user_0001_scene_0001_cfg_0001");
+        assert_eq!(frame.episode, "task_0004_user_0001_scene_0001_cfg_0002");
         assert_eq!(frame.embodiment, alignsim::Embodiment::Robot);
         let intrinsics = frame.intrinsics.unwrap();
         let view = DepthView {

@@ -39,6 +39,7 @@ fn the_reader_and_the_learning_side_do_not_depend_on_rendering() {
     }
     files.push(src().join("rgbd.rs"));
     files.push(src().join("fsio.rs"));
+    files.push(src().join("video.rs"));
     assert!(files.len() > 20);
     for file in &files {
         for needle in ["crate::render", "crate::generate", "wgpu", "crate::cli"] {
@@ -64,6 +65,24 @@ fn cli_only_crates_stay_in_the_binary() {
     assert!(library.len() > 30);
     for file in library {
         for needle in ["anyhow", "clap", "indicatif", "tracing_subscriber"] {
+            let found = uses(file, needle);
+            assert!(
+                found.is_empty(),
+                "{} uses {needle}: {found:?}",
+                file.display()
+            );
+        }
+    }
+}
+
+#[test]
+fn the_episode_format_sits_below_the_rh20t_reader() {
+    let mut files = Vec::new();
+    sources(&src().join("episode"), &mut files);
+    sources(&src().join("npy"), &mut files);
+    files.push(src().join("video.rs"));
+    for file in &files {
+        for needle in ["crate::rh20t", "crate::data", "crate::train"] {
             let found = uses(file, needle);
             assert!(
                 found.is_empty(),

@@ -4,10 +4,12 @@
 mod bench;
 #[cfg(feature = "render")]
 mod generate;
+mod label;
 #[cfg(feature = "render")]
 mod quickstart;
 #[cfg(feature = "render")]
 mod render;
+mod rh20t;
 mod simulate;
 mod train;
 
@@ -42,6 +44,11 @@ enum Command {
     /// Render colour, depth and camera parameters of one frame of an episode.
     #[cfg(feature = "render")]
     Render(render::RenderArgs),
+    /// Phase labels from TCP and gripper width alone (--proprio): validate on a scene's
+    /// simulated demos with noise, or label an RH20T tree.
+    Label(label::LabelArgs),
+    /// Real RH20T data: inspect a released tree, extract its raw videos.
+    Rh20t(rh20t::Rh20tArgs),
     /// Print performance figures.
     Bench(bench::BenchArgs),
     /// Train a model on episodes: the robot branch or the human branch.
@@ -101,6 +108,8 @@ pub fn run() -> anyhow::Result<ExitCode> {
         Command::Experiment(args) => train::experiment(&args),
         #[cfg(feature = "render")]
         Command::Render(args) => render::run(&args),
+        Command::Label(args) => label::run(&args),
+        Command::Rh20t(args) => rh20t::run(&args),
         Command::Bench(args) => bench::run(&args),
         #[cfg(feature = "render")]
         Command::Generate(args) => generate::run(&args),

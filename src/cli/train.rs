@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use clap::{Args, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use alignsim::data::{SamplerKind, SplitBy, SplitName};
+use alignsim::data::{Mix, SamplerKind, SplitBy, SplitName};
 use alignsim::eval::{Evaluation, predict_robot, predict_sequence};
 use alignsim::model::DeviceChoice;
 use alignsim::phase::Phase;
@@ -251,6 +251,13 @@ struct JointFlags {
     /// Feature (and voxel) cache folder shared with the single-branch runs.
     #[arg(long)]
     cache: Option<PathBuf>,
+    /// Per-source sampling weights in training, e.g. `rh20t=1,synthetic=0.5` (default: every
+    /// sample alike). --data takes alignsim folders and rh20t:ROOT[:labels=DIR][:camera=SERIAL].
+    #[arg(long, value_parser = parse_mix)]
+    mix: Option<Mix>,
+    /// What a split keeps together (default episode: a robot episode and its human twin).
+    #[arg(long, value_enum)]
+    split_by: Option<SplitByChoice>,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -307,6 +314,10 @@ struct HumanArgs {
     /// backbone, its weights' hash, the input size and each frame's file contents).
     #[arg(long)]
     cache: Option<PathBuf>,
+    /// Per-source sampling weights in training, e.g. `rh20t=1,synthetic=0.5` (default: every
+    /// sample alike). --data takes alignsim folders and rh20t:ROOT[:labels=DIR][:camera=SERIAL].
+    #[arg(long, value_parser = parse_mix)]
+    mix: Option<Mix>,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -368,6 +379,10 @@ struct RobotArgs {
     /// contents and voxel settings).
     #[arg(long)]
     cache: Option<PathBuf>,
+    /// Per-source sampling weights in training, e.g. `rh20t=1,synthetic=0.5` (default: every
+    /// sample alike). --data takes alignsim folders and rh20t:ROOT[:labels=DIR][:camera=SERIAL].
+    #[arg(long, value_parser = parse_mix)]
+    mix: Option<Mix>,
 }
 
 pub fn train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
@@ -438,7 +453,17 @@ fn joint_config(args: &JointFlags) -> anyhow::Result<alignsim::train::joint::Joi
         config.human.backbone.weights = Some(w.clone());
     }
     common_flags(&mut config.train, args.epochs, args.seed, args.batch_size);
+    if let Some(mix) = &args.mix {
+        config.data.mix = mix.clone();
+    }
+    if let Some(s) = args.split_by {
+        config.split.split_by = split_by(s);
+    }
     Ok(config)
+}
+
+fn parse_mix(text: &str) -> Result<Mix, String> {
+    Mix::parse(text).map_err(|e| e.to_string())
 }
 
 /// The flags every branch shares, over the config file's values.
@@ -494,6 +519,9 @@ fn train_human(args: &HumanArgs) -> anyhow::Result<ExitCode> {
     }
     let t = &mut config.train;
     common_flags(t, args.epochs, args.seed, args.batch_size);
+    if let Some(mix) = &args.mix {
+        config.data.mix = mix.clone();
+    }
     if let Some(s) = args.split_by {
         config.split.split_by = split_by(s);
     }
@@ -532,6 +560,9 @@ fn train_robot(args: &RobotArgs) -> anyhow::Result<ExitCode> {
             DeviceArg::Cpu => DeviceChoice::Cpu,
             DeviceArg::Cuda => DeviceChoice::Cuda,
         };
+    }
+    if let Some(mix) = &args.mix {
+        config.data.mix = mix.clone();
     }
     if let Some(s) = args.split_by {
         config.split.split_by = split_by(s);

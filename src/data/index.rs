@@ -6,7 +6,8 @@ use std::path::PathBuf;
 use serde::{Deserialize, Serialize};
 
 use super::DataError;
-use crate::episode::{Dataset, Episode, layout};
+use super::source::{DataSource, Mix, kind_index};
+use crate::episode::{Dataset, Episode, FrameSource, layout};
 use crate::phase::Phase;
 use crate::scene::Embodiment;
 
@@ -25,6 +26,8 @@ pub struct EpisodeRef {
     /// Camera stream used (index into `episode.cameras`).
     pub camera: usize,
     pub episode: Episode,
+    /// `synthetic` or `rh20t` (what `--mix` weighs).
+    pub source_kind: &'static str,
 }
 
 impl EpisodeRef {
@@ -69,11 +72,15 @@ pub struct RootInfo {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct IndexOptions {
-    /// Camera serial to use; `None`: each episode's first camera in serial order (the overhead
-    /// RH20T camera 104122061850 in the shipped scenes).
+    /// Camera serial to use; `None`: the overhead RH20T camera 104122061850 where an episode
+    /// has it, else its first camera in serial order.
     pub camera: Option<String>,
     /// Embodiments to index; empty: both.
     pub embodiments: Vec<Embodiment>,
+    /// Per-source sampling weights in training (`--mix rh20t=1,synthetic=0.5`); empty: every
+    /// training sample (or sequence) equally likely.
+    #[serde(skip_serializing_if = "Mix::is_empty")]
+    pub mix: Mix,
 }
 
 /// All labelled frames of all episodes of the given roots, in (root, episode name, frame)
@@ -85,9 +92,14 @@ pub struct SampleIndex {
     pub samples: Vec<Sample>,
     /// Frames without a label (skipped).
     pub unlabelled: usize,
+    /// Labelled robot frames without a depth frame (skipped: the robot models need depth).
+    pub without_depth: usize,
+    /// What RH20T sources reported (missing calib, unmatched timestamps, failed demos, ...).
+    pub problems: Vec<crate::episode::Problem>,
 }
 
 impl SampleIndex {
+    /// Every `--data` value may be a folder or an RH20T spec (see [`DataSource`]).
     pub fn build(roots: &[PathBuf], options: &IndexOptions) -> Result<SampleIndex, DataError> {
         if roots.is_empty() {
             return Err(DataError::Invalid("no --data folder given".into()));
@@ -97,75 +109,125 @@ impl SampleIndex {
             episodes: Vec::new(),
             samples: Vec::new(),
             unlabelled: 0,
+            without_depth: 0,
+            problems: Vec::new(),
         };
         for (r, root) in roots.iter().enumerate() {
-            if !root.is_dir() {
-                return Err(DataError::Invalid(format!(
-                    "--data {}: not a folder",
-                    root.display()
-                )));
-            }
-            let manifest = root.join(layout::MANIFEST_FILE);
-            let manifest_sha256 = if manifest.exists() {
-                let bytes = std::fs::read(&manifest).map_err(|e| {
-                    DataError::Invalid(format!("cannot read {}: {e}", manifest.display()))
-                })?;
-                Some(crate::episode::manifest::sha256_hex(&bytes))
-            } else {
-                None
-            };
-            // Absolute, so a run recorded with `--data data` matches `--data /abs/data` later
-            // (roots without a manifest are matched by path).
-            index.roots.push(RootInfo {
-                path: root.canonicalize().unwrap_or_else(|_| root.clone()),
-                manifest_sha256,
-            });
-            let dataset = Dataset::open(root)?;
-            if dataset.episodes.is_empty() {
-                return Err(DataError::Invalid(format!(
-                    "--data {}: no episode folders (task_XXXX_user_XXXX_scene_XXXX_cfg_XXXX)",
-                    root.display()
-                )));
-            }
-            for (name, parsed) in &dataset.episodes {
-                let embodiment = if parsed.human {
+            let source = DataSource::parse(root)?;
+            let wanted = |human: bool| {
+                let embodiment = if human {
                     Embodiment::Human
                 } else {
                     Embodiment::Robot
                 };
-                if !options.embodiments.is_empty() && !options.embodiments.contains(&embodiment) {
-                    continue;
-                }
-                let episode = dataset.open_episode(name)?;
-                episode.check_frames()?;
-                let camera = match &options.camera {
-                    Some(serial) => episode
-                        .cameras
-                        .iter()
-                        .position(|c| &c.serial == serial)
-                        .ok_or_else(|| {
-                            DataError::Invalid(format!(
-                                "{}: no camera {serial} (has {})",
-                                episode.dir.display(),
-                                episode
-                                    .cameras
-                                    .iter()
-                                    .map(|c| c.serial.as_str())
-                                    .collect::<Vec<_>>()
-                                    .join(", ")
-                            ))
-                        })?,
-                    None if episode.cameras.is_empty() => {
+                (options.embodiments.is_empty() || options.embodiments.contains(&embodiment))
+                    .then_some(embodiment)
+            };
+            let mut opened: Vec<(String, Embodiment, Episode, usize)> = Vec::new();
+            match &source {
+                DataSource::Synthetic(root) => {
+                    if !root.is_dir() {
                         return Err(DataError::Invalid(format!(
-                            "{}: no cam_<serial> folder",
-                            episode.dir.display()
+                            "--data {}: not a folder",
+                            root.display()
                         )));
                     }
-                    None => 0,
-                };
+                    let manifest = root.join(layout::MANIFEST_FILE);
+                    let manifest_sha256 = if manifest.exists() {
+                        let bytes = std::fs::read(&manifest).map_err(|e| {
+                            DataError::Invalid(format!("cannot read {}: {e}", manifest.display()))
+                        })?;
+                        Some(crate::episode::manifest::sha256_hex(&bytes))
+                    } else {
+                        None
+                    };
+                    // Absolute, so a run recorded with `--data data` matches `--data /abs/data`
+                    // later (roots without a manifest are matched by path).
+                    index.roots.push(RootInfo {
+                        path: source.normalised(),
+                        manifest_sha256,
+                    });
+                    let dataset = Dataset::open(root)?;
+                    if dataset.episodes.is_empty() {
+                        return Err(DataError::Invalid(format!(
+                            "--data {}: no episode folders (task_XXXX_user_XXXX_scene_XXXX_cfg_XXXX)",
+                            root.display()
+                        )));
+                    }
+                    for (name, parsed) in &dataset.episodes {
+                        let Some(embodiment) = wanted(parsed.human) else {
+                            continue;
+                        };
+                        let episode = dataset.open_episode(name)?;
+                        episode.check_frames()?;
+                        let camera = match &options.camera {
+                            Some(serial) => episode.camera_index(serial).map_err(|reason| {
+                                DataError::Invalid(format!("{}: {reason}", episode.dir.display()))
+                            })?,
+                            None if episode.cameras.is_empty() => {
+                                return Err(DataError::Invalid(format!(
+                                    "{}: no cam_<serial> folder",
+                                    episode.dir.display()
+                                )));
+                            }
+                            None => episode.default_camera(),
+                        };
+                        opened.push((name.clone(), embodiment, episode, camera));
+                    }
+                }
+                DataSource::Rh20t {
+                    root: rh20t_root,
+                    options: read,
+                } => {
+                    let mut read = read.clone();
+                    if read.camera.is_none() {
+                        read.camera.clone_from(&options.camera);
+                    }
+                    let dataset = crate::rh20t::Dataset::open(rh20t_root, &read).map_err(|e| {
+                        DataError::Invalid(format!("--data {}: {e}", root.display()))
+                    })?;
+                    index.roots.push(RootInfo {
+                        path: source.normalised(),
+                        manifest_sha256: None,
+                    });
+                    index.problems.extend(dataset.problems);
+                    let mut usable = 0;
+                    for scene in dataset.scenes {
+                        let (Some(embodiment), Some(camera), None) = (
+                            wanted(scene.entry.name.human),
+                            scene.camera,
+                            &scene.excluded,
+                        ) else {
+                            continue;
+                        };
+                        if scene.episode.cameras[camera].source != FrameSource::Extracted {
+                            return Err(DataError::Invalid(format!(
+                                "{}: raw release videos; run `alignsim rh20t extract {} --out DIR` \
+                                 and use rh20t:DIR",
+                                scene.entry.dir.display(),
+                                rh20t_root.display()
+                            )));
+                        }
+                        usable += 1;
+                        opened.push((scene.entry.folder, embodiment, scene.episode, camera));
+                    }
+                    if usable == 0 {
+                        return Err(DataError::Invalid(format!(
+                            "--data {}: no usable scenes ({} problems; see `alignsim rh20t inspect`)",
+                            root.display(),
+                            index.problems.len()
+                        )));
+                    }
+                }
+            }
+            for (name, embodiment, episode, camera) in opened {
                 let e = index.episodes.len() as u32;
-                for (frame, (ts, _)) in episode.cameras[camera].color.iter().enumerate() {
+                let stream = &episode.cameras[camera];
+                for (frame, (ts, _)) in stream.color.iter().enumerate() {
                     match episode.label_at(*ts) {
+                        Some(_) if embodiment == Embodiment::Robot && !stream.has_depth(frame) => {
+                            index.without_depth += 1;
+                        }
                         Some(label) => index.samples.push(Sample {
                             episode: e,
                             frame: frame as u32,
@@ -176,14 +238,15 @@ impl SampleIndex {
                 }
                 index.episodes.push(EpisodeRef {
                     root: r,
-                    name: name.clone(),
+                    name,
                     embodiment,
-                    task: parsed.task,
-                    user: parsed.user,
-                    scene: parsed.scene,
-                    cfg: parsed.cfg,
+                    task: episode.name.task,
+                    user: episode.name.user,
+                    scene: episode.name.scene,
+                    cfg: episode.name.cfg,
                     camera,
                     episode,
+                    source_kind: source.kind(),
                 });
             }
         }
@@ -200,6 +263,14 @@ impl SampleIndex {
             .iter()
             .filter(|s| keep[s.episode as usize])
             .copied()
+            .collect()
+    }
+
+    /// The source kind (see [`super::source::SOURCE_KINDS`]) of each sample.
+    pub fn kinds_of(&self, samples: &[Sample]) -> Vec<usize> {
+        samples
+            .iter()
+            .map(|s| kind_index(self.episodes[s.episode as usize].source_kind))
             .collect()
     }
 

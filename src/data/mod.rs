@@ -2,7 +2,8 @@
 //! ([`index`]), splits that never cut an episode pair ([`split`]), samplers ([`sampler`]) and
 //! parallel batch decoding into voxel tokens ([`batch`]). Everything is deterministic given its
 //! seed. [`cache`] optionally keeps voxelised frames on disk across runs; [`features`] keeps a
-//! frozen frame model's per-frame features and batches them as sequences.
+//! frozen frame model's per-frame features and batches them as sequences. [`source`] parses
+//! `--data` values (alignsim folders or `rh20t:ROOT[:labels=DIR]...`) and `--mix` weights.
 
 pub mod batch;
 pub mod cache;
@@ -11,11 +12,13 @@ pub mod images;
 pub mod index;
 pub mod pairs;
 pub mod sampler;
+pub mod source;
 pub mod split;
 
 pub use batch::{RobotInput, RobotInputs, Tokens, VoxelBatch};
 pub use index::{EpisodeRef, Sample, SampleIndex};
 pub use sampler::SamplerKind;
+pub use source::{DataSource, Mix};
 pub use split::{Split, SplitBy, SplitConfig, SplitName};
 
 use crate::episode::EpisodeError;

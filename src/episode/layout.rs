@@ -4,10 +4,11 @@
 //! ```text
 //! OUT/manifest.json
 //! OUT/calib/<calib_ts>/{intrinsics,extrinsics,tcp}.npy
-//! OUT/task_0004_user_0001_scene_SSSS_cfg_0001[_human]/
+//! OUT/task_0004_user_0001_scene_SSSS_cfg_0002[_human]/
 //!     metadata.json  labels.csv  sim/trace.npy
 //!     cam_<serial>/{color/<ts>.jpg|png, depth/<ts>.png, timestamps.npy}
-//!     transformed/{tcp.npy, gripper.npy (robot only)}
+//!     transformed/{tcp.npy, tcp_base.npy, gripper.npy, force_torque.npy,
+//!         force_torque_base.npy (the last three robot only)}
 //! ```
 
 use std::sync::LazyLock;
@@ -20,17 +21,27 @@ use crate::scene::Embodiment;
 pub const FORMAT_VERSION: u32 = 1;
 /// RH20T's pick-and-place task.
 pub const TASK_ID: u32 = 4;
-/// Synthetic episodes claim user 1 and configuration 1.
+/// Synthetic episodes claim user 1 and configuration 2 (the source paper's: cameras
+/// 104122061850 overhead and 036422060215, both D400, millimetre depth).
 pub const USER_ID: u32 = 1;
-pub const CFG_ID: u32 = 1;
+pub const CFG_ID: u32 = 2;
+/// RH20T's overhead camera of configurations 1 and 2, the one the source paper's labels are
+/// for: the default camera wherever an episode has it (else the first serial in order).
+pub const OVERHEAD_SERIAL: &str = "104122061850";
 pub const MANIFEST_FILE: &str = "manifest.json";
 pub const METADATA_FILE: &str = "metadata.json";
 pub const LABELS_FILE: &str = "labels.csv";
 pub const TRACE_FILE: &str = "sim/trace.npy";
 pub const CALIB_DIR: &str = "calib";
 pub const TIMESTAMPS_FILE: &str = "timestamps.npy";
+/// RH20T's raw release: H.264 colour and two-plane depth videos per camera.
+pub const COLOR_VIDEO_FILE: &str = "color.mp4";
+pub const DEPTH_VIDEO_FILE: &str = "depth.mp4";
 pub const TCP_FILE: &str = "transformed/tcp.npy";
 pub const GRIPPER_FILE: &str = "transformed/gripper.npy";
+pub const TCP_BASE_FILE: &str = "transformed/tcp_base.npy";
+pub const FORCE_TORQUE_FILE: &str = "transformed/force_torque.npy";
+pub const FORCE_TORQUE_BASE_FILE: &str = "transformed/force_torque_base.npy";
 /// Prefix of folders being written; they are renamed when complete and never read.
 pub const PARTIAL_PREFIX: &str = ".partial-";
 /// Width the calibration intrinsics refer to (RH20T calibrates at 1280x720; readers scale by
@@ -72,7 +83,8 @@ pub fn calib_name(index: u64) -> String {
 
 /// Depth PNG units per metre for a camera: RH20T's D400 cameras store millimetres, its L515
 /// cameras (serials starting with a letter) quarter-millimetres. The writer follows the same
-/// rule, so a camera named like `side` stores quarter-millimetres too.
+/// rule, so a camera named with a leading letter stores quarter-millimetres too (the shipped
+/// scenes use cfg2's numeric D400 serials).
 pub fn depth_units_per_m(serial: &str) -> f64 {
     if serial.starts_with(|c: char| c.is_ascii_alphabetic()) {
         4000.0
@@ -123,7 +135,7 @@ mod tests {
     #[test]
     fn names_round_trip_and_real_variants_parse() {
         let name = episode_dir_name(41, Embodiment::Human);
-        assert_eq!(name, "task_0004_user_0001_scene_0042_cfg_0001_human");
+        assert_eq!(name, "task_0004_user_0001_scene_0042_cfg_0002_human");
         let parsed = parse_episode_name(&name).unwrap();
         assert_eq!(
             (parsed.task, parsed.scene, parsed.human, parsed.repeat),
@@ -144,7 +156,7 @@ mod tests {
         assert!(parse_episode_name(".partial-task_0004_user_0001_scene_0001_cfg_0001").is_none());
         assert_eq!(
             episode_dir_name(12344, Embodiment::Robot),
-            "task_0004_user_0001_scene_12345_cfg_0001"
+            "task_0004_user_0001_scene_12345_cfg_0002"
         );
     }
 

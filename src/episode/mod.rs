@@ -13,8 +13,27 @@ use std::path::Path;
 
 pub use layout::FORMAT_VERSION;
 pub use manifest::{EpisodeEntry, JobSettings, Manifest, PairEntry, Shard};
-pub use read::{CameraStream, Dataset, Decode, Episode, Frame};
+pub use read::{
+    CameraStream, Dataset, Decode, Episode, Frame, FrameJoin, FrameSource, OpenOptions,
+};
 pub use write::{EpisodeInfo, PartialEpisode, write_calib};
+
+/// Something wrong that does not stop the reading: a file and why (the `problems` of
+/// `rh20t inspect`).
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize)]
+pub struct Problem {
+    pub path: String,
+    pub reason: String,
+}
+
+impl Problem {
+    pub fn new(path: &Path, reason: impl Into<String>) -> Problem {
+        Problem {
+            path: path.display().to_string(),
+            reason: reason.into(),
+        }
+    }
+}
 
 /// Colour frame encoding.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]

@@ -7,10 +7,10 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion};
 
-use super::EpisodeError;
 use super::layout::{self, CALIB_WIDTH, EpisodeName, parse_episode_name};
 use super::manifest::Manifest;
 use super::trace_io::trace_from_value;
+use super::{EpisodeError, Problem};
 use crate::camera::Intrinsics;
 use crate::npy::{self, Value};
 use crate::phase::Phase;
@@ -82,6 +82,30 @@ impl Dataset {
     }
 }
 
+/// Where a camera's frames are stored.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum FrameSource {
+    /// `color/<ts>.jpg|png` and `depth/<ts>.png` (alignsim's output, RH20T's extracted layout).
+    Extracted,
+    /// RH20T's raw release: `color.mp4` (and `depth.mp4`) with `timestamps.npy`; frames are
+    /// read after `alignsim rh20t extract`.
+    Video {
+        color: PathBuf,
+        depth: Option<PathBuf>,
+    },
+}
+
+/// What a colour frame is joined with: the nearest depth frame, TCP and gripper samples within
+/// the stream's tolerance (half its median colour frame gap), `None` where nothing is that close.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct FrameJoin {
+    /// Index into [`CameraStream::depth`].
+    pub depth: Option<usize>,
+    /// TCP in this camera's frame: x, y, z, qw, qx, qy, qz.
+    pub tcp: Option<[f64; 7]>,
+    pub gripper_width_mm: Option<f64>,
+}
+
 /// One camera's stream within an episode.
 #[derive(Clone, Debug)]
 pub struct CameraStream {
@@ -91,15 +115,110 @@ pub struct CameraStream {
     pub world_to_camera: Option<Isometry3<f64>>,
     pub width: u32,
     pub height: u32,
-    /// (timestamp, file) of every colour and depth frame, in timestamp order.
+    pub source: FrameSource,
+    /// (timestamp, file) of every colour and depth frame, in timestamp order (the video file
+    /// for every entry of a [`FrameSource::Video`] stream).
     pub color: Vec<(u64, PathBuf)>,
     pub depth: Vec<(u64, PathBuf)>,
+    /// One per colour frame.
+    pub joins: Vec<FrameJoin>,
+    /// Largest timestamp difference (ms) a join accepts.
+    pub tolerance_ms: u64,
 }
 
 impl CameraStream {
     /// Metres per stored depth unit (see [`layout::depth_units_per_m`]).
     pub fn depth_scale_m(&self) -> f64 {
         1.0 / layout::depth_units_per_m(&self.serial)
+    }
+
+    /// Whether colour frame `index` has a depth frame joined to it.
+    pub fn has_depth(&self, index: usize) -> bool {
+        self.joins.get(index).is_some_and(|j| j.depth.is_some())
+    }
+}
+
+/// Half the median gap between consecutive timestamps (sorted input); 0 for fewer than two.
+pub fn half_median_gap_ms(timestamps: &[u64]) -> u64 {
+    let mut gaps: Vec<u64> = timestamps.windows(2).map(|w| w[1] - w[0]).collect();
+    if gaps.is_empty() {
+        return 0;
+    }
+    gaps.sort_unstable();
+    gaps[gaps.len() / 2] / 2
+}
+
+/// The key of `map` nearest to `t` within `tolerance` (the earlier one on a tie).
+pub fn nearest_within<V>(map: &BTreeMap<u64, V>, t: u64, tolerance: u64) -> Option<(u64, &V)> {
+    let below = map.range(..=t).next_back();
+    let above = map.range(t..).next();
+    let best = match (below, above) {
+        (Some(b), Some(a)) => {
+            if t - b.0 <= a.0 - t {
+                b
+            } else {
+                a
+            }
+        }
+        (Some(b), None) => b,
+        (None, Some(a)) => a,
+        (None, None) => return None,
+    };
+    (best.0.abs_diff(t) <= tolerance).then_some((*best.0, best.1))
+}
+
+/// How [`Episode::open_with`] reads.
+#[derive(Clone, Debug, Default)]
+pub struct OpenOptions {
+    /// The episode's folder in a separate depth tree (RH20T ships depth apart); `None`: depth
+    /// beside colour.
+    pub depth_dir: Option<PathBuf>,
+    /// Unreadable or malformed files become [`Episode::problems`] instead of errors (RH20T:
+    /// one bad scene must not stop a dataset).
+    pub lenient: bool,
+}
+
+/// Collects problems; in strict mode a fault is an error.
+struct Problems {
+    lenient: bool,
+    list: Vec<Problem>,
+}
+
+impl Problems {
+    fn notice(&mut self, path: &Path, reason: impl Into<String>) {
+        self.list.push(Problem::new(path, reason));
+    }
+
+    /// `Ok(None)` and a problem for an error in lenient mode; the error otherwise.
+    fn fault<T>(&mut self, result: Result<T, EpisodeError>) -> Result<Option<T>, EpisodeError> {
+        match result {
+            Ok(value) => Ok(Some(value)),
+            Err(e) if self.lenient => {
+                let (path, reason) = split_error(&e);
+                self.list.push(Problem { path, reason });
+                Ok(None)
+            }
+            Err(e) => Err(e),
+        }
+    }
+}
+
+/// (path, reason) of an error, for a [`Problem`].
+fn split_error(e: &EpisodeError) -> (String, String) {
+    let text = e.to_string();
+    match e {
+        EpisodeError::Io { path, .. }
+        | EpisodeError::Invalid { path, .. }
+        | EpisodeError::Npy { path, .. }
+        | EpisodeError::Decode { path, .. }
+        | EpisodeError::Version { path, .. } => {
+            let reason = text
+                .strip_prefix(path.as_str())
+                .map(|r| r.trim_start_matches(':').trim().to_string())
+                .unwrap_or(text.clone());
+            (path.clone(), reason)
+        }
+        EpisodeError::Encode(_) => (String::new(), text),
     }
 }
 
@@ -151,11 +270,13 @@ pub struct Episode {
     pub name: EpisodeName,
     /// `metadata.json`, `Null` when absent.
     pub metadata: serde_json::Value,
-    /// (timestamp, label) rows of `labels.csv`, empty when absent.
+    /// (timestamp, label) rows of `labels.csv` (or labels joined from elsewhere), sorted by
+    /// timestamp; empty when absent.
     pub labels: Vec<(u64, Option<Phase>)>,
     pub cameras: Vec<CameraStream>,
-    tcp: BTreeMap<String, BTreeMap<u64, [f64; 7]>>,
-    gripper_width_mm: BTreeMap<u64, f64>,
+    /// What was missing or wrong but did not stop the reading (missing calib, unmatched
+    /// timestamps, NaN rows; in lenient mode also unreadable files).
+    pub problems: Vec<Problem>,
 }
 
 fn parse_labels(path: &Path) -> Result<Vec<(u64, Option<Phase>)>, EpisodeError> {
@@ -238,8 +359,294 @@ fn isometry_from(value: &Value) -> Option<Isometry3<f64>> {
     ))
 }
 
+/// A raw-release video's container facts and its frames named by the listed timestamps (the
+/// shorter of the two counts; a mismatch is noted).
+fn video_frames(
+    video: &Path,
+    listed: Vec<u64>,
+    problems: &mut Problems,
+) -> Result<(crate::video::VideoInfo, Vec<(u64, PathBuf)>), EpisodeError> {
+    let info = crate::video::probe(video).map_err(|e| match e {
+        crate::video::VideoError::Io { path, source } => EpisodeError::Io { path, source },
+        crate::video::VideoError::Format { path, message } => {
+            EpisodeError::Decode { path, message }
+        }
+    })?;
+    if info.frames != listed.len() {
+        problems.notice(
+            video,
+            format!(
+                "{} video frames, timestamps.npy lists {} (the shorter is used)",
+                info.frames,
+                listed.len()
+            ),
+        );
+    }
+    let frames = listed
+        .into_iter()
+        .take(info.frames)
+        .map(|t| (t, video.to_path_buf()))
+        .collect();
+    Ok((info, frames))
+}
+
+/// One `cam_<serial>/` folder: extracted frames, or the raw release's videos.
+fn open_stream(
+    camera_dir: &Path,
+    depth_camera_dir: &Path,
+    serial: String,
+    problems: &mut Problems,
+) -> Result<CameraStream, EpisodeError> {
+    let mut color = timestamped_files(&camera_dir.join("color"))?;
+    let mut depth = timestamped_files(&depth_camera_dir.join("depth"))?;
+    let color_video = camera_dir.join(layout::COLOR_VIDEO_FILE);
+    let (source, width, height) = if color.is_empty() && color_video.exists() {
+        let timestamps_path = camera_dir.join(layout::TIMESTAMPS_FILE);
+        let listed = read_npy(&timestamps_path)?;
+        let color_ts =
+            listed_timestamps(&listed, "color").ok_or_else(|| EpisodeError::Invalid {
+                path: timestamps_path.display().to_string(),
+                field: "color".into(),
+                expected: "a list of millisecond timestamps".into(),
+            })?;
+        let (info, frames) = video_frames(&color_video, color_ts, problems)?;
+        color = frames;
+        let depth_video = depth_camera_dir.join(layout::DEPTH_VIDEO_FILE);
+        let depth_video = depth_video.exists().then_some(depth_video);
+        if let Some(video) = &depth_video {
+            let depth_ts = listed_timestamps(&listed, "depth").unwrap_or_default();
+            depth = video_frames(video, depth_ts, problems)?.1;
+        }
+        (
+            FrameSource::Video {
+                color: color_video,
+                depth: depth_video,
+            },
+            info.width,
+            info.height,
+        )
+    } else {
+        let (width, height) = match color.first() {
+            Some((_, path)) => image::image_dimensions(path).map_err(|e| EpisodeError::Decode {
+                path: path.display().to_string(),
+                message: e.to_string(),
+            })?,
+            None => {
+                problems.notice(camera_dir, "no colour frames (color/<ts>.jpg or color.mp4)");
+                (0, 0)
+            }
+        };
+        (FrameSource::Extracted, width, height)
+    };
+    Ok(CameraStream {
+        serial,
+        intrinsics: None,
+        world_to_camera: None,
+        width,
+        height,
+        source,
+        color,
+        depth,
+        joins: Vec::new(),
+        tolerance_ms: 0,
+    })
+}
+
+/// Joins every colour frame with the nearest depth frame, TCP and gripper sample within half
+/// the median colour frame gap; what stays unmatched is noted. Gripper data is taken from the
+/// camera's own serial, else from whichever serial holds the most samples.
+fn join_stream(
+    stream: &mut CameraStream,
+    tcp: &Streams<[f64; 7]>,
+    gripper: &Streams<f64>,
+    camera_dir: &Path,
+    problems: &mut Problems,
+) {
+    let color_ts: Vec<u64> = stream.color.iter().map(|(t, _)| *t).collect();
+    stream.tolerance_ms = half_median_gap_ms(&color_ts);
+    let tolerance = stream.tolerance_ms;
+    let depth: BTreeMap<u64, usize> = stream
+        .depth
+        .iter()
+        .enumerate()
+        .map(|(i, (t, _))| (*t, i))
+        .collect();
+    let own_tcp = tcp.get(&stream.serial);
+    let own_gripper = gripper
+        .get(&stream.serial)
+        .filter(|m| !m.is_empty())
+        .or_else(|| gripper.values().max_by_key(|m| m.len()));
+    stream.joins = color_ts
+        .iter()
+        .map(|&t| FrameJoin {
+            depth: nearest_within(&depth, t, tolerance).map(|(_, i)| *i),
+            tcp: own_tcp.and_then(|m| nearest_within(m, t, tolerance).map(|(_, p)| *p)),
+            gripper_width_mm: own_gripper
+                .and_then(|m| nearest_within(m, t, tolerance).map(|(_, w)| *w)),
+        })
+        .collect();
+    let frames = color_ts.len();
+    if frames == 0 {
+        return;
+    }
+    let unmatched = |f: fn(&FrameJoin) -> bool| stream.joins.iter().filter(|j| !f(j)).count();
+    let note = |problems: &mut Problems, what: &str, count: usize| {
+        if count > 0 {
+            problems.notice(
+                camera_dir,
+                format!("{count} of {frames} colour frames have no {what} within {tolerance} ms"),
+            );
+        }
+    };
+    if depth.is_empty() {
+        problems.notice(camera_dir, "no depth frames");
+    } else {
+        note(problems, "depth frame", unmatched(|j| j.depth.is_some()));
+    }
+    if !tcp.is_empty() {
+        match own_tcp {
+            Some(_) => note(problems, "TCP sample", unmatched(|j| j.tcp.is_some())),
+            None => problems.notice(
+                camera_dir,
+                "transformed/tcp.npy has no entry for this serial",
+            ),
+        }
+    }
+    if !gripper.is_empty() {
+        note(
+            problems,
+            "gripper sample",
+            unmatched(|j| j.gripper_width_mm.is_some()),
+        );
+    }
+}
+
+/// Per-serial TCP poses and gripper widths of `transformed/`, NaN rows dropped.
+type Streams<V> = BTreeMap<String, BTreeMap<u64, V>>;
+
+fn read_tcp(value: &Value, path: &Path, problems: &mut Problems) -> Streams<[f64; 7]> {
+    let mut tcp = Streams::new();
+    let Value::Dict(per_camera) = value else {
+        problems.notice(path, "expected a dict serial -> list of {timestamp, tcp}");
+        return tcp;
+    };
+    for (serial, list) in per_camera {
+        let (Some(serial), Some(list)) = (serial.as_str(), list.as_list()) else {
+            problems.notice(path, "an entry is not serial -> list");
+            continue;
+        };
+        let (mut nan, mut malformed) = (0, 0);
+        let mut poses = BTreeMap::new();
+        for entry in list {
+            let row = (|| {
+                let ts = entry.get("timestamp")?.as_i64()?;
+                let v = array_f64(entry.get("tcp")?)?;
+                (v.len() >= 7 && ts >= 0).then(|| (ts as u64, std::array::from_fn(|i| v[i])))
+            })();
+            match row {
+                Some((_, pose)) if pose.iter().any(|x: &f64| !x.is_finite()) => nan += 1,
+                Some((ts, pose)) => {
+                    poses.insert(ts, pose);
+                }
+                None => malformed += 1,
+            }
+        }
+        if nan > 0 {
+            problems.notice(
+                path,
+                format!("{serial}: {nan} of {} rows hold NaN (dropped)", list.len()),
+            );
+        }
+        if malformed > 0 {
+            problems.notice(
+                path,
+                format!(
+                    "{serial}: {malformed} of {} rows lack timestamp or a 7-value tcp (dropped)",
+                    list.len()
+                ),
+            );
+        }
+        tcp.insert(serial.to_string(), poses);
+    }
+    tcp
+}
+
+fn read_gripper(value: &Value, path: &Path, problems: &mut Problems) -> Streams<f64> {
+    let mut gripper = Streams::new();
+    let Value::Dict(per_camera) = value else {
+        problems.notice(path, "expected a dict serial -> {timestamp -> state}");
+        return gripper;
+    };
+    for (serial, per_time) in per_camera {
+        let (Some(serial), Value::Dict(per_time)) = (serial.as_str(), per_time) else {
+            problems.notice(path, "an entry is not serial -> dict");
+            continue;
+        };
+        let mut widths = BTreeMap::new();
+        let (mut nan, mut malformed) = (0, 0);
+        for (ts, state) in per_time {
+            let width = state
+                .get("gripper_info")
+                .and_then(array_f64)
+                .and_then(|v| v.first().copied());
+            match (ts.as_i64(), width) {
+                (Some(_), Some(w)) if !w.is_finite() => nan += 1,
+                (Some(ts), Some(w)) if ts >= 0 => {
+                    widths.insert(ts as u64, w);
+                }
+                _ => malformed += 1,
+            }
+        }
+        if nan > 0 {
+            problems.notice(
+                path,
+                format!(
+                    "{serial}: {nan} of {} widths are NaN (dropped)",
+                    per_time.len()
+                ),
+            );
+        }
+        if malformed > 0 {
+            problems.notice(
+                path,
+                format!(
+                    "{serial}: {malformed} of {} entries lack an integer timestamp or gripper_info[0] (dropped)",
+                    per_time.len()
+                ),
+            );
+        }
+        gripper.insert(serial.to_string(), widths);
+    }
+    gripper
+}
+
+/// The timestamps `timestamps.npy` lists under `key`.
+fn listed_timestamps(value: &Value, key: &str) -> Option<Vec<u64>> {
+    let list = value.get(key)?.as_list()?;
+    let mut out: Vec<u64> = list
+        .iter()
+        .filter_map(Value::as_i64)
+        .filter(|t| *t >= 0)
+        .map(|t| t as u64)
+        .collect();
+    out.sort_unstable();
+    out.dedup();
+    Some(out)
+}
+
 impl Episode {
+    /// Opens an episode folder strictly: an unreadable or malformed file is an error; what is
+    /// merely missing (calib, depth, `transformed/`) is `None` and noted in
+    /// [`Episode::problems`].
     pub fn open(dir: &Path) -> Result<Episode, EpisodeError> {
+        Episode::open_with(dir, &OpenOptions::default())
+    }
+
+    pub fn open_with(dir: &Path, options: &OpenOptions) -> Result<Episode, EpisodeError> {
+        let mut problems = Problems {
+            lenient: options.lenient,
+            list: Vec::new(),
+        };
         let folder = dir
             .file_name()
             .map(|n| n.to_string_lossy().to_string())
@@ -251,35 +658,77 @@ impl Episode {
         })?;
         let metadata_path = dir.join(layout::METADATA_FILE);
         let metadata = if metadata_path.exists() {
-            let bytes =
-                std::fs::read(&metadata_path).map_err(|e| EpisodeError::io(&metadata_path, e))?;
-            serde_json::from_slice(&bytes).map_err(|e| EpisodeError::Invalid {
-                path: metadata_path.display().to_string(),
-                field: "metadata".into(),
-                expected: format!("JSON ({e})"),
-            })?
+            let parsed = std::fs::read(&metadata_path)
+                .map_err(|e| EpisodeError::io(&metadata_path, e))
+                .and_then(|bytes| {
+                    serde_json::from_slice(&bytes).map_err(|e| EpisodeError::Invalid {
+                        path: metadata_path.display().to_string(),
+                        field: "metadata".into(),
+                        expected: format!("JSON ({e})"),
+                    })
+                });
+            problems.fault(parsed)?.unwrap_or(serde_json::Value::Null)
         } else {
+            problems.notice(&metadata_path, "missing");
             serde_json::Value::Null
         };
         let labels_path = dir.join(layout::LABELS_FILE);
         let labels = if labels_path.exists() {
-            parse_labels(&labels_path)?
+            problems
+                .fault(parse_labels(&labels_path))?
+                .unwrap_or_default()
         } else {
             Vec::new()
         };
-        // Calibration: a sibling calib/<metadata.calib>/ folder, when both exist.
-        let calib_dir = metadata
-            .get("calib")
-            .map(|c| c.to_string().trim_matches('"').to_string())
-            .map(|c| dir.parent().unwrap_or(dir).join(layout::CALIB_DIR).join(c));
-        let load_calib = |file: &str| -> Result<Option<Value>, EpisodeError> {
+        // Calibration: a sibling calib/<metadata.calib>/ folder (a number or a string).
+        let calib_dir = match metadata.get("calib") {
+            Some(serde_json::Value::Number(n)) => Some(n.to_string()),
+            Some(serde_json::Value::String(s)) => Some(s.trim().to_string()),
+            _ => None,
+        }
+        .map(|c| dir.parent().unwrap_or(dir).join(layout::CALIB_DIR).join(c));
+        match &calib_dir {
+            None => problems.notice(&metadata_path, "no calib key: no intrinsics or extrinsics"),
+            Some(calib) if !calib.is_dir() => problems.notice(
+                &metadata_path,
+                format!("calib folder missing: {}", calib.display()),
+            ),
+            Some(_) => {}
+        }
+        let mut load_calib = |file: &str| -> Result<Option<Value>, EpisodeError> {
             match &calib_dir {
-                Some(calib) if calib.join(file).exists() => read_npy(&calib.join(file)).map(Some),
+                Some(calib) if calib.join(file).exists() => {
+                    Ok(problems.fault(read_npy(&calib.join(file)))?)
+                }
+                Some(calib) if calib.is_dir() => {
+                    problems.notice(&calib.join(file), "missing");
+                    Ok(None)
+                }
                 _ => Ok(None),
             }
         };
         let intrinsics = load_calib("intrinsics.npy")?;
         let extrinsics = load_calib("extrinsics.npy")?;
+
+        let tcp_path = dir.join(layout::TCP_FILE);
+        let tcp = if tcp_path.exists() {
+            match problems.fault(read_npy(&tcp_path))? {
+                Some(value) => read_tcp(&value, &tcp_path, &mut problems),
+                None => Streams::new(),
+            }
+        } else {
+            Streams::new()
+        };
+        let gripper_path = dir.join(layout::GRIPPER_FILE);
+        let gripper = if gripper_path.exists() {
+            match problems.fault(read_npy(&gripper_path))? {
+                Some(value) => read_gripper(&value, &gripper_path, &mut problems),
+                None => Streams::new(),
+            }
+        } else {
+            Streams::new()
+        };
+
         let mut camera_dirs: Vec<PathBuf> = std::fs::read_dir(dir)
             .map_err(|e| EpisodeError::io(dir, e))?
             .filter_map(|e| e.ok().map(|e| e.path()))
@@ -292,20 +741,21 @@ impl Episode {
         camera_dirs.sort();
         let mut cameras = Vec::new();
         for camera_dir in camera_dirs {
-            let serial = camera_dir.file_name().expect("named").to_string_lossy()["cam_".len()..]
+            let dir_name = camera_dir
+                .file_name()
+                .expect("named")
+                .to_string_lossy()
                 .to_string();
-            let color = timestamped_files(&camera_dir.join("color"))?;
-            let depth = timestamped_files(&camera_dir.join("depth"))?;
-            let (width, height) = match color.first() {
-                Some((_, path)) => {
-                    image::image_dimensions(path).map_err(|e| EpisodeError::Decode {
-                        path: path.display().to_string(),
-                        message: e.to_string(),
-                    })?
-                }
-                None => (0, 0),
+            let serial = dir_name["cam_".len()..].to_string();
+            let depth_camera_dir = options
+                .depth_dir
+                .as_ref()
+                .map_or(camera_dir.clone(), |d| d.join(&dir_name));
+            let opened = open_stream(&camera_dir, &depth_camera_dir, serial, &mut problems);
+            let Some(mut stream) = problems.fault(opened)? else {
+                continue;
             };
-            let key = Value::str(&serial);
+            let key = Value::str(&stream.serial);
             let lookup = |v: &Option<Value>| match v {
                 Some(Value::Dict(entries)) => entries
                     .iter()
@@ -313,55 +763,19 @@ impl Episode {
                     .map(|(_, v)| v.clone()),
                 _ => None,
             };
-            cameras.push(CameraStream {
-                intrinsics: lookup(&intrinsics).and_then(|v| intrinsics_from(&v, width, height)),
-                world_to_camera: lookup(&extrinsics).and_then(|v| isometry_from(&v)),
-                serial,
-                width,
-                height,
-                color,
-                depth,
-            });
-        }
-        let mut tcp = BTreeMap::new();
-        let tcp_path = dir.join(layout::TCP_FILE);
-        if tcp_path.exists()
-            && let Value::Dict(per_camera) = read_npy(&tcp_path)?
-        {
-            for (serial, list) in per_camera {
-                let (Value::Str(serial), Some(list)) =
-                    (serial, list.as_list().map(<[Value]>::to_vec))
-                else {
-                    continue;
-                };
-                let poses = list
-                    .iter()
-                    .filter_map(|entry| {
-                        let ts = entry.get("timestamp")?.as_i64()? as u64;
-                        let v = array_f64(entry.get("tcp")?)?;
-                        (v.len() >= 7).then(|| (ts, std::array::from_fn(|i| v[i])))
-                    })
-                    .collect();
-                tcp.insert(serial, poses);
+            stream.intrinsics =
+                lookup(&intrinsics).and_then(|v| intrinsics_from(&v, stream.width, stream.height));
+            stream.world_to_camera = lookup(&extrinsics).and_then(|v| isometry_from(&v));
+            if calib_dir.as_ref().is_some_and(|c| c.is_dir())
+                && (stream.intrinsics.is_none() || stream.world_to_camera.is_none())
+            {
+                problems.notice(
+                    &camera_dir,
+                    "no usable intrinsics (3x3 or 3x4) or extrinsics (4x4, element [0]) for this serial in the calib folder",
+                );
             }
-        }
-        let mut gripper_width_mm = BTreeMap::new();
-        let gripper_path = dir.join(layout::GRIPPER_FILE);
-        if gripper_path.exists()
-            && let Value::Dict(per_camera) = read_npy(&gripper_path)?
-            && let Some((_, Value::Dict(per_time))) = per_camera.first()
-        {
-            for (ts, state) in per_time {
-                if let (Some(ts), Some(width)) = (
-                    ts.as_i64(),
-                    state
-                        .get("gripper_info")
-                        .and_then(array_f64)
-                        .and_then(|v| v.first().copied()),
-                ) {
-                    gripper_width_mm.insert(ts as u64, width);
-                }
-            }
+            join_stream(&mut stream, &tcp, &gripper, &camera_dir, &mut problems);
+            cameras.push(stream);
         }
         Ok(Episode {
             dir: dir.to_path_buf(),
@@ -369,9 +783,25 @@ impl Episode {
             metadata,
             labels,
             cameras,
-            tcp,
-            gripper_width_mm,
+            problems: problems.list,
         })
+    }
+
+    /// The camera used when none is named: [`layout::OVERHEAD_SERIAL`] where present, else the
+    /// first in serial order.
+    pub fn default_camera(&self) -> usize {
+        self.camera_index(layout::OVERHEAD_SERIAL).unwrap_or(0)
+    }
+
+    /// The index of the camera with this serial; `Err` names the serials there are.
+    pub fn camera_index(&self, serial: &str) -> Result<usize, String> {
+        self.cameras
+            .iter()
+            .position(|c| c.serial == serial)
+            .ok_or_else(|| {
+                let serials: Vec<&str> = self.cameras.iter().map(|c| c.serial.as_str()).collect();
+                format!("no camera {serial} (has {})", serials.join(", "))
+            })
     }
 
     /// Frames of the first camera (every camera has the same count in alignsim output).
@@ -414,6 +844,16 @@ impl Episode {
                     field: format!("frame {index}"),
                     expected: format!("an index below {}", stream.color.len()),
                 })?;
+        if let FrameSource::Video { color, .. } = &stream.source {
+            return Err(EpisodeError::Invalid {
+                path: color.display().to_string(),
+                field: "frames".into(),
+                expected: format!(
+                    "extracted frames (color/<ts>.jpg, depth/<ts>.png): run `alignsim rh20t extract {}`",
+                    self.dir.parent().unwrap_or(&self.dir).display()
+                ),
+            });
+        }
         let decode_error = |path: &Path, e: image::ImageError| EpisodeError::Decode {
             path: path.display().to_string(),
             message: e.to_string(),
@@ -428,18 +868,22 @@ impl Episode {
         } else {
             Vec::new()
         };
+        let join = stream.joins.get(index).copied().unwrap_or_default();
         let depth_m = if what.depth() {
-            let i = stream
-                .depth
-                .binary_search_by_key(timestamp_ms, |(t, _)| *t)
-                .map_err(|_| EpisodeError::Invalid {
-                    path: color_path.display().to_string(),
-                    field: "depth".into(),
-                    expected: format!(
-                        "a depth frame depth/{timestamp_ms}.png beside colour frame {}",
-                        color_path.display()
-                    ),
-                })?;
+            let i = join.depth.ok_or_else(|| EpisodeError::Invalid {
+                path: color_path.display().to_string(),
+                field: "depth".into(),
+                expected: format!(
+                    "a depth frame within {} ms of colour frame {} (none in {})",
+                    stream.tolerance_ms,
+                    color_path.display(),
+                    stream
+                        .depth
+                        .first()
+                        .and_then(|(_, p)| p.parent())
+                        .map_or("depth/".into(), |p| p.display().to_string())
+                ),
+            })?;
             let path = &stream.depth[i].1;
             let depth = image::open(path)
                 .map_err(|e| decode_error(path, e))?
@@ -484,22 +928,19 @@ impl Episode {
             depth_m,
             intrinsics: stream.intrinsics,
             world_to_camera: stream.world_to_camera,
-            tcp: self
-                .tcp
-                .get(&stream.serial)
-                .and_then(|m| m.get(timestamp_ms))
-                .copied(),
-            gripper_width_m: self
-                .gripper_width_mm
-                .get(timestamp_ms)
-                .map(|mm| mm / 1000.0),
+            tcp: join.tcp,
+            gripper_width_m: join.gripper_width_mm.map(|mm| mm / 1000.0),
         })
     }
 
     /// Checks that every camera's colour (and depth, where present) frames match the
     /// timestamps its `timestamps.npy` lists; an error names the episode and the file.
     pub fn check_frames(&self) -> Result<(), EpisodeError> {
-        for stream in &self.cameras {
+        for stream in self
+            .cameras
+            .iter()
+            .filter(|s| s.source == FrameSource::Extracted)
+        {
             let path = self
                 .dir
                 .join(layout::camera_dir(&stream.serial))

@@ -19,7 +19,7 @@ use crate::rgbd::RgbdImage;
 use crate::scene::Embodiment;
 
 /// JPEG quality of colour frames (RH20T's extracted frames are JPEG too).
-const JPEG_QUALITY: u8 = 90;
+pub const JPEG_QUALITY: u8 = 90;
 
 /// Files written so far: relative path -> SHA-256.
 pub type FileHashes = BTreeMap<String, String>;
@@ -121,42 +121,28 @@ pub fn write_calib(
             })
             .collect(),
     );
-    let tcp = Value::Dict(
-        cameras
-            .iter()
-            .map(|c| {
-                (
-                    Value::str(&c.name),
-                    pose_vector(&(c.world_to_camera * home_tcp)),
-                )
-            })
-            .collect(),
-    );
+    // RH20T's calib tcp.npy is a plain float64 array: the TCP at calibration time in the
+    // robot base frame (x y z + quaternion w x y z). Without an arm the base frame is the
+    // table marker's (world) frame.
+    let t = home_tcp.translation.vector;
+    let q = home_tcp.rotation;
+    let tcp = npy::write_f64(&[7], &[t.x, t.y, t.z, q.w, q.i, q.j, q.k]);
     let files = [
-        ("intrinsics.npy", intrinsics),
-        ("extrinsics.npy", extrinsics),
+        ("intrinsics.npy", npy::write_object(&intrinsics)),
+        ("extrinsics.npy", npy::write_object(&extrinsics)),
         ("tcp.npy", tcp),
     ];
     if final_path.exists() {
         // Written by an earlier (interrupted) run of the same job: same bytes, recompute hashes.
-        for (file, value) in &files {
-            hashes.insert(
-                format!("{prefix}{file}"),
-                sha256_hex(&npy::write_object(value)),
-            );
+        for (file, bytes) in &files {
+            hashes.insert(format!("{prefix}{file}"), sha256_hex(bytes));
         }
         return Ok(hashes);
     }
     std::fs::create_dir_all(&calib_root).map_err(|e| EpisodeError::io(&calib_root, e))?;
     let partial = partial_dir(&calib_root, &name)?;
-    for (file, value) in &files {
-        write_file(
-            &partial,
-            file,
-            &npy::write_object(value),
-            &mut hashes,
-            &prefix,
-        )?;
+    for (file, bytes) in &files {
+        write_file(&partial, file, bytes, &mut hashes, &prefix)?;
     }
     publish(&partial, &final_path)?;
     Ok(hashes)
@@ -184,6 +170,74 @@ pub struct PartialEpisode {
 }
 
 impl PartialEpisode {
+    /// `transformed/force_torque_base.npy` (base frame) and `force_torque.npy` (each camera's
+    /// axes): serial -> [{timestamp, zeroed, raw}], 6-vectors force N + torque N m about the
+    /// TCP, from [`crate::sim::trace::wrist_wrench`] at the frame ticks. No sensor offset is
+    /// simulated, so `raw` equals `zeroed`.
+    fn write_force_torque(
+        &mut self,
+        demo: &Demo,
+        cameras: &[Camera],
+        ts: &[u64],
+        prefix: &str,
+    ) -> Result<(), EpisodeError> {
+        // +-10 ms of velocity differences at 240 Hz.
+        let half_window = ((0.01 / demo.trace.context.dt_s).round() as usize).max(1);
+        let wrench =
+            crate::sim::trace::wrist_wrench(&demo.trace, demo.layout.target.mass_kg, half_window);
+        let rows = |rotate: &dyn Fn([f64; 3]) -> [f64; 3]| {
+            Value::List(
+                ts.iter()
+                    .zip(&demo.frame_ticks)
+                    .map(|(&t, &tick)| {
+                        let w = wrench[tick];
+                        let f = rotate([w[0], w[1], w[2]]);
+                        let m = rotate([w[3], w[4], w[5]]);
+                        let six = vec![f[0], f[1], f[2], m[0], m[1], m[2]];
+                        Value::dict([
+                            ("timestamp", Value::Int(t as i64)),
+                            ("zeroed", Value::Array(Array::f64(vec![6], six.clone()))),
+                            ("raw", Value::Array(Array::f64(vec![6], six))),
+                        ])
+                    })
+                    .collect(),
+            )
+        };
+        let base = rows(&|v| v);
+        let in_base = Value::Dict(
+            cameras
+                .iter()
+                .map(|c| (Value::str(&c.name), base.clone()))
+                .collect(),
+        );
+        let in_cameras = Value::Dict(
+            cameras
+                .iter()
+                .map(|c| {
+                    let r = c.world_to_camera.rotation;
+                    let rotate = move |v: [f64; 3]| {
+                        let x = r * Vector3::from(v);
+                        [x.x, x.y, x.z]
+                    };
+                    (Value::str(&c.name), rows(&rotate))
+                })
+                .collect(),
+        );
+        for (file, value) in [
+            (layout::FORCE_TORQUE_BASE_FILE, in_base),
+            (layout::FORCE_TORQUE_FILE, in_cameras),
+        ] {
+            write_file(
+                &self.partial,
+                file,
+                &npy::write_object(&value),
+                &mut self.hashes,
+                prefix,
+            )?;
+        }
+        Ok(())
+    }
+
     /// Starts episode `index` of `embodiment` under `root`, frames at the given ticks.
     pub fn begin(
         root: &Path,
@@ -230,19 +284,8 @@ impl PartialEpisode {
         let color_name = format!("{cam}/color/{ts}.{}", self.format.extension());
         let color = match self.format {
             ImageFormat::Jpg => {
-                // jpeg-encoder's SIMD path: ~2.3 ms a 640x360 frame against ~6 ms for image's.
-                let mut out = Vec::new();
-                let too_large =
-                    |_| EpisodeError::Encode(format!("{color_name}: image too large for JPEG"));
-                jpeg_encoder::Encoder::new(&mut out, JPEG_QUALITY)
-                    .encode(
-                        &image.color_rgb,
-                        u16::try_from(image.width).map_err(too_large)?,
-                        u16::try_from(image.height).map_err(too_large)?,
-                        jpeg_encoder::ColorType::Rgb,
-                    )
-                    .map_err(|e| EpisodeError::Encode(format!("{color_name}: {e}")))?;
-                out
+                crate::rgbd::color_jpeg(&image.color_rgb, image.width, image.height, JPEG_QUALITY)
+                    .map_err(|e| EpisodeError::Encode(format!("{color_name}: {e}")))?
             }
             ImageFormat::Png => image
                 .color_png()
@@ -339,6 +382,32 @@ impl PartialEpisode {
             &mut self.hashes,
             &prefix,
         )?;
+        // transformed/tcp_base.npy: the same samples in the base frame (the table marker's
+        // frame until an arm defines a base), under every serial as RH20T keys it.
+        let base_list = Value::List(
+            ts.iter()
+                .zip(&frame_tcp)
+                .map(|(&t, pose)| {
+                    Value::dict([
+                        ("timestamp", Value::Int(t as i64)),
+                        ("tcp", pose_vector(pose)),
+                    ])
+                })
+                .collect(),
+        );
+        let tcp_base = Value::Dict(
+            info.cameras
+                .iter()
+                .map(|c| (Value::str(&c.name), base_list.clone()))
+                .collect(),
+        );
+        write_file(
+            &self.partial,
+            layout::TCP_BASE_FILE,
+            &npy::write_object(&tcp_base),
+            &mut self.hashes,
+            &prefix,
+        )?;
         if demo.embodiment == Embodiment::Robot {
             // transformed/gripper.npy: element 0 is the width in mm (measured; commanded).
             let max_mm = demo.trace.context.max_opening_m * 1000.0;
@@ -380,6 +449,9 @@ impl PartialEpisode {
                 &mut self.hashes,
                 &prefix,
             )?;
+        }
+        if demo.embodiment == Embodiment::Robot {
+            self.write_force_torque(demo, info.cameras, &ts, &prefix)?;
         }
         let trace = trace_to_value(&demo.trace, &demo.frame_ticks);
         write_file(

@@ -147,6 +147,13 @@ impl Value {
         }
     }
 
+    pub fn as_str(&self) -> Option<&str> {
+        match self {
+            Value::Str(s) => Some(s),
+            _ => None,
+        }
+    }
+
     pub fn as_list(&self) -> Option<&[Value]> {
         match self {
             Value::List(v) | Value::Tuple(v) => Some(v),
@@ -212,6 +219,18 @@ fn header(descr: &str, shape: &[usize]) -> Vec<u8> {
     out.extend_from_slice(&[1, 0]);
     out.extend_from_slice(&(text.len() as u16).to_le_bytes());
     out.extend_from_slice(text.as_bytes());
+    out
+}
+
+/// A plain little-endian float64 npy file (no pickle): what `numpy.load(path)` reads without
+/// `allow_pickle`, as RH20T's `calib/<ts>/tcp.npy` is. `data` is row-major, `shape`'s
+/// product long.
+pub fn write_f64(shape: &[usize], data: &[f64]) -> Vec<u8> {
+    debug_assert_eq!(shape.iter().product::<usize>(), data.len());
+    let mut out = header("<f8", shape);
+    for v in data {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
     out
 }
 

@@ -520,11 +520,36 @@ impl<'a> Reader<'a> {
         }
         match self.top_mut()? {
             Item::Value(Value::Dict(entries)) => {
+                // Python semantics: a repeated key overwrites in place. String, integer and bool
+                // keys (all RH20T uses) are found through a hash index, so a batch of k items
+                // on a dict of n keys costs O(n + k) instead of O(n k).
+                let mut pairs = Vec::with_capacity(items.len() / 2);
                 let mut iter = items.into_iter();
                 while let (Some(k), Some(v)) = (iter.next(), iter.next()) {
-                    match entries.iter_mut().find(|(existing, _)| *existing == k) {
-                        Some(slot) => slot.1 = v,
-                        None => entries.push((k, v)),
+                    pairs.push((k, v));
+                }
+                let mut index: Option<std::collections::HashMap<DictKey, usize>> =
+                    (entries.len() + pairs.len() > 32).then(|| {
+                        entries
+                            .iter()
+                            .enumerate()
+                            .filter_map(|(i, (k, _))| DictKey::of(k).map(|h| (h, i)))
+                            .collect()
+                    });
+                for (k, v) in pairs {
+                    let key = index.as_ref().and(DictKey::of(&k));
+                    let found = match (&index, &key) {
+                        (Some(index), Some(h)) => index.get(h).copied(),
+                        _ => entries.iter().position(|(existing, _)| *existing == k),
+                    };
+                    match found {
+                        Some(i) => entries[i].1 = v,
+                        None => {
+                            if let (Some(index), Some(h)) = (index.as_mut(), key) {
+                                index.insert(h, entries.len());
+                            }
+                            entries.push((k, v));
+                        }
                     }
                 }
                 Ok(())
@@ -921,4 +946,54 @@ pub fn from_pickle(data: &[u8]) -> Result<Value, NpyError> {
         budget: BUDGET_BASE.saturating_add(BUDGET_PER_BYTE.saturating_mul(data.len())),
     }
     .run()
+}
+
+/// A dict key that hashes: what [`Value`]'s equality compares for strings, integers and bools.
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+enum DictKey {
+    Str(String),
+    Int(i64),
+    Bool(bool),
+}
+
+impl DictKey {
+    fn of(value: &Value) -> Option<DictKey> {
+        match value {
+            Value::Str(s) => Some(DictKey::Str(s.clone())),
+            Value::Int(i) => Some(DictKey::Int(*i)),
+            Value::Bool(b) => Some(DictKey::Bool(*b)),
+            _ => None,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A protocol-2 dict of `n` int keys (value = key) set in one SETITEMS, then `dup` set
+    /// again to 99 in a second SETITEMS.
+    fn dict_pickle(n: u8, dup: u8) -> Vec<u8> {
+        let mut p = vec![0x80, 2, b'}', b'('];
+        for i in 0..n {
+            p.extend_from_slice(&[b'K', i, b'K', i]);
+        }
+        p.push(b'u');
+        p.extend_from_slice(&[b'(', b'K', dup, b'K', 99, b'u', b'.']);
+        p
+    }
+
+    #[test]
+    fn repeated_dict_keys_overwrite_in_place_on_small_and_indexed_dicts() {
+        for n in [5u8, 200] {
+            let Value::Dict(entries) = from_pickle(&dict_pickle(n, 3)).unwrap() else {
+                panic!("dict")
+            };
+            assert_eq!(entries.len(), usize::from(n));
+            for (i, (k, v)) in entries.iter().enumerate() {
+                assert_eq!(*k, Value::Int(i as i64));
+                assert_eq!(*v, Value::Int(if i == 3 { 99 } else { i as i64 }));
+            }
+        }
+    }
 }

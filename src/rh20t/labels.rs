@@ -6,8 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
-use serde::Serialize;
-
+pub use crate::episode::Problem;
 use crate::phase::Phase;
 
 /// A timestamp jump (ms) above which, or any step backwards, a new demonstration starts.
@@ -27,14 +26,6 @@ pub enum Rh20tError {
         line: usize,
         message: String,
     },
-}
-
-/// Something wrong that does not stop the reading: a file and why (the `problems` of
-/// `rh20t inspect`).
-#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
-pub struct Problem {
-    pub path: String,
-    pub reason: String,
 }
 
 /// One row: its timestamp, its phase (`None`: blank or unknown ID) and its line (from 1).
@@ -176,17 +167,7 @@ impl LabelFile {
 
     /// A timestamp lookup over every row (sorted internally; the file's order is kept).
     pub fn lookup(&self) -> LabelLookup {
-        let mut sorted: Vec<(u64, Option<Phase>, usize)> = self
-            .rows
-            .iter()
-            .map(|r| (r.timestamp_ms, r.phase, r.line))
-            .collect();
-        sorted.sort_by_key(|&(ts, _, line)| (ts, line));
-        // Of equal timestamps the first line wins (as reported in `problems`).
-        sorted.dedup_by_key(|&mut (ts, _, _)| ts);
-        LabelLookup {
-            sorted: sorted.into_iter().map(|(ts, p, _)| (ts, p)).collect(),
-        }
+        LabelLookup::from_files(std::slice::from_ref(self))
     }
 }
 
@@ -221,6 +202,34 @@ pub struct LabelLookup {
 }
 
 impl LabelLookup {
+    /// One lookup over several files (the cameras or parts of one task); of equal timestamps
+    /// the earlier file's, then the earlier line's, row wins.
+    pub fn from_files(files: &[LabelFile]) -> LabelLookup {
+        let mut sorted: Vec<(u64, usize, usize, Option<Phase>)> = files
+            .iter()
+            .enumerate()
+            .flat_map(|(f, file)| {
+                file.rows
+                    .iter()
+                    .map(move |r| (r.timestamp_ms, f, r.line, r.phase))
+            })
+            .collect();
+        sorted.sort_by_key(|&(ts, f, line, _)| (ts, f, line));
+        sorted.dedup_by_key(|&mut (ts, _, _, _)| ts);
+        LabelLookup {
+            sorted: sorted.into_iter().map(|(ts, _, _, p)| (ts, p)).collect(),
+        }
+    }
+
+    /// Rows in the lookup (distinct timestamps).
+    pub fn len(&self) -> usize {
+        self.sorted.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.sorted.is_empty()
+    }
+
     /// The label of a frame at `timestamp_ms`: the exact row, else the nearest row within
     /// `tolerance_ms` (use half the frame gap); ties go to the earlier row.
     pub fn label_at(&self, timestamp_ms: u64, tolerance_ms: u64) -> LabelMatch {

@@ -1,8 +1,14 @@
-//! Real RH20T data (planned in full by issue 10). So far: the upstream per-task, per-camera
-//! phase label CSVs ([`labels`]), read as they were published (blank IDs, trailing spaces,
-//! unsorted timestamps that jump back, several demonstrations per file) and looked up by
-//! timestamp.
+//! Real RH20T data as released (issue 10): the dataset reader ([`reader`]: discovery of
+//! `RH20T_cfgN/` roots, configuration and scene folders, robot/human pairs, a separate depth
+//! tree, failed demonstrations, the upstream label CSVs joined by timestamp, and every problem
+//! found), the label CSVs themselves ([`labels`]) and `rh20t extract` ([`extract`]: raw videos
+//! to the extracted layout). Scenes open into [`crate::episode::Episode`], the type the
+//! trainer reads.
 
+pub mod extract;
 pub mod labels;
+pub mod proprio;
+pub mod reader;
 
 pub use labels::{LabelFile, LabelLookup, LabelMatch, LabelRow, Problem, Rh20tError};
+pub use reader::{Dataset, Inspection, ReadOptions, Scene, SceneEntry, discover};

@@ -127,3 +127,51 @@ impl Trace {
         }
     }
 }
+
+/// Standard gravity (m/s^2) the wrist wrench uses; the world's gravity points along -z.
+pub const GRAVITY_MPS2: f64 = 9.81;
+
+/// The wrench (force N, torque N m about the TCP, world axes) the held object exerts on the
+/// wrist, per tick: `m (g - a)` while both digits touch it and it touches neither the table
+/// nor a distractor, zero otherwise (a supported object's share of the load is not recorded
+/// by the physics trace, so it counts as carried by its support). `a` is the object's
+/// acceleration from velocity differences over +-`half_window` ticks.
+pub fn wrist_wrench(trace: &Trace, object_mass_kg: f64, half_window: usize) -> Vec<[f64; 6]> {
+    let ticks = &trace.ticks;
+    let dt = trace.context.dt_s;
+    (0..ticks.len())
+        .map(|i| {
+            let t = &ticks[i];
+            let held = t.digit_touch[0] && t.digit_touch[1];
+            if !held || t.object_on_table || t.object_on_distractor {
+                return [0.0; 6];
+            }
+            let (lo, hi) = (
+                i.saturating_sub(half_window),
+                (i + half_window).min(ticks.len() - 1),
+            );
+            let span = (hi - lo) as f64 * dt;
+            let a = if span > 0.0 {
+                [0, 1, 2].map(|k| {
+                    (ticks[hi].object_velocity_mps[k] - ticks[lo].object_velocity_mps[k]) / span
+                })
+            } else {
+                [0.0; 3]
+            };
+            let f = [
+                -object_mass_kg * a[0],
+                -object_mass_kg * a[1],
+                -object_mass_kg * (GRAVITY_MPS2 + a[2]),
+            ];
+            let r = [0, 1, 2].map(|k| t.object_position_m[k] - t.effector_position_m[k]);
+            [
+                f[0],
+                f[1],
+                f[2],
+                r[1] * f[2] - r[2] * f[1],
+                r[2] * f[0] - r[0] * f[2],
+                r[0] * f[1] - r[1] * f[0],
+            ]
+        })
+        .collect()
+}

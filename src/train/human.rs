@@ -13,7 +13,7 @@ use super::config::{BackboneKind, HumanConfig};
 use super::epochs::{self, run_error};
 use super::robot::Progress;
 use super::run::{RunConfig, RunState, SequenceRun};
-use super::sequence::{FEATURE_CACHE_DIR, FrameInputs, SequenceFit, fit_head};
+use super::sequence::{FEATURE_CACHE_DIR, FrameInputs, SequenceFit, fit_head, mix_of};
 use crate::data::features::FeatureCache;
 use crate::data::images::ImageStore;
 use crate::data::index::IndexOptions;
@@ -306,6 +306,7 @@ pub fn train_human(
             format!("head over frozen {}", backbone.describe())
         }
     )));
+    let train_kinds = index.kinds_of(&train_samples);
     let mut on_batch = |batch, batches| progress(Progress::Features { batch, batches });
     let fit =
         |inputs, adam: &mut Adam, state: &mut RunState, progress: &mut dyn FnMut(Progress)| {
@@ -321,6 +322,7 @@ pub fn train_human(
                     train_samples: &train_samples,
                     val_samples: &val_samples,
                     inputs,
+                    mix: mix_of(&config.data, &train_kinds),
                 },
                 state,
                 progress,

@@ -425,6 +425,7 @@ fn joint_index(
             .clone()
             .or_else(|| frames.robot.data.camera.clone()),
         embodiments: Vec::new(),
+        mix: config.data.mix.clone(),
     };
     Ok(SampleIndex::build(data, &options)?)
 }
@@ -584,6 +585,17 @@ pub fn train_joint(
     let cache = request.cache_dir.as_deref();
     let train_features = model.features(&index, &train_pairs, cache, progress)?;
     let val_features = model.features(&index, &val_pairs, cache, progress)?;
+    let mix = (!config.data.mix.is_empty()).then(|| {
+        let kinds = train_pairs
+            .iter()
+            .map(|p| {
+                crate::data::source::kind_index(
+                    index.episodes[p.robot_episode as usize].source_kind,
+                )
+            })
+            .collect();
+        (kinds, config.data.mix.kind_weights())
+    });
     fit_joint(
         JointFit {
             out,
@@ -595,6 +607,7 @@ pub fn train_joint(
             train_features: &train_features,
             val_pairs: &mut val_pairs,
             val_features: &val_features,
+            mix,
         },
         &mut state,
         progress,
@@ -612,6 +625,8 @@ struct JointFit<'a> {
     train_features: &'a Branches<Vec<f32>>,
     val_pairs: &'a mut [AlignedPair],
     val_features: &'a Branches<Vec<f32>>,
+    /// `--mix`: the source kind of every train pair (its robot episode's) and kind weights.
+    mix: Option<(Vec<usize>, Vec<f64>)>,
 }
 
 fn weights_tensor(w: &[f64], device: &Device) -> Result<Tensor, TrainError> {
@@ -665,6 +680,7 @@ fn fit_joint(
         train_features,
         val_pairs,
         val_features,
+        mix,
     } = fit;
     let t = &config.train;
     let device = model.params.get("human.head.4.bias").device().clone();
@@ -681,8 +697,16 @@ fn fit_joint(
         }
         let mut rng =
             ChaCha8Rng::seed_from_u64(crate::seed::derive(t.seed, 0x701_0000 + epoch as u64));
-        let mut order: Vec<usize> = (0..train_pairs.len()).collect();
-        order.shuffle(&mut rng);
+        let order: Vec<usize> = match &mix {
+            Some((kinds, weights)) => {
+                crate::data::sampler::mixed_order(kinds, weights, train_pairs.len(), &mut rng)
+            }
+            None => {
+                let mut order: Vec<usize> = (0..train_pairs.len()).collect();
+                order.shuffle(&mut rng);
+                order
+            }
+        };
         let batches = order.len().div_ceil(t.batch_size);
         progress(Progress::EpochStart {
             epoch,

@@ -12,7 +12,7 @@ use super::run::{self, EpochMetrics, RunConfig, RunState};
 use super::{TrainError, inverse_frequency_weights, weighted_cross_entropy};
 use crate::data::cache::VoxelCache;
 use crate::data::index::IndexOptions;
-use crate::data::sampler::epoch_order;
+use crate::data::sampler::{epoch_order, epoch_order_mixed};
 use crate::data::{Sample, SampleIndex, Split, SplitName};
 use crate::eval::{Evaluation, predict_robot};
 use crate::model::{Adam, ModelError, Perceiver};
@@ -174,15 +174,28 @@ pub fn train_robot(
         .as_ref()
         .map(|dir| VoxelCache::new(dir, &config.inputs.voxels));
     let t = &config.train;
+    let train_kinds = index.kinds_of(&train_samples);
     for epoch in state.epochs_done + 1..=t.epochs {
         let started = Instant::now();
-        let order = epoch_order(
-            &train_samples,
-            t.sampler,
-            t.samples_per_epoch,
-            t.seed,
-            epoch as u64,
-        );
+        let order = if config.data.mix.is_empty() {
+            epoch_order(
+                &train_samples,
+                t.sampler,
+                t.samples_per_epoch,
+                t.seed,
+                epoch as u64,
+            )
+        } else {
+            epoch_order_mixed(
+                &train_samples,
+                &train_kinds,
+                &config.data.mix.kind_weights(),
+                t.sampler,
+                t.samples_per_epoch,
+                t.seed,
+                epoch as u64,
+            )
+        };
         let batches = order.len().div_ceil(t.batch_size);
         progress(Progress::EpochStart {
             epoch,

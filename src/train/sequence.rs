@@ -20,6 +20,7 @@ use super::{TrainError, inverse_frequency_weights, weighted_cross_entropy};
 use crate::data::cache::VoxelCache;
 use crate::data::features::{FeatureCache, SequenceBatch, sequences};
 use crate::data::images::ImageStore;
+use crate::data::sampler::mixed_order;
 use crate::data::{Sample, SampleIndex, Split, SplitName};
 use crate::episode::manifest::sha256_hex;
 use crate::eval::{Evaluation, predict_sequence, robot_features};
@@ -218,6 +219,7 @@ pub fn train_robot_sequence(
             ""
         }
     )));
+    let train_kinds = index.kinds_of(&train_samples);
     let features = frames.features(&index, &all, cache_dir, |batch, batches| {
         progress(Progress::Features { batch, batches })
     })?;
@@ -238,6 +240,7 @@ pub fn train_robot_sequence(
                 train: train_features,
                 val: val_features,
             },
+            mix: mix_of(&config.data, &train_kinds),
         },
         &mut state,
         progress,
@@ -259,6 +262,17 @@ pub struct SequenceFit<'a> {
     pub train_samples: &'a [Sample],
     pub val_samples: &'a [Sample],
     pub inputs: FrameInputs<'a>,
+    /// `--mix`: the source kind of every train sample and the weight of every kind; each
+    /// epoch then draws as many sequences as there are, a kind first ([`mixed_order`]).
+    pub mix: Option<(&'a [usize], Vec<f64>)>,
+}
+
+/// [`SequenceFit::mix`] for a run's train samples (`None` without `--mix`).
+pub fn mix_of<'a>(
+    options: &crate::data::index::IndexOptions,
+    kinds: &'a [usize],
+) -> Option<(&'a [usize], Vec<f64>)> {
+    (!options.mix.is_empty()).then(|| (kinds, options.mix.kind_weights()))
 }
 
 /// Where a sequence head's per-frame inputs come from.
@@ -375,6 +389,7 @@ pub fn fit_head(
         train_samples,
         val_samples,
         inputs,
+        mix,
         ..
     } = fit;
     let train_features = inputs.train_features();
@@ -395,12 +410,24 @@ pub fn fit_head(
     )
     .map_err(ModelError::from)?;
     let train_sequences = sequences(train_samples, fit.window);
+    let sequence_kinds: Vec<usize> = match &mix {
+        Some((kinds, _)) => train_sequences.iter().map(|s| kinds[s[0]]).collect(),
+        None => Vec::new(),
+    };
     for epoch in state.epochs_done + 1..=t.epochs {
         let started = Instant::now();
         let mut rng =
             ChaCha8Rng::seed_from_u64(crate::seed::derive(t.seed, 0x5E0_0000 + epoch as u64));
-        let mut order: Vec<usize> = (0..train_sequences.len()).collect();
-        order.shuffle(&mut rng);
+        let order: Vec<usize> = match &mix {
+            Some((_, weights)) => {
+                mixed_order(&sequence_kinds, weights, train_sequences.len(), &mut rng)
+            }
+            None => {
+                let mut order: Vec<usize> = (0..train_sequences.len()).collect();
+                order.shuffle(&mut rng);
+                order
+            }
+        };
         let batches = order.len().div_ceil(t.batch_size);
         progress(Progress::EpochStart {
             epoch,

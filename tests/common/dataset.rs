@@ -139,3 +139,23 @@ pub fn fabricate(root: &Path, spec: &Spec) -> PathBuf {
     }
     root.to_path_buf()
 }
+
+/// A robot run small enough for the test suite over these datasets (8^3 voxels, width 32).
+pub const TINY_ROBOT_CONFIG: &str = r#"
+[model]
+width = 32
+latents = 8
+heads = 2
+hidden = 32
+
+[inputs.voxels]
+bounds_min_m = [-0.8, -0.5, 0.6]
+bounds_max_m = [0.8, 0.5, 1.6]
+cells = 8
+
+[train]
+batch_size = 8
+samples_per_epoch = 48
+early_stopping_patience = 100
+optimizer = { lr = 0.003 }
+"#;

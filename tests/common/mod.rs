@@ -4,6 +4,7 @@
 #![allow(dead_code)]
 
 pub mod dataset;
+pub mod rh20t;
 pub mod torch;
 
 use std::path::{Path, PathBuf};
@@ -110,4 +111,58 @@ pub fn assert_report(run: &Path) -> (String, Vec<PathBuf>) {
         linked.push(path);
     }
     (text, linked)
+}
+
+/// A python3 that can import numpy; `None` (with a printed reason) without one, which under
+/// CI=true is a failure (tools/setup.sh installs python3-numpy).
+pub fn numpy_python() -> Option<String> {
+    for candidate in ["python3", "/usr/bin/python3"] {
+        let ok = Command::new(candidate)
+            .args(["-c", "import numpy"])
+            .output()
+            .map(|o| o.status.success())
+            .unwrap_or(false);
+        if ok {
+            return Some(candidate.to_string());
+        }
+    }
+    let reason = "no python3 with numpy (run tools/setup.sh)";
+    assert!(std::env::var("CI").as_deref() != Ok("true"), "{reason}");
+    println!("skipped: {reason}");
+    None
+}
+
+/// The major version of a python's NumPy.
+pub fn numpy_major(python: &str) -> Option<u32> {
+    let out = Command::new(python)
+        .args(["-c", "import numpy; print(numpy.__version__.split('.')[0])"])
+        .output()
+        .ok()?;
+    String::from_utf8_lossy(&out.stdout).trim().parse().ok()
+}
+
+/// A python with the other NumPy major version than `python`'s, from the cached venv that
+/// tools/numpy_venv.sh makes (pip, PyPI); `None` with a printed reason where it cannot be made.
+pub fn other_numpy_python(python: &str) -> Option<String> {
+    let other = if numpy_major(python)? >= 2 { 1 } else { 2 };
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/numpy_venv.sh");
+    match Command::new(&script).arg(other.to_string()).output() {
+        Ok(out) if out.status.success() => {
+            Some(String::from_utf8_lossy(&out.stdout).trim().to_string())
+        }
+        Ok(out) => {
+            println!(
+                "skipped NumPy {other}.x: tools/numpy_venv.sh failed: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+            None
+        }
+        Err(e) => {
+            println!(
+                "skipped NumPy {other}.x: cannot run {}: {e}",
+                script.display()
+            );
+            None
+        }
+    }
 }

@@ -256,89 +256,72 @@ pub fn to_pickle(value: &Value) -> Vec<u8> {
     writer.out
 }
 
-/// What the reader's stack holds: values, marks, and the few callables it knows.
-#[derive(Clone, Debug)]
-enum Item {
-    Value(Value),
-    Mark,
+/// A node of the object graph a pickle builds. Containers refer to their children by index, so
+/// the memo, DUP and repeated references share one node as Python's memo shares one object:
+/// an APPEND, SETITEMS or BUILD after a PUT is seen through every reference, and a reference
+/// costs an index, never a copy.
+#[derive(Debug)]
+enum Node {
+    /// A scalar, string, bytes or numeric array.
+    Leaf(Value),
+    List(Vec<usize>),
+    Tuple(Vec<usize>),
+    Dict(Dict),
+    /// An object-dtype ndarray: its shape and element nodes.
+    ObjectArray(Vec<usize>, Vec<usize>),
+    /// A callable named by GLOBAL or STACK_GLOBAL (only known ones survive an opcode).
     Global(String, String),
-    /// `numpy.dtype(...)` before its state: the type string and an object id.
-    Dtype(String, usize),
-    /// `_reconstruct(ndarray, ...)` before its state, with an object id.
-    EmptyArray(usize),
+    /// `numpy.dtype(...)` before its state: the type string.
+    Dtype(String),
+    /// `_reconstruct(ndarray, ...)` before its state.
+    EmptyArray,
+}
+
+#[derive(Debug, Default)]
+struct Dict {
+    entries: Vec<(usize, usize)>,
+    /// Entry positions of the hashable keys, so a batch of k items on a dict of n keys costs
+    /// O(k), not O(n k).
+    index: std::collections::HashMap<DictKey, usize>,
+}
+
+/// What the reader's stack holds: graph nodes and marks.
+#[derive(Clone, Copy, Debug)]
+enum Item {
+    Node(usize),
+    Mark,
 }
 
 struct Reader<'a> {
     data: &'a [u8],
     pos: usize,
     stack: Vec<Item>,
-    memo: std::collections::HashMap<usize, Item>,
-    /// Ids for objects that BUILD completes later; memo entries of them are completed too, as
-    /// Python's memo holds references.
-    next_id: usize,
-    /// Memo keys holding each not-yet-built object id (so BUILD touches only those).
-    unbuilt: std::collections::HashMap<usize, Vec<usize>>,
-    /// Bytes the reader may still materialise by copying memo entries or the stack top: a
-    /// limit proportional to the input, so a small file cannot expand exponentially.
+    /// Every object the pickle created, in creation order; at most one per opcode, so the
+    /// graph grows linearly with the input.
+    nodes: Vec<Node>,
+    memo: std::collections::HashMap<usize, usize>,
+    /// Bytes the reader may still produce beyond what it reads (decoded arrays and the tree
+    /// handed back, where a shared node is written out once per reference): a limit
+    /// proportional to the input, so a small file cannot expand exponentially.
     budget: usize,
 }
 
-/// Bytes a reader may materialise per input byte, on top of [`BUDGET_BASE`].
+/// Bytes a reader may produce per input byte, on top of [`BUDGET_BASE`].
 const BUDGET_PER_BYTE: usize = 64;
-/// Bytes a reader may always materialise.
+/// Bytes a reader may always produce.
 const BUDGET_BASE: usize = 16 << 20;
 
 /// Containers may nest this deep (RH20T files nest 3-4 levels); deeper input is refused, so
 /// neither the reader nor dropping its result can exhaust the call stack.
 const MAX_DEPTH: usize = 256;
 
-/// Whether `value` nests deeper than `limit` containers (stops looking at the limit).
-fn deeper_than(value: &Value, limit: usize) -> bool {
-    match value {
-        Value::List(items)
-        | Value::Tuple(items)
-        | Value::Array(Array {
-            data: ArrayData::Object(items),
-            ..
-        }) => limit == 0 || items.iter().any(|c| deeper_than(c, limit - 1)),
-        Value::Dict(entries) => {
-            limit == 0
-                || entries
-                    .iter()
-                    .any(|(k, v)| deeper_than(k, limit - 1) || deeper_than(v, limit - 1))
-        }
-        _ => false,
-    }
-}
-
-/// Approximate heap bytes of a value (what copying it costs).
-fn approx_bytes(value: &Value) -> usize {
-    const NODE: usize = 32;
-    NODE + match value {
+/// Approximate heap bytes of a leaf value (what writing it out costs).
+fn leaf_bytes(value: &Value) -> usize {
+    32 + match value {
         Value::Str(s) => s.len(),
         Value::Bytes(b) => b.len(),
-        Value::List(items) | Value::Tuple(items) => items.iter().map(approx_bytes).sum(),
-        Value::Dict(entries) => entries
-            .iter()
-            .map(|(k, v)| approx_bytes(k) + approx_bytes(v))
-            .sum(),
-        Value::Array(a) => {
-            8 * a.shape.len()
-                + match &a.data {
-                    ArrayData::Object(items) => items.iter().map(approx_bytes).sum(),
-                    other => other.len() * 8,
-                }
-        }
+        Value::Array(a) => 8 * a.shape.len() + 8 * a.data.len(),
         _ => 0,
-    }
-}
-
-fn item_bytes(item: &Item) -> usize {
-    match item {
-        Item::Value(v) => approx_bytes(v),
-        Item::Global(m, n) => 32 + m.len() + n.len(),
-        Item::Dtype(d, _) => 32 + d.len(),
-        Item::Mark | Item::EmptyArray(_) => 32,
     }
 }
 
@@ -348,6 +331,14 @@ fn is_numpy_multiarray(module: &str) -> bool {
 
 fn is_numpy_numeric(module: &str) -> bool {
     matches!(module, "numpy.core.numeric" | "numpy._core.numeric")
+}
+
+/// Whether a pickle may name `module.name`: NumPy's reconstructors and the bytes codec.
+fn is_known_global(module: &str, name: &str) -> bool {
+    (is_numpy_multiarray(module) && (name == "_reconstruct" || name == "scalar"))
+        || (is_numpy_numeric(module) && name == "_frombuffer")
+        || (module == "numpy" && (name == "ndarray" || name == "dtype"))
+        || (module == "_codecs" && name == "encode")
 }
 
 /// The type string a reconstructed dtype travels as (see `Reader::build`).
@@ -407,41 +398,132 @@ impl<'a> Reader<'a> {
         String::from_utf8(bytes.to_vec()).map_err(|_| self.error("string is not UTF-8"))
     }
 
-    fn push(&mut self, value: Value) {
-        self.stack.push(Item::Value(value));
-    }
-
-    /// A copy of `item` (a memo entry or the stack top), paid from the budget.
-    fn copy(&mut self, item: &Item) -> Result<Item, NpyError> {
-        let cost = item_bytes(item);
-        if cost > self.budget {
+    /// Pays `cost` bytes of output from the budget.
+    fn charge(&self, budget: &mut usize, cost: usize) -> Result<(), NpyError> {
+        if cost > *budget {
             return Err(self.error(format!(
-                "copying a memoised object of ~{cost} bytes exceeds the memory limit for a \
-                 {}-byte pickle",
+                "the pickle expands past the memory limit for a {}-byte input (shared \
+                 references written out, or arrays decoded, once per use)",
                 self.data.len()
             )));
         }
-        self.budget -= cost;
-        Ok(item.clone())
+        *budget -= cost;
+        Ok(())
     }
 
-    /// A copy of the stack top, paid from the budget.
-    fn copy_top(&mut self) -> Result<Item, NpyError> {
-        let top = self
+    fn spend(&mut self, cost: usize) -> Result<(), NpyError> {
+        let mut budget = self.budget;
+        self.charge(&mut budget, cost)?;
+        self.budget = budget;
+        Ok(())
+    }
+
+    fn new_node(&mut self, node: Node) -> usize {
+        self.nodes.push(node);
+        self.nodes.len() - 1
+    }
+
+    fn push(&mut self, value: Value) {
+        let id = self.new_node(Node::Leaf(value));
+        self.stack.push(Item::Node(id));
+    }
+
+    fn push_node(&mut self, node: Node) {
+        let id = self.new_node(node);
+        self.stack.push(Item::Node(id));
+    }
+
+    fn describe(&self, id: usize) -> String {
+        match &self.nodes[id] {
+            Node::Leaf(v) => v.kind().to_string(),
+            Node::List(_) => "list".into(),
+            Node::Tuple(_) => "tuple".into(),
+            Node::Dict(_) => "dict".into(),
+            Node::ObjectArray(..) => "ndarray".into(),
+            Node::Global(m, n) => format!("{m}.{n}"),
+            Node::Dtype(_) => "numpy.dtype before its state".into(),
+            Node::EmptyArray => "ndarray before its state".into(),
+        }
+    }
+
+    fn pop(&mut self) -> Result<Item, NpyError> {
+        self.stack
+            .pop()
+            .ok_or_else(|| self.error("stack underflow"))
+    }
+
+    fn pop_node(&mut self) -> Result<usize, NpyError> {
+        match self.pop()? {
+            Item::Node(id) => Ok(id),
+            Item::Mark => Err(self.error("expected an object, found a mark")),
+        }
+    }
+
+    fn top_node(&self) -> Result<usize, NpyError> {
+        match self.stack.last() {
+            Some(Item::Node(id)) => Ok(*id),
+            Some(Item::Mark) => Err(self.error("expected an object, found a mark")),
+            None => Err(self.error("stack underflow")),
+        }
+    }
+
+    /// Nodes above the topmost mark, removing the mark.
+    fn pop_to_mark(&mut self) -> Result<Vec<usize>, NpyError> {
+        let mark = self
             .stack
-            .last()
-            .cloned()
-            .ok_or_else(|| self.error("stack underflow"))?;
-        self.copy(&top)
+            .iter()
+            .rposition(|i| matches!(i, Item::Mark))
+            .ok_or_else(|| self.error("no mark on the stack"))?;
+        let items = self.stack.split_off(mark + 1);
+        self.stack.pop();
+        Ok(items
+            .into_iter()
+            .map(|item| match item {
+                Item::Node(id) => id,
+                Item::Mark => unreachable!("the topmost mark was split off"),
+            })
+            .collect())
     }
 
-    /// A shape from a pickled list: non-negative entries whose product fits in memory.
-    fn shape(&self, value: &Value) -> Result<(Vec<usize>, usize), NpyError> {
-        let shape: Vec<usize> = value
-            .as_list()
+    fn leaf(&self, id: usize) -> Option<&Value> {
+        match &self.nodes[id] {
+            Node::Leaf(v) => Some(v),
+            _ => None,
+        }
+    }
+
+    fn str_of(&self, id: usize) -> Option<&str> {
+        match self.leaf(id) {
+            Some(Value::Str(s)) => Some(s),
+            _ => None,
+        }
+    }
+
+    fn bytes_of(&self, id: usize) -> Option<&[u8]> {
+        match self.leaf(id) {
+            Some(Value::Bytes(b)) => Some(b),
+            _ => None,
+        }
+    }
+
+    fn descr_of(&self, id: usize) -> Option<&str> {
+        self.leaf(id).and_then(dtype_descr)
+    }
+
+    fn children(&self, id: usize) -> Option<&[usize]> {
+        match &self.nodes[id] {
+            Node::List(ids) | Node::Tuple(ids) => Some(ids),
+            _ => None,
+        }
+    }
+
+    /// A shape from a pickled tuple: non-negative entries whose product fits in memory.
+    fn shape(&self, id: usize) -> Result<(Vec<usize>, usize), NpyError> {
+        let shape: Vec<usize> = self
+            .children(id)
             .ok_or_else(|| self.error("ndarray shape is not a tuple"))?
             .iter()
-            .map(|d| match d.as_i64() {
+            .map(|&d| match self.leaf(d).and_then(Value::as_i64) {
                 Some(n) if n >= 0 => usize::try_from(n).map_err(|_| self.error("shape entry")),
                 Some(n) => Err(self.error(format!("negative dimension {n} in an array shape"))),
                 None => Err(self.error("ndarray shape entry is not an integer")),
@@ -451,144 +533,107 @@ impl<'a> Reader<'a> {
         Ok((shape, count))
     }
 
-    fn pop(&mut self) -> Result<Item, NpyError> {
-        self.stack
-            .pop()
-            .ok_or_else(|| self.error("stack underflow"))
+    /// Decodes raw array bytes, paying for the elements produced.
+    fn decode(&mut self, descr: &str, raw_id: usize, count: usize) -> Result<ArrayData, NpyError> {
+        self.spend(count.saturating_mul(8))?;
+        let raw = self
+            .bytes_of(raw_id)
+            .ok_or_else(|| self.error("ndarray data is not bytes"))?;
+        decode_raw(descr, raw, count).map_err(|m| self.error(m))
     }
 
-    fn pop_value(&mut self) -> Result<Value, NpyError> {
-        let item = self.pop()?;
-        self.as_value(item)
-    }
-
-    /// A stack item used as a value. Known globals passed as arguments (`numpy.ndarray` in
-    /// `_reconstruct(ndarray, ...)`) become their dotted name.
-    fn as_value(&self, item: Item) -> Result<Value, NpyError> {
-        match item {
-            Item::Value(v) if deeper_than(&v, MAX_DEPTH) => {
-                Err(self.error(format!("containers nested deeper than {MAX_DEPTH} levels")))
+    /// Whether two dict keys are equal as Python compares them (hashable keys are compared
+    /// through the index; this covers tuples, floats and None).
+    fn same_key(&self, a: usize, b: usize, depth: usize) -> bool {
+        if a == b {
+            return true;
+        }
+        match (&self.nodes[a], &self.nodes[b]) {
+            (Node::Leaf(x), Node::Leaf(y)) => x == y,
+            (Node::Tuple(x), Node::Tuple(y)) => {
+                depth < MAX_DEPTH
+                    && x.len() == y.len()
+                    && x.iter()
+                        .zip(y)
+                        .all(|(&p, &q)| self.same_key(p, q, depth + 1))
             }
-            Item::Value(v) => Ok(v),
-            Item::Global(module, name) => Ok(Value::Str(format!("{module}.{name}"))),
-            other => Err(self.error(format!("expected a value, found {other:?}"))),
+            _ => false,
         }
     }
 
-    /// Items above the topmost mark, removing the mark.
-    fn pop_to_mark(&mut self) -> Result<Vec<Item>, NpyError> {
-        let mark = self
-            .stack
-            .iter()
-            .rposition(|i| matches!(i, Item::Mark))
-            .ok_or_else(|| self.error("no mark on the stack"))?;
-        let items = self.stack.split_off(mark + 1);
-        self.stack.pop();
-        Ok(items)
-    }
-
-    fn values(&self, items: Vec<Item>) -> Result<Vec<Value>, NpyError> {
-        items.into_iter().map(|item| self.as_value(item)).collect()
-    }
-
-    fn top_mut(&mut self) -> Result<&mut Item, NpyError> {
-        let pos = self.pos;
-        self.stack.last_mut().ok_or(NpyError::Pickle {
-            offset: pos,
-            message: "stack underflow".into(),
-        })
-    }
-
-    fn extend_list(&mut self, items: Vec<Value>) -> Result<(), NpyError> {
-        let pos = self.pos;
-        match self.top_mut()? {
-            Item::Value(Value::List(list)) => {
+    fn extend_list(&mut self, items: Vec<usize>) -> Result<(), NpyError> {
+        let target = self.top_node()?;
+        let description = self.describe(target);
+        match &mut self.nodes[target] {
+            Node::List(list) => {
                 list.extend(items);
                 Ok(())
             }
-            other => Err(NpyError::Pickle {
-                offset: pos,
-                message: format!("append to {other:?}"),
-            }),
+            _ => Err(self.error(format!("append to a {description}"))),
         }
     }
 
-    fn set_items(&mut self, items: Vec<Value>) -> Result<(), NpyError> {
-        let pos = self.pos;
+    fn set_items(&mut self, items: Vec<usize>) -> Result<(), NpyError> {
         if !items.len().is_multiple_of(2) {
             return Err(self.error("odd number of dict items"));
         }
-        match self.top_mut()? {
-            Item::Value(Value::Dict(entries)) => {
-                // Python semantics: a repeated key overwrites in place. String, integer and bool
-                // keys (all RH20T uses) are found through a hash index, so a batch of k items
-                // on a dict of n keys costs O(n + k) instead of O(n k).
-                let mut pairs = Vec::with_capacity(items.len() / 2);
-                let mut iter = items.into_iter();
-                while let (Some(k), Some(v)) = (iter.next(), iter.next()) {
-                    pairs.push((k, v));
-                }
-                let mut index: Option<std::collections::HashMap<DictKey, usize>> =
-                    (entries.len() + pairs.len() > 32).then(|| {
-                        entries
-                            .iter()
-                            .enumerate()
-                            .filter_map(|(i, (k, _))| DictKey::of(k).map(|h| (h, i)))
-                            .collect()
-                    });
-                for (k, v) in pairs {
-                    let key = index.as_ref().and(DictKey::of(&k));
-                    let found = match (&index, &key) {
-                        (Some(index), Some(h)) => index.get(h).copied(),
-                        _ => entries.iter().position(|(existing, _)| *existing == k),
-                    };
-                    match found {
-                        Some(i) => entries[i].1 = v,
-                        None => {
-                            if let (Some(index), Some(h)) = (index.as_mut(), key) {
-                                index.insert(h, entries.len());
-                            }
-                            entries.push((k, v));
-                        }
+        let target = self.top_node()?;
+        let Node::Dict(mut dict) = std::mem::replace(&mut self.nodes[target], Node::EmptyArray)
+        else {
+            let description = self.describe(target);
+            return Err(self.error(format!("set item on a {description}")));
+        };
+        // Python semantics: a repeated key overwrites in place.
+        for pair in items.chunks_exact(2) {
+            let (k, v) = (pair[0], pair[1]);
+            let hashed = self.leaf(k).and_then(DictKey::of);
+            let found = match &hashed {
+                Some(h) => dict.index.get(h).copied(),
+                None => dict
+                    .entries
+                    .iter()
+                    .position(|&(existing, _)| self.same_key(existing, k, 0)),
+            };
+            match found {
+                Some(i) => dict.entries[i].1 = v,
+                None => {
+                    if let Some(h) = hashed {
+                        dict.index.insert(h, dict.entries.len());
                     }
+                    dict.entries.push((k, v));
                 }
-                Ok(())
             }
-            other => Err(NpyError::Pickle {
-                offset: pos,
-                message: format!("set item on {other:?}"),
-            }),
         }
+        self.nodes[target] = Node::Dict(dict);
+        Ok(())
     }
 
     fn reduce(&mut self) -> Result<(), NpyError> {
-        let args = match self.pop_value()? {
-            Value::Tuple(args) => args,
-            other => return Err(self.error(format!("REDUCE arguments are a {}", other.kind()))),
+        let args_id = self.pop_node()?;
+        let callable = self.pop_node()?;
+        let Node::Tuple(args) = &self.nodes[args_id] else {
+            return Err(self.error(format!("REDUCE arguments are a {}", self.describe(args_id))));
         };
-        let Item::Global(module, name) = self.pop()? else {
+        let args = args.clone();
+        let Node::Global(module, name) = &self.nodes[callable] else {
             return Err(self.error("REDUCE on something that is not a known callable"));
         };
-        let item = match (module.as_str(), name.as_str()) {
-            (m, "_reconstruct") if is_numpy_multiarray(m) => {
-                self.next_id += 1;
-                Item::EmptyArray(self.next_id)
-            }
-            ("numpy", "dtype") => match args.first() {
-                Some(Value::Str(descr)) => {
-                    self.next_id += 1;
-                    Item::Dtype(descr.clone(), self.next_id)
-                }
-                _ => return Err(self.error("numpy.dtype without a type string")),
+        let (module, name) = (module.clone(), name.clone());
+        let arg = |i: usize| args.get(i).copied();
+        let node = match (module.as_str(), name.as_str()) {
+            (m, "_reconstruct") if is_numpy_multiarray(m) => Node::EmptyArray,
+            ("numpy", "dtype") => match arg(0).and_then(|a| self.str_of(a)) {
+                Some(descr) => Node::Dtype(descr.to_string()),
+                None => return Err(self.error("numpy.dtype without a type string")),
             },
             (m, "scalar") if is_numpy_multiarray(m) => {
-                let (Some(descr), Some(Value::Bytes(raw))) =
-                    (args.first().and_then(dtype_descr), args.get(1))
+                let descr = arg(0).and_then(|a| self.descr_of(a)).map(str::to_string);
+                let (Some(descr), Some(raw)) =
+                    (descr, arg(1).filter(|&a| self.bytes_of(a).is_some()))
                 else {
                     return Err(self.error("numpy scalar needs (dtype, bytes)"));
                 };
-                let data = decode_raw(descr, raw, 1).map_err(|m| self.error(m))?;
-                Item::Value(match data {
+                Node::Leaf(match self.decode(&descr, raw, 1)? {
                     ArrayData::F64(v) => Value::Float(v[0]),
                     ArrayData::F32(v) => Value::Float(f64::from(v[0])),
                     ArrayData::I64(v) => Value::Int(v[0]),
@@ -601,106 +646,165 @@ impl<'a> Reader<'a> {
             }
             // Protocol 5 with in-band buffers: _frombuffer(buffer, dtype, shape, order).
             (m, "_frombuffer") if is_numpy_numeric(m) => {
-                let (Some(Value::Bytes(raw)), Some(descr), Some(shape)) = (
-                    args.first(),
-                    args.get(1).and_then(dtype_descr),
-                    args.get(2).and_then(Value::as_list),
+                let descr = arg(1).and_then(|a| self.descr_of(a)).map(str::to_string);
+                let (Some(raw), Some(descr), Some(shape)) = (
+                    arg(0).filter(|&a| self.bytes_of(a).is_some()),
+                    descr,
+                    arg(2).filter(|&a| self.children(a).is_some()),
                 ) else {
                     return Err(self.error("_frombuffer needs (buffer, dtype, shape, order)"));
                 };
-                let (shape, count) = self.shape(&Value::List(shape.to_vec()))?;
-                if matches!(args.get(3), Some(Value::Str(order)) if order == "F") && shape.len() > 1
-                {
+                let (shape, count) = self.shape(shape)?;
+                if arg(3).and_then(|a| self.str_of(a)) == Some("F") && shape.len() > 1 {
                     return Err(self.error("Fortran-ordered arrays are not supported"));
                 }
-                let data = decode_raw(descr, raw, count).map_err(|m| self.error(m))?;
-                Item::Value(Value::Array(Array { shape, data }))
+                let data = self.decode(&descr, raw, count)?;
+                Node::Leaf(Value::Array(Array { shape, data }))
             }
             // Protocol-2 pickles spell bytes as _codecs.encode(text, 'latin1').
-            ("_codecs", "encode") => match args.first() {
-                Some(Value::Str(text)) => {
-                    Item::Value(Value::Bytes(text.chars().map(|c| c as u32 as u8).collect()))
+            ("_codecs", "encode") => match arg(0).and_then(|a| self.str_of(a)) {
+                Some(text) => {
+                    let bytes: Vec<u8> = text.chars().map(|c| c as u32 as u8).collect();
+                    self.spend(bytes.len())?;
+                    Node::Leaf(Value::Bytes(bytes))
                 }
-                _ => return Err(self.error("_codecs.encode without text")),
+                None => return Err(self.error("_codecs.encode without text")),
             },
             _ => return Err(self.error(format!("{module}.{name} is not allowed"))),
         };
-        self.stack.push(item);
+        self.push_node(node);
         Ok(())
     }
 
+    /// BUILD: completes a dtype or an ndarray in place, so every reference to it (memo
+    /// entries included) sees the built object.
     fn build(&mut self) -> Result<(), NpyError> {
-        let state = self.pop_value()?;
-        let target = self.pop()?;
-        let id = match target {
-            Item::Dtype(_, id) | Item::EmptyArray(id) => Some(id),
-            _ => None,
-        };
-        let item = match target {
-            Item::Dtype(kind, _) => {
-                let order = match &state {
-                    Value::Tuple(fields) => match fields.get(1) {
-                        Some(Value::Str(order)) => order.clone(),
-                        _ => "|".into(),
-                    },
-                    _ => "|".into(),
-                };
-                let kind = if kind == "O8" { "O".to_string() } else { kind };
+        let state = self.pop_node()?;
+        let target = self.pop_node()?;
+        let built = match &self.nodes[target] {
+            Node::Dtype(kind) => {
+                let order = self
+                    .children(state)
+                    .and_then(|fields| fields.get(1))
+                    .and_then(|&f| self.str_of(f))
+                    .unwrap_or("|");
+                let kind = if kind == "O8" { "O" } else { kind };
                 // The dtype travels as a one-element object array holding its descr.
-                Item::Value(Value::Array(Array {
+                Node::Leaf(Value::Array(Array {
                     shape: vec![],
                     data: ArrayData::Object(vec![Value::Str(format!(
                         "{}{kind}",
-                        if order == "=" { "<" } else { &order }
+                        if order == "=" { "<" } else { order }
                     ))]),
                 }))
             }
-            Item::EmptyArray(_) => {
-                let Value::Tuple(fields) = state else {
-                    return Err(self.error("ndarray state is not a tuple"));
-                };
-                let [_version, shape, dtype, fortran, data] = fields.as_slice() else {
-                    return Err(self.error(format!(
-                        "ndarray state has {} fields, expected 5",
-                        fields.len()
-                    )));
-                };
-                let (shape, count) = self.shape(shape)?;
-                let descr = dtype_descr(dtype)
-                    .ok_or_else(|| self.error("ndarray dtype"))?
-                    .to_string();
-                if matches!(fortran, Value::Bool(true)) && shape.len() > 1 {
-                    return Err(self.error("Fortran-ordered arrays are not supported"));
-                }
-                let data = match data {
-                    Value::List(items) if descr.ends_with('O') => ArrayData::Object(items.clone()),
-                    Value::Bytes(raw) => {
-                        decode_raw(&descr, raw, count).map_err(|m| self.error(m))?
-                    }
-                    other => return Err(self.error(format!("ndarray data is a {}", other.kind()))),
-                };
-                Item::Value(Value::Array(Array { shape, data }))
-            }
-            other => return Err(self.error(format!("BUILD on {other:?}"))),
+            Node::EmptyArray => self.built_array(state)?,
+            _ => return Err(self.error(format!("BUILD on a {}", self.describe(target)))),
         };
-        for key in id
-            .and_then(|id| self.unbuilt.remove(&id))
-            .unwrap_or_default()
-        {
-            self.memo.insert(key, item.clone());
-        }
-        self.stack.push(item);
+        self.nodes[target] = built;
+        self.stack.push(Item::Node(target));
         Ok(())
     }
 
-    /// Stores the stack top under `key` (a memo entry costs what copying it would).
-    fn memoize(&mut self, key: usize) -> Result<(), NpyError> {
-        let top = self.copy_top()?;
-        if let Item::Dtype(_, id) | Item::EmptyArray(id) = top {
-            self.unbuilt.entry(id).or_default().push(key);
+    /// An ndarray from its `__setstate__` tuple `(version, shape, dtype, fortran, data)`.
+    fn built_array(&mut self, state: usize) -> Result<Node, NpyError> {
+        let fields = match &self.nodes[state] {
+            Node::Tuple(fields) => fields.clone(),
+            _ => return Err(self.error("ndarray state is not a tuple")),
+        };
+        let &[_version, shape, dtype, fortran, data] = fields.as_slice() else {
+            return Err(self.error(format!(
+                "ndarray state has {} fields, expected 5",
+                fields.len()
+            )));
+        };
+        let (shape, count) = self.shape(shape)?;
+        let descr = self
+            .descr_of(dtype)
+            .ok_or_else(|| self.error("ndarray dtype"))?
+            .to_string();
+        if matches!(self.leaf(fortran), Some(Value::Bool(true))) && shape.len() > 1 {
+            return Err(self.error("Fortran-ordered arrays are not supported"));
         }
+        if let (Node::List(items), true) = (&self.nodes[data], descr.ends_with('O')) {
+            let items = items.clone();
+            self.spend(8 * items.len())?;
+            return Ok(Node::ObjectArray(shape, items));
+        }
+        if self.bytes_of(data).is_none() {
+            return Err(self.error(format!("ndarray data is a {}", self.describe(data))));
+        }
+        let data = self.decode(&descr, data, count)?;
+        Ok(Node::Leaf(Value::Array(Array { shape, data })))
+    }
+
+    /// Stores the stack top under `key`: a reference, as Python's memo holds.
+    fn memoize(&mut self, key: usize) -> Result<(), NpyError> {
+        let top = self.top_node()?;
         self.memo.insert(key, top);
         Ok(())
+    }
+
+    /// The tree of values under `id`, paying each written-out node from `budget`. `path`
+    /// holds the containers being written out, so a container holding itself is an error.
+    fn tree(
+        &self,
+        id: usize,
+        path: &mut Vec<usize>,
+        budget: &mut usize,
+    ) -> Result<Value, NpyError> {
+        if path.len() >= MAX_DEPTH {
+            return Err(self.error(format!("containers nested deeper than {MAX_DEPTH} levels")));
+        }
+        if path.contains(&id) {
+            return Err(
+                self.error("a container holds itself (a cyclic reference has no tree form)")
+            );
+        }
+        let node = &self.nodes[id];
+        let cost = match node {
+            Node::Leaf(v) => leaf_bytes(v),
+            Node::List(ids) | Node::Tuple(ids) => 32 + 8 * ids.len(),
+            Node::Dict(d) => 32 + 16 * d.entries.len(),
+            Node::ObjectArray(shape, ids) => 32 + 8 * (shape.len() + ids.len()),
+            Node::Global(m, n) => 32 + m.len() + n.len(),
+            Node::Dtype(_) | Node::EmptyArray => 32,
+        };
+        self.charge(budget, cost)?;
+        path.push(id);
+        let value = match node {
+            Node::Leaf(v) => v.clone(),
+            Node::List(ids) => Value::List(self.trees(ids, path, budget)?),
+            Node::Tuple(ids) => Value::Tuple(self.trees(ids, path, budget)?),
+            Node::ObjectArray(shape, ids) => Value::Array(Array {
+                shape: shape.clone(),
+                data: ArrayData::Object(self.trees(ids, path, budget)?),
+            }),
+            Node::Dict(d) => {
+                let mut entries = Vec::with_capacity(d.entries.len());
+                for &(k, v) in &d.entries {
+                    let key = self.tree(k, path, budget)?;
+                    entries.push((key, self.tree(v, path, budget)?));
+                }
+                Value::Dict(entries)
+            }
+            // Known globals passed as arguments become their dotted name.
+            Node::Global(m, n) => Value::Str(format!("{m}.{n}")),
+            Node::Dtype(_) | Node::EmptyArray => {
+                return Err(self.error(format!("expected a value, found a {}", self.describe(id))));
+            }
+        };
+        path.pop();
+        Ok(value)
+    }
+
+    fn trees(
+        &self,
+        ids: &[usize],
+        path: &mut Vec<usize>,
+        budget: &mut usize,
+    ) -> Result<Vec<Value>, NpyError> {
+        ids.iter().map(|&c| self.tree(c, path, budget)).collect()
     }
 
     fn run(mut self) -> Result<Value, NpyError> {
@@ -718,7 +822,11 @@ impl<'a> Reader<'a> {
                 FRAME => {
                     self.take(8)?;
                 }
-                STOP => return self.pop_value(),
+                STOP => {
+                    let root = self.pop_node()?;
+                    let mut budget = self.budget;
+                    return self.tree(root, &mut Vec::new(), &mut budget);
+                }
                 MARK => self.stack.push(Item::Mark),
                 POP => {
                     self.pop()?;
@@ -727,8 +835,8 @@ impl<'a> Reader<'a> {
                     self.pop_to_mark()?;
                 }
                 DUP => {
-                    let top = self.copy_top()?;
-                    self.stack.push(top);
+                    let top = self.top_node()?;
+                    self.stack.push(Item::Node(top));
                 }
                 NONE => self.push(Value::None),
                 NEWTRUE => self.push(Value::Bool(true)),
@@ -823,63 +931,61 @@ impl<'a> Reader<'a> {
                     let bytes = self.take(n)?.to_vec();
                     self.push(Value::Bytes(bytes));
                 }
-                EMPTY_LIST => self.push(Value::List(Vec::new())),
+                EMPTY_LIST => self.push_node(Node::List(Vec::new())),
                 LIST => {
                     let items = self.pop_to_mark()?;
-                    let values = self.values(items)?;
-                    self.push(Value::List(values));
+                    self.push_node(Node::List(items));
                 }
                 APPEND => {
-                    let v = self.pop_value()?;
+                    let v = self.pop_node()?;
                     self.extend_list(vec![v])?;
                 }
                 APPENDS => {
                     let items = self.pop_to_mark()?;
-                    let values = self.values(items)?;
-                    self.extend_list(values)?;
+                    self.extend_list(items)?;
                 }
-                EMPTY_TUPLE => self.push(Value::Tuple(Vec::new())),
+                EMPTY_TUPLE => self.push_node(Node::Tuple(Vec::new())),
                 TUPLE1 | TUPLE2 | TUPLE3 => {
                     let n = usize::from(op - TUPLE1 + 1);
                     let mut items = Vec::with_capacity(n);
                     for _ in 0..n {
-                        items.push(self.pop_value()?);
+                        items.push(self.pop_node()?);
                     }
                     items.reverse();
-                    self.push(Value::Tuple(items));
+                    self.push_node(Node::Tuple(items));
                 }
                 TUPLE => {
                     let items = self.pop_to_mark()?;
-                    let values = self.values(items)?;
-                    self.push(Value::Tuple(values));
+                    self.push_node(Node::Tuple(items));
                 }
-                EMPTY_DICT => self.push(Value::Dict(Vec::new())),
+                EMPTY_DICT => self.push_node(Node::Dict(Dict::default())),
                 DICT => {
                     let items = self.pop_to_mark()?;
-                    let values = self.values(items)?;
-                    self.push(Value::Dict(Vec::new()));
-                    self.set_items(values)?;
+                    self.push_node(Node::Dict(Dict::default()));
+                    self.set_items(items)?;
                 }
                 SETITEM => {
-                    let v = self.pop_value()?;
-                    let k = self.pop_value()?;
+                    let v = self.pop_node()?;
+                    let k = self.pop_node()?;
                     self.set_items(vec![k, v])?;
                 }
                 SETITEMS => {
                     let items = self.pop_to_mark()?;
-                    let values = self.values(items)?;
-                    self.set_items(values)?;
+                    self.set_items(items)?;
                 }
                 GLOBAL => {
                     let module = self.line()?.to_string();
                     let name = self.line()?.to_string();
-                    self.stack.push(Item::Global(module, name));
+                    self.push_node(Node::Global(module, name));
                 }
                 STACK_GLOBAL => {
-                    let name = self.pop_value()?;
-                    let module = self.pop_value()?;
-                    match (module, name) {
-                        (Value::Str(m), Value::Str(n)) => self.stack.push(Item::Global(m, n)),
+                    let name = self.pop_node()?;
+                    let module = self.pop_node()?;
+                    match (self.str_of(module), self.str_of(name)) {
+                        (Some(m), Some(n)) => {
+                            let global = Node::Global(m.to_string(), n.to_string());
+                            self.push_node(global);
+                        }
                         _ => return Err(self.error("STACK_GLOBAL needs two strings")),
                     }
                 }
@@ -906,24 +1012,20 @@ impl<'a> Reader<'a> {
                             .parse()
                             .map_err(|_| self.error("bad memo key"))?,
                     };
-                    let entry = self
+                    let entry = *self
                         .memo
                         .get(&key)
-                        .cloned()
                         .ok_or_else(|| self.error(format!("memo {key} missing")))?;
-                    let item = self.copy(&entry)?;
-                    self.stack.push(item);
+                    self.stack.push(Item::Node(entry));
                 }
                 // Any other opcode would build or call something this reader does not model
                 // (sets, persistent ids, out-of-band buffers, arbitrary objects).
                 other => return Err(self.error(format!("unsupported opcode 0x{other:02x}"))),
             }
-            if let Some(Item::Global(module, name)) = self.stack.last() {
-                let known = (is_numpy_multiarray(module)
-                    && (name == "_reconstruct" || name == "scalar"))
-                    || (is_numpy_numeric(module) && name == "_frombuffer")
-                    || (module == "numpy" && (name == "ndarray" || name == "dtype"))
-                    || (module == "_codecs" && name == "encode");
+            if let Some(&Item::Node(top)) = self.stack.last()
+                && let Node::Global(module, name) = &self.nodes[top]
+            {
+                let known = is_known_global(module, name);
                 if !known {
                     return Err(self.error(format!(
                         "the pickle references {module}.{name}, which is not allowed"
@@ -940,9 +1042,8 @@ pub fn from_pickle(data: &[u8]) -> Result<Value, NpyError> {
         data,
         pos: 0,
         stack: Vec::new(),
+        nodes: Vec::new(),
         memo: Default::default(),
-        next_id: 0,
-        unbuilt: Default::default(),
         budget: BUDGET_BASE.saturating_add(BUDGET_PER_BYTE.saturating_mul(data.len())),
     }
     .run()
@@ -981,6 +1082,29 @@ mod tests {
         p.push(b'u');
         p.extend_from_slice(&[b'(', b'K', dup, b'K', 99, b'u', b'.']);
         p
+    }
+
+    #[test]
+    fn a_shared_object_reads_as_filled_through_every_reference() {
+        // Python 3.11: a = [1, 2]; pickle.dumps([a, a], protocol=2). The inner list is
+        // memoised (q 1) while still empty and filled afterwards (e); the second reference
+        // (h 1) must see the filled list, as Python's memo holds the object, not a copy.
+        let bytes = [
+            128, 2, 93, 113, 0, 40, 93, 113, 1, 40, 75, 1, 75, 2, 101, 104, 1, 101, 46,
+        ];
+        let inner = Value::List(vec![Value::Int(1), Value::Int(2)]);
+        assert_eq!(
+            from_pickle(&bytes).unwrap(),
+            Value::List(vec![inner.clone(), inner])
+        );
+    }
+
+    #[test]
+    fn a_container_holding_itself_is_an_error() {
+        // Python 3.11: b = []; b.append(b); pickle.dumps(b, protocol=2).
+        let bytes = [128, 2, 93, 113, 0, 104, 0, 97, 46];
+        let error = from_pickle(&bytes).unwrap_err().to_string();
+        assert!(error.contains("holds itself"), "{error}");
     }
 
     #[test]

@@ -11,7 +11,7 @@ use nalgebra::{
 };
 use serde::{Deserialize, Serialize};
 
-use crate::scene::CameraSpec;
+use crate::scene::{CameraSpec, Embodiment};
 
 /// Pinhole intrinsics.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -73,7 +73,53 @@ impl Intrinsics {
 pub struct Camera {
     pub name: String,
     pub intrinsics: Intrinsics,
+    /// Where the camera is; for a camera riding on the gripper, where it was last placed by
+    /// [`Camera::at_tcp`].
     pub world_to_camera: Isometry3<f64>,
+    /// For a camera riding on the gripper (RH20T's in-hand camera): the TCP frame, in RH20T's
+    /// axes (see [`rh20t_tcp`]), to the camera frame. `None` for a fixed camera.
+    pub tcp_to_camera: Option<Isometry3<f64>>,
+}
+
+/// RH20T's TCP axes in the palm frame of `sim::effector` (x closing, z up): z along the
+/// approach (palm -z), y the closing direction (palm x), x = y cross z (palm y). Flexiv
+/// configurations' `tc_mat` and calibration TCP are in these axes.
+pub fn tcp_axes_in_palm() -> UnitQuaternion<f64> {
+    let columns = Matrix3::new(0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0);
+    UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(columns))
+}
+
+/// The TCP pose in RH20T's axes, from the palm pose (both TCP-centred, in the world frame).
+pub fn rh20t_tcp(palm_world: &Isometry3<f64>) -> Isometry3<f64> {
+    palm_world * Isometry3::from_parts(Translation3::identity(), tcp_axes_in_palm())
+}
+
+/// An episode's cameras at one frame: a camera riding on the gripper follows the frame's TCP
+/// (`tcp`, RH20T's axes) in robot episodes; in human ones the arm, and with it the in-hand
+/// camera, stays parked at the calibration TCP.
+pub fn cameras_at_frame(
+    cameras: &[Camera],
+    embodiment: Embodiment,
+    calib_tcp: &Isometry3<f64>,
+    tcp: &Isometry3<f64>,
+) -> Vec<Camera> {
+    cameras
+        .iter()
+        .map(|c| match embodiment {
+            Embodiment::Robot => c.at_tcp(tcp),
+            Embodiment::Human => c.parked_at(calib_tcp),
+        })
+        .collect()
+}
+
+/// A rigid transform from a row-major 4x4 matrix (validated as rigid by the scene checks).
+fn isometry_from_rows(matrix: &[[f64; 4]; 4]) -> Isometry3<f64> {
+    let m = Matrix4::from_fn(|r, c| matrix[r][c]);
+    let rotation = Rotation3::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned());
+    Isometry3::from_parts(
+        Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
+        UnitQuaternion::from_rotation_matrix(&rotation),
+    )
 }
 
 /// World to camera optical frame for a camera at `eye` looking at `target`, with `up` appearing
@@ -96,27 +142,41 @@ pub fn look_at(eye: &Point3<f64>, target: &Point3<f64>, up: &Vector3<f64>) -> Is
 impl Camera {
     /// Builds the camera a validated scene entry describes.
     pub fn from_spec(spec: &CameraSpec) -> Camera {
+        let tcp_to_camera = spec.tcp_to_camera.as_ref().map(isometry_from_rows);
         let world_to_camera = match (&spec.eye_m, &spec.look_at_m, &spec.world_to_camera) {
             (Some(eye), Some(target), _) => look_at(
                 &Point3::from(*eye),
                 &Point3::from(*target),
                 &Vector3::from(spec.up.unwrap_or([0.0, 0.0, 1.0])),
             ),
-            (_, _, Some(matrix)) => {
-                let m = Matrix4::from_fn(|r, c| matrix[r][c]);
-                let rotation = Rotation3::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned());
-                Isometry3::from_parts(
-                    Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
-                    UnitQuaternion::from_rotation_matrix(&rotation),
-                )
-            }
-            _ => unreachable!("validated scenes give a camera pose"),
+            (_, _, Some(matrix)) => isometry_from_rows(matrix),
+            // A riding camera starts as if the TCP sat at the world origin.
+            _ => tcp_to_camera.expect("validated scenes give a camera pose"),
         };
         Camera {
             name: spec.name.clone(),
             intrinsics: Intrinsics::from_spec(spec),
             world_to_camera,
+            tcp_to_camera,
         }
+    }
+
+    /// The camera when the TCP is at `tcp_world` (RH20T's axes, see [`rh20t_tcp`]): a camera
+    /// riding on the gripper moves with it; a fixed one is returned as it is.
+    pub fn at_tcp(&self, tcp_world: &Isometry3<f64>) -> Camera {
+        let mut camera = self.clone();
+        if let Some(mount) = &self.tcp_to_camera {
+            camera.world_to_camera = mount * tcp_world.inverse();
+        }
+        camera
+    }
+
+    /// A riding camera left fixed where it is with the TCP at `tcp_world` (the in-hand camera
+    /// of a human episode: the arm stays parked at its calibration pose).
+    pub fn parked_at(&self, tcp_world: &Isometry3<f64>) -> Camera {
+        let mut camera = self.at_tcp(tcp_world);
+        camera.tcp_to_camera = None;
+        camera
     }
 
     /// Camera centre in the world frame.
@@ -162,10 +222,48 @@ mod tests {
                 cy: 175.7,
             },
             world_to_camera: pose,
+            tcp_to_camera: None,
         };
         assert!((camera.center() - eye).norm() < 1e-12);
         let [u, v] = camera.project_world(&target).unwrap();
         assert!((u - 320.3).abs() < 1e-9 && (v - 175.7).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_riding_camera_follows_the_tcp_and_rh20t_axes_point_along_the_approach() {
+        // RH20T cfg2's tc_mat: the in-hand camera 0.2915 m behind the TCP along the approach.
+        let tc_mat = [
+            [0.0, -1.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0, 0.077],
+            [0.0, 0.0, 1.0, 0.2915],
+            [0.0, 0.0, 0.0, 1.0],
+        ];
+        let mount = isometry_from_rows(&tc_mat);
+        let camera = Camera {
+            name: "104422070042".into(),
+            intrinsics: Intrinsics::RH20T_104122061850_640X360,
+            world_to_camera: mount,
+            tcp_to_camera: Some(mount),
+        };
+        // A palm above the table with a yaw: the approach (TCP z) points straight down.
+        let palm = Isometry3::from_parts(
+            Translation3::new(0.1, -0.05, 0.95),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.4),
+        );
+        let tcp = rh20t_tcp(&palm);
+        assert!((tcp * Vector3::z() + Vector3::z()).norm() < 1e-12);
+        // TCP y is the palm's closing direction (palm x).
+        assert!((tcp * Vector3::y() - palm * Vector3::x()).norm() < 1e-12);
+        let moved = camera.at_tcp(&tcp);
+        // The camera sits 0.2915 m above the TCP and looks down: the TCP is on its axis at
+        // that depth, offset 0.077 m in image y.
+        let tcp_in_camera = moved.world_to_camera * Point3::from(tcp.translation.vector);
+        assert!((tcp_in_camera.coords - Vector3::new(0.0, 0.077, 0.2915)).norm() < 1e-12);
+        assert!((moved.center().z - (0.95 + 0.2915)).abs() < 1e-12);
+        // Parked: fixed there from now on.
+        let parked = camera.parked_at(&tcp);
+        assert_eq!(parked.tcp_to_camera, None);
+        assert_eq!(parked.at_tcp(&Isometry3::identity()), parked);
     }
 
     #[test]

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
+use crate::camera::{self, Camera};
 use crate::demo::{Demo, FrameSampling, run_demo_sampled};
 use crate::episode::manifest::sha256_hex;
 use crate::episode::write::FileHashes;
@@ -235,13 +236,21 @@ fn write_pair(
     };
     let mut hashes = FileHashes::new();
     let mut episodes = Vec::new();
+    // The pair's calibration: the first demonstration's start TCP (RH20T's axes), which places
+    // a camera riding on the gripper.
+    let calib_tcp = camera::rh20t_tcp(&demos[0].plan.start_tcp());
     for demo in &demos {
         let render_scene =
             RenderScene::for_episode(scene, &demo.layout, demo.embodiment, episode_seed);
-        let cameras = render_scene.cameras.clone();
         if episodes.is_empty() {
-            hashes.extend(write_calib(out, index, &cameras, &demo.plan.start_tcp())?);
+            hashes.extend(write_calib(out, index, &render_scene.cameras, &calib_tcp)?);
         }
+        let cameras = camera::cameras_at_frame(
+            &render_scene.cameras,
+            demo.embodiment,
+            &calib_tcp,
+            &calib_tcp,
+        );
         let mut partial = PartialEpisode::begin(
             out,
             index,
@@ -256,17 +265,25 @@ fn write_pair(
             .iter()
             .map(|&t| render_scene.poses(Some(&demo.trace.ticks[t])))
             .collect();
+        let frame_cameras: Vec<Vec<Camera>> = crate::episode::write::frame_tcps(demo)
+            .iter()
+            .map(|tcp| camera::cameras_at_frame(&cameras, demo.embodiment, &calib_tcp, tcp))
+            .collect();
         let views: Vec<View<'_>> = poses
             .iter()
+            .zip(&frame_cameras)
             .enumerate()
-            .flat_map(|(frame, poses)| {
-                cameras.iter().enumerate().map(move |(c, camera)| View {
-                    camera,
-                    poses,
-                    shadows: true,
-                    reuse_shadow_map: c > 0,
-                    noise_seed: episode_seed ^ ((frame as u64) << 8) ^ c as u64,
-                })
+            .flat_map(|(frame, (poses, frame_cameras))| {
+                frame_cameras
+                    .iter()
+                    .enumerate()
+                    .map(move |(c, camera)| View {
+                        camera,
+                        poses,
+                        shadows: true,
+                        reuse_shadow_map: c > 0,
+                        noise_seed: episode_seed ^ ((frame as u64) << 8) ^ c as u64,
+                    })
             })
             .collect();
         let camera_count = cameras.len();

@@ -139,3 +139,187 @@ fn the_rh20t_reader_reads_our_export_as_the_episode_reader_does() {
     }
     std::fs::remove_dir_all(&out).ok();
 }
+
+const IN_HAND: &str = "104422070042";
+
+/// The tiny scene plus the default scene's in-hand camera (RH20T cfg2's), at the tiny cameras'
+/// 96 x 54.
+fn tiny_with_in_hand() -> (alignsim::Scene, toml::Table) {
+    let mut tree = common::tree("tiny");
+    let default = common::tree("pick_place");
+    let mut camera = default["cameras"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["name"].as_str() == Some(IN_HAND))
+        .expect("the default scene has the in-hand camera")
+        .as_table()
+        .unwrap()
+        .clone();
+    let scale = 96.0 / 640.0;
+    for key in ["fx", "fy", "cx", "cy"] {
+        let value = camera[key].as_float().unwrap() * scale;
+        camera.insert(key.into(), toml::Value::Float(value));
+    }
+    camera.insert("width".into(), toml::Value::Integer(96));
+    camera.insert("height".into(), toml::Value::Integer(54));
+    tree.get_mut("cameras")
+        .unwrap()
+        .as_array_mut()
+        .unwrap()
+        .push(toml::Value::Table(camera));
+    (common::parse(&tree).unwrap(), tree)
+}
+
+fn matrix_of(value: &alignsim::npy::Value) -> nalgebra::Matrix4<f64> {
+    let data = value.as_array().unwrap().data.to_f64().unwrap();
+    assert_eq!(data.len(), 16);
+    nalgebra::Matrix4::from_row_slice(&data)
+}
+
+/// rh20t_api's `pose_array_quat_2_matrix`: x y z, then quaternion w x y z.
+fn pose_matrix(pose: &[f64]) -> nalgebra::Matrix4<f64> {
+    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        pose[3], pose[4], pose[5], pose[6],
+    ));
+    nalgebra::Isometry3::from_parts(nalgebra::Translation3::new(pose[0], pose[1], pose[2]), q)
+        .to_homogeneous()
+}
+
+#[test]
+fn the_in_hand_camera_rides_on_the_gripper_and_gives_rh20t_api_its_robot_base() {
+    let (scene, tree) = tiny_with_in_hand();
+    let mount = scene
+        .cameras
+        .iter()
+        .find(|c| c.name == IN_HAND)
+        .unwrap()
+        .tcp_to_camera
+        .unwrap();
+    let tc_mat = nalgebra::Matrix4::from_fn(|r, c| mount[r][c]);
+    let out = temp_dir("rh20t-in-hand");
+    let text = toml::to_string(&tree).unwrap();
+    let options = GenerateOptions {
+        scene_file: "tiny + in-hand camera".into(),
+        scene_sha256: sha256_hex(text.as_bytes()),
+        scene: scene.clone(),
+        episodes: 1,
+        seed: 5,
+        embodiments: Embodiment::ALL.to_vec(),
+        workers: 1,
+        shard: None,
+        resume: false,
+        image_format: ImageFormat::Jpg,
+        sampling: FrameSampling::default(),
+        retry_failed: false,
+    };
+    generate::generate(&out, &options, &|_| {}).unwrap();
+    let episodes = Episodes::open(&out).unwrap();
+    let read = |path: std::path::PathBuf| {
+        alignsim::npy::read(&std::fs::read(&path).unwrap())
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+    };
+    let open = |human: bool| {
+        let (folder, _) = episodes
+            .episodes
+            .iter()
+            .find(|(_, name)| name.human == human)
+            .unwrap();
+        episodes.open_episode(folder).unwrap()
+    };
+    let (robot, human) = (open(false), open(true));
+
+    // rh20t_api's extrinsics_base_aligned: base_world = inv(E[in_hand]) tc_mat inv(calib_tcp).
+    // Without an arm the base is the world (table marker) frame, so it must be the identity,
+    // and every camera's base-aligned extrinsics are its marker extrinsics.
+    let calib = out
+        .join("calib")
+        .join(robot.metadata["calib"].as_u64().unwrap().to_string());
+    let extrinsics = read(calib.join("extrinsics.npy"));
+    let calib_tcp = read(calib.join("tcp.npy"));
+    let calib_tcp = calib_tcp.as_array().unwrap();
+    assert_eq!(calib_tcp.shape, vec![7]);
+    let calib_tcp = pose_matrix(&calib_tcp.data.to_f64().unwrap());
+    let in_hand_extrinsics = matrix_of(extrinsics.get(IN_HAND).unwrap());
+    let base_world =
+        in_hand_extrinsics.try_inverse().unwrap() * tc_mat * calib_tcp.try_inverse().unwrap();
+    let error = (base_world - nalgebra::Matrix4::identity()).abs().max();
+    assert!(
+        error < 1e-9,
+        "base_world off the identity by {error}:\n{base_world}"
+    );
+    // The calibration TCP points its approach axis (z) straight down at the table.
+    assert!((calib_tcp.fixed_view::<3, 1>(0, 2) + nalgebra::Vector3::z()).norm() < 1e-9);
+
+    // transformed/tcp.npy: in the in-hand camera the TCP is its constant mount in the robot
+    // episode; in the human one the camera is parked, so the hand's TCP moves in its view.
+    let tcp_rows = |episode: &alignsim::episode::Episode| -> Vec<nalgebra::Matrix4<f64>> {
+        read(episode.dir.join("transformed/tcp.npy"))
+            .get(IN_HAND)
+            .unwrap()
+            .as_list()
+            .unwrap()
+            .iter()
+            .map(|r| {
+                pose_matrix(
+                    &r.get("tcp")
+                        .unwrap()
+                        .as_array()
+                        .unwrap()
+                        .data
+                        .to_f64()
+                        .unwrap(),
+                )
+            })
+            .collect()
+    };
+    let robot_tcp = tcp_rows(&robot);
+    assert_eq!(robot_tcp.len(), robot.labels.len());
+    for m in &robot_tcp {
+        assert!((m - tc_mat).abs().max() < 1e-9, "{m}");
+    }
+    let human_tcp = tcp_rows(&human);
+    let travel = human_tcp
+        .iter()
+        .map(|m| (m.fixed_view::<3, 1>(0, 3) - human_tcp[0].fixed_view::<3, 1>(0, 3)).norm())
+        .fold(0.0, f64::max);
+    assert!(
+        travel > 0.05,
+        "the hand moved {travel} m in the parked camera's view"
+    );
+
+    // The render: the top face of the gripper's palm sits at a fixed depth below the in-hand
+    // camera (tc_mat's 0.2915 m minus the palm top's height above the TCP) in every robot
+    // frame, while the table below the gripper comes and goes with the lift.
+    let c = robot.camera_index(IN_HAND).unwrap();
+    let k = alignsim::camera::Intrinsics::from_spec(
+        scene.cameras.iter().find(|c| c.name == IN_HAND).unwrap(),
+    );
+    let palm_top_m = 0.5 * scene.gripper.finger_length_m + scene.gripper.palm_size_m[2];
+    let expected_m = 0.2915 - palm_top_m;
+    // Palm point (x 0, y -0.01, top): TCP axes (palm y, palm x, -palm z), then tc_mat.
+    let point = tc_mat * nalgebra::Vector4::new(-0.01, 0.0, -palm_top_m, 1.0);
+    let [u, v] = k
+        .project(&nalgebra::Point3::new(point.x, point.y, point.z))
+        .unwrap();
+    let (u, v) = (u.round() as usize, v.round() as usize);
+    let mut centre_depths = Vec::new();
+    for f in 0..robot.labels.len() {
+        let frame = robot.decode(c, f, Decode::Both).unwrap();
+        let depth = f64::from(frame.depth_m[v * frame.width as usize + u]);
+        assert!(
+            (depth - expected_m).abs() < 2e-3,
+            "frame {f}: palm depth {depth} m at ({u}, {v}), expected {expected_m} m"
+        );
+        let centre = (frame.height as usize / 2) * frame.width as usize + frame.width as usize / 2;
+        centre_depths.push(f64::from(frame.depth_m[centre]));
+    }
+    let (lo, hi) = centre_depths
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(lo, hi), &d| (lo.min(d), hi.max(d)));
+    assert!(
+        hi - lo > 0.05,
+        "the view below the gripper spans {lo}..{hi} m over the demonstration"
+    );
+    std::fs::remove_dir_all(&out).ok();
+}

@@ -152,6 +152,25 @@ fn more_impossible_scenes() {
         |t| *at(t, "cameras.1.look_at_m") = at(t, "cameras.1.eye_m").clone(),
         "cameras[1].look_at_m",
     );
+    // The in-hand camera's mount must be rigid, and a camera has one pose.
+    rejected(
+        |t| *at(t, "cameras.2.tcp_to_camera.0.0") = Value::from(2.0),
+        "cameras[2].tcp_to_camera",
+    );
+    let text = rejected(
+        |t| {
+            let pose = at(t, "cameras.0.eye_m").clone();
+            at(t, "cameras.2")
+                .as_table_mut()
+                .unwrap()
+                .insert("eye_m".into(), pose);
+        },
+        "cameras[2]",
+    );
+    assert!(
+        text.contains("tcp_to_camera"),
+        "names the ways to give a pose: {text}"
+    );
     rejected(|t| *at(t, "place.center_m.0") = Value::from(-0.15), "place");
     rejected(
         |t| {

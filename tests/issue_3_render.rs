@@ -30,6 +30,7 @@ fn down_camera() -> Camera {
             &Point3::new(0.0, 0.0, 0.75),
             &Vector3::y(),
         ),
+        tcp_to_camera: None,
     }
 }
 
@@ -81,6 +82,7 @@ fn table_plane_depth_matches_ray_plane_intersection() {
         name: "oblique".into(),
         intrinsics,
         world_to_camera: look_at(&eye, &Point3::new(0.0, 0.1, 0.75), &Vector3::z()),
+        tcp_to_camera: None,
     };
     // A 2 m x 2 m slab whose top face is the plane z = 0.75.
     let image = render_one(

@@ -91,8 +91,14 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<ExitCode> {
     let mut renderer = Renderer::new()?;
     tracing::info!("adapter {}", renderer.adapter_summary());
     renderer.load(&render_scene);
-    let views: Vec<View<'_>> = render_scene
-        .cameras
+    // Riding cameras where they are at this frame (parked at the start in human episodes).
+    let cameras = alignsim::camera::cameras_at_frame(
+        &render_scene.cameras,
+        embodiment,
+        &alignsim::camera::rh20t_tcp(&demo.plan.start_tcp()),
+        &alignsim::camera::rh20t_tcp(&demo.trace.ticks[tick].effector_pose()),
+    );
+    let views: Vec<View<'_>> = cameras
         .iter()
         .enumerate()
         .map(|(i, camera)| View {
@@ -106,7 +112,7 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<ExitCode> {
     let images = renderer.render(&render_scene, &views)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
-    for (camera, image) in render_scene.cameras.iter().zip(&images) {
+    for (camera, image) in cameras.iter().zip(&images) {
         let k = &camera.intrinsics;
         let file = CameraFile {
             name: &camera.name,

@@ -4,7 +4,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Vector3};
 use serde_json::json;
 
 use super::layout::{self, CALIB_WIDTH};
@@ -68,16 +68,18 @@ fn pose_vector(pose: &Isometry3<f64>) -> Value {
     Value::Array(Array::f64(vec![7], vec![t.x, t.y, t.z, q.w, q.i, q.j, q.k]))
 }
 
-fn tcp_pose(position: [f64; 3], rotation_wxyz: [f64; 4]) -> Isometry3<f64> {
-    let [w, i, j, k] = rotation_wxyz;
-    Isometry3::from_parts(
-        Translation3::from(Vector3::from(position)),
-        UnitQuaternion::from_quaternion(Quaternion::new(w, i, j, k)),
-    )
+/// The TCP at each frame, in RH20T's axes (z along the approach; see
+/// [`crate::camera::rh20t_tcp`]), world frame.
+pub(crate) fn frame_tcps(demo: &Demo) -> Vec<Isometry3<f64>> {
+    demo.frame_ticks
+        .iter()
+        .map(|&t| crate::camera::rh20t_tcp(&demo.trace.ticks[t].effector_pose()))
+        .collect()
 }
 
-/// Writes `calib/<calib>/` (intrinsics at RH20T's 1280-wide scale, world-to-camera extrinsics,
-/// the TCP's home pose per camera) unless it exists. Returns the files' hashes.
+/// Writes `calib/<calib>/` (intrinsics at RH20T's 1280-wide scale, world-to-camera extrinsics
+/// with the TCP at `home_tcp`, which places a camera riding on the gripper, and `home_tcp`
+/// itself in RH20T's TCP axes) unless it exists. Returns the files' hashes.
 pub fn write_calib(
     root: &Path,
     index: u64,
@@ -116,7 +118,7 @@ pub fn write_calib(
             .map(|c| {
                 (
                     Value::str(&c.name),
-                    matrix_array(&c.world_to_camera_rows(), vec![1, 4, 4]),
+                    matrix_array(&c.at_tcp(home_tcp).world_to_camera_rows(), vec![1, 4, 4]),
                 )
             })
             .collect(),
@@ -185,14 +187,17 @@ impl PartialEpisode {
         let half_window = ((0.01 / demo.trace.context.dt_s).round() as usize).max(1);
         let wrench =
             crate::sim::trace::wrist_wrench(&demo.trace, demo.layout.target.mass_kg, half_window);
-        let rows = |rotate: &dyn Fn([f64; 3]) -> [f64; 3]| {
+        let tcps = frame_tcps(demo);
+        // `rotate(frame, v)`: a world vector in the output's axes at that frame.
+        let rows = |rotate: &dyn Fn(usize, [f64; 3]) -> [f64; 3]| {
             Value::List(
                 ts.iter()
                     .zip(&demo.frame_ticks)
-                    .map(|(&t, &tick)| {
+                    .enumerate()
+                    .map(|(frame, (&t, &tick))| {
                         let w = wrench[tick];
-                        let f = rotate([w[0], w[1], w[2]]);
-                        let m = rotate([w[3], w[4], w[5]]);
+                        let f = rotate(frame, [w[0], w[1], w[2]]);
+                        let m = rotate(frame, [w[3], w[4], w[5]]);
                         let six = vec![f[0], f[1], f[2], m[0], m[1], m[2]];
                         Value::dict([
                             ("timestamp", Value::Int(t as i64)),
@@ -203,7 +208,7 @@ impl PartialEpisode {
                     .collect(),
             )
         };
-        let base = rows(&|v| v);
+        let base = rows(&|_, v| v);
         let in_base = Value::Dict(
             cameras
                 .iter()
@@ -214,9 +219,9 @@ impl PartialEpisode {
             cameras
                 .iter()
                 .map(|c| {
-                    let r = c.world_to_camera.rotation;
-                    let rotate = move |v: [f64; 3]| {
-                        let x = r * Vector3::from(v);
+                    // A camera riding on the gripper turns with it, frame by frame.
+                    let rotate = |frame: usize, v: [f64; 3]| {
+                        let x = c.at_tcp(&tcps[frame]).world_to_camera.rotation * Vector3::from(v);
                         [x.x, x.y, x.z]
                     };
                     (Value::str(&c.name), rows(&rotate))
@@ -346,17 +351,9 @@ impl PartialEpisode {
             &mut self.hashes,
             &prefix,
         )?;
-        // transformed/tcp.npy: per camera, the TCP in that camera's frame.
-        let frame_tcp: Vec<Isometry3<f64>> = demo
-            .frame_ticks
-            .iter()
-            .map(|&t| {
-                tcp_pose(
-                    demo.trace.ticks[t].effector_position_m,
-                    demo.trace.ticks[t].effector_rotation_wxyz,
-                )
-            })
-            .collect();
+        // transformed/tcp.npy: per camera, the TCP (RH20T's axes) in that camera's frame; for
+        // a camera riding on the gripper that is its constant mount.
+        let frame_tcp = frame_tcps(demo);
         let tcp = Value::Dict(
             info.cameras
                 .iter()
@@ -367,7 +364,7 @@ impl PartialEpisode {
                         .map(|(&t, pose)| {
                             Value::dict([
                                 ("timestamp", Value::Int(t as i64)),
-                                ("tcp", pose_vector(&(c.world_to_camera * pose))),
+                                ("tcp", pose_vector(&(c.at_tcp(pose).world_to_camera * pose))),
                             ])
                         })
                         .collect();
@@ -482,7 +479,16 @@ impl PartialEpisode {
             .iter()
             .map(|c| {
                 let k = &c.intrinsics;
-                json!({"serial": c.name, "width": k.width, "height": k.height, "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "world_to_camera": c.world_to_camera_rows(), "depth_units_per_m": layout::depth_units_per_m(&c.name)})
+                let mut entry = json!({"serial": c.name, "width": k.width, "height": k.height, "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "world_to_camera": c.world_to_camera_rows(), "depth_units_per_m": layout::depth_units_per_m(&c.name)});
+                if let Some(mount) = &c.tcp_to_camera {
+                    // world_to_camera is then the calibration pose; per frame it is
+                    // tcp_to_camera times the inverse of that frame's TCP.
+                    let m = mount.to_homogeneous();
+                    let rows: [[f64; 4]; 4] =
+                        std::array::from_fn(|r| std::array::from_fn(|col| m[(r, col)]));
+                    entry["tcp_to_camera"] = json!(rows);
+                }
+                entry
             })
             .collect();
         let oversample: BTreeMap<&str, f64> = Phase::ALL

@@ -219,6 +219,12 @@ impl RenderScene {
                     Range::symmetric(r).sample(&mut rng),
                     Range::symmetric(r).sample(&mut rng),
                 );
+                if camera.tcp_to_camera.is_some() {
+                    // A camera on the gripper keeps its calibrated mount (the draws above
+                    // still happen, so each camera's jitter depends only on its position in
+                    // the list).
+                    return camera;
+                }
                 // Move the centre in the world, turn about the camera's own axes.
                 let center = camera.center() + shift;
                 let rotation = turn * camera.world_to_camera.rotation;
@@ -367,11 +373,9 @@ impl RenderScene {
                         .get(i)
                         .map(|(p, q)| pose(*p, *q))
                         .unwrap_or_else(Isometry3::identity),
-                    (Attachment::Tcp, Some(t)) => {
-                        pose(t.effector_position_m, t.effector_rotation_wxyz)
-                    }
+                    (Attachment::Tcp, Some(t)) => t.effector_pose(),
                     (Attachment::Digit(i), Some(t)) => {
-                        let tcp = pose(t.effector_position_m, t.effector_rotation_wxyz);
+                        let tcp = t.effector_pose();
                         let layout = self.digits.expect("digits exist only in episode scenes");
                         let side = if i == 0 { -1.0 } else { 1.0 };
                         tcp * Isometry3::translation(

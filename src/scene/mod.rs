@@ -254,7 +254,8 @@ pub struct MotionSpec {
     pub grasp_yaw_jitter_rad: f64,
 }
 
-/// A pinhole camera. Give either `eye_m` + `look_at_m` (+ `up`), or `world_to_camera`.
+/// A pinhole camera. Give its pose one way: `eye_m` + `look_at_m` (+ `up`), `world_to_camera`,
+/// or `tcp_to_camera` for a camera riding on the gripper.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CameraSpec {
@@ -278,6 +279,13 @@ pub struct CameraSpec {
     /// z forward).
     #[serde(default)]
     pub world_to_camera: Option<[[f64; 4]; 4]>,
+    /// Row-major 4x4 rigid transform from the TCP frame to the camera optical frame, for a
+    /// camera mounted on the gripper (RH20T's in-hand camera and its configuration's
+    /// `tc_mat`). TCP axes as RH20T's: z along the approach, y the closing direction. The
+    /// camera moves with the gripper in robot episodes and stays at the calibration pose in
+    /// human ones (the arm is parked while a person demonstrates).
+    #[serde(default)]
+    pub tcp_to_camera: Option<[[f64; 4]; 4]>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

@@ -542,8 +542,13 @@ impl Scene {
             f64::from(camera.height),
             true,
         );
-        let center = match (&camera.eye_m, &camera.look_at_m, &camera.world_to_camera) {
-            (Some(eye), Some(look_at), None) => {
+        let center = match (
+            &camera.eye_m,
+            &camera.look_at_m,
+            &camera.world_to_camera,
+            &camera.tcp_to_camera,
+        ) {
+            (Some(eye), Some(look_at), None, None) => {
                 let forward = Vector3::from(*look_at) - Vector3::from(*eye);
                 let up = Vector3::from(camera.up.unwrap_or([0.0, 0.0, 1.0]));
                 if forward.norm() < 1e-6 {
@@ -563,7 +568,7 @@ impl Scene {
                 }
                 Some(Point3::from(*eye))
             }
-            (None, None, Some(matrix)) => {
+            (None, None, Some(matrix), None) => {
                 if camera.up.is_some() {
                     check.fail(
                         format!("{field}.up"),
@@ -571,30 +576,25 @@ impl Scene {
                         "no up vector with world_to_camera",
                     );
                 }
-                let m = Matrix4::from_fn(|r, c| matrix[r][c]);
-                let rotation: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
-                let orthonormal = (rotation * rotation.transpose() - Matrix3::identity())
-                    .abs()
-                    .max()
-                    < 1e-4
-                    && (rotation.determinant() - 1.0).abs() < 1e-4;
-                let last_row_ok = (m.row(3) - nalgebra::RowVector4::new(0.0, 0.0, 0.0, 1.0))
-                    .abs()
-                    .max()
-                    < 1e-9;
-                if !(orthonormal && last_row_ok) {
-                    check.fail(format!("{field}.world_to_camera"), matrix, "a rigid transform: orthonormal rotation with determinant 1, last row [0, 0, 0, 1]");
-                    None
-                } else {
-                    let translation = m.fixed_view::<3, 1>(0, 3).into_owned();
-                    Some(Point3::from(-(rotation.transpose() * translation)))
+                rigid_center(&format!("{field}.world_to_camera"), matrix, check)
+            }
+            (None, None, None, Some(matrix)) => {
+                if camera.up.is_some() {
+                    check.fail(
+                        format!("{field}.up"),
+                        "given",
+                        "no up vector with tcp_to_camera",
+                    );
                 }
+                // The centre moves with the gripper: no world check applies.
+                rigid_center(&format!("{field}.tcp_to_camera"), matrix, check);
+                None
             }
             _ => {
                 check.fail(
                     field,
                     "pose",
-                    "either eye_m + look_at_m (+ up) or world_to_camera, not both or neither",
+                    "one of eye_m + look_at_m (+ up), world_to_camera or tcp_to_camera",
                 );
                 None
             }
@@ -620,6 +620,32 @@ impl Scene {
             }
         }
     }
+}
+
+/// The camera centre of a rigid 4x4 transform into the camera frame, or a failure naming
+/// `field` when the matrix is not rigid.
+fn rigid_center(field: &str, matrix: &[[f64; 4]; 4], check: &mut Checker) -> Option<Point3<f64>> {
+    let m = Matrix4::from_fn(|r, c| matrix[r][c]);
+    let rotation: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
+    let orthonormal = (rotation * rotation.transpose() - Matrix3::identity())
+        .abs()
+        .max()
+        < 1e-4
+        && (rotation.determinant() - 1.0).abs() < 1e-4;
+    let last_row_ok = (m.row(3) - nalgebra::RowVector4::new(0.0, 0.0, 0.0, 1.0))
+        .abs()
+        .max()
+        < 1e-9;
+    if !(orthonormal && last_row_ok) {
+        check.fail(
+            field,
+            matrix,
+            "a rigid transform: orthonormal rotation with determinant 1, last row [0, 0, 0, 1]",
+        );
+        return None;
+    }
+    let translation = m.fixed_view::<3, 1>(0, 3).into_owned();
+    Some(Point3::from(-(rotation.transpose() * translation)))
 }
 
 fn check_gripper(gripper: &GripperSpec, check: &mut Checker) {

@@ -41,6 +41,17 @@ pub struct TickRecord {
     pub intended: Phase,
 }
 
+impl TickRecord {
+    /// The palm pose (TCP-centred palm frame of [`crate::sim::effector`]), world frame.
+    pub fn effector_pose(&self) -> nalgebra::Isometry3<f64> {
+        let [w, i, j, k] = self.effector_rotation_wxyz;
+        nalgebra::Isometry3::from_parts(
+            nalgebra::Translation3::from(nalgebra::Vector3::from(self.effector_position_m)),
+            nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, i, j, k)),
+        )
+    }
+}
+
 /// Fixed facts about the episode that the labeller and the success check need.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TraceContext {

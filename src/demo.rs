@@ -212,6 +212,9 @@ pub struct ProprioAgreement {
     /// Per full-state phase (canonical order): samples of it, and the fraction labelled alike.
     pub phase_samples: Vec<usize>,
     pub phase_agreement: Vec<Option<f64>>,
+    /// Sample counts, rows the full-state phase, columns the proprioception labeller's
+    /// (canonical order).
+    pub confusion: Vec<Vec<usize>>,
 }
 
 /// Runs the robot demonstrations of episodes `0..episodes` (seeds from `seed`), samples each
@@ -255,10 +258,12 @@ pub fn proprio_agreement(
         .map(|(n, noise)| {
             let (mut total, mut agree) = (0usize, 0usize);
             let mut per = [(0usize, 0usize); Phase::COUNT];
+            let mut confusion = vec![vec![0usize; Phase::COUNT]; Phase::COUNT];
             for episode in &per_episode {
                 let [truth, got] = &episode[n];
                 for (t, g) in truth.iter().zip(got) {
                     total += 1;
+                    confusion[t.index()][g.index()] += 1;
                     per[t.index()].0 += 1;
                     if t == g {
                         agree += 1;
@@ -275,6 +280,7 @@ pub fn proprio_agreement(
                     .iter()
                     .map(|&(n, a)| (n > 0).then(|| a as f64 / n as f64))
                     .collect(),
+                confusion,
             }
         })
         .collect()

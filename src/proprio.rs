@@ -13,8 +13,9 @@
 //!   width; **closing** is the fall from open to a stall; **opening** the rise back.
 //!
 //! # Phases (one demonstration: reach, grasp, carry, release)
-//! - before the closing onset: Reaching while moving (and through short pauses), Nothing while
-//!   still at the start;
+//! - before the closing onset: Reaching while moving (and through short pauses), Nothing during
+//!   pauses, each pause's ends found on positions (where the TCP comes within noise of the
+//!   pause's middle, and where it leaves);
 //! - Grasping from the closing onset until the TCP moves again after the width stalls;
 //! - while held (up to the opening onset): Lifting moving up, Transporting moving
 //!   horizontally, Placing moving down and resting after the last descent, Holding still for at
@@ -301,6 +302,23 @@ fn gripper_events(samples: &[ProprioSample], params: &ProprioParams) -> Option<G
     })
 }
 
+/// Distance (m) of the 3-sample mean position around each index from the mean position of the
+/// still stretch `anchor` (non-empty).
+fn distance_from(
+    samples: &[ProprioSample],
+    anchor: std::ops::Range<usize>,
+) -> impl Fn(usize) -> f64 + '_ {
+    let mean = |r: std::ops::Range<usize>| {
+        let n = r.len() as f64;
+        [0, 1, 2].map(|a| samples[r.clone()].iter().map(|s| s.tcp_m[a]).sum::<f64>() / n)
+    };
+    let at = mean(anchor);
+    move |k: usize| {
+        let p = mean(k.saturating_sub(1)..(k + 2).min(samples.len()));
+        distance_m(&p, &at)
+    }
+}
+
 /// Where the TCP starts to move away from a still stretch `anchor`, at or after `from`: the
 /// departure is confirmed where the 3-sample mean position lies farther than `threshold_m`
 /// from the anchor's mean, and dated after the last sample before it within `low_m`
@@ -316,15 +334,7 @@ fn moved_from(
     if anchor.is_empty() {
         return None;
     }
-    let mean = |r: std::ops::Range<usize>| {
-        let n = r.len() as f64;
-        [0, 1, 2].map(|a| samples[r.clone()].iter().map(|s| s.tcp_m[a]).sum::<f64>() / n)
-    };
-    let at = mean(anchor);
-    let distance = |k: usize| {
-        let p = mean(k.saturating_sub(1)..(k + 2).min(samples.len()));
-        distance_m(&p, &at)
-    };
+    let distance = distance_from(samples, anchor);
     // Confirmed with the high threshold, dated with a low one (hysteresis): the departure
     // starts after the last sample, going back, that is still within noise of the anchor.
     let confirmed = (from..samples.len()).find(|&k| distance(k) > threshold_m)?;
@@ -333,6 +343,30 @@ fn moved_from(
         .find(|&k| distance(k) <= low_m)
         .map_or(from, |k| k + 1);
     Some(start)
+}
+
+/// The mirror of [`moved_from`]: where the TCP arrived at the still stretch `anchor`, going
+/// back in time from its start (not before `until`): the last sample farther than
+/// `threshold_m` confirms the approach, and the arrival is the first sample after it within
+/// `low_m`.
+fn arrived_at(
+    samples: &[ProprioSample],
+    anchor: std::ops::Range<usize>,
+    until: usize,
+    threshold_m: f64,
+    low_m: f64,
+) -> Option<usize> {
+    if anchor.is_empty() {
+        return None;
+    }
+    let stay = anchor.start;
+    let distance = distance_from(samples, anchor);
+    let confirmed = (until..stay).rev().find(|&k| distance(k) > threshold_m)?;
+    Some(
+        (confirmed + 1..stay)
+            .find(|&k| distance(k) <= low_m)
+            .unwrap_or(stay),
+    )
 }
 
 /// One phase per sample (samples sorted by time). Without a grasp in the data every sample is
@@ -354,25 +388,43 @@ pub fn label_proprio(samples: &[ProprioSample], params: &ProprioParams) -> Vec<P
         return out;
     };
     // Before the grasp: Reaching while moving (short pauses are folded into the motion),
-    // Nothing during longer pauses; the first reach starts where the TCP leaves its start.
+    // Nothing during longer pauses. The fits blur a reach's slow start and end into the
+    // pauses around it, so each pause's ends are found again on positions: the reach arrives
+    // where the TCP comes within noise of the pause's middle, and leaves where it moves away.
     let displacement = displacement_m(samples, params);
-    let first_fit = motion[..g.closing].iter().position(|m| *m != Motion::Still);
-    if let Some(first_fit) = first_fit {
-        let start = moved_from(
-            samples,
-            0..first_fit.clamp(1, 5),
-            0,
-            displacement,
-            displacement / 3.0,
-        )
-        .map_or(first_fit, |k| k.min(first_fit));
-        for slot in &mut out[start..first_fit] {
-            *slot = Phase::Reaching;
-        }
-    }
-    for k in 0..g.closing {
+    let low = displacement / 3.0;
+    let mut k = 0;
+    while k < g.closing {
         if motion[k] != Motion::Still {
             out[k] = Phase::Reaching;
+            k += 1;
+            continue;
+        }
+        let start = k;
+        while k < g.closing && motion[k] == Motion::Still {
+            k += 1;
+        }
+        let (end, n) = (k, k - start);
+        // The pause's middle third (its first two thirds at the start of the data).
+        let anchor = if start == 0 {
+            0..(2 * n / 3).max(1)
+        } else {
+            start + n / 3..(end - n / 3).max(start + n / 3 + 1)
+        };
+        if start > 0
+            && let Some(arrival) = arrived_at(samples, anchor.clone(), 0, displacement, low)
+        {
+            for slot in &mut out[start..arrival.clamp(start, end)] {
+                *slot = Phase::Reaching;
+            }
+        }
+        if end < g.closing
+            && let Some(departure) =
+                moved_from(samples, anchor.clone(), anchor.end, displacement, low)
+        {
+            for slot in &mut out[departure.clamp(start, end)..end] {
+                *slot = Phase::Reaching;
+            }
         }
     }
     // Grasping until the TCP moves away from where it stalled.

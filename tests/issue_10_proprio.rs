@@ -28,6 +28,17 @@ fn noisy_10hz_proprioception_agrees_with_the_full_state_labels() {
             let a = a.unwrap_or_else(|| panic!("no {phase:?} samples"));
             assert!(a > 0.6, "{phase:?}: {a}");
         }
+        // The confusion matrix holds the same counts: rows sum to each phase's samples, the
+        // diagonal over them is the phase's agreement, the whole diagonal the overall one.
+        let diagonal: usize = (0..Phase::COUNT).map(|i| r.confusion[i][i]).sum();
+        assert_eq!(diagonal as f64 / r.samples as f64, r.agreement);
+        for (i, row) in r.confusion.iter().enumerate() {
+            assert_eq!(row.iter().sum::<usize>(), r.phase_samples[i]);
+            assert_eq!(
+                Some(row[i] as f64 / r.phase_samples[i] as f64),
+                r.phase_agreement[i]
+            );
+        }
     }
     assert!(report[0].agreement >= 0.9, "{}", report[0].agreement);
     assert!(report[1].agreement >= 0.88, "{}", report[1].agreement);

@@ -38,10 +38,46 @@ pub struct LabelArgs {
     /// Print JSON instead of a table.
     #[arg(long)]
     json: bool,
+    /// Labeller threshold: span of the line fits that give velocity (default 1.5).
+    #[arg(long)]
+    fit_window_s: Option<f64>,
+    /// Labeller threshold: multiple of the estimated noise below which the TCP is still and
+    /// within which it has not left a grasp or release position (default 3.5).
+    #[arg(long)]
+    noise_factor: Option<f64>,
+    /// Labeller threshold: shortest stillness that is a pause (default 0.25).
+    #[arg(long)]
+    min_pause_s: Option<f64>,
+}
+
+/// The labeller's thresholds: the defaults, with what the flags override.
+fn params_of(args: &LabelArgs) -> anyhow::Result<ProprioParams> {
+    let mut params = ProprioParams::default();
+    for (flag, value, slot) in [
+        (
+            "--fit-window-s",
+            args.fit_window_s,
+            &mut params.fit_window_s,
+        ),
+        (
+            "--noise-factor",
+            args.noise_factor,
+            &mut params.noise_factor,
+        ),
+        ("--min-pause-s", args.min_pause_s, &mut params.min_pause_s),
+    ] {
+        if let Some(v) = value {
+            if !(v.is_finite() && v > 0.0) {
+                bail!("{flag} {v}: expected a positive number");
+            }
+            *slot = v;
+        }
+    }
+    Ok(params)
 }
 
 pub fn run(args: &LabelArgs) -> anyhow::Result<ExitCode> {
-    let params = ProprioParams::default();
+    let params = params_of(args)?;
     if args.target.extension().is_some_and(|e| e == "toml") {
         validate(args, &params)
     } else if args.target.is_dir() {

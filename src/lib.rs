@@ -47,6 +47,7 @@ pub mod rh20t;
 pub mod scene;
 pub mod script;
 pub mod seed;
+pub mod sensor;
 pub mod sim;
 pub mod train;
 pub mod video;

@@ -54,13 +54,22 @@ fn light() -> Lighting {
 }
 
 fn render_one(objects: Vec<RenderObject>, camera: Camera) -> RgbdImage {
-    let scene = RenderScene::new(
+    render_with(objects, camera, alignsim::scene::DepthSpec::default())
+}
+
+fn render_with(
+    objects: Vec<RenderObject>,
+    camera: Camera,
+    depth_model: alignsim::scene::DepthSpec,
+) -> RgbdImage {
+    let mut scene = RenderScene::new(
         objects,
         light(),
         vec![camera],
         Point3::new(0.0, 0.0, 0.75),
         1.0,
     );
+    scene.depth_model = depth_model;
     let mut renderer = Renderer::new().expect("a Vulkan adapter (run tools/setup.sh)");
     renderer.load(&scene);
     let poses = scene.poses(None);
@@ -473,4 +482,64 @@ fn depth_noise_is_off_by_default_and_scales_with_depth_squared() {
             .all(|&z| z == 0.0 || (z - 1.0).abs() < 1e-4),
         "no noise unless asked"
     );
+}
+
+#[test]
+fn the_realsense_depth_model_adds_stereo_noise_and_drops_pixels_beside_depth_edges() {
+    use alignsim::scene::{DepthModelKind, DepthSpec};
+    // The table slab 1 m below the down camera and a 10 cm box on it.
+    let objects = || {
+        vec![
+            object(Mesh::cuboid([1.0, 1.0, 0.02]), [0.0, 0.0, 0.73]),
+            object(Mesh::cuboid([0.05, 0.05, 0.05]), [0.0, 0.0, 0.80]),
+        ]
+    };
+    let ideal = render_one(objects(), down_camera());
+    let spec = DepthSpec {
+        model: DepthModelKind::Realsense,
+        ..DepthSpec::default()
+    };
+    let sensed = render_with(objects(), down_camera(), spec.clone());
+    let (w, h) = (ideal.width as usize, ideal.height as usize);
+    assert!(
+        ideal.depth_m.iter().all(|&z| z > 0.0),
+        "the table fills the view"
+    );
+    // Dropouts: there are some, and each lies beside a depth edge of the ideal image (a jump
+    // of over 1 cm between neighbours within 8 px).
+    let z = |u: usize, v: usize| ideal.depth_m[v * w + u];
+    let edge_near = |u: usize, v: usize| {
+        (v.saturating_sub(8)..(v + 9).min(h - 1)).any(|b| {
+            (u.saturating_sub(8)..(u + 9).min(w - 1)).any(|a| {
+                (z(a, b) - z(a + 1, b)).abs() > 0.01 || (z(a, b) - z(a, b + 1)).abs() > 0.01
+            })
+        })
+    };
+    let dropped: Vec<(usize, usize)> = (0..w * h)
+        .filter(|&i| sensed.depth_m[i] == 0.0)
+        .map(|i| (i % w, i / w))
+        .collect();
+    assert!(dropped.len() > 50, "{} dropouts", dropped.len());
+    for &(u, v) in &dropped {
+        assert!(
+            edge_near(u, v),
+            "dropout at ({u}, {v}) far from any depth edge"
+        );
+    }
+    // Noise on the open table: z^2 sigma_d / (f b), f at the 1280-wide matching resolution.
+    let k = rh20t_intrinsics();
+    let f_sensor = k.fx * 1280.0 / f64::from(k.width);
+    let errors: Vec<f64> = (0..w * h)
+        .filter(|&i| ((i % w) as f64 - k.cx).abs() > 120.0 && sensed.depth_m[i] > 0.0)
+        .map(|i| f64::from(sensed.depth_m[i]) - f64::from(ideal.depth_m[i]))
+        .collect();
+    let n = errors.len() as f64;
+    let mean = errors.iter().sum::<f64>() / n;
+    let sd = (errors.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / n).sqrt();
+    let expected = spec.disparity_noise_px / (f_sensor * spec.baseline_m); // z = 1 m
+    assert!(
+        (sd / expected - 1.0).abs() < 0.15,
+        "sd {sd} m, expected {expected} m"
+    );
+    assert!(mean.abs() < 0.2 * expected, "bias {mean} m");
 }

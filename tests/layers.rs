@@ -40,6 +40,7 @@ fn the_reader_and_the_learning_side_do_not_depend_on_rendering() {
     files.push(src().join("rgbd.rs"));
     files.push(src().join("fsio.rs"));
     files.push(src().join("video.rs"));
+    files.push(src().join("sensor.rs"));
     assert!(files.len() > 20);
     for file in &files {
         for needle in ["crate::render", "crate::generate", "wgpu", "crate::cli"] {
@@ -81,6 +82,7 @@ fn the_episode_format_sits_below_the_rh20t_reader() {
     sources(&src().join("episode"), &mut files);
     sources(&src().join("npy"), &mut files);
     files.push(src().join("video.rs"));
+    files.push(src().join("sensor.rs"));
     for file in &files {
         for needle in ["crate::rh20t", "crate::data", "crate::train"] {
             let found = uses(file, needle);

@@ -831,6 +831,16 @@ impl Renderer {
             (scene.depth_noise_at_1m_m > 0.0)
                 .then_some((scene.depth_noise_at_1m_m, view.noise_seed))
         };
+        // What the depth camera makes of the rendered z.
+        let sensed = |view: &View<'_>, mut image: RgbdImage| {
+            crate::sensor::apply(
+                &scene.depth_model,
+                &mut image,
+                &view.camera.intrinsics,
+                view.noise_seed,
+            );
+            image
+        };
         let mut pending: VecDeque<(usize, usize, wgpu::SubmissionIndex)> = VecDeque::new();
         for (i, view) in views.iter().enumerate() {
             let size = (view.camera.intrinsics.width, view.camera.intrinsics.height);
@@ -843,7 +853,8 @@ impl Renderer {
                 let drain = if resized { pending.len() } else { 1 };
                 for _ in 0..drain {
                     let (index, slot, submission) = pending.pop_front().expect("pending view");
-                    sink(index, self.read(slot, submission, noise(&views[index]))?)?;
+                    let image = self.read(slot, submission, noise(&views[index]))?;
+                    sink(index, sensed(&views[index], image))?;
                 }
             }
             self.ensure_targets(size.0, size.1);
@@ -852,7 +863,8 @@ impl Renderer {
             pending.push_back((i, slot, submission));
         }
         while let Some((index, slot, submission)) = pending.pop_front() {
-            sink(index, self.read(slot, submission, noise(&views[index]))?)?;
+            let image = self.read(slot, submission, noise(&views[index]))?;
+            sink(index, sensed(&views[index], image))?;
         }
         Ok(())
     }

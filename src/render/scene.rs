@@ -83,6 +83,8 @@ pub struct RenderScene {
     pub shadow_radius_m: f64,
     /// Depth noise standard deviation at 1 m (0 = off).
     pub depth_noise_at_1m_m: f64,
+    /// The depth camera model applied to every rendered view ([`crate::sensor`]).
+    pub depth_model: crate::scene::DepthSpec,
     /// Digit geometry, to pose digits from their openings.
     digits: Option<DigitLayout>,
 }
@@ -144,6 +146,7 @@ impl RenderScene {
             shadow_center_m,
             shadow_radius_m,
             depth_noise_at_1m_m: 0.0,
+            depth_model: crate::scene::DepthSpec::default(),
             digits: None,
         }
     }
@@ -350,6 +353,7 @@ impl RenderScene {
             shadow_center_m: Point3::new(0.0, 0.0, table.height_m),
             shadow_radius_m: 0.5 * table.size_m[0].hypot(table.size_m[1]) + 0.3,
             depth_noise_at_1m_m: appearance.depth_noise_at_1m_m,
+            depth_model: scene.depth.clone(),
             digits: Some(DigitLayout {
                 half_thickness_m: geometry.digit_half_thickness_m,
                 center_z_m: geometry.digit_center_z_m,

@@ -44,6 +44,67 @@ pub struct Scene {
     /// Default: no randomisation beyond the objects' colour ranges.
     #[serde(default)]
     pub appearance: AppearanceSpec,
+    /// What the depth camera does to the rendered z. Default: ideal.
+    #[serde(default)]
+    pub depth: DepthSpec,
+}
+
+/// Which depth camera model turns rendered z into the recorded depth.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DepthModelKind {
+    /// The renderer's z (float precision; PNG depth keeps whole millimetres).
+    #[default]
+    Ideal,
+    /// An active-stereo RealSense D400-series camera (RH20T's D415 and D435): disparity noise
+    /// (so z noise grows with z squared), sub-pixel disparity quantisation, invalid (0) pixels
+    /// where the second imager is occluded (beside depth edges), on steep and on dark
+    /// surfaces, and outside the working range. See [`crate::sensor`].
+    Realsense,
+}
+
+/// The depth camera model (`[depth]`). The stereo parameters apply to `realsense` only.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DepthSpec {
+    pub model: DepthModelKind,
+    /// Distance between the two infrared imagers; the second sits at +x of the depth frame.
+    /// Default 0.055 m (D415; a D435's is 0.050 m).
+    pub baseline_m: f64,
+    /// RMS disparity error of the stereo matcher in sensor pixels. Default 0.08.
+    pub disparity_noise_px: f64,
+    /// Disparity resolution: steps per pixel. Default 32 (D400's sub-pixel resolution).
+    pub subpixel_steps: u32,
+    /// Image width the matching runs at; the camera's focal length is scaled to it. Default
+    /// 1280 (RH20T records 1280 x 720).
+    pub sensor_width_px: u32,
+    /// Working range; depth outside it is invalid. Defaults 0.2 m and 6 m.
+    pub min_range_m: f64,
+    pub max_range_m: f64,
+    /// Surfaces seen more obliquely than this (angle between the view ray and the normal)
+    /// give no depth. Default 80 degrees.
+    pub max_incidence_deg: f64,
+    /// Linear luminance below which a surface counts as dark. Default 0.03.
+    pub dark_luminance: f64,
+    /// Fraction of dark pixels without depth. Default 0.5.
+    pub dark_invalid_fraction: f64,
+}
+
+impl Default for DepthSpec {
+    fn default() -> Self {
+        DepthSpec {
+            model: DepthModelKind::Ideal,
+            baseline_m: 0.055,
+            disparity_noise_px: 0.08,
+            subpixel_steps: 32,
+            sensor_width_px: 1280,
+            min_range_m: 0.2,
+            max_range_m: 6.0,
+            max_incidence_deg: 80.0,
+            dark_luminance: 0.03,
+            dark_invalid_fraction: 0.5,
+        }
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

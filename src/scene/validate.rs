@@ -7,8 +7,8 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Matrix3, Matrix4, Point3, Vector3};
 
 use super::{
-    CameraSpec, DurationDist, GripperSpec, HandSpec, LightKind, ObjectSpec, Range, RegionSpec,
-    Scene, ShapeKind, TimingProfile,
+    CameraSpec, DepthSpec, DurationDist, GripperSpec, HandSpec, LightKind, ObjectSpec, Range,
+    RegionSpec, Scene, ShapeKind, TimingProfile,
 };
 
 /// Shortest pause (holding still, waiting mid-reach) a scene may ask for. The auto-labeller
@@ -198,6 +198,7 @@ impl Scene {
             }
         }
         self.check_table(&mut check);
+        check_depth(&self.depth, &mut check);
         self.check_object("target", &self.target, &mut check);
         for (i, distractor) in self.distractors.iter().enumerate() {
             self.check_object(&format!("distractors[{i}]"), distractor, &mut check);
@@ -620,6 +621,54 @@ impl Scene {
             }
         }
     }
+}
+
+fn check_depth(depth: &DepthSpec, check: &mut Checker) {
+    check.positive("depth.baseline_m", depth.baseline_m, 1.0);
+    check.within(
+        "depth.disparity_noise_px",
+        depth.disparity_noise_px,
+        0.0,
+        5.0,
+        true,
+    );
+    check.within(
+        "depth.subpixel_steps",
+        f64::from(depth.subpixel_steps),
+        1.0,
+        1024.0,
+        true,
+    );
+    check.within(
+        "depth.sensor_width_px",
+        f64::from(depth.sensor_width_px),
+        16.0,
+        8192.0,
+        true,
+    );
+    check.within("depth.min_range_m", depth.min_range_m, 0.0, 10.0, true);
+    if depth.max_range_m <= depth.min_range_m {
+        check.fail(
+            "depth.max_range_m",
+            depth.max_range_m,
+            format!("more than depth.min_range_m = {}", depth.min_range_m),
+        );
+    }
+    check.within(
+        "depth.max_incidence_deg",
+        depth.max_incidence_deg,
+        0.0,
+        90.0,
+        false,
+    );
+    check.within("depth.dark_luminance", depth.dark_luminance, 0.0, 1.0, true);
+    check.within(
+        "depth.dark_invalid_fraction",
+        depth.dark_invalid_fraction,
+        0.0,
+        1.0,
+        true,
+    );
 }
 
 /// The camera centre of a rigid 4x4 transform into the camera frame, or a failure naming

@@ -15,6 +15,8 @@ use crate::sim::{EffectorGeometry, SceneInstance, TickRecord, Trace, World};
 const SETTLE_S: f64 = 0.25;
 /// A placed object counts as at rest below this speed.
 const REST_SPEED_MPS: f64 = 0.01;
+/// Longest wait after the script for a released object to come to rest.
+const SETTLE_WAIT_MAX_S: f64 = 3.0;
 
 /// A simulated, labelled demonstration.
 #[derive(Clone, Debug)]
@@ -176,9 +178,18 @@ pub fn run_demo_sampled(
     world.settle(SETTLE_S);
     let dt_s = scene.dt_s();
     let tick_count = plan.tick_count(dt_s);
-    let ticks: Vec<TickRecord> = (1..=tick_count)
+    let mut ticks: Vec<TickRecord> = (1..=tick_count)
         .map(|i| world.step(&plan.command_at(i as f64 * dt_s, dt_s)))
         .collect();
+    // A released object still rolling when the script ends (a ball) is watched, effector
+    // held, until it comes to rest, up to a bound.
+    let wait_ticks = (SETTLE_WAIT_MAX_S / dt_s).round() as usize;
+    let rolling = |t: &TickRecord| norm(&t.object_velocity_mps) >= REST_SPEED_MPS;
+    let mut waited = 0;
+    while waited < wait_ticks && ticks.last().is_some_and(rolling) {
+        waited += 1;
+        ticks.push(world.step(&plan.command_at((tick_count + waited) as f64 * dt_s, dt_s)));
+    }
     let trace = Trace {
         context: world.context().clone(),
         ticks,

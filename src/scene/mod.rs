@@ -217,10 +217,19 @@ pub struct ObjectSpec {
     /// Rotation about world z. Default 0.
     #[serde(default = "zero_range")]
     pub yaw_rad: Range,
+    /// Rolling resistance coefficient on the table (rolling-resistance torque = this x weight x
+    /// radius, against the spin of a rolling sphere). Default 0.005 (a hard ball on a wooden
+    /// or laminate table top: 0.001-0.01).
+    #[serde(default = "default_rolling_resistance")]
+    pub rolling_resistance: f64,
 }
 
 fn zero_range() -> Range {
     Range::Fixed(0.0)
+}
+
+fn default_rolling_resistance() -> f64 {
+    0.005
 }
 
 /// An axis-aligned rectangle on the table top.

@@ -361,6 +361,13 @@ impl Scene {
         if let Some(radius) = &object.radius_m {
             check.range(&format!("{field}.radius_m"), radius, 0.0025, 0.25, true);
         }
+        check.within(
+            &format!("{field}.rolling_resistance"),
+            object.rolling_resistance,
+            0.0,
+            0.1,
+            true,
+        );
         if let Some(height) = &object.height_m {
             check.range(&format!("{field}.height_m"), height, 0.005, 0.5, true);
         }

@@ -13,7 +13,7 @@ use rand::Rng;
 
 use crate::phase::Phase;
 use crate::scene::FINGERTIP_CLEARANCE_M;
-use crate::scene::{DurationDist, Range, Scene, TimingProfile};
+use crate::scene::{DurationDist, Embodiment, Range, Scene, TimingProfile};
 use crate::sim::{Command, EffectorGeometry, SceneInstance, Shape};
 
 /// Digits close this far past the object's surface so the motors saturate at the grip force.
@@ -252,14 +252,20 @@ impl Plan {
             1.0,
             hold,
         );
+        // A gripper's release command lets go of the squeeze at once, then opens; a hand
+        // relaxes its squeeze over the first part of the release (at once, the stored squeeze
+        // pops a ball out sideways), then opens.
+        let release = match geometry.embodiment {
+            Embodiment::Robot => vec![(0.0, 0.5 * grasp_width_m), (0.7, open)],
+            Embodiment::Human => vec![(0.0, squeeze), (0.4, contact), (0.8, open)],
+        };
         builder.push(
             Phase::Releasing,
             timing.releasing_s,
             placed,
             placed,
             1.0,
-            // Let go of the squeeze at once (a gripper's release command does), then open.
-            vec![(0.0, 0.5 * grasp_width_m), (0.7, open)],
+            release,
         );
         // Withdraw straight up first (an open digit moving sideways would knock the object),
         // then back home, then wait.

@@ -45,6 +45,9 @@ pub struct ObjectInstance {
     /// Centre of the object at rest, world frame.
     pub position_m: [f64; 3],
     pub yaw_rad: f64,
+    /// Rolling resistance coefficient on the table (spheres).
+    #[serde(default)]
+    pub rolling_resistance: f64,
 }
 
 /// Everything random about an episode's layout.
@@ -98,6 +101,7 @@ fn sample_object(spec: &ObjectSpec, table_top_m: f64, rng: &mut impl Rng) -> Obj
         friction,
         color,
         yaw_rad,
+        rolling_resistance: spec.rolling_resistance,
     }
 }
 

@@ -48,6 +48,9 @@ pub struct Command {
 pub struct Object {
     pub body: RigidBodyHandle,
     pub collider: ColliderHandle,
+    /// For a sphere: its radius and the torque (N m) rolling resistance opposes its spin with
+    /// while it touches the table.
+    rolling: Option<(f64, f64)>,
 }
 
 pub struct World {
@@ -106,7 +109,18 @@ fn insert_object(
     );
     let body = bodies.insert(RigidBodyBuilder::dynamic().pose(pose).can_sleep(false));
     let collider = colliders.insert_with_parent(object_collider(object), body, bodies);
-    Object { body, collider }
+    let rolling = match object.shape {
+        Shape::Sphere { radius_m } => Some((
+            radius_m,
+            object.rolling_resistance * object.mass_kg * crate::sim::trace::GRAVITY_MPS2 * radius_m,
+        )),
+        _ => None,
+    };
+    Object {
+        body,
+        collider,
+        rolling,
+    }
 }
 
 impl World {
@@ -210,7 +224,32 @@ impl World {
         }
     }
 
+    /// Rolling resistance: a sphere touching the table loses spin as if a torque of
+    /// `rolling_resistance m g r` opposed it (never reversing it).
+    fn resist_rolling(&mut self) {
+        let dt = self.context.dt_s;
+        for object in std::iter::once(&self.target).chain(&self.distractors) {
+            let Some((radius_m, torque_nm)) = object.rolling else {
+                continue;
+            };
+            if !self.touches(object.collider, self.table) {
+                continue;
+            }
+            let body = &mut self.bodies[object.body];
+            let spin = body.angvel().cast::<f64>();
+            let speed = spin.norm();
+            if speed == 0.0 {
+                continue;
+            }
+            // Solid sphere: I = 2/5 m r^2.
+            let inertia = 0.4 * f64::from(body.mass()) * radius_m * radius_m;
+            let impulse = (torque_nm * dt).min(inertia * speed);
+            body.apply_torque_impulse((-spin / speed * impulse).cast::<f32>(), true);
+        }
+    }
+
     fn physics_step(&mut self) {
+        self.resist_rolling();
         self.pipeline.step(
             &self.gravity,
             &self.params,
@@ -299,5 +338,60 @@ impl World {
                 .collect(),
             intended: command.intended,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_rolling_ball_slows_at_five_sevenths_of_its_rolling_resistance_times_g() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/pick_place.toml");
+        let scene = Scene::load(&path).unwrap();
+        let mut layout = SceneInstance::sample(&scene, 3);
+        let radius_m = 0.025;
+        let table_top = scene.table.height_m;
+        layout.target.shape = Shape::Sphere { radius_m };
+        layout.target.position_m = [-0.3, -0.2, table_top + radius_m];
+        layout.target.rolling_resistance = 0.01;
+        layout.distractors.clear();
+        let geometry = EffectorGeometry::for_embodiment(&scene, crate::scene::Embodiment::Robot);
+        let tcp = Isometry3::translation(0.3, 0.3, table_top + 0.3);
+        let mut world = World::new(&scene, &layout, geometry, tcp);
+        world.settle(0.2);
+        // Roll it along +x at 0.3 m/s without slipping.
+        let v0 = 0.3;
+        let body = &mut world.bodies[world.target.body];
+        body.set_linvel(Vector3::new(v0 as f32, 0.0, 0.0), true);
+        body.set_angvel(Vector3::new(0.0, (v0 / radius_m) as f32, 0.0), true);
+        let hold = Command {
+            tcp,
+            digit_target_m: 0.04,
+            intended: Phase::Nothing,
+        };
+        let dt = world.context.dt_s;
+        let (t1, t2) = (0.5, 2.0);
+        let mut speeds = Vec::new();
+        let mut t = 0.0;
+        while t < t2 + 1e-9 {
+            let record = world.step(&hold);
+            t += dt;
+            speeds.push((t, record.object_velocity_mps[0]));
+        }
+        let at = |time: f64| {
+            speeds
+                .iter()
+                .min_by(|a, b| (a.0 - time).abs().total_cmp(&(b.0 - time).abs()))
+                .unwrap()
+                .1
+        };
+        // Rolling without slipping under a resisting torque C m g r: a = 5/7 C g.
+        let measured = (at(t1) - at(t2)) / (t2 - t1);
+        let expected = 5.0 / 7.0 * 0.01 * crate::sim::trace::GRAVITY_MPS2;
+        assert!(
+            (measured / expected - 1.0).abs() < 0.1,
+            "deceleration {measured} m/s^2, expected {expected}"
+        );
     }
 }

@@ -18,7 +18,7 @@ fn rejected(edit: impl FnOnce(&mut toml::Table), field: &str) -> String {
 
 #[test]
 fn shipped_scenes_validate() {
-    for name in ["pick_place", "tiny", "clutter"] {
+    for name in ["pick_place", "tiny", "clutter", "everyday"] {
         let scene = common::load(name);
         assert_eq!(scene.name, name);
         assert!(scene.cameras.len() >= 2);
@@ -152,6 +152,18 @@ fn more_impossible_scenes() {
         |t| *at(t, "cameras.1.look_at_m") = at(t, "cameras.1.eye_m").clone(),
         "cameras[1].look_at_m",
     );
+    // A tall target is grasped below its top, but the open digits must clear it on the way in.
+    let text = rejected(
+        |t| {
+            let target = at(t, "target").as_table_mut().unwrap();
+            target.remove("size_m");
+            target.insert("shape".into(), Value::from("cylinder"));
+            target.insert("radius_m".into(), Value::from(0.03));
+            target.insert("height_m".into(), Value::from(0.22));
+        },
+        "motion.approach_height_m",
+    );
+    assert!(text.contains("clear"), "{text}");
     // The in-hand camera's mount must be rigid, and a camera has one pose.
     rejected(
         |t| *at(t, "cameras.2.tcp_to_camera.0.0") = Value::from(2.0),

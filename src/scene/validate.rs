@@ -424,21 +424,28 @@ impl Scene {
                 );
             }
         }
+        // A tall object is grasped below its top (the palm stays clear of it), so height
+        // limits only the approach: at the pre-grasp point the open digits must be above the
+        // top. Their reach below the palm is the longest digit.
         let height = self.target.max_height_m();
-        let digit_lengths = [
+        let approach = self.motion.approach_height_m;
+        let reaches = [
             ("gripper.finger_length_m", self.gripper.finger_length_m),
             (
-                "hand.thumb_length_m",
-                self.hand.thumb_length_m.min(self.hand.index_length_m),
+                "the hand's longest digit",
+                self.hand.thumb_length_m.max(self.hand.index_length_m),
             ),
         ];
-        for (owner, length) in digit_lengths {
-            let limit = length + FINGERTIP_CLEARANCE_M - GRASP_CLEARANCE_M;
-            if height > limit {
+        for (owner, reach) in reaches {
+            let needed = height.min(reach + FINGERTIP_CLEARANCE_M - GRASP_CLEARANCE_M);
+            if approach < needed {
                 check.fail(
-                    field.replace("radius_m", "height_m"),
-                    height,
-                    format!("an object no taller than {limit:.3} m so the palm clears it ({owner} = {length})"),
+                    "motion.approach_height_m",
+                    approach,
+                    format!(
+                        "at least {needed:.3} m, so the open digits ({owner} = {reach} m) clear \
+                         the target's top ({height:.3} m tall) before descending"
+                    ),
                 );
             }
         }

@@ -12,8 +12,8 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::Rng;
 
 use crate::phase::Phase;
-use crate::scene::FINGERTIP_CLEARANCE_M;
 use crate::scene::{DurationDist, Embodiment, Range, Scene, TimingProfile};
+use crate::scene::{FINGERTIP_CLEARANCE_M, GRASP_CLEARANCE_M};
 use crate::sim::{Command, EffectorGeometry, SceneInstance, Shape};
 
 /// Digits close this far past the object's surface so the motors saturate at the grip force.
@@ -164,9 +164,12 @@ impl Plan {
         let rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw + yaw_jitter);
 
         let table_top = scene.table.height_m;
-        // Fingertips just above the table, TCP never below the object's centre.
+        // Fingertips just above the table, TCP never below the object's centre, and the palm
+        // clear of the object's top: a tall object is grasped below its top.
+        let top = target.position_m[2] + 0.5 * target.shape.height_m();
         let grasp_z = (table_top + FINGERTIP_CLEARANCE_M + geometry.tcp_above_tips_m())
-            .max(target.position_m[2]);
+            .max(target.position_m[2])
+            .max(top + GRASP_CLEARANCE_M - geometry.palm_bottom_above_tcp_m());
         let grasp = Vector3::new(target.position_m[0], target.position_m[1], grasp_z);
         let pregrasp = grasp + Vector3::z() * motion.approach_height_m;
         let lifted = grasp + Vector3::z() * motion.lift_height_m;

@@ -144,6 +144,26 @@ impl EffectorGeometry {
         }
     }
 
+    /// Height of the palm's (and forearm's) lowest point above the TCP: a grasp must keep the
+    /// object's top below it.
+    pub fn palm_bottom_above_tcp_m(&self) -> f64 {
+        self.palm_parts
+            .iter()
+            .map(|part| {
+                let (c, s) = (part.tilt_x_rad.cos().abs(), part.tilt_x_rad.sin().abs());
+                // Half extent along palm z of the part tilted about x.
+                let half_z = match part.shape {
+                    PartShape::Cuboid(h) => c * h[2] + s * h[1],
+                    PartShape::Capsule {
+                        half_height_m,
+                        radius_m,
+                    } => c * half_height_m + radius_m,
+                };
+                part.position_m[2] - half_z
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+
     /// Height of the TCP above the fingertips.
     pub fn tcp_above_tips_m(&self) -> f64 {
         self.pad_half_length_m

@@ -68,8 +68,9 @@ impl Default for LabelParams {
     }
 }
 
+/// How the effector moves at one instant (shared with [`crate::proprio`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Motion {
+pub(crate) enum Motion {
     Still,
     Up,
     Down,

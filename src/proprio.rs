@@ -22,6 +22,7 @@
 //!   least `min_pause_s` in the air;
 //! - Releasing from the opening onset until the TCP moves away; Nothing after.
 
+use crate::label::Motion;
 use crate::phase::Phase;
 use crate::scene::MIN_PAUSE_S;
 
@@ -69,14 +70,6 @@ impl Default for ProprioParams {
             min_displacement_m: 2e-3,
         }
     }
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Motion {
-    Still,
-    Up,
-    Down,
-    Horizontal,
 }
 
 /// Slopes of least-squares lines through the samples within ±half of each sample.

@@ -12,17 +12,21 @@ use alignsim::rh20t::{Dataset, ReadOptions};
 use alignsim::{Embodiment, FrameSampling};
 use common::temp_dir;
 
-#[test]
-fn the_rh20t_reader_reads_our_export_as_the_episode_reader_does() {
-    let scene = common::load("tiny");
-    let out = temp_dir("rh20t-roundtrip");
-    let text = std::fs::read(common::scene_path(&scene.name)).unwrap();
+/// Generates `episodes` robot + human pairs of `scene` (read from `text`) into `out`.
+fn generate_pairs(
+    out: &std::path::Path,
+    scene: alignsim::Scene,
+    scene_file: &str,
+    text: &[u8],
+    episodes: u64,
+    seed: u64,
+) {
     let options = GenerateOptions {
-        scene_file: format!("scenes/{}.toml", scene.name),
-        scene_sha256: sha256_hex(&text),
+        scene_file: scene_file.into(),
+        scene_sha256: sha256_hex(text),
         scene,
-        episodes: 2,
-        seed: 11,
+        episodes,
+        seed,
         embodiments: Embodiment::ALL.to_vec(),
         workers: 2,
         shard: None,
@@ -31,7 +35,16 @@ fn the_rh20t_reader_reads_our_export_as_the_episode_reader_does() {
         sampling: FrameSampling::default(),
         retry_failed: false,
     };
-    generate::generate(&out, &options, &|_| {}).unwrap();
+    generate::generate(out, &options, &|_| {}).unwrap();
+}
+
+#[test]
+fn the_rh20t_reader_reads_our_export_as_the_episode_reader_does() {
+    let scene = common::load("tiny");
+    let out = temp_dir("rh20t-roundtrip");
+    let text = std::fs::read(common::scene_path(&scene.name)).unwrap();
+    let file = format!("scenes/{}.toml", scene.name);
+    generate_pairs(&out, scene, &file, &text, 2, 11);
     let episodes = Episodes::open(&out).unwrap();
     let dataset = Dataset::open(&out, &ReadOptions::default()).unwrap();
     assert_eq!(dataset.scenes.len(), 4);
@@ -199,21 +212,14 @@ fn the_in_hand_camera_rides_on_the_gripper_and_gives_rh20t_api_its_robot_base() 
     let tc_mat = nalgebra::Matrix4::from_fn(|r, c| mount[r][c]);
     let out = temp_dir("rh20t-in-hand");
     let text = toml::to_string(&tree).unwrap();
-    let options = GenerateOptions {
-        scene_file: "tiny + in-hand camera".into(),
-        scene_sha256: sha256_hex(text.as_bytes()),
-        scene: scene.clone(),
-        episodes: 1,
-        seed: 5,
-        embodiments: Embodiment::ALL.to_vec(),
-        workers: 1,
-        shard: None,
-        resume: false,
-        image_format: ImageFormat::Jpg,
-        sampling: FrameSampling::default(),
-        retry_failed: false,
-    };
-    generate::generate(&out, &options, &|_| {}).unwrap();
+    generate_pairs(
+        &out,
+        scene.clone(),
+        "tiny + in-hand camera",
+        text.as_bytes(),
+        1,
+        5,
+    );
     let episodes = Episodes::open(&out).unwrap();
     let read = |path: std::path::PathBuf| {
         alignsim::npy::read(&std::fs::read(&path).unwrap())

@@ -181,13 +181,13 @@ impl PartialEpisode {
         demo: &Demo,
         cameras: &[Camera],
         ts: &[u64],
+        tcps: &[Isometry3<f64>],
         prefix: &str,
     ) -> Result<(), EpisodeError> {
         // +-10 ms of velocity differences at 240 Hz.
         let half_window = ((0.01 / demo.trace.context.dt_s).round() as usize).max(1);
         let wrench =
             crate::sim::trace::wrist_wrench(&demo.trace, demo.layout.target.mass_kg, half_window);
-        let tcps = frame_tcps(demo);
         // `rotate(frame, v)`: a world vector in the output's axes at that frame.
         let rows = |rotate: &dyn Fn(usize, [f64; 3]) -> [f64; 3]| {
             Value::List(
@@ -448,7 +448,7 @@ impl PartialEpisode {
             )?;
         }
         if demo.embodiment == Embodiment::Robot {
-            self.write_force_torque(demo, info.cameras, &ts, &prefix)?;
+            self.write_force_torque(demo, info.cameras, &ts, &frame_tcp, &prefix)?;
         }
         let trace = trace_to_value(&demo.trace, &demo.frame_ticks);
         write_file(

@@ -44,6 +44,9 @@ pub struct FoldedConv {
     /// Host copies of the folded weight and bias when this is a depthwise 3x3 convolution on
     /// the CPU (taken once here, not per forward).
     depthwise: Option<(HostValues, HostValues)>,
+    /// The Winograd-transformed filter when this is a dense 3x3 stride-1 convolution on the
+    /// CPU (transformed once here).
+    winograd: Option<super::winograd::WinogradFilter>,
 }
 
 impl FoldedConv {
@@ -80,6 +83,22 @@ impl FoldedConv {
         } else {
             None
         };
+        let winograd = if groups == 1
+            && (kh, kw) == (3, 3)
+            && (stride, padding) == (1, 1)
+            && weight.device().is_cpu()
+            && weight.dtype() == candle_core::DType::F32
+        {
+            let (co, ci, _, _) = weight.dims4()?;
+            Some(super::winograd::WinogradFilter::new(
+                &weight.flatten_all()?.to_vec1::<f32>()?,
+                &bias.flatten_all()?.to_vec1::<f32>()?,
+                co,
+                ci,
+            ))
+        } else {
+            None
+        };
         Ok(FoldedConv {
             weight,
             bias,
@@ -87,10 +106,16 @@ impl FoldedConv {
             padding,
             groups,
             depthwise,
+            winograd,
         })
     }
 
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.forward_epilogue(x, None, false)
+    }
+
+    /// The convolution by the depthwise kernel, im2col or candle's grouped convolution.
+    fn forward_general(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         if let Some((weight, bias)) = &self.depthwise
             && x.device().is_cpu()
         {
@@ -107,6 +132,27 @@ impl FoldedConv {
         }
         x.conv2d(&self.weight, self.padding, self.stride, 1, self.groups)?
             .broadcast_add(&self.bias)
+    }
+
+    /// [`FoldedConv::forward`] followed by `+ residual` and a ReLU where asked, in one pass
+    /// over the output where the convolution runs by Winograd's algorithm.
+    pub fn forward_epilogue(
+        &self,
+        x: &Tensor,
+        residual: Option<&Tensor>,
+        relu: bool,
+    ) -> candle_core::Result<Tensor> {
+        if let Some(filter) = &self.winograd
+            && x.device().is_cpu()
+            && x.dtype() == candle_core::DType::F32
+        {
+            return filter.forward(x, residual, relu);
+        }
+        let mut y = self.forward_general(x)?;
+        if let Some(r) = residual {
+            y = (y + r)?;
+        }
+        if relu { y.relu() } else { Ok(y) }
     }
 
     /// [`FoldedConv::forward`] with candle's own convolution, whatever the groups (the

@@ -25,6 +25,7 @@ pub mod perceiver;
 pub mod resnet;
 pub mod sequence;
 pub mod small_cnn;
+pub mod winograd;
 
 pub use adam::{Adam, AdamConfig};
 pub use backbone::Backbone;

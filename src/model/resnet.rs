@@ -97,12 +97,6 @@ impl ResNet18 {
                 stride,
                 1,
             )?);
-            convs.push(fold(
-                &format!("{prefix}.conv2"),
-                &format!("{prefix}.bn2"),
-                1,
-                1,
-            )?);
             if stride != 1 || c_in != c_out {
                 convs.push(fold(
                     &format!("{prefix}.downsample.0"),
@@ -111,6 +105,12 @@ impl ResNet18 {
                     0,
                 )?);
             }
+            convs.push(fold(
+                &format!("{prefix}.conv2"),
+                &format!("{prefix}.bn2"),
+                1,
+                1,
+            )?);
         }
         self.folded = Some(convs);
         Ok(self)
@@ -128,10 +128,10 @@ impl ResNet18 {
             }
         };
         let mut next = convs.iter();
-        body(images, false, |x, _| {
+        body(images, false, |x, _, after| {
             next.next()
                 .expect("one folded conv per convolution")
-                .forward(x)
+                .forward_epilogue(x, after.residual, after.relu)
         })
     }
 
@@ -139,8 +139,13 @@ impl ResNet18 {
     /// affine), BatchNorm in `mode`: the path of `--backbone resnet18-scratch`.
     pub fn forward_t(&self, images: &Tensor, mode: BnMode) -> Result<Tensor, ModelError> {
         check_images(images)?;
-        body(images, true, |x, c| {
-            conv_bn(&self.params, c.conv, c.bn, x, c.stride, c.padding, mode)
+        body(images, true, |x, c, after| {
+            let y = conv_bn(&self.params, c.conv, c.bn, x, c.stride, c.padding, mode)?;
+            let y = match after.residual {
+                Some(r) => (y + r)?,
+                None => y,
+            };
+            if after.relu { y.relu() } else { Ok(y) }
         })
     }
 }
@@ -196,12 +201,28 @@ struct ConvRef<'a> {
     padding: usize,
 }
 
-/// ResNet-18's topology: `conv` runs one convolution + BatchNorm (folded or live), in the
-/// order of [`ResNet18::frozen`]'s list; returns the global average pool.
+/// What follows a convolution + BatchNorm: `+ residual`, then a ReLU, where given.
+struct Epilogue<'a> {
+    residual: Option<&'a Tensor>,
+    relu: bool,
+}
+
+const RELU: Epilogue<'static> = Epilogue {
+    residual: None,
+    relu: true,
+};
+
+const NOTHING: Epilogue<'static> = Epilogue {
+    residual: None,
+    relu: false,
+};
+
+/// ResNet-18's topology: `conv` runs one convolution + BatchNorm (folded or live) and its
+/// epilogue, in the order of [`ResNet18::frozen`]'s list; returns the global average pool.
 fn body(
     images: &Tensor,
     differentiable: bool,
-    mut conv: impl FnMut(&Tensor, ConvRef<'_>) -> candle_core::Result<Tensor>,
+    mut conv: impl FnMut(&Tensor, ConvRef<'_>, Epilogue<'_>) -> candle_core::Result<Tensor>,
 ) -> Result<Tensor, ModelError> {
     let stem = ConvRef {
         conv: "conv1",
@@ -209,7 +230,7 @@ fn body(
         stride: 2,
         padding: 3,
     };
-    let x = conv(images, stem)?.relu()?;
+    let x = conv(images, stem, RELU)?;
     let mut x = if differentiable {
         max_pool_3x3_s2_differentiable(&x)?
     } else {
@@ -230,16 +251,7 @@ fn body(
                 stride,
                 padding: 1,
             },
-        )?
-        .relu()?;
-        let y = conv(
-            &y,
-            ConvRef {
-                conv: &c2,
-                bn: &b2,
-                stride: 1,
-                padding: 1,
-            },
+            RELU,
         )?;
         let shortcut = if stride != 1 || c_in != c_out {
             let (cd, bd) = (names("downsample.0"), names("downsample.1"));
@@ -251,11 +263,24 @@ fn body(
                     stride,
                     padding: 0,
                 },
+                NOTHING,
             )?
         } else {
             x.clone()
         };
-        x = (y + shortcut)?.relu()?;
+        x = conv(
+            &y,
+            ConvRef {
+                conv: &c2,
+                bn: &b2,
+                stride: 1,
+                padding: 1,
+            },
+            Epilogue {
+                residual: Some(&shortcut),
+                relu: true,
+            },
+        )?;
     }
     Ok(x.mean(3)?.mean(2)?)
 }

@@ -211,6 +211,47 @@ pub fn run_demo_sampled(
     }
 }
 
+/// Per-tick agreement of the labeller with script intent when every tick's positions and
+/// aperture carry independent Gaussian noise ([`label::with_tick_noise`]): demonstrations
+/// `0..episodes` of `embodiment` (seeds from `seed`), the noise seeded per episode. Returns the
+/// agreement over all ticks and the confusion matrix (rows intent, columns label, canonical
+/// order).
+pub fn tick_noise_agreement(
+    scene: &Scene,
+    embodiment: Embodiment,
+    episodes: u64,
+    seed: u64,
+    noise: &label::TickNoise,
+) -> (f64, Vec<Vec<usize>>) {
+    use rayon::prelude::*;
+    let per_episode: Vec<Vec<Vec<usize>>> = (0..episodes)
+        .into_par_iter()
+        .map(|e| {
+            let episode_seed = seed::episode_seed(seed, e);
+            let demo = run_demo(scene, episode_seed, embodiment);
+            let noisy =
+                label::with_tick_noise(&demo.trace, noise, seed::derive(episode_seed, 0x71C4));
+            let labels = label::label_ticks(&noisy, &LabelParams::default());
+            let mut confusion = vec![vec![0; Phase::COUNT]; Phase::COUNT];
+            for (tick, got) in demo.trace.ticks.iter().zip(&labels) {
+                confusion[tick.intended.index()][got.index()] += 1;
+            }
+            confusion
+        })
+        .collect();
+    let mut confusion = vec![vec![0; Phase::COUNT]; Phase::COUNT];
+    for c in &per_episode {
+        for (row, add) in confusion.iter_mut().zip(c) {
+            for (x, y) in row.iter_mut().zip(add) {
+                *x += y;
+            }
+        }
+    }
+    let total: usize = confusion.iter().flatten().sum();
+    let diagonal: usize = (0..Phase::COUNT).map(|i| confusion[i][i]).sum();
+    (diagonal as f64 / total.max(1) as f64, confusion)
+}
+
 /// Agreement of the proprioception labeller ([`crate::proprio`]) with the full-state labels
 /// at one noise level.
 #[derive(Clone, Debug, PartialEq, Serialize)]

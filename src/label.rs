@@ -55,6 +55,27 @@ pub struct LabelParams {
     pub aperture_event_m: f64,
     /// How long contact must be lost before the object counts as let go. Default 0.02 s.
     pub contact_debounce_s: f64,
+    /// Noisy signals only: the longest half span of the line fits that give velocity. Default
+    /// 0.25 s.
+    pub smoothing_half_window_s: f64,
+    /// Noisy signals only: the still threshold the velocity fit aims for; the fit is made as
+    /// short as reaches it (from `aperture_half_window_s` up to `smoothing_half_window_s`),
+    /// so light noise keeps short phases sharp. Default 5 mm/s.
+    pub resolved_speed_mps: f64,
+    /// Noisy signals only: half the span of the aperture's moving average. Default 0.05 s
+    /// (closing and opening take a few tenths of a second, and an onset is placed on the
+    /// smoothed signal).
+    pub aperture_half_window_s: f64,
+    /// Noisy signals only: multiple of the measured noise (of a fitted speed, of the smoothed
+    /// aperture's slope) below which a change is noise. Default 4.5 (a speed is the norm of
+    /// three noisy components).
+    pub noise_factor: f64,
+    /// Noisy signals only: a detected motion extends either way while the fitted speed stays
+    /// above this multiple of its noise. Default 2.5.
+    pub extend_factor: f64,
+    /// Noisy signals only: the least displacement (m) from where a grasp or a release began
+    /// that counts as having left it. Default 3 mm.
+    pub min_leave_m: f64,
 }
 
 impl Default for LabelParams {
@@ -64,6 +85,12 @@ impl Default for LabelParams {
             min_pause_s: MIN_PAUSE_S,
             aperture_event_m: 3e-3,
             contact_debounce_s: 0.02,
+            smoothing_half_window_s: 0.25,
+            resolved_speed_mps: 5e-3,
+            aperture_half_window_s: 0.05,
+            noise_factor: 4.5,
+            extend_factor: 2.5,
+            min_leave_m: 1e-3,
         }
     }
 }
@@ -112,22 +139,248 @@ fn effector_velocities(ticks: &[TickRecord], dt_s: f64) -> Vec<[f64; 3]> {
         .collect()
 }
 
+/// Noise (deviation per sample) of a signal from its median absolute fourth difference: for
+/// white noise of deviation s that median is 0.6745 sqrt(70) s, while smooth motion sampled at
+/// the physics rate adds almost nothing (a second difference would read a hand's steady
+/// acceleration as microns of noise).
+fn noise_sd(values: impl Iterator<Item = f64>) -> f64 {
+    let v: Vec<f64> = values.collect();
+    let mut d4: Vec<f64> = v
+        .windows(5)
+        .map(|w| (w[0] - 4.0 * w[1] + 6.0 * w[2] - 4.0 * w[3] + w[4]).abs())
+        .collect();
+    if d4.is_empty() {
+        return 0.0;
+    }
+    let mid = d4.len() / 2;
+    let (_, median, _) = d4.select_nth_unstable_by(mid, f64::total_cmp);
+    *median / (0.6745 * 70f64.sqrt())
+}
+
+/// Position noise at or below this is the simulator's own rounding: the labeller then reads
+/// the exact positions (finite differences, exact stillness).
+const NOISE_FREE_POSITION_M: f64 = 1e-6;
+/// Aperture noise at or below this is digits jostling on a held object (microns): the labeller
+/// then reads the exact aperture.
+const NOISE_FREE_APERTURE_M: f64 = 2e-5;
+
+/// Slopes of least-squares lines through positions `half` ticks either side of each tick
+/// (fewer at the ends), m/s. A running sum keeps it linear in the trace length.
+fn fitted_velocities(positions: &[[f64; 3]], half: usize, dt_s: f64) -> Vec<[f64; 3]> {
+    let n = positions.len();
+    (0..n)
+        .map(|i| {
+            let (lo, hi) = (i.saturating_sub(half), (i + half).min(n - 1));
+            let m = (hi - lo + 1) as f64;
+            if hi == lo {
+                return [0.0; 3];
+            }
+            let mean_k = (lo + hi) as f64 / 2.0;
+            let skk: f64 = (lo..=hi).map(|k| (k as f64 - mean_k).powi(2)).sum();
+            [0, 1, 2].map(|a| {
+                let mean_x = (lo..=hi).map(|k| positions[k][a]).sum::<f64>() / m;
+                (lo..=hi)
+                    .map(|k| (k as f64 - mean_k) * (positions[k][a] - mean_x))
+                    .sum::<f64>()
+                    / skk
+                    / dt_s
+            })
+        })
+        .collect()
+}
+
+/// Mean of `values` over `half` ticks either side (fewer at the ends).
+fn moving_average(values: &[f64], half: usize) -> Vec<f64> {
+    let n = values.len();
+    let mut prefix = vec![0.0; n + 1];
+    for (i, v) in values.iter().enumerate() {
+        prefix[i + 1] = prefix[i] + v;
+    }
+    (0..n)
+        .map(|i| {
+            let (lo, hi) = (i.saturating_sub(half), (i + half + 1).min(n));
+            (prefix[hi] - prefix[lo]) / (hi - lo) as f64
+        })
+        .collect()
+}
+
+/// What the labeller reads of a trace, conditioned for the noise it measures in it: exact
+/// finite differences and thresholds on noise-free signals; on noisy ones, velocities from
+/// line fits, a smoothed aperture, and thresholds that scale with the measured noise.
+struct Signals {
+    velocities: Vec<[f64; 3]>,
+    aperture: Vec<f64>,
+    /// Speed below which the effector is still.
+    still_speed_mps: f64,
+    /// Aperture changes smaller than these are noise when walking back to an onset (open,
+    /// resting on the stops; closed on an object).
+    open_aperture_noise_m: f64,
+    held_aperture_noise_m: f64,
+    /// Shortest motion between two stillnesses that is motion, not a noise excursion.
+    min_motion_ticks: usize,
+    /// A motion detected above `still_speed_mps` extends either way while the speed stays
+    /// above this (hysteresis; equal to `still_speed_mps` on noise-free signals).
+    extend_speed_mps: f64,
+    /// Noisy aperture only: an event's onset is the last tick within this of the extreme.
+    onset_band_m: Option<f64>,
+    /// Effector positions (smoothed over the aperture's window on noisy signals) and, on noisy
+    /// signals only, the displacement beyond which the effector has left a grasp or release
+    /// position: under noise a motion onset cannot be timed to a tick, so leaving is read from
+    /// positions.
+    positions: Vec<[f64; 3]>,
+    leave_margin_m: Option<f64>,
+}
+
+impl Signals {
+    fn of(ticks: &[TickRecord], params: &LabelParams, dt_s: f64) -> Signals {
+        let positions: Vec<[f64; 3]> = ticks.iter().map(|t| t.effector_position_m).collect();
+        let position_noise = (0..3)
+            .map(|a| noise_sd(positions.iter().map(move |p| p[a])))
+            .fold(0.0, f64::max);
+        let raw_aperture: Vec<f64> = ticks.iter().map(|t| t.aperture_m).collect();
+        let aperture_noise = noise_sd(raw_aperture.iter().copied());
+        let short_half = (params.aperture_half_window_s / dt_s).round().max(1.0) as usize;
+        let longest_half = (params.smoothing_half_window_s / dt_s).round().max(1.0) as usize;
+        // Deviation of an m-point fit's slope: s sqrt(12 / (m (m^2 - 1))) / dt. The fit is as
+        // short as lets the still threshold reach `resolved_speed_mps`, within the bounds.
+        let slope_sd = |half: usize| {
+            let m = (2 * half + 1) as f64;
+            position_noise * (12.0 / (m * (m * m - 1.0))).sqrt() / dt_s
+        };
+        let half = (short_half..longest_half)
+            .find(|&h| params.noise_factor * slope_sd(h) <= params.resolved_speed_mps)
+            .unwrap_or(longest_half);
+        let (velocities, still_speed_mps, min_motion_ticks, extend_speed_mps) =
+            if position_noise <= NOISE_FREE_POSITION_M {
+                (
+                    effector_velocities(ticks, dt_s),
+                    params.still_speed_mps,
+                    0,
+                    params.still_speed_mps,
+                )
+            } else {
+                let slope_sd = slope_sd(half);
+                (
+                    fitted_velocities(&positions, half, dt_s),
+                    params.still_speed_mps.max(params.noise_factor * slope_sd),
+                    half,
+                    params.still_speed_mps.max(params.extend_factor * slope_sd),
+                )
+            };
+        let (aperture, open_noise, held_noise, onset_band_m) = if aperture_noise
+            <= NOISE_FREE_APERTURE_M
+        {
+            (
+                raw_aperture,
+                OPEN_APERTURE_NOISE_M,
+                HELD_APERTURE_NOISE_M,
+                None,
+            )
+        } else {
+            // Successive averages share all but two samples: their difference has deviation
+            // sqrt(2) s / (2 half + 1).
+            let step_sd = 2f64.sqrt() * aperture_noise / (2 * short_half + 1) as f64;
+            let tolerance = params.noise_factor * step_sd;
+            (
+                moving_average(&raw_aperture, short_half),
+                OPEN_APERTURE_NOISE_M.max(tolerance),
+                HELD_APERTURE_NOISE_M.max(tolerance),
+                Some(params.noise_factor * aperture_noise / ((2 * short_half + 1) as f64).sqrt()),
+            )
+        };
+        let (positions, leave_margin_m) = if position_noise <= NOISE_FREE_POSITION_M {
+            (positions, None)
+        } else {
+            let axis = |a: usize| {
+                let x: Vec<f64> = positions.iter().map(|p| p[a]).collect();
+                moving_average(&x, short_half)
+            };
+            let (x, y, z) = (axis(0), axis(1), axis(2));
+            // Two smoothed positions differ by noise of sqrt(2) s / sqrt(2 half + 1) per axis.
+            let sd = 2f64.sqrt() * position_noise / ((2 * short_half + 1) as f64).sqrt();
+            (
+                (0..positions.len()).map(|i| [x[i], y[i], z[i]]).collect(),
+                Some(params.min_leave_m.max(params.noise_factor * sd)),
+            )
+        };
+        Signals {
+            velocities,
+            positions,
+            leave_margin_m,
+            aperture,
+            still_speed_mps,
+            open_aperture_noise_m: open_noise,
+            held_aperture_noise_m: held_noise,
+            min_motion_ticks,
+            extend_speed_mps,
+            onset_band_m,
+        }
+    }
+}
+
 fn norm(v: &[f64; 3]) -> f64 {
     (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
 }
 
-/// Per-tick motion class, with short still runs folded into the surrounding motion.
-fn motion_classes(velocities: &[[f64; 3]], params: &LabelParams, dt_s: f64) -> Vec<Motion> {
-    let raw: Vec<Motion> = velocities
+/// Per-tick motion class, with short still runs folded into the surrounding motion, and
+/// whether the effector moves at all (on noisy signals, a short motion between two
+/// stillnesses is a noise excursion and counts as still in both).
+fn motion_classes(signals: &Signals, params: &LabelParams, dt_s: f64) -> (Vec<Motion>, Vec<bool>) {
+    let velocities = &signals.velocities;
+    let mut raw: Vec<Motion> = velocities
         .iter()
         .map(|v| {
-            if norm(v) < params.still_speed_mps {
+            if norm(v) < signals.still_speed_mps {
                 Motion::Still
             } else {
                 dominant_direction(v).unwrap_or(Motion::Still)
             }
         })
         .collect();
+    if signals.min_motion_ticks > 0 {
+        let moving: Vec<bool> = raw.iter().map(|&c| c != Motion::Still).collect();
+        let mut start = 0;
+        while start < moving.len() {
+            let end = (start..moving.len())
+                .find(|&t| moving[t] != moving[start])
+                .unwrap_or(moving.len());
+            if moving[start]
+                && end - start < signals.min_motion_ticks
+                && start > 0
+                && end < moving.len()
+            {
+                raw[start..end].fill(Motion::Still);
+            }
+            start = end;
+        }
+        // Hysteresis: a motion's slow start and end, above the lower threshold, are motion.
+        let speed = |t: usize| norm(&velocities[t]);
+        let moving: Vec<bool> = raw.iter().map(|&c| c != Motion::Still).collect();
+        for t in 1..raw.len() {
+            if moving[t] && !moving[t - 1] {
+                let mut s = t;
+                while s > 0
+                    && raw[s - 1] == Motion::Still
+                    && speed(s - 1) >= signals.extend_speed_mps
+                {
+                    s -= 1;
+                    raw[s] = dominant_direction(&velocities[s]).unwrap_or(Motion::Still);
+                }
+            }
+        }
+        for t in (0..raw.len().saturating_sub(1)).rev() {
+            if moving[t] && !moving[t + 1] {
+                let mut s = t;
+                while s + 1 < raw.len()
+                    && raw[s + 1] == Motion::Still
+                    && speed(s + 1) >= signals.extend_speed_mps
+                {
+                    s += 1;
+                    raw[s] = dominant_direction(&velocities[s]).unwrap_or(Motion::Still);
+                }
+            }
+        }
+    }
     let min_ticks = (params.min_pause_s / dt_s).round() as usize;
     let mut classes = raw.clone();
     let mut start = 0;
@@ -146,7 +399,8 @@ fn motion_classes(velocities: &[[f64; 3]], params: &LabelParams, dt_s: f64) -> V
         }
         start = end;
     }
-    classes
+    let moving = raw.iter().map(|&c| c != Motion::Still).collect();
+    (classes, moving)
 }
 
 /// Aperture steps smaller than these are noise when walking back to an onset. Open digits rest
@@ -165,9 +419,9 @@ enum ApertureEvent {
 /// the aperture moves `threshold_m` past its extreme since the previous event; its onset is found
 /// by walking back along the strictly monotone stretch that led there, which stops at the flat
 /// (noisy) aperture before the digits started to move.
-fn aperture_events(ticks: &[TickRecord], threshold_m: f64) -> Vec<Option<ApertureEvent>> {
-    let aperture: Vec<f64> = ticks.iter().map(|t| t.aperture_m).collect();
-    let mut events = vec![None; ticks.len()];
+fn aperture_events(signals: &Signals, threshold_m: f64) -> Vec<Option<ApertureEvent>> {
+    let aperture = &signals.aperture;
+    let mut events = vec![None; aperture.len()];
     let mut looking_for = ApertureEvent::Closing;
     let mut extreme = aperture.first().copied().unwrap_or_default();
     for (t, &a) in aperture.iter().enumerate() {
@@ -185,13 +439,25 @@ fn aperture_events(ticks: &[TickRecord], threshold_m: f64) -> Vec<Option<Apertur
             continue;
         }
         let mut onset = t;
-        while onset > 0
+        if let Some(band) = signals.onset_band_m {
+            // Noisy: the last tick still within the noise band of the extreme.
+            while onset > 0
+                && match looking_for {
+                    ApertureEvent::Closing => aperture[onset] < extreme - band,
+                    ApertureEvent::Opening => aperture[onset] > extreme + band,
+                }
+            {
+                onset -= 1;
+            }
+        }
+        while signals.onset_band_m.is_none()
+            && onset > 0
             && match looking_for {
                 ApertureEvent::Closing => {
-                    aperture[onset - 1] > aperture[onset] + OPEN_APERTURE_NOISE_M
+                    aperture[onset - 1] > aperture[onset] + signals.open_aperture_noise_m
                 }
                 ApertureEvent::Opening => {
-                    aperture[onset - 1] < aperture[onset] - HELD_APERTURE_NOISE_M
+                    aperture[onset - 1] < aperture[onset] - signals.held_aperture_noise_m
                 }
             }
         {
@@ -226,11 +492,6 @@ fn airborne(tick: &TickRecord) -> bool {
     !(tick.object_on_table || tick.object_on_distractor)
 }
 
-fn distance_to_object(tick: &TickRecord) -> f64 {
-    let (e, o) = (tick.effector_position_m, tick.object_position_m);
-    ((e[0] - o[0]).powi(2) + (e[1] - o[1]).powi(2) + (e[2] - o[2]).powi(2)).sqrt()
-}
-
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum State {
     Free,
@@ -249,10 +510,9 @@ pub fn label_ticks(trace: &Trace, params: &LabelParams) -> Vec<Phase> {
     if ticks.is_empty() {
         return Vec::new();
     }
-    let velocities = effector_velocities(ticks, context.dt_s);
-    let speeds: Vec<f64> = velocities.iter().map(norm).collect();
-    let classes = motion_classes(&velocities, params, context.dt_s);
-    let events = aperture_events(ticks, params.aperture_event_m);
+    let signals = Signals::of(ticks, params, context.dt_s);
+    let (classes, moving) = motion_classes(&signals, params, context.dt_s);
+    let events = aperture_events(&signals, params.aperture_event_m);
     let held = held_signal(
         ticks,
         (params.contact_debounce_s / context.dt_s).round() as usize,
@@ -277,8 +537,11 @@ pub fn label_ticks(trace: &Trace, params: &LabelParams) -> Vec<Phase> {
         if classes[t] == Motion::Still {
             return Phase::Nothing;
         }
-        let previous = t.saturating_sub(1);
-        if distance_to_object(&ticks[t]) <= distance_to_object(&ticks[previous]) {
+        // Closing in: the effector's velocity has no component away from the object.
+        let (e, o) = (ticks[t].effector_position_m, ticks[t].object_position_m);
+        let v = signals.velocities[t];
+        let away: f64 = (0..3).map(|a| v[a] * (e[a] - o[a])).sum();
+        if away <= 0.0 {
             Phase::Reaching
         } else {
             Phase::Nothing
@@ -290,16 +553,42 @@ pub fn label_ticks(trace: &Trace, params: &LabelParams) -> Vec<Phase> {
     };
     let lifting_at = |t: usize| classes[t] == Motion::Up && lift_ahead[t].is_some();
     // The effector starts to move: still at the previous tick, moving now.
-    let motion_onset = |t: usize| {
-        t > 0 && speeds[t] >= params.still_speed_mps && speeds[t - 1] < params.still_speed_mps
+    let motion_onset = |t: usize| t > 0 && moving[t] && !moving[t - 1];
+
+    // Noisy signals: the effector has risen (grasp) or moved (release) beyond the margin from
+    // where the grasp or release began.
+    let displaced = |t: usize, anchor: usize, rise_only: bool| {
+        let (p, q) = (signals.positions[t], signals.positions[anchor]);
+        let d = if rise_only {
+            p[2] - q[2]
+        } else {
+            ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
+        };
+        signals.leave_margin_m.is_some_and(|m| d > m)
+    };
+
+    // Noisy signals: the effector has risen beyond the margin above its lowest point since
+    // the grasp began.
+    let risen = |t: usize, anchor: usize| {
+        let lowest = signals.positions[anchor..=t]
+            .iter()
+            .map(|p| p[2])
+            .fold(f64::INFINITY, f64::min);
+        signals
+            .leave_margin_m
+            .is_some_and(|m| signals.positions[t][2] - lowest > m)
     };
 
     let mut labels = Vec::with_capacity(ticks.len());
     let mut state = State::Free;
+    // The tick the current grasp or release began.
+    let mut anchor = 0;
     for t in 0..ticks.len() {
         let tick = &ticks[t];
         let event = events[t];
+        let noisy = signals.leave_margin_m.is_some();
         // Transitions first, then the label of the state at this tick.
+        let previous = state;
         state = match state {
             State::Free if event == Some(ApertureEvent::Closing) && object_between_digits(tick) => {
                 State::Grasping
@@ -307,7 +596,14 @@ pub fn label_ticks(trace: &Trace, params: &LabelParams) -> Vec<Phase> {
             State::Carrying { .. } if event == Some(ApertureEvent::Opening) && held[t] => {
                 State::Releasing
             }
-            State::Grasping if motion_onset(t) => {
+            // Under noise a grasp's still moment may be shorter than the velocity fit can
+            // resolve: a held object lifting off is the end of the grasp, and rising without
+            // it is a failed grasp.
+            State::Grasping if noisy && held[t] && lifting_at(t) && risen(t, anchor) => {
+                State::Carrying { lowered: false }
+            }
+            State::Grasping if noisy && !held[t] && displaced(t, anchor, true) => State::Free,
+            State::Grasping if !noisy && motion_onset(t) => {
                 if held[t] && lifting_at(t) {
                     State::Carrying { lowered: false }
                 } else if held[t] {
@@ -327,9 +623,15 @@ pub fn label_ticks(trace: &Trace, params: &LabelParams) -> Vec<Phase> {
             {
                 State::Grasping
             }
-            State::Releasing if motion_onset(t) => State::Free,
+            State::Releasing if noisy && !held[t] && moving[t] && displaced(t, anchor, false) => {
+                State::Free
+            }
+            State::Releasing if !noisy && motion_onset(t) => State::Free,
             other => other,
         };
+        if state != previous && matches!(state, State::Grasping | State::Releasing) {
+            anchor = t;
+        }
         let label = match state {
             State::Free => free_label(t),
             State::Grasping => Phase::Grasping,
@@ -376,6 +678,36 @@ fn absorb_reach_tails(labels: &mut [Phase], min_ticks: usize) {
         }
         start = end;
     }
+}
+
+/// Independent Gaussian noise on what the labeller reads of a trace, drawn afresh at every
+/// physics tick: the effector's and the object's positions (each axis) and the aperture.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct TickNoise {
+    pub position_sd_m: f64,
+    pub aperture_sd_m: f64,
+}
+
+/// A copy of `trace` with `noise` added (seeded), for testing the labeller on realistic
+/// signals; contacts and support flags are left exact.
+pub fn with_tick_noise(trace: &Trace, noise: &TickNoise, seed: u64) -> Trace {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let normal = |sd: f64| Normal::new(0.0, sd.max(0.0)).expect("finite deviation");
+    let (position, aperture) = (normal(noise.position_sd_m), normal(noise.aperture_sd_m));
+    let mut noisy = trace.clone();
+    for tick in &mut noisy.ticks {
+        for x in tick
+            .effector_position_m
+            .iter_mut()
+            .chain(tick.object_position_m.iter_mut())
+        {
+            *x += position.sample(&mut rng);
+        }
+        tick.aperture_m += aperture.sample(&mut rng);
+    }
+    noisy
 }
 
 /// Fraction of positions where two label sequences agree (1 for two empty sequences).

@@ -46,7 +46,7 @@ pub struct FoldedConv {
     depthwise: Option<(HostValues, HostValues)>,
     /// The Winograd-transformed filter when this is a dense 3x3 stride-1 convolution on the
     /// CPU (transformed once here).
-    winograd: Option<super::winograd::WinogradFilter>,
+    winograd: Option<Box<super::winograd::WinogradFilter>>,
 }
 
 impl FoldedConv {
@@ -90,12 +90,12 @@ impl FoldedConv {
             && weight.dtype() == candle_core::DType::F32
         {
             let (co, ci, _, _) = weight.dims4()?;
-            Some(super::winograd::WinogradFilter::new(
+            Some(Box::new(super::winograd::WinogradFilter::new(
                 &weight.flatten_all()?.to_vec1::<f32>()?,
                 &bias.flatten_all()?.to_vec1::<f32>()?,
                 co,
                 ci,
-            ))
+            )))
         } else {
             None
         };

@@ -718,3 +718,48 @@ pub fn agreement(a: &[Phase], b: &[Phase]) -> f64 {
     }
     a.iter().zip(b).filter(|(x, y)| x == y).count() as f64 / n as f64
 }
+
+#[cfg(test)]
+mod tests {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+
+    use super::{fitted_velocities, noise_sd};
+
+    /// White noise of deviation s reads as s (within sampling error); a smooth min-jerk move
+    /// sampled at 240 Hz, which a second difference would read as microns, reads as almost
+    /// nothing; the sum reads as the noise.
+    #[test]
+    fn noise_is_measured_from_fourth_differences() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let normal = Normal::new(0.0, 2e-3).unwrap();
+        let dt = 1.0 / 240.0;
+        let smooth: Vec<f64> = (0..2400)
+            .map(|i| {
+                let tau = (i as f64 * dt / 10.0).min(1.0);
+                0.3 * (10.0 * tau.powi(3) - 15.0 * tau.powi(4) + 6.0 * tau.powi(5))
+            })
+            .collect();
+        let noise: Vec<f64> = (0..2400).map(|_| normal.sample(&mut rng)).collect();
+        let measured = noise_sd(noise.iter().copied());
+        assert!((measured / 2e-3 - 1.0).abs() < 0.06, "{measured}");
+        assert!(noise_sd(smooth.iter().copied()) < 1e-8);
+        let both = noise_sd(smooth.iter().zip(&noise).map(|(a, b)| a + b));
+        assert!((both / 2e-3 - 1.0).abs() < 0.06, "{both}");
+    }
+
+    /// Line fits recover a constant velocity exactly, ends included.
+    #[test]
+    fn line_fits_recover_a_constant_velocity() {
+        let dt = 1.0 / 240.0;
+        let v = [0.1, -0.05, 0.02];
+        let positions: Vec<[f64; 3]> = (0..100)
+            .map(|i| v.map(|c| 0.5 + c * i as f64 * dt))
+            .collect();
+        for fitted in fitted_velocities(&positions, 12, dt) {
+            for a in 0..3 {
+                assert!((fitted[a] - v[a]).abs() < 1e-9, "{fitted:?}");
+            }
+        }
+    }
+}

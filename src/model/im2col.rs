@@ -142,7 +142,7 @@ impl Geometry {
 /// C (m x n, row-major, leading dimension n) = [C +] A B with A, B given by (row, column)
 /// strides; one thread (images are the parallel dimension).
 #[allow(clippy::too_many_arguments)]
-fn gemm_into(
+pub(super) fn gemm_into(
     c: &mut [f32],
     accumulate: bool,
     (m, n, k): (usize, usize, usize),

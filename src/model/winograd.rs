@@ -318,11 +318,14 @@ impl Winograd {
                         input_transform_simd(image, ci, t, v, n, i * p);
                     }
                     for k in 0..16 {
-                        gemm_into(
+                        super::im2col::gemm_into(
                             &mut m[k * co * n..(k + 1) * co * n],
+                            false,
                             (co, n, ci),
                             &f.u[k * co * ci..(k + 1) * co * ci],
+                            (ci, 1),
                             &v[k * ci * n..(k + 1) * ci * n],
+                            (n, 1),
                         );
                     }
                     for i in 0..images {
@@ -344,36 +347,6 @@ impl Winograd {
                 });
             });
         Ok((CpuStorage::F32(out), Shape::from((b, co, h, w))))
-    }
-}
-
-/// C (m, n) = A (m, k) B (k, n), all row-major and contiguous, on this thread.
-fn gemm_into(c: &mut [f32], (m, n, k): (usize, usize, usize), a: &[f32], b: &[f32]) {
-    assert!(c.len() == m * n && a.len() == m * k && b.len() == k * n);
-    // SAFETY: the assert bounds every index gemm touches; `c` is borrowed mutably, so it
-    // aliases neither input.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            c.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            a.as_ptr(),
-            1,
-            k as isize,
-            b.as_ptr(),
-            1,
-            n as isize,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
     }
 }
 

@@ -4,6 +4,7 @@
 
 use serde::Serialize;
 
+use crate::arm::{Arm, ArmError};
 use crate::label::{self, LabelParams};
 use crate::phase::Phase;
 use crate::scene::{Embodiment, Scene};
@@ -33,6 +34,9 @@ pub struct Demo {
     pub outcome: Outcome,
     /// Physics steps taken, settling included.
     pub physics_steps: u64,
+    /// The arm's joint angles at every recorded frame, empty without an arm ([`with_arm`]):
+    /// following the TCP in a robot demonstration, parked in a human one.
+    pub arm_q_rad: Vec<Vec<f64>>,
 }
 
 /// How the demonstration ended.
@@ -43,6 +47,9 @@ pub struct Outcome {
     pub final_object_position_m: [f64; 3],
     pub final_object_speed_mps: f64,
     pub inside_place_region: bool,
+    /// The first recorded frame whose TCP the arm could not reach (a failed demonstration).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub arm_unreachable_frame: Option<usize>,
 }
 
 fn norm(v: &[f64; 3]) -> f64 {
@@ -56,6 +63,7 @@ fn judge(trace: &Trace) -> Outcome {
             final_object_position_m: [0.0; 3],
             final_object_speed_mps: 0.0,
             inside_place_region: false,
+            arm_unreachable_frame: None,
         };
     };
     let position = last.object_position_m;
@@ -70,10 +78,19 @@ fn judge(trace: &Trace) -> Outcome {
         final_object_position_m: position,
         final_object_speed_mps: speed,
         inside_place_region: inside,
+        arm_unreachable_frame: None,
     }
 }
 
 impl Demo {
+    /// The TCP (RH20T's axes, world frame) at every recorded frame.
+    pub fn frame_tcps(&self) -> Vec<nalgebra::Isometry3<f64>> {
+        self.frame_ticks
+            .iter()
+            .map(|&t| crate::camera::rh20t_tcp(&self.trace.ticks[t].effector_pose()))
+            .collect()
+    }
+
     /// The script's intended phase at every recorded frame (evaluation only).
     pub fn intended(&self) -> Vec<Phase> {
         self.frame_ticks
@@ -208,7 +225,28 @@ pub fn run_demo_sampled(
         frame_ticks,
         labels,
         outcome,
+        arm_q_rad: Vec::new(),
     }
+}
+
+/// Poses `arm` for every recorded frame of `demo`: a robot demonstration's arm follows the TCP
+/// (RH20T's axes) by inverse kinematics, and a TCP it cannot reach fails the demonstration
+/// (`outcome.arm_unreachable_frame`); a human demonstration's arm stays parked.
+pub fn with_arm(mut demo: Demo, arm: &Arm) -> Result<Demo, ArmError> {
+    match demo.embodiment {
+        Embodiment::Robot => {
+            let path = arm.follow(&demo.frame_tcps())?;
+            if let Some(frame) = path.first_unreachable {
+                demo.outcome.success = false;
+                demo.outcome.arm_unreachable_frame = Some(frame);
+            }
+            demo.arm_q_rad = path.q_rad;
+        }
+        Embodiment::Human => {
+            demo.arm_q_rad = vec![arm.park_rad.clone(); demo.frame_ticks.len()];
+        }
+    }
+    Ok(demo)
 }
 
 /// Per-tick agreement of the labeller with script intent when every tick's positions and

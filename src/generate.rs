@@ -7,8 +7,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
+use crate::arm::{Arm, ArmError};
 use crate::camera::{self, Camera};
-use crate::demo::{Demo, FrameSampling, run_demo_sampled};
+use crate::demo::{Demo, FrameSampling, run_demo_sampled, with_arm};
 use crate::episode::manifest::sha256_hex;
 use crate::episode::write::FileHashes;
 use crate::episode::{
@@ -61,6 +62,8 @@ pub enum GenerateError {
     Render(#[from] RenderError),
     #[error(transparent)]
     Write(#[from] WriteError),
+    #[error(transparent)]
+    Arm(#[from] ArmError),
     #[error("{0}")]
     Usage(String),
 }
@@ -215,6 +218,7 @@ fn write_pair(
     out: &Path,
     index: u64,
     options: &GenerateOptions,
+    arm: Option<&Arm>,
     renderer: &mut Renderer,
     frames_written: &AtomicUsize,
 ) -> Result<(PairEntry, FileHashes), GenerateError> {
@@ -225,8 +229,14 @@ fn write_pair(
         let demos: Vec<Demo> = options
             .embodiments
             .iter()
-            .map(|&e| run_demo_sampled(scene, episode_seed, e, &options.sampling))
-            .collect();
+            .map(|&e| {
+                let demo = run_demo_sampled(scene, episode_seed, e, &options.sampling);
+                match arm {
+                    Some(arm) => with_arm(demo, arm),
+                    None => Ok(demo),
+                }
+            })
+            .collect::<Result<_, _>>()?;
         let all_succeeded = demos.iter().all(|d| d.outcome.success);
         if all_succeeded || !options.retry_failed || attempt + 1 >= MAX_ATTEMPTS {
             break (episode_seed, demos);
@@ -238,10 +248,17 @@ fn write_pair(
     let mut episodes = Vec::new();
     // The pair's calibration: the first demonstration's start TCP (RH20T's axes), which places
     // a camera riding on the gripper.
-    let calib_tcp = camera::rh20t_tcp(&demos[0].plan.start_tcp());
+    // With an arm, its parked TCP (where the in-hand camera waits during human demonstrations).
+    let calib_tcp = match arm {
+        Some(arm) => arm.tcp(&arm.park_rad)?,
+        None => camera::rh20t_tcp(&demos[0].plan.start_tcp()),
+    };
     for demo in &demos {
-        let render_scene =
+        let mut render_scene =
             RenderScene::for_episode(scene, &demo.layout, demo.embodiment, episode_seed);
+        if let Some(arm) = arm {
+            render_scene.add_arm(arm)?;
+        }
         if episodes.is_empty() {
             hashes.extend(write_calib(out, index, &render_scene.cameras, &calib_tcp)?);
         }
@@ -260,12 +277,11 @@ fn write_pair(
             options.image_format,
         )?;
         renderer.load(&render_scene);
-        let poses: Vec<_> = demo
-            .frame_ticks
-            .iter()
-            .map(|&t| render_scene.poses(Some(&demo.trace.ticks[t])))
+        let poses: Vec<_> = (0..demo.frame_ticks.len())
+            .map(|frame| render_scene.frame_poses(demo, frame))
             .collect();
-        let frame_cameras: Vec<Vec<Camera>> = crate::episode::write::frame_tcps(demo)
+        let frame_cameras: Vec<Vec<Camera>> = demo
+            .frame_tcps()
             .iter()
             .map(|tcp| camera::cameras_at_frame(&cameras, demo.embodiment, &calib_tcp, tcp))
             .collect();
@@ -367,6 +383,8 @@ pub fn generate(
             )));
         }
     }
+    // The arm is loaded (and its URDF checked) before anything is written.
+    let arm = Arm::for_scene(&options.scene)?;
     remove_partials(out)?;
     remove_partials(&out.join(layout::CALIB_DIR))?;
 
@@ -406,7 +424,14 @@ pub fn generate(
                     let Some(&index) = pending.get(next) else {
                         break;
                     };
-                    match write_pair(out, index, options, &mut renderer, &frames_written) {
+                    match write_pair(
+                        out,
+                        index,
+                        options,
+                        arm.as_ref(),
+                        &mut renderer,
+                        &frames_written,
+                    ) {
                         Ok(pair) => {
                             let mut results = results.lock().expect("lock");
                             results.insert(index, pair);

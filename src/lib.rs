@@ -4,7 +4,8 @@
 //! Layers, lowest first; a module only uses those above it in this list:
 //! - [`phase`], [`scene`], [`seed`]: the vocabulary (phase classes, validated scene specs, seed
 //!   derivation).
-//! - [`sim`], [`script`], [`label`]: the rapier world, scripted demonstrations, auto-labelling.
+//! - [`sim`], [`script`], [`label`]: the rapier world, scripted demonstrations, auto-labelling;
+//!   [`arm`]: a URDF arm's kinematics and inverse kinematics (posed from the scripted TCP).
 //! - [`demo`]: one demonstration end to end (layout, script, physics, labels, outcome).
 //! - [`render`] (feature `render`): headless wgpu RGB + metric depth of demonstrations.
 //! - [`episode`] (on-disk RH20T layout: writer, reader, manifest) over [`npy`] (the pickle/npy
@@ -26,6 +27,7 @@
 //! The `alignsim` binary's command line lives in `src/cli/` and is not part of the library.
 
 pub mod align;
+pub mod arm;
 pub mod camera;
 pub mod data;
 pub mod demo;

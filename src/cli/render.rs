@@ -68,7 +68,11 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<ExitCode> {
     let scene = Scene::load(&args.scene)?;
     let embodiment = Embodiment::from(args.embodiment);
     let episode_seed = seed::episode_seed(args.seed, args.episode);
-    let demo = run_demo(&scene, episode_seed, embodiment);
+    let arm = alignsim::arm::Arm::for_scene(&scene)?;
+    let mut demo = run_demo(&scene, episode_seed, embodiment);
+    if let Some(arm) = &arm {
+        demo = alignsim::demo::with_arm(demo, arm)?;
+    }
     let frame = match args.frame {
         Some(frame) if frame < demo.frame_count() => frame,
         Some(frame) => bail!(
@@ -86,8 +90,11 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<ExitCode> {
             }),
     };
     let tick = demo.frame_ticks[frame];
-    let render_scene = RenderScene::for_episode(&scene, &demo.layout, embodiment, episode_seed);
-    let poses = render_scene.poses(Some(&demo.trace.ticks[tick]));
+    let mut render_scene = RenderScene::for_episode(&scene, &demo.layout, embodiment, episode_seed);
+    if let Some(arm) = &arm {
+        render_scene.add_arm(arm)?;
+    }
+    let poses = render_scene.frame_poses(&demo, frame);
     let mut renderer = Renderer::new()?;
     tracing::info!("adapter {}", renderer.adapter_summary());
     renderer.load(&render_scene);
@@ -95,7 +102,10 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<ExitCode> {
     let cameras = alignsim::camera::cameras_at_frame(
         &render_scene.cameras,
         embodiment,
-        &alignsim::camera::rh20t_tcp(&demo.plan.start_tcp()),
+        &match &arm {
+            Some(arm) => arm.tcp(&arm.park_rad)?,
+            None => alignsim::camera::rh20t_tcp(&demo.plan.start_tcp()),
+        },
         &alignsim::camera::rh20t_tcp(&demo.trace.ticks[tick].effector_pose()),
     );
     let views: Vec<View<'_>> = cameras

@@ -39,6 +39,8 @@ pub const COLOR_VIDEO_FILE: &str = "color.mp4";
 pub const DEPTH_VIDEO_FILE: &str = "depth.mp4";
 pub const TCP_FILE: &str = "transformed/tcp.npy";
 pub const GRIPPER_FILE: &str = "transformed/gripper.npy";
+/// Robot episodes of a scene with an arm: serial -> timestamp -> joint angles (rad, float64).
+pub const JOINT_FILE: &str = "transformed/joint.npy";
 pub const TCP_BASE_FILE: &str = "transformed/tcp_base.npy";
 pub const FORCE_TORQUE_FILE: &str = "transformed/force_torque.npy";
 pub const FORCE_TORQUE_BASE_FILE: &str = "transformed/force_torque_base.npy";

@@ -68,15 +68,6 @@ fn pose_vector(pose: &Isometry3<f64>) -> Value {
     Value::Array(Array::f64(vec![7], vec![t.x, t.y, t.z, q.w, q.i, q.j, q.k]))
 }
 
-/// The TCP at each frame, in RH20T's axes (z along the approach; see
-/// [`crate::camera::rh20t_tcp`]), world frame.
-pub(crate) fn frame_tcps(demo: &Demo) -> Vec<Isometry3<f64>> {
-    demo.frame_ticks
-        .iter()
-        .map(|&t| crate::camera::rh20t_tcp(&demo.trace.ticks[t].effector_pose()))
-        .collect()
-}
-
 /// Writes `calib/<calib>/` (intrinsics at RH20T's 1280-wide scale, world-to-camera extrinsics
 /// with the TCP at `home_tcp`, which places a camera riding on the gripper, and `home_tcp`
 /// itself in RH20T's TCP axes) unless it exists. Returns the files' hashes.
@@ -172,6 +163,28 @@ pub struct PartialEpisode {
 }
 
 impl PartialEpisode {
+    /// Writes `file` as RH20T keys robot samples: the same `per_time` under every camera serial.
+    fn write_per_serial(
+        &mut self,
+        file: &str,
+        per_time: &Value,
+        prefix: &str,
+    ) -> Result<(), EpisodeError> {
+        let value = Value::Dict(
+            self.serials
+                .iter()
+                .map(|s| (Value::str(s), per_time.clone()))
+                .collect(),
+        );
+        write_file(
+            &self.partial,
+            file,
+            &npy::write_object(&value),
+            &mut self.hashes,
+            prefix,
+        )
+    }
+
     /// `transformed/force_torque_base.npy` (base frame) and `force_torque.npy` (each camera's
     /// axes): serial -> [{timestamp, zeroed, raw}], 6-vectors force N + torque N m about the
     /// TCP, from [`crate::sim::trace::wrist_wrench`] at the frame ticks. No sensor offset is
@@ -353,7 +366,7 @@ impl PartialEpisode {
         )?;
         // transformed/tcp.npy: per camera, the TCP (RH20T's axes) in that camera's frame; for
         // a camera riding on the gripper that is its constant mount.
-        let frame_tcp = frame_tcps(demo);
+        let frame_tcp = demo.frame_tcps();
         let tcp = Value::Dict(
             info.cameras
                 .iter()
@@ -433,22 +446,25 @@ impl PartialEpisode {
                     })
                     .collect(),
             );
-            let gripper = Value::Dict(
-                self.serials
-                    .iter()
-                    .map(|s| (Value::str(s), per_time.clone()))
-                    .collect(),
-            );
-            write_file(
-                &self.partial,
-                layout::GRIPPER_FILE,
-                &npy::write_object(&gripper),
-                &mut self.hashes,
-                &prefix,
-            )?;
+            self.write_per_serial(layout::GRIPPER_FILE, &per_time, &prefix)?;
         }
         if demo.embodiment == Embodiment::Robot {
             self.write_force_torque(demo, info.cameras, &ts, &frame_tcp, &prefix)?;
+        }
+        if demo.embodiment == Embodiment::Robot && !demo.arm_q_rad.is_empty() {
+            // transformed/joint.npy: the arm's joint angles per frame, keyed as gripper.npy.
+            let per_time = Value::Dict(
+                ts.iter()
+                    .zip(&demo.arm_q_rad)
+                    .map(|(&t, q)| {
+                        (
+                            Value::Int(t as i64),
+                            Value::Array(Array::f64(vec![q.len()], q.clone())),
+                        )
+                    })
+                    .collect(),
+            );
+            self.write_per_serial(layout::JOINT_FILE, &per_time, &prefix)?;
         }
         let trace = trace_to_value(&demo.trace, &demo.frame_ticks);
         write_file(

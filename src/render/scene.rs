@@ -2,11 +2,16 @@
 //! TCP or a digit, plus lighting and cameras. Built once per episode from the scene, the layout
 //! and the episode's appearance draw; posed per frame from a [`TickRecord`].
 
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock};
+
 use nalgebra::{Isometry3, Point3, Quaternion, Translation3, Unit, UnitQuaternion, Vector3};
 use rand::Rng;
 
-use super::mesh::Mesh;
+use super::mesh::{Mesh, Vertex};
+use crate::arm::{Arm, ArmError, LinkVisual};
 use crate::camera::Camera;
+use crate::demo::Demo;
 use crate::scene::{Embodiment, LightKind, Range, Scene, TextureKind};
 use crate::seed::{self, Stream};
 use crate::sim::effector::{EffectorGeometry, PartShape};
@@ -22,6 +27,8 @@ pub enum Attachment {
     Tcp,
     /// Digit 0 (left) or 1 (right), moving along the closing axis with its opening.
     Digit(usize),
+    /// The arm's visual mesh `i` (`arm::ArmModel::visuals` order), posed by the arm's joints.
+    ArmLink(usize),
 }
 
 /// Surface appearance: Blinn-Phong with an optional procedural texture mapped from world x, y.
@@ -87,6 +94,8 @@ pub struct RenderScene {
     pub depth_model: crate::scene::DepthSpec,
     /// Digit geometry, to pose digits from their openings.
     digits: Option<DigitLayout>,
+    /// The arm whose links `Attachment::ArmLink` objects follow ([`RenderScene::add_arm`]).
+    arm: Option<Arm>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -121,6 +130,31 @@ fn part_mesh(shape: PartShape) -> Mesh {
     }
 }
 
+/// Vertex-clustering cell of the drawn link meshes (see `arm::mesh::Triangles::simplified`).
+const LINK_CELL_M: f32 = 0.005;
+
+/// A link's mesh, read once per process (every episode of a job draws the same arm).
+fn link_mesh(visual: &LinkVisual) -> Result<Arc<Mesh>, ArmError> {
+    static CACHE: OnceLock<Mutex<HashMap<String, Arc<Mesh>>>> = OnceLock::new();
+    let key = format!("{} {:?}", visual.mesh.describe(), visual.scale);
+    let cache = CACHE.get_or_init(Default::default);
+    if let Some(mesh) = cache.lock().expect("mesh cache").get(&key) {
+        return Ok(mesh.clone());
+    }
+    let triangles = crate::arm::mesh::read_stl(&visual.mesh, visual.scale)?.simplified(LINK_CELL_M);
+    let mesh = Arc::new(Mesh {
+        vertices: triangles
+            .positions_m
+            .iter()
+            .zip(&triangles.normals)
+            .map(|(&position, &normal)| Vertex { position, normal })
+            .collect(),
+        indices: (0..triangles.positions_m.len() as u32).collect(),
+    });
+    cache.lock().expect("mesh cache").insert(key, mesh.clone());
+    Ok(mesh)
+}
+
 /// Skin tones (linear RGB) the hand stand-in is drawn with.
 const SKIN_TONES: [[f64; 3]; 5] = [
     [0.80, 0.55, 0.42],
@@ -148,6 +182,7 @@ impl RenderScene {
             depth_noise_at_1m_m: 0.0,
             depth_model: crate::scene::DepthSpec::default(),
             digits: None,
+            arm: None,
         }
     }
 
@@ -358,16 +393,76 @@ impl RenderScene {
                 half_thickness_m: geometry.digit_half_thickness_m,
                 center_z_m: geometry.digit_center_z_m,
             }),
+            arm: None,
         }
+    }
+
+    /// Adds `arm`'s link meshes (read once per process) and the column its base stands on.
+    /// [`RenderScene::poses`] then draws it parked; [`RenderScene::frame_poses`] at a
+    /// demonstration's recorded postures.
+    pub fn add_arm(&mut self, arm: &Arm) -> Result<(), ArmError> {
+        let material = Material {
+            specular: 0.35,
+            shininess: 40.0,
+            ..Material::plain([0.78, 0.79, 0.8])
+        };
+        for (i, visual) in arm.model.visuals.iter().enumerate() {
+            self.objects.push(RenderObject {
+                mesh: (*link_mesh(visual)?).clone(),
+                attachment: Attachment::ArmLink(i),
+                local: Isometry3::identity(),
+                material,
+                casts_shadow: true,
+            });
+        }
+        let base = arm.base.translation.vector;
+        if base.z > 0.01 {
+            // The mount: a column from the floor to the root link.
+            self.objects.push(RenderObject {
+                mesh: Mesh::cuboid([0.09, 0.09, 0.5 * base.z]),
+                attachment: Attachment::World,
+                local: Isometry3::translation(base.x, base.y, 0.5 * base.z - 0.002),
+                material: Material::plain([0.12, 0.12, 0.13]),
+                casts_shadow: true,
+            });
+        }
+        self.arm = Some(arm.clone());
+        Ok(())
+    }
+
+    /// World pose of every object at recorded frame `frame` of `demo`, the arm (if any) at the
+    /// frame's posture.
+    pub fn frame_poses(&self, demo: &Demo, frame: usize) -> Vec<Isometry3<f64>> {
+        let tick = &demo.trace.ticks[demo.frame_ticks[frame]];
+        self.poses_with_arm(Some(tick), demo.arm_q_rad.get(frame).map(Vec::as_slice))
     }
 
     /// World pose of every object at a recorded tick (`None`: the scene's static pose only,
     /// for scenes without moving parts).
+    /// An arm is drawn parked.
     pub fn poses(&self, tick: Option<&TickRecord>) -> Vec<Isometry3<f64>> {
+        self.poses_with_arm(tick, None)
+    }
+
+    /// As [`RenderScene::poses`], the arm at posture `arm_q_rad` (parked when `None`).
+    pub fn poses_with_arm(
+        &self,
+        tick: Option<&TickRecord>,
+        arm_q_rad: Option<&[f64]>,
+    ) -> Vec<Isometry3<f64>> {
+        let links = self
+            .arm
+            .as_ref()
+            .map(|arm| {
+                arm.visual_poses(arm_q_rad.unwrap_or(&arm.park_rad))
+                    .expect("postures have the arm's joint count")
+            })
+            .unwrap_or_default();
         self.objects
             .iter()
             .map(|object| {
                 let base = match (object.attachment, tick) {
+                    (Attachment::ArmLink(i), _) => links[i],
                     (Attachment::World, _) | (_, None) => Isometry3::identity(),
                     (Attachment::Target, Some(t)) => {
                         pose(t.object_position_m, t.object_rotation_wxyz)

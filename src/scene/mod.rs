@@ -47,6 +47,45 @@ pub struct Scene {
     /// What the depth camera does to the rendered z. Default: ideal.
     #[serde(default)]
     pub depth: DepthSpec,
+    /// The arm carrying the gripper in robot demonstrations. Default: none (the gripper
+    /// floats, as it did before arms).
+    #[serde(default)]
+    pub robot: Option<RobotSpec>,
+}
+
+/// Robots whose URDF and meshes ship inside alignsim (`robot.model`).
+pub const BUILTIN_ROBOTS: &[&str] = &["flexiv_rizon4"];
+
+/// An articulated arm from a URDF with the gripper on its flange (`[robot]`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotSpec {
+    /// A robot built into alignsim (its URDF and meshes ship inside the binary):
+    /// `"flexiv_rizon4"` (RH20T's Flexiv Rizon 4). Give this or `urdf`.
+    #[serde(default)]
+    pub model: Option<String>,
+    /// A URDF file, relative to the scene file ([`Scene::load`] resolves it; [`Scene::parse`]
+    /// leaves it relative to the working directory); its meshes relative to the URDF.
+    #[serde(default)]
+    pub urdf: Option<std::path::PathBuf>,
+    /// The link the gripper is mounted on. Default "flange".
+    #[serde(default = "default_flange_link")]
+    pub flange_link: String,
+    /// World position of the URDF's root link (its base on the table).
+    pub base_m: [f64; 3],
+    /// Rotation of the root link about world z.
+    #[serde(default)]
+    pub base_yaw_rad: f64,
+    /// One angle per joint: the posture the inverse kinematics prefers (the redundancy is pulled
+    /// towards it, and a path's first solve starts there).
+    pub rest_rad: Vec<f64>,
+    /// Where the arm parks, out of the way, while a human demonstrates. Default: `rest_rad`.
+    #[serde(default)]
+    pub park_rad: Option<Vec<f64>>,
+}
+
+fn default_flange_link() -> String {
+    "flange".into()
 }
 
 /// Which depth camera model turns rendered z into the recorded depth.
@@ -467,7 +506,13 @@ impl Scene {
             path: path.to_path_buf(),
             source,
         })?;
-        Scene::parse(&text).map_err(|error| error.in_file(path))
+        let mut scene = Scene::parse(&text).map_err(|error| error.in_file(path))?;
+        if let Some(urdf) = scene.robot.as_mut().and_then(|r| r.urdf.as_mut())
+            && urdf.is_relative()
+        {
+            *urdf = path.parent().unwrap_or(Path::new("")).join(&*urdf);
+        }
+        Ok(scene)
     }
 
     /// Parses and validates scene TOML.

@@ -199,6 +199,9 @@ impl Scene {
         }
         self.check_table(&mut check);
         check_depth(&self.depth, &mut check);
+        if let Some(robot) = &self.robot {
+            check_robot(robot, &mut check);
+        }
         self.check_object("target", &self.target, &mut check);
         for (i, distractor) in self.distractors.iter().enumerate() {
             self.check_object(&format!("distractors[{i}]"), distractor, &mut check);
@@ -633,6 +636,64 @@ impl Scene {
                     "a camera centre above the floor (z > 0)",
                 );
             }
+        }
+    }
+}
+
+/// The spec's own numbers; the URDF itself (its joints, the flange link, the rest posture's
+/// length and limits) is checked when the arm is built (`arm::Arm::for_scene`).
+fn check_robot(robot: &super::RobotSpec, check: &mut Checker) {
+    match (&robot.model, &robot.urdf) {
+        (Some(model), None) if !super::BUILTIN_ROBOTS.contains(&model.as_str()) => {
+            check.fail(
+                "robot.model",
+                model,
+                format!("one of {:?}", super::BUILTIN_ROBOTS),
+            );
+        }
+        (Some(_), None) => {}
+        (None, Some(urdf)) if urdf.as_os_str().is_empty() => {
+            check.fail("robot.urdf", urdf, "a URDF file")
+        }
+        (None, Some(_)) => {}
+        (model, urdf) => check.fail(
+            "robot",
+            (model, urdf),
+            "exactly one of robot.model (a built-in robot) and robot.urdf (a file)",
+        ),
+    }
+    if robot.flange_link.trim().is_empty() {
+        check.fail("robot.flange_link", &robot.flange_link, "a link name");
+    }
+    for (k, v) in robot.base_m.iter().enumerate() {
+        check.within(&format!("robot.base_m[{k}]"), *v, -5.0, 5.0, true);
+    }
+    check.within(
+        "robot.base_yaw_rad",
+        robot.base_yaw_rad,
+        -std::f64::consts::TAU,
+        std::f64::consts::TAU,
+        true,
+    );
+    if robot.rest_rad.is_empty() {
+        check.fail("robot.rest_rad", &robot.rest_rad, "one angle per joint");
+    }
+    for (k, v) in robot.rest_rad.iter().enumerate() {
+        check.within(&format!("robot.rest_rad[{k}]"), *v, -10.0, 10.0, true);
+    }
+    if let Some(park) = &robot.park_rad {
+        if park.len() != robot.rest_rad.len() {
+            check.fail(
+                "robot.park_rad",
+                park,
+                format!(
+                    "as many angles as robot.rest_rad ({})",
+                    robot.rest_rad.len()
+                ),
+            );
+        }
+        for (k, v) in park.iter().enumerate() {
+            check.within(&format!("robot.park_rad[{k}]"), *v, -10.0, 10.0, true);
         }
     }
 }

@@ -149,24 +149,34 @@ impl EffectorGeometry {
     pub fn palm_bottom_above_tcp_m(&self) -> f64 {
         self.palm_parts
             .iter()
-            .map(|part| {
-                let (c, s) = (part.tilt_x_rad.cos().abs(), part.tilt_x_rad.sin().abs());
-                // Half extent along palm z of the part tilted about x.
-                let half_z = match part.shape {
-                    PartShape::Cuboid(h) => c * h[2] + s * h[1],
-                    PartShape::Capsule {
-                        half_height_m,
-                        radius_m,
-                    } => c * half_height_m + radius_m,
-                };
-                part.position_m[2] - half_z
-            })
+            .map(|part| part.position_m[2] - part_half_z_m(part))
             .fold(f64::INFINITY, f64::min)
+    }
+
+    /// Height of the palm's (and forearm's) highest point above the TCP: where an arm's flange
+    /// meets the gripper.
+    pub fn palm_top_above_tcp_m(&self) -> f64 {
+        self.palm_parts
+            .iter()
+            .map(|part| part.position_m[2] + part_half_z_m(part))
+            .fold(f64::NEG_INFINITY, f64::max)
     }
 
     /// Height of the TCP above the fingertips.
     pub fn tcp_above_tips_m(&self) -> f64 {
         self.pad_half_length_m
+    }
+}
+
+/// Half extent along palm z of a part tilted about x.
+fn part_half_z_m(part: &PalmPart) -> f64 {
+    let (c, s) = (part.tilt_x_rad.cos().abs(), part.tilt_x_rad.sin().abs());
+    match part.shape {
+        PartShape::Cuboid(h) => c * h[2] + s * h[1],
+        PartShape::Capsule {
+            half_height_m,
+            radius_m,
+        } => c * half_height_m + radius_m,
     }
 }
 

@@ -106,6 +106,9 @@ pub struct RenderBenchArgs {
     /// Camera to render (default: the scene's first).
     #[arg(long)]
     camera: Option<String>,
+    /// Leave the scene's robot arm out (the floating gripper), for before/after figures.
+    #[arg(long)]
+    no_arm: bool,
     #[arg(long)]
     json: bool,
 }
@@ -119,14 +122,31 @@ struct RenderBench {
     frames: usize,
     fps_rgbd: f64,
     fps_rgbd_shadows_off: f64,
+    /// Whether the scene's arm was drawn (`--no-arm` leaves it out, as scenes without one).
+    arm: bool,
+    triangles: usize,
 }
 
 pub fn render(args: &RenderBenchArgs) -> anyhow::Result<ExitCode> {
     let scene = Scene::load(&args.scene)?;
     let episode_seed = seed::episode_seed(0, 0);
-    let demo = run_demo(&scene, episode_seed, Embodiment::Robot);
-    let render_scene =
+    let arm = if args.no_arm {
+        None
+    } else {
+        alignsim::arm::Arm::for_scene(&scene)?
+    };
+    let mut demo = run_demo(&scene, episode_seed, Embodiment::Robot);
+    let mut render_scene =
         RenderScene::for_episode(&scene, &demo.layout, Embodiment::Robot, episode_seed);
+    if let Some(arm) = &arm {
+        demo = alignsim::demo::with_arm(demo, arm)?;
+        render_scene.add_arm(arm)?;
+    }
+    let triangles = render_scene
+        .objects
+        .iter()
+        .map(|o| o.mesh.indices.len() / 3)
+        .sum();
     let camera = match &args.camera {
         Some(name) => render_scene
             .cameras
@@ -136,10 +156,8 @@ pub fn render(args: &RenderBenchArgs) -> anyhow::Result<ExitCode> {
         None => &render_scene.cameras[0],
     };
     // The demonstration's frames, cycled: a realistic mix of poses.
-    let poses: Vec<_> = demo
-        .frame_ticks
-        .iter()
-        .map(|&t| render_scene.poses(Some(&demo.trace.ticks[t])))
+    let poses: Vec<_> = (0..demo.frame_ticks.len())
+        .map(|frame| render_scene.frame_poses(&demo, frame))
         .collect();
     let mut renderer = Renderer::new()?;
     renderer.load(&render_scene);
@@ -173,16 +191,21 @@ pub fn render(args: &RenderBenchArgs) -> anyhow::Result<ExitCode> {
         frames: args.frames,
         fps_rgbd,
         fps_rgbd_shadows_off,
+        arm: arm.is_some(),
+        triangles,
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         println!(
-            "{} on {}: {}x{}, {:.1} frames/s colour + depth with shadows, {:.1} without",
+            "{} on {}: {}x{}, {} triangles{}, {:.1} frames/s colour + depth with shadows, {:.1} \
+             without",
             report.camera,
             report.adapter,
             report.width,
             report.height,
+            report.triangles,
+            if report.arm { " (arm drawn)" } else { "" },
             report.fps_rgbd,
             report.fps_rgbd_shadows_off
         );

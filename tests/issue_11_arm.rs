@@ -1,0 +1,208 @@
+//! Issue 11, item 1: the arm. Inverse kinematics follows every scripted TCP pose of the default
+//! scene's robot demonstrations (`scenes/pick_place_arm.toml`: the default scene plus the arm) within 1 mm and 1 degree, with joint limits respected and joint
+//! speeds within the URDF's velocity limits (so no flips between frames).
+
+mod common;
+
+use alignsim::arm::Arm;
+use alignsim::camera::rh20t_tcp;
+use alignsim::{Embodiment, run_demo};
+use rayon::prelude::*;
+
+#[test]
+fn ik_reaches_every_scripted_tcp_of_100_seeds_within_limits_and_speeds() {
+    let scene = common::load("pick_place_arm");
+    let arm = Arm::for_scene(&scene)
+        .unwrap()
+        .expect("the scene has an arm");
+    let dt_s = scene.dt_s();
+    let results: Vec<(u64, f64, f64, f64)> = (0..100u64)
+        .into_par_iter()
+        .map(|seed| {
+            let demo = run_demo(&scene, seed, Embodiment::Robot);
+            let tcps: Vec<_> = demo
+                .frame_ticks
+                .iter()
+                .map(|&t| rh20t_tcp(&demo.trace.ticks[t].effector_pose()))
+                .collect();
+            let path = arm.follow(&tcps).unwrap();
+            assert_eq!(path.first_unreachable, None, "seed {seed}: {path:?}");
+            let (mut worst_p, mut worst_r, mut worst_speed_share) = (0.0f64, 0.0f64, 0.0f64);
+            for (k, (q, target)) in path.q_rad.iter().zip(&tcps).enumerate() {
+                assert!(
+                    arm.model.within_limits(q, 1e-12),
+                    "seed {seed} frame {k}: {q:?}"
+                );
+                // Recomputed from the posture, not taken from the solver's report.
+                let reached = arm.tcp(q).unwrap();
+                let dp = (reached.translation.vector - target.translation.vector).norm();
+                let dr = (reached.rotation.inverse() * target.rotation).angle();
+                worst_p = worst_p.max(dp);
+                worst_r = worst_r.max(dr);
+                if k > 0 {
+                    let gap_s = (demo.frame_ticks[k] - demo.frame_ticks[k - 1]) as f64 * dt_s;
+                    for (j, joint) in arm.model.joints.iter().enumerate() {
+                        let speed = (q[j] - path.q_rad[k - 1][j]).abs() / gap_s;
+                        worst_speed_share = worst_speed_share.max(speed / joint.max_speed_radps);
+                    }
+                }
+            }
+            (seed, worst_p, worst_r, worst_speed_share)
+        })
+        .collect();
+    let worst = |f: fn(&(u64, f64, f64, f64)) -> f64| results.iter().map(f).fold(0.0f64, f64::max);
+    let (p, r, s) = (worst(|r| r.1), worst(|r| r.2), worst(|r| r.3));
+    println!(
+        "100 seeds: worst TCP error {:.2e} m, {:.2e} deg; fastest joint at {:.1} % of its limit",
+        p,
+        r.to_degrees(),
+        100.0 * s
+    );
+    assert!(p <= 1e-3, "position error {p} m");
+    assert!(
+        r.to_degrees() <= 1.0,
+        "rotation error {} deg",
+        r.to_degrees()
+    );
+    assert!(s <= 1.0, "a joint exceeded its velocity limit ({s} of it)");
+}
+
+fn with_robot(name: &str, robot: &str) -> Result<alignsim::Scene, alignsim::scene::SceneError> {
+    let mut tree = common::tree(name);
+    let table: toml::Table = robot.parse().unwrap();
+    tree.insert("robot".into(), toml::Value::Table(table));
+    common::parse(&tree)
+}
+
+const RIZON: &str = r#"
+model = "flexiv_rizon4"
+base_m = [0.0, -0.50, 0.75]
+base_yaw_rad = -1.5707963
+rest_rad = [0.0, 1.1, 0.0, -1.22, 0.0, 2.37, 0.0]
+park_rad = [0.0, -0.1, 0.0, -1.72, 0.0, 3.12, 0.0]
+"#;
+
+#[test]
+fn bad_robot_specs_are_refused_naming_the_field() {
+    let error = with_robot("tiny", &RIZON.replace("flexiv_rizon4", "ur5"))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("robot.model") && error.contains("flexiv_rizon4"),
+        "{error}"
+    );
+    let both = format!("{RIZON}\nurdf = \"arm.urdf\"");
+    let error = with_robot("tiny", &both).unwrap_err().to_string();
+    assert!(error.contains("exactly one of robot.model"), "{error}");
+    let error = with_robot(
+        "tiny",
+        &RIZON.replace("-0.1, 0.0, -1.72, 0.0, 3.12, 0.0]", "0.0]"),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(error.contains("robot.park_rad"), "{error}");
+    // Checked against the URDF when the arm is built: 6 angles for 7 joints, and a limit.
+    let scene = with_robot(
+        "tiny",
+        &RIZON
+            .replace(
+                "[0.0, 1.1, 0.0, -1.22, 0.0, 2.37, 0.0]",
+                "[0.0, 1.1, 0.0, -1.22, 0.0, 2.37]",
+            )
+            .replace("park_rad = [0.0, -0.1, 0.0, -1.72, 0.0, 3.12, 0.0]", ""),
+    )
+    .unwrap();
+    let error = Arm::for_scene(&scene).unwrap_err().to_string();
+    assert!(
+        error.contains("robot.rest_rad") && error.contains("6 angles for the 7 joints"),
+        "{error}"
+    );
+    let scene = with_robot("tiny", &RIZON.replace("-1.72", "-2.9")).unwrap();
+    let error = Arm::for_scene(&scene).unwrap_err().to_string();
+    assert!(
+        error.contains("robot.park_rad") && error.contains("joint4"),
+        "{error}"
+    );
+    let scene = with_robot(
+        "tiny",
+        &RIZON.replace(
+            "model = \"flexiv_rizon4\"",
+            "urdf = \"/nonexistent/arm.urdf\"",
+        ),
+    )
+    .unwrap();
+    let error = Arm::for_scene(&scene).unwrap_err().to_string();
+    assert!(error.contains("/nonexistent/arm.urdf"), "{error}");
+}
+
+/// `transformed/joint.npy` of a generated robot episode: serial -> timestamp -> 7 angles, one
+/// entry per frame, and the arm at those angles puts its TCP where `tcp_base.npy` says (the
+/// base frame there is the world, the table marker's).
+#[cfg(feature = "render")]
+#[test]
+fn generated_robot_episodes_record_joint_angles_that_reproduce_the_tcp() {
+    use alignsim::demo::FrameSampling;
+    use alignsim::episode::ImageFormat;
+    use alignsim::generate::{GenerateOptions, generate};
+    use alignsim::npy::{self, Value};
+    use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+
+    let scene = with_robot("tiny", RIZON).unwrap();
+    let arm = Arm::for_scene(&scene).unwrap().unwrap();
+    let out = common::temp_dir("issue_11_arm_generate");
+    let options = GenerateOptions {
+        scene_file: "tiny+robot".into(),
+        scene_sha256: String::new(),
+        scene,
+        episodes: 1,
+        seed: 3,
+        embodiments: vec![Embodiment::Robot, Embodiment::Human],
+        workers: 1,
+        shard: None,
+        resume: false,
+        image_format: ImageFormat::Jpg,
+        sampling: FrameSampling::default(),
+        retry_failed: false,
+    };
+    let manifest = generate(&out, &options, &|_| {}).unwrap();
+    let episodes = &manifest.episodes[0].episodes;
+    let robot_dir = out.join(&episodes[0].dir);
+    let human_dir = out.join(&episodes[1].dir);
+    assert!(!human_dir.join("transformed/joint.npy").exists());
+    let read = |path: &std::path::Path| npy::read(&std::fs::read(path).unwrap()).unwrap();
+    let joints = read(&robot_dir.join("transformed/joint.npy"));
+    let tcp_base = read(&robot_dir.join("transformed/tcp_base.npy"));
+    let Value::Dict(serials) = &joints else {
+        panic!("{joints:?}")
+    };
+    assert_eq!(serials.len(), 2);
+    let (serial, per_time) = &serials[0];
+    let Value::Str(serial) = serial else { panic!() };
+    let Value::Dict(per_time) = per_time else {
+        panic!()
+    };
+    let Some(Value::List(tcps)) = tcp_base.get(serial) else {
+        panic!("{tcp_base:?}")
+    };
+    assert_eq!(per_time.len(), tcps.len());
+    assert!(per_time.len() > 20);
+    for ((t, q), tcp) in per_time.iter().zip(tcps) {
+        let Value::Array(q) = q else { panic!() };
+        let q = q.data.to_f64().unwrap();
+        assert_eq!(q.len(), 7);
+        assert_eq!(Some(t), tcp.get("timestamp"));
+        let Some(Value::Array(pose)) = tcp.get("tcp") else {
+            panic!()
+        };
+        let p = pose.data.to_f64().unwrap();
+        let reached = arm.tcp(&q).unwrap();
+        let dp = (reached.translation.vector - Vector3::new(p[0], p[1], p[2])).norm();
+        let target = UnitQuaternion::from_quaternion(Quaternion::new(p[3], p[4], p[5], p[6]));
+        let dr = (reached.rotation.inverse() * target).angle();
+        assert!(
+            dp < 1e-3 && dr < 1f64.to_radians(),
+            "{t:?}: {dp} m, {dr} rad"
+        );
+    }
+    std::fs::remove_dir_all(&out).unwrap();
+}

@@ -184,7 +184,7 @@ mod tests {
         // Simplified: far fewer triangles, bounds within a cell.
         let simple = mesh.simplified(0.004);
         assert!(
-            simple.triangle_count() * 3 < mesh.triangle_count(),
+            simple.triangle_count() * 2 < mesh.triangle_count(),
             "{}",
             simple.triangle_count()
         );

@@ -16,7 +16,7 @@ fn ik_reaches_every_scripted_tcp_of_100_seeds_within_limits_and_speeds() {
         .unwrap()
         .expect("the scene has an arm");
     let dt_s = scene.dt_s();
-    let results: Vec<(u64, f64, f64, f64)> = (0..100u64)
+    let results: Vec<(u64, f64, f64, f64, f64)> = (0..100u64)
         .into_par_iter()
         .map(|seed| {
             let demo = run_demo(&scene, seed, Embodiment::Robot);
@@ -28,6 +28,7 @@ fn ik_reaches_every_scripted_tcp_of_100_seeds_within_limits_and_speeds() {
             let path = arm.follow(&tcps).unwrap();
             assert_eq!(path.first_unreachable, None, "seed {seed}: {path:?}");
             let (mut worst_p, mut worst_r, mut worst_speed_share) = (0.0f64, 0.0f64, 0.0f64);
+            let mut lowest_joint_m = f64::INFINITY;
             for (k, (q, target)) in path.q_rad.iter().zip(&tcps).enumerate() {
                 assert!(
                     arm.model.within_limits(q, 1e-12),
@@ -37,6 +38,10 @@ fn ik_reaches_every_scripted_tcp_of_100_seeds_within_limits_and_speeds() {
                 let reached = arm.tcp(q).unwrap();
                 let dp = (reached.translation.vector - target.translation.vector).norm();
                 let dr = (reached.rotation.inverse() * target.rotation).angle();
+                // Joint centres from the elbow on stay clear of the table top.
+                for frame in &arm.model.frames(q).unwrap()[2..] {
+                    lowest_joint_m = lowest_joint_m.min((arm.base * frame).translation.z);
+                }
                 worst_p = worst_p.max(dp);
                 worst_r = worst_r.max(dr);
                 if k > 0 {
@@ -47,16 +52,20 @@ fn ik_reaches_every_scripted_tcp_of_100_seeds_within_limits_and_speeds() {
                     }
                 }
             }
-            (seed, worst_p, worst_r, worst_speed_share)
+            (seed, worst_p, worst_r, worst_speed_share, lowest_joint_m)
         })
         .collect();
-    let worst = |f: fn(&(u64, f64, f64, f64)) -> f64| results.iter().map(f).fold(0.0f64, f64::max);
+    let worst =
+        |f: fn(&(u64, f64, f64, f64, f64)) -> f64| results.iter().map(f).fold(0.0f64, f64::max);
     let (p, r, s) = (worst(|r| r.1), worst(|r| r.2), worst(|r| r.3));
+    let lowest = results.iter().map(|r| r.4).fold(f64::INFINITY, f64::min);
     println!(
-        "100 seeds: worst TCP error {:.2e} m, {:.2e} deg; fastest joint at {:.1} % of its limit",
+        "100 seeds: worst TCP error {:.2e} m, {:.2e} deg; fastest joint at {:.1} % of its \
+         limit; lowest joint centre {:.3} m above the table top",
         p,
         r.to_degrees(),
-        100.0 * s
+        100.0 * s,
+        lowest - scene.table.height_m
     );
     assert!(p <= 1e-3, "position error {p} m");
     assert!(
@@ -65,6 +74,11 @@ fn ik_reaches_every_scripted_tcp_of_100_seeds_within_limits_and_speeds() {
         r.to_degrees()
     );
     assert!(s <= 1.0, "a joint exceeded its velocity limit ({s} of it)");
+    // Links are about 0.1 m thick: their centres keep more than a radius off the table.
+    assert!(
+        lowest - scene.table.height_m > 0.06,
+        "a joint centre {lowest} m high"
+    );
 }
 
 fn with_robot(name: &str, robot: &str) -> Result<alignsim::Scene, alignsim::scene::SceneError> {
@@ -205,4 +219,152 @@ fn generated_robot_episodes_record_joint_angles_that_reproduce_the_tcp() {
         );
     }
     std::fs::remove_dir_all(&out).unwrap();
+}
+
+/// Pixels whose centre (OpenCV: pixel i's centre at u = i) lies inside a projected triangle of
+/// the arm's link meshes as the URDF ships them (unsimplified), each at its link's pose.
+#[cfg(feature = "render")]
+fn projected_mask(arm: &Arm, q: &[f64], camera: &alignsim::camera::Camera) -> Vec<bool> {
+    use alignsim::arm::mesh::read_stl;
+    use nalgebra::Point3;
+    let intrinsics = &camera.intrinsics;
+    let (w, h) = (intrinsics.width as usize, intrinsics.height as usize);
+    let mut mask = vec![false; w * h];
+    for (visual, pose) in arm.model.visuals.iter().zip(arm.visual_poses(q).unwrap()) {
+        let mesh = read_stl(&visual.mesh, visual.scale).unwrap();
+        let to_camera = camera.world_to_camera * pose;
+        for corners in mesh.positions_m.chunks_exact(3) {
+            let projected: Vec<(f64, f64)> = corners
+                .iter()
+                .filter_map(|c| {
+                    let p =
+                        to_camera * Point3::new(f64::from(c[0]), f64::from(c[1]), f64::from(c[2]));
+                    (p.z > 0.05).then(|| {
+                        (
+                            intrinsics.fx * p.x / p.z + intrinsics.cx,
+                            intrinsics.fy * p.y / p.z + intrinsics.cy,
+                        )
+                    })
+                })
+                .collect();
+            let [a, b, c] = projected.as_slice() else {
+                continue;
+            };
+            let edge = |p: &(f64, f64), q: &(f64, f64), x: f64, y: f64| {
+                (q.0 - p.0) * (y - p.1) - (q.1 - p.1) * (x - p.0)
+            };
+            let u0 = a.0.min(b.0).min(c.0).ceil().max(0.0) as usize;
+            let u1 = a.0.max(b.0).max(c.0).floor().min(w as f64 - 1.0);
+            let v0 = a.1.min(b.1).min(c.1).ceil().max(0.0) as usize;
+            let v1 = a.1.max(b.1).max(c.1).floor().min(h as f64 - 1.0);
+            if u1 < 0.0 || v1 < 0.0 {
+                continue;
+            }
+            for v in v0..=v1 as usize {
+                for u in u0..=u1 as usize {
+                    let (x, y) = (u as f64, v as f64);
+                    let e = [edge(a, b, x, y), edge(b, c, x, y), edge(c, a, x, y)];
+                    if e.iter().all(|&s| s >= 0.0) || e.iter().all(|&s| s <= 0.0) {
+                        mask[v * w + u] = true;
+                    }
+                }
+            }
+        }
+    }
+    mask
+}
+
+/// The arm as drawn (simplified meshes, through the GPU pipeline and the scene's attachments)
+/// against the URDF's own meshes projected through the pinhole model at the same posture: the
+/// silhouettes agree to within 2 pixels everywhere and overlap by more than 99 % (measured
+/// 0.996-0.998).
+#[cfg(feature = "render")]
+#[test]
+fn the_rendered_arm_silhouette_matches_its_projected_meshes() {
+    use alignsim::camera::{Camera, Intrinsics, look_at};
+    use alignsim::render::{Lighting, RenderScene, Renderer, View};
+    use nalgebra::{Point3, Vector3};
+
+    // Root on the floor, so no mount column is drawn: only the arm.
+    let scene = with_robot(
+        "tiny",
+        &RIZON.replace("[0.0, -0.50, 0.75]", "[0.0, 0.0, 0.0]"),
+    )
+    .unwrap();
+    let arm = Arm::for_scene(&scene).unwrap().unwrap();
+    let intrinsics = Intrinsics::from_spec(&common::load("pick_place").cameras[0]);
+    let camera = Camera {
+        name: "oblique".into(),
+        intrinsics,
+        world_to_camera: look_at(
+            &Point3::new(1.3, -0.9, 0.9),
+            &Point3::new(0.0, 0.1, 0.35),
+            &Vector3::z(),
+        ),
+        tcp_to_camera: None,
+    };
+    let lighting = Lighting {
+        direction: Vector3::new(0.2, 0.3, -1.0).normalize(),
+        intensity: 0.8,
+        color: [1.0; 3],
+        ambient: 0.3,
+    };
+    let mut render_scene = RenderScene::new(
+        Vec::new(),
+        lighting,
+        vec![camera.clone()],
+        Point3::new(0.0, 0.0, 0.3),
+        1.0,
+    );
+    render_scene.add_arm(&arm).unwrap();
+    assert_eq!(render_scene.objects.len(), arm.model.visuals.len());
+    let mut renderer = Renderer::new().expect("a Vulkan adapter (run tools/setup.sh)");
+    renderer.load(&render_scene);
+    let (w, h) = (intrinsics.width as usize, intrinsics.height as usize);
+    for q in [
+        arm.rest_rad.clone(),
+        arm.park_rad.clone(),
+        vec![0.4, 0.9, -0.3, -1.4, 0.5, 2.0, 1.0],
+    ] {
+        let poses = render_scene.poses_with_arm(None, Some(&q));
+        let view = View {
+            camera: &render_scene.cameras[0],
+            poses: &poses,
+            shadows: true,
+            reuse_shadow_map: false,
+            noise_seed: 0,
+        };
+        let image = renderer.render(&render_scene, &[view]).unwrap().remove(0);
+        let drawn: Vec<bool> = image.depth_m.iter().map(|&z| z > 0.0).collect();
+        let projected = projected_mask(&arm, &q, &camera);
+        let both = drawn
+            .iter()
+            .zip(&projected)
+            .filter(|(a, b)| **a && **b)
+            .count();
+        let either = drawn
+            .iter()
+            .zip(&projected)
+            .filter(|(a, b)| **a || **b)
+            .count();
+        assert!(either > 5_000, "the arm fills {either} pixels");
+        let iou = both as f64 / either as f64;
+        // Every pixel set in one mask has a set pixel of the other within 2 pixels.
+        let near = |mask: &[bool], u: usize, v: usize| {
+            (v.saturating_sub(2)..=(v + 2).min(h - 1))
+                .any(|y| (u.saturating_sub(2)..=(u + 2).min(w - 1)).any(|x| mask[y * w + x]))
+        };
+        let mut stray = 0;
+        for v in 0..h {
+            for u in 0..w {
+                let i = v * w + u;
+                if (drawn[i] && !near(&projected, u, v)) || (projected[i] && !near(&drawn, u, v)) {
+                    stray += 1;
+                }
+            }
+        }
+        println!("posture {q:?}: {either} pixels, IoU {iou:.4}, {stray} beyond 2 px");
+        assert!(iou > 0.99, "IoU {iou}");
+        assert_eq!(stray, 0);
+    }
 }

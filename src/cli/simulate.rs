@@ -93,14 +93,19 @@ pub fn run(args: &SimulateArgs) -> anyhow::Result<ExitCode> {
         ProgressStyle::with_template("{bar:30} {pos}/{len} demos  {elapsed_precise} (eta {eta})")
             .expect("static template"),
     );
+    // With an arm, a robot demonstration whose TCP it cannot reach counts as failed.
+    let arm = alignsim::arm::Arm::for_scene(&scene)?;
     let started = Instant::now();
     let episodes: Vec<EpisodeReport> = pool.install(|| {
         jobs.par_iter()
-            .map(|&(index, embodiment)| {
+            .map(|&(index, embodiment)| -> anyhow::Result<EpisodeReport> {
                 let episode_seed = seed::episode_seed(args.seed, index);
-                let demo = run_demo(&scene, episode_seed, embodiment);
+                let mut demo = run_demo(&scene, episode_seed, embodiment);
+                if let Some(arm) = &arm {
+                    demo = alignsim::demo::with_arm(demo, arm)?;
+                }
                 progress.inc(1);
-                EpisodeReport {
+                Ok(EpisodeReport {
                     index,
                     seed: episode_seed,
                     embodiment,
@@ -110,10 +115,10 @@ pub fn run(args: &SimulateArgs) -> anyhow::Result<ExitCode> {
                     phase_frames: phase_frames(&demo.labels),
                     physics_steps: demo.physics_steps,
                     trace_digest: demo.trace.digest().total,
-                }
+                })
             })
-            .collect()
-    });
+            .collect::<anyhow::Result<_>>()
+    })?;
     progress.finish_and_clear();
     let wall_s = started.elapsed().as_secs_f64();
     let physics_steps: u64 = episodes.iter().map(|e| e.physics_steps).sum();

@@ -296,3 +296,182 @@ pub fn lstm_scan(
         LstmScan { reverse },
     )
 }
+
+/// `x W^T + b` for an input that needs no gradient (frozen, cached frame features): candle's
+/// matmul backward computes the input's gradient whether or not anything wants it, a third
+/// GEMM as large as the forward plus an accumulation pass; this op's backward gives only `dW`
+/// and `db`. Rows are split across the rayon pool.
+struct FrozenInputLinear;
+
+/// Rows per parallel GEMM task.
+const ROWS_PER_TASK: usize = 64;
+
+impl CustomOp3 for FrozenInputLinear {
+    fn name(&self) -> &'static str {
+        "frozen-input-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (n, f) = l1.shape().dims2()?;
+        let (o, wf) = l2.shape().dims2()?;
+        if wf != f || l3.shape().dims1()? != o {
+            candle_core::bail!(
+                "frozen-input linear: x {:?}, w {:?}, b {:?} do not agree",
+                l1.shape(),
+                l2.shape(),
+                l3.shape()
+            );
+        }
+        let x = super::contiguous_f32(s1, l1, "frozen-input linear", "x")?;
+        let w = super::contiguous_f32(s2, l2, "frozen-input linear", "w")?;
+        let b = super::contiguous_f32(s3, l3, "frozen-input linear", "b")?;
+        let mut out = vec![0.0f32; n * o];
+        out.par_chunks_mut(ROWS_PER_TASK * o)
+            .enumerate()
+            .for_each(|(task, rows)| {
+                for row in rows.chunks_exact_mut(o) {
+                    row.copy_from_slice(b);
+                }
+                let first = task * ROWS_PER_TASK;
+                let m = rows.len() / o;
+                // rows = x[first..first + m] (m, f) x W^T (f, o), added to the bias.
+                super::im2col::gemm_into(
+                    rows,
+                    true,
+                    (m, o, f),
+                    &x[first * f..(first + m) * f],
+                    (f, 1),
+                    w,
+                    (1, f),
+                );
+            });
+        Ok((CpuStorage::F32(out), Shape::from((n, o))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (n, f) = x.dims2()?;
+        let o = w.dim(0)?;
+        let x_v = x.flatten_all()?.to_vec1::<f32>()?;
+        let grad = grad_res.flatten_all()?.to_vec1::<f32>()?;
+        // dW (o, f) = grad^T (o, n) x (n, f), split by rows of dW.
+        let mut dw = vec![0.0f32; o * f];
+        dw.par_chunks_mut(ROWS_PER_TASK * f)
+            .enumerate()
+            .for_each(|(task, rows)| {
+                let first = task * ROWS_PER_TASK;
+                let m = rows.len() / f;
+                super::im2col::gemm_into(
+                    rows,
+                    false,
+                    (m, f, n),
+                    &grad[first..],
+                    (1, o),
+                    &x_v,
+                    (f, 1),
+                );
+            });
+        let mut db = vec![0.0f32; o];
+        for row in grad.chunks_exact(o) {
+            for (d, g) in db.iter_mut().zip(row) {
+                *d += g;
+            }
+        }
+        Ok((
+            None,
+            Some(Tensor::from_vec(dw, (o, f), w.device())?),
+            Some(Tensor::from_vec(db, o, w.device())?),
+        ))
+    }
+}
+
+/// `x W^T + b` over the last axis of `x` (B, T, F) -> (B, T, O), with gradients for `w` and `b`
+/// only: for inputs nothing differentiates (see [`FrozenInputLinear`]).
+pub fn frozen_input_linear(x: &Tensor, w: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    let (batch, steps, f) = x.dims3()?;
+    let o = w.dim(0)?;
+    x.reshape((batch * steps, f))?
+        .contiguous()?
+        .apply_op3(&w.contiguous()?, &b.contiguous()?, FrozenInputLinear)?
+        .reshape((batch, steps, o))
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{Device, Var};
+
+    use super::*;
+
+    /// Forward and the gradients of W and b against candle's matmul on the same numbers; the
+    /// input gets no gradient.
+    #[test]
+    fn frozen_input_linear_matches_the_matmul() {
+        let device = Device::Cpu;
+        let values = |count: usize, seed: u32| -> Vec<f32> {
+            (0..count)
+                .map(|i| (((i as u32).wrapping_mul(2654435761) ^ seed) % 1000) as f32 / 500.0 - 1.0)
+                .collect()
+        };
+        // 3 x 70 rows: more than one parallel task, and a ragged last one.
+        let (b, t, f, o) = (3, 70, 37, 130);
+        let x = Tensor::from_vec(values(b * t * f, 1), (b, t, f), &device).unwrap();
+        let w = Var::from_tensor(&Tensor::from_vec(values(o * f, 2), (o, f), &device).unwrap())
+            .unwrap();
+        let bias = Var::from_tensor(&Tensor::from_vec(values(o, 3), o, &device).unwrap()).unwrap();
+        let upstream = Tensor::from_vec(values(b * t * o, 4), (b, t, o), &device).unwrap();
+        let reference = x
+            .reshape((b * t, f))
+            .unwrap()
+            .matmul(&w.as_tensor().t().unwrap())
+            .unwrap()
+            .broadcast_add(bias.as_tensor())
+            .unwrap()
+            .reshape((b, t, o))
+            .unwrap();
+        let fused = frozen_input_linear(&x, w.as_tensor(), bias.as_tensor()).unwrap();
+        let max_diff = |a: &Tensor, c: &Tensor| -> f32 {
+            (a - c)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        assert!(max_diff(&reference, &fused) < 1e-4);
+        let grads_ref = (reference * &upstream)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let grads = (fused * &upstream)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        for var in [&w, &bias] {
+            let (a, c) = (grads_ref.get(var).unwrap(), grads.get(var).unwrap());
+            assert!(max_diff(a, c) < 1e-3, "{}", max_diff(a, c));
+        }
+        assert!(grads.get(&x).is_none());
+    }
+}

@@ -264,8 +264,13 @@ impl SequenceHead {
         let w_ih = self.params.get(&name("weight_ih"));
         let w_hh_t = self.params.get(&name("weight_hh")).t()?;
         let bias = (self.params.get(&name("bias_ih")) + self.params.get(&name("bias_hh")))?;
-        // The input part of every gate for all steps at once: (B, T, 4h).
-        let xw = linear(x, w_ih, &bias)?;
+        // The input part of every gate for all steps at once: (B, T, 4h). Frozen features (no
+        // graph behind them) skip the input-gradient GEMM candle's matmul would compute.
+        let xw = if x.track_op() || path == RecurrencePath::Stock {
+            linear(x, w_ih, &bias)?
+        } else {
+            super::lstm_scan::frozen_input_linear(x, w_ih, &bias)?
+        };
         let mask = mask.to_dtype(DType::F32)?;
         if path == RecurrencePath::Fused {
             let w_hh = self.params.get(&name("weight_hh"));

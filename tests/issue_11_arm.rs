@@ -285,12 +285,13 @@ fn the_rendered_arm_silhouette_matches_its_projected_meshes() {
     use alignsim::render::{Lighting, RenderScene, Renderer, View};
     use nalgebra::{Point3, Vector3};
 
-    // Root on the floor, so no mount column is drawn: only the arm.
-    let scene = with_robot(
-        "tiny",
-        &RIZON.replace("[0.0, -0.50, 0.75]", "[0.0, 0.0, 0.0]"),
-    )
-    .unwrap();
+    // Root on the floor and no coupling, so neither column nor coupling is drawn: only the
+    // URDF's links.
+    let spec = format!(
+        "{}mount_length_m = 0.0\n",
+        RIZON.replace("[0.0, -0.50, 0.75]", "[0.0, 0.0, 0.0]")
+    );
+    let scene = with_robot("tiny", &spec).unwrap();
     let arm = Arm::for_scene(&scene).unwrap().unwrap();
     let intrinsics = Intrinsics::from_spec(&common::load("pick_place").cameras[0]);
     let camera = Camera {

@@ -68,8 +68,11 @@ pub struct Arm {
     pub model: Arc<ArmModel>,
     /// World pose of the URDF's root link.
     pub base: Isometry3<f64>,
-    /// Flange -> TCP (the TCP frame in RH20T's axes: z along the approach).
+    /// Flange -> TCP (the TCP frame in RH20T's axes: z along the approach): the coupling, then
+    /// the gripper's palm down to the TCP.
     pub flange_to_tcp: Isometry3<f64>,
+    /// The coupling between the flange and the palm, along the approach.
+    pub mount_length_m: f64,
     /// Where the redundancy is pulled and where a path's first solve starts.
     pub rest_rad: Vec<f64>,
     /// Where the arm parks when it is not used (human demonstrations).
@@ -134,11 +137,21 @@ impl Arm {
         Ok(Some(Arm {
             model: Arc::new(model),
             base,
-            flange_to_tcp: Isometry3::translation(0.0, 0.0, geometry.palm_top_above_tcp_m()),
+            flange_to_tcp: Isometry3::translation(
+                0.0,
+                0.0,
+                spec.mount_length_m + geometry.palm_top_above_tcp_m(),
+            ),
+            mount_length_m: spec.mount_length_m,
             rest_rad: spec.rest_rad.clone(),
             park_rad: park.clone(),
             options: IkOptions::default(),
         }))
+    }
+
+    /// The flange in the world at posture `q` (its z along the approach, into the gripper).
+    pub fn flange(&self, q: &[f64]) -> Result<Isometry3<f64>, ArmError> {
+        Ok(self.base * self.model.tip(q)?)
     }
 
     /// The TCP in the world at posture `q`.

@@ -29,6 +29,8 @@ pub enum Attachment {
     Digit(usize),
     /// The arm's visual mesh `i` (`arm::ArmModel::visuals` order), posed by the arm's joints.
     ArmLink(usize),
+    /// The arm's flange (z along the approach): the coupling to the gripper.
+    ArmFlange,
 }
 
 /// Surface appearance: Blinn-Phong with an optional procedural texture mapped from world x, y.
@@ -415,6 +417,20 @@ impl RenderScene {
                 casts_shadow: true,
             });
         }
+        if arm.mount_length_m > 0.0 {
+            // The coupling: a dark cylinder from the flange to the palm.
+            self.objects.push(RenderObject {
+                mesh: Mesh::cylinder(0.035, 0.5 * arm.mount_length_m),
+                attachment: Attachment::ArmFlange,
+                local: Isometry3::translation(0.0, 0.0, 0.5 * arm.mount_length_m),
+                material: Material {
+                    specular: 0.4,
+                    shininess: 48.0,
+                    ..Material::plain([0.2, 0.2, 0.22])
+                },
+                casts_shadow: true,
+            });
+        }
         let base = arm.base.translation.vector;
         if base.z > 0.01 {
             // The mount: a column from the floor to the root link.
@@ -450,12 +466,16 @@ impl RenderScene {
         tick: Option<&TickRecord>,
         arm_q_rad: Option<&[f64]>,
     ) -> Vec<Isometry3<f64>> {
-        let links = self
+        let (links, flange) = self
             .arm
             .as_ref()
             .map(|arm| {
-                arm.visual_poses(arm_q_rad.unwrap_or(&arm.park_rad))
-                    .expect("postures have the arm's joint count")
+                let q = arm_q_rad.unwrap_or(&arm.park_rad);
+                let expect = "postures have the arm's joint count";
+                (
+                    arm.visual_poses(q).expect(expect),
+                    arm.flange(q).expect(expect),
+                )
             })
             .unwrap_or_default();
         self.objects
@@ -463,6 +483,7 @@ impl RenderScene {
             .map(|object| {
                 let base = match (object.attachment, tick) {
                     (Attachment::ArmLink(i), _) => links[i],
+                    (Attachment::ArmFlange, _) => flange,
                     (Attachment::World, _) | (_, None) => Isometry3::identity(),
                     (Attachment::Target, Some(t)) => {
                         pose(t.object_position_m, t.object_rotation_wxyz)

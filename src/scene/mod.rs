@@ -76,12 +76,21 @@ pub struct RobotSpec {
     /// Rotation of the root link about world z.
     #[serde(default)]
     pub base_yaw_rad: f64,
+    /// Length of the coupling between the flange and the gripper's palm (RH20T's grippers sit
+    /// on an adapter; the in-hand camera's mount assumes the TCP well below the flange).
+    /// Default 0.12.
+    #[serde(default = "default_mount_length_m")]
+    pub mount_length_m: f64,
     /// One angle per joint: the posture the inverse kinematics prefers (the redundancy is pulled
     /// towards it, and a path's first solve starts there).
     pub rest_rad: Vec<f64>,
     /// Where the arm parks, out of the way, while a human demonstrates. Default: `rest_rad`.
     #[serde(default)]
     pub park_rad: Option<Vec<f64>>,
+}
+
+fn default_mount_length_m() -> f64 {
+    0.12
 }
 
 fn default_flange_link() -> String {

@@ -675,6 +675,7 @@ fn check_robot(robot: &super::RobotSpec, check: &mut Checker) {
         std::f64::consts::TAU,
         true,
     );
+    check.within("robot.mount_length_m", robot.mount_length_m, 0.0, 0.5, true);
     if robot.rest_rad.is_empty() {
         check.fail("robot.rest_rad", &robot.rest_rad, "one angle per joint");
     }

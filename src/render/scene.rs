@@ -399,9 +399,11 @@ impl RenderScene {
         }
     }
 
-    /// Adds `arm`'s link meshes (read once per process) and the column its base stands on.
+    /// Adds `arm`'s link meshes (read once per process), the coupling from its flange to the
+    /// gripper and the column its base stands on (when the base is above the floor).
     /// [`RenderScene::poses`] then draws it parked; [`RenderScene::frame_poses`] at a
-    /// demonstration's recorded postures.
+    /// demonstration's recorded postures. The gripper itself is drawn only in robot episodes
+    /// (from the physics), so a parked arm carries the bare coupling.
     pub fn add_arm(&mut self, arm: &Arm) -> Result<(), ArmError> {
         let material = Material {
             specular: 0.35,

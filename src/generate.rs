@@ -21,6 +21,7 @@ use crate::phase::Phase;
 use crate::render::{RenderError, RenderScene, Renderer, View};
 use crate::scene::{Embodiment, Scene};
 use crate::seed;
+use crate::sim::EffectorGeometry;
 
 /// Attempts per episode with `retry_failed` before the last failure is kept.
 pub const MAX_ATTEMPTS: u32 = 10;
@@ -258,6 +259,9 @@ fn write_pair(
             RenderScene::for_episode(scene, &demo.layout, demo.embodiment, episode_seed);
         if let Some(arm) = arm {
             render_scene.add_arm(arm)?;
+            if demo.embodiment == Embodiment::Human {
+                render_scene.add_parked_gripper(&EffectorGeometry::gripper(&scene.gripper));
+            }
         }
         if episodes.is_empty() {
             hashes.extend(write_calib(out, index, &render_scene.cameras, &calib_tcp)?);

@@ -369,3 +369,51 @@ fn the_rendered_arm_silhouette_matches_its_projected_meshes() {
         assert_eq!(stray, 0);
     }
 }
+
+/// The gripper drawn on a parked arm (human episodes) sits where the arm's TCP is: its palm at
+/// the palm's offset above the parked TCP, the approach pointing the way the TCP's z does.
+#[cfg(feature = "render")]
+#[test]
+fn a_parked_arm_carries_the_gripper_at_its_tcp() {
+    use alignsim::camera::rh20t_tcp;
+    use alignsim::render::{Attachment, RenderScene};
+    use alignsim::sim::{EffectorGeometry, SceneInstance};
+    use nalgebra::Vector3;
+
+    let scene = with_robot("tiny", RIZON).unwrap();
+    let arm = Arm::for_scene(&scene).unwrap().unwrap();
+    let layout = SceneInstance::sample(&scene, 5);
+    let mut render_scene = RenderScene::for_episode(&scene, &layout, Embodiment::Human, 5);
+    let before = render_scene.objects.len();
+    render_scene.add_arm(&arm).unwrap();
+    let geometry = EffectorGeometry::gripper(&scene.gripper);
+    render_scene.add_parked_gripper(&geometry);
+    let added = &render_scene.objects[before..];
+    let on_flange = added
+        .iter()
+        .filter(|o| o.attachment == Attachment::ArmFlange)
+        .count();
+    // The coupling, the palm and two fingers.
+    assert_eq!(on_flange, 1 + geometry.palm_parts.len() + 2);
+    let poses = render_scene.poses(None);
+    let tcp = arm.tcp(&arm.park_rad).unwrap();
+    // The flange's objects in order: the coupling, then the palm.
+    let palm_index = (before..render_scene.objects.len())
+        .filter(|&i| render_scene.objects[i].attachment == Attachment::ArmFlange)
+        .nth(1)
+        .unwrap();
+    let palm = poses[palm_index];
+    // rh20t_tcp(palm frame) is the TCP frame; the palm part sits at its offset along palm z.
+    let palm_frame =
+        palm * nalgebra::Isometry3::translation(0.0, 0.0, -geometry.palm_parts[0].position_m[2]);
+    let back = rh20t_tcp(&palm_frame);
+    assert!((back.translation.vector - tcp.translation.vector).norm() < 1e-9);
+    assert!((back.rotation.inverse() * tcp.rotation).angle() < 1e-9);
+    // The palm is above the TCP along the approach's reverse.
+    let up = tcp.rotation * -Vector3::z();
+    let lift = (palm.translation.vector - tcp.translation.vector).dot(&up);
+    assert!(
+        (lift - geometry.palm_parts[0].position_m[2]).abs() < 1e-9,
+        "{lift}"
+    );
+}

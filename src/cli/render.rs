@@ -93,6 +93,10 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<ExitCode> {
     let mut render_scene = RenderScene::for_episode(&scene, &demo.layout, embodiment, episode_seed);
     if let Some(arm) = &arm {
         render_scene.add_arm(arm)?;
+        if embodiment == Embodiment::Human {
+            render_scene
+                .add_parked_gripper(&alignsim::sim::EffectorGeometry::gripper(&scene.gripper));
+        }
     }
     let poses = render_scene.frame_poses(&demo, frame);
     let mut renderer = Renderer::new()?;

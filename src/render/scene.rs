@@ -157,6 +157,22 @@ fn link_mesh(visual: &LinkVisual) -> Result<Arc<Mesh>, ArmError> {
     Ok(mesh)
 }
 
+/// The gripper's palm and finger materials.
+fn gripper_materials() -> (Material, Material) {
+    (
+        Material {
+            specular: 0.5,
+            shininess: 64.0,
+            ..Material::plain([0.18, 0.18, 0.2])
+        },
+        Material {
+            specular: 0.6,
+            shininess: 64.0,
+            ..Material::plain([0.55, 0.56, 0.58])
+        },
+    )
+}
+
 /// Skin tones (linear RGB) the hand stand-in is drawn with.
 const SKIN_TONES: [[f64; 3]; 5] = [
     [0.80, 0.55, 0.42],
@@ -345,18 +361,7 @@ impl RenderScene {
         }
         let geometry = EffectorGeometry::for_embodiment(scene, embodiment);
         let (palm_material, digit_material) = match embodiment {
-            Embodiment::Robot => (
-                Material {
-                    specular: 0.5,
-                    shininess: 64.0,
-                    ..Material::plain([0.18, 0.18, 0.2])
-                },
-                Material {
-                    specular: 0.6,
-                    shininess: 64.0,
-                    ..Material::plain([0.55, 0.56, 0.58])
-                },
-            ),
+            Embodiment::Robot => gripper_materials(),
             Embodiment::Human => (
                 Material::plain(skin),
                 Material::plain(skin.map(|c| 0.95 * c)),
@@ -402,8 +407,8 @@ impl RenderScene {
     /// Adds `arm`'s link meshes (read once per process), the coupling from its flange to the
     /// gripper and the column its base stands on (when the base is above the floor).
     /// [`RenderScene::poses`] then draws it parked; [`RenderScene::frame_poses`] at a
-    /// demonstration's recorded postures. The gripper itself is drawn only in robot episodes
-    /// (from the physics), so a parked arm carries the bare coupling.
+    /// demonstration's recorded postures. The gripper itself comes from the physics in robot
+    /// episodes; [`RenderScene::add_parked_gripper`] puts it on a parked arm.
     pub fn add_arm(&mut self, arm: &Arm) -> Result<(), ArmError> {
         let material = Material {
             specular: 0.35,
@@ -446,6 +451,51 @@ impl RenderScene {
         }
         self.arm = Some(arm.clone());
         Ok(())
+    }
+
+    /// Adds the gripper, open, on the flange of the arm added by [`RenderScene::add_arm`]: a
+    /// human episode's parked arm still carries it (robot episodes draw the gripper from the
+    /// physics instead).
+    pub fn add_parked_gripper(&mut self, geometry: &EffectorGeometry) {
+        let Some(arm) = &self.arm else {
+            return;
+        };
+        // Flange -> palm frame: down the coupling to the TCP (RH20T's axes), then the palm's.
+        let palm = arm.flange_to_tcp
+            * Isometry3::from_parts(
+                Translation3::identity(),
+                crate::camera::tcp_axes_in_palm().inverse(),
+            );
+        let (palm_material, digit_material) = gripper_materials();
+        for part in &geometry.palm_parts {
+            self.objects.push(RenderObject {
+                mesh: part_mesh(part.shape),
+                attachment: Attachment::ArmFlange,
+                local: palm
+                    * Isometry3::from_parts(
+                        Translation3::from(Vector3::from(part.position_m)),
+                        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), part.tilt_x_rad),
+                    ),
+                material: palm_material,
+                casts_shadow: true,
+            });
+        }
+        let opening = 0.5 * geometry.max_opening_m;
+        for (i, shape) in geometry.digit_shapes.iter().enumerate() {
+            let side = if i == 0 { -1.0 } else { 1.0 };
+            self.objects.push(RenderObject {
+                mesh: part_mesh(*shape),
+                attachment: Attachment::ArmFlange,
+                local: palm
+                    * Isometry3::translation(
+                        side * (opening + geometry.digit_half_thickness_m),
+                        0.0,
+                        geometry.digit_center_z_m[i],
+                    ),
+                material: digit_material,
+                casts_shadow: true,
+            });
+        }
     }
 
     /// World pose of every object at recorded frame `frame` of `demo`, the arm (if any) at the

@@ -34,8 +34,8 @@ pub struct Demo {
     pub outcome: Outcome,
     /// Physics steps taken, settling included.
     pub physics_steps: u64,
-    /// The arm's joint angles at every recorded frame, empty without an arm ([`with_arm`]):
-    /// following the TCP in a robot demonstration, parked in a human one.
+    /// The arm's joint angles at every recorded frame of a robot demonstration ([`with_arm`]);
+    /// empty without an arm and in human demonstrations (the arm is parked).
     pub arm_q_rad: Vec<Vec<f64>>,
 }
 
@@ -231,7 +231,8 @@ pub fn run_demo_sampled(
 
 /// Poses `arm` for every recorded frame of `demo`: a robot demonstration's arm follows the TCP
 /// (RH20T's axes) by inverse kinematics, and a TCP it cannot reach fails the demonstration
-/// (`outcome.arm_unreachable_frame`); a human demonstration's arm stays parked.
+/// (`outcome.arm_unreachable_frame`); a human demonstration's arm stays parked, so it records
+/// no postures.
 pub fn with_arm(mut demo: Demo, arm: &Arm) -> Result<Demo, ArmError> {
     match demo.embodiment {
         Embodiment::Robot => {
@@ -242,9 +243,8 @@ pub fn with_arm(mut demo: Demo, arm: &Arm) -> Result<Demo, ArmError> {
             }
             demo.arm_q_rad = path.q_rad;
         }
-        Embodiment::Human => {
-            demo.arm_q_rad = vec![arm.park_rad.clone(); demo.frame_ticks.len()];
-        }
+        // The renderer draws an arm without recorded postures parked.
+        Embodiment::Human => {}
     }
     Ok(demo)
 }

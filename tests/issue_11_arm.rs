@@ -417,3 +417,55 @@ fn a_parked_arm_carries_the_gripper_at_its_tcp() {
         "{lift}"
     );
 }
+
+/// `robot.urdf` is read relative to the scene file, and its meshes relative to the URDF: a copy
+/// of the Rizon beside a scene file gives the built-in arm's kinematics, its meshes from the copy.
+#[test]
+fn a_urdf_file_resolves_against_the_scene_file() {
+    use alignsim::arm::MeshSource;
+    let dir = common::temp_dir("issue_11_arm_urdf");
+    let robot_dir = dir.join("robot");
+    std::fs::create_dir_all(robot_dir.join("graphics")).unwrap();
+    let assets = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/flexiv_rizon4");
+    std::fs::copy(
+        assets.join("flexiv_rizon4.urdf"),
+        robot_dir.join("arm.urdf"),
+    )
+    .unwrap();
+    for entry in std::fs::read_dir(assets.join("graphics")).unwrap() {
+        let path = entry.unwrap().path();
+        std::fs::copy(
+            &path,
+            robot_dir.join("graphics").join(path.file_name().unwrap()),
+        )
+        .unwrap();
+    }
+    let mut tree = common::tree("tiny");
+    let spec = RIZON.replace("model = \"flexiv_rizon4\"", "urdf = \"robot/arm.urdf\"");
+    tree.insert("robot".into(), toml::Value::Table(spec.parse().unwrap()));
+    let scene_file = dir.join("scene.toml");
+    std::fs::write(&scene_file, toml::to_string(&tree).unwrap()).unwrap();
+    let from_file = Arm::for_scene(&alignsim::Scene::load(&scene_file).unwrap())
+        .unwrap()
+        .unwrap();
+    let builtin = Arm::for_scene(&with_robot("tiny", RIZON).unwrap())
+        .unwrap()
+        .unwrap();
+    assert_eq!(from_file.model.joints, builtin.model.joints);
+    for visual in &from_file.model.visuals {
+        let MeshSource::File(path) = &visual.mesh else {
+            panic!("{:?}", visual.mesh)
+        };
+        assert!(
+            path.starts_with(&robot_dir) && path.is_file(),
+            "{}",
+            path.display()
+        );
+    }
+    let (a, b) = (
+        from_file.tcp(&from_file.rest_rad).unwrap(),
+        builtin.tcp(&builtin.rest_rad).unwrap(),
+    );
+    assert!((a.translation.vector - b.translation.vector).norm() < 1e-12);
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -9,6 +9,7 @@
 //! previous frame's solution, so the arm moves continuously and never flips between equivalent
 //! postures.
 
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use nalgebra::{DMatrix, DVector, Isometry3, Translation3, UnitQuaternion, Vector3};
@@ -102,7 +103,12 @@ impl Arm {
         let model = match (&spec.model, &spec.urdf) {
             (_, Some(urdf)) => ArmModel::load(urdf, &spec.flange_link)?,
             (Some(name), None) => ArmModel::builtin(name, &spec.flange_link)?,
-            (None, None) => unreachable!("validated: robot.model or robot.urdf"),
+            (None, None) => {
+                return Err(ArmError::Urdf {
+                    path: PathBuf::from("robot"),
+                    message: "neither robot.model nor robot.urdf is given".into(),
+                });
+            }
         };
         let park = spec.park_rad.as_ref().unwrap_or(&spec.rest_rad);
         for (field, posture) in [("robot.rest_rad", &spec.rest_rad), ("robot.park_rad", park)] {

@@ -443,18 +443,7 @@ mod tests {
             .reshape((b, t, o))
             .unwrap();
         let fused = frozen_input_linear(&x, w.as_tensor(), bias.as_tensor()).unwrap();
-        let max_diff = |a: &Tensor, c: &Tensor| -> f32 {
-            (a - c)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-        };
+        let max_diff = crate::model::max_abs_diff;
         assert!(max_diff(&reference, &fused) < 1e-4);
         let grads_ref = (reference * &upstream)
             .unwrap()

@@ -36,6 +36,21 @@ pub use sequence::{RecurrencePath, SequenceHead, SequenceHeadConfig};
 use candle_core::Device;
 
 /// The f32 data of a custom op's contiguous input, or an error naming the op and the input.
+/// Largest absolute element difference of two tensors of one shape (for unit tests).
+#[cfg(test)]
+pub(crate) fn max_abs_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
 pub(crate) fn contiguous_f32<'a>(
     storage: &'a candle_core::CpuStorage,
     layout: &candle_core::Layout,

@@ -435,16 +435,7 @@ mod tests {
                     .forward(&x, with_residual.then_some(&residual), relu)
                     .unwrap();
                 assert_eq!(got.dims(), expected.dims());
-                let worst = (&got - &expected)
-                    .unwrap()
-                    .abs()
-                    .unwrap()
-                    .flatten_all()
-                    .unwrap()
-                    .max(0)
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap();
+                let worst = crate::model::max_abs_diff(&got, &expected);
                 assert!(
                     worst < 1e-4 * (ci as f32 * 9.0).sqrt(),
                     "{b}x{ci}x{h}x{w} -> {co}, residual {with_residual}, relu {relu}: {worst}"

@@ -4,9 +4,13 @@
 //! object's state.
 //!
 //! # Signals
-//! - **motion class** of the effector: still (speed < `still_speed_mps`), up, down or horizontal
-//!   (dominant velocity component). Still runs shorter than `min_pause_s` are the slow ends of a
-//!   motion, not pauses, and take the class their (tiny) velocity points to.
+//! - **motion class** of the effector: still or up, down or horizontal (dominant velocity
+//!   component). Stillness is a threshold with hysteresis, never exact: a motion is detected
+//!   where the line-fitted speed passes `still_speed_mps` (5 mm/s, above a hand's tremor) and
+//!   extends either way while the speed stays above a lower threshold (finite differences on
+//!   noise-free signals, down to `extend_factor` times the speed the effector shows while
+//!   still). Still runs shorter than `min_pause_s` are the slow ends of a motion, not pauses,
+//!   and take the class their (tiny) velocity points to.
 //! - **closing / opening onsets**: the aperture falls (rises) `aperture_event_m` below (above)
 //!   its extreme since the previous event; the onset is the last tick at that extreme.
 //! - **held**: both digits touch the object, staying true until contact has been lost for
@@ -22,16 +26,16 @@
 //!   the aperture stalling on the object, until the effector starts to move (a still-to-moving
 //!   transition; a closing that begins while the reach is still decelerating waits for the
 //!   next one). If that motion
-//!   lifts the object, Lifting follows; otherwise the grasp failed and the label stays Grasping
-//!   while the digits still touch the object, then falls back to Nothing/Reaching.
+//!   lifts the object, Lifting follows. Opening and moving other than up while the object
+//!   stays between the digits is a re-grasp (still Grasping); rising without the object, or
+//!   the object leaving the space between the digits, ends a failed grasp (Nothing/Reaching).
 //! - **Lifting**: held, effector moving up, and the object airborne (or about to leave the
 //!   surface within this upward motion).
 //! - **Holding**: held, airborne, effector still for at least `min_pause_s`.
 //! - **Transporting**: held, airborne, effector moving horizontally.
 //! - **Placing**: held, effector moving down, and then resting on the surface until release.
 //! - **Releasing**: from an opening onset while a lifted object is held until the effector
-//!   starts to move away. Opening on an object that was never lifted aborts the grasp (Grasping
-//!   while the digits still touch it); it releases nothing.
+//!   starts to move away. Opening on an object that was never lifted releases nothing.
 //!
 //! A slipping object is never Lifting or Transporting while it rests on the table: both need
 //! the object airborne (Lifting looks ahead only within one upward motion).
@@ -43,10 +47,17 @@ use crate::sim::{TickRecord, Trace};
 /// Thresholds of the labeller. Defaults suit noise-free simulated proprioception.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct LabelParams {
-    /// Effector speed (from differenced positions) below which it counts as still. Default
-    /// 1e-5 m/s: below what single-precision positions near 1 m resolve at 240 Hz, so any
-    /// measurable displacement is motion.
+    /// Effector speed (from line fits over +-`aperture_half_window_s` on noise-free signals)
+    /// below which it counts as still. Default 5 mm/s: a hand's tremor (tens of microns at
+    /// 8-12 Hz) and a held object's jostle stay below it, a scripted or human motion passes it
+    /// within a few milliseconds of its start.
     pub still_speed_mps: f64,
+    /// The least speed down to which a detected motion extends either way (hysteresis, on
+    /// finite-difference speeds for noise-free signals). The threshold used is the larger of
+    /// this and `extend_factor` times the speed the effector shows while still (tremor,
+    /// jostle), or of its noise. Default 1e-5 m/s: below what single-precision positions near
+    /// 1 m resolve at 240 Hz.
+    pub extend_speed_mps: f64,
     /// Shortest stillness that is a pause rather than the end of a motion. Default
     /// [`MIN_PAUSE_S`] (0.25 s).
     pub min_pause_s: f64,
@@ -70,8 +81,9 @@ pub struct LabelParams {
     /// aperture's slope) below which a change is noise. Default 4.5 (a speed is the norm of
     /// three noisy components).
     pub noise_factor: f64,
-    /// Noisy signals only: a detected motion extends either way while the fitted speed stays
-    /// above this multiple of its noise. Default 2.5.
+    /// A detected motion extends either way while its speed stays above this multiple of its
+    /// noise (noisy signals) or of the effector's speed while still (noise-free ones). Default
+    /// 2.5.
     pub extend_factor: f64,
     /// Noisy signals only: the least displacement (m) from where a grasp or a release began
     /// that counts as having left it. Default 3 mm.
@@ -81,7 +93,8 @@ pub struct LabelParams {
 impl Default for LabelParams {
     fn default() -> Self {
         LabelParams {
-            still_speed_mps: 1e-5,
+            still_speed_mps: 5e-3,
+            extend_speed_mps: 1e-5,
             min_pause_s: MIN_PAUSE_S,
             aperture_event_m: 3e-3,
             contact_debounce_s: 0.02,
@@ -121,17 +134,13 @@ fn dominant_direction(velocity: &[f64; 3]) -> Option<Motion> {
 }
 
 /// Effector velocity by finite differences of its recorded position (zero at the first tick).
-/// Differencing the pose, rather than trusting a velocity channel, reads exactly zero while the
-/// effector rests and works the same on real proprioception.
-fn effector_velocities(ticks: &[TickRecord], dt_s: f64) -> Vec<[f64; 3]> {
-    let mut previous = ticks
-        .first()
-        .map(|t| t.effector_position_m)
-        .unwrap_or_default();
-    ticks
+/// Differencing the pose, rather than trusting a velocity channel, reads exactly zero while a
+/// scripted effector rests and works the same on real proprioception.
+fn effector_velocities(positions: &[[f64; 3]], dt_s: f64) -> Vec<[f64; 3]> {
+    let mut previous = positions.first().copied().unwrap_or_default();
+    positions
         .iter()
-        .map(|tick| {
-            let p = tick.effector_position_m;
+        .map(|&p| {
             let v = [0, 1, 2].map(|i| (p[i] - previous[i]) / dt_s);
             previous = p;
             v
@@ -208,7 +217,11 @@ fn moving_average(values: &[f64], half: usize) -> Vec<f64> {
 /// finite differences and thresholds on noise-free signals; on noisy ones, velocities from
 /// line fits, a smoothed aperture, and thresholds that scale with the measured noise.
 struct Signals {
+    /// Velocities that decide stillness and direction.
     velocities: Vec<[f64; 3]>,
+    /// Noise-free signals only: finite-difference velocities, which place a motion's start
+    /// and end.
+    differenced: Option<Vec<[f64; 3]>>,
     aperture: Vec<f64>,
     /// Speed below which the effector is still.
     still_speed_mps: f64,
@@ -250,21 +263,35 @@ impl Signals {
         let half = (short_half..longest_half)
             .find(|&h| params.noise_factor * slope_sd(h) <= params.resolved_speed_mps)
             .unwrap_or(longest_half);
-        let (velocities, still_speed_mps, min_motion_ticks, extend_speed_mps) =
+        let (velocities, differenced, still_speed_mps, min_motion_ticks, extend_speed_mps) =
             if position_noise <= NOISE_FREE_POSITION_M {
+                // Fitted velocities decide stillness; finite differences, exact on these
+                // signals, place a motion's start and end down to what the effector shows
+                // while still.
+                let fitted = fitted_velocities(&positions, short_half, dt_s);
+                let raw = effector_velocities(&positions, dt_s);
+                let mut still_speeds: Vec<f64> = fitted
+                    .iter()
+                    .zip(&raw)
+                    .filter(|(f, _)| norm(f) < params.still_speed_mps)
+                    .map(|(_, r)| norm(r))
+                    .collect();
+                let jitter = median(&mut still_speeds);
                 (
-                    effector_velocities(ticks, dt_s),
+                    fitted,
+                    Some(raw),
                     params.still_speed_mps,
                     0,
-                    params.still_speed_mps,
+                    params.extend_speed_mps.max(params.extend_factor * jitter),
                 )
             } else {
                 let slope_sd = slope_sd(half);
                 (
                     fitted_velocities(&positions, half, dt_s),
+                    None,
                     params.still_speed_mps.max(params.noise_factor * slope_sd),
                     half,
-                    params.still_speed_mps.max(params.extend_factor * slope_sd),
+                    params.extend_speed_mps.max(params.extend_factor * slope_sd),
                 )
             };
         let (aperture, open_noise, held_noise, onset_band_m) = if aperture_noise
@@ -304,6 +331,7 @@ impl Signals {
             )
         };
         Signals {
+            differenced,
             velocities,
             positions,
             leave_margin_m,
@@ -318,6 +346,15 @@ impl Signals {
     }
 }
 
+/// Median of `values` (0 for none); reorders them.
+fn median(values: &mut [f64]) -> f64 {
+    if values.is_empty() {
+        return 0.0;
+    }
+    let mid = values.len() / 2;
+    *values.select_nth_unstable_by(mid, f64::total_cmp).1
+}
+
 fn norm(v: &[f64; 3]) -> f64 {
     (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
 }
@@ -327,17 +364,41 @@ fn norm(v: &[f64; 3]) -> f64 {
 /// stillnesses is a noise excursion and counts as still in both).
 fn motion_classes(signals: &Signals, params: &LabelParams, dt_s: f64) -> (Vec<Motion>, Vec<bool>) {
     let velocities = &signals.velocities;
+    let class = |v: &[f64; 3]| dominant_direction(v).unwrap_or(Motion::Still);
     let mut raw: Vec<Motion> = velocities
         .iter()
         .map(|v| {
             if norm(v) < signals.still_speed_mps {
                 Motion::Still
             } else {
-                dominant_direction(v).unwrap_or(Motion::Still)
+                class(v)
             }
         })
         .collect();
-    if signals.min_motion_ticks > 0 {
+    if let Some(differenced) = &signals.differenced {
+        // Noise-free: a motion is a run of ticks whose differenced speed stays above the
+        // hysteresis threshold and that the fitted speed finds moving somewhere (a fit smears
+        // a fast start over its window; finite differences place it to the tick).
+        let above: Vec<bool> = differenced
+            .iter()
+            .map(|v| norm(v) >= signals.extend_speed_mps)
+            .collect();
+        let mut start = 0;
+        while start < raw.len() {
+            let end = (start..raw.len())
+                .find(|&t| above[t] != above[start])
+                .unwrap_or(raw.len());
+            let motion = above[start] && raw[start..end].iter().any(|&c| c != Motion::Still);
+            for t in start..end {
+                raw[t] = if motion {
+                    dominant_direction(&velocities[t]).unwrap_or_else(|| class(&differenced[t]))
+                } else {
+                    Motion::Still
+                };
+            }
+            start = end;
+        }
+    } else {
         let moving: Vec<bool> = raw.iter().map(|&c| c != Motion::Still).collect();
         let mut start = 0;
         while start < moving.len() {
@@ -364,7 +425,7 @@ fn motion_classes(signals: &Signals, params: &LabelParams, dt_s: f64) -> (Vec<Mo
                     && speed(s - 1) >= signals.extend_speed_mps
                 {
                     s -= 1;
-                    raw[s] = dominant_direction(&velocities[s]).unwrap_or(Motion::Still);
+                    raw[s] = class(&velocities[s]);
                 }
             }
         }
@@ -376,7 +437,7 @@ fn motion_classes(signals: &Signals, params: &LabelParams, dt_s: f64) -> (Vec<Mo
                     && speed(s + 1) >= signals.extend_speed_mps
                 {
                     s += 1;
-                    raw[s] = dominant_direction(&velocities[s]).unwrap_or(Motion::Still);
+                    raw[s] = class(&velocities[s]);
                 }
             }
         }
@@ -606,14 +667,16 @@ pub fn label_ticks(trace: &Trace, params: &LabelParams) -> Vec<Phase> {
             State::Grasping if !noisy && motion_onset(t) => {
                 if held[t] && lifting_at(t) {
                     State::Carrying { lowered: false }
-                } else if held[t] {
+                } else if held[t] || (classes[t] != Motion::Up && object_between_digits(tick)) {
+                    // Still holding, or adjusting around the object for another try.
                     State::Grasping
                 } else {
                     State::Free
                 }
             }
-            // Opening before anything was lifted aborts the grasp; it is not a release.
-            State::Grasping if event == Some(ApertureEvent::Opening) && !held[t] => State::Free,
+            // Opening before anything was lifted is not a release: a re-grasp while the
+            // object stays between the digits, an aborted grasp once it does not.
+            State::Grasping if !held[t] && !object_between_digits(tick) => State::Free,
             State::Carrying { .. } if !held[t] => State::Free,
             State::Carrying { lowered } => State::Carrying {
                 lowered: lowered || classes[t] == Motion::Down,

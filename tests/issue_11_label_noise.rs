@@ -26,7 +26,7 @@ fn agreement(scene: &Scene, embodiment: Embodiment, position_mm: f64, aperture_m
 fn labels_follow_intent_under_per_tick_position_and_aperture_noise() {
     let scene = Scene::load(std::path::Path::new("scenes/pick_place.toml")).unwrap();
     for embodiment in [Embodiment::Robot, Embodiment::Human] {
-        // Noise-free signals are read exactly, as before.
+        // Noise-free signals (the hand's tremor included, with variation on by default).
         let clean = agreement(&scene, embodiment, 0.0, 0.0);
         assert!(clean >= 0.97, "{embodiment}: noise-free agreement {clean}");
         // Before the labeller measured its noise, 0.2 mm of position noise took the robot's

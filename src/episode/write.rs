@@ -535,6 +535,7 @@ impl PartialEpisode {
                 "cameras": cameras,
                 "outcome": demo.outcome,
                 "timing": demo.plan.timing,
+                "variation": demo.plan.variation,
                 "layout": demo.layout,
             }
         });

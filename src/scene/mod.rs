@@ -370,6 +370,65 @@ pub struct MotionSpec {
     /// Jitter of the grasp yaw about the object's face normal (half-width). Default 0.
     #[serde(default)]
     pub grasp_yaw_jitter_rad: f64,
+    /// Human-like variation of the scripted paths (`[motion.variation]`). Default: on.
+    #[serde(default)]
+    pub variation: VariationSpec,
+}
+
+/// Per-demonstration variation of the scripted motion, drawn from the demonstration's seed
+/// (`[motion.variation]`): curved reaches through a via-point, an oblique final approach along
+/// the digits' faces, speed profiles skewed away from minimum jerk, a wrist that turns during
+/// the reach, hesitations, re-grasps, and, for the hand, diagonal carries and tremor. Phase
+/// durations are drawn as without it, so RH20T's timing shares hold either way.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VariationSpec {
+    /// Off: straight minimum-jerk legs at a constant yaw (the plain script). Default true.
+    pub enabled: bool,
+    /// Largest offset of the reach's via-point from the straight line, as a fraction of the
+    /// reach's length (sideways or upwards). Default 0.25.
+    pub via_offset_fraction: f64,
+    /// Largest horizontal offset of the pre-grasp point along the digits' faces (towards the
+    /// home side), as a fraction of `approach_height_m`: the descent comes in obliquely
+    /// without sweeping a digit through the object. Default 0.5.
+    pub approach_tilt_fraction: f64,
+    /// Largest skew of a move's speed profile: progress is min_jerk(tau + k tau (1 - tau)) with
+    /// |k| up to this (0: symmetric minimum jerk; k > 0 peaks early). Default 0.3.
+    pub speed_skew: f64,
+    /// Largest yaw between the home pose and the grasp, turned during the reach (and a new one
+    /// on the way home). Default 0.4 rad.
+    pub wrist_turn_rad: f64,
+    /// Probability that a reach hesitates: its two sub-movements barely overlap, so the effector
+    /// slows almost to a stop at the via-point. Default 0.2.
+    pub hesitation_probability: f64,
+    /// Probability of a re-grasp: the digits close on the object off-centre, open, the effector
+    /// adjusts, and they close again. Default 0.1.
+    pub regrasp_probability: f64,
+    /// Largest offset of the first attempt along the digits' faces. Default 0.005 m.
+    pub regrasp_offset_m: f64,
+    /// Human only: probability that lifting and transporting overlap (a diagonal carry) in a
+    /// demonstration without a hold. Default 0.7.
+    pub diagonal_carry_probability: f64,
+    /// Human only: largest tremor amplitude per axis (one sinusoid each at 8-12 Hz, the
+    /// physiological tremor band). Default 5e-5 m.
+    pub tremor_m: f64,
+}
+
+impl Default for VariationSpec {
+    fn default() -> Self {
+        VariationSpec {
+            enabled: true,
+            via_offset_fraction: 0.25,
+            approach_tilt_fraction: 0.5,
+            speed_skew: 0.3,
+            wrist_turn_rad: 0.4,
+            hesitation_probability: 0.2,
+            regrasp_probability: 0.1,
+            regrasp_offset_m: 0.005,
+            diagonal_carry_probability: 0.7,
+            tremor_m: 5e-5,
+        }
+    }
 }
 
 /// A pinhole camera. Give its pose one way: `eye_m` + `look_at_m` (+ `up`), `world_to_camera`,

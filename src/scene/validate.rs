@@ -471,6 +471,46 @@ impl Scene {
             0.5,
             true,
         );
+        let variation = &motion.variation;
+        let fields = [
+            ("via_offset_fraction", variation.via_offset_fraction, 0.5),
+            (
+                "approach_tilt_fraction",
+                variation.approach_tilt_fraction,
+                1.0,
+            ),
+            // |k| < 1 keeps the skewed progress monotone.
+            ("speed_skew", variation.speed_skew, 0.6),
+            ("wrist_turn_rad", variation.wrist_turn_rad, 1.0),
+            (
+                "hesitation_probability",
+                variation.hesitation_probability,
+                1.0,
+            ),
+            ("regrasp_probability", variation.regrasp_probability, 1.0),
+            (
+                "diagonal_carry_probability",
+                variation.diagonal_carry_probability,
+                1.0,
+            ),
+            // Tremor stays well below the labeller's 5 mm/s still threshold.
+            ("tremor_m", variation.tremor_m, 2e-4),
+        ];
+        for (name, value, high) in fields {
+            check.within(&format!("motion.variation.{name}"), value, 0.0, high, true);
+        }
+        // The first attempt must keep the object between the digits' faces.
+        let narrowest_digit = self
+            .gripper
+            .finger_width_m
+            .min(2.0 * self.hand.digit_radius_m);
+        check.within(
+            "motion.variation.regrasp_offset_m",
+            variation.regrasp_offset_m,
+            0.0,
+            0.4 * narrowest_digit,
+            true,
+        );
         let tallest_distractor = self
             .distractors
             .iter()

@@ -2,17 +2,21 @@
 //! scene's timing profile and the episode's script stream, turned into one [`Command`] per
 //! physics tick.
 //!
-//! Motion follows minimum-jerk profiles (Flash & Hogan): human reaching is well described by
-//! them, and their zero velocity and acceleration at both ends keep grasps from being jerked
-//! loose. The sequence is Nothing (idle) -> Reaching (to a pre-grasp point, optional Nothing
-//! pause, descent) -> Grasping (close to contact, squeeze, settle) -> Lifting -> optional
-//! Holding -> Transporting -> Placing -> Releasing -> Nothing (withdraw and wait).
+//! The TCP path is a sum of minimum-jerk sub-movements (Flash & Hogan): human reaching is well
+//! described by them, their zero velocity and acceleration at both ends keep grasps from being
+//! jerked loose, and overlapping ones blend into curved, single-peaked motions. The sequence
+//! is Nothing (idle) -> Reaching (to a pre-grasp point, optional Nothing pause, descent) ->
+//! Grasping (close to contact, squeeze, settle; or a re-grasp) -> Lifting -> optional Holding
+//! -> Transporting -> Placing -> Releasing -> Nothing (withdraw and wait). The phase segments
+//! carry the intended phase and the digit target; the sub-movements may span them (a diagonal
+//! carry). `[motion.variation]` ([`VariationSpec`]) draws the per-demonstration variation; off,
+//! every leg is one straight sub-movement at a constant yaw.
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::Rng;
 
 use crate::phase::Phase;
-use crate::scene::{DurationDist, Embodiment, Range, Scene, TimingProfile};
+use crate::scene::{DurationDist, Embodiment, Range, Scene, TimingProfile, VariationSpec};
 use crate::scene::{FINGERTIP_CLEARANCE_M, GRASP_CLEARANCE_M};
 use crate::sim::{Command, EffectorGeometry, SceneInstance, Shape};
 
@@ -31,28 +35,20 @@ pub fn min_jerk(tau: f64) -> f64 {
     t * t * t * (10.0 + t * (-15.0 + 6.0 * t))
 }
 
-/// One scripted segment: the TCP moves from `tcp_from_m` to `tcp_to_m` during the first
-/// `move_fraction` of the segment and then rests; the digit target passes through `digit_keys`
-/// (fraction of the segment, target), minimum-jerk between keys.
+/// One scripted phase interval: the intended phase and the digit target, which passes through
+/// `digit_keys` (fraction of the segment, target), minimum-jerk between keys. Where the TCP
+/// goes is the plan's sub-movements, which may span segment boundaries.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Segment {
     pub phase: Phase,
     pub start_s: f64,
     pub duration_s: f64,
-    pub tcp_from_m: Vector3<f64>,
-    pub tcp_to_m: Vector3<f64>,
-    pub move_fraction: f64,
     pub digit_keys: Vec<(f64, f64)>,
 }
 
 impl Segment {
     fn end_s(&self) -> f64 {
         self.start_s + self.duration_s
-    }
-
-    fn tcp_at(&self, tau: f64) -> Vector3<f64> {
-        let progress = min_jerk(tau / self.move_fraction);
-        self.tcp_from_m + (self.tcp_to_m - self.tcp_from_m) * progress
     }
 
     fn digit_at(&self, tau: f64) -> f64 {
@@ -66,6 +62,55 @@ impl Segment {
         }
         keys.last().map(|&(_, s)| s).unwrap_or_default()
     }
+}
+
+/// One sub-movement (Flash & Hogan's superposition): `displacement` is added over
+/// `[start_s, start_s + duration_s]` along a minimum-jerk profile whose time is skewed by
+/// `skew` (0: symmetric; > 0: the speed peaks early). Its velocity is zero at both ends, so
+/// overlapping sub-movements sum to a smooth path.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SubMove<T> {
+    pub start_s: f64,
+    pub duration_s: f64,
+    pub displacement: T,
+    pub skew: f64,
+}
+
+impl<T> SubMove<T> {
+    /// Fraction of the displacement done at `time_s`, in [0, 1].
+    pub fn progress(&self, time_s: f64) -> f64 {
+        if self.duration_s <= 0.0 {
+            return if time_s >= self.start_s { 1.0 } else { 0.0 };
+        }
+        let tau = ((time_s - self.start_s) / self.duration_s).clamp(0.0, 1.0);
+        min_jerk(tau + self.skew * tau * (1.0 - tau))
+    }
+}
+
+/// One tremor component: a sinusoid along a world axis.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct Tremor {
+    pub axis: usize,
+    pub amplitude_m: f64,
+    pub frequency_hz: f64,
+    pub phase_rad: f64,
+}
+
+/// What the variation drew for one demonstration (written to the episode metadata).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct Variation {
+    /// The reach's via-point (world, m); `None` for a straight reach.
+    pub via_m: Option<[f64; 3]>,
+    pub hesitation: bool,
+    /// Horizontal offset of the pre-grasp point from above the grasp (m).
+    pub approach_offset_m: [f64; 2],
+    /// Yaw at home relative to the grasp yaw, and on the way back (rad).
+    pub wrist_turn_rad: [f64; 2],
+    /// Offset of the first grasp attempt (m); `None` without a re-grasp.
+    pub regrasp_offset_m: Option<[f64; 2]>,
+    /// Fraction of the transport that the lift goes on into; `None` without a diagonal carry.
+    pub diagonal_overlap: Option<f64>,
+    pub tremor: Vec<Tremor>,
 }
 
 /// The sampled durations of one demonstration (seconds; `None` when the optional phase is
@@ -118,12 +163,20 @@ impl Timing {
 /// A whole scripted demonstration.
 #[derive(Clone, Debug)]
 pub struct Plan {
+    /// Intended phases and digit targets, back to back from t = 0.
     pub segments: Vec<Segment>,
     pub timing: Timing,
-    /// TCP orientation, constant for the demonstration (yaw about world z).
-    pub rotation: UnitQuaternion<f64>,
+    /// TCP position at t = 0 (before tremor) and the sub-movements that add to it.
+    pub start_m: Vector3<f64>,
+    pub moves: Vec<SubMove<Vector3<f64>>>,
+    /// TCP yaw about world z at t = 0 and the sub-movements that turn it.
+    pub start_yaw_rad: f64,
+    pub yaw_moves: Vec<SubMove<f64>>,
+    /// The yaw the digits close at (the grasp axis).
+    pub grasp_yaw_rad: f64,
     /// Width the digits close across.
     pub grasp_width_m: f64,
+    pub variation: Variation,
 }
 
 /// Grasp yaw and width: boxes are taken across their narrower side, round objects across a
@@ -146,6 +199,84 @@ fn grasp_axis(shape: &Shape, object_yaw_rad: f64) -> (f64, f64) {
     }
 }
 
+/// Uniform in [-1, 1].
+fn signed(rng: &mut impl Rng) -> f64 {
+    rng.random_range(-1.0..=1.0)
+}
+
+/// The variation's draws for one demonstration, made in a fixed order whatever is used, so
+/// that one probability change leaves the other draws alone.
+struct Draws {
+    via_along: f64,
+    via_side: f64,
+    via_up: f64,
+    /// Sub-movement timing of the reach's first leg: first ends at, second starts at
+    /// (fractions of the leg).
+    reach_split: (f64, f64),
+    hesitation: bool,
+    tilt: f64,
+    skews: [f64; 8],
+    wrist_turns: [f64; 2],
+    regrasp: bool,
+    regrasp_offset: f64,
+    diagonal: bool,
+    overlap: f64,
+    tremor: Vec<Tremor>,
+}
+
+impl Draws {
+    fn sample(spec: &VariationSpec, embodiment: Embodiment, rng: &mut impl Rng) -> Draws {
+        let via_along = rng.random_range(0.4..=0.6);
+        let via_side = signed(rng);
+        let via_up = rng.random_range(0.0..=1.0);
+        let hesitation = rng.random_bool(spec.hesitation_probability);
+        let first_end = rng.random_range(0.5..=0.7);
+        // Overlapping sub-movements blend into one curved, single-peaked reach; a hesitation
+        // starts the second as the first ends.
+        let second_start = if hesitation {
+            first_end + rng.random_range(-0.03..=0.05)
+        } else {
+            first_end - rng.random_range(0.2..=0.3)
+        };
+        let tilt = rng.random_range(0.0..=1.0) * spec.approach_tilt_fraction;
+        let skews = std::array::from_fn(|_| spec.speed_skew * signed(rng));
+        let wrist_turns = [0, 1].map(|_| spec.wrist_turn_rad * signed(rng));
+        let regrasp = rng.random_bool(spec.regrasp_probability);
+        let regrasp_offset = spec.regrasp_offset_m * rng.random_range(0.5..=1.0);
+        let regrasp_sign = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+        let diagonal = rng.random_bool(spec.diagonal_carry_probability);
+        let overlap = rng.random_range(0.2..=0.4);
+        let tremor = (0..3)
+            .map(|axis| Tremor {
+                axis,
+                amplitude_m: spec.tremor_m * rng.random_range(0.5..=1.0),
+                frequency_hz: rng.random_range(8.0..=12.0),
+                phase_rad: rng.random_range(0.0..std::f64::consts::TAU),
+            })
+            .collect();
+        let human = embodiment == Embodiment::Human;
+        Draws {
+            via_along,
+            via_side,
+            via_up,
+            reach_split: (first_end, second_start),
+            hesitation,
+            tilt,
+            skews,
+            wrist_turns,
+            regrasp,
+            regrasp_offset: regrasp_sign * regrasp_offset,
+            diagonal: human && diagonal,
+            overlap,
+            tremor: if human && spec.tremor_m > 0.0 {
+                tremor
+            } else {
+                Vec::new()
+            },
+        }
+    }
+}
+
 impl Plan {
     pub fn new(
         scene: &Scene,
@@ -159,9 +290,16 @@ impl Plan {
         let home = Vector3::from(motion.home_m)
             + Vector3::from_fn(|_, _| Range::symmetric(jitter).sample(rng));
         let yaw_jitter = Range::symmetric(motion.grasp_yaw_jitter_rad).sample(rng);
+        let draws = motion
+            .variation
+            .enabled
+            .then(|| Draws::sample(&motion.variation, geometry.embodiment, rng));
         let target = &layout.target;
-        let (grasp_width_m, yaw) = grasp_axis(&target.shape, target.yaw_rad);
-        let rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw + yaw_jitter);
+        let (grasp_width_m, axis_yaw) = grasp_axis(&target.shape, target.yaw_rad);
+        let grasp_yaw = axis_yaw + yaw_jitter;
+        // The digits close along the TCP's x axis; their faces lie along its y axis, the one
+        // direction the open digits can move in beside the object.
+        let faces = Vector3::new(-grasp_yaw.sin(), grasp_yaw.cos(), 0.0);
 
         let table_top = scene.table.height_m;
         // Fingertips just above the table, TCP never below the object's centre, and the palm
@@ -171,7 +309,20 @@ impl Plan {
             .max(target.position_m[2])
             .max(top + GRASP_CLEARANCE_M - geometry.palm_bottom_above_tcp_m());
         let grasp = Vector3::new(target.position_m[0], target.position_m[1], grasp_z);
-        let pregrasp = grasp + Vector3::z() * motion.approach_height_m;
+        // An oblique descent comes from the home side along the digits' faces.
+        let towards_home = if (home - grasp).dot(&faces) >= 0.0 {
+            1.0
+        } else {
+            -1.0
+        };
+        let tilt = draws.as_ref().map_or(0.0, |d| d.tilt);
+        let pregrasp = grasp
+            + Vector3::z() * motion.approach_height_m
+            + faces * (towards_home * tilt * motion.approach_height_m);
+        let first_grasp = match &draws {
+            Some(d) if d.regrasp => grasp + faces * d.regrasp_offset,
+            _ => grasp,
+        };
         let lifted = grasp + Vector3::z() * motion.lift_height_m;
         let above_place =
             Vector3::new(layout.place_target_m[0], layout.place_target_m[1], lifted.z);
@@ -182,79 +333,115 @@ impl Plan {
         let rest_open = open + OPEN_PRELOAD_M;
         let contact = 0.5 * grasp_width_m + CONTACT_STANDOFF_M;
         let squeeze = 0.5 * grasp_width_m - SQUEEZE_DEPTH_M;
+        // Moves that carry the object (lift, transport, place: skews 4-6) are skewed half as
+        // much: a held object is carried more evenly, and a hand's fast transports already
+        // come near what its grip holds.
+        let skew = |i: usize| {
+            let carrying = if (4..=6).contains(&i) { 0.5 } else { 1.0 };
+            carrying * draws.as_ref().map_or(0.0, |d| d.skews[i])
+        };
+        let turns = draws.as_ref().map_or([0.0; 2], |d| d.wrist_turns);
+        let mut variation = Variation {
+            approach_offset_m: [pregrasp.x - grasp.x, pregrasp.y - grasp.y],
+            wrist_turn_rad: turns,
+            tremor: draws.as_ref().map_or(Vec::new(), |d| d.tremor.clone()),
+            ..Variation::default()
+        };
 
-        let mut builder = TimelineBuilder::default();
-        builder.push(
-            Phase::Nothing,
-            timing.idle_s,
-            home,
-            home,
-            1.0,
-            vec![(0.0, rest_open)],
-        );
-        let (leg1, leg2) = (0.75 * timing.reaching_s, 0.25 * timing.reaching_s);
-        builder.push(
-            Phase::Reaching,
-            leg1,
-            home,
-            pregrasp,
-            1.0,
-            vec![(0.0, rest_open)],
-        );
+        let mut b = TimelineBuilder::new(home);
+        b.phase(Phase::Nothing, timing.idle_s, vec![(0.0, rest_open)]);
+        let leg1 = 0.75 * timing.reaching_s;
+        let t = b.clock_s;
+        match &draws {
+            Some(d) => {
+                // A curved reach: two overlapping sub-movements through a via-point off the
+                // straight line, sideways or upwards (never down towards the table).
+                let line = pregrasp - home;
+                let side = line.cross(&Vector3::z()).try_normalize(1e-9);
+                let side = side.unwrap_or_else(Vector3::x);
+                let up = side.cross(&line).normalize();
+                let size = line.norm() * motion.variation.via_offset_fraction;
+                let via = home + line * d.via_along + (side * d.via_side + up * d.via_up) * size;
+                let (first_end, second_start) = d.reach_split;
+                b.move_to(via, t, first_end * leg1, skew(0));
+                b.move_to(
+                    pregrasp,
+                    t + second_start * leg1,
+                    (1.0 - second_start) * leg1,
+                    skew(1),
+                );
+                variation.via_m = Some(via.into());
+                variation.hesitation = d.hesitation;
+            }
+            None => b.move_to(pregrasp, t, leg1, 0.0),
+        }
+        b.turn(-turns[0], t, leg1, skew(2));
+        b.phase(Phase::Reaching, leg1, vec![(0.0, rest_open)]);
         if let Some(pause) = timing.pause_s {
-            builder.push(
-                Phase::Nothing,
-                pause,
-                pregrasp,
-                pregrasp,
-                1.0,
-                vec![(0.0, rest_open)],
+            b.phase(Phase::Nothing, pause, vec![(0.0, rest_open)]);
+        }
+        let leg2 = 0.25 * timing.reaching_s;
+        b.move_to(first_grasp, b.clock_s, leg2, skew(3));
+        b.phase(Phase::Reaching, leg2, vec![(0.0, rest_open)]);
+        let regrasp = draws.as_ref().is_some_and(|d| d.regrasp);
+        if regrasp {
+            // Close off-centre to contact, open, re-centre, close and squeeze; the attempt
+            // takes longer than one grasp.
+            let duration = 1.6 * timing.grasping_s;
+            let reopen = contact + 0.012;
+            b.move_to(grasp, b.clock_s + 0.5 * duration, 0.12 * duration, 0.0);
+            b.phase(
+                Phase::Grasping,
+                duration,
+                vec![
+                    (0.0, open),
+                    (0.3, contact),
+                    (0.38, contact),
+                    (0.5, reopen),
+                    (0.62, reopen),
+                    (0.8, contact),
+                    (0.9, squeeze),
+                ],
+            );
+            variation.regrasp_offset_m = Some([first_grasp.x - grasp.x, first_grasp.y - grasp.y]);
+        } else {
+            b.phase(
+                Phase::Grasping,
+                timing.grasping_s,
+                vec![(0.0, open), (0.65, contact), (0.8, squeeze)],
             );
         }
-        builder.push(
-            Phase::Reaching,
-            leg2,
-            pregrasp,
-            grasp,
-            1.0,
-            vec![(0.0, rest_open)],
-        );
-        builder.push(
-            Phase::Grasping,
-            timing.grasping_s,
-            grasp,
-            grasp,
-            1.0,
-            vec![(0.0, open), (0.65, contact), (0.8, squeeze)],
-        );
         let hold = vec![(0.0, squeeze)];
-        builder.push(
-            Phase::Lifting,
-            timing.lifting_s,
-            grasp,
-            lifted,
-            1.0,
-            hold.clone(),
-        );
-        if let Some(holding) = timing.holding_s {
-            builder.push(Phase::Holding, holding, lifted, lifted, 1.0, hold.clone());
+        let lift_start = b.clock_s;
+        match &draws {
+            Some(d) if d.diagonal && timing.holding_s.is_none() => {
+                // A diagonal carry: the transport starts 60 % into the lift's time and the
+                // lift goes on into the transport's first part (`overlap` of it); the two
+                // keep their combined time, and the intended boundary is where the motion
+                // turns more horizontal than vertical.
+                let (lift, transport) = (timing.lifting_s, timing.transporting_s);
+                let o = d.overlap;
+                b.move_to(lifted, lift_start, lift + o * transport, skew(4));
+                let transport_start = lift_start + 0.6 * lift;
+                let end = lift_start + lift + transport;
+                b.move_to(above_place, transport_start, end - transport_start, skew(5));
+                let boundary = b.horizontal_from(transport_start, end);
+                b.phase(Phase::Lifting, boundary - lift_start, hold.clone());
+                b.phase(Phase::Transporting, end - boundary, hold.clone());
+                variation.diagonal_overlap = Some(o);
+            }
+            _ => {
+                b.move_to(lifted, lift_start, timing.lifting_s, skew(4));
+                b.phase(Phase::Lifting, timing.lifting_s, hold.clone());
+                if let Some(holding) = timing.holding_s {
+                    b.phase(Phase::Holding, holding, hold.clone());
+                }
+                b.move_to(above_place, b.clock_s, timing.transporting_s, skew(5));
+                b.phase(Phase::Transporting, timing.transporting_s, hold.clone());
+            }
         }
-        builder.push(
-            Phase::Transporting,
-            timing.transporting_s,
-            lifted,
-            above_place,
-            1.0,
-            hold.clone(),
-        );
-        builder.push(
-            Phase::Placing,
-            timing.placing_s,
-            above_place,
-            placed,
-            1.0,
-            hold,
-        );
+        b.move_to(placed, b.clock_s, timing.placing_s, skew(6));
+        b.phase(Phase::Placing, timing.placing_s, hold);
         // A gripper's release command lets go of the squeeze at once, then opens; a hand
         // relaxes its squeeze over the first part of the release (at once, the stored squeeze
         // pops a ball out sideways), then opens.
@@ -262,39 +449,26 @@ impl Plan {
             Embodiment::Robot => vec![(0.0, 0.5 * grasp_width_m), (0.7, open)],
             Embodiment::Human => vec![(0.0, squeeze), (0.4, contact), (0.8, open)],
         };
-        builder.push(
-            Phase::Releasing,
-            timing.releasing_s,
-            placed,
-            placed,
-            1.0,
-            release,
-        );
+        b.phase(Phase::Releasing, timing.releasing_s, release);
         // Withdraw straight up first (an open digit moving sideways would knock the object),
         // then back home, then wait.
-        let retreat_up = 0.25 * timing.retreat_s;
-        builder.push(
-            Phase::Nothing,
-            retreat_up,
-            placed,
-            withdrawn,
-            1.0,
-            vec![(0.0, rest_open)],
-        );
-        builder.push(
-            Phase::Nothing,
-            0.75 * timing.retreat_s,
-            withdrawn,
-            home,
-            0.6,
-            vec![(0.0, rest_open)],
-        );
+        let (up, back) = (0.25 * timing.retreat_s, 0.75 * timing.retreat_s);
+        b.move_to(withdrawn, b.clock_s, up, skew(7));
+        b.phase(Phase::Nothing, up, vec![(0.0, rest_open)]);
+        b.move_to(home, b.clock_s, 0.6 * back, 0.0);
+        b.turn(turns[1], b.clock_s, 0.6 * back, 0.0);
+        b.phase(Phase::Nothing, back, vec![(0.0, rest_open)]);
 
         Plan {
-            segments: builder.segments,
+            segments: b.segments,
             timing,
-            rotation,
+            start_m: home,
+            moves: b.moves,
+            start_yaw_rad: grasp_yaw + turns[0],
+            yaw_moves: b.yaw_moves,
+            grasp_yaw_rad: grasp_yaw,
             grasp_width_m,
+            variation,
         }
     }
 
@@ -307,13 +481,36 @@ impl Plan {
         (self.duration_s() / dt_s).ceil() as usize
     }
 
+    /// The scripted TCP position at `time_s`: the sub-movements plus tremor.
+    pub fn position_at(&self, time_s: f64) -> Vector3<f64> {
+        let mut p = path_at(self.start_m, &self.moves, time_s);
+        for tremor in &self.variation.tremor {
+            p[tremor.axis] += tremor.amplitude_m
+                * (std::f64::consts::TAU * tremor.frequency_hz * time_s + tremor.phase_rad).sin();
+        }
+        p
+    }
+
+    /// The scripted TCP yaw about world z at `time_s`.
+    pub fn yaw_at(&self, time_s: f64) -> f64 {
+        self.start_yaw_rad
+            + self
+                .yaw_moves
+                .iter()
+                .map(|m| m.displacement * m.progress(time_s))
+                .sum::<f64>()
+    }
+
+    /// The scripted TCP pose at `time_s`.
+    pub fn tcp_at(&self, time_s: f64) -> Isometry3<f64> {
+        Isometry3::from_parts(
+            Translation3::from(self.position_at(time_s)),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), self.yaw_at(time_s)),
+        )
+    }
+
     pub fn start_tcp(&self) -> Isometry3<f64> {
-        let start = self
-            .segments
-            .first()
-            .map(|s| s.tcp_from_m)
-            .unwrap_or_default();
-        Isometry3::from_parts(Translation3::from(start), self.rotation)
+        self.tcp_at(0.0)
     }
 
     fn segment_at(&self, time_s: f64) -> &Segment {
@@ -325,51 +522,97 @@ impl Plan {
     }
 
     /// The command for the physics step that ends at `time_s` and lasts `dt_s` (past the end:
-    /// the final rest pose). The TCP target is the pose at the step's end; the digit target is
-    /// held through the step, so it and the intended phase are taken at the step's midpoint.
+    /// the final rest pose, tremor going on). The TCP target is the pose at the step's end;
+    /// the digit target is held through the step, so it and the intended phase are taken at
+    /// the step's midpoint.
     pub fn command_at(&self, time_s: f64, dt_s: f64) -> Command {
-        let tau = |segment: &Segment, t: f64| {
-            ((t - segment.start_s) / segment.duration_s).clamp(0.0, 1.0)
-        };
-        let end = self.segment_at(time_s);
         let mid_time_s = time_s - 0.5 * dt_s;
         let mid = self.segment_at(mid_time_s);
+        let tau = ((mid_time_s - mid.start_s) / mid.duration_s).clamp(0.0, 1.0);
         Command {
-            tcp: Isometry3::from_parts(
-                Translation3::from(end.tcp_at(tau(end, time_s))),
-                self.rotation,
-            ),
-            digit_target_m: mid.digit_at(tau(mid, mid_time_s)),
+            tcp: self.tcp_at(time_s),
+            digit_target_m: mid.digit_at(tau),
             intended: mid.phase,
         }
     }
 }
 
-#[derive(Default)]
+fn path_at(start_m: Vector3<f64>, moves: &[SubMove<Vector3<f64>>], time_s: f64) -> Vector3<f64> {
+    start_m
+        + moves
+            .iter()
+            .map(|m| m.displacement * m.progress(time_s))
+            .sum::<Vector3<f64>>()
+}
+
+/// Builds a plan: phases back to back on `clock_s`, and sub-movements towards successive
+/// goals at whatever times they are given.
 struct TimelineBuilder {
     segments: Vec<Segment>,
+    clock_s: f64,
+    start_m: Vector3<f64>,
+    goal_m: Vector3<f64>,
+    moves: Vec<SubMove<Vector3<f64>>>,
+    yaw_moves: Vec<SubMove<f64>>,
 }
 
 impl TimelineBuilder {
-    fn push(
-        &mut self,
-        phase: Phase,
-        duration_s: f64,
-        tcp_from_m: Vector3<f64>,
-        tcp_to_m: Vector3<f64>,
-        move_fraction: f64,
-        digit_keys: Vec<(f64, f64)>,
-    ) {
-        let start_s = self.segments.last().map(Segment::end_s).unwrap_or_default();
+    fn new(start_m: Vector3<f64>) -> TimelineBuilder {
+        TimelineBuilder {
+            segments: Vec::new(),
+            clock_s: 0.0,
+            start_m,
+            goal_m: start_m,
+            moves: Vec::new(),
+            yaw_moves: Vec::new(),
+        }
+    }
+
+    fn phase(&mut self, phase: Phase, duration_s: f64, digit_keys: Vec<(f64, f64)>) {
         self.segments.push(Segment {
             phase,
-            start_s,
+            start_s: self.clock_s,
             duration_s,
-            tcp_from_m,
-            tcp_to_m,
-            move_fraction,
             digit_keys,
         });
+        self.clock_s += duration_s;
+    }
+
+    /// A sub-movement from the previous goal to `goal_m`.
+    fn move_to(&mut self, goal_m: Vector3<f64>, start_s: f64, duration_s: f64, skew: f64) {
+        self.moves.push(SubMove {
+            start_s,
+            duration_s,
+            displacement: goal_m - self.goal_m,
+            skew,
+        });
+        self.goal_m = goal_m;
+    }
+
+    fn turn(&mut self, delta_rad: f64, start_s: f64, duration_s: f64, skew: f64) {
+        if delta_rad != 0.0 {
+            self.yaw_moves.push(SubMove {
+                start_s,
+                duration_s,
+                displacement: delta_rad,
+                skew,
+            });
+        }
+    }
+
+    /// The first time in `[from_s, to_s]` at which the path so far moves more horizontally
+    /// than vertically (1 ms resolution; `to_s` if never).
+    fn horizontal_from(&self, from_s: f64, to_s: f64) -> f64 {
+        let step = 1e-3;
+        let steps = ((to_s - from_s) / step).ceil() as usize;
+        (0..steps)
+            .map(|i| from_s + i as f64 * step)
+            .find(|&t| {
+                let v = path_at(self.start_m, &self.moves, t + 0.5 * step)
+                    - path_at(self.start_m, &self.moves, t - 0.5 * step);
+                v.x.hypot(v.y) > v.z.abs()
+            })
+            .unwrap_or(to_s)
     }
 }
 

@@ -405,7 +405,7 @@ fn every_accepted_target_shape_is_picked_and_placed_by_both_embodiments() {
         ("tall cylinder", common::load("everyday")),
     ];
     for (name, scene) in &shapes {
-        let jobs: Vec<(u64, Embodiment)> = (0..40)
+        let jobs: Vec<(u64, Embodiment)> = (0..100)
             .flat_map(|e| Embodiment::ALL.map(|emb| (e, emb)))
             .collect();
         let runs: Vec<(Embodiment, bool, f64)> = jobs
@@ -419,14 +419,9 @@ fn every_accepted_target_shape_is_picked_and_placed_by_both_embodiments() {
             let mine: Vec<_> = runs.iter().filter(|r| r.0 == embodiment).collect();
             let rate = mine.iter().filter(|r| r.1).count() as f64 / mine.len() as f64;
             println!("{name}, {embodiment}: success {rate:.3}");
-            // Issue 11 asks 95 % of every shape; the hand still drops or nudges about one ball
-            // in ten out of the place region on release.
-            let floor = if *name == "sphere" && embodiment == Embodiment::Human {
-                0.8
-            } else {
-                0.95
-            };
-            assert!(rate >= floor, "{name}, {embodiment}: success {rate}");
+            // Issue 11: 95 % of every shape over 100 seeds. Before the hand's compliant
+            // release, it pushed about one ball in eight out of the place region.
+            assert!(rate >= 0.95, "{name}, {embodiment}: success {rate}");
             let ok: Vec<f64> = mine.iter().filter(|r| r.1).map(|r| r.2).collect();
             let agreement = ok.iter().sum::<f64>() / ok.len() as f64;
             assert!(

@@ -44,6 +44,10 @@ pub struct Segment {
     pub start_s: f64,
     pub duration_s: f64,
     pub digit_keys: Vec<(f64, f64)>,
+    /// Compliant digits ([`Command::digit_yield_m`]) squeezing no deeper than this contact
+    /// target: each digit presses only by how far the digit target is inside it. A hand's
+    /// release.
+    pub yield_contact_m: Option<f64>,
 }
 
 impl Segment {
@@ -447,9 +451,22 @@ impl Plan {
         // pops a ball out sideways), then opens.
         let release = match geometry.embodiment {
             Embodiment::Robot => vec![(0.0, 0.5 * grasp_width_m), (0.7, open)],
-            Embodiment::Human => vec![(0.0, squeeze), (0.4, contact), (0.8, open)],
+            // Relaxing from where the squeeze stops growing, the grip force falls at once.
+            Embodiment::Human => vec![
+                (0.0, contact - geometry.saturation_depth_m()),
+                (0.2, contact),
+                (0.8, open),
+            ],
         };
         b.phase(Phase::Releasing, timing.releasing_s, release);
+        if geometry.embodiment == Embodiment::Human {
+            // A hand lets go compliantly: each digit relaxes from where it is, so an object
+            // that shifted between the digits while carried is not pushed sideways by the
+            // digit that ended up further out.
+            if let Some(release) = b.segments.last_mut() {
+                release.yield_contact_m = Some(contact);
+            }
+        }
         // Withdraw straight up first (an open digit moving sideways would knock the object),
         // then back home, then wait.
         let (up, back) = (0.25 * timing.retreat_s, 0.75 * timing.retreat_s);
@@ -529,9 +546,11 @@ impl Plan {
         let mid_time_s = time_s - 0.5 * dt_s;
         let mid = self.segment_at(mid_time_s);
         let tau = ((mid_time_s - mid.start_s) / mid.duration_s).clamp(0.0, 1.0);
+        let target = mid.digit_at(tau);
         Command {
             tcp: self.tcp_at(time_s),
-            digit_target_m: mid.digit_at(tau),
+            digit_target_m: target,
+            digit_yield_m: mid.yield_contact_m.map(|c| (c - target).max(0.0)),
             intended: mid.phase,
         }
     }
@@ -574,6 +593,7 @@ impl TimelineBuilder {
             start_s: self.clock_s,
             duration_s,
             digit_keys,
+            yield_contact_m: None,
         });
         self.clock_s += duration_s;
     }

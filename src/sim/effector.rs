@@ -166,6 +166,12 @@ impl EffectorGeometry {
     pub fn tcp_above_tips_m(&self) -> f64 {
         self.pad_half_length_m
     }
+
+    /// How far inside a stalled digit its target must be for the motor to press with the full
+    /// grip force.
+    pub fn saturation_depth_m(&self) -> f64 {
+        self.grip_force_n / DIGIT_STIFFNESS_N_PER_M
+    }
 }
 
 /// Half extent along palm z of a part tilted about x.
@@ -292,10 +298,10 @@ impl Effector {
         }
     }
 
-    /// Sets both digits' motor target: the inner surface at `s_m` from the TCP.
-    pub fn set_digit_target(&self, s_m: f64, joints: &mut ImpulseJointSet) {
+    /// Sets each digit's motor target: its inner surface at `s_m[i]` from the TCP.
+    pub fn set_digit_targets(&self, s_m: [f64; 2], joints: &mut ImpulseJointSet) {
         let damping = critical_damping(self.geometry.digit_mass_kg) as f32;
-        for digit in &self.digits {
+        for (digit, s_m) in self.digits.iter().zip(s_m) {
             if let Some(joint) = joints.get_mut(digit.joint, true) {
                 joint.data.set_motor_position(
                     JointAxis::LinX,

@@ -40,6 +40,11 @@ pub struct Command {
     pub tcp: Isometry3<f64>,
     /// Motor target of each digit's inner surface (distance from the TCP).
     pub digit_target_m: f64,
+    /// Compliant digits: each is driven this far closer than it is, so two digits squeezing
+    /// an object held off-centre press equally and a relaxing hand lets go without pushing it
+    /// sideways; at 0, each holds where it is until `digit_target_m` opens past it. `None`:
+    /// both follow `digit_target_m`.
+    pub digit_yield_m: Option<f64>,
     pub intended: Phase,
 }
 
@@ -270,8 +275,21 @@ impl World {
     /// Applies a command, advances one tick and records the resulting state.
     pub fn step(&mut self, command: &Command) -> TickRecord {
         self.bodies[self.effector.palm].set_next_kinematic_position(f32_pose(&command.tcp));
+        let targets = match command.digit_yield_m {
+            Some(depth) => {
+                let openings = self.effector.digit_openings_m(&self.bodies);
+                openings.map(|s| {
+                    if depth > 0.0 {
+                        s - depth
+                    } else {
+                        command.digit_target_m.max(s)
+                    }
+                })
+            }
+            None => [command.digit_target_m; 2],
+        };
         self.effector
-            .set_digit_target(command.digit_target_m, &mut self.impulse_joints);
+            .set_digit_targets(targets, &mut self.impulse_joints);
         self.physics_step();
         self.time_s += self.context.dt_s;
         self.record(command)
@@ -368,6 +386,7 @@ mod tests {
         let hold = Command {
             tcp,
             digit_target_m: 0.04,
+            digit_yield_m: None,
             intended: Phase::Nothing,
         };
         let dt = world.context.dt_s;

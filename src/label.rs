@@ -86,7 +86,7 @@ pub struct LabelParams {
     /// 2.5.
     pub extend_factor: f64,
     /// Noisy signals only: the least displacement (m) from where a grasp or a release began
-    /// that counts as having left it. Default 3 mm.
+    /// that counts as having left it. Default 1 mm.
     pub min_leave_m: f64,
 }
 
@@ -213,9 +213,10 @@ fn moving_average(values: &[f64], half: usize) -> Vec<f64> {
         .collect()
 }
 
-/// What the labeller reads of a trace, conditioned for the noise it measures in it: exact
-/// finite differences and thresholds on noise-free signals; on noisy ones, velocities from
-/// line fits, a smoothed aperture, and thresholds that scale with the measured noise.
+/// What the labeller reads of a trace, conditioned for the noise it measures in it:
+/// short line fits for stillness and finite differences for a motion's ends on noise-free
+/// signals (a hand's tremor included); on noisy ones, velocities from fits sized to the noise,
+/// a smoothed aperture, and thresholds that scale with the measured noise.
 struct Signals {
     /// Velocities that decide stillness and direction.
     velocities: Vec<[f64; 3]>,

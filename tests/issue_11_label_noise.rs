@@ -43,7 +43,7 @@ fn labels_follow_intent_under_per_tick_position_and_aperture_noise() {
         );
         // The level. The robot meets the 93 % aim; the human's phases are short
         // (grasps and holds of a tenth of a second) against the quarter-second fits that 2 mm
-        // of noise per tick needs, and it stays near 91 %.
+        // of noise per tick needs, and it stays near 89 %.
         let heavy = agreement(&scene, embodiment, 2.0, 0.5);
         let floor = match embodiment {
             Embodiment::Robot => 0.93,

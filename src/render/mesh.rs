@@ -1,4 +1,4 @@
-//! Triangle meshes of the primitive shapes (box, cylinder, sphere, capsule, plane), in the shape's
+//! Triangle meshes of the primitive shapes (box, cylinder, sphere, capsule, ellipsoid, plane), in the shape's
 //! local frame, with outward normals and counter-clockwise front faces.
 
 use std::f64::consts::{PI, TAU};
@@ -109,27 +109,34 @@ impl Mesh {
     /// Capsule along local z: a cylinder of `half_height` capped by hemispheres. A sphere is a
     /// capsule with `half_height` 0.
     pub fn capsule(radius: f64, half_height: f64) -> Mesh {
+        Mesh::capsule_with(radius, half_height, ROUND_SEGMENTS, SPHERE_RINGS)
+    }
+
+    /// [`Mesh::capsule`] with `segments` around and `rings` pole to pole (even), for small
+    /// parts seen from afar (a finger's phalanx: 12 and 8).
+    pub fn capsule_with(radius: f64, half_height: f64, segments: usize, rings: usize) -> Mesh {
+        let (round_segments, sphere_rings) = (segments.max(3), (rings.max(2) + 1) & !1);
         let mut mesh = Mesh::default();
         // Rings from the bottom pole to the top pole; the equator ring is doubled so the
         // cylinder part sits between the two hemispheres.
         let mut rings: Vec<(f64, f64)> = Vec::new(); // (polar angle, z offset)
-        for r in 0..=SPHERE_RINGS {
-            let theta = PI * r as f64 / SPHERE_RINGS as f64; // 0 = bottom pole
-            let offset = if r * 2 < SPHERE_RINGS {
+        for r in 0..=sphere_rings {
+            let theta = PI * r as f64 / sphere_rings as f64; // 0 = bottom pole
+            let offset = if r * 2 < sphere_rings {
                 -half_height
             } else {
                 half_height
             };
             rings.push((theta, offset));
-            if r * 2 == SPHERE_RINGS && half_height > 0.0 {
+            if r * 2 == sphere_rings && half_height > 0.0 {
                 rings.insert(rings.len() - 1, (theta, -half_height));
             }
         }
-        let columns = ROUND_SEGMENTS + 1;
+        let columns = round_segments + 1;
         for &(theta, offset) in &rings {
             let (sin_t, cos_t) = (theta.sin(), -theta.cos());
             for i in 0..columns {
-                let phi = TAU * i as f64 / ROUND_SEGMENTS as f64;
+                let phi = TAU * i as f64 / round_segments as f64;
                 let normal = [sin_t * phi.cos(), sin_t * phi.sin(), cos_t];
                 mesh.push(
                     [
@@ -142,7 +149,7 @@ impl Mesh {
             }
         }
         for r in 0..rings.len() - 1 {
-            for i in 0..ROUND_SEGMENTS {
+            for i in 0..round_segments {
                 let a = (r * columns + i) as u32;
                 let b = a + 1;
                 let c = b + columns as u32;
@@ -155,6 +162,19 @@ impl Mesh {
 
     pub fn sphere(radius: f64) -> Mesh {
         Mesh::capsule(radius, 0.0)
+    }
+
+    /// Axis-aligned ellipsoid centred on the origin with the given semi-axes (a unit sphere
+    /// scaled; normals scaled by the inverse and renormalised, as a scaling transforms them).
+    pub fn ellipsoid(half: [f64; 3]) -> Mesh {
+        let mut mesh = Mesh::sphere(1.0);
+        for v in &mut mesh.vertices {
+            let n: [f64; 3] = std::array::from_fn(|i| f64::from(v.normal[i]) / half[i]);
+            let length = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+            v.position = std::array::from_fn(|i| (f64::from(v.position[i]) * half[i]) as f32);
+            v.normal = n.map(|c| (c / length) as f32);
+        }
+        mesh
     }
 
     /// A square in the z = 0 plane facing +z.
@@ -215,5 +235,27 @@ mod tests {
             capsule < exact && capsule > 0.97 * exact,
             "{capsule} vs {exact}"
         );
+        let coarse = volume(&Mesh::capsule_with(0.01, 0.02, 12, 8));
+        assert!(
+            coarse < exact && coarse > 0.9 * exact,
+            "{coarse} vs {exact}"
+        );
+        let half = [0.044, 0.045, 0.0175];
+        let ellipsoid = Mesh::ellipsoid(half);
+        let exact = 4.0 / 3.0 * PI * half[0] * half[1] * half[2];
+        let v = volume(&ellipsoid);
+        assert!(v < exact && v > 0.97 * exact, "{v} vs {exact}");
+        // Every vertex on the surface, its normal the unit gradient there.
+        for vertex in &ellipsoid.vertices {
+            let p = vertex.position.map(f64::from);
+            let n = vertex.normal.map(f64::from);
+            let level: f64 = (0..3).map(|i| (p[i] / half[i]).powi(2)).sum();
+            assert!((level - 1.0).abs() < 1e-5, "{p:?} off the surface: {level}");
+            let g: [f64; 3] = std::array::from_fn(|i| p[i] / (half[i] * half[i]));
+            let g_norm = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+            for i in 0..3 {
+                assert!((n[i] - g[i] / g_norm).abs() < 1e-4, "{p:?}: normal {n:?}");
+            }
+        }
     }
 }

@@ -6,6 +6,7 @@
 //! nothing was drawn.
 
 mod gpu;
+pub mod hand;
 pub mod mesh;
 mod scene;
 pub mod texture;

@@ -6,8 +6,9 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex, OnceLock};
 
 use nalgebra::{Isometry3, Point3, Quaternion, Translation3, Unit, UnitQuaternion, Vector3};
-use rand::Rng;
+use rand::{Rng, SeedableRng};
 
+use super::hand::HandRig;
 use super::mesh::{Mesh, Vertex};
 use crate::arm::{Arm, ArmError, LinkVisual};
 use crate::camera::Camera;
@@ -31,6 +32,8 @@ pub enum Attachment {
     ArmLink(usize),
     /// The arm's flange (z along the approach): the coupling to the gripper.
     ArmFlange,
+    /// Bone `i` of the drawn human hand ([`super::hand::HandRig::bone_poses`] order).
+    HandBone(usize),
 }
 
 /// Surface appearance: Blinn-Phong with an optional procedural texture mapped from world x, y.
@@ -98,6 +101,8 @@ pub struct RenderScene {
     digits: Option<DigitLayout>,
     /// The arm whose links `Attachment::ArmLink` objects follow ([`RenderScene::add_arm`]).
     arm: Option<Arm>,
+    /// The drawn human hand that `Attachment::HandBone` objects follow.
+    hand: Option<HandRig>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -174,6 +179,10 @@ fn gripper_materials() -> (Material, Material) {
 }
 
 /// Skin tones (linear RGB) the hand stand-in is drawn with.
+/// Tag of the hand's appearance stream (skin blend, sleeve colour), derived from the episode
+/// seed apart from the `Appearance` stream.
+const HAND_APPEARANCE_TAG: u64 = 0x4A4D;
+
 const SKIN_TONES: [[f64; 3]; 5] = [
     [0.80, 0.55, 0.42],
     [0.65, 0.42, 0.30],
@@ -201,6 +210,7 @@ impl RenderScene {
             depth_model: crate::scene::DepthSpec::default(),
             digits: None,
             arm: None,
+            hand: None,
         }
     }
 
@@ -360,6 +370,19 @@ impl RenderScene {
             });
         }
         let geometry = EffectorGeometry::for_embodiment(scene, embodiment);
+        // The hand's own stream, so the other appearance draws stay as they were: a skin tone
+        // blended between two tones of the range, and a sleeve of any colour.
+        let mut hand_rng =
+            rand_chacha::ChaCha8Rng::seed_from_u64(seed::derive(episode_seed, HAND_APPEARANCE_TAG));
+        let (skin, sleeve) = if embodiment == Embodiment::Human {
+            let other = SKIN_TONES[hand_rng.random_range(0..SKIN_TONES.len())];
+            let t = hand_rng.random_range(0.0..=1.0);
+            let skin: [f64; 3] = std::array::from_fn(|i| skin[i] + t * (other[i] - skin[i]));
+            let sleeve: [f64; 3] = std::array::from_fn(|_| hand_rng.random_range(0.05..=0.9));
+            (skin, sleeve)
+        } else {
+            (skin, skin)
+        };
         let (palm_material, digit_material) = match embodiment {
             Embodiment::Robot => gripper_materials(),
             Embodiment::Human => (
@@ -367,26 +390,62 @@ impl RenderScene {
                 Material::plain(skin.map(|c| 0.95 * c)),
             ),
         };
-        for part in &geometry.palm_parts {
+        for (k, part) in geometry.palm_parts.iter().enumerate() {
+            let human = embodiment == Embodiment::Human;
+            // The hand's palm is drawn rounded; its second part is the forearm, in a sleeve.
+            let (mesh, material) = match part.shape {
+                PartShape::Cuboid(half) if human && k == 0 => (
+                    Mesh::ellipsoid([1.1 * half[0], 1.05 * half[1], 1.4 * half[2]]),
+                    palm_material,
+                ),
+                _ if human => (part_mesh(part.shape), Material::plain(sleeve)),
+                _ => (part_mesh(part.shape), palm_material),
+            };
             objects.push(RenderObject {
-                mesh: part_mesh(part.shape),
+                mesh,
                 attachment: Attachment::Tcp,
                 local: Isometry3::from_parts(
                     Translation3::from(Vector3::from(part.position_m)),
                     UnitQuaternion::from_axis_angle(&Vector3::x_axis(), part.tilt_x_rad),
                 ),
-                material: palm_material,
+                material,
                 casts_shadow: true,
             });
         }
-        for (i, shape) in geometry.digit_shapes.iter().enumerate() {
-            objects.push(RenderObject {
-                mesh: part_mesh(*shape),
-                attachment: Attachment::Digit(i),
-                local: Isometry3::identity(),
-                material: digit_material,
-                casts_shadow: true,
-            });
+        let hand = (embodiment == Embodiment::Human).then(|| {
+            HandRig::new(
+                &scene.hand,
+                geometry.palm_bottom_above_tcp_m(),
+                layout.target.shape,
+                table.height_m,
+            )
+        });
+        match &hand {
+            // The drawn hand's digits stand in for the two physical ones.
+            Some(rig) => {
+                for i in 0..rig.bone_count() {
+                    let (radius, half_height) = rig.bone_capsule(i);
+                    objects.push(RenderObject {
+                        // Small and seen from afar: 12 segments around, 8 rings.
+                        mesh: Mesh::capsule_with(radius, half_height, 12, 8),
+                        attachment: Attachment::HandBone(i),
+                        local: Isometry3::identity(),
+                        material: digit_material,
+                        casts_shadow: true,
+                    });
+                }
+            }
+            None => {
+                for (i, shape) in geometry.digit_shapes.iter().enumerate() {
+                    objects.push(RenderObject {
+                        mesh: part_mesh(*shape),
+                        attachment: Attachment::Digit(i),
+                        local: Isometry3::identity(),
+                        material: digit_material,
+                        casts_shadow: true,
+                    });
+                }
+            }
         }
         RenderScene {
             objects,
@@ -401,6 +460,7 @@ impl RenderScene {
                 center_z_m: geometry.digit_center_z_m,
             }),
             arm: None,
+            hand,
         }
     }
 
@@ -498,6 +558,11 @@ impl RenderScene {
         }
     }
 
+    /// The drawn human hand (human episodes only).
+    pub fn hand(&self) -> Option<&HandRig> {
+        self.hand.as_ref()
+    }
+
     /// World pose of every object at recorded frame `frame` of `demo`, the arm (if any) at the
     /// frame's posture.
     pub fn frame_poses(&self, demo: &Demo, frame: usize) -> Vec<Isometry3<f64>> {
@@ -530,11 +595,20 @@ impl RenderScene {
                 )
             })
             .unwrap_or_default();
+        let bones = match (&self.hand, tick) {
+            (Some(rig), Some(t)) => rig.bone_poses(
+                &t.effector_pose(),
+                t.digit_openings_m,
+                &pose(t.object_position_m, t.object_rotation_wxyz),
+            ),
+            _ => Vec::new(),
+        };
         self.objects
             .iter()
             .map(|object| {
                 let base = match (object.attachment, tick) {
                     (Attachment::ArmLink(i), _) => links[i],
+                    (Attachment::HandBone(i), Some(_)) => bones[i],
                     (Attachment::ArmFlange, _) => flange,
                     (Attachment::World, _) | (_, None) => Isometry3::identity(),
                     (Attachment::Target, Some(t)) => {

@@ -109,6 +109,10 @@ pub struct RenderBenchArgs {
     /// Leave the scene's robot arm out (the floating gripper), for before/after figures.
     #[arg(long)]
     no_arm: bool,
+    /// Whose demonstration to draw: the gripper (on its arm) or the drawn human hand (the arm
+    /// parked).
+    #[arg(long, value_enum, default_value_t = crate::cli::render::OneEmbodiment::Robot)]
+    embodiment: crate::cli::render::OneEmbodiment,
     #[arg(long)]
     json: bool,
 }
@@ -124,6 +128,7 @@ struct RenderBench {
     fps_rgbd_shadows_off: f64,
     /// Whether the scene's arm was drawn (`--no-arm` leaves it out, as scenes without one).
     arm: bool,
+    embodiment: Embodiment,
     triangles: usize,
 }
 
@@ -135,12 +140,16 @@ pub fn render(args: &RenderBenchArgs) -> anyhow::Result<ExitCode> {
     } else {
         alignsim::arm::Arm::for_scene(&scene)?
     };
-    let mut demo = run_demo(&scene, episode_seed, Embodiment::Robot);
-    let mut render_scene =
-        RenderScene::for_episode(&scene, &demo.layout, Embodiment::Robot, episode_seed);
+    let embodiment = Embodiment::from(args.embodiment);
+    let mut demo = run_demo(&scene, episode_seed, embodiment);
+    let mut render_scene = RenderScene::for_episode(&scene, &demo.layout, embodiment, episode_seed);
     if let Some(arm) = &arm {
         demo = alignsim::demo::with_arm(demo, arm)?;
         render_scene.add_arm(arm)?;
+        if embodiment == Embodiment::Human {
+            render_scene
+                .add_parked_gripper(&alignsim::sim::EffectorGeometry::gripper(&scene.gripper));
+        }
     }
     let triangles = render_scene
         .objects
@@ -192,6 +201,7 @@ pub fn render(args: &RenderBenchArgs) -> anyhow::Result<ExitCode> {
         fps_rgbd,
         fps_rgbd_shadows_off,
         arm: arm.is_some(),
+        embodiment,
         triangles,
     };
     if args.json {

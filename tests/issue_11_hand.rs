@@ -78,29 +78,15 @@ fn hand_clearances(scene: &Scene, demo: &Demo) -> Vec<(f64, f64, f64)> {
         .collect()
 }
 
-fn round_target(shape: &str, radius: [f64; 2], height: Option<[f64; 2]>) -> Scene {
-    let mut tree = common::tree("pick_place");
-    let target = common::at(&mut tree, "target").as_table_mut().unwrap();
-    target.remove("size_m");
-    target.remove("yaw_rad");
-    target.insert("shape".into(), shape.into());
-    let range = |r: [f64; 2]| toml::Value::Array(vec![r[0].into(), r[1].into()]);
-    target.insert("radius_m".into(), range(radius));
-    if let Some(h) = height {
-        target.insert("height_m".into(), range(h));
-    }
-    common::parse(&tree).unwrap()
-}
-
 #[test]
 fn drawn_digits_never_enter_the_object_or_the_table_and_close_around_it() {
     let scenes = [
         ("box", common::load("pick_place")),
         (
             "cylinder",
-            round_target("cylinder", [0.02, 0.03], Some([0.04, 0.07])),
+            common::round_target("cylinder", [0.02, 0.03], Some([0.04, 0.07])),
         ),
-        ("sphere", round_target("sphere", [0.02, 0.03], None)),
+        ("sphere", common::round_target("sphere", [0.02, 0.03], None)),
         ("tall bottle", common::load("everyday")),
     ];
     for (name, scene) in &scenes {

@@ -379,28 +379,14 @@ fn clutter_scene_picks_among_distractors() {
     );
 }
 
-/// The default scene with its target made a `shape` of the given radius and height ranges.
-fn round_target(shape: &str, radius_m: [f64; 2], height_m: Option<[f64; 2]>) -> Scene {
-    let mut tree = common::tree("pick_place");
-    let target = common::at(&mut tree, "target").as_table_mut().unwrap();
-    target.remove("size_m");
-    target.insert("shape".into(), shape.into());
-    let range = |r: [f64; 2]| toml::Value::Array(vec![r[0].into(), r[1].into()]);
-    target.insert("radius_m".into(), range(radius_m));
-    if let Some(h) = height_m {
-        target.insert("height_m".into(), range(h));
-    }
-    common::parse(&tree).unwrap()
-}
-
 #[test]
 fn every_accepted_target_shape_is_picked_and_placed_by_both_embodiments() {
     let shapes = [
         (
             "cylinder",
-            round_target("cylinder", [0.02, 0.03], Some([0.04, 0.07])),
+            common::round_target("cylinder", [0.02, 0.03], Some([0.04, 0.07])),
         ),
-        ("sphere", round_target("sphere", [0.02, 0.03], None)),
+        ("sphere", common::round_target("sphere", [0.02, 0.03], None)),
         // A bottle, grasped below its top (and a can, a cup and a box around it).
         ("tall cylinder", common::load("everyday")),
     ];

@@ -51,6 +51,20 @@ pub fn parse(table: &toml::Table) -> Result<Scene, SceneError> {
     Scene::parse(&toml::to_string(table).expect("tree serialises"))
 }
 
+/// The default scene with its target made a `shape` of the given radius and height ranges.
+pub fn round_target(shape: &str, radius_m: [f64; 2], height_m: Option<[f64; 2]>) -> Scene {
+    let mut tree = tree("pick_place");
+    let target = at(&mut tree, "target").as_table_mut().unwrap();
+    target.remove("size_m");
+    target.insert("shape".into(), shape.into());
+    let range = |r: [f64; 2]| toml::Value::Array(vec![r[0].into(), r[1].into()]);
+    target.insert("radius_m".into(), range(radius_m));
+    if let Some(h) = height_m {
+        target.insert("height_m".into(), range(h));
+    }
+    parse(&tree).unwrap()
+}
+
 /// The `alignsim` binary, run from the repository root.
 pub fn alignsim() -> Command {
     let mut command = Command::new(env!("CARGO_BIN_EXE_alignsim"));

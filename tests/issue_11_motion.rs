@@ -41,6 +41,12 @@ fn with_variation(fields: &[(&str, toml::Value)]) -> Scene {
     common::parse(&tree).expect("valid scene")
 }
 
+/// When the intended grasp starts.
+fn grasp_start(plan: &Plan) -> f64 {
+    let grasp = plan.segments.iter().find(|g| g.phase == Phase::Grasping);
+    grasp.expect("every plan grasps").start_s
+}
+
 /// The first reach leg (home to the pre-grasp point): its time span.
 fn first_reach(plan: &Plan) -> (f64, f64) {
     let start = plan.timing.idle_s;
@@ -99,14 +105,7 @@ fn variation_is_on_by_default_and_two_seeds_give_different_paths() {
             );
             // Variation moves where the grasp starts by at most the re-grasp offset, never its
             // height; both end where they placed the object.
-            let end_of_reach = |p: &Plan| {
-                let grasp = p
-                    .segments
-                    .iter()
-                    .find(|g| g.phase == Phase::Grasping)
-                    .unwrap();
-                path(p, (grasp.start_s, grasp.start_s), 1)[0]
-            };
+            let end_of_reach = |p: &Plan| path(p, (grasp_start(p), grasp_start(p)), 1)[0];
             let (a, b) = (end_of_reach(&varied), end_of_reach(&straight));
             assert!(
                 (a - b).xy().norm() <= 0.0051 && (a.z - b.z).abs() < 1e-6,
@@ -153,14 +152,7 @@ fn speed_profiles_are_skewed_away_from_minimum_jerk() {
     let scene = common::load("pick_place");
     let plain = with_variation(&[("enabled", false.into())]);
     // The final descent (pre-grasp to grasp) is one sub-movement.
-    let descent = |p: &Plan| {
-        let grasp = p
-            .segments
-            .iter()
-            .find(|g| g.phase == Phase::Grasping)
-            .unwrap();
-        (grasp.start_s - 0.25 * p.timing.reaching_s, grasp.start_s)
-    };
+    let descent = |p: &Plan| (grasp_start(p) - 0.25 * p.timing.reaching_s, grasp_start(p));
     let fractions: Vec<f64> = (0..30)
         .map(|s| {
             let p = plan(&scene, s, s, Embodiment::Robot);

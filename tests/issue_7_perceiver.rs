@@ -28,14 +28,7 @@ fn small() -> PerceiverConfig {
 }
 
 fn max_abs(t: &Tensor) -> f32 {
-    t.abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
+    alignsim::model::max_abs(t).unwrap()
 }
 
 /// max |a - b| / max |b|.

@@ -252,15 +252,7 @@ fn every_sequence_head_parameter_gets_a_gradient_and_names_are_pytorchs() {
         let g = grads
             .get(var.as_tensor())
             .unwrap_or_else(|| panic!("{name}: no gradient"));
-        let max = g
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let max = alignsim::model::max_abs(g).unwrap();
         assert!(max > 0.0, "gradient of {name} is all zeros");
     }
     // Dropout is seeded: the same stream gives the same logits; evaluation has none.

@@ -324,16 +324,7 @@ fn depthwise_kernel_matches_candles_grouped_convolution() {
         let fast = conv.forward(&x).unwrap();
         let stock = conv.forward_stock(&x).unwrap();
         assert_eq!(fast.dims(), stock.dims());
-        let diff = (fast - stock)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = alignsim::model::max_abs(&(fast - stock).unwrap()).unwrap();
         assert!(
             diff < 1e-5,
             "stride {stride}, {h}x{w}: max difference {diff}"

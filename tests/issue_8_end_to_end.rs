@@ -6,16 +6,7 @@ use alignsim::model::im2col::{BatchStats, batch_norm_train, conv2d};
 use candle_core::{Device, Tensor, Var};
 
 fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
+    alignsim::model::max_abs(&(a - b).unwrap()).unwrap()
 }
 
 fn randn(shape: &[usize], seed: u64) -> Tensor {

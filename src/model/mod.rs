@@ -35,22 +35,22 @@ pub use sequence::{RecurrencePath, SequenceHead, SequenceHeadConfig};
 
 use candle_core::Device;
 
-/// The f32 data of a custom op's contiguous input, or an error naming the op and the input.
+/// Largest absolute element of an f32 tensor (0 for an empty one): how far a result is from
+/// zero, or, of a difference, from another.
+pub fn max_abs(t: &candle_core::Tensor) -> candle_core::Result<f32> {
+    if t.elem_count() == 0 {
+        return Ok(0.0);
+    }
+    t.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()
+}
+
 /// Largest absolute element difference of two tensors of one shape (for unit tests).
 #[cfg(test)]
 pub(crate) fn max_abs_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
+    max_abs(&(a - b).unwrap()).unwrap()
 }
 
+/// The f32 data of a custom op's contiguous input, or an error naming the op and the input.
 pub(crate) fn contiguous_f32<'a>(
     storage: &'a candle_core::CpuStorage,
     layout: &candle_core::Layout,

@@ -120,18 +120,24 @@ impl HandRig {
         openings_m: [f64; 2],
         object: &Isometry3<f64>,
     ) -> Vec<f64> {
+        // The target's parry shape and pose, built once for every test of this tick.
+        let (shape, local) = parry_shape(&self.target);
+        let obstacle = Obstacle {
+            shape: shape.as_ref(),
+            pose: object.cast::<f32>() * local,
+        };
         self.chains
             .iter()
             .map(|chain| {
                 let closed = 1.0 - openings_m[chain.physical] / self.half_open_m;
                 let wanted = (CLOSURE_GAIN * closed).clamp(0.0, 1.0);
-                if self.clear(chain, wanted, tcp, object) {
+                if self.clear(chain, wanted, tcp, &obstacle) {
                     return wanted;
                 }
                 let (mut low, mut high) = (0.0, wanted);
                 for _ in 0..CURL_STEPS {
                     let mid = 0.5 * (low + high);
-                    if self.clear(chain, mid, tcp, object) {
+                    if self.clear(chain, mid, tcp, &obstacle) {
                         low = mid;
                     } else {
                         high = mid;
@@ -159,15 +165,7 @@ impl HandRig {
     }
 
     /// No phalanx of `chain` at closure `c` enters the object or goes below the table top.
-    fn clear(
-        &self,
-        chain: &DigitChain,
-        c: f64,
-        tcp: &Isometry3<f64>,
-        object: &Isometry3<f64>,
-    ) -> bool {
-        let (shape, local) = parry_shape(&self.target);
-        let object_f32: Isometry3<f32> = object.cast::<f32>() * local;
+    fn clear(&self, chain: &DigitChain, c: f64, tcp: &Isometry3<f64>, obstacle: &Obstacle) -> bool {
         phalanges(chain, c).iter().all(|&(a, b)| {
             let (wa, wb) = (
                 tcp * nalgebra::Point3::from(a),
@@ -180,12 +178,18 @@ impl HandRig {
             !query::intersection_test(
                 &Isometry3::identity(),
                 &capsule,
-                &object_f32,
-                shape.as_ref(),
+                &obstacle.pose,
+                obstacle.shape,
             )
             .unwrap_or(false)
         })
     }
+}
+
+/// The target as parry sees it at one tick.
+struct Obstacle<'a> {
+    shape: &'a dyn ParryShape,
+    pose: Isometry3<f32>,
 }
 
 /// The pose of a capsule along local z from `a` to `b`.

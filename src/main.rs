@@ -12,6 +12,15 @@ fn main() -> std::process::ExitCode {
         // SAFETY: nothing else runs yet; no other thread can read the environment concurrently.
         unsafe { std::env::set_var("LP_NUM_THREADS", (2 * cores).to_string()) };
     }
+    // candle runs large element-wise ops on its own pool of spinning workers, beside rayon's,
+    // which runs our kernels and the GEMMs. On a few cores the two pools take turns at the same
+    // cores (each spins while the other works): one candle thread, the calling one, made a
+    // training step of the LSTM head 1.3x faster on the 2-core machine and changed neither
+    // the Perceiver's nor the backbone's. An explicit setting wins.
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // SAFETY: as above.
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
+    }
     match cli::run() {
         Ok(code) => code,
         Err(error) => {

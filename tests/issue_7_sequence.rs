@@ -163,17 +163,28 @@ fn lstm_head_matches_a_scalar_reference_and_padding_changes_nothing() {
     }
 }
 
+/// Hidden 16 with three sequences (the scan's plain edge loops), and hidden 64 with nine
+/// (full 4 x 64 register tiles, a ragged block, several tasks).
 #[test]
 fn fused_recurrence_matches_stock_ops_in_values_and_gradients() {
-    let head = SequenceHead::new(config(6, 16, 2, true), 4, &Device::Cpu).unwrap();
+    for (hidden, layers, lengths) in [
+        (16, 2, vec![40, 17, 1]),
+        (64, 1, vec![23, 5, 23, 9, 1, 23, 14, 2, 20]),
+    ] {
+        fused_matches_stock(hidden, layers, &lengths);
+    }
+}
+
+fn fused_matches_stock(hidden: usize, layers: usize, lengths: &[usize]) {
+    let head = SequenceHead::new(config(6, hidden, layers, true), 4, &Device::Cpu).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(12);
-    let seqs = vec![
-        random_sequence(40, 6, &mut rng),
-        random_sequence(17, 6, &mut rng),
-        random_sequence(1, 6, &mut rng),
-    ];
+    let seqs: Vec<_> = lengths
+        .iter()
+        .map(|&len| random_sequence(len, 6, &mut rng))
+        .collect();
     let (x, m) = padded(&seqs, 6);
-    let target = Tensor::randn(0f32, 1.0, (3, 40, 3), &Device::Cpu).unwrap();
+    let longest = *lengths.iter().max().unwrap();
+    let target = Tensor::randn(0f32, 1.0, (seqs.len(), longest, 3), &Device::Cpu).unwrap();
     let run = |path| {
         let logits = head.forward_with(&x, &m, None, path).unwrap();
         // Loss on real frames only, as training does.
@@ -204,13 +215,16 @@ fn fused_recurrence_matches_stock_ops_in_values_and_gradients() {
     let masked = |t: &Tensor| t.broadcast_mul(&m.unsqueeze(2).unwrap()).unwrap();
     assert!(
         rel(&masked(&fused), &masked(&stock)) < 1e-4,
-        "logits differ"
+        "hidden {hidden}: logits differ"
     );
     for (name, var) in head.params.vars() {
         let a = fused_grads.get(var.as_tensor()).unwrap();
         let b = stock_grads.get(var.as_tensor()).unwrap();
         let r = rel(a, b);
-        assert!(r < 1e-4, "gradient of {name}: relative difference {r}");
+        assert!(
+            r < 1e-4,
+            "hidden {hidden}: gradient of {name}: relative difference {r}"
+        );
     }
 }
 

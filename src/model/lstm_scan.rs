@@ -1,7 +1,7 @@
 //! The fused recurrence of one LSTM layer direction, with its own backward (back-propagation
 //! through time), for the CPU. The stock-op recurrence costs ~20 small candle ops per time step
 //! forward and as many backward, each allocating, so a 340-step episode batch is dominated by
-//! op overhead; here a step is a handful of axpy loops per sequence.
+//! op overhead; here a step is one small matrix product per block of sequences.
 //!
 //! Inputs: `xw` (B, T, 4H), the input part of the gates for every step (x W_ih^T + b_ih + b_hh,
 //! computed by ordinary ops, so W_ih and the biases get their gradients from autograd);
@@ -9,11 +9,18 @@
 //! (B, T, H). Gate order i, f, g, o (PyTorch's). A padded step leaves the state unchanged and
 //! outputs it; `reverse` runs from the last step to the first.
 //!
-//! Backward: the forward is recomputed per sequence keeping the gates and cell states, then for
-//! each real step, latest first, with dh = dout + carried dh and dc the carried dc:
-//! do = dh tanh(c), dc += dh o (1 - tanh(c)^2), di = dc g, df = dc c_prev, dg = dc i; the
-//! pre-activation gradients dz (sigmoid' or tanh') are d(xw) at that step, dW_hh += dz h_prev^T,
-//! and the carries become dh = W_hh^T dz, dc = dc f.
+//! Each rayon task runs a block of sequences through time together, so a step is
+//! Z (S, 4H) += H_prev (S, H) W_hh^T: W_hh is read once per block and step, and
+//! [`rows_times`] keeps a 4 x 64 tile of the product in registers.
+//!
+//! The forward keeps every step's gates, cell states and previous hidden state (when a gradient
+//! is wanted) for the backward, which runs each block latest step first with dh = dout + carried
+//! dh and dc the carried dc: do = dh tanh(c), dc += dh o (1 - tanh(c)^2), di = dc g,
+//! df = dc c_prev, dg = dc i; the pre-activation gradients dz (sigmoid' or tanh') are d(xw) at
+//! that step, and the carries become dh = dz W_hh, dc = dc f. dW_hh = sum dz h_prev^T over all
+//! real steps is one GEMM afterwards (padded steps have dz = 0).
+
+use std::sync::Mutex;
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
 use rayon::prelude::*;
@@ -22,8 +29,15 @@ use super::affine_attention::fast_exp;
 
 /// The op; shapes come from the inputs.
 pub struct LstmScan {
-    pub reverse: bool,
+    reverse: bool,
+    /// Whether the forward keeps what the backward needs.
+    save: bool,
+    /// The forward's saved steps: per sequence and step, [`SAVED`] x H values.
+    saved: Mutex<Option<Vec<f32>>>,
 }
+
+/// Values saved per step, in units of H: the activated gates (4), c_prev, tanh(c), h_prev.
+const SAVED: usize = 7;
 
 /// 1 / (1 + e^-x) through [`fast_exp`] of a non-positive argument (vectorisable; within a few
 /// ulp of std's).
@@ -48,107 +62,196 @@ fn steps(t: usize, reverse: bool) -> Box<dyn Iterator<Item = usize>> {
     }
 }
 
-/// Gates of one step: `z` starts as the input part and gets W_hh h added (as axpys along the
-/// 4H contiguous columns of W_hh^T), then the activations in place: z = [i, f, g, o].
+/// Rows of the register tile of [`rows_times`].
+const TILE_ROWS: usize = 4;
+/// Columns of the register tile (four 16-lane or eight 8-lane vectors per row).
+const TILE_COLS: usize = 64;
+
+/// out (rows, n) += a (rows, k) b (k, n): `a` with row stride `a_rs`, `b` and `out` row-major.
+/// Full 4 x 64 tiles accumulate in registers over all of k; the edges take a plain loop.
 #[inline(always)]
-fn gates_body(z: &mut [f32], w_hh_t: &[f32], h_prev: &[f32]) {
-    let g4 = z.len();
-    for (k, &hk) in h_prev.iter().enumerate() {
-        if hk == 0.0 {
-            continue;
+fn rows_times_body(
+    out: &mut [f32],
+    a: &[f32],
+    a_rs: usize,
+    b: &[f32],
+    rows: usize,
+    k: usize,
+    n: usize,
+) {
+    let mut r0 = 0;
+    while r0 < rows {
+        let rr = TILE_ROWS.min(rows - r0);
+        let mut c0 = 0;
+        while c0 < n {
+            let cc = TILE_COLS.min(n - c0);
+            if rr == TILE_ROWS && cc == TILE_COLS {
+                let mut acc = [[0.0f32; TILE_COLS]; TILE_ROWS];
+                for kk in 0..k {
+                    let brow: &[f32; TILE_COLS] = b[kk * n + c0..kk * n + c0 + TILE_COLS]
+                        .try_into()
+                        .expect("a full tile row");
+                    for (r, acc) in acc.iter_mut().enumerate() {
+                        let av = a[(r0 + r) * a_rs + kk];
+                        for (o, &bv) in acc.iter_mut().zip(brow) {
+                            *o += av * bv;
+                        }
+                    }
+                }
+                for (r, acc) in acc.iter().enumerate() {
+                    let row = &mut out[(r0 + r) * n + c0..(r0 + r) * n + c0 + TILE_COLS];
+                    for (o, &v) in row.iter_mut().zip(acc) {
+                        *o += v;
+                    }
+                }
+            } else {
+                for r in r0..r0 + rr {
+                    for kk in 0..k {
+                        let av = a[r * a_rs + kk];
+                        let brow = &b[kk * n + c0..kk * n + c0 + cc];
+                        for (o, &bv) in out[r * n + c0..r * n + c0 + cc].iter_mut().zip(brow) {
+                            *o += av * bv;
+                        }
+                    }
+                }
+            }
+            c0 += cc;
         }
-        for (o, &w) in z.iter_mut().zip(&w_hh_t[k * g4..(k + 1) * g4]) {
-            *o += w * hk;
-        }
+        r0 += rr;
     }
 }
 
-widest_simd!(gates => gates_body(z: &mut [f32], w_hh_t: &[f32], h_prev: &[f32]));
-
-/// dW_hh += dz h_prev^T and dh_prev = W_hh^T dz, as axpys along rows of W_hh (H contiguous).
-#[inline(always)]
-fn backward_body(dz: &[f32], w_hh: &[f32], h_prev: &[f32], dw: &mut [f32], dh_prev: &mut [f32]) {
-    let h = h_prev.len();
-    dh_prev.fill(0.0);
-    for (j, &d) in dz.iter().enumerate() {
-        if d == 0.0 {
-            continue;
-        }
-        let row = &w_hh[j * h..(j + 1) * h];
-        for (o, &w) in dh_prev.iter_mut().zip(row) {
-            *o += w * d;
-        }
-        for (o, &hp) in dw[j * h..(j + 1) * h].iter_mut().zip(h_prev) {
-            *o += d * hp;
-        }
-    }
-}
-
-widest_simd!(backward_step => backward_body(
-    dz: &[f32], w_hh: &[f32], h_prev: &[f32], dw: &mut [f32], dh_prev: &mut [f32],
+widest_simd!(rows_times => rows_times_body(
+    out: &mut [f32], a: &[f32], a_rs: usize, b: &[f32], rows: usize, k: usize, n: usize,
 ));
 
+/// The gate activations in place, z = [i, f, g, o] per row of 4H.
 #[inline(always)]
 fn activate_body(z: &mut [f32], h: usize) {
-    for v in &mut z[..2 * h] {
-        *v = sigmoid(*v);
-    }
-    for v in &mut z[2 * h..3 * h] {
-        *v = tanh(*v);
-    }
-    for v in &mut z[3 * h..] {
-        *v = sigmoid(*v);
+    for row in z.chunks_exact_mut(4 * h) {
+        for v in &mut row[..2 * h] {
+            *v = sigmoid(*v);
+        }
+        for v in &mut row[2 * h..3 * h] {
+            *v = tanh(*v);
+        }
+        for v in &mut row[3 * h..] {
+            *v = sigmoid(*v);
+        }
     }
 }
 
 widest_simd!(activate => activate_body(z: &mut [f32], h: usize));
 
-/// What the backward needs of one real step.
-struct Saved {
-    z: Vec<f32>,
-    c_prev: Vec<f32>,
-    tanh_c: Vec<f32>,
-    h_prev: Vec<f32>,
+/// Shapes of one scan.
+#[derive(Clone, Copy)]
+struct Dims {
+    t: usize,
+    h: usize,
 }
 
-/// Runs one sequence forward; writes hidden states into `out` (T x H) and, when `saved` is
-/// given, keeps every real step's activations (indexed by step).
-fn run_sequence(
+/// Runs a block of sequences forward: `xw` (S, T, 4H), `mask` (S, T), `out` (S, T, H) and,
+/// when given, `saved` (S, T, 7H).
+fn forward_block(
+    d: Dims,
     xw: &[f32],
     w_hh_t: &[f32],
     mask: &[f32],
-    h: usize,
     reverse: bool,
     out: &mut [f32],
-    mut saved: Option<&mut Vec<Option<Saved>>>,
+    mut saved: Option<&mut [f32]>,
 ) {
-    let t = mask.len();
-    let mut hs = vec![0.0f32; h];
-    let mut cs = vec![0.0f32; h];
-    let mut z = vec![0.0f32; 4 * h];
+    let Dims { t, h } = d;
+    let g4 = 4 * h;
+    let seqs = mask.len() / t;
+    let mut hs = vec![0.0f32; seqs * h];
+    let mut cs = vec![0.0f32; seqs * h];
+    let mut z = vec![0.0f32; seqs * g4];
     for s in steps(t, reverse) {
-        if mask[s] > 0.0 {
-            z.copy_from_slice(&xw[s * 4 * h..(s + 1) * 4 * h]);
-            gates(&mut z, w_hh_t, &hs);
-            activate(&mut z, h);
-            let c_prev = cs.clone();
-            let h_prev = hs.clone();
-            let mut tanh_c = vec![0.0f32; h];
-            for k in 0..h {
-                cs[k] = z[h + k] * cs[k] + z[k] * z[2 * h + k];
-                tanh_c[k] = tanh(cs[k]);
-                hs[k] = z[3 * h + k] * tanh_c[k];
+        for (q, zq) in z.chunks_exact_mut(g4).enumerate() {
+            zq.copy_from_slice(&xw[(q * t + s) * g4..(q * t + s + 1) * g4]);
+        }
+        rows_times(&mut z, &hs, h, w_hh_t, seqs, h, g4);
+        activate(&mut z, h);
+        for q in 0..seqs {
+            let (hq, cq) = (&mut hs[q * h..(q + 1) * h], &mut cs[q * h..(q + 1) * h]);
+            let at = q * t + s;
+            if mask[at] > 0.0 {
+                let zq = &z[q * g4..(q + 1) * g4];
+                if let Some(saved) = saved.as_deref_mut() {
+                    let step = &mut saved[at * SAVED * h..(at + 1) * SAVED * h];
+                    step[..g4].copy_from_slice(zq);
+                    step[g4..g4 + h].copy_from_slice(cq);
+                    step[g4 + 2 * h..].copy_from_slice(hq);
+                }
+                for k in 0..h {
+                    cq[k] = zq[h + k] * cq[k] + zq[k] * zq[2 * h + k];
+                    let tc = tanh(cq[k]);
+                    hq[k] = zq[3 * h + k] * tc;
+                    if let Some(saved) = saved.as_deref_mut() {
+                        saved[at * SAVED * h + g4 + h + k] = tc;
+                    }
+                }
             }
-            if let Some(saved) = saved.as_deref_mut() {
-                saved[s] = Some(Saved {
-                    z: z.clone(),
-                    c_prev,
-                    tanh_c,
-                    h_prev,
-                });
+            out[at * h..(at + 1) * h].copy_from_slice(hq);
+        }
+    }
+}
+/// Runs a block of sequences backward from the forward's `saved` (S, T, 7H): writes d(xw)
+/// into `dxw` (S, T, 4H, zero on entry).
+fn backward_block(
+    d: Dims,
+    saved: &[f32],
+    w_hh: &[f32],
+    mask: &[f32],
+    dout: &[f32],
+    reverse: bool,
+    dxw: &mut [f32],
+) {
+    let Dims { t, h } = d;
+    let g4 = 4 * h;
+    let seqs = mask.len() / t;
+    let mut dh = vec![0.0f32; seqs * h];
+    let mut dc = vec![0.0f32; seqs * h];
+    let mut dz = vec![0.0f32; seqs * g4];
+    let mut dh_prev = vec![0.0f32; seqs * h];
+    for s in steps(t, !reverse) {
+        for q in 0..seqs {
+            let at = q * t + s;
+            let dhq = &mut dh[q * h..(q + 1) * h];
+            for (d, &g) in dhq.iter_mut().zip(&dout[at * h..(at + 1) * h]) {
+                *d += g;
+            }
+            let dzq = &mut dz[q * g4..(q + 1) * g4];
+            if mask[at] <= 0.0 {
+                // Padding: the state, and its gradient, pass through.
+                dzq.fill(0.0);
+                continue;
+            }
+            let step = &saved[at * SAVED * h..(at + 1) * SAVED * h];
+            let (z, c_prev, tanh_c) = (&step[..g4], &step[g4..g4 + h], &step[g4 + h..g4 + 2 * h]);
+            let dcq = &mut dc[q * h..(q + 1) * h];
+            for k in 0..h {
+                let (ig, fg, gg, og) = (z[k], z[h + k], z[2 * h + k], z[3 * h + k]);
+                let tc = tanh_c[k];
+                let d_o = dhq[k] * tc;
+                let dck = dcq[k] + dhq[k] * og * (1.0 - tc * tc);
+                dzq[k] = dck * gg * ig * (1.0 - ig);
+                dzq[h + k] = dck * c_prev[k] * fg * (1.0 - fg);
+                dzq[2 * h + k] = dck * ig * (1.0 - gg * gg);
+                dzq[3 * h + k] = d_o * og * (1.0 - og);
+                dcq[k] = dck * fg;
+            }
+            dxw[at * g4..(at + 1) * g4].copy_from_slice(dzq);
+        }
+        // dh_prev (S, H) = dz (S, 4H) W_hh (4H, H); padded sequences keep their carry.
+        dh_prev.fill(0.0);
+        rows_times(&mut dh_prev, &dz, g4, w_hh, seqs, g4, h);
+        for q in 0..seqs {
+            if mask[q * t + s] > 0.0 {
+                dh[q * h..(q + 1) * h].copy_from_slice(&dh_prev[q * h..(q + 1) * h]);
             }
         }
-        out[s * h..(s + 1) * h].copy_from_slice(&hs);
     }
 }
 
@@ -160,6 +263,11 @@ fn transpose(w: &[f32], rows: usize, cols: usize) -> Vec<f32> {
         }
     }
     t
+}
+
+/// Sequences per rayon task: the batch split evenly over the pool.
+fn block_len(b: usize) -> usize {
+    b.div_ceil(rayon::current_num_threads().max(1)).max(1)
 }
 
 impl CustomOp3 for LstmScan {
@@ -189,18 +297,24 @@ impl CustomOp3 for LstmScan {
         let xw = super::contiguous_f32(s1, l1, "lstm scan", "xw")?;
         let w_hh_t = transpose(super::contiguous_f32(s2, l2, "lstm scan", "w_hh")?, g4, h);
         let mask = super::contiguous_f32(s3, l3, "lstm scan", "mask")?;
+        let d = Dims { t, h };
+        let per = block_len(b);
         let mut out = vec![0.0f32; b * t * h];
-        out.par_chunks_mut(t * h).enumerate().for_each(|(i, o)| {
-            run_sequence(
-                &xw[i * t * g4..(i + 1) * t * g4],
-                &w_hh_t,
-                &mask[i * t..(i + 1) * t],
-                h,
-                self.reverse,
-                o,
-                None,
-            );
-        });
+        let blocks = out
+            .par_chunks_mut(per * t * h)
+            .zip(xw.par_chunks(per * t * g4))
+            .zip(mask.par_chunks(per * t));
+        if self.save {
+            let mut saved = vec![0.0f32; b * t * SAVED * h];
+            blocks
+                .zip(saved.par_chunks_mut(per * t * SAVED * h))
+                .for_each(|(((o, x), m), sv)| {
+                    forward_block(d, x, &w_hh_t, m, self.reverse, o, Some(sv))
+                });
+            *self.saved.lock().expect("lstm scan state") = Some(saved);
+        } else {
+            blocks.for_each(|((o, x), m)| forward_block(d, x, &w_hh_t, m, self.reverse, o, None));
+        }
         Ok((CpuStorage::F32(out), Shape::from((b, t, h))))
     }
 
@@ -214,67 +328,37 @@ impl CustomOp3 for LstmScan {
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (b, t, g4) = xw.dims3()?;
         let h = g4 / 4;
-        let host =
-            |x: &Tensor| -> candle_core::Result<Vec<f32>> { x.flatten_all()?.to_vec1::<f32>() };
-        let (xw_v, w, m, dout) = (host(xw)?, host(w_hh)?, host(mask)?, host(grad_res)?);
-        let w_t = transpose(&w, g4, h);
-        let per_sequence: Vec<(Vec<f32>, Vec<f32>)> = (0..b)
-            .into_par_iter()
-            .map(|i| {
-                let mask = &m[i * t..(i + 1) * t];
-                let mut out = vec![0.0f32; t * h];
-                let mut saved: Vec<Option<Saved>> = (0..t).map(|_| None).collect();
-                run_sequence(
-                    &xw_v[i * t * g4..(i + 1) * t * g4],
-                    &w_t,
-                    mask,
-                    h,
-                    self.reverse,
-                    &mut out,
-                    Some(&mut saved),
-                );
-                let dout = &dout[i * t * h..(i + 1) * t * h];
-                let mut dxw = vec![0.0f32; t * g4];
-                let mut dw = vec![0.0f32; g4 * h];
-                let mut dh_carry = vec![0.0f32; h];
-                let mut dc = vec![0.0f32; h];
-                let mut dz = vec![0.0f32; g4];
-                let mut dh_prev = vec![0.0f32; h];
-                for s in steps(t, !self.reverse) {
-                    for (d, &g) in dh_carry.iter_mut().zip(&dout[s * h..(s + 1) * h]) {
-                        *d += g;
-                    }
-                    let Some(step) = &saved[s] else {
-                        continue; // padding: the state (and its gradient) passes through
-                    };
-                    let z = &step.z;
-                    for k in 0..h {
-                        let (ig, fg, gg, og) = (z[k], z[h + k], z[2 * h + k], z[3 * h + k]);
-                        let tc = step.tanh_c[k];
-                        let dh = dh_carry[k];
-                        let d_o = dh * tc;
-                        let dck = dc[k] + dh * og * (1.0 - tc * tc);
-                        dz[k] = dck * gg * ig * (1.0 - ig);
-                        dz[h + k] = dck * step.c_prev[k] * fg * (1.0 - fg);
-                        dz[2 * h + k] = dck * ig * (1.0 - gg * gg);
-                        dz[3 * h + k] = d_o * og * (1.0 - og);
-                        dc[k] = dck * fg;
-                    }
-                    dxw[s * g4..(s + 1) * g4].copy_from_slice(&dz);
-                    backward_step(&dz, &w, &step.h_prev, &mut dw, &mut dh_prev);
-                    dh_carry.copy_from_slice(&dh_prev);
-                }
-                (dxw, dw)
-            })
-            .collect();
-        let mut dxw = Vec::with_capacity(b * t * g4);
+        let guard = self.saved.lock().expect("lstm scan state");
+        let Some(saved) = guard.as_deref() else {
+            candle_core::bail!("lstm scan: backward of a forward that kept no state");
+        };
+        let host = super::host_f32;
+        let (w, m, dout) = (host(w_hh)?, host(mask)?, host(grad_res)?);
+        let d = Dims { t, h };
+        let per = block_len(b);
+        let mut dxw = vec![0.0f32; b * t * g4];
+        dxw.par_chunks_mut(per * t * g4)
+            .zip(saved.par_chunks(per * t * SAVED * h))
+            .zip(m.par_chunks(per * t))
+            .zip(dout.par_chunks(per * t * h))
+            .for_each(|(((dx, sv), mk), go)| backward_block(d, sv, &w, mk, go, self.reverse, dx));
+        // dW_hh (4H, H) = dxw^T (4H, B T) h_prev (B T, H), split by rows of dW_hh.
         let mut dw = vec![0.0f32; g4 * h];
-        for (dx, d) in per_sequence {
-            dxw.extend_from_slice(&dx);
-            for (a, v) in dw.iter_mut().zip(d) {
-                *a += v;
-            }
-        }
+        let per_task = rows_per_task(g4);
+        dw.par_chunks_mut(per_task * h)
+            .enumerate()
+            .for_each(|(task, rows)| {
+                let first = task * per_task;
+                super::im2col::gemm_into(
+                    rows,
+                    false,
+                    (rows.len() / h, h, b * t),
+                    &dxw[first..],
+                    (1, g4),
+                    &saved[g4 + 2 * h..],
+                    (SAVED * h, 1),
+                );
+            });
         Ok((
             Some(Tensor::from_vec(dxw, (b, t, g4), xw.device())?),
             Some(Tensor::from_vec(dw, (g4, h), w_hh.device())?),
@@ -290,10 +374,15 @@ pub fn lstm_scan(
     mask: &Tensor,
     reverse: bool,
 ) -> candle_core::Result<Tensor> {
+    let save = xw.track_op() || w_hh.track_op();
     xw.contiguous()?.apply_op3(
         &w_hh.contiguous()?,
         &mask.contiguous()?,
-        LstmScan { reverse },
+        LstmScan {
+            reverse,
+            save,
+            saved: Mutex::new(None),
+        },
     )
 }
 
@@ -303,8 +392,11 @@ pub fn lstm_scan(
 /// and `db`. Rows are split across the rayon pool.
 struct FrozenInputLinear;
 
-/// Rows per parallel GEMM task.
-const ROWS_PER_TASK: usize = 64;
+/// Rows per parallel GEMM task: one task per thread, since each task's GEMM packs the whole
+/// other operand again.
+fn rows_per_task(rows: usize) -> usize {
+    rows.div_ceil(rayon::current_num_threads().max(1)).max(1)
+}
 
 impl CustomOp3 for FrozenInputLinear {
     fn name(&self) -> &'static str {
@@ -334,13 +426,14 @@ impl CustomOp3 for FrozenInputLinear {
         let w = super::contiguous_f32(s2, l2, "frozen-input linear", "w")?;
         let b = super::contiguous_f32(s3, l3, "frozen-input linear", "b")?;
         let mut out = vec![0.0f32; n * o];
-        out.par_chunks_mut(ROWS_PER_TASK * o)
+        let per_task = rows_per_task(n);
+        out.par_chunks_mut(per_task * o)
             .enumerate()
             .for_each(|(task, rows)| {
                 for row in rows.chunks_exact_mut(o) {
                     row.copy_from_slice(b);
                 }
-                let first = task * ROWS_PER_TASK;
+                let first = task * per_task;
                 let m = rows.len() / o;
                 // rows = x[first..first + m] (m, f) x W^T (f, o), added to the bias.
                 super::im2col::gemm_into(
@@ -366,14 +459,15 @@ impl CustomOp3 for FrozenInputLinear {
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (n, f) = x.dims2()?;
         let o = w.dim(0)?;
-        let x_v = x.flatten_all()?.to_vec1::<f32>()?;
-        let grad = grad_res.flatten_all()?.to_vec1::<f32>()?;
+        let x_v = super::host_f32(x)?;
+        let grad = super::host_f32(grad_res)?;
         // dW (o, f) = grad^T (o, n) x (n, f), split by rows of dW.
         let mut dw = vec![0.0f32; o * f];
-        dw.par_chunks_mut(ROWS_PER_TASK * f)
+        let per_task = rows_per_task(o);
+        dw.par_chunks_mut(per_task * f)
             .enumerate()
             .for_each(|(task, rows)| {
-                let first = task * ROWS_PER_TASK;
+                let first = task * per_task;
                 let m = rows.len() / f;
                 super::im2col::gemm_into(
                     rows,
@@ -415,6 +509,38 @@ mod tests {
     use candle_core::{Device, Var};
 
     use super::*;
+
+    /// The register-tiled product against a plain triple loop: full tiles, ragged rows and
+    /// columns, a row stride wider than k, and accumulation into what `out` held.
+    #[test]
+    fn rows_times_matches_the_plain_product() {
+        let value = |i: usize, seed: usize| ((i * 7919 + seed * 104729) % 997) as f32 / 498.5 - 1.0;
+        for (rows, k, n, a_rs) in [
+            (4, 64, 64, 64),
+            (9, 13, 130, 20),
+            (3, 256, 64, 256),
+            (8, 1, 200, 1),
+        ] {
+            let a: Vec<f32> = (0..rows * a_rs).map(|i| value(i, 1)).collect();
+            let b: Vec<f32> = (0..k * n).map(|i| value(i, 2)).collect();
+            let start: Vec<f32> = (0..rows * n).map(|i| value(i, 3)).collect();
+            let mut got = start.clone();
+            rows_times(&mut got, &a, a_rs, &b, rows, k, n);
+            for r in 0..rows {
+                for c in 0..n {
+                    let expected: f32 = start[r * n + c]
+                        + (0..k)
+                            .map(|kk| a[r * a_rs + kk] * b[kk * n + c])
+                            .sum::<f32>();
+                    let diff = (got[r * n + c] - expected).abs();
+                    assert!(
+                        diff < 1e-4 * (k as f32).sqrt(),
+                        "{rows}x{k}x{n} at ({r}, {c}): {diff}"
+                    );
+                }
+            }
+        }
+    }
 
     /// Forward and the gradients of W and b against candle's matmul on the same numbers; the
     /// input gets no gradient.

@@ -35,6 +35,42 @@ pub use sequence::{RecurrencePath, SequenceHead, SequenceHeadConfig};
 
 use candle_core::Device;
 
+/// A tensor's f32 values on the host for a custom op's backward: borrowed from its CPU storage
+/// when that is contiguous f32, copied otherwise (`to_vec1` would copy every time).
+pub(crate) enum HostF32<'a> {
+    Borrowed(candle_core::StorageRef<'a>, std::ops::Range<usize>),
+    Owned(Vec<f32>),
+}
+
+impl std::ops::Deref for HostF32<'_> {
+    type Target = [f32];
+
+    fn deref(&self) -> &[f32] {
+        match self {
+            HostF32::Borrowed(storage, range) => match &**storage {
+                candle_core::Storage::Cpu(cpu) => {
+                    &cpu.as_slice::<f32>().expect("checked in host_f32")[range.clone()]
+                }
+                _ => unreachable!("host_f32 borrows CPU storage only"),
+            },
+            HostF32::Owned(values) => values,
+        }
+    }
+}
+
+/// See [`HostF32`].
+pub(crate) fn host_f32(t: &candle_core::Tensor) -> candle_core::Result<HostF32<'_>> {
+    let (storage, layout) = t.storage_and_layout();
+    if let candle_core::Storage::Cpu(cpu) = &*storage
+        && cpu.as_slice::<f32>().is_ok()
+        && let Some((start, end)) = layout.contiguous_offsets()
+    {
+        return Ok(HostF32::Borrowed(storage, start..end));
+    }
+    drop(storage);
+    Ok(HostF32::Owned(t.flatten_all()?.to_vec1::<f32>()?))
+}
+
 /// Largest absolute element of an f32 tensor (0 for an empty one): how far a result is from
 /// zero, or, of a difference, from another.
 pub fn max_abs(t: &candle_core::Tensor) -> candle_core::Result<f32> {

@@ -193,6 +193,53 @@ fn max_pool_3x3_s2_differentiable(x: &Tensor) -> candle_core::Result<Tensor> {
     Ok(out.expect("nine views"))
 }
 
+/// The stem's max pool (3x3, stride 2, padding 1) in one pass for the frozen forward, where
+/// the padded copies and candle's pooling cost a tenth of the network. Padding never wins: a
+/// window always holds a real value.
+struct MaxPool3x3S2;
+
+impl candle_core::CustomOp1 for MaxPool3x3S2 {
+    fn name(&self) -> &'static str {
+        "max-pool-3x3-s2"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let (b, c, h, w) = layout.shape().dims4()?;
+        let x = super::contiguous_f32(storage, layout, "max pool", "input")?;
+        let (oh, ow) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
+        let mut out = vec![0.0f32; b * c * oh * ow];
+        out.par_chunks_mut(oh * ow)
+            .zip(x.par_chunks(h * w))
+            .for_each(|(o, plane)| {
+                // Per output row: the maximum over the window's rows, then over its columns.
+                let mut rows = vec![f32::NEG_INFINITY; w];
+                for (oy, orow) in o.chunks_exact_mut(ow).enumerate() {
+                    rows.fill(f32::NEG_INFINITY);
+                    for iy in (2 * oy).saturating_sub(1)..(2 * oy + 2).min(h) {
+                        for (m, &v) in rows.iter_mut().zip(&plane[iy * w..(iy + 1) * w]) {
+                            *m = m.max(v);
+                        }
+                    }
+                    for (ox, ov) in orow.iter_mut().enumerate() {
+                        let (lo, hi) = ((2 * ox).saturating_sub(1), (2 * ox + 2).min(w));
+                        *ov = rows[lo..hi]
+                            .iter()
+                            .fold(f32::NEG_INFINITY, |a, &v| a.max(v));
+                    }
+                }
+            });
+        Ok((
+            candle_core::CpuStorage::F32(out),
+            candle_core::Shape::from((b, c, oh, ow)),
+        ))
+    }
+}
+
 /// One convolution + BatchNorm of the network, as [`body`] asks for it.
 struct ConvRef<'a> {
     conv: &'a str,
@@ -234,11 +281,7 @@ fn body(
     let mut x = if differentiable {
         max_pool_3x3_s2_differentiable(&x)?
     } else {
-        // Max pool 3x3, stride 2, padding 1: after the ReLU every value is >= 0, so zero
-        // padding never wins a window that holds a real value.
-        x.pad_with_zeros(2, 1, 1)?
-            .pad_with_zeros(3, 1, 1)?
-            .max_pool2d_with_stride(3, 2)?
+        x.apply_op1_no_bwd(&MaxPool3x3S2)?
     };
     for (prefix, c_in, c_out, stride) in blocks() {
         let names = |a: &str| format!("{prefix}.{a}");
@@ -283,4 +326,53 @@ fn body(
         )?;
     }
     Ok(x.mean(3)?.mean(2)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{Device, Tensor};
+
+    use super::{MaxPool3x3S2, max_pool_3x3_s2_differentiable};
+
+    /// The one-pass pool against a brute-force window maximum (signed values: padding must
+    /// never win) and against the differentiable pool (non-negative values), on odd and even
+    /// sizes.
+    #[test]
+    fn frozen_max_pool_matches_the_window_maximum() {
+        for (h, w) in [(7, 9), (8, 8), (5, 2)] {
+            let n = 2 * 3 * h * w;
+            let values: Vec<f32> = (0..n)
+                .map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0)
+                .collect();
+            let x = Tensor::from_vec(values.clone(), (2, 3, h, w), &Device::Cpu).unwrap();
+            let got = x.apply_op1_no_bwd(&MaxPool3x3S2).unwrap();
+            let (oh, ow) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
+            assert_eq!(got.dims(), &[2, 3, oh, ow]);
+            let got = got.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            for plane in 0..6 {
+                for oy in 0..oh {
+                    for ox in 0..ow {
+                        let mut best = f32::NEG_INFINITY;
+                        for iy in (2 * oy) as isize - 1..=(2 * oy) as isize + 1 {
+                            for ix in (2 * ox) as isize - 1..=(2 * ox) as isize + 1 {
+                                if (0..h as isize).contains(&iy) && (0..w as isize).contains(&ix) {
+                                    let at = plane * h * w + iy as usize * w + ix as usize;
+                                    best = best.max(values[at]);
+                                }
+                            }
+                        }
+                        assert_eq!(
+                            got[(plane * oh + oy) * ow + ox],
+                            best,
+                            "{h}x{w} ({oy}, {ox})"
+                        );
+                    }
+                }
+            }
+            let relu = x.relu().unwrap();
+            let a = relu.apply_op1_no_bwd(&MaxPool3x3S2).unwrap();
+            let b = max_pool_3x3_s2_differentiable(&relu).unwrap();
+            assert_eq!(crate::model::max_abs_diff(&a, &b), 0.0);
+        }
+    }
 }

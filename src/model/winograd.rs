@@ -1,18 +1,19 @@
-//! Frozen 3x3 stride-1 convolutions (padding 1) by Winograd's minimal filtering F(2x2, 3x3)
-//! (Lavin and Gray, "Fast Algorithms for Convolutional Neural Networks", 2016), for the eval
-//! forward of the pretrained backbones on the CPU. Each 2x2 output tile costs 16
-//! multiply-adds per (input, output) channel pair instead of 36, which is 2.25x fewer in the
-//! GEMMs that dominate ResNet-18 (83 % of its multiply-adds are 3x3 stride-1 convolutions).
+//! Frozen 3x3 stride-1 convolutions (padding 1) by Winograd's minimal filtering F(4x4, 3x3)
+//! (Lavin and Gray, "Fast Algorithms for Convolutional Neural Networks", 2016; interpolation
+//! points 0, +-1, +-2 and infinity), for the eval forward of the pretrained backbones on the
+//! CPU. Each 4x4 output tile costs 36 multiply-adds per (input, output) channel pair instead
+//! of 144, 4x fewer in the GEMMs that dominate ResNet-18 (83 % of its multiply-adds are 3x3
+//! stride-1 convolutions).
 //!
-//! Per group of images: every 4x4 input tile d (tiles overlap by 2) becomes V = B^T d B; the
-//! 16 entries of V form 16 matrices (Ci, tiles); each is multiplied by the matching entry of
+//! Per group of images: every 6x6 input tile d (tiles overlap by 2) becomes V = B^T d B; the
+//! 36 entries of V form 36 matrices (Ci, tiles); each is multiplied by the matching entry of
 //! the transformed filters U = G g G^T, (Co, Ci), in one GEMM; each output tile is
 //! Y = A^T M A, plus the bias, and optionally a residual and a ReLU (the epilogue that would
 //! otherwise be three more passes over the activations).
 //!
-//! The transforms are exact in real arithmetic (F(2x2, 3x3) uses only 0, +-1 and 1/2), so the
-//! result differs from a direct convolution by f32 rounding only; the test compares against
-//! candle's convolution.
+//! The transforms are exact in real arithmetic, so the result differs from a direct
+//! convolution by f32 rounding only (amplified by the transforms' coefficients up to 8 and
+//! 1/24: a few 1e-6 relative); the test compares against candle's convolution.
 
 use std::sync::Arc;
 
@@ -29,7 +30,14 @@ thread_local! {
 /// Tiles one GEMM should see at least (the deep layers' small images are grouped).
 const MIN_TILES_PER_GEMM: usize = 256;
 
-/// The filters transformed once (16 matrices (Co, Ci), entry-major) and the bias (Co).
+/// Output tile side.
+const OUT: usize = 4;
+/// Input tile side (OUT + 2).
+const IN: usize = 6;
+/// Entries of a transformed tile: one GEMM each.
+const ENTRIES: usize = IN * IN;
+
+/// The filters transformed once (36 matrices (Co, Ci), entry-major) and the bias (Co).
 #[derive(Clone, Debug)]
 pub struct WinogradFilter {
     u: Arc<[f32]>,
@@ -38,33 +46,38 @@ pub struct WinogradFilter {
     ci: usize,
 }
 
+/// G x of a 3-vector: the filter transform along one axis.
+fn g3(x: [f32; 3]) -> [f32; IN] {
+    let [a, b, c] = x;
+    [
+        a / 4.0,
+        -(a + b + c) / 6.0,
+        -(a - b + c) / 6.0,
+        a / 24.0 + b / 12.0 + c / 6.0,
+        a / 24.0 - b / 12.0 + c / 6.0,
+        c,
+    ]
+}
+
 impl WinogradFilter {
     /// From folded weights (Co, Ci, 3, 3), row-major, and a bias (Co).
     pub fn new(weight: &[f32], bias: &[f32], co: usize, ci: usize) -> WinogradFilter {
         assert_eq!(weight.len(), co * ci * 9, "weight is (Co, Ci, 3, 3)");
         assert_eq!(bias.len(), co, "bias is (Co)");
-        let mut u = vec![0.0f32; 16 * co * ci];
+        let mut u = vec![0.0f32; ENTRIES * co * ci];
         for o in 0..co {
             for i in 0..ci {
                 let g = &weight[(o * ci + i) * 9..(o * ci + i + 1) * 9];
-                // G g: (4, 3); then (G g) G^T: (4, 4).
-                let mut gg = [[0.0f32; 3]; 4];
+                // G g: (6, 3), a column of g at a time; then (G g) G^T: (6, 6), a row at a time.
+                let mut gg = [[0.0f32; 3]; IN];
                 for c in 0..3 {
-                    let (g0, g1, g2) = (g[c], g[3 + c], g[6 + c]);
-                    gg[0][c] = g0;
-                    gg[1][c] = 0.5 * (g0 + g1 + g2);
-                    gg[2][c] = 0.5 * (g0 - g1 + g2);
-                    gg[3][c] = g2;
+                    for (r, v) in g3([g[c], g[3 + c], g[6 + c]]).into_iter().enumerate() {
+                        gg[r][c] = v;
+                    }
                 }
                 for (r, row) in gg.iter().enumerate() {
-                    let t = [
-                        row[0],
-                        0.5 * (row[0] + row[1] + row[2]),
-                        0.5 * (row[0] - row[1] + row[2]),
-                        row[2],
-                    ];
-                    for (c, v) in t.into_iter().enumerate() {
-                        u[((r * 4 + c) * co + o) * ci + i] = v;
+                    for (c, v) in g3(*row).into_iter().enumerate() {
+                        u[((r * IN + c) * co + o) * ci + i] = v;
                     }
                 }
             }
@@ -122,78 +135,102 @@ impl Tiles {
     }
 }
 
-/// V = B^T d B of every 4x4 tile of `image` (Ci, H, W) into `v` (16, Ci, n) at columns
+/// B^T d along one axis for a run of tiles at once (lane j of every slice is tile j): six
+/// input rows to six output rows.
+#[inline(always)]
+fn input_rows(d: [&[f32]; IN], o: [&mut [f32]; IN]) {
+    let [d0, d1, d2, d3, d4, d5] = d;
+    let [o0, o1, o2, o3, o4, o5] = o;
+    let n = o0.len();
+    for j in 0..n {
+        let (a0, a1, a2, a3, a4, a5) = (d0[j], d1[j], d2[j], d3[j], d4[j], d5[j]);
+        o0[j] = 4.0 * a0 - 5.0 * a2 + a4;
+        o1[j] = a3 + a4 - 4.0 * (a1 + a2);
+        o2[j] = 4.0 * (a1 - a2) - a3 + a4;
+        o3[j] = 2.0 * (a3 - a1) - a2 + a4;
+        o4[j] = 2.0 * (a1 - a3) - a2 + a4;
+        o5[j] = 4.0 * a1 - 5.0 * a3 + a5;
+    }
+}
+
+/// A^T m along one axis for a run of tiles at once: six rows to four, plus `add`.
+#[inline(always)]
+fn output_rows(m: [&[f32]; IN], o: [&mut [f32]; OUT], add: f32) {
+    let [m0, m1, m2, m3, m4, m5] = m;
+    let [o0, o1, o2, o3] = o;
+    let n = o0.len();
+    for j in 0..n {
+        let (p12, d12) = (m1[j] + m2[j], m1[j] - m2[j]);
+        let (p34, d34) = (m3[j] + m4[j], m3[j] - m4[j]);
+        o0[j] = m0[j] + p12 + p34 + add;
+        o1[j] = d12 + 2.0 * d34 + add;
+        o2[j] = p12 + 4.0 * p34 + add;
+        o3[j] = d12 + 8.0 * d34 + m5[j] + add;
+    }
+}
+
+/// Six disjoint rows `stride` apart in `v`, the first at `at`, each `len` long.
+fn rows_mut<const K: usize>(
+    v: &mut [f32],
+    at: usize,
+    stride: usize,
+    len: usize,
+) -> [&mut [f32]; K] {
+    let mut rest = &mut v[at..];
+    std::array::from_fn(|r| {
+        let taken = std::mem::take(&mut rest);
+        let (row, tail) = taken.split_at_mut(if r + 1 < K { stride } else { len });
+        rest = tail;
+        &mut row[..len]
+    })
+}
+
+/// V = B^T d B of every 6x6 tile of `image` (Ci, H, W) into `v` (36, Ci, n) at columns
 /// `first..first + tiles`. Separable: first along each row (tiles in a row are contiguous
 /// lanes), then down the columns.
 #[inline(always)]
 fn input_transform(image: &[f32], ci: usize, t: Tiles, v: &mut [f32], n: usize, first: usize) {
     let (tw, th) = (t.tw, t.th);
-    // Padded rows y = -1 ..= 2 th (index y + 1); per row the four row-transform outputs.
-    let rows = 2 * th + 2;
-    let mut horizontal = vec![0.0f32; 4 * rows * tw];
-    let (mut even, mut odd) = (vec![0.0f32; tw + 1], vec![0.0f32; tw + 1]);
+    // Padded rows y = -1 ..= 4 th (index y + 1); per row the six row-transform outputs.
+    let rows = OUT * th + 2;
+    let mut horizontal = vec![0.0f32; IN * rows * tw];
+    // The row padded by one zero on the left, p[i] = x[i - 1], split by phase:
+    // phase[r][j] = p[4 j + r]. Tile j's d0..d5 are phase 0..3 at j, then phase 0, 1 at j + 1.
+    let lanes = tw + 1;
+    let mut phase = vec![0.0f32; OUT * lanes];
     for c in 0..ci {
         let plane = &image[c * t.h * t.w..(c + 1) * t.h * t.w];
         for yy in 0..rows {
-            let span = |k: usize| (k * rows + yy) * tw..(k * rows + yy + 1) * tw;
+            let outputs = rows_mut::<IN>(&mut horizontal, yy * tw, rows * tw, tw);
             if yy == 0 || yy > t.h {
-                for k in 0..4 {
-                    horizontal[span(k)].fill(0.0);
+                for o in outputs {
+                    o.fill(0.0);
                 }
                 continue;
             }
-            // The row padded by one zero on the left: p[i] = x[i - 1]; even[j] = p[2j],
-            // odd[j] = p[2j + 1].
-            let line = &plane[(yy - 1) * t.w..yy * t.w];
-            even.fill(0.0);
-            odd.fill(0.0);
-            for (i, &value) in line.iter().enumerate() {
+            phase.fill(0.0);
+            for (i, &value) in plane[(yy - 1) * t.w..yy * t.w].iter().enumerate() {
                 let p = i + 1;
-                if p % 2 == 0 {
-                    even[p / 2] = value;
-                } else {
-                    odd[p / 2] = value;
-                }
+                phase[(p % OUT) * lanes + p / OUT] = value;
             }
-            // d0..d3 of tile column j are even[j], odd[j], even[j + 1], odd[j + 1].
-            let (e0, e1, o0, o1) = (&even[..tw], &even[1..], &odd[..tw], &odd[1..]);
-            let (h0, rest) = horizontal[span(0).start..span(3).end].split_at_mut(rows * tw);
-            let (h1, rest) = rest.split_at_mut(rows * tw);
-            let (h2, h3) = rest.split_at_mut(rows * tw);
-            let (h0, h1, h2, h3) = (&mut h0[..tw], &mut h1[..tw], &mut h2[..tw], &mut h3[..tw]);
-            for j in 0..tw {
-                h0[j] = e0[j] - e1[j];
-                h1[j] = o0[j] + e1[j];
-                h2[j] = e1[j] - o0[j];
-                h3[j] = o0[j] - o1[j];
-            }
+            let ph = |r: usize, shift: usize| &phase[r * lanes + shift..r * lanes + shift + tw];
+            input_rows(
+                [ph(0, 0), ph(1, 0), ph(2, 0), ph(3, 0), ph(0, 1), ph(1, 1)],
+                outputs,
+            );
         }
         for ty in 0..th {
-            let at = first + ty * tw;
-            for k in 0..4 {
+            for k in 0..IN {
                 let row = |r: usize| {
-                    let yy = 2 * ty + r;
+                    let yy = OUT * ty + r;
                     &horizontal[(k * rows + yy) * tw..(k * rows + yy + 1) * tw]
                 };
-                let (r0, r1, r2, r3) = (row(0), row(1), row(2), row(3));
-                let at = |r: usize| ((r * 4 + k) * ci + c) * n + at;
-                let (a0, a1, a2, a3) = (at(0), at(1), at(2), at(3));
-                // Rows of V are `n` apart in `v`; split so the four are separate borrows.
-                let (lo, hi) = v.split_at_mut(a2);
-                let (lo0, lo1) = lo.split_at_mut(a1);
-                let (hi0, hi1) = hi.split_at_mut(a3 - a2);
-                let (v0, v1, v2, v3) = (
-                    &mut lo0[a0..a0 + tw],
-                    &mut lo1[..tw],
-                    &mut hi0[..tw],
-                    &mut hi1[..tw],
+                // Entries r * 6 + k, r = 0..6, are 6 Ci n apart in `v`.
+                let at = (k * ci + c) * n + first + ty * tw;
+                input_rows(
+                    [row(0), row(1), row(2), row(3), row(4), row(5)],
+                    rows_mut::<IN>(v, at, IN * ci * n, tw),
                 );
-                for j in 0..tw {
-                    v0[j] = r0[j] - r2[j];
-                    v1[j] = r1[j] + r2[j];
-                    v2[j] = r2[j] - r1[j];
-                    v3[j] = r1[j] - r3[j];
-                }
             }
         }
     }
@@ -219,40 +256,36 @@ fn output_transform(
     out: &mut [f32],
 ) {
     let (tw, plane) = (t.tw, t.h * t.w);
-    let mut vertical = vec![0.0f32; 8 * tw];
-    let (mut left, mut right) = (vec![0.0f32; tw], vec![0.0f32; tw]);
+    // vertical[c][r]: column c of the tiles' A^T M, output row r.
+    let mut vertical = vec![0.0f32; IN * OUT * tw];
+    let mut columns = vec![0.0f32; OUT * tw];
     for o in 0..co {
         let b = bias[o];
         for ty in 0..t.th {
             let at = first + ty * tw;
-            let entry = |k: usize| &m[(k * co + o) * n + at..][..tw];
-            for c in 0..4 {
-                let (m0, m1, m2, m3) = (entry(c), entry(4 + c), entry(8 + c), entry(12 + c));
-                let (top, bottom) = vertical[c * 2 * tw..(c + 1) * 2 * tw].split_at_mut(tw);
-                for j in 0..tw {
-                    top[j] = m0[j] + m1[j] + m2[j];
-                    bottom[j] = m1[j] - m2[j] - m3[j];
-                }
+            for c in 0..IN {
+                let entry = |r: usize| &m[((r * IN + c) * co + o) * n + at..][..tw];
+                output_rows(
+                    [entry(0), entry(1), entry(2), entry(3), entry(4), entry(5)],
+                    rows_mut::<OUT>(&mut vertical, c * OUT * tw, tw, tw),
+                    0.0,
+                );
             }
-            for r in 0..2 {
-                let y = 2 * ty + r;
+            for r in 0..OUT {
+                let y = OUT * ty + r;
                 if y >= t.h {
-                    continue;
+                    break;
                 }
-                let s = |c: usize| &vertical[(c * 2 + r) * tw..(c * 2 + r + 1) * tw];
-                let (s0, s1, s2, s3) = (s(0), s(1), s(2), s(3));
-                for j in 0..tw {
-                    left[j] = s0[j] + s1[j] + s2[j] + b;
-                    right[j] = s1[j] - s2[j] - s3[j] + b;
-                }
+                let s = |c: usize| &vertical[(c * OUT + r) * tw..(c * OUT + r + 1) * tw];
+                output_rows(
+                    [s(0), s(1), s(2), s(3), s(4), s(5)],
+                    rows_mut::<OUT>(&mut columns, 0, tw, tw),
+                    b,
+                );
                 let row = o * plane + y * t.w;
                 let line = &mut out[row..row + t.w];
                 for (x, value) in line.iter_mut().enumerate() {
-                    let mut y = if x % 2 == 0 {
-                        left[x / 2]
-                    } else {
-                        right[x / 2]
-                    };
+                    let mut y = columns[(x % OUT) * tw + x / OUT];
                     if let Some(r) = residual {
                         y += r[row + x];
                     }
@@ -287,8 +320,8 @@ impl Winograd {
         let t = Tiles {
             h,
             w,
-            th: h.div_ceil(2),
-            tw: w.div_ceil(2),
+            th: h.div_ceil(OUT),
+            tw: w.div_ceil(OUT),
         };
         let p = t.per_image();
         // Images per group: enough tiles per GEMM, and at least as many groups as threads.
@@ -307,17 +340,17 @@ impl Winograd {
                 let first_image = g * per_group;
                 let n = images * p;
                 SCRATCH.with_borrow_mut(|(v, m)| {
-                    // Both are overwritten whole before they are read (every tile's 16 entries;
+                    // Both are overwritten whole before they are read (every tile's 36 entries;
                     // the GEMMs do not accumulate), so stale contents from an earlier call are fine.
-                    v.resize(v.len().max(16 * ci * n), 0.0);
-                    m.resize(m.len().max(16 * co * n), 0.0);
-                    let (v, m) = (&mut v[..16 * ci * n], &mut m[..16 * co * n]);
+                    v.resize(v.len().max(ENTRIES * ci * n), 0.0);
+                    m.resize(m.len().max(ENTRIES * co * n), 0.0);
+                    let (v, m) = (&mut v[..ENTRIES * ci * n], &mut m[..ENTRIES * co * n]);
                     for i in 0..images {
                         let image =
                             &x[(first_image + i) * image_in..(first_image + i + 1) * image_in];
                         input_transform_simd(image, ci, t, v, n, i * p);
                     }
-                    for k in 0..16 {
+                    for k in 0..ENTRIES {
                         super::im2col::gemm_into(
                             &mut m[k * co * n..(k + 1) * co * n],
                             false,

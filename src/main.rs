@@ -21,7 +21,6 @@ fn main() -> std::process::ExitCode {
         // SAFETY: as above.
         unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
     }
-    keep_freed_memory();
     match cli::run() {
         Ok(code) => code,
         Err(error) => {
@@ -31,20 +30,3 @@ fn main() -> std::process::ExitCode {
     }
 }
 
-/// Activations of a batch are tens to hundreds of MB (ResNet-18's stem output for 16 frames is
-/// 51 MB, its im2col buffer 118 MB), allocated and freed once per layer. glibc serves blocks
-/// that large with fresh mmap pages (its dynamic threshold stops at 32 MiB) and returns the top
-/// of the heap on free, so every layer paid page faults and zeroing by the kernel: ~20 % of a
-/// ResNet-18 forward on the 2-core machine. Blocks below 1 GiB now come from the heap, and
-/// freed memory stays with the process for the next layer.
-fn keep_freed_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    {
-        // SAFETY: mallopt only sets allocator parameters; nothing has been allocated
-        // concurrently yet (no other thread runs).
-        unsafe {
-            libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
-            libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
-        }
-    }
-}

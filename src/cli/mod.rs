@@ -73,6 +73,21 @@ enum Command {
     Verify(generate::VerifyArgs),
 }
 
+impl Command {
+    /// Whether the command trains or runs models (large activations, see [`keep_freed_memory`]).
+    fn runs_models(&self) -> bool {
+        match self {
+            Command::Train(_) | Command::Eval(_) | Command::Sweep(_) | Command::Experiment(_) => {
+                true
+            }
+            #[cfg(feature = "render")]
+            Command::Quickstart(_) => true,
+            Command::Bench(args) => args.runs_models(),
+            _ => false,
+        }
+    }
+}
+
 /// Which embodiments to run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum EmbodimentChoice {
@@ -98,6 +113,9 @@ pub fn run() -> anyhow::Result<ExitCode> {
         .with_env_filter(tracing_subscriber::EnvFilter::try_new(&filter)?)
         .with_writer(std::io::stderr)
         .init();
+    if cli.command.runs_models() {
+        keep_freed_memory();
+    }
     match cli.command {
         #[cfg(feature = "render")]
         Command::Quickstart(args) => quickstart::run(&args),
@@ -119,5 +137,23 @@ pub fn run() -> anyhow::Result<ExitCode> {
         Command::Inspect(args) => generate::inspect(&args),
         #[cfg(feature = "render")]
         Command::Verify(args) => generate::verify(&args),
+    }
+}
+
+/// Activations of a batch are tens to hundreds of MB (ResNet-18's stem output for 16 frames is
+/// 51 MB, its im2col buffer 118 MB), allocated and freed once per layer. glibc serves blocks
+/// that large with fresh mmap pages (its dynamic threshold stops at 32 MiB) and returns the top
+/// of the heap on free, so every layer paid page faults and zeroing by the kernel: ~20 % of a
+/// ResNet-18 forward on the 2-core machine. Blocks below 1 GiB now come from the heap, and
+/// freed memory stays with the process for the next layer. Called by the commands that run
+/// models; the generator is left with glibc's defaults.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        // SAFETY: mallopt only sets allocator parameters (under the allocator's own lock).
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+        }
     }
 }

@@ -35,6 +35,16 @@ enum BenchCommand {
     Backbone(learn::BackboneBenchArgs),
 }
 
+impl BenchArgs {
+    /// The benchmarks of models (see `keep_freed_memory`).
+    pub fn runs_models(&self) -> bool {
+        matches!(
+            self.what,
+            BenchCommand::Perceiver(_) | BenchCommand::Lstm(_) | BenchCommand::Backbone(_)
+        )
+    }
+}
+
 pub fn run(args: &BenchArgs) -> anyhow::Result<ExitCode> {
     match &args.what {
         #[cfg(feature = "render")]

@@ -12,6 +12,22 @@ fn main() -> std::process::ExitCode {
         // SAFETY: nothing else runs yet; no other thread can read the environment concurrently.
         unsafe { std::env::set_var("LP_NUM_THREADS", (2 * cores).to_string()) };
     }
+    // Mesa's device-select Vulkan layer connects to a Wayland display when the instance enables
+    // Wayland surfaces (wgpu's does) to find the display's GPU; headless, that prints
+    // "error: XDG_RUNTIME_DIR is invalid" once per renderer. We pick the adapter ourselves, so
+    // the layer is off without a display unless the user asks for it (MESA_VK_DEVICE_SELECT).
+    if [
+        "WAYLAND_DISPLAY",
+        "DISPLAY",
+        "NODEVICE_SELECT",
+        "MESA_VK_DEVICE_SELECT",
+    ]
+    .iter()
+    .all(|v| std::env::var_os(v).is_none())
+    {
+        // SAFETY: as above.
+        unsafe { std::env::set_var("NODEVICE_SELECT", "1") };
+    }
     // candle runs large element-wise ops on its own pool of spinning workers, beside rayon's,
     // which runs our kernels and the GEMMs. On a few cores the two pools take turns at the same
     // cores (each spins while the other works): one candle thread, the calling one, made a
@@ -29,4 +45,3 @@ fn main() -> std::process::ExitCode {
         }
     }
 }
-

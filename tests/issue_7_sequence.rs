@@ -24,6 +24,7 @@ fn config(input: usize, hidden: usize, layers: usize, bidirectional: bool) -> Se
         head_hidden: 5,
         dropout: 0.7,
         classes: 3,
+        deltas: false,
     }
 }
 

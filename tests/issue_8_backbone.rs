@@ -318,16 +318,58 @@ fn depthwise_kernel_matches_candles_grouped_convolution() {
         ("bn.running_var".to_string(), vec![c], Init::Constant(1.7)),
     ];
     let params = Params::init(&specs, 4, &Device::Cpu).unwrap();
-    for (stride, h, w) in [(1, 9, 13), (2, 9, 13), (2, 8, 8)] {
+    let close = |fast: &Tensor, stock: &Tensor, what: &str| {
+        assert_eq!(fast.dims(), stock.dims(), "{what}");
+        let diff = alignsim::model::max_abs(&(fast - stock).unwrap()).unwrap();
+        assert!(diff < 1e-5, "{what}: max difference {diff}");
+    };
+    for (stride, h, w) in [(1, 9, 13), (2, 9, 13), (2, 8, 8), (2, 5, 2), (1, 3, 1)] {
         let conv = FoldedConv::new(&params, "dw", "bn", stride, 1, c).unwrap();
         let x = Tensor::randn(0f32, 1.0, (2, c, h, w), &Device::Cpu).unwrap();
-        let fast = conv.forward(&x).unwrap();
         let stock = conv.forward_stock(&x).unwrap();
-        assert_eq!(fast.dims(), stock.dims());
-        let diff = alignsim::model::max_abs(&(fast - stock).unwrap()).unwrap();
-        assert!(
-            diff < 1e-5,
-            "stride {stride}, {h}x{w}: max difference {diff}"
+        let what = format!("stride {stride}, {h}x{w}");
+        close(&conv.forward(&x).unwrap(), &stock, &what);
+        // ReLU6 fused into the kernel's pass; the scale makes both bounds bite.
+        let x3 = (x * 3.0).unwrap();
+        close(
+            &conv.forward_clamped(&x3, 0.0, 6.0).unwrap(),
+            &conv.forward_stock(&x3).unwrap().clamp(0f32, 6f32).unwrap(),
+            &format!("{what}, clamped"),
         );
+    }
+}
+
+/// The 1x1 kernel (one GEMM per image on the input as it lies, bias and clamp in one pass)
+/// against candle's convolution.
+#[test]
+fn pointwise_kernel_matches_candles_convolution() {
+    use alignsim::model::conv::FoldedConv;
+    use alignsim::model::{Init, Params};
+    let (ci, co) = (7, 10);
+    let specs = vec![
+        (
+            "pw.weight".to_string(),
+            vec![co, ci, 1, 1],
+            Init::Normal(0.8),
+        ),
+        ("bn.weight".to_string(), vec![co], Init::Normal(1.0)),
+        ("bn.bias".to_string(), vec![co], Init::Normal(0.3)),
+        ("bn.running_mean".to_string(), vec![co], Init::Normal(0.2)),
+        ("bn.running_var".to_string(), vec![co], Init::Constant(1.3)),
+    ];
+    let params = Params::init(&specs, 5, &Device::Cpu).unwrap();
+    let conv = FoldedConv::new(&params, "pw", "bn", 1, 0, 1).unwrap();
+    let x = Tensor::randn(0f32, 3.0, (3, ci, 5, 6), &Device::Cpu).unwrap();
+    let stock = conv.forward_stock(&x).unwrap();
+    for (got, expected) in [
+        (conv.forward(&x).unwrap(), stock.clone()),
+        (
+            conv.forward_clamped(&x, 0.0, 6.0).unwrap(),
+            stock.clamp(0f32, 6f32).unwrap(),
+        ),
+    ] {
+        assert_eq!(got.dims(), &[3, co, 5, 6]);
+        let diff = alignsim::model::max_abs(&(got - expected).unwrap()).unwrap();
+        assert!(diff < 1e-5, "max difference {diff}");
     }
 }

@@ -31,6 +31,15 @@ pub const BN_EPS: f64 = 1e-5;
 /// Host f32 values shared between a layer and the ops it launches.
 type HostValues = std::sync::Arc<[f32]>;
 
+/// The CPU kernels of frozen convolutions that candle runs slowly.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum HostKernel {
+    /// 3x3, padding 1, one filter per channel ([`Depthwise3x3`]).
+    Depthwise,
+    /// 1x1, stride 1, groups 1 ([`Pointwise`]).
+    Pointwise,
+}
+
 /// conv(x, W s) + (beta - mean s) with s = gamma / sqrt(var + eps): a convolution followed by
 /// eval-mode BatchNorm, as one convolution with a bias.
 #[derive(Clone, Debug)]
@@ -41,9 +50,9 @@ pub struct FoldedConv {
     stride: usize,
     padding: usize,
     groups: usize,
-    /// Host copies of the folded weight and bias when this is a depthwise 3x3 convolution on
-    /// the CPU (taken once here, not per forward).
-    depthwise: Option<(HostValues, HostValues)>,
+    /// Host copies of the folded weight and bias when this convolution has its own CPU kernel
+    /// (taken once here, not per forward).
+    host: Option<(HostKernel, HostValues, HostValues)>,
     /// The Winograd-transformed filter when this is a dense 3x3 stride-1 convolution on the
     /// CPU (transformed once here).
     winograd: Option<Box<super::winograd::WinogradFilter>>,
@@ -70,18 +79,21 @@ impl FoldedConv {
             .sub(&p("running_mean").mul(&scale)?)?
             .reshape((1, c, 1, 1))?;
         let (_, _, kh, kw) = weight.dims4()?;
-        let depthwise = if groups > 1
-            && groups == c
-            && (kh, kw) == (3, 3)
-            && padding == 1
-            && weight.device().is_cpu()
-        {
-            Some((
-                weight.flatten_all()?.to_vec1::<f32>()?.into(),
-                bias.flatten_all()?.to_vec1::<f32>()?.into(),
-            ))
+        let on_host = weight.device().is_cpu() && weight.dtype() == candle_core::DType::F32;
+        let kernel = if groups > 1 && groups == c && (kh, kw) == (3, 3) && padding == 1 {
+            Some(HostKernel::Depthwise)
+        } else if groups == 1 && (kh, kw) == (1, 1) && (stride, padding) == (1, 0) {
+            Some(HostKernel::Pointwise)
         } else {
             None
+        };
+        let host = match kernel {
+            Some(kind) if on_host => Some((
+                kind,
+                weight.flatten_all()?.to_vec1::<f32>()?.into(),
+                bias.flatten_all()?.to_vec1::<f32>()?.into(),
+            )),
+            _ => None,
         };
         let winograd = if groups == 1
             && (kh, kw) == (3, 3)
@@ -105,7 +117,7 @@ impl FoldedConv {
             stride,
             padding,
             groups,
-            depthwise,
+            host,
             winograd,
         })
     }
@@ -114,17 +126,46 @@ impl FoldedConv {
         self.forward_epilogue(x, None, false)
     }
 
-    /// The convolution by the depthwise kernel, im2col or candle's grouped convolution.
-    fn forward_general(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        if let Some((weight, bias)) = &self.depthwise
-            && x.device().is_cpu()
-        {
-            let op = Depthwise3x3 {
-                weight: weight.clone(),
-                bias: bias.clone(),
+    /// [`FoldedConv::forward`] clamped to [lo, hi] (ReLU6: 0, 6), in the convolution's own
+    /// pass where its kernel allows (depthwise and 1x1 on the CPU).
+    pub fn forward_clamped(&self, x: &Tensor, lo: f32, hi: f32) -> candle_core::Result<Tensor> {
+        if let Some(op) = self.host_op(x, (lo, hi)) {
+            return x.contiguous()?.apply_op1_arc(op);
+        }
+        self.forward_general(x)?.clamp(lo, hi)
+    }
+
+    /// The depthwise or 1x1 kernel for this convolution on `x`, if it has one.
+    fn host_op(
+        &self,
+        x: &Tensor,
+        clamp: (f32, f32),
+    ) -> Option<std::sync::Arc<Box<dyn candle_core::CustomOp1 + Send + Sync>>> {
+        if !x.device().is_cpu() || x.dtype() != candle_core::DType::F32 {
+            return None;
+        }
+        let (kind, weight, bias) = self.host.as_ref()?;
+        let (weight, bias) = (weight.clone(), bias.clone());
+        let op: Box<dyn candle_core::CustomOp1 + Send + Sync> = match kind {
+            HostKernel::Depthwise => Box::new(Depthwise3x3 {
+                weight,
+                bias,
                 stride: self.stride,
-            };
-            return x.contiguous()?.apply_op1(op);
+                clamp,
+            }),
+            HostKernel::Pointwise => Box::new(Pointwise {
+                weight,
+                bias,
+                clamp,
+            }),
+        };
+        Some(std::sync::Arc::new(op))
+    }
+
+    /// The convolution by the depthwise or 1x1 kernel, im2col or candle's grouped convolution.
+    fn forward_general(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        if let Some(op) = self.host_op(x, (f32::NEG_INFINITY, f32::INFINITY)) {
+            return x.contiguous()?.apply_op1_arc(op);
         }
         if self.groups == 1 {
             return super::im2col::conv2d(x, &self.weight, self.stride, self.padding)?
@@ -165,12 +206,80 @@ impl FoldedConv {
 
 /// Depthwise 3x3 convolution (one filter per channel) for frozen inference on the CPU: candle
 /// runs a grouped convolution as one convolution per group, ~1000 tiny ones per MobileNetV2
-/// block. Weights (C, 1, 3, 3) and bias (C) are constants of the op (no gradient).
+/// block. Weights (C, 1, 3, 3) and bias (C) are constants of the op (no gradient); the output
+/// is clamped to `clamp` in the same pass.
 struct Depthwise3x3 {
     weight: HostValues,
     bias: HostValues,
     stride: usize,
+    clamp: (f32, f32),
 }
+
+/// `out[j] += k in[j]` over the common length (vectorisable).
+#[inline(always)]
+fn axpy(out: &mut [f32], k: f32, input: &[f32]) {
+    for (o, &v) in out.iter_mut().zip(input) {
+        *o += k * v;
+    }
+}
+
+/// One channel plane of [`Depthwise3x3`]: `src` (H, W) into `o` (Oh, Ow). Output column ox
+/// reads input columns s ox - 1 ..= s ox + 1; the first output column alone has no left
+/// neighbour, the right edge is where the input ends. Stride 2 reads de-interleaved rows
+/// (even and odd columns), so every tap is a contiguous run.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn depthwise_plane(
+    src: &[f32],
+    (h, w): (usize, usize),
+    o: &mut [f32],
+    (oh, ow): (usize, usize),
+    stride: usize,
+    k: &[f32],
+    bias: f32,
+    (lo, hi): (f32, f32),
+    halves: &mut [f32],
+) {
+    o.fill(bias);
+    let (even, odd) = halves.split_at_mut(w.div_ceil(2));
+    for oy in 0..oh {
+        let orow = &mut o[oy * ow..(oy + 1) * ow];
+        for dy in 0..3 {
+            let iy = (oy * stride + dy) as isize - 1;
+            if iy < 0 || iy >= h as isize {
+                continue;
+            }
+            let row = &src[iy as usize * w..(iy as usize + 1) * w];
+            let (k0, k1, k2) = (k[dy * 3], k[dy * 3 + 1], k[dy * 3 + 2]);
+            if stride == 1 {
+                // ix = ox - 1, ox, ox + 1.
+                axpy(&mut orow[1..], k0, &row[..w - 1]);
+                axpy(orow, k1, row);
+                axpy(orow, k2, &row[1..]);
+            } else {
+                for (j, pair) in row.chunks(2).enumerate() {
+                    even[j] = pair[0];
+                    if let Some(&v) = pair.get(1) {
+                        odd[j] = v;
+                    }
+                }
+                // ix = 2 ox - 1 (odd[ox - 1]), 2 ox (even[ox]), 2 ox + 1 (odd[ox]).
+                let odd_len = w / 2;
+                axpy(&mut orow[1..], k0, &odd[..odd_len]);
+                axpy(orow, k1, &even[..w.div_ceil(2)]);
+                axpy(orow, k2, &odd[..odd_len]);
+            }
+        }
+        for v in orow.iter_mut() {
+            *v = v.clamp(lo, hi);
+        }
+    }
+}
+
+widest_simd!(depthwise_plane_simd => depthwise_plane(
+    src: &[f32], hw: (usize, usize), o: &mut [f32], ohw: (usize, usize), stride: usize,
+    k: &[f32], bias: f32, clamp: (f32, f32), halves: &mut [f32],
+));
 
 impl candle_core::CustomOp1 for Depthwise3x3 {
     fn name(&self) -> &'static str {
@@ -189,38 +298,90 @@ impl candle_core::CustomOp1 for Depthwise3x3 {
             candle_core::bail!("depthwise conv: {c} channels, {} filters", self.bias.len());
         }
         let s = self.stride;
+        if !(1..=2).contains(&s) {
+            candle_core::bail!("depthwise conv: stride {s}, expected 1 or 2");
+        }
         let (oh, ow) = ((h + 2 - 3) / s + 1, (w + 2 - 3) / s + 1);
         let mut out = vec![0.0f32; b * c * oh * ow];
         out.par_chunks_mut(oh * ow)
+            .zip(x.par_chunks(h * w))
             .enumerate()
-            .for_each(|(plane, o)| {
-                let ch = plane % c;
-                let src = &x[plane * h * w..(plane + 1) * h * w];
-                let k = &self.weight[ch * 9..ch * 9 + 9];
-                o.fill(self.bias[ch]);
-                for oy in 0..oh {
-                    for dy in 0..3 {
-                        let iy = (oy * s + dy) as isize - 1;
-                        if iy < 0 || iy >= h as isize {
-                            continue;
-                        }
-                        let row = &src[iy as usize * w..(iy as usize + 1) * w];
-                        let orow = &mut o[oy * ow..(oy + 1) * ow];
-                        for dx in 0..3 {
-                            let kv = k[dy * 3 + dx];
-                            for (ox, ov) in orow.iter_mut().enumerate() {
-                                let ix = (ox * s + dx) as isize - 1;
-                                if ix >= 0 && (ix as usize) < w {
-                                    *ov += kv * row[ix as usize];
-                                }
-                            }
-                        }
+            .for_each_init(
+                || vec![0.0f32; w + 1],
+                |halves, (plane, (o, src))| {
+                    let ch = plane % c;
+                    depthwise_plane_simd(
+                        src,
+                        (h, w),
+                        o,
+                        (oh, ow),
+                        s,
+                        &self.weight[ch * 9..ch * 9 + 9],
+                        self.bias[ch],
+                        self.clamp,
+                        halves,
+                    );
+                },
+            );
+        Ok((
+            candle_core::CpuStorage::F32(out),
+            candle_core::Shape::from((b, c, oh, ow)),
+        ))
+    }
+}
+
+/// A 1x1 stride-1 convolution for frozen inference on the CPU: per image one GEMM on the input
+/// as it lies (no im2col copy), then the bias and the clamp in the same pass.
+struct Pointwise {
+    weight: HostValues,
+    bias: HostValues,
+    clamp: (f32, f32),
+}
+
+impl candle_core::CustomOp1 for Pointwise {
+    fn name(&self) -> &'static str {
+        "pointwise-conv"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let (b, ci, h, w) = layout.shape().dims4()?;
+        let x = super::contiguous_f32(storage, layout, "pointwise conv", "input")?;
+        let co = self.bias.len();
+        if self.weight.len() != co * ci {
+            candle_core::bail!(
+                "pointwise conv: {ci} input channels, weights for {}",
+                self.weight.len() / co.max(1)
+            );
+        }
+        let hw = h * w;
+        let (lo, hi) = self.clamp;
+        let mut out = vec![0.0f32; b * co * hw];
+        out.par_chunks_mut(co * hw)
+            .zip(x.par_chunks(ci * hw))
+            .for_each(|(o, image)| {
+                super::im2col::gemm_into(
+                    o,
+                    false,
+                    (co, hw, ci),
+                    &self.weight,
+                    (ci, 1),
+                    image,
+                    (hw, 1),
+                );
+                for (plane, &bias) in o.chunks_exact_mut(hw).zip(self.bias.iter()) {
+                    for v in plane {
+                        *v = (*v + bias).clamp(lo, hi);
                     }
                 }
             });
         Ok((
             candle_core::CpuStorage::F32(out),
-            candle_core::Shape::from((b, c, oh, ow)),
+            candle_core::Shape::from((b, co, h, w)),
         ))
     }
 }

@@ -136,20 +136,22 @@ impl MobileNetV2 {
                 images.dims()
             )));
         }
-        let relu6 = |x: Tensor| x.clamp(0f32, 6f32);
-        let mut x = relu6(self.stem.forward(images)?)?;
+        // ReLU6 runs in the convolutions' own pass where their kernels allow.
+        let relu6 = |conv: &FoldedConv, x: &Tensor| conv.forward_clamped(x, 0.0, 6.0);
+        let mut x = relu6(&self.stem, images)?;
         for (convs, residual) in &self.blocks {
             let mut y = x.clone();
             let last = convs.len() - 1;
             for (k, conv) in convs.iter().enumerate() {
-                y = conv.forward(&y)?;
-                if k != last {
-                    y = relu6(y)?;
-                }
+                y = if k != last {
+                    relu6(conv, &y)?
+                } else {
+                    conv.forward(&y)?
+                };
             }
             x = if *residual { (x + y)? } else { y };
         }
-        let x = relu6(self.last.forward(&x)?)?;
+        let x = relu6(&self.last, &x)?;
         Ok(x.mean(3)?.mean(2)?)
     }
 }

@@ -45,6 +45,10 @@ pub struct SequenceHeadConfig {
     pub dropout: f64,
     /// Output classes. Default 8.
     pub classes: usize,
+    /// Feed the LSTM each frame's features and their change from the previous frame,
+    /// [x_t, x_t - x_(t-1)] (zero change at the first frame), so motion is an input rather
+    /// than something the recurrence must learn to subtract. Default false (the paper's head).
+    pub deltas: bool,
 }
 
 impl Default for SequenceHeadConfig {
@@ -57,6 +61,7 @@ impl Default for SequenceHeadConfig {
             head_hidden: 64,
             dropout: 0.7,
             classes: 8,
+            deltas: false,
         }
     }
 }
@@ -107,7 +112,7 @@ impl SequenceHeadConfig {
         let mut specs = Vec::new();
         for layer in 0..self.layers {
             let input = if layer == 0 {
-                self.input
+                self.input * if self.deltas { 2 } else { 1 }
             } else {
                 h * self.directions()
             };
@@ -142,6 +147,17 @@ fn linear(x: &Tensor, w: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
         .matmul(&w.t()?)?
         .broadcast_add(b)?
         .reshape((batch, steps, out))
+}
+
+/// [x_t, x_t - x_(t-1)] along the last axis of (B, T, F), the first step's change zero.
+fn with_deltas(x: &Tensor) -> candle_core::Result<Tensor> {
+    let t = x.dim(1)?;
+    let previous = if t > 1 {
+        Tensor::cat(&[&x.narrow(1, 0, 1)?, &x.narrow(1, 0, t - 1)?], 1)?
+    } else {
+        x.clone()
+    };
+    Tensor::cat(&[x, &(x - previous)?], D::Minus1)
 }
 
 /// How the recurrence runs; both are the same function.
@@ -204,7 +220,11 @@ impl SequenceHead {
                 self.config.input
             )));
         }
-        let mut x = features.clone();
+        let mut x = if self.config.deltas {
+            with_deltas(features)?
+        } else {
+            features.clone()
+        };
         for layer in 0..self.config.layers {
             let outputs = self
                 .config
@@ -304,5 +324,46 @@ impl SequenceHead {
             .map(|o| o.expect("every step"))
             .collect();
         Ok(Tensor::stack(&outputs, 1)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{Device, Tensor};
+
+    use super::{SequenceHead, SequenceHeadConfig};
+
+    /// A head with `deltas` equals the same parameters fed [x_t, x_t - x_(t-1)] by hand.
+    #[test]
+    fn deltas_feed_each_frame_and_its_change() {
+        let device = Device::Cpu;
+        let config = |input, deltas| SequenceHeadConfig {
+            input,
+            hidden: 5,
+            deltas,
+            ..SequenceHeadConfig::default()
+        };
+        let with = SequenceHead::new(config(3, true), 7, &device).unwrap();
+        let by_hand = SequenceHead::new(config(6, false), 7, &device).unwrap();
+        let (b, t) = (2, 4);
+        let values: Vec<f32> = (0..b * t * 3)
+            .map(|i| (i * i % 11) as f32 / 5.0 - 1.0)
+            .collect();
+        let mut stacked = Vec::new();
+        for s in 0..b {
+            for k in 0..t {
+                let at = |k: usize| &values[(s * t + k) * 3..(s * t + k + 1) * 3];
+                stacked.extend_from_slice(at(k));
+                let previous = at(k.saturating_sub(1));
+                stacked.extend(at(k).iter().zip(previous).map(|(x, p)| x - p));
+            }
+        }
+        let x = Tensor::from_vec(values, (b, t, 3), &device).unwrap();
+        let x2 = Tensor::from_vec(stacked, (b, t, 6), &device).unwrap();
+        let mask = Tensor::ones((b, t), candle_core::DType::F32, &device).unwrap();
+        let a = with.forward(&x, &mask, None).unwrap();
+        let c = by_hand.forward(&x2, &mask, None).unwrap();
+        assert!(crate::model::max_abs_diff(&a, &c) < 1e-6);
+        assert!(crate::model::max_abs(&a).unwrap() > 1e-3);
     }
 }

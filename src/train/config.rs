@@ -331,6 +331,9 @@ pub struct HeadSettings {
     pub dropout: f64,
     /// Train on windows of this many frames; `None` (default): whole episodes.
     pub window: Option<usize>,
+    /// Frame-to-frame feature changes as a second input (see `SequenceHeadConfig::deltas`).
+    /// Default false. With `window`, a window's first frame has zero change.
+    pub deltas: bool,
 }
 
 impl Default for HeadSettings {
@@ -342,6 +345,7 @@ impl Default for HeadSettings {
             bidirectional: head.bidirectional,
             dropout: head.dropout,
             window: None,
+            deltas: head.deltas,
         }
     }
 }
@@ -354,6 +358,7 @@ impl HeadSettings {
             layers: self.layers,
             bidirectional: self.bidirectional,
             dropout: self.dropout,
+            deltas: self.deltas,
             ..SequenceHeadConfig::default()
         }
     }

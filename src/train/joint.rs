@@ -270,6 +270,7 @@ impl JointModel {
                         bidirectional: settings.bidirectional,
                         dropout: settings.dropout,
                         window: None,
+                        deltas: false,
                     },
                 };
                 load_sequence_model(run_r, &rc, device)?

@@ -105,13 +105,20 @@ fn rows_times_body(
                     }
                 }
             } else {
+                // The same sums in the same order as a full tile's (from zero over k, then
+                // added to `out`), so a row's result does not depend on which block it is in.
+                let mut acc = [0.0f32; TILE_COLS];
                 for r in r0..r0 + rr {
+                    let acc = &mut acc[..cc];
+                    acc.fill(0.0);
                     for kk in 0..k {
                         let av = a[r * a_rs + kk];
-                        let brow = &b[kk * n + c0..kk * n + c0 + cc];
-                        for (o, &bv) in out[r * n + c0..r * n + c0 + cc].iter_mut().zip(brow) {
+                        for (o, &bv) in acc.iter_mut().zip(&b[kk * n + c0..kk * n + c0 + cc]) {
                             *o += av * bv;
                         }
+                    }
+                    for (o, &v) in out[r * n + c0..r * n + c0 + cc].iter_mut().zip(acc.iter()) {
+                        *o += v;
                     }
                 }
             }
@@ -265,7 +272,8 @@ fn transpose(w: &[f32], rows: usize, cols: usize) -> Vec<f32> {
     t
 }
 
-/// Sequences per rayon task: the batch split evenly over the pool.
+/// Sequences per rayon task: the batch split evenly over the pool (a sequence's result does
+/// not depend on its block, see [`rows_times`]).
 fn block_len(b: usize) -> usize {
     b.div_ceil(rayon::current_num_threads().max(1)).max(1)
 }
@@ -344,7 +352,7 @@ impl CustomOp3 for LstmScan {
             .for_each(|(((dx, sv), mk), go)| backward_block(d, sv, &w, mk, go, self.reverse, dx));
         // dW_hh (4H, H) = dxw^T (4H, B T) h_prev (B T, H), split by rows of dW_hh.
         let mut dw = vec![0.0f32; g4 * h];
-        let per_task = rows_per_task(g4);
+        let per_task = ROWS_PER_TASK;
         dw.par_chunks_mut(per_task * h)
             .enumerate()
             .for_each(|(task, rows)| {
@@ -392,11 +400,9 @@ pub fn lstm_scan(
 /// and `db`. Rows are split across the rayon pool.
 struct FrozenInputLinear;
 
-/// Rows per parallel GEMM task: one task per thread, since each task's GEMM packs the whole
-/// other operand again.
-fn rows_per_task(rows: usize) -> usize {
-    rows.div_ceil(rayon::current_num_threads().max(1)).max(1)
-}
+/// Rows per parallel GEMM task: each task's GEMM packs the whole other operand again, so
+/// tasks are large; the size is fixed so that sums do not depend on the number of threads.
+const ROWS_PER_TASK: usize = 128;
 
 impl CustomOp3 for FrozenInputLinear {
     fn name(&self) -> &'static str {
@@ -426,7 +432,7 @@ impl CustomOp3 for FrozenInputLinear {
         let w = super::contiguous_f32(s2, l2, "frozen-input linear", "w")?;
         let b = super::contiguous_f32(s3, l3, "frozen-input linear", "b")?;
         let mut out = vec![0.0f32; n * o];
-        let per_task = rows_per_task(n);
+        let per_task = ROWS_PER_TASK;
         out.par_chunks_mut(per_task * o)
             .enumerate()
             .for_each(|(task, rows)| {
@@ -463,7 +469,7 @@ impl CustomOp3 for FrozenInputLinear {
         let grad = super::host_f32(grad_res)?;
         // dW (o, f) = grad^T (o, n) x (n, f), split by rows of dW.
         let mut dw = vec![0.0f32; o * f];
-        let per_task = rows_per_task(o);
+        let per_task = ROWS_PER_TASK;
         dw.par_chunks_mut(per_task * f)
             .enumerate()
             .for_each(|(task, rows)| {
@@ -526,6 +532,16 @@ mod tests {
             let start: Vec<f32> = (0..rows * n).map(|i| value(i, 3)).collect();
             let mut got = start.clone();
             rows_times(&mut got, &a, a_rs, &b, rows, k, n);
+            // Each row alone (an edge row, never in a full tile) gives the same bits.
+            for r in 0..rows {
+                let mut alone = start[r * n..(r + 1) * n].to_vec();
+                rows_times(&mut alone, &a[r * a_rs..], a_rs, &b, 1, k, n);
+                assert_eq!(
+                    alone,
+                    got[r * n..(r + 1) * n],
+                    "{rows}x{k}x{n}: row {r} alone"
+                );
+            }
             for r in 0..rows {
                 for c in 0..n {
                     let expected: f32 = start[r * n + c]

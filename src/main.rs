@@ -14,8 +14,9 @@ fn main() -> std::process::ExitCode {
     }
     // Mesa's device-select Vulkan layer connects to a Wayland display when the instance enables
     // Wayland surfaces (wgpu's does) to find the display's GPU; headless, that prints
-    // "error: XDG_RUNTIME_DIR is invalid" once per renderer. We pick the adapter ourselves, so
-    // the layer is off without a display unless the user asks for it (MESA_VK_DEVICE_SELECT).
+    // "error: XDG_RUNTIME_DIR is invalid" once per renderer. wgpu ranks the adapters itself (we
+    // ask for high performance), so the layer is off without a display unless the user asks
+    // for it (MESA_VK_DEVICE_SELECT).
     if [
         "WAYLAND_DISPLAY",
         "DISPLAY",

@@ -83,7 +83,7 @@ impl Adam {
                 // small model's step on two cores).
                 let shape = theta.shape().clone();
                 let host = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
-                let (g, mut th) = (host(grad)?, host(theta)?);
+                let (g, mut th) = (super::host_f32(grad)?, host(theta)?);
                 let (mut m, mut v) = (host(&self.m[i])?, host(&self.v[i])?);
                 let f = |x: f64| x as f32;
                 let (wd, b1, b2) = (f(c.weight_decay), f(c.beta1), f(c.beta2));

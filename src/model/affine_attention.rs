@@ -284,8 +284,7 @@ impl CustomOp3 for AffineAttention {
         let (b, n, c) = tokens.dims3()?;
         let (_, q) = queries.dims2()?;
         let width = c + 2;
-        let host =
-            |t: &Tensor| -> candle_core::Result<Vec<f32>> { t.flatten_all()?.to_vec1::<f32>() };
+        let host = super::host_f32;
         let (x, g, m, out, dout) = (
             host(tokens)?,
             host(queries)?,

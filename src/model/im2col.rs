@@ -226,9 +226,12 @@ impl CustomOp2 for Conv {
         let (b, co, g) = Geometry::new(x.shape(), w.shape(), self.stride, self.padding)?;
         let (rows, cols) = (g.rows(), g.cols());
         let plane = g.ci * g.h * g.w;
-        let xv = x.flatten_all()?.to_vec1::<f32>()?;
-        let wv = w.flatten_all()?.to_vec1::<f32>()?;
-        let gv = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let grad = grad.contiguous()?;
+        let (xv, wv, gv) = (
+            super::host_f32(x)?,
+            super::host_f32(w)?,
+            super::host_f32(&grad)?,
+        );
         let mut dx = vec![0.0f32; b * plane];
         // Per image: dW += dY col^T, dcol = W^T dY, dX = col2im(dcol). Images go in fixed
         // groups whose partial dW are added in group order, so the sum does not depend on how
@@ -401,8 +404,8 @@ impl CustomOp3 for BatchNormTrain {
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (b, c, h, w) = x.dims4()?;
         let hw = h * w;
-        let xv = x.flatten_all()?.to_vec1::<f32>()?;
-        let gv = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let grad = grad.contiguous()?;
+        let (xv, gv) = (super::host_f32(x)?, super::host_f32(&grad)?);
         let gamma_v = gamma.to_vec1::<f32>()?;
         let (mean, var) = channel_stats(&xv, b, c, hw);
         let n = (b * hw) as f32;

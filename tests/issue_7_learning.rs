@@ -228,8 +228,8 @@ fn bad_voxel_configs_and_buffers_are_errors() {
     );
 }
 
-fn fabricated(name: &str, spec: &Spec) -> PathBuf {
-    dataset::fabricate(&common::temp_dir(name), spec)
+fn fabricated(name: &str, spec: &Spec) -> common::RemovedAfter {
+    common::RemovedAfter(dataset::fabricate(&common::temp_dir(name), spec))
 }
 
 #[test]
@@ -358,7 +358,7 @@ fn splits_never_leak_an_episode_and_keep_pairs_together() {
             users: vec![1],
         },
     );
-    let index = SampleIndex::build(&[one_user], &IndexOptions::default()).unwrap();
+    let index = SampleIndex::build(&[one_user.to_path_buf()], &IndexOptions::default()).unwrap();
     let error = Split::new(
         &index,
         &SplitConfig {
@@ -381,7 +381,7 @@ fn samplers_are_seeded_per_epoch_and_balanced_draws_even_classes_out() {
             users: vec![1],
         },
     );
-    let index = SampleIndex::build(&[root], &IndexOptions::default()).unwrap();
+    let index = SampleIndex::build(&[root.to_path_buf()], &IndexOptions::default()).unwrap();
     // Make the classes unequal: keep every nothing frame, one in three of the rest.
     let samples: Vec<_> = index
         .samples
@@ -468,7 +468,7 @@ fn bad_data_is_an_error_naming_the_episode_and_file() {
         .min()
         .unwrap();
     std::fs::remove_file(&depth).unwrap();
-    let error = SampleIndex::build(&[root], &IndexOptions::default())
+    let error = SampleIndex::build(&[root.to_path_buf()], &IndexOptions::default())
         .unwrap_err()
         .to_string();
     assert!(
@@ -481,7 +481,7 @@ fn bad_data_is_an_error_naming_the_episode_and_file() {
         camera: Some("side".into()),
         ..IndexOptions::default()
     };
-    let error = SampleIndex::build(&[root], &options)
+    let error = SampleIndex::build(&[root.to_path_buf()], &options)
         .unwrap_err()
         .to_string();
     assert!(
@@ -512,7 +512,7 @@ fn a_tiny_model_overfits_32_frames() {
             users: vec![1],
         },
     );
-    let index = SampleIndex::build(&[root], &IndexOptions::default()).unwrap();
+    let index = SampleIndex::build(&[root.to_path_buf()], &IndexOptions::default()).unwrap();
     assert_eq!(index.samples.len(), 32);
     let inputs = tiny_inputs();
     let batch = inputs.batch(&index, &index.samples).unwrap();

@@ -324,3 +324,153 @@ fn a_partial_config_keeps_the_human_defaults_and_unknown_keys_are_named() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The side camera of the shipped scenes.
+const SIDE: &str = "036422060215";
+
+#[test]
+fn extra_cameras_add_the_same_moments_seen_by_another_camera() {
+    use alignsim::data::SampleIndex;
+    use alignsim::data::index::IndexOptions;
+    use alignsim::scene::Embodiment;
+    use alignsim::train::HumanConfig;
+    use alignsim::train::human::ImageBackbone;
+
+    let dir = common::temp_dir("human-views");
+    let spec = Spec {
+        episodes: 4,
+        frames: 16,
+        human: true,
+        users: vec![1],
+    };
+    let data = dataset::fabricate(&dir.join("data"), &spec);
+    // Mirrored, 60 ms after each frame of the labelled camera: the nearest moment to a frame
+    // is the side camera's previous frame, 40 ms earlier (half the 100 ms gap accepted).
+    dataset::add_view(&data, SIDE, 60, spec.frames);
+    let human = |camera: Option<&str>| IndexOptions {
+        camera: camera.map(String::from),
+        embodiments: vec![Embodiment::Human],
+        ..IndexOptions::default()
+    };
+    let index = SampleIndex::build(std::slice::from_ref(&data), &human(None)).unwrap();
+    let later: Vec<_> = index
+        .samples
+        .iter()
+        .filter(|s| s.frame > 0)
+        .copied()
+        .collect();
+    let (view, moved) = index.in_camera(SIDE, &later).unwrap();
+    assert_eq!(moved.len(), later.len());
+    for (s, m) in later.iter().zip(&moved) {
+        assert_eq!((m.episode, m.label), (s.episode, s.label));
+        let own = &index.episodes[s.episode as usize];
+        let other = &view.episodes[m.episode as usize];
+        assert_eq!(other.episode.cameras[other.camera].serial, SIDE);
+        let t_own = own.episode.cameras[own.camera].color[s.frame as usize].0;
+        let t_other = other.episode.cameras[other.camera].color[m.frame as usize].0;
+        assert_eq!(t_other + 40, t_own, "the nearest moment");
+    }
+    // A first frame has none within 50 ms (the side camera's first is 60 ms later).
+    let error = index
+        .in_camera(SIDE, &index.samples)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("frame 0")
+            && error.contains(&format!("camera {SIDE} has no frame within 50 ms")),
+        "{error}"
+    );
+
+    // Features: the labelled camera's block, then the side camera's, each as a one-camera
+    // index of that camera gives them (at the labels' own timestamps, as alignsim writes).
+    dataset::add_view(&data, SIDE, 0, spec.frames);
+    let index = SampleIndex::build(std::slice::from_ref(&data), &human(None)).unwrap();
+    let weights = dir.join("resnet18-random.safetensors");
+    save_tensors(
+        &ResNet18::new(7, &Device::Cpu).unwrap().params.tensors(),
+        &weights,
+    )
+    .unwrap();
+    let mut config = HumanConfig::default();
+    config.backbone.kind = alignsim::train::config::BackboneKind::Resnet18;
+    config.backbone.weights = Some(weights.clone());
+    config.backbone.image_size = Some(32);
+    let one = ImageBackbone::load(&config, 0, &Device::Cpu).unwrap();
+    config.backbone.extra_cameras = vec![SIDE.into()];
+    config.validate().unwrap();
+    let two = ImageBackbone::load(&config, 0, &Device::Cpu).unwrap();
+    assert_eq!((one.dim(), two.dim()), (512, 1024));
+    let samples = &index.samples[..20];
+    let both = two.features(&index, samples, None, |_, _| {}).unwrap();
+    let own = one.features(&index, samples, None, |_, _| {}).unwrap();
+    let side_index = SampleIndex::build(std::slice::from_ref(&data), &human(Some(SIDE))).unwrap();
+    assert_eq!(side_index.samples[..20], index.samples[..20]);
+    let side = one
+        .features(&side_index, &side_index.samples[..20], None, |_, _| {})
+        .unwrap();
+    for i in 0..samples.len() {
+        assert_eq!(both[i * 1024..i * 1024 + 512], own[i * 512..(i + 1) * 512]);
+        assert_eq!(
+            both[i * 1024 + 512..(i + 1) * 1024],
+            side[i * 512..(i + 1) * 512]
+        );
+    }
+    assert_ne!(own, side, "the mirrored view gives other features");
+
+    // Errors name the camera and what is wrong.
+    let error = index
+        .in_camera("999", &index.samples)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("no camera 999") && error.contains(SIDE),
+        "{error}"
+    );
+    let error = index
+        .in_camera(dataset::SERIAL, &index.samples)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("is the camera the samples come from"),
+        "{error}"
+    );
+    dataset::add_view(&data, SIDE, 30, spec.frames - 3);
+    let short = SampleIndex::build(std::slice::from_ref(&data), &human(None)).unwrap();
+    let error = short
+        .in_camera(SIDE, &short.samples)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains(&format!("camera {SIDE} has no frame within 50 ms")),
+        "{error}"
+    );
+    config.backbone.kind = alignsim::train::config::BackboneKind::SmallCnn;
+    let error = config.validate().unwrap_err().to_string();
+    assert!(error.contains("backbone.extra_cameras"), "{error}");
+
+    // The CLI: the head reads both blocks, and eval sees both cameras again.
+    dataset::add_view(&data, SIDE, 0, spec.frames);
+    let cfg = dir.join("human.toml");
+    std::fs::write(&cfg, CONFIG).unwrap();
+    let run = dir.join("run");
+    common::assert_success(&train(
+        &data,
+        &run,
+        &cfg,
+        &weights,
+        2,
+        &["--extra-camera", SIDE],
+    ));
+    let rc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
+    assert_eq!(rc["sequence"]["head"]["input"], 1024);
+    assert_eq!(rc["human"]["backbone"]["extra_cameras"][0], SIDE);
+    let output = common::alignsim()
+        .args(["eval", "--run"])
+        .arg(&run)
+        .args(["--split", "test", "--json"])
+        .output()
+        .unwrap();
+    common::assert_success(&output);
+    std::fs::remove_dir_all(&dir).ok();
+}

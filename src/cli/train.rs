@@ -292,6 +292,11 @@ struct HumanArgs {
     /// Square input side in pixels (default 224; 64 for small-cnn).
     #[arg(long)]
     image_size: Option<u32>,
+    /// Another camera (serial) whose frame at the same moment the frozen backbone also sees;
+    /// the head gets its features after the labelled camera's. Repeat for several; replaces
+    /// the config's `[backbone] extra_cameras`.
+    #[arg(long = "extra-camera", value_name = "SERIAL")]
+    extra_cameras: Vec<String>,
     /// Backbone weights (safetensors or a PyTorch .pth such as torchvision's resnet18-*.pth).
     #[arg(long)]
     backbone_weights: Option<PathBuf>,
@@ -513,6 +518,12 @@ fn train_human(args: &HumanArgs) -> anyhow::Result<ExitCode> {
     }
     if let Some(size) = args.image_size {
         config.backbone.image_size = Some(size);
+    }
+    if !args.extra_cameras.is_empty() {
+        config
+            .backbone
+            .extra_cameras
+            .clone_from(&args.extra_cameras);
     }
     if let Some(w) = &args.backbone_weights {
         config.backbone.weights = Some(w.clone());

@@ -274,6 +274,67 @@ impl SampleIndex {
             .collect()
     }
 
+    /// The same moments seen by another camera: a copy of the index whose episodes read camera
+    /// `serial`, and each of `samples` moved to that camera's frame nearest in time (labels
+    /// stay the samples' own). Every sample must have such a frame within the camera's join
+    /// tolerance; the camera must be another one than the sample's own.
+    pub fn in_camera(
+        &self,
+        serial: &str,
+        samples: &[Sample],
+    ) -> Result<(SampleIndex, Vec<Sample>), DataError> {
+        let mut view = self.clone();
+        let mut used = vec![false; self.episodes.len()];
+        for s in samples {
+            used[s.episode as usize] = true;
+        }
+        for (e, episode) in view.episodes.iter_mut().enumerate() {
+            if !used[e] {
+                continue;
+            }
+            let name = episode.episode.dir.display().to_string();
+            let camera = episode
+                .episode
+                .camera_index(serial)
+                .map_err(|reason| DataError::Invalid(format!("{name}: extra camera: {reason}")))?;
+            if camera == episode.camera {
+                return Err(DataError::Invalid(format!(
+                    "{name}: extra camera {serial} is the camera the samples come from"
+                )));
+            }
+            episode.camera = camera;
+        }
+        let moved = samples
+            .iter()
+            .map(|s| {
+                let own = &self.episodes[s.episode as usize];
+                let other = &view.episodes[s.episode as usize];
+                let t = own.episode.cameras[own.camera].color[s.frame as usize].0;
+                let stream = &other.episode.cameras[other.camera];
+                let after = stream.color.partition_point(|&(ts, _)| ts < t);
+                let nearest = [after.checked_sub(1), Some(after)]
+                    .into_iter()
+                    .flatten()
+                    .filter(|&k| k < stream.color.len())
+                    .min_by_key(|&k| stream.color[k].0.abs_diff(t))
+                    .filter(|&k| stream.color[k].0.abs_diff(t) <= stream.tolerance_ms);
+                let frame = nearest.ok_or_else(|| DataError::Frame {
+                    episode: own.episode.dir.display().to_string(),
+                    frame: s.frame as usize,
+                    message: format!(
+                        "camera {serial} has no frame within {} ms of timestamp {t}",
+                        stream.tolerance_ms
+                    ),
+                })?;
+                Ok(Sample {
+                    frame: frame as u32,
+                    ..*s
+                })
+            })
+            .collect::<Result<Vec<_>, DataError>>()?;
+        Ok((view, moved))
+    }
+
     /// Frames per class of a sample list, canonical class order.
     pub fn class_counts(samples: &[Sample]) -> [usize; Phase::COUNT] {
         let mut counts = [0; Phase::COUNT];

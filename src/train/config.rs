@@ -295,6 +295,11 @@ pub struct BackboneConfig {
     /// for small_cnn.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub image_size: Option<u32>,
+    /// More views of each frame (camera serials): the backbone also sees each of these
+    /// cameras' frame nearest in time, and the head gets their features after the labelled
+    /// camera's, one block per camera. Default none. Frozen backbones only.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub extra_cameras: Vec<String>,
 }
 
 impl Default for BackboneConfig {
@@ -303,11 +308,49 @@ impl Default for BackboneConfig {
             kind: BackboneKind::MobilenetV2,
             weights: None,
             image_size: None,
+            extra_cameras: Vec::new(),
         }
     }
 }
 
 impl BackboneConfig {
+    /// Checks the fields a table `prefix` (`backbone`, `human.backbone`) holds.
+    pub fn validate(&self, prefix: &str) -> Result<(), TrainError> {
+        let bad = |field: &str, value: String, expected: &str| {
+            Err(TrainError::Config(format!(
+                "{prefix}.{field} = {value}: expected {expected}"
+            )))
+        };
+        if self.image_size() < 32 {
+            return bad(
+                "image_size",
+                self.image_size().to_string(),
+                "at least 32 pixels",
+            );
+        }
+        if !self.extra_cameras.is_empty() && self.kind.end_to_end() {
+            return bad(
+                "extra_cameras",
+                format!("{:?}", self.extra_cameras),
+                &format!(
+                    "none with kind {} (extra views are for frozen backbones: mobilenet_v2, \
+                     resnet18)",
+                    self.kind.name()
+                ),
+            );
+        }
+        for (k, serial) in self.extra_cameras.iter().enumerate() {
+            if serial.is_empty() || self.extra_cameras[..k].contains(serial) {
+                return bad(
+                    "extra_cameras",
+                    format!("{:?}", self.extra_cameras),
+                    "distinct, non-empty camera serials",
+                );
+            }
+        }
+        Ok(())
+    }
+
     /// The configured input side, or the kind's default.
     pub fn image_size(&self) -> u32 {
         self.image_size.unwrap_or(match self.kind {
@@ -431,13 +474,7 @@ impl HumanConfig {
                 "{field} = {value}: expected {expected}"
             )))
         };
-        if self.backbone.image_size() < 32 {
-            return bad(
-                "backbone.image_size",
-                self.backbone.image_size().to_string(),
-                "at least 32 pixels",
-            );
-        }
+        self.backbone.validate("backbone")?;
         if self.head.window == Some(0) {
             return bad("head.window", "0".into(), "at least 1 frame (or absent)");
         }

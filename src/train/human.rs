@@ -55,6 +55,9 @@ pub struct ImageBackbone {
     /// SHA-256 of those weights; empty for a seeded start.
     pub weights_sha256: String,
     pub image_size: u32,
+    /// Serials of the cameras whose features follow the labelled camera's (see
+    /// `BackboneConfig::extra_cameras`).
+    pub extra_cameras: Vec<String>,
 }
 
 impl ImageBackbone {
@@ -121,7 +124,13 @@ impl ImageBackbone {
             weights,
             weights_sha256,
             image_size: b.image_size(),
+            extra_cameras: b.extra_cameras.clone(),
         })
+    }
+
+    /// Features per frame the head gets: the backbone's per camera seen.
+    pub fn dim(&self) -> usize {
+        self.backbone.dim() * (1 + self.extra_cameras.len())
     }
 
     /// The feature cache of this backbone under `cache_dir`, keyed by `identity` (the frozen
@@ -143,25 +152,49 @@ impl ImageBackbone {
         }
     }
 
-    /// Eval-mode features of `samples` (row-major, samples x dim), through the cache under
-    /// `cache` = (folder, identity) if given.
+    /// Eval-mode features of `samples` (row-major, samples x [`ImageBackbone::dim`]: the
+    /// labelled camera's, then each extra camera's at the nearest moment), through the cache
+    /// under `cache` = (folder, identity) if given.
     pub fn features(
         &self,
         index: &SampleIndex,
         samples: &[Sample],
         cache: Option<(&Path, &str)>,
-        on_batch: impl FnMut(usize, usize),
+        mut on_batch: impl FnMut(usize, usize),
     ) -> Result<Vec<f32>, TrainError> {
         let cache = cache.map(|(dir, identity)| self.feature_cache(dir, identity));
-        image_features(
-            &self.backbone,
-            self.image_size,
-            index,
-            samples,
-            16,
-            cache.as_ref(),
-            on_batch,
-        )
+        let views = 1 + self.extra_cameras.len();
+        let mut per_view = Vec::with_capacity(views);
+        for v in 0..views {
+            let moved;
+            let (view_index, view_samples) = match v.checked_sub(1) {
+                None => (index, samples),
+                Some(k) => {
+                    moved = index.in_camera(&self.extra_cameras[k], samples)?;
+                    (&moved.0, moved.1.as_slice())
+                }
+            };
+            per_view.push(image_features(
+                &self.backbone,
+                self.image_size,
+                view_index,
+                view_samples,
+                16,
+                cache.as_ref(),
+                |batch, batches| on_batch(v * batches + batch, views * batches),
+            )?);
+        }
+        if views == 1 {
+            return Ok(per_view.pop().unwrap_or_default());
+        }
+        let dim = self.backbone.dim();
+        let mut out = Vec::with_capacity(samples.len() * dim * views);
+        for i in 0..samples.len() {
+            for view in &per_view {
+                out.extend_from_slice(&view[i * dim..(i + 1) * dim]);
+            }
+        }
+        Ok(out)
     }
 }
 
@@ -254,7 +287,7 @@ pub fn train_human(
     }
     let counts = SampleIndex::class_counts(&train_samples);
     let class_weights = human_class_weights(&counts);
-    let head_config = config.head.head(backbone.backbone.dim());
+    let head_config = config.head.head(backbone.dim());
     let head = SequenceHead::new(
         head_config.clone(),
         crate::seed::derive(config.train.seed, 3),
@@ -346,7 +379,7 @@ pub fn train_human(
             .as_deref()
             .map(|d| (d, backbone.weights_sha256.as_str()));
         let features = backbone.features(&index, &all, cache, &mut on_batch)?;
-        let (train, val) = features.split_at(train_samples.len() * backbone.backbone.dim());
+        let (train, val) = features.split_at(train_samples.len() * backbone.dim());
         fit(
             FrameInputs::Features { train, val },
             &mut adam,

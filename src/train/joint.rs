@@ -116,6 +116,7 @@ impl JointConfig {
                     .into(),
             ));
         }
+        self.human.backbone.validate("human.backbone")?;
         if self.human.backbone.kind.end_to_end() && self.init_human.is_none() {
             return Err(TrainError::Config(format!(
                 "human.backbone.kind = {}: joint training reads frozen human features \
@@ -246,7 +247,7 @@ impl JointModel {
                     }
                 };
                 let head = SequenceHead::new(
-                    config.human.head.head(backbone.backbone.dim()),
+                    config.human.head.head(backbone.dim()),
                     crate::seed::derive(seed, 0x101),
                     device,
                 )?;

@@ -70,9 +70,10 @@ pub fn episode_name(e: usize, user: u32, human: bool) -> String {
 }
 
 /// Writes the dataset under `root` and returns it.
-pub fn fabricate(root: &Path, spec: &Spec) -> PathBuf {
-    std::fs::remove_dir_all(root).ok();
-    let calib = "1700000000000";
+const CALIB: &str = "1700000000000";
+
+/// Writes the calibration's intrinsics (the paper's, for every one of `serials`).
+fn write_intrinsics(root: &Path, serials: &[&str]) {
     let scale = 1280.0 / f64::from(WIDTH);
     let k = vec![
         FX * scale,
@@ -88,11 +89,21 @@ pub fn fabricate(root: &Path, spec: &Spec) -> PathBuf {
         1.0,
         0.0,
     ];
-    let intrinsics = Value::dict([(SERIAL, Value::Array(Array::f64(vec![3, 4], k)))]);
+    let intrinsics = Value::dict(
+        serials
+            .iter()
+            .map(|&s| (s, Value::Array(Array::f64(vec![3, 4], k.clone())))),
+    );
     write(
-        &root.join("calib").join(calib).join("intrinsics.npy"),
+        &root.join("calib").join(CALIB).join("intrinsics.npy"),
         &npy::write_object(&intrinsics),
     );
+}
+
+pub fn fabricate(root: &Path, spec: &Spec) -> PathBuf {
+    std::fs::remove_dir_all(root).ok();
+    let calib = CALIB;
+    write_intrinsics(root, &[SERIAL]);
     for e in 0..spec.episodes {
         let user = spec.users[e % spec.users.len()];
         for human in [false, true] {
@@ -138,6 +149,56 @@ pub fn fabricate(root: &Path, spec: &Spec) -> PathBuf {
         }
     }
     root.to_path_buf()
+}
+
+/// Adds camera `serial` to every episode of a fabricated dataset: the first `frames` frames of
+/// the fabricated camera, mirrored left to right, each stamped `offset_ms` later.
+pub fn add_view(root: &Path, serial: &str, offset_ms: u64, frames: usize) {
+    write_intrinsics(root, &[SERIAL, serial]);
+    for entry in std::fs::read_dir(root).unwrap() {
+        let dir = entry.unwrap().path();
+        if !dir
+            .file_name()
+            .unwrap()
+            .to_string_lossy()
+            .starts_with("task_")
+        {
+            continue;
+        }
+        let from = dir.join(format!("cam_{SERIAL}"));
+        let to = dir.join(format!("cam_{serial}"));
+        std::fs::remove_dir_all(&to).ok();
+        let mut stamps: Vec<u64> = std::fs::read_dir(from.join("color"))
+            .unwrap()
+            .map(|e| {
+                let name = e.unwrap().file_name().to_string_lossy().into_owned();
+                name.trim_end_matches(".png").parse().unwrap()
+            })
+            .collect();
+        stamps.sort_unstable();
+        stamps.truncate(frames);
+        std::fs::create_dir_all(to.join("color")).unwrap();
+        std::fs::create_dir_all(to.join("depth")).unwrap();
+        for &ts in &stamps {
+            let color = image::open(from.join("color").join(format!("{ts}.png"))).unwrap();
+            image::imageops::flip_horizontal(&color.to_rgb8())
+                .save(to.join("color").join(format!("{}.png", ts + offset_ms)))
+                .unwrap();
+            std::fs::copy(
+                from.join("depth").join(format!("{ts}.png")),
+                to.join("depth").join(format!("{}.png", ts + offset_ms)),
+            )
+            .unwrap();
+        }
+        let list = Value::List(
+            stamps
+                .iter()
+                .map(|&t| Value::Int((t + offset_ms) as i64))
+                .collect(),
+        );
+        let timestamps = Value::dict([("color", list.clone()), ("depth", list)]);
+        write(&to.join("timestamps.npy"), &npy::write_object(&timestamps));
+    }
 }
 
 /// A robot run small enough for the test suite over these datasets (8^3 voxels, width 32).

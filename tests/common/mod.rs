@@ -79,6 +79,25 @@ pub fn temp_dir(name: &str) -> PathBuf {
     dir
 }
 
+/// A folder removed when the guard drops, unless the test is panicking: a failed test keeps
+/// its files for inspection.
+pub struct RemovedAfter(pub PathBuf);
+
+impl std::ops::Deref for RemovedAfter {
+    type Target = PathBuf;
+    fn deref(&self) -> &PathBuf {
+        &self.0
+    }
+}
+
+impl Drop for RemovedAfter {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            std::fs::remove_dir_all(&self.0).ok();
+        }
+    }
+}
+
 /// A run's metrics.jsonl without the wall-clock field: what must not change on resume.
 pub fn curve(run: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(run.join("metrics.jsonl"))

@@ -474,3 +474,76 @@ fn extra_cameras_add_the_same_moments_seen_by_another_camera() {
     common::assert_success(&output);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn best_by_picks_the_epoch_of_the_named_validation_figure() {
+    let dir = common::temp_dir("human-best-by");
+    let data = dataset::fabricate(&dir.join("data"), &Spec::default());
+    let weights = dir.join("resnet18-random.safetensors");
+    save_tensors(
+        &ResNet18::new(7, &Device::Cpu).unwrap().params.tensors(),
+        &weights,
+    )
+    .unwrap();
+    let cache = dir.join("cache");
+    let mut best_epochs = Vec::new();
+    for (best_by, key, lower_is_better) in [
+        ("loss", "val_loss", true),
+        ("accuracy", "val_accuracy", false),
+        ("macro_accuracy", "val_macro_accuracy", false),
+    ] {
+        let cfg = dir.join(format!("{best_by}.toml"));
+        std::fs::write(
+            &cfg,
+            CONFIG.replace("[train]\n", &format!("[train]\nbest_by = \"{best_by}\"\n")),
+        )
+        .unwrap();
+        let run = dir.join(best_by);
+        common::assert_success(&train(
+            &data,
+            &run,
+            &cfg,
+            &weights,
+            8,
+            &["--cache", cache.to_str().unwrap()],
+        ));
+        let curve = common::curve(&run);
+        let figures: Vec<f64> = curve.iter().map(|m| m[key].as_f64().unwrap()).collect();
+        // The first epoch with the best figure, and every epoch flagged best improved on all
+        // before it.
+        let mut expected = 0;
+        for (k, &f) in figures.iter().enumerate() {
+            let better = if lower_is_better {
+                f < figures[expected]
+            } else {
+                f > figures[expected]
+            };
+            assert_eq!(
+                curve[k]["best"].as_bool().unwrap(),
+                k == 0 || better,
+                "{best_by}: epoch {}",
+                k + 1
+            );
+            if better {
+                expected = k;
+            }
+        }
+        let state: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(run.join("checkpoint/state.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(state["best_epoch"], expected + 1, "{best_by}: {figures:?}");
+        assert_eq!(state["best_val_loss"], curve[expected]["val_loss"]);
+        best_epochs.push(expected + 1);
+    }
+    // The loss falls through all 8 epochs while the accuracy peaks at epoch 7 (deterministic
+    // runs), so the choice matters here.
+    assert_ne!(best_epochs[0], best_epochs[1], "{best_epochs:?}");
+    let cfg = dir.join("bad.toml");
+    std::fs::write(&cfg, "[train]\nbest_by = \"f1\"\n").unwrap();
+    let error = alignsim::train::HumanConfig::load(&cfg)
+        .unwrap_err()
+        .to_string();
+    assert!(error.contains("best_by") || error.contains("f1"), "{error}");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -491,11 +491,11 @@ fn common_flags(
 
 fn finished(out: &std::path::Path, state: &alignsim::train::RunState) -> anyhow::Result<ExitCode> {
     eprintln!(
-        "run {}: {} epochs, best val loss {:.4} at epoch {}",
+        "run {}: {} epochs, best epoch {} (val loss {:.4})",
         out.display(),
         state.epochs_done,
-        state.best_val_loss,
-        state.best_epoch
+        state.best_epoch,
+        state.best_val_loss
     );
     Ok(ExitCode::SUCCESS)
 }

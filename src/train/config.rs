@@ -30,6 +30,9 @@ pub struct TrainSettings {
     pub plateau_patience: usize,
     /// Early stopping patience (epochs); the best checkpoint is restored. Default 30.
     pub early_stopping_patience: usize,
+    /// Which validation figure picks the best model and counts for early stopping. Default
+    /// loss; the plateau schedule always follows the loss.
+    pub best_by: BestBy,
     /// Seed of initialisation and sampling. Default 0.
     pub seed: u64,
     /// Default cpu.
@@ -101,8 +104,32 @@ impl Default for TrainSettings {
             plateau_factor: 0.5,
             plateau_patience: 10,
             early_stopping_patience: 30,
+            best_by: BestBy::Loss,
             seed: 0,
             device: DeviceChoice::Cpu,
+        }
+    }
+}
+
+/// The validation figure that decides the best epoch.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BestBy {
+    /// The lowest (class-weighted) val loss.
+    #[default]
+    Loss,
+    /// The highest val frame accuracy.
+    Accuracy,
+    /// The highest val macro accuracy (mean of the per-class accuracies).
+    MacroAccuracy,
+}
+
+impl BestBy {
+    pub fn name(self) -> &'static str {
+        match self {
+            BestBy::Loss => "loss",
+            BestBy::Accuracy => "accuracy",
+            BestBy::MacroAccuracy => "macro accuracy",
         }
     }
 }

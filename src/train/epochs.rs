@@ -9,7 +9,7 @@ use std::path::Path;
 use candle_core::Tensor;
 
 use super::TrainError;
-use super::config::TrainSettings;
+use super::config::{BestBy, TrainSettings};
 use super::run::{self, EpochMetrics, RunConfig, RunState};
 use crate::data::Split;
 use crate::eval::Evaluation;
@@ -205,8 +205,8 @@ pub fn check_finite(
     })
 }
 
-/// What the validation pass of an epoch measured: `loss` decides the best model, the plateau
-/// and early stopping.
+/// What the validation pass of an epoch measured: the figure `[train] best_by` names (default
+/// `loss`) decides the best model and early stopping, `loss` the plateau.
 #[derive(Clone, Copy, Debug)]
 pub struct ValSummary {
     pub loss: f64,
@@ -240,8 +240,8 @@ pub struct EpochResult {
     pub seconds: f64,
 }
 
-/// Ends an epoch: saves the model if its val loss is the best so far, steps reduce-on-plateau,
-/// writes the checkpoint and then the state naming it (dropping the older checkpoint), and
+/// Ends an epoch: saves the model if it is the best so far (by `[train] best_by`), steps
+/// reduce-on-plateau, writes the checkpoint and then the state naming it (dropping the older checkpoint), and
 /// rewrites metrics.jsonl. Returns the epoch's metrics and, if the run stops, why.
 pub fn finish(
     out: &Path,
@@ -252,7 +252,13 @@ pub fn finish(
     result: EpochResult,
 ) -> Result<(EpochMetrics, Option<String>), TrainError> {
     let EpochResult { epoch, val, .. } = result;
-    let improved = val.loss < state.best_val_loss;
+    let best = state.history.iter().find(|m| m.epoch == state.best_epoch);
+    let improved = match (t.best_by, best) {
+        (BestBy::Loss, _) => val.loss < state.best_val_loss,
+        (_, None) => true,
+        (BestBy::Accuracy, Some(b)) => val.accuracy > b.val_accuracy,
+        (BestBy::MacroAccuracy, Some(b)) => val.macro_accuracy > b.val_macro_accuracy,
+    };
     if improved {
         state.best_val_loss = val.loss;
         state.best_epoch = epoch;
@@ -301,8 +307,10 @@ pub fn finish(
     state.history.push(metrics.clone());
     let stop = if epoch - state.best_epoch >= t.early_stopping_patience {
         Some(format!(
-            "early stopping: no better val loss for {} epochs (best: epoch {})",
-            t.early_stopping_patience, state.best_epoch
+            "early stopping: no better val {} for {} epochs (best: epoch {})",
+            t.best_by.name(),
+            t.early_stopping_patience,
+            state.best_epoch
         ))
     } else if epoch == t.epochs {
         Some(format!(

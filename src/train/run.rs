@@ -83,6 +83,8 @@ pub struct RunState {
     pub checkpoint: String,
     pub adam_step: u64,
     pub lr: f64,
+    /// The val loss of the best epoch (the lowest one, unless `[train] best_by` picks by
+    /// accuracy).
     pub best_val_loss: f64,
     pub best_epoch: usize,
     /// Epochs since the val loss last improved on the plateau scheduler's best.

@@ -20,14 +20,19 @@ use super::EmbodimentChoice;
 
 #[derive(Args)]
 pub struct GenerateArgs {
+    /// Scene file (TOML), e.g. `scenes/pick_place.toml`.
     #[arg(long)]
     pub scene: PathBuf,
+    /// Episode pairs to write (each a robot and a human demonstration of one sampled layout).
     #[arg(long, default_value_t = 1)]
     pub episodes: u64,
+    /// Job seed; every episode's layout, motion and appearance derive from (seed, episode).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Dataset folder to create (RH20T's layout, `manifest.json` written last).
     #[arg(long)]
     pub out: PathBuf,
+    /// Whose demonstrations to write: the robot's, the human's, or both (the pair).
     #[arg(long, value_enum, default_value_t = EmbodimentChoice::Both)]
     pub embodiment: EmbodimentChoice,
     /// Parallel workers (default: one per core). Output does not depend on it.
@@ -40,6 +45,7 @@ pub struct GenerateArgs {
     /// Finish an interrupted job in OUT (same settings); the result is byte-identical.
     #[arg(long)]
     pub resume: bool,
+    /// Colour frames as JPEG (RH20T's extracted layout) or lossless PNG; depth is always PNG.
     #[arg(long, value_enum, default_value_t = FormatChoice::Jpg)]
     pub image_format: FormatChoice,
     /// `PHASE=F,...`: record F times the frames inside those phases, e.g. `grasping=3,lifting=3`.
@@ -225,7 +231,9 @@ pub fn merge(args: &MergeArgs) -> anyhow::Result<ExitCode> {
 
 #[derive(Args)]
 pub struct InspectArgs {
+    /// A dataset folder written by `alignsim generate`.
     pub dir: PathBuf,
+    /// Print the summary as one JSON object on stdout.
     #[arg(long)]
     pub json: bool,
 }
@@ -399,6 +407,7 @@ pub fn inspect(args: &InspectArgs) -> anyhow::Result<ExitCode> {
 
 #[derive(Args)]
 pub struct VerifyArgs {
+    /// A dataset folder with its `manifest.json`.
     pub dir: PathBuf,
 }
 

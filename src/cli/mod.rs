@@ -15,7 +15,7 @@ mod train;
 
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand, ValueEnum};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand, ValueEnum};
 
 use alignsim::Embodiment;
 
@@ -106,8 +106,18 @@ impl EmbodimentChoice {
     }
 }
 
+/// The CLI as clap parses it; `--version` also names the episode format version.
+fn command() -> clap::Command {
+    let version = format!(
+        "{} (episode format version {})",
+        env!("CARGO_PKG_VERSION"),
+        alignsim::episode::FORMAT_VERSION
+    );
+    Cli::command().version(version)
+}
+
 pub fn run() -> anyhow::Result<ExitCode> {
-    let cli = Cli::parse();
+    let cli = Cli::from_arg_matches(&command().get_matches()).unwrap_or_else(|e| e.exit());
     let filter = std::env::var("RUST_LOG").unwrap_or(cli.log);
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_new(&filter)?)
@@ -155,5 +165,46 @@ fn keep_freed_memory() {
             libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
             libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    /// Every command and every flag has help text, so `--help` explains the whole CLI.
+    #[test]
+    fn every_command_and_flag_explains_itself() {
+        fn walk(command: &clap::Command, path: &str, missing: &mut Vec<String>) {
+            if command.get_about().is_none() && command.get_long_about().is_none() {
+                missing.push(format!("{path} (the command)"));
+            }
+            for arg in command.get_arguments() {
+                let id = arg.get_id().as_str();
+                if arg.is_hide_set() || id == "help" || id == "version" {
+                    continue;
+                }
+                if arg.get_help().is_none() && arg.get_long_help().is_none() {
+                    let name = arg
+                        .get_long()
+                        .map_or_else(|| id.to_uppercase(), |l| format!("--{l}"));
+                    missing.push(format!("{path} {name}"));
+                }
+            }
+            for sub in command.get_subcommands() {
+                walk(sub, &format!("{path} {}", sub.get_name()), missing);
+            }
+        }
+        let cli = super::command();
+        cli.clone().debug_assert();
+        assert!(
+            cli.render_version().contains(&format!(
+                "episode format version {}",
+                alignsim::episode::FORMAT_VERSION
+            )),
+            "{}",
+            cli.render_version()
+        );
+        let mut missing = Vec::new();
+        walk(&cli, "alignsim", &mut missing);
+        assert!(missing.is_empty(), "no help text: {missing:#?}");
     }
 }

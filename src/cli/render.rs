@@ -27,6 +27,7 @@ impl From<OneEmbodiment> for Embodiment {
 
 #[derive(Args)]
 pub struct RenderArgs {
+    /// Scene file (TOML).
     #[arg(long)]
     scene: PathBuf,
     /// Run seed; the episode's seed is derived from (seed, episode) as in `simulate`.
@@ -35,8 +36,11 @@ pub struct RenderArgs {
     /// Episode index within the run.
     #[arg(long, default_value_t = 0)]
     episode: u64,
+    /// Folder for each camera's `<name>_color.png`, `<name>_depth.png` (millimetres, 16-bit)
+    /// and `<name>.json` (intrinsics and pose); created if missing.
     #[arg(long)]
     out: PathBuf,
+    /// Whose demonstration to draw: the gripper's or the human hand's.
     #[arg(long, value_enum, default_value_t = OneEmbodiment::Robot)]
     embodiment: OneEmbodiment,
     /// Frame index (default: the first Grasping frame).

@@ -26,6 +26,7 @@ pub struct SimulateArgs {
     /// Run seed; episode e uses a seed derived from (seed, e) only.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Whose demonstrations to run: the robot's, the human's, or both.
     #[arg(long, value_enum, default_value_t = EmbodimentChoice::Both)]
     embodiment: EmbodimentChoice,
     /// Worker threads (default: all cores). Results do not depend on it.

@@ -24,6 +24,7 @@ pub struct VoxelizeBenchArgs {
     /// Frames voxelised per configuration.
     #[arg(long, default_value_t = 200)]
     frames: usize,
+    /// Print the figures as one JSON object on stdout.
     #[arg(long)]
     json: bool,
 }
@@ -135,6 +136,7 @@ pub struct PerceiverBenchArgs {
     /// Tokens per sample (9261 = 21^3, the paper's run).
     #[arg(long, default_value_t = 9261)]
     tokens: usize,
+    /// Samples per training step.
     #[arg(long, default_value_t = 10)]
     batch: usize,
     /// Timed training steps (after one untimed warm-up step).
@@ -143,6 +145,7 @@ pub struct PerceiverBenchArgs {
     /// Attention path: fused (the CPU training path), folded or reference.
     #[arg(long, value_enum, default_value = "fused")]
     path: PathChoice,
+    /// Print the figures as one JSON object on stdout.
     #[arg(long)]
     json: bool,
 }
@@ -233,6 +236,7 @@ pub struct LstmBenchArgs {
     /// Features per frame (512: ResNet-18's pooled output).
     #[arg(long, default_value_t = 512)]
     input: usize,
+    /// LSTM hidden size (64: the reference figure; the human head's default is 128).
     #[arg(long, default_value_t = 64)]
     hidden: usize,
     /// Timed training steps (after one untimed warm-up step).
@@ -241,6 +245,7 @@ pub struct LstmBenchArgs {
     /// Recurrence: fused (the CPU path) or stock (candle ops per time step).
     #[arg(long, value_enum, default_value = "fused")]
     path: RecurrenceChoice,
+    /// Print the figures as one JSON object on stdout.
     #[arg(long)]
     json: bool,
 }
@@ -350,6 +355,7 @@ pub struct BackboneBenchArgs {
     /// Timed batches (after one untimed warm-up batch).
     #[arg(long, default_value_t = 3)]
     iterations: usize,
+    /// Print the figures as one JSON object on stdout.
     #[arg(long)]
     json: bool,
 }

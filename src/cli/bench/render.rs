@@ -12,12 +12,16 @@ use alignsim::{Embodiment, Scene, run_demo, seed};
 
 #[derive(Args)]
 pub struct GenerateBenchArgs {
+    /// Scene file (TOML).
     #[arg(long)]
     scene: PathBuf,
+    /// Episode pairs generated (robot and human each).
     #[arg(long, default_value_t = 4)]
     episodes: u64,
+    /// Parallel workers (default: one per core).
     #[arg(long)]
     workers: Option<usize>,
+    /// Print the figures as one JSON object on stdout.
     #[arg(long)]
     json: bool,
 }
@@ -98,6 +102,7 @@ fn dir_size(dir: &std::path::Path) -> u64 {
 
 #[derive(Args)]
 pub struct RenderBenchArgs {
+    /// Scene file (TOML).
     #[arg(long)]
     scene: PathBuf,
     /// Views timed per setting (after a short warm-up).
@@ -113,6 +118,7 @@ pub struct RenderBenchArgs {
     /// parked).
     #[arg(long, value_enum, default_value_t = crate::cli::render::OneEmbodiment::Robot)]
     embodiment: crate::cli::render::OneEmbodiment,
+    /// Print the figures as one JSON object on stdout.
     #[arg(long)]
     json: bool,
 }

@@ -4,7 +4,7 @@
 
 mod common;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use alignsim::model::params::save_tensors;
 use alignsim::model::resnet::ResNet18;
@@ -40,6 +40,33 @@ dropout = 0.2
 batch_size = 4
 optimizer = { lr = 0.003 }
 "#;
+
+/// Seeded random ResNet-18 weights in `dir/NAME.safetensors`.
+fn resnet18_weights(dir: &Path, name: &str, seed: u64) -> PathBuf {
+    let path = dir.join(format!("{name}.safetensors"));
+    save_tensors(
+        &ResNet18::new(seed, &Device::Cpu).unwrap().params.tensors(),
+        &path,
+    )
+    .unwrap();
+    path
+}
+
+fn read_json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+/// `alignsim eval --run RUN --split test --json`, which must succeed.
+fn eval_test(run: &Path) -> serde_json::Value {
+    let output = common::alignsim()
+        .args(["eval", "--run"])
+        .arg(run)
+        .args(["--split", "test", "--json"])
+        .output()
+        .unwrap();
+    common::assert_success(&output);
+    serde_json::from_slice(&output.stdout).unwrap()
+}
 
 fn train(
     data: &Path,
@@ -78,12 +105,7 @@ fn train_human_runs_resumes_caches_and_evaluates() {
     );
     let config = dir.join("human.toml");
     std::fs::write(&config, CONFIG).unwrap();
-    let weights = dir.join("resnet18-random.safetensors");
-    save_tensors(
-        &ResNet18::new(7, &Device::Cpu).unwrap().params.tensors(),
-        &weights,
-    )
-    .unwrap();
+    let weights = resnet18_weights(&dir, "resnet18-random", 7);
     let cache = dir.join("cache");
     let straight = dir.join("straight");
     common::assert_success(&train(
@@ -94,9 +116,7 @@ fn train_human_runs_resumes_caches_and_evaluates() {
         4,
         &["--cache", cache.to_str().unwrap()],
     ));
-    let rc: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(straight.join("config.json")).unwrap())
-            .unwrap();
+    let rc = read_json(&straight.join("config.json"));
     assert_eq!(rc["branch"], "human");
     assert!(
         rc.get("robot").is_none(),
@@ -115,9 +135,7 @@ fn train_human_runs_resumes_caches_and_evaluates() {
     let entries = walk(&cache.join("features"));
     assert!(entries > 0, "features were cached");
     // The split keeps pairs together: the human test episodes are the twins of the robot ones.
-    let split: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(straight.join("split.json")).unwrap())
-            .unwrap();
+    let split = read_json(&straight.join("split.json"));
     let test: Vec<String> = serde_json::from_value(split["test"].clone()).unwrap();
     assert!(!test.is_empty());
 
@@ -143,14 +161,7 @@ fn train_human_runs_resumes_caches_and_evaluates() {
         std::fs::read(straight.join("model.safetensors")).unwrap()
     );
 
-    let output = common::alignsim()
-        .args(["eval", "--run"])
-        .arg(&straight)
-        .args(["--split", "test", "--json"])
-        .output()
-        .unwrap();
-    common::assert_success(&output);
-    let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let report = eval_test(&straight);
     assert_eq!(
         report["frames"].as_u64(),
         Some(16),
@@ -168,12 +179,7 @@ fn train_human_runs_resumes_caches_and_evaluates() {
     assert!(straight.join("plots/confusion_test.png").exists());
 
     // Other weights than the run's: refused.
-    let other = dir.join("resnet18-other.safetensors");
-    save_tensors(
-        &ResNet18::new(8, &Device::Cpu).unwrap().params.tensors(),
-        &other,
-    )
-    .unwrap();
+    let other = resnet18_weights(&dir, "resnet18-other", 8);
     let output = train(&data, &resumed, &config, &other, 6, &["--resume"]);
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("keeps its backbone"));
@@ -223,12 +229,7 @@ fn sweep_trains_every_grid_point_tabulates_and_continues() {
             users: vec![1],
         },
     );
-    let weights = dir.join("resnet18-random.safetensors");
-    save_tensors(
-        &ResNet18::new(7, &Device::Cpu).unwrap().params.tensors(),
-        &weights,
-    )
-    .unwrap();
+    let weights = resnet18_weights(&dir, "resnet18-random", 7);
     let file = dir.join("sweep.toml");
     std::fs::write(
         &file,
@@ -253,8 +254,7 @@ fn sweep_trains_every_grid_point_tabulates_and_continues() {
     };
     let first = run();
     common::assert_success(&first);
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("sweep.json")).unwrap()).unwrap();
+    let report = read_json(&out.join("sweep.json"));
     let rows = report["rows"].as_array().unwrap();
     assert_eq!(rows.len(), 4, "2 hidden sizes x 2 batch sizes");
     let points: Vec<(u64, u64)> = rows
@@ -288,8 +288,7 @@ fn sweep_trains_every_grid_point_tabulates_and_continues() {
     let before = common::curve(&out.join("run-001"));
     common::assert_success(&run());
     assert_eq!(common::curve(&out.join("run-001")), before);
-    let again: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("sweep.json")).unwrap()).unwrap();
+    let again = read_json(&out.join("sweep.json"));
     assert_eq!(again, report);
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -385,12 +384,7 @@ fn extra_cameras_add_the_same_moments_seen_by_another_camera() {
     // index of that camera gives them (at the labels' own timestamps, as alignsim writes).
     dataset::add_view(&data, SIDE, 0, spec.frames);
     let index = SampleIndex::build(std::slice::from_ref(&data), &human(None)).unwrap();
-    let weights = dir.join("resnet18-random.safetensors");
-    save_tensors(
-        &ResNet18::new(7, &Device::Cpu).unwrap().params.tensors(),
-        &weights,
-    )
-    .unwrap();
+    let weights = resnet18_weights(&dir, "resnet18-random", 7);
     let mut config = HumanConfig::default();
     config.backbone.kind = alignsim::train::config::BackboneKind::Resnet18;
     config.backbone.weights = Some(weights.clone());
@@ -461,17 +455,20 @@ fn extra_cameras_add_the_same_moments_seen_by_another_camera() {
         2,
         &["--extra-camera", SIDE],
     ));
-    let rc: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
+    let rc = read_json(&run.join("config.json"));
     assert_eq!(rc["sequence"]["head"]["input"], 1024);
     assert_eq!(rc["human"]["backbone"]["extra_cameras"][0], SIDE);
-    let output = common::alignsim()
-        .args(["eval", "--run"])
-        .arg(&run)
-        .args(["--split", "test", "--json"])
-        .output()
-        .unwrap();
-    common::assert_success(&output);
+    let test_episodes = read_json(&run.join("split.json"))["test"]
+        .as_array()
+        .unwrap()
+        .len();
+    assert!(test_episodes > 0);
+    let report = eval_test(&run);
+    assert_eq!(
+        report["frames"].as_u64(),
+        Some((test_episodes * spec.frames) as u64),
+        "every test frame predicted from both cameras"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -479,12 +476,7 @@ fn extra_cameras_add_the_same_moments_seen_by_another_camera() {
 fn best_by_picks_the_epoch_of_the_named_validation_figure() {
     let dir = common::temp_dir("human-best-by");
     let data = dataset::fabricate(&dir.join("data"), &Spec::default());
-    let weights = dir.join("resnet18-random.safetensors");
-    save_tensors(
-        &ResNet18::new(7, &Device::Cpu).unwrap().params.tensors(),
-        &weights,
-    )
-    .unwrap();
+    let weights = resnet18_weights(&dir, "resnet18-random", 7);
     let cache = dir.join("cache");
     let mut best_epochs = Vec::new();
     for (best_by, key, lower_is_better) in [
@@ -528,10 +520,7 @@ fn best_by_picks_the_epoch_of_the_named_validation_figure() {
                 expected = k;
             }
         }
-        let state: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(run.join("checkpoint/state.json")).unwrap(),
-        )
-        .unwrap();
+        let state = read_json(&run.join("checkpoint/state.json"));
         assert_eq!(state["best_epoch"], expected + 1, "{best_by}: {figures:?}");
         assert_eq!(state["best_val_loss"], curve[expected]["val_loss"]);
         best_epochs.push(expected + 1);
@@ -544,6 +533,11 @@ fn best_by_picks_the_epoch_of_the_named_validation_figure() {
     let error = alignsim::train::HumanConfig::load(&cfg)
         .unwrap_err()
         .to_string();
-    assert!(error.contains("best_by") || error.contains("f1"), "{error}");
+    assert!(
+        error.contains("train.best_by")
+            && error.contains("`f1`")
+            && error.contains("`macro_accuracy`"),
+        "{error}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }

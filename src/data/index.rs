@@ -311,13 +311,12 @@ impl SampleIndex {
                 let other = &view.episodes[s.episode as usize];
                 let t = own.episode.cameras[own.camera].color[s.frame as usize].0;
                 let stream = &other.episode.cameras[other.camera];
-                let after = stream.color.partition_point(|&(ts, _)| ts < t);
-                let nearest = [after.checked_sub(1), Some(after)]
-                    .into_iter()
-                    .flatten()
-                    .filter(|&k| k < stream.color.len())
-                    .min_by_key(|&k| stream.color[k].0.abs_diff(t))
-                    .filter(|&k| stream.color[k].0.abs_diff(t) <= stream.tolerance_ms);
+                let nearest = crate::episode::read::nearest_in_sorted(
+                    &stream.color,
+                    t,
+                    stream.tolerance_ms,
+                    |c| c.0,
+                );
                 let frame = nearest.ok_or_else(|| DataError::Frame {
                     episode: own.episode.dir.display().to_string(),
                     frame: s.frame as usize,

@@ -167,6 +167,26 @@ pub fn nearest_within<V>(map: &BTreeMap<u64, V>, t: u64, tolerance: u64) -> Opti
     (best.0.abs_diff(t) <= tolerance).then_some((*best.0, best.1))
 }
 
+/// The index of the item of `sorted` (ascending by `key`) whose key is nearest to `t` within
+/// `tolerance` (the earlier one on a tie).
+pub fn nearest_in_sorted<T>(
+    sorted: &[T],
+    t: u64,
+    tolerance: u64,
+    key: impl Fn(&T) -> u64,
+) -> Option<usize> {
+    let after = sorted.partition_point(|item| key(item) < t);
+    let distance = |k: usize| key(&sorted[k]).abs_diff(t);
+    [
+        after.checked_sub(1),
+        (after < sorted.len()).then_some(after),
+    ]
+    .into_iter()
+    .flatten()
+    .min_by_key(|&k| distance(k))
+    .filter(|&k| distance(k) <= tolerance)
+}
+
 /// How [`Episode::open_with`] reads.
 #[derive(Clone, Debug, Default)]
 pub struct OpenOptions {
@@ -988,5 +1008,25 @@ impl Episode {
     pub fn trace(&self) -> Result<(Trace, Vec<usize>), EpisodeError> {
         let path = self.dir.join(layout::TRACE_FILE);
         trace_from_value(&read_npy(&path)?, &path.display().to_string())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::nearest_in_sorted;
+
+    #[test]
+    fn nearest_in_sorted_takes_the_closest_within_tolerance_and_the_earlier_on_a_tie() {
+        let ts = [100u64, 200, 300];
+        let near = |t, tol| nearest_in_sorted(&ts, t, tol, |&x| x);
+        assert_eq!(near(200, 0), Some(1), "exact");
+        assert_eq!(near(240, 50), Some(1));
+        assert_eq!(near(260, 50), Some(2));
+        assert_eq!(near(250, 50), Some(1), "a tie goes to the earlier");
+        assert_eq!(near(40, 50), None, "before the first, beyond the tolerance");
+        assert_eq!(near(60, 50), Some(0));
+        assert_eq!(near(340, 50), Some(2), "after the last");
+        assert_eq!(near(360, 50), None);
+        assert_eq!(nearest_in_sorted(&[] as &[u64], 5, 50, |&x| x), None);
     }
 }

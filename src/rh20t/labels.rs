@@ -233,30 +233,15 @@ impl LabelLookup {
     /// The label of a frame at `timestamp_ms`: the exact row, else the nearest row within
     /// `tolerance_ms` (use half the frame gap); ties go to the earlier row.
     pub fn label_at(&self, timestamp_ms: u64, tolerance_ms: u64) -> LabelMatch {
-        let i = self.sorted.partition_point(|&(ts, _)| ts < timestamp_ms);
-        if let Some(&(ts, p)) = self.sorted.get(i)
-            && ts == timestamp_ms
-        {
-            return LabelMatch::Exact(p);
-        }
-        let before = i.checked_sub(1).map(|k| self.sorted[k]);
-        let after = self.sorted.get(i).copied();
-        let nearest = match (before, after) {
-            (Some(b), Some(a)) => {
-                if timestamp_ms - b.0 <= a.0 - timestamp_ms {
-                    Some((b, timestamp_ms - b.0))
-                } else {
-                    Some((a, a.0 - timestamp_ms))
-                }
-            }
-            (Some(b), None) => Some((b, timestamp_ms - b.0)),
-            (None, Some(a)) => Some((a, a.0 - timestamp_ms)),
-            (None, None) => None,
-        };
-        match nearest {
-            Some(((_, phase), distance_ms)) if distance_ms <= tolerance_ms => {
-                LabelMatch::Nearest { phase, distance_ms }
-            }
+        let nearest = crate::episode::read::nearest_in_sorted(
+            &self.sorted,
+            timestamp_ms,
+            tolerance_ms,
+            |r| r.0,
+        );
+        match nearest.map(|k| (self.sorted[k].1, self.sorted[k].0.abs_diff(timestamp_ms))) {
+            Some((phase, 0)) => LabelMatch::Exact(phase),
+            Some((phase, distance_ms)) => LabelMatch::Nearest { phase, distance_ms },
             _ => LabelMatch::Unmatched,
         }
     }

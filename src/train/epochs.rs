@@ -241,8 +241,8 @@ pub struct EpochResult {
 }
 
 /// Ends an epoch: saves the model if it is the best so far (by `[train] best_by`), steps
-/// reduce-on-plateau, writes the checkpoint and then the state naming it (dropping the older checkpoint), and
-/// rewrites metrics.jsonl. Returns the epoch's metrics and, if the run stops, why.
+/// reduce-on-plateau, writes the checkpoint and then the state naming it (dropping the older
+/// checkpoint), and rewrites metrics.jsonl. Returns the epoch's metrics and, if the run stops, why.
 pub fn finish(
     out: &Path,
     state: &mut RunState,

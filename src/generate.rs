@@ -344,6 +344,20 @@ pub fn generate(
     if options.embodiments.is_empty() {
         return Err(GenerateError::Usage("no embodiment to generate".into()));
     }
+    if options.image_format == ImageFormat::Mp4 {
+        // H.264 codes 4:2:0 pictures: even sizes only (the depth video is twice as tall).
+        if let Some(c) = options
+            .scene
+            .cameras
+            .iter()
+            .find(|c| c.width % 2 != 0 || c.height % 2 != 0)
+        {
+            return Err(GenerateError::Usage(format!(
+                "--video: camera {} is {}x{}; H.264 needs an even width and height",
+                c.name, c.width, c.height
+            )));
+        }
+    }
     options
         .sampling
         .check(options.scene.ticks_per_frame())

@@ -13,6 +13,15 @@ use alignsim::rh20t::{Dataset, ReadOptions};
 use common::rh20t::*;
 use common::{alignsim, assert_success, numpy_python, other_numpy_python, temp_dir};
 
+/// Mean absolute difference of two byte images, in levels.
+fn mean_abs_error(got: &[u8], want: &[u8]) -> f64 {
+    got.iter()
+        .zip(want)
+        .map(|(a, b)| f64::from(a.abs_diff(*b)))
+        .sum::<f64>()
+        / want.len() as f64
+}
+
 fn has_problem(dataset: &Dataset, path_part: &str, reason_part: &str) -> bool {
     dataset
         .problems
@@ -139,11 +148,16 @@ fn check_dataset(root: &Path, labels: &Path) {
         ),
         (FRAMES, FRAMES, W, H)
     );
-    let err = human
-        .decode(0, 0, Decode::ColorOnly)
-        .unwrap_err()
-        .to_string();
-    assert!(err.contains("rh20t extract"), "{err}");
+    // Raw videos decode frame by frame (the training index still asks for `rh20t extract`).
+    for k in [3, 0, FRAMES - 1] {
+        let frame = human.decode(0, k, Decode::ColorOnly).unwrap();
+        assert_eq!((frame.width, frame.height), (W, H));
+        let mean_error = mean_abs_error(&frame.color_rgb, &picture(k, 0x22));
+        assert!(
+            mean_error < 8.0,
+            "frame {k}: mean colour error {mean_error}"
+        );
+    }
 
     // Inspection numbers.
     let summary = dataset.inspection();
@@ -231,15 +245,7 @@ fn extract_decodes_the_videos_and_inspect_prints_json() {
     for k in 0..FRAMES {
         let frame = human.decode(0, k, Decode::Both).unwrap();
         assert_eq!(frame.timestamp_ms, human_ts(k));
-        let want = picture(k, 0x22);
-        let mean = frame
-            .color_rgb
-            .iter()
-            .zip(&want)
-            .map(|(a, b)| f64::from(a.abs_diff(*b)))
-            .sum::<f64>()
-            / want.len() as f64;
-        color_err.push(mean);
+        color_err.push(mean_abs_error(&frame.color_rgb, &picture(k, 0x22)));
         let want = depth_units(k, 1);
         depth_err.extend(
             frame

@@ -12,6 +12,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
 use alignsim::episode::manifest::sha256_hex;
+use alignsim::episode::write::DepthVideoError;
 use alignsim::episode::{Dataset, ImageFormat, Manifest, Shard, layout};
 use alignsim::generate::{self, GenerateOptions, Progress};
 use alignsim::{Embodiment, FrameSampling, Phase, Scene};
@@ -48,6 +49,11 @@ pub struct GenerateArgs {
     /// Colour frames as JPEG (RH20T's extracted layout) or lossless PNG; depth is always PNG.
     #[arg(long, value_enum, default_value_t = FormatChoice::Jpg)]
     pub image_format: FormatChoice,
+    /// Per camera, H.264 `color.mp4` and two-plane `depth.mp4` (RH20T's raw-release
+    /// encoding) instead of per-frame files: far smaller, depth lossy (each episode's
+    /// metadata records its measured depth error).
+    #[arg(long, conflicts_with = "image_format")]
+    pub video: bool,
     /// `PHASE=F,...`: record F times the frames inside those phases, e.g. `grasping=3,lifting=3`.
     #[arg(long)]
     pub oversample: Option<String>,
@@ -144,6 +150,7 @@ pub fn options(args: &GenerateArgs) -> anyhow::Result<GenerateOptions> {
         shard: args.shard.as_deref().map(parse_shard).transpose()?,
         resume: args.resume,
         image_format: match args.image_format {
+            _ if args.video => ImageFormat::Mp4,
             FormatChoice::Jpg => ImageFormat::Jpg,
             FormatChoice::Png => ImageFormat::Png,
         },
@@ -257,6 +264,8 @@ struct Inspection {
     cameras: Vec<String>,
     resolution: Option<[u32; 2]>,
     pairs: usize,
+    /// Over every camera of every episode stored as video: what its depth video loses.
+    video_depth_error: Option<DepthVideoError>,
     problems: Vec<String>,
 }
 
@@ -280,6 +289,7 @@ pub fn inspect(args: &InspectArgs) -> anyhow::Result<ExitCode> {
     let mut summaries: BTreeMap<Embodiment, EmbodimentSummary> = BTreeMap::new();
     let mut cameras: Vec<String> = Vec::new();
     let mut resolution = None;
+    let mut video_depth_error: Option<DepthVideoError> = None;
     for (name, parsed) in &dataset.episodes {
         let episode = match dataset.open_episode(name) {
             Ok(e) => e,
@@ -295,6 +305,18 @@ pub fn inspect(args: &InspectArgs) -> anyhow::Result<ExitCode> {
         };
         let summary = summaries.entry(embodiment).or_default();
         summary.episodes += 1;
+        let recorded = &episode.metadata["alignsim"]["video"]["depth_error"];
+        if !recorded.is_null() {
+            match serde_json::from_value::<BTreeMap<String, DepthVideoError>>(recorded.clone()) {
+                Ok(per_camera) => {
+                    for error in per_camera.into_values() {
+                        video_depth_error =
+                            Some(video_depth_error.unwrap_or_default().merged(error));
+                    }
+                }
+                Err(e) => problems.push(format!("{name}: alignsim.video.depth_error: {e}")),
+            }
+        }
         let success = episode.metadata["alignsim"]["success"]
             .as_bool()
             .or_else(|| episode.metadata["rating"].as_u64().map(|r| r >= 2));
@@ -368,6 +390,7 @@ pub fn inspect(args: &InspectArgs) -> anyhow::Result<ExitCode> {
         cameras,
         resolution,
         pairs: dataset.pairs().len(),
+        video_depth_error,
         problems,
     };
     if args.json {
@@ -397,6 +420,17 @@ pub fn inspect(args: &InspectArgs) -> anyhow::Result<ExitCode> {
                     100.0 * n as f64 / summary.frames.max(1) as f64
                 );
             }
+        }
+        if let Some(e) = report.video_depth_error {
+            let share = |n: u64| 100.0 * n as f64 / e.pixels.max(1) as f64;
+            println!(
+                "  stored as H.264 video; depth pixels exact {:.2} %, within 1 unit {:.3} %, \
+                 256+ units off {:.3} % (max {} units)",
+                share(e.exact),
+                share(e.within_1_unit),
+                share(e.over_255_units),
+                e.max_units
+            );
         }
         for problem in &report.problems {
             println!("  problem: {problem}");

@@ -201,6 +201,7 @@ pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
         shard: None,
         resume: data.exists(),
         image_format: FormatChoice::Jpg,
+        video: false,
         oversample: None,
         retry_failed: true,
     };

@@ -70,7 +70,7 @@ pub struct VoxelBatch {
     pub mask: Option<Vec<f32>>,
 }
 
-/// The bytes of a frame's colour and depth files (what cache keys hash).
+/// The bytes that identify a frame's stored colour and depth (what cache keys hash).
 fn frame_bytes(
     index: &SampleIndex,
     episode: u32,
@@ -79,23 +79,25 @@ fn frame_bytes(
     let e = &index.episodes[episode as usize];
     let stream = &e.episode.cameras[e.camera];
     let (ts, color_path) = &stream.color[frame];
-    let depth_path = stream
+    let depth_index = stream
         .depth
         .binary_search_by_key(ts, |(t, _)| *t)
-        .map(|i| stream.depth[i].1.clone())
         .map_err(|_| DataError::Frame {
             episode: e.episode.dir.display().to_string(),
             frame,
             message: format!("no depth image at timestamp {ts}"),
         })?;
-    let read = |p: &std::path::Path| {
-        std::fs::read(p).map_err(|err| DataError::Frame {
+    let read = |p: &std::path::Path, k: usize| {
+        crate::episode::read::stored_frame_bytes(p, k).map_err(|err| DataError::Frame {
             episode: e.episode.dir.display().to_string(),
             frame,
-            message: format!("cannot read {}: {err}", p.display()),
+            message: err.to_string(),
         })
     };
-    Ok((read(color_path)?, read(&depth_path)?))
+    Ok((
+        read(color_path, frame)?,
+        read(&stream.depth[depth_index].1, depth_index)?,
+    ))
 }
 
 fn voxelize_frame(

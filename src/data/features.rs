@@ -160,14 +160,18 @@ impl SequenceBatch {
     }
 }
 
-/// SHA-256 of a sample's colour image file (the human branch's feature cache key).
+/// SHA-256 of a sample's stored colour frame (the human branch's feature cache key; see
+/// [`crate::episode::read::stored_frame_bytes`]).
 pub fn color_digest(index: &super::SampleIndex, sample: &Sample) -> Result<[u8; 32], DataError> {
     let e = &index.episodes[sample.episode as usize];
     let (_, path) = &e.episode.cameras[e.camera].color[sample.frame as usize];
-    let bytes = std::fs::read(path).map_err(|err| DataError::Frame {
-        episode: e.episode.dir.display().to_string(),
-        frame: sample.frame as usize,
-        message: format!("cannot read {}: {err}", path.display()),
-    })?;
+    let bytes =
+        crate::episode::read::stored_frame_bytes(path, sample.frame as usize).map_err(|err| {
+            DataError::Frame {
+                episode: e.episode.dir.display().to_string(),
+                frame: sample.frame as usize,
+                message: err.to_string(),
+            }
+        })?;
     Ok(Sha256::digest(&bytes).into())
 }

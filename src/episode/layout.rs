@@ -7,6 +7,7 @@
 //! OUT/task_0004_user_0001_scene_SSSS_cfg_0002[_human]/
 //!     metadata.json  labels.csv  sim/trace.npy
 //!     cam_<serial>/{color/<ts>.jpg|png, depth/<ts>.png, timestamps.npy}
+//!         (`generate --video`: {color.mp4, depth.mp4, timestamps.npy})
 //!     transformed/{tcp.npy, tcp_base.npy, gripper.npy, force_torque.npy,
 //!         force_torque_base.npy (the last three robot only)}
 //! ```

@@ -35,12 +35,14 @@ impl Problem {
     }
 }
 
-/// Colour frame encoding.
+/// How frames are stored: per-frame files (JPEG or PNG colour, PNG depth), or per camera an
+/// H.264 `color.mp4` and a two-plane `depth.mp4` (RH20T's raw-release encoding).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ImageFormat {
     Jpg,
     Png,
+    Mp4,
 }
 
 impl ImageFormat {
@@ -48,6 +50,7 @@ impl ImageFormat {
         match self {
             ImageFormat::Jpg => "jpg",
             ImageFormat::Png => "png",
+            ImageFormat::Mp4 => "mp4",
         }
     }
 }

@@ -379,6 +379,80 @@ fn isometry_from(value: &Value) -> Option<Isometry3<f64>> {
     ))
 }
 
+/// Open videos kept between frame requests (most recently used last), so reading an
+/// episode's frames in order decodes each once; bounded, as each holds its file in memory.
+static OPEN_VIDEOS: std::sync::Mutex<Vec<crate::video::VideoFrames>> =
+    std::sync::Mutex::new(Vec::new());
+const OPEN_VIDEOS_MAX: usize = 24;
+
+fn video_error(e: crate::video::VideoError) -> EpisodeError {
+    match e {
+        crate::video::VideoError::Io { path, source } => EpisodeError::Io { path, source },
+        crate::video::VideoError::Format { path, message } => {
+            EpisodeError::Decode { path, message }
+        }
+    }
+}
+
+/// Frame `index` of a video, through [`OPEN_VIDEOS`]: a reader is taken out while it decodes
+/// (other threads open their own), then put back.
+fn video_frame(
+    path: &Path,
+    index: usize,
+    rgb: bool,
+) -> Result<crate::video::DecodedFrame, EpisodeError> {
+    let taken = {
+        let mut open = OPEN_VIDEOS.lock().unwrap_or_else(|p| p.into_inner());
+        open.iter()
+            .rposition(|v| v.path() == path)
+            .map(|i| open.remove(i))
+    };
+    let mut video = match taken {
+        Some(video) => video,
+        None => crate::video::VideoFrames::open(path).map_err(video_error)?,
+    };
+    let frame = video.frame(index, rgb).map_err(video_error);
+    let mut open = OPEN_VIDEOS.lock().unwrap_or_else(|p| p.into_inner());
+    open.push(video);
+    if open.len() > OPEN_VIDEOS_MAX {
+        open.remove(0);
+    }
+    frame
+}
+
+/// Bytes that identify stored frame `index` of `path` (what content-addressed caches hash):
+/// a frame file's own bytes, or for a video a record of the video's SHA-256 and the frame's
+/// index (a video's digest is computed once per process).
+pub fn stored_frame_bytes(path: &Path, index: usize) -> Result<Vec<u8>, EpisodeError> {
+    use sha2::{Digest, Sha256};
+    static DIGESTS: std::sync::Mutex<BTreeMap<PathBuf, [u8; 32]>> =
+        std::sync::Mutex::new(BTreeMap::new());
+    if path.extension().is_none_or(|e| e != "mp4") {
+        return std::fs::read(path).map_err(|e| EpisodeError::io(path, e));
+    }
+    let known = DIGESTS
+        .lock()
+        .unwrap_or_else(|p| p.into_inner())
+        .get(path)
+        .copied();
+    let digest = match known {
+        Some(d) => d,
+        None => {
+            let bytes = std::fs::read(path).map_err(|e| EpisodeError::io(path, e))?;
+            let d: [u8; 32] = Sha256::digest(&bytes).into();
+            DIGESTS
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .insert(path.to_path_buf(), d);
+            d
+        }
+    };
+    let mut record = b"alignsim video frame ".to_vec();
+    record.extend_from_slice(&digest);
+    record.extend_from_slice(&(index as u64).to_le_bytes());
+    Ok(record)
+}
+
 /// A raw-release video's container facts and its frames named by the listed timestamps (the
 /// shorter of the two counts; a mismatch is noted).
 fn video_frames(
@@ -386,12 +460,7 @@ fn video_frames(
     listed: Vec<u64>,
     problems: &mut Problems,
 ) -> Result<(crate::video::VideoInfo, Vec<(u64, PathBuf)>), EpisodeError> {
-    let info = crate::video::probe(video).map_err(|e| match e {
-        crate::video::VideoError::Io { path, source } => EpisodeError::Io { path, source },
-        crate::video::VideoError::Format { path, message } => {
-            EpisodeError::Decode { path, message }
-        }
-    })?;
+    let info = crate::video::probe(video).map_err(video_error)?;
     if info.frames != listed.len() {
         problems.notice(
             video,
@@ -864,29 +933,25 @@ impl Episode {
                     field: format!("frame {index}"),
                     expected: format!("an index below {}", stream.color.len()),
                 })?;
-        if let FrameSource::Video { color, .. } = &stream.source {
-            return Err(EpisodeError::Invalid {
-                path: color.display().to_string(),
-                field: "frames".into(),
-                expected: format!(
-                    "extracted frames (color/<ts>.jpg, depth/<ts>.png): run `alignsim rh20t extract {}`",
-                    self.dir.parent().unwrap_or(&self.dir).display()
-                ),
-            });
-        }
+        // A stream's colour and depth may differ (colour video, extracted depth): by file.
+        let is_video = |p: &Path| p.extension().is_some_and(|e| e == "mp4");
         let decode_error = |path: &Path, e: image::ImageError| EpisodeError::Decode {
             path: path.display().to_string(),
             message: e.to_string(),
         };
         let (mut width, mut height) = (stream.width, stream.height);
-        let color_rgb = if what.color() {
+        let color_rgb = if !what.color() {
+            Vec::new()
+        } else if is_video(color_path) {
+            let frame = video_frame(color_path, index, true)?;
+            (width, height) = (frame.width, frame.height);
+            frame.rgb
+        } else {
             let color = image::open(color_path)
                 .map_err(|e| decode_error(color_path, e))?
                 .to_rgb8();
             (width, height) = color.dimensions();
             color.into_raw()
-        } else {
-            Vec::new()
         };
         let join = stream.joins.get(index).copied().unwrap_or_default();
         let depth_m = if what.depth() {
@@ -905,25 +970,41 @@ impl Episode {
                 ),
             })?;
             let path = &stream.depth[i].1;
-            let depth = image::open(path)
-                .map_err(|e| decode_error(path, e))?
-                .to_luma16();
-            if what.color() && depth.dimensions() != (width, height) {
+            let (units, size) = if is_video(path) {
+                let frame = video_frame(path, i, false)?;
+                if frame.height % 2 != 0 {
+                    return Err(EpisodeError::Decode {
+                        path: path.display().to_string(),
+                        message: format!("a two-plane depth frame of odd height {}", frame.height),
+                    });
+                }
+                let h = frame.height / 2;
+                (
+                    crate::video::depth_from_planes(&frame.luma, frame.width, h),
+                    (frame.width, h),
+                )
+            } else {
+                let depth = image::open(path)
+                    .map_err(|e| decode_error(path, e))?
+                    .to_luma16();
+                let size = depth.dimensions();
+                (depth.into_raw(), size)
+            };
+            if what.color() && size != (width, height) {
                 return Err(EpisodeError::Invalid {
                     path: path.display().to_string(),
                     field: "size".into(),
                     expected: format!(
                         "{width}x{height} like its colour frame, found {}x{}",
-                        depth.width(),
-                        depth.height()
+                        size.0, size.1
                     ),
                 });
             }
-            (width, height) = depth.dimensions();
+            (width, height) = size;
             let scale = stream.depth_scale_m();
-            depth
-                .pixels()
-                .map(|p| (f64::from(p[0]) * scale) as f32)
+            units
+                .iter()
+                .map(|&u| (f64::from(u) * scale) as f32)
                 .collect()
         } else {
             Vec::new()

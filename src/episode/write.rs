@@ -21,6 +21,61 @@ use crate::scene::Embodiment;
 /// JPEG quality of colour frames (RH20T's extracted frames are JPEG too).
 pub const JPEG_QUALITY: u8 = 90;
 
+/// `generate --video`: colour quantiser (PSNR about 42 dB against the JPEG frames on the
+/// default scene, a twentieth of their bytes), depth quantiser (the finest: see
+/// [`DepthVideoError`]) and key-frame interval (random access decodes at most this many frames).
+pub const VIDEO_COLOR_QP: u8 = 20;
+pub const VIDEO_DEPTH_QP: u8 = 0;
+pub const VIDEO_KEY_FRAME_INTERVAL: u32 = 30;
+
+/// What a two-plane `depth.mp4` loses, measured while writing it (every frame is decoded back
+/// and compared with the exact depth): H.264 is lossy even at quantiser 0, and where the high
+/// byte comes back one level off the error is 256 units.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DepthVideoError {
+    pub pixels: u64,
+    /// Pixels decoded exactly, and within one depth unit.
+    pub exact: u64,
+    pub within_1_unit: u64,
+    /// Pixels off by 256 units or more (a high byte one level off).
+    pub over_255_units: u64,
+    pub max_units: u32,
+}
+
+impl DepthVideoError {
+    /// The counts of both (the larger maximum).
+    pub fn merged(self, other: DepthVideoError) -> DepthVideoError {
+        DepthVideoError {
+            pixels: self.pixels + other.pixels,
+            exact: self.exact + other.exact,
+            within_1_unit: self.within_1_unit + other.within_1_unit,
+            over_255_units: self.over_255_units + other.over_255_units,
+            max_units: self.max_units.max(other.max_units),
+        }
+    }
+
+    fn add(&mut self, exact: &[u16], decoded: &[u16]) {
+        for (&a, &b) in exact.iter().zip(decoded) {
+            let e = u32::from(a.abs_diff(b));
+            self.pixels += 1;
+            self.exact += u64::from(e == 0);
+            self.within_1_unit += u64::from(e <= 1);
+            self.over_255_units += u64::from(e > 255);
+            self.max_units = self.max_units.max(e);
+        }
+    }
+}
+
+/// One camera's videos being written.
+struct CameraVideo {
+    color: crate::video::Mp4H264Writer,
+    depth: crate::video::Mp4H264Writer,
+    next_frame: usize,
+    /// Exact depth of frames not yet decoded back.
+    pending: std::collections::VecDeque<Vec<u16>>,
+    error: DepthVideoError,
+}
+
 /// Files written so far: relative path -> SHA-256.
 pub type FileHashes = BTreeMap<String, String>;
 
@@ -160,6 +215,10 @@ pub struct PartialEpisode {
     timestamps: Vec<u64>,
     serials: Vec<String>,
     hashes: FileHashes,
+    /// With [`ImageFormat::Mp4`]: frames per second of the containers, and per camera its
+    /// videos (opened at its first frame).
+    video_fps: u32,
+    videos: Vec<Option<CameraVideo>>,
 }
 
 impl PartialEpisode {
@@ -282,6 +341,12 @@ impl PartialEpisode {
             timestamps,
             serials: cameras.iter().map(|c| c.name.clone()).collect(),
             hashes: FileHashes::new(),
+            // The nominal rate (frames inside oversampled phases come faster; timestamps.npy
+            // holds the true times, as in RH20T's raw release).
+            video_fps: (1.0 / (demo.trace.context.ticks_per_frame as f64 * demo.trace.context.dt_s))
+                .round()
+                .max(1.0) as u32,
+            videos: cameras.iter().map(|_| None).collect(),
         })
     }
 
@@ -301,6 +366,7 @@ impl PartialEpisode {
         let cam = layout::camera_dir(&self.serials[camera]);
         let color_name = format!("{cam}/color/{ts}.{}", self.format.extension());
         let color = match self.format {
+            ImageFormat::Mp4 => return self.write_video_frame(frame, camera, image),
             ImageFormat::Jpg => {
                 crate::rgbd::color_jpeg(&image.color_rgb, image.width, image.height, JPEG_QUALITY)
                     .map_err(|e| EpisodeError::Encode(format!("{color_name}: {e}")))?
@@ -331,6 +397,117 @@ impl PartialEpisode {
         )
     }
 
+    fn write_video_frame(
+        &mut self,
+        frame: usize,
+        camera: usize,
+        image: &RgbdImage,
+    ) -> Result<(), EpisodeError> {
+        let cam = layout::camera_dir(&self.serials[camera]);
+        let video_error = |e: crate::video::VideoError| EpisodeError::Encode(e.to_string());
+        if self.videos[camera].is_none() {
+            let dir = self.partial.join(&cam);
+            std::fs::create_dir_all(&dir).map_err(|e| EpisodeError::io(&dir, e))?;
+            let (w, h) = (image.width, image.height);
+            let color = crate::video::Mp4H264Writer::create_with(
+                &dir.join(layout::COLOR_VIDEO_FILE),
+                w,
+                h,
+                self.video_fps,
+                crate::video::Encoding::FixedQp {
+                    qp: VIDEO_COLOR_QP,
+                    key_frame_interval: VIDEO_KEY_FRAME_INTERVAL,
+                },
+            )
+            .map_err(video_error)?;
+            let depth = crate::video::Mp4H264Writer::create_with(
+                &dir.join(layout::DEPTH_VIDEO_FILE),
+                w,
+                2 * h,
+                self.video_fps,
+                crate::video::Encoding::FixedQp {
+                    qp: VIDEO_DEPTH_QP,
+                    key_frame_interval: VIDEO_KEY_FRAME_INTERVAL,
+                },
+            )
+            .and_then(|writer| writer.with_readback())
+            .map_err(video_error)?;
+            self.videos[camera] = Some(CameraVideo {
+                color,
+                depth,
+                next_frame: 0,
+                pending: Default::default(),
+                error: DepthVideoError::default(),
+            });
+        }
+        let units = image.depth_units(layout::depth_units_per_m(&self.serials[camera]));
+        let video = self.videos[camera].as_mut().expect("opened above");
+        if frame != video.next_frame {
+            return Err(EpisodeError::Encode(format!(
+                "{cam}: frame {frame} written after frame {} (videos are written in order)",
+                video.next_frame as i64 - 1
+            )));
+        }
+        video
+            .color
+            .push_rgb(&image.color_rgb)
+            .map_err(video_error)?;
+        video
+            .depth
+            .push_luma(&crate::video::planes_from_depth(&units))
+            .map_err(video_error)?;
+        video.pending.push_back(units);
+        video.next_frame += 1;
+        while let Some(decoded) = video.depth.take_decoded() {
+            let exact = video
+                .pending
+                .pop_front()
+                .expect("one pending frame per decoded one");
+            let back = crate::video::depth_from_planes(&decoded.luma, image.width, image.height);
+            video.error.add(&exact, &back);
+        }
+        Ok(())
+    }
+
+    /// Closes the videos, checks every frame was written and decoded back, hashes the files;
+    /// returns each camera's depth error.
+    fn finish_videos(
+        &mut self,
+        prefix: &str,
+    ) -> Result<BTreeMap<String, DepthVideoError>, EpisodeError> {
+        let mut errors = BTreeMap::new();
+        let frames = self.timestamps.len();
+        for (serial, video) in self
+            .serials
+            .clone()
+            .iter()
+            .zip(std::mem::take(&mut self.videos))
+        {
+            let cam = layout::camera_dir(serial);
+            let video =
+                video.ok_or_else(|| EpisodeError::Encode(format!("{cam}: no frames written")))?;
+            if video.next_frame != frames || !video.pending.is_empty() {
+                return Err(EpisodeError::Encode(format!(
+                    "{cam}: {} of {frames} frames written, {} not decoded back",
+                    video.next_frame,
+                    video.pending.len()
+                )));
+            }
+            let video_error = |e: crate::video::VideoError| EpisodeError::Encode(e.to_string());
+            video.color.finish().map_err(video_error)?;
+            video.depth.finish().map_err(video_error)?;
+            for file in [layout::COLOR_VIDEO_FILE, layout::DEPTH_VIDEO_FILE] {
+                let relative = format!("{cam}/{file}");
+                let path = self.partial.join(&relative);
+                let bytes = std::fs::read(&path).map_err(|e| EpisodeError::io(&path, e))?;
+                self.hashes
+                    .insert(format!("{prefix}{relative}"), sha256_hex(&bytes));
+            }
+            errors.insert(serial.clone(), video.error);
+        }
+        Ok(errors)
+    }
+
     /// Writes the per-episode files and publishes the folder.
     pub fn finish(
         mut self,
@@ -339,6 +516,11 @@ impl PartialEpisode {
         let demo = info.demo;
         let prefix = format!("{}/", self.name);
         let ts = self.timestamps.clone();
+        let video_errors = if self.format == ImageFormat::Mp4 {
+            Some(self.finish_videos(&prefix)?)
+        } else {
+            None
+        };
         let ts_values = || Value::List(ts.iter().map(|&t| Value::Int(t as i64)).collect());
         // Per camera: timestamps.npy.
         for serial in &self.serials.clone() {
@@ -512,7 +694,7 @@ impl PartialEpisode {
             .filter(|p| info.sampling.factors[p.index()] != 1.0)
             .map(|p| (p.name(), info.sampling.factors[p.index()]))
             .collect();
-        let metadata = json!({
+        let mut metadata = json!({
             "calib": layout::calib_name(info.index).parse::<u64>().expect("numeric calib name"),
             "calib_quality": 5,
             "start_time": start,
@@ -539,6 +721,15 @@ impl PartialEpisode {
                 "layout": demo.layout,
             }
         });
+        if let Some(errors) = video_errors {
+            metadata["alignsim"]["video"] = json!({
+                "color_qp": VIDEO_COLOR_QP,
+                "depth_qp": VIDEO_DEPTH_QP,
+                "key_frame_interval": VIDEO_KEY_FRAME_INTERVAL,
+                "fps": self.video_fps,
+                "depth_error": errors,
+            });
+        }
         let mut text = serde_json::to_string_pretty(&metadata).expect("metadata serialises");
         text.push('\n');
         write_file(

@@ -21,6 +21,9 @@ pub struct GenerateBenchArgs {
     /// Parallel workers (default: one per core).
     #[arg(long)]
     workers: Option<usize>,
+    /// Store H.264 videos (`generate --video`) instead of JPEG + PNG frames.
+    #[arg(long)]
+    video: bool,
     /// Print the figures as one JSON object on stdout.
     #[arg(long)]
     json: bool,
@@ -30,8 +33,11 @@ pub struct GenerateBenchArgs {
 struct GenerateBench {
     episode_pairs: usize,
     workers: usize,
+    /// `jpg` (JPEG colour + PNG depth) or `mp4` (H.264 colour + two-plane depth).
+    storage: String,
     frames_written: usize,
     bytes_written: u64,
+    bytes_per_pair: u64,
     wall_s: f64,
     frames_per_s: f64,
 }
@@ -48,6 +54,7 @@ pub fn generate(args: &GenerateBenchArgs) -> anyhow::Result<ExitCode> {
         shard: None,
         resume: false,
         image_format: super::super::generate::FormatChoice::Jpg,
+        video: args.video,
         oversample: None,
         retry_failed: false,
     };
@@ -61,8 +68,10 @@ pub fn generate(args: &GenerateBenchArgs) -> anyhow::Result<ExitCode> {
     let report = GenerateBench {
         episode_pairs: manifest.episodes.len(),
         workers: options.workers,
+        storage: options.image_format.extension().to_string(),
         frames_written,
         bytes_written,
+        bytes_per_pair: bytes_written / manifest.episodes.len().max(1) as u64,
         wall_s,
         frames_per_s,
     };
@@ -70,11 +79,13 @@ pub fn generate(args: &GenerateBenchArgs) -> anyhow::Result<ExitCode> {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         println!(
-            "{} episode pairs, {} workers: {} camera frames ({:.1} MB) in {:.1} s = {:.1} frames/s written",
+            "{} episode pairs, {} workers, {} storage: {} camera frames ({:.1} MB, {:.1} MB per pair) in {:.1} s = {:.1} frames/s written",
             report.episode_pairs,
             report.workers,
+            report.storage,
             report.frames_written,
             report.bytes_written as f64 / 1e6,
+            report.bytes_per_pair as f64 / 1e6,
             report.wall_s,
             report.frames_per_s
         );

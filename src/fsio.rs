@@ -39,3 +39,22 @@ fn write_via(path: &Path, bytes: &[u8], tag: &str) -> Result<(), WriteError> {
     std::fs::write(&temporary, bytes).map_err(error)?;
     std::fs::rename(&temporary, path).map_err(error)
 }
+
+/// Bytes of every file under `dir`, recursively (0 for what cannot be read).
+pub fn dir_bytes(dir: &Path) -> u64 {
+    std::fs::read_dir(dir)
+        .map(|entries| {
+            entries
+                .flatten()
+                .map(|e| {
+                    let path = e.path();
+                    if path.is_dir() {
+                        dir_bytes(&path)
+                    } else {
+                        e.metadata().map_or(0, |m| m.len())
+                    }
+                })
+                .sum()
+        })
+        .unwrap_or(0)
+}

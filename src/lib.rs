@@ -38,6 +38,7 @@ pub mod fsio;
 pub mod generate;
 pub mod geometry;
 pub mod label;
+pub mod lerobot;
 pub mod model;
 pub mod npy;
 pub mod phase;

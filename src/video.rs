@@ -434,6 +434,7 @@ pub struct Mp4H264Writer {
     muxer: mp4::Mp4Writer<BufWriter<std::fs::File>>,
     track_added: bool,
     frames: u64,
+    bytes: u64,
     sample: Vec<u8>,
     /// SPS and PPS in Annex-B form (what a decoder needs before a key frame).
     parameter_sets: Vec<u8>,
@@ -558,6 +559,7 @@ impl Mp4H264Writer {
             muxer,
             track_added: false,
             frames: 0,
+            bytes: 0,
             sample: Vec::new(),
             parameter_sets: Vec::new(),
             readback: None,
@@ -573,6 +575,19 @@ impl Mp4H264Writer {
             decoded: Default::default(),
         });
         Ok(self)
+    }
+
+    /// Bytes of the samples written so far (the file is this plus its index).
+    pub fn bytes_written(&self) -> u64 {
+        self.bytes
+    }
+
+    /// Makes the next frame a key frame (an IDR picture: decoding can start there).
+    pub fn force_key_frame(&mut self) {
+        match &mut self.encoder {
+            Backend::RateControlled(encoder) => encoder.force_intra_frame(),
+            Backend::FixedQp(encoder) => encoder.force_key_frame(),
+        }
     }
 
     /// The next frame decoded back from the video (with [`Mp4H264Writer::with_readback`]).
@@ -697,6 +712,7 @@ impl Mp4H264Writer {
                 },
             )
             .map_err(|e| VideoError::format(&path, e))?;
+        self.bytes += self.sample.len() as u64;
         if let Some(readback) = &mut self.readback {
             readback.annex_b.clear();
             if is_sync {

@@ -8,47 +8,16 @@ mod common;
 
 use std::path::Path;
 
+use alignsim::FrameSampling;
 use alignsim::data::SampleIndex;
 use alignsim::data::index::IndexOptions;
-use alignsim::episode::manifest::sha256_hex;
 use alignsim::episode::read::stored_frame_bytes;
 use alignsim::episode::write::DepthVideoError;
 use alignsim::episode::{Dataset, FrameSource, ImageFormat, layout};
 use alignsim::generate::{self, GenerateOptions};
-use alignsim::{Embodiment, FrameSampling};
 
 fn options(format: ImageFormat) -> GenerateOptions {
-    let scene = common::load("tiny");
-    let text = std::fs::read(common::scene_path("tiny")).unwrap();
-    GenerateOptions {
-        scene_file: "scenes/tiny.toml".into(),
-        scene_sha256: sha256_hex(&text),
-        scene,
-        episodes: 1,
-        seed: 3,
-        embodiments: Embodiment::ALL.to_vec(),
-        workers: 2,
-        shard: None,
-        resume: false,
-        image_format: format,
-        sampling: FrameSampling::default(),
-        retry_failed: false,
-    }
-}
-
-fn bytes_under(dir: &Path) -> u64 {
-    std::fs::read_dir(dir)
-        .unwrap()
-        .flatten()
-        .map(|e| {
-            let path = e.path();
-            if path.is_dir() {
-                bytes_under(&path)
-            } else {
-                std::fs::metadata(&path).unwrap().len()
-            }
-        })
-        .sum()
+    common::tiny_job(1, 3, format, FrameSampling::default())
 }
 
 #[test]
@@ -67,7 +36,10 @@ fn video_episodes_read_back_within_the_depth_error_they_record() {
         std::fs::read(video_dir.join(layout::MANIFEST_FILE)).unwrap(),
         std::fs::read(root.join("mp4-1").join(layout::MANIFEST_FILE)).unwrap()
     );
-    let (exact_bytes, video_bytes) = (bytes_under(&exact_dir), bytes_under(&video_dir));
+    let (exact_bytes, video_bytes) = (
+        alignsim::fsio::dir_bytes(&exact_dir),
+        alignsim::fsio::dir_bytes(&video_dir),
+    );
     println!("PNG layout {exact_bytes} bytes, video layout {video_bytes} bytes");
     assert!(
         video_bytes * 3 < exact_bytes,

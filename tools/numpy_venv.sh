@@ -10,14 +10,5 @@ case "$major" in
   2) spec="numpy>=2,<3" ;;
   *) echo "numpy_venv.sh: major must be 1 or 2" >&2; exit 2 ;;
 esac
-venv="${ALIGNSIM_CACHE:-$HOME/.cache/alignsim}/numpy${major}-venv"
-if ! "$venv/bin/python" -c "import numpy, sys; sys.exit(0 if numpy.__version__.startswith('$major.') else 1)" 2>/dev/null; then
-  rm -rf "$venv.partial"
-  python3 -m venv "$venv.partial" >&2
-  "$venv.partial/bin/pip" install -q --disable-pip-version-check "$spec" >&2
-  rm -rf "$venv"
-  mv "$venv.partial" "$venv"
-  # A venv's scripts name its own path; recreate the interpreter links after the move.
-  python3 -m venv --upgrade "$venv" >&2
-fi
-echo "$venv/bin/python"
+exec "$(dirname "$0")/cached_venv.sh" "numpy${major}-venv" \
+  "import numpy, sys; sys.exit(0 if numpy.__version__.startswith('$major.') else 1)" "$spec"

@@ -2,6 +2,7 @@
 //! this layer only.
 
 mod bench;
+mod export;
 #[cfg(feature = "render")]
 mod generate;
 mod label;
@@ -71,6 +72,8 @@ enum Command {
     /// Re-hash every file against the manifest; exit 1 naming each mismatch.
     #[cfg(feature = "render")]
     Verify(generate::VerifyArgs),
+    /// Write an episode folder in another tool's format (LeRobot v3.0).
+    Export(export::ExportArgs),
 }
 
 impl Command {
@@ -139,6 +142,7 @@ pub fn run() -> anyhow::Result<ExitCode> {
         Command::Label(args) => label::run(&args),
         Command::Rh20t(args) => rh20t::run(&args),
         Command::Bench(args) => bench::run(&args),
+        Command::Export(args) => export::run(&args),
         #[cfg(feature = "render")]
         Command::Generate(args) => generate::run(&args),
         #[cfg(feature = "render")]

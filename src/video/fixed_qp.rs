@@ -149,6 +149,18 @@ impl FixedQpEncoder {
     }
 }
 
+impl FixedQpEncoder {
+    /// Makes the next picture an IDR (key) frame.
+    pub(super) fn force_key_frame(&mut self) {
+        // SAFETY: a live encoder from `new`.
+        unsafe {
+            if let Some(force) = (**self.encoder).ForceIntraFrame {
+                force(self.encoder, true);
+            }
+        }
+    }
+}
+
 impl Drop for FixedQpEncoder {
     fn drop(&mut self) {
         // SAFETY: the encoder was created by this API and is destroyed once.

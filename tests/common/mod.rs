@@ -199,3 +199,28 @@ pub fn other_numpy_python(python: &str) -> Option<String> {
         }
     }
 }
+
+/// A generation job on the `tiny` scene: `episodes` pairs, both embodiments, two workers.
+#[cfg(feature = "render")]
+pub fn tiny_job(
+    episodes: u64,
+    seed: u64,
+    format: alignsim::episode::ImageFormat,
+    sampling: alignsim::FrameSampling,
+) -> alignsim::generate::GenerateOptions {
+    let text = std::fs::read(scene_path("tiny")).expect("shipped scene is readable");
+    alignsim::generate::GenerateOptions {
+        scene_file: "scenes/tiny.toml".into(),
+        scene_sha256: alignsim::episode::manifest::sha256_hex(&text),
+        scene: load("tiny"),
+        episodes,
+        seed,
+        embodiments: alignsim::Embodiment::ALL.to_vec(),
+        workers: 2,
+        shard: None,
+        resume: false,
+        image_format: format,
+        sampling,
+        retry_failed: false,
+    }
+}

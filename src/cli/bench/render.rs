@@ -62,7 +62,7 @@ pub fn generate(args: &GenerateBenchArgs) -> anyhow::Result<ExitCode> {
     let started = Instant::now();
     let result = super::super::generate::run_job(&out, &options);
     let wall_s = started.elapsed().as_secs_f64();
-    let bytes_written = dir_size(&out);
+    let bytes_written = alignsim::fsio::dir_bytes(&out);
     std::fs::remove_dir_all(&out).ok();
     let (manifest, frames_written, frames_per_s) = result?;
     let report = GenerateBench {
@@ -91,24 +91,6 @@ pub fn generate(args: &GenerateBenchArgs) -> anyhow::Result<ExitCode> {
         );
     }
     Ok(ExitCode::SUCCESS)
-}
-
-fn dir_size(dir: &std::path::Path) -> u64 {
-    std::fs::read_dir(dir)
-        .map(|entries| {
-            entries
-                .flatten()
-                .map(|e| {
-                    let path = e.path();
-                    if path.is_dir() {
-                        dir_size(&path)
-                    } else {
-                        e.metadata().map_or(0, |m| m.len())
-                    }
-                })
-                .sum()
-        })
-        .unwrap_or(0)
 }
 
 #[derive(Args)]

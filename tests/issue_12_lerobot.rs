@@ -212,6 +212,21 @@ fn export_is_complete_for_an_independent_reader_and_holds_the_episodes() {
     let stderr = String::from_utf8_lossy(&unknown.stderr);
     assert!(stderr.contains("no camera 123"), "{stderr}");
     assert!(!root.join("other").exists() && !root.join("other.partial").exists());
+    // A frame file gone from the last episode: the export fails there, naming the frame, and
+    // leaves neither the output nor its partial folder.
+    let last = dataset
+        .open_episode(&dataset.episodes.last().unwrap().0)
+        .unwrap();
+    std::fs::remove_file(&last.cameras[0].color[1].1).unwrap();
+    let broken = export(&dir, &root.join("broken"), &[]);
+    let stderr = String::from_utf8_lossy(&broken.stderr);
+    assert!(!broken.status.success());
+    let missing = last.cameras[0].color[1].0.to_string();
+    assert!(
+        stderr.contains(&format!("first missing: {missing}")),
+        "{stderr}"
+    );
+    assert!(!root.join("broken").exists() && !root.join("broken.partial").exists());
     let dense = root.join("dense");
     let mut sampling = FrameSampling::default();
     sampling.factors[alignsim::Phase::Grasping.index()] = 2.0;

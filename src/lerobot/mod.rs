@@ -437,295 +437,315 @@ pub fn export(
         std::fs::remove_dir_all(&partial).map_err(|e| write_error(&partial, e))?;
     }
     std::fs::create_dir_all(partial.join("meta")).map_err(|e| write_error(&partial, e))?;
-
-    let schema = data_schema(&cameras);
-    let mut data_files = ParquetFiles::new(&partial, DATA_PATH, schema.clone());
-    let mut videos: Vec<CameraVideos> = cameras
-        .iter()
-        .map(|s| CameraVideos {
-            key: color_key(s),
-            file: 0,
-            writer: None,
-            frames_in_file: 0,
-        })
-        .collect();
-    let mut state_stats = VectorStats::new(8);
-    let mut action_stats = VectorStats::new(8);
-    let mut phase_stats = VectorStats::new(1);
-    let mut scalar_stats: Vec<VectorStats> = (0..5).map(|_| VectorStats::new(1)).collect();
-    let mut color_stats: Vec<ImageStats> = cameras
-        .iter()
-        .map(|_| ImageStats::new(3, 256, 1.0 / 255.0))
-        .collect();
-    let mut depth_stats: Vec<ImageStats> = cameras
-        .iter()
-        .map(|_| ImageStats::new(1, 65536, 1.0))
-        .collect();
-    let mut episode_rows: Vec<Value> = Vec::new();
-    let mut index = 0usize;
-
-    for (e, name) in names.iter().enumerate() {
-        let episode = dataset.open_episode(name)?;
-        let episode_fps = frame_rate(&episode, name)?;
-        if episode_fps != fps {
-            return Err(LeRobotError::Invalid(format!(
-                "{name}: {episode_fps} frames/s, the first episode {fps}"
-            )));
-        }
-        let frames = episode_frames(&episode, name)?;
-        let n = frames.phases.len();
-        let mut depth_columns: Vec<StructBuilder> = cameras
+    // Everything below writes into `partial`; a failure removes it, so nothing half-written
+    // stays on disk.
+    let written = (|| -> Result<usize, LeRobotError> {
+        let schema = data_schema(&cameras);
+        let mut data_files = ParquetFiles::new(&partial, DATA_PATH, schema.clone());
+        let mut videos: Vec<CameraVideos> = cameras
             .iter()
-            .map(|_| StructBuilder::from_fields(image_fields(), n))
+            .map(|s| CameraVideos {
+                key: color_key(s),
+                file: 0,
+                writer: None,
+                frames_in_file: 0,
+            })
             .collect();
-        let mut video_spans = Vec::new();
-        for (c, serial) in cameras.iter().enumerate() {
-            let (camera, w, h) = size_of(&episode, serial, name)?;
-            if (w, h) != sizes[c] {
+        let mut state_stats = VectorStats::new(8);
+        let mut action_stats = VectorStats::new(8);
+        let mut phase_stats = VectorStats::new(1);
+        let mut scalar_stats: Vec<VectorStats> = (0..5).map(|_| VectorStats::new(1)).collect();
+        let mut color_stats: Vec<ImageStats> = cameras
+            .iter()
+            .map(|_| ImageStats::new(3, 256, 1.0 / 255.0))
+            .collect();
+        let mut depth_stats: Vec<ImageStats> = cameras
+            .iter()
+            .map(|_| ImageStats::new(1, 65536, 1.0))
+            .collect();
+        let mut episode_rows: Vec<Value> = Vec::new();
+        let mut index = 0usize;
+
+        for (e, name) in names.iter().enumerate() {
+            let episode = dataset.open_episode(name)?;
+            // Every frame file that timestamps.npy lists is there (an error names a missing one).
+            episode.check_frames()?;
+            let episode_fps = frame_rate(&episode, name)?;
+            if episode_fps != fps {
                 return Err(LeRobotError::Invalid(format!(
-                    "{name}: camera {serial} is {w}x{h}, the first episode's {}x{}",
-                    sizes[c].0, sizes[c].1
+                    "{name}: {episode_fps} frames/s, the first episode {fps}"
                 )));
             }
-            let (file, from_frame) = videos[c].begin_episode(&partial, w, h, fps)?;
-            video_spans.push((file, from_frame));
-            let units = layout::depth_units_per_m(serial);
+            let frames = episode_frames(&episode, name)?;
+            let n = frames.phases.len();
+            let mut depth_columns: Vec<StructBuilder> = cameras
+                .iter()
+                .map(|_| StructBuilder::from_fields(image_fields(), n))
+                .collect();
+            let mut video_spans = Vec::new();
+            for (c, serial) in cameras.iter().enumerate() {
+                let (camera, w, h) = size_of(&episode, serial, name)?;
+                if (w, h) != sizes[c] {
+                    return Err(LeRobotError::Invalid(format!(
+                        "{name}: camera {serial} is {w}x{h}, the first episode's {}x{}",
+                        sizes[c].0, sizes[c].1
+                    )));
+                }
+                let (file, from_frame) = videos[c].begin_episode(&partial, w, h, fps)?;
+                video_spans.push((file, from_frame));
+                let units = layout::depth_units_per_m(serial);
+                for k in 0..n {
+                    let frame = episode.decode(camera, k, Decode::Both)?;
+                    let writer = videos[c].writer.as_mut().expect("opened by begin_episode");
+                    writer.push_rgb(&frame.color_rgb)?;
+                    color_stats[c].push_u8(&frame.color_rgb);
+                    let depth: Vec<u16> = frame
+                        .depth_m
+                        .iter()
+                        .map(|&z| (f64::from(z) * units).round().clamp(0.0, 65535.0) as u16)
+                        .collect();
+                    depth_stats[c].push_u16(&depth);
+                    let png = crate::rgbd::depth_png(&depth, w, h)
+                        .map_err(|e| LeRobotError::Invalid(format!("{name}: depth PNG: {e}")))?;
+                    let column = &mut depth_columns[c];
+                    column
+                        .field_builder::<BinaryBuilder>(0)
+                        .expect("bytes field")
+                        .append_value(&png);
+                    column
+                        .field_builder::<StringBuilder>(1)
+                        .expect("path field")
+                        .append_null();
+                    column.append(true);
+                }
+                videos[c].frames_in_file += n;
+            }
+            // The frame rows.
+            let state_column = |rows: &[[f32; 8]]| -> ArrayRef {
+                let mut b = FixedSizeListBuilder::new(Float32Builder::new(), 8)
+                    .with_field(Arc::new(Field::new("item", DataType::Float32, true)));
+                for row in rows {
+                    b.values().append_slice(row);
+                    b.append(true);
+                }
+                Arc::new(b.finish())
+            };
+            let int_column = |values: Vec<i64>| -> ArrayRef {
+                let mut b = Int64Builder::new();
+                b.append_slice(&values);
+                Arc::new(b.finish())
+            };
+            let mut columns: Vec<ArrayRef> = vec![
+                state_column(&frames.state),
+                state_column(&frames.action),
+                int_column(frames.phases.iter().map(|p| p.index() as i64).collect()),
+            ];
+            for mut d in depth_columns {
+                columns.push(Arc::new(d.finish()));
+            }
+            let mut ts = Float32Builder::new();
             for k in 0..n {
-                let frame = episode.decode(camera, k, Decode::Both)?;
-                let writer = videos[c].writer.as_mut().expect("opened by begin_episode");
-                writer.push_rgb(&frame.color_rgb)?;
-                color_stats[c].push_u8(&frame.color_rgb);
-                let depth: Vec<u16> = frame
-                    .depth_m
-                    .iter()
-                    .map(|&z| (f64::from(z) * units).round().clamp(0.0, 65535.0) as u16)
-                    .collect();
-                depth_stats[c].push_u16(&depth);
-                let png = crate::rgbd::depth_png(&depth, w, h)
-                    .map_err(|e| LeRobotError::Invalid(format!("{name}: depth PNG: {e}")))?;
-                let column = &mut depth_columns[c];
-                column
-                    .field_builder::<BinaryBuilder>(0)
-                    .expect("bytes field")
-                    .append_value(&png);
-                column
-                    .field_builder::<StringBuilder>(1)
-                    .expect("path field")
-                    .append_null();
-                column.append(true);
+                ts.append_value(k as f32 / fps as f32);
             }
-            videos[c].frames_in_file += n;
-        }
-        // The frame rows.
-        let state_column = |rows: &[[f32; 8]]| -> ArrayRef {
-            let mut b = FixedSizeListBuilder::new(Float32Builder::new(), 8)
-                .with_field(Arc::new(Field::new("item", DataType::Float32, true)));
-            for row in rows {
-                b.values().append_slice(row);
-                b.append(true);
-            }
-            Arc::new(b.finish())
-        };
-        let int_column = |values: Vec<i64>| -> ArrayRef {
-            let mut b = Int64Builder::new();
-            b.append_slice(&values);
-            Arc::new(b.finish())
-        };
-        let mut columns: Vec<ArrayRef> = vec![
-            state_column(&frames.state),
-            state_column(&frames.action),
-            int_column(frames.phases.iter().map(|p| p.index() as i64).collect()),
-        ];
-        for mut d in depth_columns {
-            columns.push(Arc::new(d.finish()));
-        }
-        let mut ts = Float32Builder::new();
-        for k in 0..n {
-            ts.append_value(k as f32 / fps as f32);
-        }
-        columns.push(Arc::new(ts.finish()));
-        columns.push(int_column((0..n as i64).collect()));
-        columns.push(int_column(vec![e as i64; n]));
-        columns.push(int_column((index as i64..(index + n) as i64).collect()));
-        columns.push(int_column(vec![0; n]));
-        let batch = RecordBatch::try_new(schema.clone(), columns)
-            .map_err(|err| LeRobotError::Invalid(format!("{name}: {err}")))?;
-        let data_file = data_files.write(&batch, DATA_FILES_SIZE_IN_MB << 20)?;
+            columns.push(Arc::new(ts.finish()));
+            columns.push(int_column((0..n as i64).collect()));
+            columns.push(int_column(vec![e as i64; n]));
+            columns.push(int_column((index as i64..(index + n) as i64).collect()));
+            columns.push(int_column(vec![0; n]));
+            let batch = RecordBatch::try_new(schema.clone(), columns)
+                .map_err(|err| LeRobotError::Invalid(format!("{name}: {err}")))?;
+            let data_file = data_files.write(&batch, DATA_FILES_SIZE_IN_MB << 20)?;
 
-        for k in 0..n {
-            state_stats.push(&frames.state[k].map(f64::from));
-            action_stats.push(&frames.action[k].map(f64::from));
-            phase_stats.push(&[frames.phases[k].index() as f64]);
-            let t = k as f32 / fps as f32;
-            for (s, v) in scalar_stats.iter_mut().zip([
-                f64::from(t),
-                k as f64,
-                e as f64,
-                (index + k) as f64,
-                0.0,
-            ]) {
-                s.push(&[v]);
+            for k in 0..n {
+                state_stats.push(&frames.state[k].map(f64::from));
+                action_stats.push(&frames.action[k].map(f64::from));
+                phase_stats.push(&[frames.phases[k].index() as f64]);
+                let t = k as f32 / fps as f32;
+                for (s, v) in scalar_stats.iter_mut().zip([
+                    f64::from(t),
+                    k as f64,
+                    e as f64,
+                    (index + k) as f64,
+                    0.0,
+                ]) {
+                    s.push(&[v]);
+                }
+            }
+            let runs = subtasks(&frames.phases);
+            let meta = &episode.metadata["alignsim"];
+            let missing = |field: &str| {
+                LeRobotError::Invalid(format!(
+                    "{name}: metadata.json has no alignsim.{field} (not written by alignsim generate?)"
+                ))
+            };
+            let mut row = json!({
+                "episode_index": e,
+                "tasks": [TASK],
+                "length": n,
+                "data/chunk_index": data_file / CHUNKS_SIZE,
+                "data/file_index": data_file % CHUNKS_SIZE,
+                "dataset_from_index": index,
+                "dataset_to_index": index + n,
+                "meta/episodes/chunk_index": 0,
+                "meta/episodes/file_index": 0,
+                "subtask_names": runs.iter().map(|r| r.0.clone()).collect::<Vec<_>>(),
+                "subtask_start_frames": runs.iter().map(|r| r.1).collect::<Vec<_>>(),
+                "subtask_end_frames": runs.iter().map(|r| r.2).collect::<Vec<_>>(),
+                "alignsim/episode": name,
+                "alignsim/embodiment": if episode.name.human { "human" } else { "robot" },
+                "alignsim/scene_sha256": manifest.job.scene_sha256,
+                "alignsim/seed": meta["episode_seed"].as_u64().ok_or_else(|| missing("episode_seed"))?,
+                "alignsim/success": meta["success"].as_bool().ok_or_else(|| missing("success"))?,
+            });
+            for (c, serial) in cameras.iter().enumerate() {
+                let key = color_key(serial);
+                let (file, from_frame) = video_spans[c];
+                row[format!("videos/{key}/chunk_index")] = json!(file / CHUNKS_SIZE);
+                row[format!("videos/{key}/file_index")] = json!(file % CHUNKS_SIZE);
+                row[format!("videos/{key}/from_timestamp")] =
+                    json!(from_frame as f64 / f64::from(fps));
+                row[format!("videos/{key}/to_timestamp")] =
+                    json!((from_frame + n) as f64 / f64::from(fps));
+            }
+            episode_rows.push(row);
+            index += n;
+            progress(e + 1, names.len());
+        }
+        data_files.close()?;
+        for v in &mut videos {
+            if let Some(writer) = v.writer.take() {
+                writer.finish()?;
             }
         }
-        let runs = subtasks(&frames.phases);
-        let meta = &episode.metadata["alignsim"];
-        let missing = |field: &str| {
-            LeRobotError::Invalid(format!(
-                "{name}: metadata.json has no alignsim.{field} (not written by alignsim generate?)"
-            ))
-        };
-        let mut row = json!({
-            "episode_index": e,
-            "tasks": [TASK],
-            "length": n,
-            "data/chunk_index": data_file / CHUNKS_SIZE,
-            "data/file_index": data_file % CHUNKS_SIZE,
-            "dataset_from_index": index,
-            "dataset_to_index": index + n,
-            "meta/episodes/chunk_index": 0,
-            "meta/episodes/file_index": 0,
-            "subtask_names": runs.iter().map(|r| r.0.clone()).collect::<Vec<_>>(),
-            "subtask_start_frames": runs.iter().map(|r| r.1).collect::<Vec<_>>(),
-            "subtask_end_frames": runs.iter().map(|r| r.2).collect::<Vec<_>>(),
-            "alignsim/episode": name,
-            "alignsim/embodiment": if episode.name.human { "human" } else { "robot" },
-            "alignsim/scene_sha256": manifest.job.scene_sha256,
-            "alignsim/seed": meta["episode_seed"].as_u64().ok_or_else(|| missing("episode_seed"))?,
-            "alignsim/success": meta["success"].as_bool().ok_or_else(|| missing("success"))?,
-        });
+        write_episodes(&partial, &episode_rows)?;
+        write_tasks(&partial)?;
+
+        // info.json and stats.json.
+        let (w0, h0) = sizes[0];
+        let mut features = serde_json::Map::new();
         for (c, serial) in cameras.iter().enumerate() {
-            let key = color_key(serial);
-            let (file, from_frame) = video_spans[c];
-            row[format!("videos/{key}/chunk_index")] = json!(file / CHUNKS_SIZE);
-            row[format!("videos/{key}/file_index")] = json!(file % CHUNKS_SIZE);
-            row[format!("videos/{key}/from_timestamp")] = json!(from_frame as f64 / f64::from(fps));
-            row[format!("videos/{key}/to_timestamp")] =
-                json!((from_frame + n) as f64 / f64::from(fps));
+            let (w, h) = sizes[c];
+            // RH20T's rule: D400 serials store millimetres, L515 ones quarter-millimetres.
+            let depth_unit = if layout::depth_units_per_m(serial) == 1000.0 {
+                "mm"
+            } else {
+                "0.25mm"
+            };
+            features.insert(
+                color_key(serial),
+                json!({
+                    "dtype": "video",
+                    "shape": [h, w, 3],
+                    "names": ["height", "width", "channels"],
+                    "info": {
+                        "video.height": h,
+                        "video.width": w,
+                        "video.codec": "h264",
+                        "video.pix_fmt": "yuv420p",
+                        "video.is_depth_map": false,
+                        "video.fps": fps,
+                        "video.channels": 3,
+                        "has_audio": false,
+                        "is_depth_map": false,
+                    },
+                }),
+            );
+            features.insert(
+                depth_key(serial),
+                json!({
+                    "dtype": "image",
+                    "shape": [h, w, 1],
+                    "names": ["height", "width", "channels"],
+                    "info": {
+                        "is_depth_map": true,
+                        "depth_unit": depth_unit,
+                        "encoding": "png16",
+                    },
+                }),
+            );
         }
-        episode_rows.push(row);
-        index += n;
-        progress(e + 1, names.len());
-    }
-    data_files.close()?;
-    for v in &mut videos {
-        if let Some(writer) = v.writer.take() {
-            writer.finish()?;
-        }
-    }
-    write_episodes(&partial, &episode_rows)?;
-    write_tasks(&partial)?;
-
-    // info.json and stats.json.
-    let (w0, h0) = sizes[0];
-    let mut features = serde_json::Map::new();
-    for (c, serial) in cameras.iter().enumerate() {
-        let (w, h) = sizes[c];
+        let vector =
+            |names: &[&str]| json!({"dtype": "float32", "shape": [names.len()], "names": names});
+        features.insert("observation.state".into(), vector(&STATE_NAMES));
+        features.insert("action".into(), vector(&STATE_NAMES));
         features.insert(
-            color_key(serial),
+            "phase_index".into(),
             json!({
-                "dtype": "video",
-                "shape": [h, w, 3],
-                "names": ["height", "width", "channels"],
-                "info": {
-                    "video.height": h,
-                    "video.width": w,
-                    "video.codec": "h264",
-                    "video.pix_fmt": "yuv420p",
-                    "video.is_depth_map": false,
-                    "video.fps": fps,
-                    "video.channels": 3,
-                    "has_audio": false,
-                    "is_depth_map": false,
-                },
+                "dtype": "int64",
+                "shape": [1],
+                "names": Phase::ALL.iter().map(|p| p.name()).collect::<Vec<_>>(),
             }),
         );
         features.insert(
-            depth_key(serial),
-            json!({
-                "dtype": "image",
-                "shape": [h, w, 1],
-                "names": ["height", "width", "channels"],
-                "info": {
-                    "is_depth_map": true,
-                    "depth_unit": if layout::depth_units_per_m(serial) == 1000.0 { "mm" } else { "0.25mm" },
-                    "encoding": "png16",
-                },
-            }),
+            "timestamp".into(),
+            json!({"dtype": "float32", "shape": [1], "names": null}),
         );
-    }
-    let vector =
-        |names: &[&str]| json!({"dtype": "float32", "shape": [names.len()], "names": names});
-    features.insert("observation.state".into(), vector(&STATE_NAMES));
-    features.insert("action".into(), vector(&STATE_NAMES));
-    features.insert(
-        "phase_index".into(),
-        json!({
-            "dtype": "int64",
-            "shape": [1],
-            "names": Phase::ALL.iter().map(|p| p.name()).collect::<Vec<_>>(),
-        }),
-    );
-    features.insert(
-        "timestamp".into(),
-        json!({"dtype": "float32", "shape": [1], "names": null}),
-    );
-    for key in ["frame_index", "episode_index", "index", "task_index"] {
-        features.insert(
-            key.into(),
-            json!({"dtype": "int64", "shape": [1], "names": null}),
-        );
-    }
-    // Who acts in the exported episodes.
-    let humans = names.iter().filter(|n| n.ends_with("_human")).count();
-    let robot_type = match humans {
-        0 => "alignsim_parallel_gripper",
-        h if h == names.len() => "human_hand",
-        _ => "alignsim_parallel_gripper_and_human_hand",
+        for key in ["frame_index", "episode_index", "index", "task_index"] {
+            features.insert(
+                key.into(),
+                json!({"dtype": "int64", "shape": [1], "names": null}),
+            );
+        }
+        // Who acts in the exported episodes.
+        let humans = names.iter().filter(|n| n.ends_with("_human")).count();
+        let robot_type = match humans {
+            0 => "alignsim_parallel_gripper",
+            h if h == names.len() => "human_hand",
+            _ => "alignsim_parallel_gripper_and_human_hand",
+        };
+        let info = json!({
+            "codebase_version": CODEBASE_VERSION,
+            "robot_type": robot_type,
+            "total_episodes": names.len(),
+            "total_frames": index,
+            "total_tasks": 1,
+            "chunks_size": CHUNKS_SIZE,
+            "data_files_size_in_mb": DATA_FILES_SIZE_IN_MB,
+            "video_files_size_in_mb": VIDEO_FILES_SIZE_IN_MB,
+            "fps": fps,
+            "splits": {"train": format!("0:{}", names.len())},
+            "data_path": DATA_PATH,
+            "video_path": VIDEO_PATH,
+            "features": features,
+            "alignsim": {
+                "source": dir.display().to_string(),
+                "scene_file": manifest.job.scene_file,
+                "scene_sha256": manifest.job.scene_sha256,
+                "generator_seed": manifest.job.generator_seed,
+                "image_size": [w0, h0],
+            },
+        });
+        write_json(&partial.join("meta/info.json"), &info)?;
+        let mut stats = serde_json::Map::new();
+        stats.insert("observation.state".into(), state_stats.to_json());
+        stats.insert("action".into(), action_stats.to_json());
+        stats.insert("phase_index".into(), phase_stats.to_json());
+        for (key, s) in [
+            "timestamp",
+            "frame_index",
+            "episode_index",
+            "index",
+            "task_index",
+        ]
+        .iter()
+        .zip(&scalar_stats)
+        {
+            stats.insert((*key).into(), s.to_json());
+        }
+        for (c, serial) in cameras.iter().enumerate() {
+            stats.insert(color_key(serial), color_stats[c].to_json());
+            stats.insert(depth_key(serial), depth_stats[c].to_json());
+        }
+        write_json(&partial.join("meta/stats.json"), &Value::Object(stats))?;
+        Ok(index)
+    })();
+    let index = match written {
+        Ok(index) => index,
+        Err(e) => {
+            std::fs::remove_dir_all(&partial).ok();
+            return Err(e);
+        }
     };
-    let info = json!({
-        "codebase_version": CODEBASE_VERSION,
-        "robot_type": robot_type,
-        "total_episodes": names.len(),
-        "total_frames": index,
-        "total_tasks": 1,
-        "chunks_size": CHUNKS_SIZE,
-        "data_files_size_in_mb": DATA_FILES_SIZE_IN_MB,
-        "video_files_size_in_mb": VIDEO_FILES_SIZE_IN_MB,
-        "fps": fps,
-        "splits": {"train": format!("0:{}", names.len())},
-        "data_path": DATA_PATH,
-        "video_path": VIDEO_PATH,
-        "features": features,
-        "alignsim": {
-            "source": dir.display().to_string(),
-            "scene_file": manifest.job.scene_file,
-            "scene_sha256": manifest.job.scene_sha256,
-            "generator_seed": manifest.job.generator_seed,
-            "image_size": [w0, h0],
-        },
-    });
-    write_json(&partial.join("meta/info.json"), &info)?;
-    let mut stats = serde_json::Map::new();
-    stats.insert("observation.state".into(), state_stats.to_json());
-    stats.insert("action".into(), action_stats.to_json());
-    stats.insert("phase_index".into(), phase_stats.to_json());
-    for (key, s) in [
-        "timestamp",
-        "frame_index",
-        "episode_index",
-        "index",
-        "task_index",
-    ]
-    .iter()
-    .zip(&scalar_stats)
-    {
-        stats.insert((*key).into(), s.to_json());
-    }
-    for (c, serial) in cameras.iter().enumerate() {
-        stats.insert(color_key(serial), color_stats[c].to_json());
-        stats.insert(depth_key(serial), depth_stats[c].to_json());
-    }
-    write_json(&partial.join("meta/stats.json"), &Value::Object(stats))?;
     std::fs::rename(&partial, out).map_err(|e| write_error(out, e))?;
     Ok(ExportSummary {
         episodes: names.len(),

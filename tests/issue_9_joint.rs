@@ -527,3 +527,46 @@ fn experiment_augment_adds_train_only_synthetic_pairs_and_tests_on_the_target() 
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_joint_run_gives_its_human_head_the_extra_camera_features() {
+    const SIDE: &str = "036422060215";
+    let dir = common::temp_dir("joint-views");
+    let s = setup(&dir);
+    // A second, mirrored view of every episode, in step with the labelled camera.
+    dataset::add_view(&s.data, SIDE, 0, 16);
+    let config = dir.join("joint-views.toml");
+    std::fs::write(
+        &config,
+        JOINT_CONFIG.replace(
+            r#"backbone = { kind = "resnet18", image_size = 32 }"#,
+            r#"backbone = { kind = "resnet18", image_size = 32, extra_cameras = ["036422060215"] }"#,
+        ),
+    )
+    .unwrap();
+    let out = dir.join("run");
+    common::assert_success(&alignsim(
+        &["train", "joint", "--epochs", "2"],
+        &[
+            ("--data", &s.data),
+            ("--out", &out),
+            ("--config", &config),
+            ("--frames-run", &s.frames),
+            ("--backbone-weights", &s.weights),
+        ],
+    ));
+    let rc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap()).unwrap();
+    // ResNet-18's 512 features per camera, labelled camera first.
+    assert_eq!(rc["joint"]["human_head"]["input"], 1024);
+    assert_eq!(
+        rc["joint"]["config"]["human"]["backbone"]["extra_cameras"][0],
+        SIDE
+    );
+    common::assert_success(&alignsim(
+        &["eval"],
+        &[("--run", &out), ("--data", &s.data)],
+    ));
+    assert!(out.join("eval_test.json").exists());
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -82,9 +82,11 @@ fn video_episodes_read_back_within_the_depth_error_they_record() {
             let (mut squared, mut values) = (0.0f64, 0usize);
             let units = layout::depth_units_per_m(&stream.serial);
             // Backwards: every request jumps back, so each decodes from its key frame.
+            let mut backwards = Vec::new();
             for k in (0..frames).rev() {
                 let fa = a.frame(c, k).unwrap();
                 let fb = b.frame(c, k).unwrap();
+                backwards.push((fb.color_rgb.clone(), fb.depth_m.clone()));
                 assert_eq!((fa.width, fa.height), (fb.width, fb.height));
                 assert_eq!(
                     (fa.timestamp_ms, fa.label, fa.tcp),
@@ -118,11 +120,13 @@ fn video_episodes_read_back_within_the_depth_error_they_record() {
             assert!(measured.max_units < 1024, "{measured:?}");
             let psnr = 10.0 * (255.0f64.powi(2) * values as f64 / squared).log10();
             psnr_worst = psnr_worst.min(psnr);
-            // In order, frame by frame, gives the same pictures as jumping around.
-            let forward = b.frame(c, frames / 2).unwrap();
-            let again = b.frame(c, frames / 2).unwrap();
-            assert_eq!(forward.color_rgb, again.color_rgb);
-            assert_eq!(forward.depth_m, again.depth_m);
+            // In order, frame by frame, gives the same pictures as jumping back each time.
+            backwards.reverse();
+            for (k, (color, depth)) in backwards.iter().enumerate() {
+                let forward = b.frame(c, k).unwrap();
+                assert_eq!(&forward.color_rgb, color, "{name}: frame {k}");
+                assert_eq!(&forward.depth_m, depth, "{name}: frame {k}");
+            }
             // Content-addressed caches see one key per frame, not one per video.
             let path = &stream.color[0].1;
             assert_eq!(path, &stream.color[1].1);

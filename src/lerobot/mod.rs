@@ -796,6 +796,11 @@ fn write_tasks(root: &Path) -> Result<(), LeRobotError> {
 /// `meta/episodes/chunk-000/file-000.parquet` from the episode rows (JSON objects whose
 /// values are integers, floats, strings, booleans or lists of integers or strings).
 fn write_episodes(root: &Path, rows: &[Value]) -> Result<(), LeRobotError> {
+    let mixed = |key: &str, v: &Value| {
+        LeRobotError::Invalid(format!(
+            "episode column {key}: {v} differs in type from row 0"
+        ))
+    };
     let first = rows.first().expect("at least one episode");
     let keys: Vec<String> = first
         .as_object()
@@ -835,7 +840,7 @@ fn write_episodes(root: &Path, rows: &[Value]) -> Result<(), LeRobotError> {
             Value::Number(_) => {
                 let mut b = arrow_array::builder::Float64Builder::new();
                 for v in &values {
-                    b.append_value(v.as_f64().unwrap_or_default());
+                    b.append_value(v.as_f64().ok_or_else(|| mixed(key, v))?);
                 }
                 (
                     Field::new(key, DataType::Float64, false),
@@ -845,7 +850,7 @@ fn write_episodes(root: &Path, rows: &[Value]) -> Result<(), LeRobotError> {
             Value::Bool(_) => {
                 let mut b = arrow_array::builder::BooleanBuilder::new();
                 for v in &values {
-                    b.append_value(v.as_bool().unwrap_or_default());
+                    b.append_value(v.as_bool().ok_or_else(|| mixed(key, v))?);
                 }
                 (
                     Field::new(key, DataType::Boolean, false),
@@ -855,7 +860,7 @@ fn write_episodes(root: &Path, rows: &[Value]) -> Result<(), LeRobotError> {
             Value::String(_) => {
                 let mut b = StringBuilder::new();
                 for v in &values {
-                    b.append_value(v.as_str().unwrap_or_default());
+                    b.append_value(v.as_str().ok_or_else(|| mixed(key, v))?);
                 }
                 (Field::new(key, DataType::Utf8, false), Arc::new(b.finish()))
             }
@@ -863,7 +868,8 @@ fn write_episodes(root: &Path, rows: &[Value]) -> Result<(), LeRobotError> {
                 let mut b = ListBuilder::new(StringBuilder::new());
                 for v in &values {
                     for item in v.as_array().into_iter().flatten() {
-                        b.values().append_value(item.as_str().unwrap_or_default());
+                        b.values()
+                            .append_value(item.as_str().ok_or_else(|| mixed(key, item))?);
                     }
                     b.append(true);
                 }
@@ -877,7 +883,8 @@ fn write_episodes(root: &Path, rows: &[Value]) -> Result<(), LeRobotError> {
                 let mut b = ListBuilder::new(Int64Builder::new());
                 for v in &values {
                     for item in v.as_array().into_iter().flatten() {
-                        b.values().append_value(item.as_i64().unwrap_or_default());
+                        b.values()
+                            .append_value(item.as_i64().ok_or_else(|| mixed(key, item))?);
                     }
                     b.append(true);
                 }

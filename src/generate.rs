@@ -264,7 +264,12 @@ fn write_pair(
             }
         }
         if episodes.is_empty() {
-            hashes.extend(write_calib(out, index, &render_scene.cameras, &calib_tcp)?);
+            hashes.extend(write_calib(
+                out,
+                &layout::calib_name(index),
+                &render_scene.cameras,
+                &calib_tcp,
+            )?);
         }
         let cameras = camera::cameras_at_frame(
             &render_scene.cameras,

@@ -32,12 +32,7 @@ impl RgbdImage {
 
     /// PNG bytes of the colour image (RGB8).
     pub fn color_png(&self) -> Result<Vec<u8>, image::ImageError> {
-        encode_png(
-            &self.color_rgb,
-            self.width,
-            self.height,
-            image::ExtendedColorType::Rgb8,
-        )
+        color_png(&self.color_rgb, self.width, self.height)
     }
 
     /// PNG bytes of the depth image (16-bit grey, millimetres).
@@ -55,6 +50,11 @@ impl RgbdImage {
 pub fn depth_png(units: &[u16], width: u32, height: u32) -> Result<Vec<u8>, image::ImageError> {
     let samples: Vec<u8> = units.iter().flat_map(|v| v.to_ne_bytes()).collect();
     encode_png(&samples, width, height, image::ExtendedColorType::L16)
+}
+
+/// PNG bytes of row-major RGB8.
+pub fn color_png(rgb: &[u8], width: u32, height: u32) -> Result<Vec<u8>, image::ImageError> {
+    encode_png(rgb, width, height, image::ExtendedColorType::Rgb8)
 }
 
 /// JPEG bytes of row-major RGB8 (jpeg-encoder's SIMD path: ~2.3 ms a 640x360 frame against

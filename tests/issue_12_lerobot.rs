@@ -1,7 +1,8 @@
 //! Issue 12: `alignsim export lerobot` writes a LeRobot v3.0 dataset that an independent reader
 //! (pyarrow + pandas: `tools/check_lerobot.py`) finds complete and self-consistent, and whose
 //! contents are the episodes' own: phase labels, TCP, subtask spans, lossless depth, colour
-//! video within codec tolerance, every episode starting at its video span.
+//! video within codec tolerance, every episode starting at its video span; and that
+//! `alignsim import lerobot` gives those episodes back.
 #![cfg(feature = "render")]
 
 mod common;
@@ -125,20 +126,14 @@ fn export_is_complete_for_an_independent_reader_and_holds_the_episodes() {
     }
     assert_eq!(found["tasks"], serde_json::json!([alignsim::lerobot::TASK]));
 
-    // The first episode's state is its trace's TCP and opening at the frame ticks.
+    // The first episode's state is its trace's TCP (in RH20T's axes, as tcp_base.npy) and
+    // opening at the frame ticks.
     let (trace, ticks) = first.trace().unwrap();
     for k in 0..3 {
         let r = &trace.ticks[ticks[k]];
-        let want = [
-            r.effector_position_m[0],
-            r.effector_position_m[1],
-            r.effector_position_m[2],
-            r.effector_rotation_wxyz[0],
-            r.effector_rotation_wxyz[1],
-            r.effector_rotation_wxyz[2],
-            r.effector_rotation_wxyz[3],
-            r.aperture_m,
-        ];
+        let tcp = alignsim::camera::rh20t_tcp(&r.effector_pose());
+        let (p, q) = (tcp.translation.vector, tcp.rotation);
+        let want = [p.x, p.y, p.z, q.w, q.i, q.j, q.k, r.aperture_m];
         for (got, want) in found["state_first_rows"][k]
             .as_array()
             .unwrap()
@@ -234,5 +229,248 @@ fn export_is_complete_for_an_independent_reader_and_holds_the_episodes() {
     let uneven = export(&dense, &root.join("dense-lr"), &[]);
     let stderr = String::from_utf8_lossy(&uneven.stderr);
     assert!(stderr.contains("--oversample"), "{stderr}");
+    std::fs::remove_dir_all(&root).ok();
+}
+
+/// PSNR (dB) of one RGB8 image against another.
+fn psnr(a: &[u8], b: &[u8]) -> f64 {
+    let squared: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (f64::from(*x) - f64::from(*y)).powi(2))
+        .sum();
+    10.0 * (255.0f64.powi(2) * a.len() as f64 / squared.max(1e-9)).log10()
+}
+
+fn import(lrdir: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    common::alignsim()
+        .args(["import", "lerobot", lrdir.to_str().unwrap(), "--out"])
+        .arg(out)
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+/// A quaternion and its negation are one rotation: compare x y z and the rotation.
+fn same_pose(a: &[f64; 7], b: &[f64; 7]) -> bool {
+    let sign = if a[3..].iter().zip(&b[3..]).map(|(x, y)| x * y).sum::<f64>() < 0.0 {
+        -1.0
+    } else {
+        1.0
+    };
+    (0..7).all(|i| (a[i] - if i >= 3 { sign * b[i] } else { b[i] }).abs() < 1e-6)
+}
+
+#[test]
+fn import_gives_back_the_exported_episodes_and_reads_other_label_sources() {
+    let Some(python) = pyarrow_python() else {
+        return;
+    };
+    let root = common::temp_dir("lerobot-import");
+    let dir = root.join("episodes");
+    generate::generate(&dir, &options(FrameSampling::default()), &|_| {}).unwrap();
+    let lrdir = root.join("lerobot");
+    let run = export(&dir, &lrdir, &["--language"]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+
+    // The language rows, as pyarrow reads them: one subtask per phase run, from its start.
+    let check = Command::new(&python)
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/check_lerobot.py"))
+        .arg(&lrdir)
+        .output()
+        .unwrap();
+    assert!(
+        check.status.success(),
+        "{}",
+        String::from_utf8_lossy(&check.stderr)
+    );
+    let found: serde_json::Value = serde_json::from_slice(&check.stdout).unwrap();
+    let fps = found["fps"].as_f64().unwrap();
+    for (e, subtasks) in found["subtasks"].as_array().unwrap().iter().enumerate() {
+        let rows = found["language_subtasks"][e].as_array().unwrap();
+        assert_eq!(rows.len(), subtasks["names"].as_array().unwrap().len());
+        for (k, row) in rows.iter().enumerate() {
+            assert_eq!(row[0], subtasks["names"][k]);
+            let start = subtasks["starts"][k].as_f64().unwrap();
+            assert!((row[1].as_f64().unwrap() - start / fps).abs() < 1e-5);
+        }
+    }
+
+    let back = root.join("back");
+    let run = import(&lrdir, &back, &[]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert!(!root.join("back.partial").exists());
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(stdout.contains("labels from phase_index"), "{stdout}");
+
+    // The same episodes, labels and timestamps, cameras (intrinsics and poses), joins (TCP in
+    // each camera's frame, gripper width) and frames: depth exact, colour within the codec's
+    // loss.
+    let source = Dataset::open(&dir).unwrap();
+    let imported = Dataset::open(&back).unwrap();
+    assert_eq!(source.episodes, imported.episodes);
+    let mut worst_psnr = f64::INFINITY;
+    for (name, _) in &source.episodes {
+        let a = source.open_episode(name).unwrap();
+        let b = imported.open_episode(name).unwrap();
+        b.check_frames().unwrap();
+        assert_eq!(a.labels, b.labels, "{name}");
+        assert_eq!(
+            a.metadata["alignsim"]["episode_seed"],
+            b.metadata["alignsim"]["episode_seed"]
+        );
+        assert_eq!(a.cameras.len(), b.cameras.len());
+        for (ca, cb) in a.cameras.iter().zip(&b.cameras) {
+            assert_eq!(ca.serial, cb.serial);
+            let (ka, kb) = (ca.intrinsics.unwrap(), cb.intrinsics.unwrap());
+            assert_eq!((ka.width, ka.height), (kb.width, kb.height));
+            for (x, y) in [
+                (ka.fx, kb.fx),
+                (ka.fy, kb.fy),
+                (ka.cx, kb.cx),
+                (ka.cy, kb.cy),
+            ] {
+                assert!((x - y).abs() < 1e-9, "{name} {}: {x} vs {y}", ca.serial);
+            }
+            let (pa, pb) = (ca.world_to_camera.unwrap(), cb.world_to_camera.unwrap());
+            assert!((pa.to_homogeneous() - pb.to_homogeneous()).abs().max() < 1e-9);
+            assert_eq!(ca.joins.len(), cb.joins.len());
+            for (ja, jb) in ca.joins.iter().zip(&cb.joins) {
+                assert!(
+                    same_pose(&ja.tcp.unwrap(), &jb.tcp.unwrap()),
+                    "{name}: {ja:?} {jb:?}"
+                );
+                match (ja.gripper_width_mm, jb.gripper_width_mm) {
+                    (Some(x), Some(y)) => assert!((x - y).abs() < 1e-2, "{x} vs {y} mm"),
+                    (None, None) => {}
+                    other => panic!("{name}: gripper {other:?}"),
+                }
+            }
+            let c = a.camera_index(&ca.serial).unwrap();
+            for k in [0, a.frame_count() / 2, a.frame_count() - 1] {
+                let fa = a.decode(c, k, Decode::Both).unwrap();
+                let fb = b.decode(c, k, Decode::Both).unwrap();
+                assert_eq!(fa.depth_m, fb.depth_m, "{name} {} frame {k}", ca.serial);
+                let own = psnr(&fa.color_rgb, &fb.color_rgb);
+                worst_psnr = worst_psnr.min(own);
+                // Its own frame, not a neighbour (a neighbour alone can pass a PSNR bound):
+                // where a neighbour differs from it by more than the codec's loss, the frame
+                // read back is nearer its own source.
+                for j in [k.wrapping_sub(1), k + 1] {
+                    if let Ok(next) = a.decode(c, j, Decode::ColorOnly)
+                        && psnr(&next.color_rgb, &fa.color_rgb) < own - 3.0
+                    {
+                        let to_neighbour = psnr(&next.color_rgb, &fb.color_rgb);
+                        assert!(own > to_neighbour, "{name} frame {k}: {own} {to_neighbour}");
+                    }
+                }
+            }
+        }
+    }
+    assert!(worst_psnr > 30.0, "colour at {worst_psnr:.1} dB");
+    // The learning side indexes the same labelled frames (robot ones with depth).
+    let options = alignsim::data::index::IndexOptions::default();
+    let a = alignsim::data::SampleIndex::build(std::slice::from_ref(&dir), &options).unwrap();
+    let b = alignsim::data::SampleIndex::build(std::slice::from_ref(&back), &options).unwrap();
+    assert_eq!(
+        (a.samples.len(), a.without_depth),
+        (b.samples.len(), b.without_depth)
+    );
+    assert_eq!(b.unlabelled, 0);
+    // inspect reads the folder as an import, not as an unfinished job.
+    let inspect = common::alignsim()
+        .arg("inspect")
+        .arg(&back)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&inspect.stdout);
+    assert!(text.contains("imported from LeRobot"), "{text}");
+    assert!(!text.contains("problem"), "{text}");
+
+    // Other label sources: without phase_index the subtask columns give the same labels;
+    // without those too, the language rows do. pyarrow rewrites the export.
+    let strip = |drop_subtasks: bool, to: &Path| {
+        let script = r#"
+import json, shutil, sys, pyarrow.parquet as pq
+src, dst, drop_subtasks = sys.argv[1], sys.argv[2], sys.argv[3] == "1"
+shutil.copytree(src, dst)
+info = json.load(open(f"{dst}/meta/info.json"))
+del info["features"]["phase_index"]
+json.dump(info, open(f"{dst}/meta/info.json", "w"))
+for path in __import__("glob").glob(f"{dst}/data/*/*.parquet"):
+    pq.write_table(pq.read_table(path).drop_columns(["phase_index"]), path)
+if drop_subtasks:
+    for path in __import__("glob").glob(f"{dst}/meta/episodes/*/*.parquet"):
+        t = pq.read_table(path)
+        pq.write_table(t.drop_columns([c for c in t.column_names if c.startswith("subtask_")]), path)
+"#;
+        let out = Command::new(&python)
+            .args(["-c", script])
+            .arg(&lrdir)
+            .arg(to)
+            .arg(if drop_subtasks { "1" } else { "0" })
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    for (drop_subtasks, expected) in [(false, "subtask columns"), (true, "language_persistent")] {
+        let stripped = root.join(format!("stripped-{drop_subtasks}"));
+        strip(drop_subtasks, &stripped);
+        let again = root.join(format!("again-{drop_subtasks}"));
+        let run = import(&stripped, &again, &["--image-format", "jpg"]);
+        assert!(
+            run.status.success(),
+            "{}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+        assert!(String::from_utf8_lossy(&run.stdout).contains(&format!("labels from {expected}")));
+        let again = Dataset::open(&again).unwrap();
+        for (name, _) in &source.episodes {
+            let a = source.open_episode(name).unwrap();
+            assert_eq!(
+                a.labels,
+                again.open_episode(name).unwrap().labels,
+                "{expected}: {name}"
+            );
+        }
+    }
+
+    // Refusals: an existing output, an older format, a codec other than H.264; none leaves a
+    // partial folder.
+    let exists = import(&lrdir, &back, &[]);
+    assert!(String::from_utf8_lossy(&exists.stderr).contains("already exists"));
+    let old = root.join("old");
+    strip(false, &old);
+    let info_path = old.join("meta/info.json");
+    let text = std::fs::read_to_string(&info_path).unwrap();
+    std::fs::write(&info_path, text.replace("\"v3.0\"", "\"v2.1\"")).unwrap();
+    let refused = import(&old, &root.join("old-back"), &[]);
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(stderr.contains("codebase_version `v2.1`"), "{stderr}");
+    std::fs::write(&info_path, text.replace("\"h264\"", "\"av1\"")).unwrap();
+    let video = old.join(format!(
+        "videos/observation.images.{}/chunk-000/file-000.mp4",
+        layout::OVERHEAD_SERIAL
+    ));
+    std::fs::write(&video, b"not a video").unwrap();
+    let refused = import(&old, &root.join("old-back"), &[]);
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        stderr.contains("only H.264 is read") && stderr.contains("av1"),
+        "{stderr}"
+    );
+    assert!(!root.join("old-back").exists() && !root.join("old-back.partial").exists());
     std::fs::remove_dir_all(&root).ok();
 }

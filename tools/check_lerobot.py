@@ -80,6 +80,8 @@ def main(root):
         elif schema.field(name).type != dtype:
             problem(f"data: {name} is {schema.field(name).type}, expected {dtype}")
     for name, ft in features.items():
+        if ft["dtype"] == "language":
+            continue  # checked with the episodes below
         if ft["dtype"] == "video":
             if name in schema.names:
                 problem(f"data: video feature {name} has a column")
@@ -147,6 +149,38 @@ def main(root):
         if list(ep["tasks"]) == []:
             problem(f"episode {e}: no tasks")
 
+    # Language annotations: every frame of an episode carries the episode's persistent rows
+    # (subtasks from their start time on); events belong to single frames.
+    language_subtasks = None
+    if "language_persistent" in features:
+        row_type = pa.struct([
+            pa.field("role", pa.string(), nullable=False),
+            pa.field("content", pa.string()),
+            pa.field("style", pa.string()),
+            pa.field("timestamp", pa.float32(), nullable=False),
+            pa.field("camera", pa.string()),
+            pa.field("tool_calls", pa.list_(pa.string())),
+        ])
+        t = schema.field("language_persistent").type if "language_persistent" in schema.names else None
+        if t is None or not pa.types.is_list(t) or t.value_type != row_type:
+            problem(f"data: language_persistent is {t}, expected list<{row_type}>")
+        if "language_events" not in schema.names:
+            problem("data: language_events feature has no column")
+        language_subtasks = []
+        persistent = data.column("language_persistent").to_pylist()
+        events = data.column("language_events").to_pylist() if "language_events" in schema.names else []
+        for _, ep in episodes.iterrows():
+            start, end = int(ep["dataset_from_index"]), int(ep["dataset_to_index"])
+            rows = persistent[start]
+            if any(persistent[k] != rows for k in range(start, end)):
+                problem(f"episode {ep['episode_index']}: language_persistent differs between frames")
+            for r in rows:
+                if r["style"] != "subtask" or r["role"] != "assistant" or r["camera"] is not None:
+                    problem(f"episode {ep['episode_index']}: language row {r}")
+            language_subtasks.append([[r["content"], r["timestamp"]] for r in rows])
+        if any(events[k] for k in range(len(events))):
+            problem("data: language_events rows where none were expected")
+
     # Tasks: pandas must give the task strings as the index.
     tasks = pd.read_parquet(root / "meta/tasks.parquet")
     if tasks.index.name != "task" or "task_index" not in tasks.columns:
@@ -160,6 +194,8 @@ def main(root):
     # Statistics, recomputed from the data columns.
     stats = json.loads((root / "meta/stats.json").read_text())
     for name, ft in features.items():
+        if ft["dtype"] == "language":
+            continue  # text: no statistics
         if name not in stats:
             problem(f"meta/stats.json: no {name}")
             continue
@@ -230,6 +266,7 @@ def main(root):
             }
             for _, ep in episodes.iterrows()
         ] if "subtask_names" in episodes.columns else None,
+        "language_subtasks": language_subtasks,
         "episode_provenance": [
             {
                 "episode": ep.get("alignsim/episode"),

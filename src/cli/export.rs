@@ -35,6 +35,11 @@ struct LerobotArgs {
     /// Camera serials to export, comma-separated (default: every camera of the episodes).
     #[arg(long, value_delimiter = ',')]
     cameras: Vec<String>,
+    /// Also write the phases as LeRobot's language annotations: `language_persistent` subtask
+    /// rows (one per phase run, from its start time) and empty `language_events` (feature
+    /// dtype "language": lerobot 0.4 cannot load them).
+    #[arg(long)]
+    language: bool,
 }
 
 pub fn run(args: &ExportArgs) -> anyhow::Result<ExitCode> {
@@ -50,6 +55,7 @@ pub fn run(args: &ExportArgs) -> anyhow::Result<ExitCode> {
         &ExportOptions {
             embodiments: args.embodiment.embodiments(),
             cameras: args.cameras.clone(),
+            language: args.language,
         },
         &|done, total| {
             bar.set_length(total as u64);

@@ -266,13 +266,21 @@ struct Inspection {
     pairs: usize,
     /// Over every camera of every episode stored as video: what its depth video loses.
     video_depth_error: Option<DepthVideoError>,
+    /// `lerobot_import.json` of a folder written by `alignsim import lerobot`.
+    imported: Option<serde_json::Value>,
     problems: Vec<String>,
 }
 
 pub fn inspect(args: &InspectArgs) -> anyhow::Result<ExitCode> {
     let dataset = Dataset::open(&args.dir)?;
     let mut problems = Vec::new();
-    if dataset.manifest.is_none() {
+    let import_path = args.dir.join(alignsim::lerobot::import::IMPORT_FILE);
+    let imported: Option<serde_json::Value> = if import_path.exists() {
+        Some(serde_json::from_slice(&std::fs::read(&import_path)?)?)
+    } else {
+        None
+    };
+    if dataset.manifest.is_none() && imported.is_none() {
         problems.push(format!(
             "no {} (not written by alignsim, or the job did not finish)",
             layout::MANIFEST_FILE
@@ -323,6 +331,8 @@ pub fn inspect(args: &InspectArgs) -> anyhow::Result<ExitCode> {
         match success {
             Some(true) => summary.successes += 1,
             Some(false) => {}
+            // A LeRobot dataset need not say; the import records none then.
+            None if imported.is_some() => {}
             None => problems.push(format!("{name}: metadata says nothing about success")),
         }
         summary.frames += episode.labels.len();
@@ -391,6 +401,7 @@ pub fn inspect(args: &InspectArgs) -> anyhow::Result<ExitCode> {
         resolution,
         pairs: dataset.pairs().len(),
         video_depth_error,
+        imported,
         problems,
     };
     if args.json {
@@ -400,6 +411,14 @@ pub fn inspect(args: &InspectArgs) -> anyhow::Result<ExitCode> {
             "{}: {} episodes ({} pairs), success rate {:.3}",
             report.dir, report.episodes, report.pairs, report.success_rate
         );
+        if let Some(imported) = &report.imported {
+            println!(
+                "  imported from LeRobot {} ({}), labels from {}",
+                imported["source"].as_str().unwrap_or("?"),
+                imported["codebase_version"].as_str().unwrap_or("?"),
+                imported["labels_from"].as_str().unwrap_or("?")
+            );
+        }
         if let Some([w, h]) = report.resolution {
             println!("  cameras {} at {w}x{h}", report.cameras.join(", "));
         }

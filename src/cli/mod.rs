@@ -5,6 +5,7 @@ mod bench;
 mod export;
 #[cfg(feature = "render")]
 mod generate;
+mod import;
 mod label;
 #[cfg(feature = "render")]
 mod quickstart;
@@ -74,6 +75,8 @@ enum Command {
     Verify(generate::VerifyArgs),
     /// Write an episode folder in another tool's format (LeRobot v3.0).
     Export(export::ExportArgs),
+    /// Read another tool's dataset (LeRobot v3) into an episode folder.
+    Import(import::ImportArgs),
 }
 
 impl Command {
@@ -143,6 +146,7 @@ pub fn run() -> anyhow::Result<ExitCode> {
         Command::Rh20t(args) => rh20t::run(&args),
         Command::Bench(args) => bench::run(&args),
         Command::Export(args) => export::run(&args),
+        Command::Import(args) => import::run(&args),
         #[cfg(feature = "render")]
         Command::Generate(args) => generate::run(&args),
         #[cfg(feature = "render")]

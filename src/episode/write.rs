@@ -123,19 +123,66 @@ fn pose_vector(pose: &Isometry3<f64>) -> Value {
     Value::Array(Array::f64(vec![7], vec![t.x, t.y, t.z, q.w, q.i, q.j, q.k]))
 }
 
+/// RH20T's timestamped TCP list (`tcp.npy`, `tcp_base.npy` per serial):
+/// `[{timestamp, tcp: [x, y, z, qw, qx, qy, qz]}]`.
+pub fn tcp_samples(timestamps_ms: &[u64], poses: &[Isometry3<f64>]) -> Value {
+    Value::List(
+        timestamps_ms
+            .iter()
+            .zip(poses)
+            .map(|(&t, pose)| {
+                Value::dict([
+                    ("timestamp", Value::Int(t as i64)),
+                    ("tcp", pose_vector(pose)),
+                ])
+            })
+            .collect(),
+    )
+}
+
+/// RH20T's gripper samples (`gripper.npy` per serial): timestamp -> `{gripper_command,
+/// gripper_info}`, element 0 of each the width in mm (commanded; measured).
+pub fn gripper_samples(timestamps_ms: &[u64], width_mm: &[f64], command_mm: &[f64]) -> Value {
+    Value::Dict(
+        timestamps_ms
+            .iter()
+            .zip(width_mm.iter().zip(command_mm))
+            .map(|(&t, (&width, &command))| {
+                let vector = |mm: f64| Value::Array(Array::f64(vec![3], vec![mm, 0.0, 0.0]));
+                (
+                    Value::Int(t as i64),
+                    Value::dict([
+                        ("gripper_command", vector(command)),
+                        ("gripper_info", vector(width)),
+                    ]),
+                )
+            })
+            .collect(),
+    )
+}
+
+/// The same samples under every camera serial, as RH20T keys robot samples.
+pub fn per_serial(serials: &[String], per_time: &Value) -> Value {
+    Value::Dict(
+        serials
+            .iter()
+            .map(|s| (Value::str(s), per_time.clone()))
+            .collect(),
+    )
+}
+
 /// Writes `calib/<calib>/` (intrinsics at RH20T's 1280-wide scale, world-to-camera extrinsics
 /// with the TCP at `home_tcp`, which places a camera riding on the gripper, and `home_tcp`
 /// itself in RH20T's TCP axes) unless it exists. Returns the files' hashes.
 pub fn write_calib(
     root: &Path,
-    index: u64,
+    name: &str,
     cameras: &[Camera],
     home_tcp: &Isometry3<f64>,
 ) -> Result<FileHashes, EpisodeError> {
-    let name = layout::calib_name(index);
     let prefix = format!("{}/{name}/", layout::CALIB_DIR);
     let calib_root = root.join(layout::CALIB_DIR);
-    let final_path = calib_root.join(&name);
+    let final_path = calib_root.join(name);
     let mut hashes = FileHashes::new();
     let intrinsics = Value::Dict(
         cameras
@@ -188,7 +235,7 @@ pub fn write_calib(
         return Ok(hashes);
     }
     std::fs::create_dir_all(&calib_root).map_err(|e| EpisodeError::io(&calib_root, e))?;
-    let partial = partial_dir(&calib_root, &name)?;
+    let partial = partial_dir(&calib_root, name)?;
     for (file, bytes) in &files {
         write_file(&partial, file, bytes, &mut hashes, &prefix)?;
     }
@@ -229,12 +276,7 @@ impl PartialEpisode {
         per_time: &Value,
         prefix: &str,
     ) -> Result<(), EpisodeError> {
-        let value = Value::Dict(
-            self.serials
-                .iter()
-                .map(|s| (Value::str(s), per_time.clone()))
-                .collect(),
-        );
+        let value = per_serial(&self.serials, per_time);
         write_file(
             &self.partial,
             file,
@@ -553,17 +595,11 @@ impl PartialEpisode {
             info.cameras
                 .iter()
                 .map(|c| {
-                    let list = ts
+                    let in_camera: Vec<Isometry3<f64>> = frame_tcp
                         .iter()
-                        .zip(&frame_tcp)
-                        .map(|(&t, pose)| {
-                            Value::dict([
-                                ("timestamp", Value::Int(t as i64)),
-                                ("tcp", pose_vector(&(c.at_tcp(pose).world_to_camera * pose))),
-                            ])
-                        })
+                        .map(|pose| c.at_tcp(pose).world_to_camera * pose)
                         .collect();
-                    (Value::str(&c.name), Value::List(list))
+                    (Value::str(&c.name), tcp_samples(&ts, &in_camera))
                 })
                 .collect(),
         );
@@ -576,23 +612,7 @@ impl PartialEpisode {
         )?;
         // transformed/tcp_base.npy: the same samples in the base frame (the table marker's
         // frame until an arm defines a base), under every serial as RH20T keys it.
-        let base_list = Value::List(
-            ts.iter()
-                .zip(&frame_tcp)
-                .map(|(&t, pose)| {
-                    Value::dict([
-                        ("timestamp", Value::Int(t as i64)),
-                        ("tcp", pose_vector(pose)),
-                    ])
-                })
-                .collect(),
-        );
-        let tcp_base = Value::Dict(
-            info.cameras
-                .iter()
-                .map(|c| (Value::str(&c.name), base_list.clone()))
-                .collect(),
-        );
+        let tcp_base = per_serial(&self.serials, &tcp_samples(&ts, &frame_tcp));
         write_file(
             &self.partial,
             layout::TCP_BASE_FILE,
@@ -603,31 +623,18 @@ impl PartialEpisode {
         if demo.embodiment == Embodiment::Robot {
             // transformed/gripper.npy: element 0 is the width in mm (measured; commanded).
             let max_mm = demo.trace.context.max_opening_m * 1000.0;
-            let per_time = Value::Dict(
-                ts.iter()
-                    .zip(&demo.frame_ticks)
-                    .map(|(&t, &tick)| {
-                        let record = &demo.trace.ticks[tick];
-                        let command_mm = (2000.0 * record.digit_target_m).clamp(0.0, max_mm);
-                        (
-                            Value::Int(t as i64),
-                            Value::dict([
-                                (
-                                    "gripper_command",
-                                    Value::Array(Array::f64(vec![3], vec![command_mm, 0.0, 0.0])),
-                                ),
-                                (
-                                    "gripper_info",
-                                    Value::Array(Array::f64(
-                                        vec![3],
-                                        vec![record.aperture_m * 1000.0, 0.0, 0.0],
-                                    )),
-                                ),
-                            ]),
-                        )
-                    })
-                    .collect(),
-            );
+            let (width_mm, command_mm): (Vec<f64>, Vec<f64>) = demo
+                .frame_ticks
+                .iter()
+                .map(|&tick| {
+                    let record = &demo.trace.ticks[tick];
+                    (
+                        record.aperture_m * 1000.0,
+                        (2000.0 * record.digit_target_m).clamp(0.0, max_mm),
+                    )
+                })
+                .unzip();
+            let per_time = gripper_samples(&ts, &width_mm, &command_mm);
             self.write_per_serial(layout::GRIPPER_FILE, &per_time, &prefix)?;
         }
         if demo.embodiment == Embodiment::Robot {

@@ -11,6 +11,7 @@
 //! ```
 //! Everything is written under `LRDIR.partial` and renamed when complete.
 
+pub mod import;
 pub mod stats;
 
 use std::path::{Path, PathBuf};
@@ -29,6 +30,7 @@ use crate::episode::{Dataset, Decode, Episode, EpisodeError, layout};
 use crate::phase::Phase;
 use crate::scene::Embodiment;
 use crate::video::{Encoding, Mp4H264Writer, VideoError};
+pub use import::{ImportOptions, ImportSummary, import};
 use stats::{ImageStats, VectorStats};
 
 /// The format version written (`info.json` `codebase_version`).
@@ -81,6 +83,10 @@ pub struct ExportOptions {
     pub embodiments: Vec<Embodiment>,
     /// Camera serials to export (empty: every camera of the first episode).
     pub cameras: Vec<String>,
+    /// Also write the phases as LeRobot's language annotations (`language_persistent` subtask
+    /// rows, empty `language_events`; feature dtype "language", which lerobot 0.4 does not
+    /// know).
+    pub language: bool,
 }
 
 /// What an export wrote.
@@ -172,19 +178,23 @@ fn episode_frames(episode: &Episode, name: &str) -> Result<EpisodeFrames, LeRobo
         .iter()
         .map(|&t| {
             let r = &trace.ticks[t];
-            let (p, q) = (r.effector_position_m, r.effector_rotation_wxyz);
-            [p[0], p[1], p[2], q[0], q[1], q[2], q[3], r.aperture_m].map(|v| v as f32)
+            // RH20T's TCP axes, as transformed/tcp_base.npy holds the same poses.
+            let pose = crate::camera::rh20t_tcp(&r.effector_pose());
+            let (p, q) = (pose.translation.vector, pose.rotation);
+            [p.x, p.y, p.z, q.w, q.i, q.j, q.k, r.aperture_m].map(|v| v as f32)
         })
         .collect();
     // The next frame's TCP (the scripted effector follows its command exactly) and the
-    // commanded opening (both digits' target travel).
+    // commanded opening (both digits' target travel, within the gripper's range; the
+    // gripper_command of transformed/gripper.npy).
+    let max_opening_m = trace.context.max_opening_m;
     let action = frame_ticks
         .iter()
         .enumerate()
         .map(|(k, &t)| {
             let next = state[(k + 1).min(state.len() - 1)];
             let mut a = next;
-            a[7] = (2.0 * trace.ticks[t].digit_target_m) as f32;
+            a[7] = (2.0 * trace.ticks[t].digit_target_m).clamp(0.0, max_opening_m) as f32;
             a
         })
         .collect();
@@ -222,12 +232,96 @@ fn image_fields() -> Fields {
     ])
 }
 
-fn data_schema(cameras: &[String]) -> Arc<Schema> {
+/// One row of LeRobot's language columns (`language_persistent` with `timestamp`, the time
+/// from which it holds; `language_events` without).
+fn language_row_fields(persistent: bool) -> Fields {
+    let mut fields = vec![
+        Field::new("role", DataType::Utf8, false),
+        Field::new("content", DataType::Utf8, true),
+        Field::new("style", DataType::Utf8, true),
+    ];
+    if persistent {
+        fields.push(Field::new("timestamp", DataType::Float32, false));
+    }
+    fields.extend([
+        Field::new("camera", DataType::Utf8, true),
+        Field::new(
+            "tool_calls",
+            DataType::List(Arc::new(Field::new("item", DataType::Utf8, true))),
+            true,
+        ),
+    ]);
+    Fields::from(fields)
+}
+
+fn language_field(name: &str, persistent: bool) -> Field {
+    Field::new(
+        name,
+        DataType::List(Arc::new(Field::new(
+            "item",
+            DataType::Struct(language_row_fields(persistent)),
+            true,
+        ))),
+        true,
+    )
+}
+
+/// The language columns of an episode: every frame carries the episode's subtask rows (one
+/// per phase run, from its first frame's time) in `language_persistent`, and no events.
+fn language_columns(runs: &[(String, usize, usize)], frames: usize, fps: u32) -> [ArrayRef; 2] {
+    type AnyList = ListBuilder<Box<dyn arrow_array::builder::ArrayBuilder>>;
+    let item = |persistent| {
+        Arc::new(Field::new(
+            "item",
+            DataType::Struct(language_row_fields(persistent)),
+            true,
+        ))
+    };
+    let mut persistent = ListBuilder::new(StructBuilder::from_fields(language_row_fields(true), 0))
+        .with_field(item(true));
+    for _ in 0..frames {
+        let rows = persistent.values();
+        for (name, first, _) in runs {
+            rows.field_builder::<StringBuilder>(0)
+                .expect("role")
+                .append_value("assistant");
+            rows.field_builder::<StringBuilder>(1)
+                .expect("content")
+                .append_value(name);
+            rows.field_builder::<StringBuilder>(2)
+                .expect("style")
+                .append_value("subtask");
+            rows.field_builder::<Float32Builder>(3)
+                .expect("timestamp")
+                .append_value(*first as f32 / fps as f32);
+            rows.field_builder::<StringBuilder>(4)
+                .expect("camera")
+                .append_null();
+            rows.field_builder::<AnyList>(5)
+                .expect("tool_calls")
+                .append_null();
+            rows.append(true);
+        }
+        persistent.append(true);
+    }
+    let mut events = ListBuilder::new(StructBuilder::from_fields(language_row_fields(false), 0))
+        .with_field(item(false));
+    for _ in 0..frames {
+        events.append(true);
+    }
+    [Arc::new(persistent.finish()), Arc::new(events.finish())]
+}
+
+fn data_schema(cameras: &[String], language: bool) -> Arc<Schema> {
     let mut fields = vec![
         state_field("observation.state"),
         state_field("action"),
         Field::new("phase_index", DataType::Int64, false),
     ];
+    if language {
+        fields.push(language_field("language_persistent", true));
+        fields.push(language_field("language_events", false));
+    }
     for serial in cameras {
         fields.push(Field::new(
             depth_key(serial),
@@ -440,7 +534,7 @@ pub fn export(
     // Everything below writes into `partial`; a failure removes it, so nothing half-written
     // stays on disk.
     let written = (|| -> Result<usize, LeRobotError> {
-        let schema = data_schema(&cameras);
+        let schema = data_schema(&cameras, options.language);
         let mut data_files = ParquetFiles::new(&partial, DATA_PATH, schema.clone());
         let mut videos: Vec<CameraVideos> = cameras
             .iter()
@@ -540,6 +634,10 @@ pub fn export(
                 state_column(&frames.action),
                 int_column(frames.phases.iter().map(|p| p.index() as i64).collect()),
             ];
+            let runs = subtasks(&frames.phases);
+            if options.language {
+                columns.extend(language_columns(&runs, n, fps));
+            }
             for mut d in depth_columns {
                 columns.push(Arc::new(d.finish()));
             }
@@ -571,7 +669,6 @@ pub fn export(
                     s.push(&[v]);
                 }
             }
-            let runs = subtasks(&frames.phases);
             let meta = &episode.metadata["alignsim"];
             let missing = |field: &str| {
                 LeRobotError::Invalid(format!(
@@ -596,6 +693,10 @@ pub fn export(
                 "alignsim/scene_sha256": manifest.job.scene_sha256,
                 "alignsim/seed": meta["episode_seed"].as_u64().ok_or_else(|| missing("episode_seed"))?,
                 "alignsim/success": meta["success"].as_bool().ok_or_else(|| missing("success"))?,
+                // What `alignsim import lerobot` needs to give the episode back: its first
+                // frame's time (ms) and its metadata.json (cameras, calibration, layout).
+                "alignsim/start_ms": episode.labels[0].0,
+                "alignsim/metadata": episode.metadata.to_string(),
             });
             for (c, serial) in cameras.iter().enumerate() {
                 let key = color_key(serial);
@@ -676,6 +777,14 @@ pub fn export(
                 "names": Phase::ALL.iter().map(|p| p.name()).collect::<Vec<_>>(),
             }),
         );
+        if options.language {
+            for key in ["language_persistent", "language_events"] {
+                features.insert(
+                    key.into(),
+                    json!({"dtype": "language", "shape": [1], "names": null}),
+                );
+            }
+        }
         features.insert(
             "timestamp".into(),
             json!({"dtype": "float32", "shape": [1], "names": null}),

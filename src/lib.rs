@@ -54,6 +54,8 @@ pub mod sensor;
 pub mod sim;
 pub mod train;
 pub mod video;
+#[cfg(feature = "rerun")]
+pub mod view;
 
 pub use demo::{Demo, FrameSampling, Outcome, run_demo, run_demo_sampled};
 pub use phase::Phase;

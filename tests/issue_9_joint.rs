@@ -7,99 +7,10 @@ mod common;
 
 use std::path::Path;
 
-use alignsim::model::params::save_tensors;
-use alignsim::model::resnet::ResNet18;
 use candle_core::Device;
 use common::dataset::{self, Spec};
 
-const FRAME_CONFIG: &str = r#"
-[model]
-width = 32
-latents = 8
-heads = 2
-hidden = 32
-
-[inputs]
-tokens = "sparse"
-
-[inputs.voxels]
-bounds_min_m = [-0.8, -0.5, 0.6]
-bounds_max_m = [0.8, 0.5, 1.6]
-cells = 8
-
-[train]
-batch_size = 8
-samples_per_epoch = 48
-optimizer = { lr = 0.003 }
-"#;
-
-const JOINT_CONFIG: &str = r#"
-lambda = 2.0
-
-[human]
-backbone = { kind = "resnet18", image_size = 32 }
-head = { hidden = 16, dropout = 0.1 }
-
-[robot]
-head = { hidden = 16, dropout = 0.1 }
-
-[train]
-batch_size = 4
-optimizer = { lr = 0.01, weight_decay = 0.0 }
-"#;
-
-fn alignsim(args: &[&str], paths: &[(&str, &Path)]) -> std::process::Output {
-    let mut cmd = common::alignsim();
-    cmd.args(args);
-    for (flag, path) in paths {
-        cmd.arg(flag).arg(path);
-    }
-    cmd.output().unwrap()
-}
-
-/// A fabricated paired dataset, a robot frames run on it and random ResNet-18 weights.
-struct Setup {
-    data: std::path::PathBuf,
-    frames: std::path::PathBuf,
-    weights: std::path::PathBuf,
-    config: std::path::PathBuf,
-}
-
-fn setup(dir: &Path) -> Setup {
-    let data = dataset::fabricate(
-        &dir.join("data"),
-        &Spec {
-            episodes: 10,
-            frames: 16,
-            human: true,
-            users: vec![1],
-        },
-    );
-    std::fs::write(dir.join("frames.toml"), FRAME_CONFIG).unwrap();
-    let frames = dir.join("frames");
-    common::assert_success(&alignsim(
-        &["train", "robot", "--epochs", "2"],
-        &[
-            ("--data", &data),
-            ("--out", &frames),
-            ("--config", &dir.join("frames.toml")),
-        ],
-    ));
-    let weights = dir.join("resnet18-random.safetensors");
-    save_tensors(
-        &ResNet18::new(7, &Device::Cpu).unwrap().params.tensors(),
-        &weights,
-    )
-    .unwrap();
-    let config = dir.join("joint.toml");
-    std::fs::write(&config, JOINT_CONFIG).unwrap();
-    Setup {
-        data,
-        frames,
-        weights,
-        config,
-    }
-}
+use common::joint::{JOINT_CONFIG, Setup, alignsim, setup};
 
 #[test]
 fn train_joint_fits_both_branches_aligns_resumes_and_evaluates() {

@@ -14,6 +14,8 @@ mod render;
 mod rh20t;
 mod simulate;
 mod train;
+#[cfg(feature = "rerun")]
+mod view;
 
 use std::process::ExitCode;
 
@@ -77,6 +79,10 @@ enum Command {
     Export(export::ExportArgs),
     /// Read another tool's dataset (LeRobot v3) into an episode folder.
     Import(import::ImportArgs),
+    /// Record an episode pair for the rerun viewer (.rrd): cameras, depth, point clouds, TCP,
+    /// phases, and a joint run's predictions.
+    #[cfg(feature = "rerun")]
+    View(view::ViewArgs),
 }
 
 impl Command {
@@ -147,6 +153,8 @@ pub fn run() -> anyhow::Result<ExitCode> {
         Command::Bench(args) => bench::run(&args),
         Command::Export(args) => export::run(&args),
         Command::Import(args) => import::run(&args),
+        #[cfg(feature = "rerun")]
+        Command::View(args) => view::run(&args),
         #[cfg(feature = "render")]
         Command::Generate(args) => generate::run(&args),
         #[cfg(feature = "render")]

@@ -836,6 +836,12 @@ pub struct DtwError {
 #[derive(Clone, Debug)]
 pub struct PairTrace {
     pub key: String,
+    /// The episodes' folder paths and, per sample, its frame index in the episode's camera
+    /// stream.
+    pub human_episode: PathBuf,
+    pub robot_episode: PathBuf,
+    pub human_frames: Vec<usize>,
+    pub robot_frames: Vec<usize>,
     pub human_labels: Vec<Phase>,
     pub robot_labels: Vec<Phase>,
     pub human_probs: Vec<[f32; Phase::COUNT]>,
@@ -850,14 +856,28 @@ pub struct JointResult {
     pub traces: Vec<PairTrace>,
 }
 
-fn traces(pairs: &[AlignedPair], probs: &Branches<Vec<[f32; Phase::COUNT]>>) -> Vec<PairTrace> {
+fn traces(
+    index: &SampleIndex,
+    pairs: &[AlignedPair],
+    probs: &Branches<Vec<[f32; Phase::COUNT]>>,
+) -> Vec<PairTrace> {
     let (oh, or) = offsets(pairs);
     let labels = |s: &[Sample]| s.iter().map(|x| x.label).collect::<Vec<Phase>>();
+    let frames = |s: &[Sample]| s.iter().map(|x| x.frame as usize).collect::<Vec<usize>>();
+    let dir = |s: &[Sample]| {
+        s.first()
+            .map(|x| index.episodes[x.episode as usize].episode.dir.clone())
+            .unwrap_or_default()
+    };
     pairs
         .iter()
         .enumerate()
         .map(|(k, p)| PairTrace {
             key: p.key.clone(),
+            human_episode: dir(&p.human),
+            robot_episode: dir(&p.robot),
+            human_frames: frames(&p.human),
+            robot_frames: frames(&p.robot),
             human_labels: labels(&p.human),
             robot_labels: labels(&p.robot),
             human_probs: probs.human[oh[k]..oh[k] + p.human.len()].to_vec(),
@@ -926,6 +946,30 @@ pub fn evaluate_joint(
     cache_dir: Option<&Path>,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<JointResult, TrainError> {
+    evaluate_joint_where(run_dir, data, split, cache_dir, &|_| true, progress)
+}
+
+/// [`evaluate_joint`] on the pairs whose robot episode folder is named `robot_episode` only
+/// (what `alignsim view --run` shows).
+pub fn evaluate_joint_pair(
+    run_dir: &Path,
+    data: &[PathBuf],
+    robot_episode: &str,
+    cache_dir: Option<&Path>,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<JointResult, TrainError> {
+    let keep = |dir: &Path| dir.file_name().is_some_and(|n| n == robot_episode);
+    evaluate_joint_where(run_dir, data, None, cache_dir, &keep, progress)
+}
+
+fn evaluate_joint_where(
+    run_dir: &Path,
+    data: &[PathBuf],
+    split: Option<SplitName>,
+    cache_dir: Option<&Path>,
+    keep_robot_episode: &dyn Fn(&Path) -> bool,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<JointResult, TrainError> {
     let rc: RunConfig = run::read_json(run_dir, run::CONFIG_FILE)?;
     let record = joint_record(run_dir, &rc)?;
     let mut config = record.config.clone();
@@ -958,6 +1002,11 @@ pub fn evaluate_joint(
         split.unwrap_or(SplitName::Test),
         config.alignment,
     )?;
+    pairs.retain(|p| {
+        p.robot
+            .first()
+            .is_some_and(|s| keep_robot_episode(&index.episodes[s.episode as usize].episode.dir))
+    });
     if pairs.is_empty() {
         return Err(run_error(
             run_dir,
@@ -972,6 +1021,6 @@ pub fn evaluate_joint(
     let (evaluation, probs) = evaluate_pairs(&model, &features, &mut pairs, &config, &weights)?;
     Ok(JointResult {
         evaluation,
-        traces: traces(&pairs, &probs),
+        traces: traces(&index, &pairs, &probs),
     })
 }

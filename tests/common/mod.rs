@@ -4,6 +4,7 @@
 #![allow(dead_code)]
 
 pub mod dataset;
+pub mod joint;
 pub mod rh20t;
 pub mod torch;
 

@@ -107,7 +107,8 @@ def main(root):
 
     # Episodes.
     episode_files = sorted((root / "meta/episodes").glob("chunk-*/file-*.parquet"))
-    episodes = pa.concat_tables([pq.read_table(p) for p in episode_files]).to_pandas()
+    episodes_table = pa.concat_tables([pq.read_table(p) for p in episode_files])
+    episodes = episodes_table.to_pandas()
     for column in EPISODE_COLUMNS:
         if column not in episodes.columns:
             problem(f"meta/episodes: no column {column}")
@@ -229,6 +230,35 @@ def main(root):
                 problem(f"meta/stats.json: {name}.{key} {got.tolist()} against {want.tolist()}")
         if np.asarray(stats[name]["count"]).reshape(-1)[0] != frames:
             problem(f"meta/stats.json: {name}.count {stats[name]['count']} against {frames}")
+
+    # Per-episode statistics (`stats/<feature>/<statistic>` episode columns), recomputed from
+    # each episode's rows.
+    for ep in episodes_table.to_pylist():
+        e, start, end = int(ep["episode_index"]), int(ep["dataset_from_index"]), int(ep["dataset_to_index"])
+        for name, ft in features.items():
+            if ft["dtype"] == "language":
+                continue
+            missing = [k for k in STAT_KEYS if f"stats/{name}/{k}" not in episodes.columns]
+            if missing:
+                problem(f"meta/episodes: no stats/{name}/{missing}")
+                continue
+            count = np.asarray(ep[f"stats/{name}/count"]).reshape(-1)[0]
+            if count != end - start:
+                problem(f"episode {e}: stats/{name}/count {count} for {end - start} frames")
+            if ft["dtype"] in ("video", "image"):
+                a = np.asarray(ep[f"stats/{name}/mean"], dtype=np.float64)
+                if a.shape != (ft["shape"][2], 1, 1):
+                    problem(f"episode {e}: stats/{name}/mean has shape {a.shape}")
+                continue
+            if ft["dtype"] not in ("float32", "float64", "int64", "int32"):
+                continue
+            values = np.asarray(data.column(name).slice(start, end - start).to_pylist(), dtype=np.float64)
+            values = values.reshape(end - start, -1)
+            for key, want in [("min", values.min(0)), ("max", values.max(0)), ("mean", values.mean(0)),
+                              ("std", values.std(0)), ("q50", np.quantile(values, 0.5, axis=0))]:
+                got = np.asarray(ep[f"stats/{name}/{key}"], dtype=np.float64).reshape(-1)
+                if got.shape != want.shape or not np.allclose(got, want, rtol=1e-4, atol=1e-5):
+                    problem(f"episode {e}: stats/{name}/{key} {got.tolist()} against {want.tolist()}")
 
     # Depth images: lossless 16-bit PNGs of the feature's size.
     depth_png = {}

@@ -69,7 +69,7 @@ fn invalid(path: &Path, message: impl std::fmt::Display) -> LeRobotError {
 
 /// One cell of an arrow column as JSON (numbers, strings, booleans, lists, structs; binary and
 /// other types as null).
-fn cell(array: &dyn Array, row: usize) -> Value {
+pub(crate) fn cell(array: &dyn Array, row: usize) -> Value {
     if array.is_null(row) {
         return Value::Null;
     }

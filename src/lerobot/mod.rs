@@ -21,7 +21,7 @@ use arrow_array::builder::{
     BinaryBuilder, FixedSizeListBuilder, Float32Builder, Int64Builder, ListBuilder, StringBuilder,
     StructBuilder,
 };
-use arrow_array::{Array, ArrayRef, RecordBatch};
+use arrow_array::{ArrayRef, RecordBatch};
 use arrow_schema::{DataType, Field, Fields, Schema};
 use parquet::arrow::ArrowWriter;
 use serde_json::{Value, json};
@@ -452,6 +452,75 @@ fn write_json(path: &Path, value: &Value) -> Result<(), LeRobotError> {
     std::fs::write(path, text).map_err(|e| write_error(path, e))
 }
 
+/// LeRobot's bookkeeping columns, with statistics like every feature's.
+const SCALAR_KEYS: [&str; 5] = [
+    "timestamp",
+    "frame_index",
+    "episode_index",
+    "index",
+    "task_index",
+];
+
+/// Every exported feature's statistics over some frames (an episode's, or the dataset's).
+struct FeatureStats {
+    state: VectorStats,
+    action: VectorStats,
+    phase: VectorStats,
+    /// In [`SCALAR_KEYS`] order.
+    scalars: Vec<VectorStats>,
+    /// Per camera.
+    color: Vec<ImageStats>,
+    depth: Vec<ImageStats>,
+}
+
+impl FeatureStats {
+    fn new(cameras: usize) -> FeatureStats {
+        FeatureStats {
+            state: VectorStats::new(8),
+            action: VectorStats::new(8),
+            phase: VectorStats::new(1),
+            scalars: SCALAR_KEYS.iter().map(|_| VectorStats::new(1)).collect(),
+            color: (0..cameras)
+                .map(|_| ImageStats::new(3, 256, 1.0 / 255.0))
+                .collect(),
+            depth: (0..cameras)
+                .map(|_| ImageStats::new(1, 65536, 1.0))
+                .collect(),
+        }
+    }
+
+    fn merge(&mut self, other: &FeatureStats) {
+        self.state.merge(&other.state);
+        self.action.merge(&other.action);
+        self.phase.merge(&other.phase);
+        for (a, b) in self.scalars.iter_mut().zip(&other.scalars) {
+            a.merge(b);
+        }
+        for (a, b) in self.color.iter_mut().zip(&other.color) {
+            a.merge(b);
+        }
+        for (a, b) in self.depth.iter_mut().zip(&other.depth) {
+            a.merge(b);
+        }
+    }
+
+    /// Feature key -> its statistics (what stats.json holds).
+    fn to_json(&self, cameras: &[String]) -> serde_json::Map<String, Value> {
+        let mut out = serde_json::Map::new();
+        out.insert("observation.state".into(), self.state.to_json());
+        out.insert("action".into(), self.action.to_json());
+        out.insert("phase_index".into(), self.phase.to_json());
+        for (key, s) in SCALAR_KEYS.iter().zip(&self.scalars) {
+            out.insert((*key).into(), s.to_json());
+        }
+        for (c, serial) in cameras.iter().enumerate() {
+            out.insert(color_key(serial), self.color[c].to_json());
+            out.insert(depth_key(serial), self.depth[c].to_json());
+        }
+        out
+    }
+}
+
 /// Exports the episodes of `dir` to a LeRobot v3.0 dataset at `out` (which must not exist).
 /// `progress(done, total)` is called after each episode.
 pub fn export(
@@ -545,18 +614,7 @@ pub fn export(
                 frames_in_file: 0,
             })
             .collect();
-        let mut state_stats = VectorStats::new(8);
-        let mut action_stats = VectorStats::new(8);
-        let mut phase_stats = VectorStats::new(1);
-        let mut scalar_stats: Vec<VectorStats> = (0..5).map(|_| VectorStats::new(1)).collect();
-        let mut color_stats: Vec<ImageStats> = cameras
-            .iter()
-            .map(|_| ImageStats::new(3, 256, 1.0 / 255.0))
-            .collect();
-        let mut depth_stats: Vec<ImageStats> = cameras
-            .iter()
-            .map(|_| ImageStats::new(1, 65536, 1.0))
-            .collect();
+        let mut totals = FeatureStats::new(cameras.len());
         let mut episode_rows: Vec<Value> = Vec::new();
         let mut index = 0usize;
 
@@ -572,6 +630,7 @@ pub fn export(
             }
             let frames = episode_frames(&episode, name)?;
             let n = frames.phases.len();
+            let mut stats = FeatureStats::new(cameras.len());
             let mut depth_columns: Vec<StructBuilder> = cameras
                 .iter()
                 .map(|_| StructBuilder::from_fields(image_fields(), n))
@@ -592,13 +651,13 @@ pub fn export(
                     let frame = episode.decode(camera, k, Decode::Both)?;
                     let writer = videos[c].writer.as_mut().expect("opened by begin_episode");
                     writer.push_rgb(&frame.color_rgb)?;
-                    color_stats[c].push_u8(&frame.color_rgb);
+                    stats.color[c].push_u8(&frame.color_rgb);
                     let depth: Vec<u16> = frame
                         .depth_m
                         .iter()
                         .map(|&z| (f64::from(z) * units).round().clamp(0.0, 65535.0) as u16)
                         .collect();
-                    depth_stats[c].push_u16(&depth);
+                    stats.depth[c].push_u16(&depth);
                     let png = crate::rgbd::depth_png(&depth, w, h)
                         .map_err(|e| LeRobotError::Invalid(format!("{name}: depth PNG: {e}")))?;
                     let column = &mut depth_columns[c];
@@ -655,11 +714,11 @@ pub fn export(
             let data_file = data_files.write(&batch, DATA_FILES_SIZE_IN_MB << 20)?;
 
             for k in 0..n {
-                state_stats.push(&frames.state[k].map(f64::from));
-                action_stats.push(&frames.action[k].map(f64::from));
-                phase_stats.push(&[frames.phases[k].index() as f64]);
+                stats.state.push(&frames.state[k].map(f64::from));
+                stats.action.push(&frames.action[k].map(f64::from));
+                stats.phase.push(&[frames.phases[k].index() as f64]);
                 let t = k as f32 / fps as f32;
-                for (s, v) in scalar_stats.iter_mut().zip([
+                for (s, v) in stats.scalars.iter_mut().zip([
                     f64::from(t),
                     k as f64,
                     e as f64,
@@ -708,6 +767,13 @@ pub fn export(
                 row[format!("videos/{key}/to_timestamp")] =
                     json!((from_frame + n) as f64 / f64::from(fps));
             }
+            // Per-episode statistics, as LeRobot's `stats/<feature>/<statistic>` columns.
+            for (key, entry) in stats.to_json(&cameras) {
+                for (statistic, value) in entry.as_object().expect("statistics objects") {
+                    row[format!("stats/{key}/{statistic}")] = value.clone();
+                }
+            }
+            totals.merge(&stats);
             episode_rows.push(row);
             index += n;
             progress(e + 1, names.len());
@@ -825,27 +891,10 @@ pub fn export(
             },
         });
         write_json(&partial.join("meta/info.json"), &info)?;
-        let mut stats = serde_json::Map::new();
-        stats.insert("observation.state".into(), state_stats.to_json());
-        stats.insert("action".into(), action_stats.to_json());
-        stats.insert("phase_index".into(), phase_stats.to_json());
-        for (key, s) in [
-            "timestamp",
-            "frame_index",
-            "episode_index",
-            "index",
-            "task_index",
-        ]
-        .iter()
-        .zip(&scalar_stats)
-        {
-            stats.insert((*key).into(), s.to_json());
-        }
-        for (c, serial) in cameras.iter().enumerate() {
-            stats.insert(color_key(serial), color_stats[c].to_json());
-            stats.insert(depth_key(serial), depth_stats[c].to_json());
-        }
-        write_json(&partial.join("meta/stats.json"), &Value::Object(stats))?;
+        write_json(
+            &partial.join("meta/stats.json"),
+            &Value::Object(totals.to_json(&cameras)),
+        )?;
         Ok(index)
     })();
     let index = match written {
@@ -902,120 +951,96 @@ fn write_tasks(root: &Path) -> Result<(), LeRobotError> {
     files.close()
 }
 
-/// `meta/episodes/chunk-000/file-000.parquet` from the episode rows (JSON objects whose
-/// values are integers, floats, strings, booleans or lists of integers or strings).
+/// `meta/episodes/chunk-000/file-000.parquet` from the episode rows (JSON objects), through
+/// arrow-json: the schema inferred from the rows (integers int64, numbers float64, lists of
+/// them and of strings, nested lists for image statistics), episode seeds as uint64 (they use
+/// all 64 bits). A column whose values change type between rows is an error.
 fn write_episodes(root: &Path, rows: &[Value]) -> Result<(), LeRobotError> {
-    let mixed = |key: &str, v: &Value| {
-        LeRobotError::Invalid(format!(
-            "episode column {key}: {v} differs in type from row 0"
-        ))
-    };
-    let first = rows.first().expect("at least one episode");
-    let keys: Vec<String> = first
-        .as_object()
-        .expect("episode rows are objects")
-        .keys()
-        .cloned()
+    let invalid =
+        |e: arrow_schema::ArrowError| LeRobotError::Invalid(format!("meta/episodes: {e}"));
+    let inferred =
+        arrow_json::reader::infer_json_schema_from_iterator(rows.iter().map(|r| Ok(r.clone())))
+            .map_err(invalid)?;
+    let fields: Vec<Field> = inferred
+        .fields()
+        .iter()
+        .map(|f| match f.name().as_str() {
+            "alignsim/seed" => Field::new(f.name(), DataType::UInt64, false),
+            _ => f.as_ref().clone(),
+        })
         .collect();
-    let mut fields = Vec::new();
-    let mut columns: Vec<ArrayRef> = Vec::new();
-    for key in &keys {
-        let values: Vec<&Value> = rows.iter().map(|r| &r[key]).collect();
-        let (field, column): (Field, ArrayRef) = match values[0] {
-            Value::Number(n) if n.is_i64() || n.is_u64() => {
-                if values.iter().all(|v| v.as_i64().is_some()) {
-                    let mut b = Int64Builder::new();
-                    for v in &values {
-                        b.append_value(v.as_i64().expect("checked"));
-                    }
-                    (
-                        Field::new(key, DataType::Int64, false),
-                        Arc::new(b.finish()),
-                    )
-                } else {
-                    // Episode seeds use all 64 bits.
-                    let mut b = arrow_array::builder::UInt64Builder::new();
-                    for v in &values {
-                        b.append_value(v.as_u64().ok_or_else(|| {
-                            LeRobotError::Invalid(format!("episode column {key}: {v}"))
-                        })?);
-                    }
-                    (
-                        Field::new(key, DataType::UInt64, false),
-                        Arc::new(b.finish()),
-                    )
-                }
-            }
-            Value::Number(_) => {
-                let mut b = arrow_array::builder::Float64Builder::new();
-                for v in &values {
-                    b.append_value(v.as_f64().ok_or_else(|| mixed(key, v))?);
-                }
-                (
-                    Field::new(key, DataType::Float64, false),
-                    Arc::new(b.finish()),
-                )
-            }
-            Value::Bool(_) => {
-                let mut b = arrow_array::builder::BooleanBuilder::new();
-                for v in &values {
-                    b.append_value(v.as_bool().ok_or_else(|| mixed(key, v))?);
-                }
-                (
-                    Field::new(key, DataType::Boolean, false),
-                    Arc::new(b.finish()),
-                )
-            }
-            Value::String(_) => {
-                let mut b = StringBuilder::new();
-                for v in &values {
-                    b.append_value(v.as_str().ok_or_else(|| mixed(key, v))?);
-                }
-                (Field::new(key, DataType::Utf8, false), Arc::new(b.finish()))
-            }
-            Value::Array(items) if items.first().is_some_and(Value::is_string) => {
-                let mut b = ListBuilder::new(StringBuilder::new());
-                for v in &values {
-                    for item in v.as_array().into_iter().flatten() {
-                        b.values()
-                            .append_value(item.as_str().ok_or_else(|| mixed(key, item))?);
-                    }
-                    b.append(true);
-                }
-                let column = b.finish();
-                (
-                    Field::new(key, column.data_type().clone(), false),
-                    Arc::new(column),
-                )
-            }
-            Value::Array(_) => {
-                let mut b = ListBuilder::new(Int64Builder::new());
-                for v in &values {
-                    for item in v.as_array().into_iter().flatten() {
-                        b.values()
-                            .append_value(item.as_i64().ok_or_else(|| mixed(key, item))?);
-                    }
-                    b.append(true);
-                }
-                let column = b.finish();
-                (
-                    Field::new(key, column.data_type().clone(), false),
-                    Arc::new(column),
-                )
-            }
-            other => {
-                return Err(LeRobotError::Invalid(format!(
-                    "episode column {key}: unsupported value {other}"
-                )));
-            }
-        };
-        fields.push(field);
-        columns.push(column);
-    }
     let schema = Arc::new(Schema::new(fields));
-    let batch = RecordBatch::try_new(schema.clone(), columns)
-        .map_err(|e| LeRobotError::Invalid(format!("meta/episodes: {e}")))?;
+    let mut decoder = arrow_json::ReaderBuilder::new(schema.clone())
+        .with_batch_size(rows.len().max(1))
+        .with_strict_mode(true)
+        .build_decoder()
+        .map_err(invalid)?;
+    decoder.serialize(rows).map_err(invalid)?;
+    let batch = decoder
+        .flush()
+        .map_err(invalid)?
+        .ok_or_else(|| LeRobotError::Invalid("meta/episodes: no rows".into()))?;
     let mut files = ParquetFiles::new(root, EPISODES_PATH, schema);
     files.write(&batch, u64::MAX)?;
     files.close()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn read_back(root: &Path) -> RecordBatch {
+        let file = std::fs::File::open(root.join(chunk_file(EPISODES_PATH, None, 0))).unwrap();
+        parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+            .unwrap()
+            .build()
+            .unwrap()
+            .next()
+            .unwrap()
+            .unwrap()
+    }
+
+    #[test]
+    fn episode_rows_keep_their_types_and_refuse_a_changing_one() {
+        let root = std::env::temp_dir().join(format!("alignsim-episodes-{}", std::process::id()));
+        std::fs::remove_dir_all(&root).ok();
+        let rows = vec![
+            json!({"episode_index": 0, "tasks": ["t"], "alignsim/seed": u64::MAX,
+                   "stats/x/mean": [0.5, 1.0], "stats/img/min": [[[0.0]], [[0.25]], [[1.0]]],
+                   "subtask_start_frames": [0, 3]}),
+            json!({"episode_index": 1, "tasks": ["t"], "alignsim/seed": 7u64,
+                   "stats/x/mean": [2, 1.5], "stats/img/min": [[[0.5]], [[0.0]], [[0.0]]],
+                   "subtask_start_frames": [0]}),
+        ];
+        write_episodes(&root, &rows).unwrap();
+        let batch = read_back(&root);
+        let schema = batch.schema();
+        let t = |name: &str| schema.field_with_name(name).unwrap().data_type().clone();
+        assert_eq!(t("episode_index"), DataType::Int64);
+        assert_eq!(t("alignsim/seed"), DataType::UInt64);
+        assert!(matches!(t("tasks"), DataType::List(f) if *f.data_type() == DataType::Utf8));
+        assert!(
+            matches!(t("stats/x/mean"), DataType::List(f) if *f.data_type() == DataType::Float64)
+        );
+        assert!(
+            matches!(t("subtask_start_frames"), DataType::List(f) if *f.data_type() == DataType::Int64)
+        );
+        let seeds = batch
+            .column_by_name("alignsim/seed")
+            .unwrap()
+            .as_any()
+            .downcast_ref::<arrow_array::UInt64Array>()
+            .unwrap();
+        assert_eq!(seeds.values().to_vec(), vec![u64::MAX, 7]);
+        // The image statistics stay shaped (3, 1, 1).
+        let img = import::cell(batch.column_by_name("stats/img/min").unwrap(), 0);
+        assert_eq!(img, json!([[[0.0]], [[0.25]], [[1.0]]]));
+
+        let mixed = vec![json!({"length": 3}), json!({"length": "three"})];
+        let err = write_episodes(&root.join("mixed"), &mixed)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("meta/episodes"), "{err}");
+        std::fs::remove_dir_all(&root).ok();
+    }
 }

@@ -43,6 +43,14 @@ impl VectorStats {
         }
     }
 
+    /// Adds another set's frames (exact: the values are kept).
+    pub fn merge(&mut self, other: &VectorStats) {
+        debug_assert_eq!(other.dim, self.dim);
+        for (column, more) in self.values.iter_mut().zip(&other.values) {
+            column.extend_from_slice(more);
+        }
+    }
+
     /// The stats.json entry: each statistic a list of `dim` numbers, `count` a list of one.
     pub fn to_json(&self) -> Value {
         let mut out = serde_json::Map::new();
@@ -107,6 +115,16 @@ impl ImageStats {
             self.histograms[i % c][usize::from(v)] += 1;
         }
         self.frames += 1;
+    }
+
+    /// Adds another set's frames (exact: histograms add).
+    pub fn merge(&mut self, other: &ImageStats) {
+        for (h, more) in self.histograms.iter_mut().zip(&other.histograms) {
+            for (n, m) in h.iter_mut().zip(more) {
+                *n += m;
+            }
+        }
+        self.frames += other.frames;
     }
 
     pub fn push_u16(&mut self, pixels: &[u16]) {
@@ -203,6 +221,41 @@ mod tests {
         for ((_, q), w) in QUANTILES.iter().zip(want) {
             assert!((quantile_sorted(&sorted, *q) - w).abs() < 1e-12);
         }
+    }
+
+    #[test]
+    fn merged_statistics_equal_those_of_all_frames_at_once() {
+        let rows: Vec<[f64; 2]> = (0..40)
+            .map(|i| [f64::from(i * 7 % 13), f64::from(i)])
+            .collect();
+        let (mut all, mut first, mut second) = (
+            VectorStats::new(2),
+            VectorStats::new(2),
+            VectorStats::new(2),
+        );
+        for (k, row) in rows.iter().enumerate() {
+            all.push(row);
+            if k < 15 {
+                first.push(row)
+            } else {
+                second.push(row)
+            }
+        }
+        first.merge(&second);
+        assert_eq!(first.to_json(), all.to_json());
+        let pixels: Vec<u8> = (0..300u32).map(|i| ((i * 37) % 251) as u8).collect();
+        let (mut all, mut first, mut second) = (
+            ImageStats::new(3, 256, 1.0 / 255.0),
+            ImageStats::new(3, 256, 1.0 / 255.0),
+            ImageStats::new(3, 256, 1.0 / 255.0),
+        );
+        all.push_u8(&pixels[..150]);
+        all.push_u8(&pixels[150..]);
+        first.push_u8(&pixels[..150]);
+        second.push_u8(&pixels[150..]);
+        first.merge(&second);
+        assert_eq!(first.to_json(), all.to_json());
+        assert_eq!(first.to_json()["count"], serde_json::json!([2]));
     }
 
     #[test]

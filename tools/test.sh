@@ -1,10 +1,13 @@
 #!/usr/bin/env bash
 # The whole test suite, as CI runs it: every test with the default features (rendering on
 # lavapipe included) plus `rerun` (the `alignsim view` recordings, checked with rerun-sdk),
-# then the reader and the learning side built without the `render` feature, as a researcher on
-# a cluster node without Vulkan builds them. The second build does not rerun the tests: none of
-# them takes another path without `render` (the ones that need it are compiled out), and the
-# rerun crate alone costs about ten minutes of the suite's budget.
+# then the reader and the learning side without the `render` feature, as a researcher on a
+# cluster node without Vulkan builds them: the library and binary with their unit tests and the
+# layering test. The integration tests are not rerun there: none takes another path without
+# `render` (the ones that need it are compiled out), and rerun's crates already cost about ten
+# minutes of the suite's budget. Both runs are `cargo test`, so dependencies resolve to the
+# same features (dev-dependencies included) and are built once; tools/test-profile.toml builds
+# the crates only `rerun` needs without optimisation.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 # As the CLI does for itself (src/main.rs): without a display, Mesa's device-select layer only
@@ -12,6 +15,6 @@ cd "$(dirname "$0")/.."
 if [ -z "${WAYLAND_DISPLAY:-}${DISPLAY:-}${MESA_VK_DEVICE_SELECT:-}" ]; then
   export NODEVICE_SELECT=1
 fi
-cargo test --features rerun
-cargo build --no-default-features --features rerun --lib --bins
-cargo test --no-default-features --features rerun --test layers
+cargo --config tools/test-profile.toml test --features rerun
+cargo --config tools/test-profile.toml test --no-default-features --features rerun --lib --bins \
+  --test layers

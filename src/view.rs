@@ -133,11 +133,9 @@ fn log_episode(
         rec.set_time_sequence("frame", k as i64);
         rec.set_duration_secs("time", (t - t0) as f64 / 1000.0);
         // The TCP in the world: through the reference camera, fixed at its calibration pose.
-        let reference_frame = episode.decode(reference, k, Decode::ColorOnly)?;
-        let world_tcp = match (
-            reference_frame.tcp,
-            episode.cameras[reference].world_to_camera,
-        ) {
+        // (Its join holds the TCP and gripper; the label is the frame's timestamp's.)
+        let join = episode.cameras[reference].joins[k];
+        let world_tcp = match (join.tcp, episode.cameras[reference].world_to_camera) {
             (Some(tcp), Some(w2c)) => Some(w2c.inverse() * pose7(&tcp)),
             _ => None,
         };
@@ -150,14 +148,14 @@ fn log_episode(
                     .map_err(err)?;
             }
         }
-        if let Some(width) = reference_frame.gripper_width_m {
+        if let Some(width_mm) = join.gripper_width_mm {
             rec.log(
                 format!("{prefix}/gripper_width_mm"),
-                &rerun::Scalars::single(width * 1000.0),
+                &rerun::Scalars::single(width_mm),
             )
             .map_err(err)?;
         }
-        if let Some(phase) = reference_frame.label
+        if let Some(phase) = episode.label_at(t)
             && previous_phase != Some(phase)
         {
             rec.log(

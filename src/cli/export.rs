@@ -4,7 +4,6 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Args, Subcommand};
-use indicatif::{ProgressBar, ProgressStyle};
 
 use super::EmbodimentChoice;
 use alignsim::lerobot::{self, ExportOptions};
@@ -44,10 +43,7 @@ struct LerobotArgs {
 
 pub fn run(args: &ExportArgs) -> anyhow::Result<ExitCode> {
     let ExportCommand::Lerobot(args) = &args.command;
-    let bar = ProgressBar::new(0).with_style(
-        ProgressStyle::with_template("{bar:30} {pos}/{len} episodes  {elapsed_precise}")
-            .expect("valid template"),
-    );
+    let bar = super::count_bar("episodes");
     let started = std::time::Instant::now();
     let summary = lerobot::export(
         &args.dir,
@@ -57,10 +53,7 @@ pub fn run(args: &ExportArgs) -> anyhow::Result<ExitCode> {
             cameras: args.cameras.clone(),
             language: args.language,
         },
-        &|done, total| {
-            bar.set_length(total as u64);
-            bar.set_position(done as u64);
-        },
+        &super::bar_progress(&bar),
     )?;
     bar.finish_and_clear();
     println!(

@@ -4,7 +4,6 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Args, Subcommand, ValueEnum};
-use indicatif::{ProgressBar, ProgressStyle};
 
 use alignsim::episode::ImageFormat;
 use alignsim::lerobot::{self, ImportOptions};
@@ -43,10 +42,7 @@ struct LerobotArgs {
 
 pub fn run(args: &ImportArgs) -> anyhow::Result<ExitCode> {
     let ImportCommand::Lerobot(args) = &args.command;
-    let bar = ProgressBar::new(0).with_style(
-        ProgressStyle::with_template("{bar:30} {pos}/{len} episodes  {elapsed_precise}")
-            .expect("valid template"),
-    );
+    let bar = super::count_bar("episodes");
     let started = std::time::Instant::now();
     let summary = lerobot::import(
         &args.lrdir,
@@ -57,10 +53,7 @@ pub fn run(args: &ImportArgs) -> anyhow::Result<ExitCode> {
                 ColorFormat::Jpg => ImageFormat::Jpg,
             },
         },
-        &|done, total| {
-            bar.set_length(total as u64);
-            bar.set_position(done as u64);
-        },
+        &super::bar_progress(&bar),
     )?;
     bar.finish_and_clear();
     println!(

@@ -101,6 +101,24 @@ impl Command {
 }
 
 /// Which embodiments to run.
+/// A progress bar counting `unit` (episodes, frames), its length set by the first update.
+pub fn count_bar(unit: &str) -> indicatif::ProgressBar {
+    indicatif::ProgressBar::new(0).with_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "{{bar:30}} {{pos}}/{{len}} {unit}  {{elapsed_precise}}"
+        ))
+        .expect("valid template"),
+    )
+}
+
+/// A `progress(done, total)` callback that drives `bar`.
+pub fn bar_progress(bar: &indicatif::ProgressBar) -> impl Fn(usize, usize) + '_ {
+    move |done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    }
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum EmbodimentChoice {
     Robot,

@@ -4,7 +4,6 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 
 use alignsim::view::{self, ViewOptions};
 
@@ -35,10 +34,7 @@ pub struct ViewArgs {
 }
 
 pub fn run(args: &ViewArgs) -> anyhow::Result<ExitCode> {
-    let bar = ProgressBar::new(0).with_style(
-        ProgressStyle::with_template("{bar:30} {pos}/{len} frames  {elapsed_precise}")
-            .expect("valid template"),
-    );
+    let bar = super::count_bar("frames");
     let started = std::time::Instant::now();
     let summary = view::record(
         &args.dir,
@@ -50,10 +46,7 @@ pub fn run(args: &ViewArgs) -> anyhow::Result<ExitCode> {
             point_stride: args.point_stride,
             cache: args.cache.clone(),
         },
-        &|done, total| {
-            bar.set_length(total as u64);
-            bar.set_position(done as u64);
-        },
+        &super::bar_progress(&bar),
     )?;
     bar.finish_and_clear();
     println!(

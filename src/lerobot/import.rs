@@ -595,7 +595,9 @@ pub fn import(
         let mut labelled = 0;
         let mut names = BTreeSet::new();
         let mut data_file: Option<(PathBuf, BTreeMap<i64, Vec<FrameRow>>)> = None;
-        let mut videos: BTreeMap<PathBuf, VideoFrames> = BTreeMap::new();
+        // Per camera, the video file open now (episodes come in file order).
+        let mut videos: Vec<Option<(PathBuf, VideoFrames)>> =
+            cameras.iter().map(|_| None).collect();
         let mut calibs = BTreeSet::new();
         for (e, episode_row) in episode_rows.iter().enumerate() {
             let index = episode_index(episode_row).expect("checked");
@@ -731,9 +733,7 @@ pub fn import(
                             })?;
                         let path =
                             lrdir.join(fill(video_path.expect("checked"), Some(key), chunk, file));
-                        if !videos.contains_key(&path) {
-                            // One open video per camera: the episodes come in file order.
-                            videos.retain(|p, _| !p.starts_with(lrdir.join("videos").join(key)));
+                        if videos[c].as_ref().is_none_or(|(open, _)| *open != path) {
                             let frames = VideoFrames::open(&path).map_err(|err| {
                                 invalid(
                                     &path,
@@ -745,18 +745,18 @@ pub fn import(
                                     ),
                                 )
                             })?;
-                            videos.insert(path.clone(), frames);
+                            videos[c] = Some((path, frames));
                         }
-                        Some((path, from))
+                        Some(from)
                     }
                     ColorStore::Image => None,
                 };
                 let units_out = layout::depth_units_per_m(&camera.name);
                 for (k, row) in rows.iter().enumerate() {
                     let (rgb, width, height) = match &video {
-                        Some((path, from)) => {
+                        Some(from) => {
                             let at = ((from + row.timestamp_s) * fps).round() as usize;
-                            let frames = videos.get_mut(path).expect("opened above");
+                            let (path, frames) = videos[c].as_mut().expect("opened above");
                             if at >= frames.len() {
                                 return Err(invalid(
                                     path,

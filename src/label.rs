@@ -9,8 +9,10 @@
 //!   where the line-fitted speed passes `still_speed_mps` (5 mm/s, above a hand's tremor) and
 //!   extends either way while the speed stays above a lower threshold (finite differences on
 //!   noise-free signals, down to `extend_factor` times the speed the effector shows while
-//!   still). Still runs shorter than `min_pause_s` are the slow ends of a motion, not pauses,
-//!   and take the class their (tiny) velocity points to.
+//!   still). On noisy signals the fits see a motion coming before it starts, so each
+//!   motion's start and end are then placed by a rest-then-departure fit on the raw positions
+//!   (`refine_motion_ends`). Still runs shorter than `min_pause_s` are the slow ends of a
+//!   motion, not pauses, and take the class their (tiny) velocity points to.
 //! - **closing / opening onsets**: the aperture falls (rises) `aperture_event_m` below (above)
 //!   its extreme since the previous event; the onset is the last tick at that extreme.
 //! - **held**: both digits touch the object, staying true until contact has been lost for
@@ -224,8 +226,8 @@ struct Signals {
     /// and end.
     differenced: Option<Vec<[f64; 3]>>,
     aperture: Vec<f64>,
-    /// Speed below which the effector is still.
-    still_speed_mps: f64,
+    /// Speed below which the effector is still, per tick.
+    still_speed_mps: Vec<f64>,
     /// Aperture changes smaller than these are noise when walking back to an onset (open,
     /// resting on the stops; closed on an object).
     open_aperture_noise_m: f64,
@@ -233,8 +235,8 @@ struct Signals {
     /// Shortest motion between two stillnesses that is motion, not a noise excursion.
     min_motion_ticks: usize,
     /// A motion detected above `still_speed_mps` extends either way while the speed stays
-    /// above this (hysteresis; equal to `still_speed_mps` on noise-free signals).
-    extend_speed_mps: f64,
+    /// above this, per tick (hysteresis).
+    extend_speed_mps: Vec<f64>,
     /// Noisy aperture only: an event's onset is the last tick within this of the extreme.
     onset_band_m: Option<f64>,
     /// Effector positions (smoothed over the aperture's window on noisy signals) and, on noisy
@@ -243,6 +245,8 @@ struct Signals {
     /// positions.
     positions: Vec<[f64; 3]>,
     leave_margin_m: Option<f64>,
+    /// Noisy signals only: the positions as recorded, which place a motion's start and end.
+    raw_positions: Option<Vec<[f64; 3]>>,
 }
 
 impl Signals {
@@ -257,10 +261,11 @@ impl Signals {
         let longest_half = (params.smoothing_half_window_s / dt_s).round().max(1.0) as usize;
         // Deviation of an m-point fit's slope: s sqrt(12 / (m (m^2 - 1))) / dt. The fit is as
         // short as lets the still threshold reach `resolved_speed_mps`, within the bounds.
-        let slope_sd = |half: usize| {
-            let m = (2 * half + 1) as f64;
+        let points_slope_sd = |m: usize| {
+            let m = m as f64;
             position_noise * (12.0 / (m * (m * m - 1.0))).sqrt() / dt_s
         };
+        let slope_sd = |half: usize| points_slope_sd(2 * half + 1);
         let half = (short_half..longest_half)
             .find(|&h| params.noise_factor * slope_sd(h) <= params.resolved_speed_mps)
             .unwrap_or(longest_half);
@@ -278,21 +283,32 @@ impl Signals {
                     .map(|(_, r)| norm(r))
                     .collect();
                 let jitter = median(&mut still_speeds);
+                let n = fitted.len();
                 (
                     fitted,
                     Some(raw),
-                    params.still_speed_mps,
+                    vec![params.still_speed_mps; n],
                     0,
-                    params.extend_speed_mps.max(params.extend_factor * jitter),
+                    vec![params.extend_speed_mps.max(params.extend_factor * jitter); n],
                 )
             } else {
-                let slope_sd = slope_sd(half);
+                // Near the ends of the recording a fit has fewer points and a noisier slope.
+                let n = positions.len();
+                let slope_sds: Vec<f64> = (0..n)
+                    .map(|i| points_slope_sd((i + half).min(n - 1) - i.saturating_sub(half) + 1))
+                    .collect();
                 (
                     fitted_velocities(&positions, half, dt_s),
                     None,
-                    params.still_speed_mps.max(params.noise_factor * slope_sd),
+                    slope_sds
+                        .iter()
+                        .map(|sd| params.still_speed_mps.max(params.noise_factor * sd))
+                        .collect(),
                     half,
-                    params.extend_speed_mps.max(params.extend_factor * slope_sd),
+                    slope_sds
+                        .iter()
+                        .map(|sd| params.extend_speed_mps.max(params.extend_factor * sd))
+                        .collect(),
                 )
             };
         let (aperture, open_noise, held_noise, onset_band_m) = if aperture_noise
@@ -316,6 +332,7 @@ impl Signals {
                 Some(params.noise_factor * aperture_noise / ((2 * short_half + 1) as f64).sqrt()),
             )
         };
+        let raw_positions = (position_noise > NOISE_FREE_POSITION_M).then(|| positions.clone());
         let (positions, leave_margin_m) = if position_noise <= NOISE_FREE_POSITION_M {
             (positions, None)
         } else {
@@ -336,6 +353,7 @@ impl Signals {
             velocities,
             positions,
             leave_margin_m,
+            raw_positions,
             aperture,
             still_speed_mps,
             open_aperture_noise_m: open_noise,
@@ -368,8 +386,9 @@ fn motion_classes(signals: &Signals, params: &LabelParams, dt_s: f64) -> (Vec<Mo
     let class = |v: &[f64; 3]| dominant_direction(v).unwrap_or(Motion::Still);
     let mut raw: Vec<Motion> = velocities
         .iter()
-        .map(|v| {
-            if norm(v) < signals.still_speed_mps {
+        .zip(&signals.still_speed_mps)
+        .map(|(v, &still)| {
+            if norm(v) < still {
                 Motion::Still
             } else {
                 class(v)
@@ -382,7 +401,8 @@ fn motion_classes(signals: &Signals, params: &LabelParams, dt_s: f64) -> (Vec<Mo
         // a fast start over its window; finite differences place it to the tick).
         let above: Vec<bool> = differenced
             .iter()
-            .map(|v| norm(v) >= signals.extend_speed_mps)
+            .zip(&signals.extend_speed_mps)
+            .map(|(v, &extend)| norm(v) >= extend)
             .collect();
         let mut start = 0;
         while start < raw.len() {
@@ -423,7 +443,7 @@ fn motion_classes(signals: &Signals, params: &LabelParams, dt_s: f64) -> (Vec<Mo
                 let mut s = t;
                 while s > 0
                     && raw[s - 1] == Motion::Still
-                    && speed(s - 1) >= signals.extend_speed_mps
+                    && speed(s - 1) >= signals.extend_speed_mps[s - 1]
                 {
                     s -= 1;
                     raw[s] = class(&velocities[s]);
@@ -435,12 +455,20 @@ fn motion_classes(signals: &Signals, params: &LabelParams, dt_s: f64) -> (Vec<Mo
                 let mut s = t;
                 while s + 1 < raw.len()
                     && raw[s + 1] == Motion::Still
-                    && speed(s + 1) >= signals.extend_speed_mps
+                    && speed(s + 1) >= signals.extend_speed_mps[s + 1]
                 {
                     s += 1;
                     raw[s] = class(&velocities[s]);
                 }
             }
+        }
+        if let Some(raw_positions) = &signals.raw_positions {
+            refine_motion_ends(
+                &mut raw,
+                raw_positions,
+                velocities,
+                signals.min_motion_ticks,
+            );
         }
     }
     let min_ticks = (params.min_pause_s / dt_s).round() as usize;
@@ -463,6 +491,121 @@ fn motion_classes(signals: &Signals, params: &LabelParams, dt_s: f64) -> (Vec<Mo
     }
     let moving = raw.iter().map(|&c| c != Motion::Still).collect();
     (classes, moving)
+}
+
+/// Noisy signals: moves each motion's start and end to where the raw positions say it is. A
+/// fit of `half` ticks either side finds a motion up to `half` ticks before it starts (and
+/// after it ends), so each boundary is placed again by least squares over one window around
+/// it: from the still side (back to `half` ticks before the detected start, or the previous
+/// motion's end) to `2 half` ticks into the detected motion, where it is surely under way.
+/// Each candidate boundary splits the window into the effector at rest and a smooth departure
+/// from rest, c + a2 u^2 + a3 u^3 per axis (u ticks from the boundary: no velocity step, as
+/// in any smooth human or planned move); the candidate with the least residual wins. Ends are
+/// the mirror image.
+fn refine_motion_ends(
+    raw: &mut [Motion],
+    positions: &[[f64; 3]],
+    velocities: &[[f64; 3]],
+    half: usize,
+) {
+    let n = raw.len();
+    if half < 4 {
+        return;
+    }
+    let moving: Vec<bool> = raw.iter().map(|&c| c != Motion::Still).collect();
+    let mut runs = Vec::new();
+    let mut start = 0;
+    while start < n {
+        let end = (start..n)
+            .find(|&t| moving[t] != moving[start])
+            .unwrap_or(n);
+        if moving[start] {
+            runs.push((start, end));
+        }
+        start = end;
+    }
+    let mut refined = runs.clone();
+    let (least_still, least_moving) = (half / 4, half / 2);
+    for (i, &(s, e)) in runs.iter().enumerate() {
+        let previous_end = if i == 0 { 0 } else { refined[i - 1].1 };
+        let next_start = runs.get(i + 1).map_or(n, |r| r.0);
+        let middle = (s + e) / 2;
+        if s > 0 {
+            let window = s.saturating_sub(half).max(previous_end)..(s + 2 * half).min(middle);
+            let candidates = window.start + least_still..window.end.saturating_sub(least_moving);
+            if !candidates.is_empty() {
+                refined[i].0 = best_boundary(positions, window, candidates, false);
+            }
+        }
+        if e < n {
+            let window = (e.saturating_sub(2 * half)).max(middle)..(e + half).min(next_start);
+            let candidates = window.start + least_moving..window.end.saturating_sub(least_still);
+            if !candidates.is_empty() {
+                refined[i].1 = best_boundary(positions, window, candidates, true);
+            }
+        }
+    }
+    let mut still = vec![true; n];
+    for &(s, e) in &refined {
+        still[s..e].fill(false);
+    }
+    let mut previous = Motion::Horizontal;
+    for t in 0..n {
+        if still[t] {
+            raw[t] = Motion::Still;
+        } else if raw[t] == Motion::Still {
+            raw[t] = dominant_direction(&velocities[t]).unwrap_or(previous);
+        }
+        if raw[t] != Motion::Still {
+            previous = raw[t];
+        }
+    }
+}
+
+/// The boundary among `candidates` whose rest-then-departure fit over `window` (see
+/// [`refine_motion_ends`]) leaves the least squared residual: a start, or with `reversed` an
+/// end (motion before the boundary, rest from it on).
+fn best_boundary(
+    positions: &[[f64; 3]],
+    window: std::ops::Range<usize>,
+    candidates: std::ops::Range<usize>,
+    reversed: bool,
+) -> usize {
+    use nalgebra::{Matrix3, Vector3};
+    let scale = window.len() as f64;
+    let origin = positions[window.start];
+    let mut best = (f64::INFINITY, candidates.start);
+    for b in candidates {
+        let mut gram = Matrix3::<f64>::zeros();
+        let mut rhs = [Vector3::<f64>::zeros(); 3];
+        let mut squares = [0.0; 3];
+        for k in window.clone() {
+            // Distance into the moving side, 0 on the still side.
+            let d = if reversed {
+                b as f64 - k as f64
+            } else {
+                k as f64 - b as f64
+            };
+            let u = (d / scale).max(0.0);
+            let basis = Vector3::new(1.0, u * u, u * u * u);
+            gram += basis * basis.transpose();
+            for a in 0..3 {
+                let y = positions[k][a] - origin[a];
+                rhs[a] += basis * y;
+                squares[a] += y * y;
+            }
+        }
+        let Some(cholesky) = gram.cholesky() else {
+            continue;
+        };
+        let residual: f64 = (0..3)
+            .map(|a| squares[a] - rhs[a].dot(&cholesky.solve(&rhs[a])))
+            .sum();
+        if residual < best.0 {
+            best = (residual, b);
+        }
+    }
+    best.1
 }
 
 /// Aperture steps smaller than these are noise when walking back to an onset. Open digits rest
@@ -788,7 +931,7 @@ mod tests {
     use rand::SeedableRng;
     use rand_distr::{Distribution, Normal};
 
-    use super::{fitted_velocities, noise_sd};
+    use super::{Motion, fitted_velocities, noise_sd, norm, refine_motion_ends};
 
     /// White noise of deviation s reads as s (within sampling error); a smooth min-jerk move
     /// sampled at 240 Hz, which a second difference would read as microns, reads as almost
@@ -824,6 +967,83 @@ mod tests {
             for a in 0..3 {
                 assert!((fitted[a] - v[a]).abs() < 1e-9, "{fitted:?}");
             }
+        }
+    }
+
+    /// A min-jerk move of 0.2 m over 0.6 s from tick 300 (240 Hz), along a diagonal, with 2 mm
+    /// of independent noise per axis and tick. The line fits of +-60 ticks that the labeller
+    /// uses at this noise find the motion about 34 ticks before it starts and after it ends.
+    /// The rest-then-departure fit places both ends about 8 ticks inside the move (a cubic
+    /// cannot follow a move this fast over the whole window; on the scenes' slower moves it
+    /// labels better than a quartic or quintic, whose extra terms add noise), never more than
+    /// 15 ticks off.
+    #[test]
+    fn motion_boundaries_are_placed_by_the_rest_then_departure_fit() {
+        let (start, ticks, half, n) = (300usize, 144usize, 60usize, 760usize);
+        let end = start + ticks;
+        let min_jerk = |tau: f64| {
+            let tau = tau.clamp(0.0, 1.0);
+            tau.powi(3) * (10.0 - 15.0 * tau + 6.0 * tau * tau)
+        };
+        let clean: Vec<[f64; 3]> = (0..n)
+            .map(|k| {
+                let x = 0.2 * min_jerk((k as f64 - start as f64) / ticks as f64);
+                [0.3 + 0.8 * x, -0.1 + 0.6 * x, 0.05]
+            })
+            .collect();
+        let sd = 2e-3 * (12.0f64 / (121.0 * (121.0 * 121.0 - 1.0))).sqrt() * 240.0;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let normal = Normal::new(0.0, 2e-3).unwrap();
+        let (mut detected, mut refined) = (Vec::new(), Vec::new());
+        for _ in 0..40 {
+            let noisy: Vec<[f64; 3]> = clean
+                .iter()
+                .map(|p| p.map(|x| x + normal.sample(&mut rng)))
+                .collect();
+            let velocities = fitted_velocities(&noisy, half, 1.0 / 240.0);
+            let mut raw: Vec<Motion> = velocities
+                .iter()
+                .map(|v| {
+                    if norm(v) > 4.5 * sd {
+                        Motion::Horizontal
+                    } else {
+                        Motion::Still
+                    }
+                })
+                .collect();
+            // The motion run through the middle of the move (noise near the recording's ends
+            // is the labeller's concern elsewhere).
+            let bounds = |raw: &[Motion]| {
+                let mid = (start + end) / 2;
+                let first = (0..mid).rev().find(|&k| raw[k] == Motion::Still).unwrap() + 1;
+                let last = (mid..n).find(|&k| raw[k] == Motion::Still).unwrap();
+                (first as f64 - start as f64, last as f64 - end as f64)
+            };
+            detected.push(bounds(&raw));
+            refine_motion_ends(&mut raw, &noisy, &velocities, half);
+            refined.push(bounds(&raw));
+        }
+        let mean = |v: &[(f64, f64)], i: usize| {
+            v.iter()
+                .map(|e| if i == 0 { e.0 } else { e.1 })
+                .sum::<f64>()
+                / v.len() as f64
+        };
+        let worst = |v: &[(f64, f64)], i: usize| {
+            v.iter()
+                .map(|e| if i == 0 { e.0 } else { e.1 }.abs())
+                .fold(0.0, f64::max)
+        };
+        for (i, what) in ["start", "end"].iter().enumerate() {
+            println!(
+                "{what}: line fit {:.1} ticks off on average, refined {:.1} (worst {})",
+                mean(&detected, i),
+                mean(&refined, i),
+                worst(&refined, i)
+            );
+            assert!(mean(&detected, i).abs() > 20.0);
+            assert!(mean(&refined, i).abs() < 10.0, "{what}: {refined:?}");
+            assert!(worst(&refined, i) <= 15.0, "{what}: {refined:?}");
         }
     }
 }

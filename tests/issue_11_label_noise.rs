@@ -41,14 +41,10 @@ fn labels_follow_intent_under_per_tick_position_and_aperture_noise() {
             aperture >= 0.97,
             "{embodiment}: 0.5 mm aperture noise: {aperture}"
         );
-        // The level. The robot meets the 93 % aim; the human's phases are short
-        // (grasps and holds of a tenth of a second) against the quarter-second fits that 2 mm
-        // of noise per tick needs, and it stays near 89 %.
+        // The level. Before motion boundaries were placed by a rest-then-departure
+        // fit, the hand's scored 0.890 here (its reach was found a quarter second early).
         let heavy = agreement(&scene, embodiment, 2.0, 0.5);
-        let floor = match embodiment {
-            Embodiment::Robot => 0.93,
-            Embodiment::Human => 0.88,
-        };
+        let floor = 0.93;
         assert!(heavy >= floor, "{embodiment}: 2 mm / 0.5 mm noise: {heavy}");
     }
 }

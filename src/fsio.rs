@@ -58,3 +58,11 @@ pub fn dir_bytes(dir: &Path) -> u64 {
         })
         .unwrap_or(0)
 }
+
+/// The folder alignsim's shared caches live in: `$ALIGNSIM_CACHE`, else `~/.cache/alignsim`
+/// (`None` without either variable).
+pub fn cache_root() -> Option<std::path::PathBuf> {
+    std::env::var_os("ALIGNSIM_CACHE")
+        .map(std::path::PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| Path::new(&h).join(".cache/alignsim")))
+}

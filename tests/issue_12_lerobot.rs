@@ -474,3 +474,107 @@ if drop_subtasks:
     assert!(!root.join("old-back").exists() && !root.join("old-back.partial").exists());
     std::fs::remove_dir_all(&root).ok();
 }
+
+/// `--data lerobot:LRDIR`: the dataset is read through a content-addressed import in the cache
+/// folder. The first use imports (and says so), later uses reuse it, a changed file imports
+/// afresh, and training reads the same samples as from the episode folder itself.
+#[test]
+fn data_lerobot_reads_a_dataset_through_a_cached_import() {
+    use alignsim::data::{SampleIndex, index::IndexOptions};
+    let root = common::temp_dir("lerobot-data");
+    let dir = root.join("episodes");
+    let job = common::tiny_job(4, 5, ImageFormat::Jpg, FrameSampling::default());
+    generate::generate(&dir, &job, &|_| {}).unwrap();
+    let lrdir = root.join("lerobot");
+    let run = export(&dir, &lrdir, &[]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+
+    let cache = root.join("cache");
+    let first = alignsim::lerobot::cached_import(&lrdir, &cache, &|_, _| {}).unwrap();
+    assert_eq!(first.imported.as_ref().map(|s| s.episodes), Some(8));
+    let again = alignsim::lerobot::cached_import(&lrdir, &cache, &|_, _| {}).unwrap();
+    assert!(again.imported.is_none());
+    assert_eq!(
+        (&again.folder, &again.digest),
+        (&first.folder, &first.digest)
+    );
+    // The same labelled frames, episode by episode, as the folder the export came from.
+    let options = IndexOptions::default();
+    let a = SampleIndex::build(std::slice::from_ref(&dir), &options).unwrap();
+    let b = SampleIndex::build(std::slice::from_ref(&first.folder), &options).unwrap();
+    let labels = |index: &SampleIndex| -> Vec<(String, u32, alignsim::phase::Phase)> {
+        index
+            .samples
+            .iter()
+            .map(|s| {
+                (
+                    index.episodes[s.episode as usize].name.clone(),
+                    s.frame,
+                    s.label,
+                )
+            })
+            .collect()
+    };
+    assert_eq!(labels(&a), labels(&b));
+
+    // Through the CLI, with the cache above: reused, and the run records the lerobot: source.
+    let train = |data: &Path, out: &Path| {
+        common::alignsim()
+            .env("ALIGNSIM_CACHE", &cache)
+            .args([
+                "train",
+                "human",
+                "--backbone",
+                "small-cnn",
+                "--epochs",
+                "1",
+                "--data",
+            ])
+            .arg(format!("lerobot:{}", data.display()))
+            .arg("--out")
+            .arg(out)
+            .output()
+            .unwrap()
+    };
+    let out = train(&lrdir, &root.join("run"));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(!stderr.contains("imported"), "{stderr}");
+    let config = std::fs::read_to_string(root.join("run/config.json")).unwrap();
+    let recorded = format!("lerobot:{}", lrdir.canonicalize().unwrap().display());
+    assert!(config.contains(&recorded), "{config}");
+    // A changed file is another dataset: imported afresh, into its own folder.
+    let changed = root.join("lerobot-changed");
+    let copy = Command::new("cp")
+        .arg("-r")
+        .arg(&lrdir)
+        .arg(&changed)
+        .status()
+        .unwrap();
+    assert!(copy.success());
+    let info = changed.join("meta/info.json");
+    let text = std::fs::read_to_string(&info).unwrap();
+    std::fs::write(&info, format!("{text}\n")).unwrap();
+    let out = train(&changed, &root.join("run-changed"));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("imported 8 episodes"), "{stderr}");
+    let mut folders: Vec<String> = std::fs::read_dir(cache.join("lerobot"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+        .collect();
+    folders.sort();
+    assert_eq!(folders.len(), 2, "{folders:?}");
+    assert!(folders.iter().all(|f| f.len() == 32), "{folders:?}");
+
+    // Not a LeRobot dataset: the error names the folder and what is missing.
+    let out = train(&dir, &root.join("run-bad"));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(stderr.contains("no meta/info.json"), "{stderr}");
+    assert!(!root.join("run-bad").exists());
+}

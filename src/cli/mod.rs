@@ -111,6 +111,36 @@ pub fn count_bar(unit: &str) -> indicatif::ProgressBar {
     )
 }
 
+/// Imports each `lerobot:LRDIR` value of `data` into the cache before a command reads it, with
+/// a progress bar when that is its first use (the library then finds the import and reuses it).
+pub fn prepare_lerobot(data: &[std::path::PathBuf]) -> anyhow::Result<()> {
+    use alignsim::data::source::DataSource;
+    for value in data {
+        let Ok(DataSource::Lerobot(lrdir)) = DataSource::parse(value) else {
+            continue;
+        };
+        let cache = alignsim::fsio::cache_root().ok_or_else(|| {
+            anyhow::anyhow!("--data {}: set ALIGNSIM_CACHE or HOME", value.display())
+        })?;
+        let bar = count_bar("episodes");
+        let cached = alignsim::lerobot::cached_import(&lrdir, &cache, &bar_progress(&bar))?;
+        bar.finish_and_clear();
+        if let Some(summary) = cached.imported {
+            eprintln!(
+                "--data {}: imported {} episodes ({} frames, labels from {}) into {} ({:.1} MB); \
+                 later runs with the same files reuse it",
+                value.display(),
+                summary.episodes,
+                summary.frames,
+                summary.labels_from,
+                cached.folder.display(),
+                summary.bytes as f64 / 1e6
+            );
+        }
+    }
+    Ok(())
+}
+
 /// A `progress(done, total)` callback that drives `bar`.
 pub fn bar_progress(bar: &indicatif::ProgressBar) -> impl Fn(usize, usize) + '_ {
     move |done, total| {

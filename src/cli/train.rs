@@ -158,12 +158,15 @@ pub fn experiment(args: &ExperimentArgs) -> anyhow::Result<ExitCode> {
     let mut report = reporter(&bar, terminal);
     match &args.experiment {
         ExperimentCommand::JointVsIndependent(a) => {
+            super::prepare_lerobot(&a.data)?;
             let request = a.experiment.variants(&a.data)?;
             let table = experiment::joint_vs_independent(&request, &mut report)?;
             drop(report);
             print_table(&table, &request.out.join("joint_vs_independent.md"));
         }
         ExperimentCommand::CrossScene(a) => {
+            super::prepare_lerobot(&a.train)?;
+            super::prepare_lerobot(&a.test)?;
             let request = CrossScene {
                 train: a.experiment.variants(&a.train)?,
                 test: a.test.clone(),
@@ -173,6 +176,8 @@ pub fn experiment(args: &ExperimentArgs) -> anyhow::Result<ExitCode> {
             print_table(&table, &request.train.out.join("cross_scene.md"));
         }
         ExperimentCommand::Augment(a) => {
+            super::prepare_lerobot(&a.target)?;
+            super::prepare_lerobot(&a.synthetic)?;
             let variants = a.experiment.variants(&a.target)?;
             let robot = match &a.robot_config {
                 Some(path) => RobotConfig::load(path)?,
@@ -252,7 +257,8 @@ struct JointFlags {
     #[arg(long)]
     cache: Option<PathBuf>,
     /// Per-source sampling weights in training, e.g. `rh20t=1,synthetic=0.5` (default: every
-    /// sample alike). --data takes alignsim folders and rh20t:ROOT[:labels=DIR][:camera=SERIAL].
+    /// sample alike; kinds synthetic, rh20t, lerobot). --data takes alignsim folders,
+    /// rh20t:ROOT[:labels=DIR][:camera=SERIAL] and lerobot:LRDIR (a LeRobot v3 dataset).
     #[arg(long, value_parser = parse_mix)]
     mix: Option<Mix>,
     /// What a split keeps together (default episode: a robot episode and its human twin).
@@ -320,7 +326,8 @@ struct HumanArgs {
     #[arg(long)]
     cache: Option<PathBuf>,
     /// Per-source sampling weights in training, e.g. `rh20t=1,synthetic=0.5` (default: every
-    /// sample alike). --data takes alignsim folders and rh20t:ROOT[:labels=DIR][:camera=SERIAL].
+    /// sample alike; kinds synthetic, rh20t, lerobot). --data takes alignsim folders,
+    /// rh20t:ROOT[:labels=DIR][:camera=SERIAL] and lerobot:LRDIR (a LeRobot v3 dataset).
     #[arg(long, value_parser = parse_mix)]
     mix: Option<Mix>,
 }
@@ -385,7 +392,8 @@ struct RobotArgs {
     #[arg(long)]
     cache: Option<PathBuf>,
     /// Per-source sampling weights in training, e.g. `rh20t=1,synthetic=0.5` (default: every
-    /// sample alike). --data takes alignsim folders and rh20t:ROOT[:labels=DIR][:camera=SERIAL].
+    /// sample alike; kinds synthetic, rh20t, lerobot). --data takes alignsim folders,
+    /// rh20t:ROOT[:labels=DIR][:camera=SERIAL] and lerobot:LRDIR (a LeRobot v3 dataset).
     #[arg(long, value_parser = parse_mix)]
     mix: Option<Mix>,
 }
@@ -408,6 +416,7 @@ fn backbone_kind(choice: BackboneChoice) -> BackboneKind {
 }
 
 fn train_joint(args: &JointArgs) -> anyhow::Result<ExitCode> {
+    super::prepare_lerobot(&args.data)?;
     let flags = &args.flags;
     let config = joint_config(flags)?;
     let request = alignsim::train::joint::JointRequest {
@@ -509,6 +518,7 @@ fn split_by(choice: SplitByChoice) -> SplitBy {
 }
 
 fn train_human(args: &HumanArgs) -> anyhow::Result<ExitCode> {
+    super::prepare_lerobot(&args.data)?;
     let mut config = match &args.config {
         Some(path) => HumanConfig::load(path)?,
         None => HumanConfig::default(),
@@ -551,6 +561,7 @@ fn train_human(args: &HumanArgs) -> anyhow::Result<ExitCode> {
 }
 
 fn train_robot(args: &RobotArgs) -> anyhow::Result<ExitCode> {
+    super::prepare_lerobot(&args.data)?;
     let mut config = match &args.config {
         Some(path) => RobotConfig::load(path)?,
         None => RobotConfig::default(),
@@ -717,6 +728,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
     } else {
         args.data.clone()
     };
+    super::prepare_lerobot(&data)?;
     if run_config.branch == "joint" {
         return eval_joint(args, &data);
     }

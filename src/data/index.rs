@@ -1,7 +1,7 @@
 //! The sample index: every labelled frame of the chosen camera of every episode under one or
 //! more dataset roots, with where it came from.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
@@ -98,6 +98,45 @@ pub struct SampleIndex {
     pub problems: Vec<crate::episode::Problem>,
 }
 
+/// Opens the wanted episodes of an episode folder at `dir` (`--data` value `named`, for
+/// errors): each one's frames checked against its timestamps, and the camera chosen.
+fn open_folder(
+    dir: &Path,
+    named: &Path,
+    options: &IndexOptions,
+    wanted: &dyn Fn(bool) -> Option<Embodiment>,
+) -> Result<Vec<(String, Embodiment, Episode, usize)>, DataError> {
+    let dataset = Dataset::open(dir)?;
+    if dataset.episodes.is_empty() {
+        return Err(DataError::Invalid(format!(
+            "--data {}: no episode folders (task_XXXX_user_XXXX_scene_XXXX_cfg_XXXX)",
+            named.display()
+        )));
+    }
+    let mut opened = Vec::new();
+    for (name, parsed) in &dataset.episodes {
+        let Some(embodiment) = wanted(parsed.human) else {
+            continue;
+        };
+        let episode = dataset.open_episode(name)?;
+        episode.check_frames()?;
+        let camera = match &options.camera {
+            Some(serial) => episode.camera_index(serial).map_err(|reason| {
+                DataError::Invalid(format!("{}: {reason}", episode.dir.display()))
+            })?,
+            None if episode.cameras.is_empty() => {
+                return Err(DataError::Invalid(format!(
+                    "{}: no cam_<serial> folder",
+                    episode.dir.display()
+                )));
+            }
+            None => episode.default_camera(),
+        };
+        opened.push((name.clone(), embodiment, episode, camera));
+    }
+    Ok(opened)
+}
+
 impl SampleIndex {
     /// Every `--data` value may be a folder or an RH20T spec (see [`DataSource`]).
     pub fn build(roots: &[PathBuf], options: &IndexOptions) -> Result<SampleIndex, DataError> {
@@ -147,33 +186,23 @@ impl SampleIndex {
                         path: source.normalised(),
                         manifest_sha256,
                     });
-                    let dataset = Dataset::open(root)?;
-                    if dataset.episodes.is_empty() {
-                        return Err(DataError::Invalid(format!(
-                            "--data {}: no episode folders (task_XXXX_user_XXXX_scene_XXXX_cfg_XXXX)",
+                    opened = open_folder(root, root, options, &wanted)?;
+                }
+                DataSource::Lerobot(lrdir) => {
+                    let cache_root = crate::fsio::cache_root().ok_or_else(|| {
+                        DataError::Invalid(format!(
+                            "--data {}: no cache folder for the import (set ALIGNSIM_CACHE or HOME)",
                             root.display()
-                        )));
-                    }
-                    for (name, parsed) in &dataset.episodes {
-                        let Some(embodiment) = wanted(parsed.human) else {
-                            continue;
-                        };
-                        let episode = dataset.open_episode(name)?;
-                        episode.check_frames()?;
-                        let camera = match &options.camera {
-                            Some(serial) => episode.camera_index(serial).map_err(|reason| {
-                                DataError::Invalid(format!("{}: {reason}", episode.dir.display()))
-                            })?,
-                            None if episode.cameras.is_empty() => {
-                                return Err(DataError::Invalid(format!(
-                                    "{}: no cam_<serial> folder",
-                                    episode.dir.display()
-                                )));
-                            }
-                            None => episode.default_camera(),
-                        };
-                        opened.push((name.clone(), embodiment, episode, camera));
-                    }
+                        ))
+                    })?;
+                    let cached = crate::lerobot::cached_import(lrdir, &cache_root, &|_, _| {})
+                        .map_err(|e| DataError::Invalid(e.to_string()))?;
+                    // The dataset's digest identifies it wherever it lies.
+                    index.roots.push(RootInfo {
+                        path: source.normalised(),
+                        manifest_sha256: Some(cached.digest.clone()),
+                    });
+                    opened = open_folder(&cached.folder, root, options, &wanted)?;
                 }
                 DataSource::Rh20t {
                     root: rh20t_root,

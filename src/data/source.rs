@@ -1,5 +1,6 @@
-//! What a `--data` value names: an alignsim folder (`DIR`), or real RH20T data
-//! (`rh20t:ROOT[:labels=DIR][:camera=SERIAL][:depth_root=DIR][:include_failed]`). The value
+//! What a `--data` value names: an alignsim folder (`DIR`), real RH20T data
+//! (`rh20t:ROOT[:labels=DIR][:camera=SERIAL][:depth_root=DIR][:include_failed]`), or a LeRobot
+//! v3 dataset (`lerobot:LRDIR`, read through a cached import: [`crate::lerobot::cache`]). The value
 //! travels through runs as the path it was given (split.json records the normalised spec), so
 //! every train/eval/experiment command takes either.
 
@@ -10,6 +11,8 @@ use crate::rh20t::ReadOptions;
 
 /// The prefix of an RH20T `--data` value.
 pub const RH20T_PREFIX: &str = "rh20t:";
+/// The prefix of a LeRobot `--data` value.
+pub const LEROBOT_PREFIX: &str = "lerobot:";
 
 /// One `--data` value, parsed.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -18,12 +21,22 @@ pub enum DataSource {
     Synthetic(PathBuf),
     /// The RH20T release (see [`crate::rh20t::Dataset`]).
     Rh20t { root: PathBuf, options: ReadOptions },
+    /// A LeRobot v3 dataset folder (holding `meta/info.json`).
+    Lerobot(PathBuf),
 }
 
 impl DataSource {
     /// Parses a `--data` value; an error names the value and what was expected.
     pub fn parse(value: &Path) -> Result<DataSource, DataError> {
         let text = value.to_string_lossy();
+        if let Some(root) = text.strip_prefix(LEROBOT_PREFIX) {
+            if root.is_empty() {
+                return Err(DataError::Invalid(format!(
+                    "--data {text}: expected lerobot:LRDIR (a LeRobot v3 dataset folder)"
+                )));
+            }
+            return Ok(DataSource::Lerobot(root.into()));
+        }
         let Some(rest) = text.strip_prefix(RH20T_PREFIX) else {
             return Ok(DataSource::Synthetic(value.to_path_buf()));
         };
@@ -60,13 +73,16 @@ impl DataSource {
         match self {
             DataSource::Synthetic(_) => "synthetic",
             DataSource::Rh20t { .. } => "rh20t",
+            DataSource::Lerobot(_) => "lerobot",
         }
     }
 
     /// The folder the data lives in.
     pub fn root(&self) -> &Path {
         match self {
-            DataSource::Synthetic(root) | DataSource::Rh20t { root, .. } => root,
+            DataSource::Synthetic(root)
+            | DataSource::Rh20t { root, .. }
+            | DataSource::Lerobot(root) => root,
         }
     }
 
@@ -76,6 +92,9 @@ impl DataSource {
         let abs = |p: &Path| p.canonicalize().unwrap_or_else(|_| p.to_path_buf());
         match self {
             DataSource::Synthetic(root) => abs(root),
+            DataSource::Lerobot(root) => {
+                PathBuf::from(format!("{LEROBOT_PREFIX}{}", abs(root).display()))
+            }
             DataSource::Rh20t { root, options } => {
                 let mut spec = format!("{RH20T_PREFIX}{}", abs(root).display());
                 if let Some(labels) = &options.labels {
@@ -104,20 +123,20 @@ impl DataSource {
 pub struct Mix(pub std::collections::BTreeMap<String, f64>);
 
 impl Mix {
-    /// Parses `kind=weight[,kind=weight...]`; kinds are `rh20t` and `synthetic`, weights
+    /// Parses `kind=weight[,kind=weight...]`; kinds are those of [`SOURCE_KINDS`], weights
     /// finite and non-negative, not all zero.
     pub fn parse(text: &str) -> Result<Mix, DataError> {
         let mut weights = std::collections::BTreeMap::new();
         for part in text.split(',').filter(|p| !p.trim().is_empty()) {
             let bad = || {
                 DataError::Invalid(format!(
-                    "--mix {text}: `{part}` is not KIND=WEIGHT (KIND rh20t or synthetic, WEIGHT >= 0)"
+                    "--mix {text}: `{part}` is not KIND=WEIGHT (KIND synthetic, rh20t or lerobot, WEIGHT >= 0)"
                 ))
             };
             let (kind, weight) = part.split_once('=').ok_or_else(bad)?;
             let kind = kind.trim();
             let weight: f64 = weight.trim().parse().map_err(|_| bad())?;
-            if !matches!(kind, "rh20t" | "synthetic") || !weight.is_finite() || weight < 0.0 {
+            if !SOURCE_KINDS.contains(&kind) || !weight.is_finite() || weight < 0.0 {
                 return Err(bad());
             }
             weights.insert(kind.to_string(), weight);
@@ -146,7 +165,7 @@ impl Mix {
 }
 
 /// Source kinds, in the order [`Mix::kind_weights`] and [`kind_index`] use.
-pub const SOURCE_KINDS: [&str; 2] = ["synthetic", "rh20t"];
+pub const SOURCE_KINDS: [&str; 3] = ["synthetic", "rh20t", "lerobot"];
 
 /// Position of a kind in [`SOURCE_KINDS`].
 pub fn kind_index(kind: &str) -> usize {

@@ -11,6 +11,7 @@
 //! ```
 //! Everything is written under `LRDIR.partial` and renamed when complete.
 
+pub mod cache;
 pub mod import;
 pub mod stats;
 
@@ -30,6 +31,7 @@ use crate::episode::{Dataset, Decode, Episode, EpisodeError, layout};
 use crate::phase::Phase;
 use crate::scene::Embodiment;
 use crate::video::{Encoding, Mp4H264Writer, VideoError};
+pub use cache::{CachedImport, cached_import, dataset_digest};
 pub use import::{ImportOptions, ImportSummary, import};
 use stats::{ImageStats, VectorStats};
 

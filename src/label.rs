@@ -502,7 +502,7 @@ fn motion_classes(signals: &Signals, params: &LabelParams, dt_s: f64) -> (Vec<Mo
 /// from rest, c + a2 u^2 + a3 u^3 per axis (u ticks from the boundary: no velocity step, as
 /// in any smooth human or planned move); the candidate with the least residual wins. Ends are
 /// the mirror image.
-fn refine_motion_ends(
+pub(crate) fn refine_motion_ends(
     raw: &mut [Motion],
     positions: &[[f64; 3]],
     velocities: &[[f64; 3]],
@@ -528,6 +528,10 @@ fn refine_motion_ends(
     let (least_still, least_moving) = (half / 4, half / 2);
     for (i, &(s, e)) in runs.iter().enumerate() {
         let previous_end = if i == 0 { 0 } else { refined[i - 1].1 };
+        // A run shorter than a fit's half span is a noise excursion, not a motion to place.
+        if e - s < half {
+            continue;
+        }
         let next_start = runs.get(i + 1).map_or(n, |r| r.0);
         let middle = (s + e) / 2;
         if s > 0 {

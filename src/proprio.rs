@@ -9,6 +9,9 @@
 //! - **speed and direction** of the TCP: the slope of a line fitted to positions within
 //!   ±`fit_window_s / 2`; **still** below `max(min_speed_mps, noise_factor * fitted-slope
 //!   noise)`, the noise taken from the median absolute second difference of the positions.
+//!   A line fit blurs each motion's start and end by up to half a window, so each one is
+//!   placed again on the raw positions by the labeller's own rest-then-departure fit
+//!   ([`crate::label`]'s `refine_motion_ends`), the same code on both labellers.
 //! - **gripper state**: open above `open - margin`, where `open` is a high quantile of the
 //!   width; **closing** is the fall from open to a stall; **opening** the rise back.
 //!
@@ -178,6 +181,13 @@ fn motions(samples: &[ProprioSample], params: &ProprioParams) -> Vec<Motion> {
             }
         })
         .collect();
+    let n = samples.len();
+    if n >= 2 {
+        let dt = (samples[n - 1].time_s - samples[0].time_s) / (n - 1) as f64;
+        let half = (params.fit_window_s / 2.0 / dt).round() as usize;
+        let positions: Vec<[f64; 3]> = samples.iter().map(|s| s.tcp_m).collect();
+        crate::label::refine_motion_ends(&mut out, &positions, &velocities, half);
+    }
     // A still run is a pause only where the TCP stays within noise of the run's median
     // position; samples drifting away from it are the slow ends of the neighbouring motions,
     // and a stationary core shorter than a pause is no pause at all.

@@ -40,8 +40,10 @@ fn noisy_10hz_proprioception_agrees_with_the_full_state_labels() {
             );
         }
     }
-    assert!(report[0].agreement >= 0.9, "{}", report[0].agreement);
-    assert!(report[1].agreement >= 0.88, "{}", report[1].agreement);
+    // 0.951 and 0.922 here since motion starts and ends are placed by the labeller's
+    // rest-then-departure fit (0.932 and 0.914 before).
+    assert!(report[0].agreement >= 0.93, "{}", report[0].agreement);
+    assert!(report[1].agreement >= 0.9, "{}", report[1].agreement);
     // Seeded: the same figures again.
     let again =
         alignsim::demo::proprio_agreement(&scene, 12, 1, &noises, &ProprioParams::default());

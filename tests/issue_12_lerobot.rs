@@ -57,11 +57,7 @@ fn export_is_complete_for_an_independent_reader_and_holds_the_episodes() {
     generate::generate(&dir, &options(FrameSampling::default()), &|_| {}).unwrap();
     let out = root.join("lerobot");
     let run = export(&dir, &out, &[]);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    common::assert_success(&run);
     assert!(!root.join("lerobot.partial").exists());
 
     let check = Command::new(&python)
@@ -271,11 +267,7 @@ fn import_gives_back_the_exported_episodes_and_reads_other_label_sources() {
     generate::generate(&dir, &options(FrameSampling::default()), &|_| {}).unwrap();
     let lrdir = root.join("lerobot");
     let run = export(&dir, &lrdir, &["--language"]);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    common::assert_success(&run);
 
     // The language rows, as pyarrow reads them: one subtask per phase run, from its start.
     let check = Command::new(&python)
@@ -302,11 +294,7 @@ fn import_gives_back_the_exported_episodes_and_reads_other_label_sources() {
 
     let back = root.join("back");
     let run = import(&lrdir, &back, &[]);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    common::assert_success(&run);
     assert!(!root.join("back.partial").exists());
     let stdout = String::from_utf8_lossy(&run.stdout);
     assert!(stdout.contains("labels from phase_index"), "{stdout}");
@@ -430,11 +418,7 @@ if drop_subtasks:
         strip(drop_subtasks, &stripped);
         let again = root.join(format!("again-{drop_subtasks}"));
         let run = import(&stripped, &again, &["--image-format", "jpg"]);
-        assert!(
-            run.status.success(),
-            "{}",
-            String::from_utf8_lossy(&run.stderr)
-        );
+        common::assert_success(&run);
         assert!(String::from_utf8_lossy(&run.stdout).contains(&format!("labels from {expected}")));
         let again = Dataset::open(&again).unwrap();
         for (name, _) in &source.episodes {
@@ -487,11 +471,7 @@ fn data_lerobot_reads_a_dataset_through_a_cached_import() {
     generate::generate(&dir, &job, &|_| {}).unwrap();
     let lrdir = root.join("lerobot");
     let run = export(&dir, &lrdir, &[]);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    common::assert_success(&run);
 
     let cache = root.join("cache");
     let first = alignsim::lerobot::cached_import(&lrdir, &cache, &|_, _| {}).unwrap();

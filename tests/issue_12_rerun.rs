@@ -67,11 +67,7 @@ fn a_recording_is_valid_and_holds_the_pair() {
         .arg(&file)
         .output()
         .unwrap();
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    common::assert_success(&run);
     assert!(!root.join("pair.rrd.partial").exists());
     let found = check(&python, &file);
     let entities = &found["entities"];

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Prints the python of a cached virtual environment, creating it on first use with pip (PyPI):
 # what the *_venv.sh scripts share. Nothing half-made is kept: the venv is built beside its
-# place and moved in when pip succeeds.
+# place and moved in when pip succeeds, under a lock (parallel callers wait for one build).
 # ALIGNSIM_VENV_POST, when set, is a command run after pip with the venv's site-packages folder
 # as its last argument (lerobot_venv.sh --backport).
 # Usage: tools/cached_venv.sh NAME PYTHON_CHECK PIP_SPEC...
@@ -10,7 +10,15 @@ name="${1:?usage: cached_venv.sh NAME PYTHON_CHECK PIP_SPEC...}"
 check="${2:?usage: cached_venv.sh NAME PYTHON_CHECK PIP_SPEC...}"
 shift 2
 venv="${ALIGNSIM_CACHE:-$HOME/.cache/alignsim}/$name"
-if ! "$venv/bin/python" -c "$check" 2>/dev/null; then
+ready() { "$venv/bin/python" -c "$check" 2>/dev/null; }
+if ! ready; then
+  # Test binaries ask for the same venv from parallel tests: one builds it, the others wait
+  # on the lock and then find it made.
+  mkdir -p "$(dirname "$venv")"
+  exec 9>"$venv.lock"
+  flock 9
+fi
+if ! ready; then
   rm -rf "$venv.partial"
   python3 -m venv "$venv.partial" >&2
   "$venv.partial/bin/pip" install -q --disable-pip-version-check "$@" >&2

@@ -569,7 +569,7 @@ pub(crate) fn refine_motion_ends(
 /// The boundary among `candidates` whose rest-then-departure fit over `window` (see
 /// [`refine_motion_ends`]) leaves the least squared residual: a start, or with `reversed` an
 /// end (motion before the boundary, rest from it on).
-fn best_boundary(
+pub(crate) fn best_boundary(
     positions: &[[f64; 3]],
     window: std::ops::Range<usize>,
     candidates: std::ops::Range<usize>,

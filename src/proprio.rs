@@ -13,12 +13,15 @@
 //!   placed again on the raw positions by the labeller's own rest-then-departure fit
 //!   ([`crate::label`]'s `refine_motion_ends`), the same code on both labellers.
 //! - **gripper state**: open above `open - margin`, where `open` is a high quantile of the
-//!   width; **closing** is the fall from open to a stall; **opening** the rise back.
+//!   width; **closing** is the fall from open to a stall, its onset placed by the same
+//!   rest-then-departure fit on the widths (a smooth close stays inside the jittered, quantised
+//!   width's band for its first 0.1-0.2 s); **opening** the rise back.
 //!
 //! # Phases (one demonstration: reach, grasp, carry, release)
 //! - before the closing onset: Reaching while moving (and through short pauses), Nothing during
 //!   pauses, each pause's ends found on positions (where the TCP comes within noise of the
-//!   pause's middle, and where it leaves);
+//!   pause's middle, and where it leaves); a stillness shorter than `min_pause_s` between the
+//!   reach and the grasp is the reach coming to rest, as the full-state labeller has it;
 //! - Grasping from the closing onset until the TCP moves again after the width stalls;
 //! - while held (up to the opening onset): Lifting moving up, Transporting moving
 //!   horizontally, Placing moving down and resting after the last descent, Holding still for at
@@ -285,6 +288,17 @@ fn gripper_events(samples: &[ProprioSample], params: &ProprioParams) -> Option<G
         .find(|&k| widths[k] >= open - open_tolerance)
         .map_or(0, |k| k + 1)
         .min(first_closed);
+    // A smooth close moves the quantised, jittered width by under a millimetre at first, so it
+    // leaves the plateau's band a sample or more after it starts: the onset is placed again by
+    // the labeller's rest-then-departure fit on the widths, at or before the band's estimate.
+    let fit_window = closing.saturating_sub(6)..(first_closed + 3).min(end);
+    let candidates = fit_window.start + 2..closing + 1;
+    let closing = if candidates.is_empty() || fit_window.end < closing + 3 {
+        closing
+    } else {
+        let points: Vec<[f64; 3]> = widths.iter().map(|&w| [w, 0.0, 0.0]).collect();
+        crate::label::best_boundary(&points, fit_window, candidates, false)
+    };
     // The stall: the first closed sample within tolerance of the run's median width.
     let held = median(widths[first_closed..end].to_vec());
     let stalled = (first_closed..end)
@@ -396,6 +410,8 @@ pub fn label_proprio(samples: &[ProprioSample], params: &ProprioParams) -> Vec<P
     // where the TCP comes within noise of the pause's middle, and leaves where it moves away.
     let displacement = displacement_m(samples, params);
     let low = displacement / 3.0;
+    let dt_s =
+        (samples[samples.len() - 1].time_s - samples[0].time_s) / (samples.len() - 1).max(1) as f64;
     let mut k = 0;
     while k < g.closing {
         if motion[k] != Motion::Still {
@@ -417,7 +433,15 @@ pub fn label_proprio(samples: &[ProprioSample], params: &ProprioParams) -> Vec<P
         if start > 0
             && let Some(arrival) = arrived_at(samples, anchor.clone(), 0, displacement, low)
         {
-            for slot in &mut out[start..arrival.clamp(start, end)] {
+            // A stillness shorter than a pause between the reach and the grasp is the reach
+            // coming to rest (as the full-state labeller defines it).
+            let arrival = arrival.clamp(start, end);
+            let rest = if end == g.closing && (end - arrival) as f64 * dt_s < params.min_pause_s {
+                end
+            } else {
+                arrival
+            };
+            for slot in &mut out[start..rest] {
                 *slot = Phase::Reaching;
             }
         }
@@ -580,6 +604,63 @@ mod tests {
         (samples, labels)
     }
 
+    /// Standard normal draws (Box-Muller on a 64-bit LCG), deterministic per seed.
+    fn gaussian(seed: u64) -> impl FnMut() -> f64 {
+        let mut state = seed;
+        move || {
+            let mut u = || {
+                state = state
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+            };
+            let (a, b) = (u(), u());
+            (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()
+        }
+    }
+
+    #[test]
+    fn the_closing_onset_is_placed_where_the_close_starts() {
+        // An 85 mm open width with RH20T-like jitter (0.5 mm, whole millimetres), then a
+        // minimum-jerk close to 45 mm over 0.8 s starting between samples, a 3 s hold and a
+        // reopening. Its first 0.1-0.2 s move the width by under a millimetre, inside the
+        // plateau's noise band.
+        let (open, held, close_s) = (0.085, 0.045, 0.8);
+        let mut errors = Vec::new();
+        for trial in 0..60u64 {
+            let mut gauss = gaussian(1000 + trial);
+            let onset_s = 3.0 + 0.0173 * trial as f64;
+            let width = |t: f64| {
+                let u = ((t - onset_s) / close_s).clamp(0.0, 1.0);
+                let closed = open - (open - held) * u.powi(3) * (10.0 - 15.0 * u + 6.0 * u * u);
+                if t > onset_s + 4.0 { open } else { closed }
+            };
+            let samples: Vec<ProprioSample> = (0..90)
+                .map(|i| {
+                    let t = i as f64 * 0.1;
+                    let w = width(t) + 0.0005 * gauss();
+                    ProprioSample {
+                        time_s: t,
+                        tcp_m: [0.0, 0.0, 0.3],
+                        gripper_width_m: (w * 1000.0).round() / 1000.0,
+                    }
+                })
+                .collect();
+            let events = gripper_events(&samples, &ProprioParams::default()).unwrap();
+            // The first sample at which the width has started to fall.
+            let truth = (onset_s / 0.1).floor() as i64 + 1;
+            errors.push(events.closing as i64 - truth);
+        }
+        let mean = errors.iter().map(|e| e.abs() as f64).sum::<f64>() / errors.len() as f64;
+        let late = errors.iter().filter(|&&e| e > 0).count();
+        // The plateau band alone is late by 1-3 samples on most trials (mean 1.6).
+        // Refined: mean 0.13 samples, 6 of 60 late by one, 2 early by one. The plateau band
+        // alone is late by 1-2 samples on every trial (mean 1.37).
+        assert!(mean <= 0.4, "mean |error| {mean} samples: {errors:?}");
+        assert!(late <= 12, "{late} of 60 late: {errors:?}");
+        assert!(errors.iter().all(|e| e.abs() <= 1), "{errors:?}");
+    }
+
     #[test]
     fn a_clean_scripted_demo_is_labelled_phase_by_phase() {
         let (samples, truth) = scripted();
@@ -600,18 +681,7 @@ mod tests {
     #[test]
     fn the_noise_estimate_recovers_white_noise() {
         // Still samples with a deterministic pseudo-noise of known deviation.
-        let mut state = 12345u64;
-        let mut gauss = || {
-            // Box-Muller from a 64-bit LCG.
-            let mut u = || {
-                state = state
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                ((state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-            };
-            let (a, b) = (u(), u());
-            (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()
-        };
+        let mut gauss = gaussian(12345);
         let samples: Vec<ProprioSample> = (0..3000)
             .map(|i| ProprioSample {
                 time_s: i as f64 * 0.1,

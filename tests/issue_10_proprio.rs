@@ -40,10 +40,16 @@ fn noisy_10hz_proprioception_agrees_with_the_full_state_labels() {
             );
         }
     }
-    // 0.951 and 0.922 here since motion starts and ends are placed by the labeller's
-    // rest-then-departure fit (0.932 and 0.914 before).
-    assert!(report[0].agreement >= 0.93, "{}", report[0].agreement);
-    assert!(report[1].agreement >= 0.9, "{}", report[1].agreement);
+    // 0.958 and 0.929 here, with motion starts and ends and the closing onset placed by the
+    // labeller's rest-then-departure fit (0.932 and 0.914 before it). Grasping, the scarce
+    // phase, is 0.973 and 0.957 (0.880 and 0.853 with the onset at the band crossing).
+    assert!(report[0].agreement >= 0.95, "{}", report[0].agreement);
+    assert!(report[1].agreement >= 0.92, "{}", report[1].agreement);
+    let grasping = Phase::Grasping.index();
+    for r in &report {
+        let a = r.phase_agreement[grasping].unwrap();
+        assert!(a >= 0.9, "grasping {a}");
+    }
     // Seeded: the same figures again.
     let again =
         alignsim::demo::proprio_agreement(&scene, 12, 1, &noises, &ProprioParams::default());

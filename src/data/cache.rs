@@ -39,11 +39,7 @@ impl VoxelCache {
         hasher.update(self.config_digest);
         hasher.update(Sha256::digest(color));
         hasher.update(Sha256::digest(depth));
-        let key: String = hasher
-            .finalize()
-            .iter()
-            .map(|b| format!("{b:02x}"))
-            .collect();
+        let key = format!("{:x}", hasher.finalize());
         self.dir.join(&key[..2]).join(format!("{key}.voxels"))
     }
 

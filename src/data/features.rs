@@ -37,11 +37,7 @@ impl FeatureCache {
         let mut hasher = Sha256::new();
         hasher.update(self.extractor);
         hasher.update(frame_digest);
-        let key: String = hasher
-            .finalize()
-            .iter()
-            .map(|b| format!("{b:02x}"))
-            .collect();
+        let key = format!("{:x}", hasher.finalize());
         self.dir.join(&key[..2]).join(format!("{key}.features"))
     }
 

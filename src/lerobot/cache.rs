@@ -61,16 +61,12 @@ pub fn dataset_digest(lrdir: &Path) -> Result<String, LeRobotError> {
             hasher.update(&buffer[..n]);
         }
     }
-    let digest = hex(&hasher.finalize());
+    let digest = format!("{:x}", hasher.finalize());
     KNOWN
         .lock()
         .unwrap_or_else(|p| p.into_inner())
         .insert(key, digest.clone());
     Ok(digest)
-}
-
-fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 fn list_files(root: &Path, relative: &Path, out: &mut Vec<PathBuf>) -> Result<(), LeRobotError> {

@@ -84,10 +84,6 @@ pub struct TraceDigest {
     pub contacts: String,
 }
 
-fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
-}
-
 fn feed(hasher: &mut Sha256, values: &[f64]) {
     for value in values {
         hasher.update(value.to_le_bytes());
@@ -130,11 +126,11 @@ impl Trace {
             total.update(part);
         }
         TraceDigest {
-            total: hex(&total.finalize()),
-            effector: hex(&parts[0]),
-            digits: hex(&parts[1]),
-            object: hex(&parts[2]),
-            contacts: hex(&parts[3]),
+            total: format!("{:x}", total.finalize()),
+            effector: format!("{:x}", parts[0]),
+            digits: format!("{:x}", parts[1]),
+            object: format!("{:x}", parts[2]),
+            contacts: format!("{:x}", parts[3]),
         }
     }
 }

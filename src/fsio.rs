@@ -42,21 +42,12 @@ fn write_via(path: &Path, bytes: &[u8], tag: &str) -> Result<(), WriteError> {
 
 /// Bytes of every file under `dir`, recursively (0 for what cannot be read).
 pub fn dir_bytes(dir: &Path) -> u64 {
-    std::fs::read_dir(dir)
-        .map(|entries| {
-            entries
-                .flatten()
-                .map(|e| {
-                    let path = e.path();
-                    if path.is_dir() {
-                        dir_bytes(&path)
-                    } else {
-                        e.metadata().map_or(0, |m| m.len())
-                    }
-                })
-                .sum()
-        })
-        .unwrap_or(0)
+    walkdir::WalkDir::new(dir)
+        .into_iter()
+        .flatten()
+        .filter(|e| e.file_type().is_file())
+        .map(|e| e.metadata().map_or(0, |m| m.len()))
+        .sum()
 }
 
 /// The folder alignsim's shared caches live in: `$ALIGNSIM_CACHE`, else `~/.cache/alignsim`

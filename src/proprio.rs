@@ -130,13 +130,21 @@ fn position_noise_m(samples: &[ProprioSample]) -> f64 {
     median(d2) / (0.6745 * 6f64.sqrt())
 }
 
+/// Mean spacing (s) of time-sorted samples; 0 for fewer than two.
+fn sample_spacing_s(samples: &[ProprioSample]) -> f64 {
+    match samples {
+        [first, .., last] => (last.time_s - first.time_s) / (samples.len() - 1) as f64,
+        _ => 0.0,
+    }
+}
+
 /// The still threshold (m/s) for these samples and parameters.
 pub fn still_speed_mps(samples: &[ProprioSample], params: &ProprioParams) -> f64 {
     let n = samples.len();
     if n < 3 {
         return params.min_speed_mps;
     }
-    let dt = (samples[n - 1].time_s - samples[0].time_s) / (n - 1) as f64;
+    let dt = sample_spacing_s(samples);
     let half = params.fit_window_s / 2.0;
     let m = ((2.0 * half / dt).floor() + 1.0).max(2.0);
     // Slope deviation of an m-point fit with spacing dt: s * sqrt(12 / (m (m^2 - 1))) / dt.
@@ -184,10 +192,8 @@ fn motions(samples: &[ProprioSample], params: &ProprioParams) -> Vec<Motion> {
             }
         })
         .collect();
-    let n = samples.len();
-    if n >= 2 {
-        let dt = (samples[n - 1].time_s - samples[0].time_s) / (n - 1) as f64;
-        let half = (params.fit_window_s / 2.0 / dt).round() as usize;
+    if samples.len() >= 2 {
+        let half = (params.fit_window_s / 2.0 / sample_spacing_s(samples)).round() as usize;
         let positions: Vec<[f64; 3]> = samples.iter().map(|s| s.tcp_m).collect();
         crate::label::refine_motion_ends(&mut out, &positions, &velocities, half);
     }
@@ -410,8 +416,7 @@ pub fn label_proprio(samples: &[ProprioSample], params: &ProprioParams) -> Vec<P
     // where the TCP comes within noise of the pause's middle, and leaves where it moves away.
     let displacement = displacement_m(samples, params);
     let low = displacement / 3.0;
-    let dt_s =
-        (samples[samples.len() - 1].time_s - samples[0].time_s) / (samples.len() - 1).max(1) as f64;
+    let dt_s = sample_spacing_s(samples);
     let mut k = 0;
     while k < g.closing {
         if motion[k] != Motion::Still {

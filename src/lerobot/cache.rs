@@ -7,7 +7,6 @@
 //! is removed.
 
 use std::collections::BTreeMap;
-use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
@@ -38,28 +37,26 @@ pub fn dataset_digest(lrdir: &Path) -> Result<String, LeRobotError> {
     if let Some(d) = KNOWN.lock().unwrap_or_else(|p| p.into_inner()).get(&key) {
         return Ok(d.clone());
     }
-    let mut files = Vec::new();
-    list_files(lrdir, Path::new(""), &mut files)?;
-    files.sort();
     let mut hasher = Sha256::new();
     hasher.update(IMPORT_LAYOUT.as_bytes());
-    let mut buffer = vec![0u8; 1 << 20];
-    for relative in &files {
-        let path = lrdir.join(relative);
+    for entry in walkdir::WalkDir::new(lrdir)
+        .follow_links(true)
+        .sort_by_file_name()
+    {
+        let entry = entry.map_err(|e| LeRobotError::Invalid(format!("--data lerobot:{e}")))?;
+        if entry.file_type().is_dir() {
+            continue;
+        }
+        let path = entry.path();
         let error = |e: std::io::Error| LeRobotError::Invalid(format!("{}: {e}", path.display()));
-        let mut file = std::fs::File::open(&path).map_err(error)?;
+        let mut file = std::fs::File::open(path).map_err(error)?;
         let size = file.metadata().map_err(error)?.len();
+        let relative = path.strip_prefix(lrdir).unwrap_or(path);
         let name = relative.to_string_lossy();
         hasher.update((name.len() as u64).to_le_bytes());
         hasher.update(name.as_bytes());
         hasher.update(size.to_le_bytes());
-        loop {
-            let n = file.read(&mut buffer).map_err(error)?;
-            if n == 0 {
-                break;
-            }
-            hasher.update(&buffer[..n]);
-        }
+        std::io::copy(&mut file, &mut hasher).map_err(error)?;
     }
     let digest = format!("{:x}", hasher.finalize());
     KNOWN
@@ -67,22 +64,6 @@ pub fn dataset_digest(lrdir: &Path) -> Result<String, LeRobotError> {
         .unwrap_or_else(|p| p.into_inner())
         .insert(key, digest.clone());
     Ok(digest)
-}
-
-fn list_files(root: &Path, relative: &Path, out: &mut Vec<PathBuf>) -> Result<(), LeRobotError> {
-    let dir = root.join(relative);
-    let entries = std::fs::read_dir(&dir)
-        .map_err(|e| LeRobotError::Invalid(format!("--data lerobot:{}: {e}", dir.display())))?;
-    for entry in entries {
-        let entry = entry.map_err(|e| LeRobotError::Invalid(format!("{}: {e}", dir.display())))?;
-        let path = relative.join(entry.file_name());
-        if entry.path().is_dir() {
-            list_files(root, &path, out)?;
-        } else {
-            out.push(path);
-        }
-    }
-    Ok(())
 }
 
 /// The cached import of `lrdir` under `cache_root` (see the module docs), importing it first

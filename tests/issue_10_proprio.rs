@@ -2,7 +2,7 @@
 //! demonstrations with RH20T-like noise, and `label --proprio` on an RH20T tree, read back as
 //! labels.
 
-mod common;
+use crate::common;
 
 use std::path::PathBuf;
 

@@ -3,7 +3,7 @@
 //! timestamp joins, label coverage, every problem reported and none fatal; `rh20t extract`;
 //! `rh20t inspect --json`.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 

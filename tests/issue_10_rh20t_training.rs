@@ -1,7 +1,7 @@
 //! Issue 10: `--data rh20t:ROOT[:labels=DIR][:camera=SERIAL]` next to synthetic `--data DIR` in
 //! training and evaluation, with `--mix` weights that the sampler honours.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 

@@ -3,7 +3,7 @@
 //! lacks by design.
 #![cfg(feature = "render")]
 
-mod common;
+use crate::common;
 
 use alignsim::episode::manifest::sha256_hex;
 use alignsim::episode::{Dataset as Episodes, Decode, ImageFormat};

@@ -2,7 +2,7 @@
 //! scene's robot demonstrations (`scenes/pick_place_arm.toml`: the default scene plus the arm) within 1 mm and 1 degree, with joint limits respected and joint
 //! speeds within the URDF's velocity limits (so no flips between frames).
 
-mod common;
+use crate::common;
 
 use alignsim::arm::Arm;
 use alignsim::camera::rh20t_tcp;

@@ -4,7 +4,7 @@
 //! object, and skin and sleeve vary per episode.
 #![cfg(feature = "render")]
 
-mod common;
+use crate::common;
 
 use alignsim::phase::Phase;
 use alignsim::render::{Attachment, RenderScene};

@@ -2,7 +2,7 @@
 //! through via-points, skews speed profiles, turns the wrist, makes the hand carry diagonally
 //! and tremble, and sometimes re-grasps; the labeller follows all of it.
 
-mod common;
+use crate::common;
 
 use alignsim::phase::Phase;
 use alignsim::scene::{Embodiment, Scene};

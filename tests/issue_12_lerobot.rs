@@ -5,7 +5,7 @@
 //! `alignsim import lerobot` gives those episodes back.
 #![cfg(feature = "render")]
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::process::Command;

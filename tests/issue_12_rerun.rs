@@ -4,7 +4,7 @@
 //! joint run both heads' probabilities and the alignment trace.
 #![cfg(all(feature = "rerun", feature = "render"))]
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::process::Command;

@@ -4,7 +4,7 @@
 //! error a reader sees.
 #![cfg(feature = "render")]
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 

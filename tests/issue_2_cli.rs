@@ -1,6 +1,6 @@
 //! Issue 2: the `simulate` command's JSON contract and its errors on bad input.
 
-mod common;
+use crate::common;
 
 use common::alignsim;
 

@@ -2,7 +2,7 @@
 //! the script, label sequences follow the phase grammar, phase shares match RH20T, a slipping
 //! object is labelled honestly, and everything is deterministic.
 
-mod common;
+use crate::common;
 
 use std::sync::OnceLock;
 

@@ -1,7 +1,7 @@
 //! Issue 2: every shipped scene validates; each kind of impossible scene is rejected with an
 //! error that names the field (and the value), never a panic.
 
-mod common;
+use crate::common;
 
 use common::{at, parse, tree};
 use toml::Value;

@@ -2,7 +2,7 @@
 //! advice and writes nothing.
 #![cfg(feature = "render")]
 
-mod common;
+use crate::common;
 
 use common::{alignsim, temp_dir};
 

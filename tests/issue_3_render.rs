@@ -3,7 +3,7 @@
 //! Runs on whatever Vulkan adapter exists (lavapipe on CPU machines; tools/setup.sh installs it).
 #![cfg(feature = "render")]
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 

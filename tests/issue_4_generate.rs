@@ -2,7 +2,7 @@
 //! sharding), survives SIGKILL with `--resume`, reads back exactly, and NumPy reads its files.
 #![cfg(feature = "render")]
 
-mod common;
+use crate::common;
 
 use common::{alignsim, temp_dir};
 

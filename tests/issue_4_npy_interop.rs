@@ -2,7 +2,7 @@
 //! reason, only when no python3 with numpy exists (tools/setup.sh installs python3-numpy);
 //! under CI=true that is a failure.
 
-mod common;
+use crate::common;
 
 use common::{numpy_python, temp_dir};
 

@@ -1,7 +1,7 @@
 //! Issue 7: `train robot` and `eval` refuse bad input with errors that name what is wrong, and
 //! leave nothing half-made behind.
 
-mod common;
+use crate::common;
 
 use common::dataset::{self, Spec};
 

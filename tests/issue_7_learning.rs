@@ -2,7 +2,7 @@
 //! analytic values, splits that never leak, bad data named, a model that overfits, runs that
 //! resume exactly after kill -9, and eval figures consistent with their confusion matrix.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};

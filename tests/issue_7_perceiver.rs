@@ -2,7 +2,7 @@
 //! stock ops, fused kernel) are one function: same logits and same gradients for every
 //! parameter, every parameter gets a gradient, and PyTorch-named checkpoints load.
 
-mod common;
+use crate::common;
 
 use alignsim::model::{AttentionPath, Perceiver, PerceiverConfig};
 use candle_core::{DType, Device, Tensor};

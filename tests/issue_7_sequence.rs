@@ -3,7 +3,7 @@
 //! that learns what no single frame shows (causal: the past; bidirectional: the future), and
 //! `train robot` with a [sequence] table end to end (split reused, resume, eval).
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 

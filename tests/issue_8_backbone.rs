@@ -3,7 +3,7 @@
 //! deterministic weights), torchvision's names and sizes, `.pth` and safetensors loading with
 //! errors that name the tensor, and the paper's preprocessing.
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeMap;
 

@@ -327,7 +327,7 @@ fn small_cnn_running_statistics_follow_pytorch() {
     );
 }
 
-mod common;
+use crate::common;
 
 use common::dataset::{self, Spec};
 

@@ -2,7 +2,7 @@
 //! weights, the run layout and split rule of the robot branch, resume to the same curve, the
 //! feature cache, eval JSON, and clear errors when no weights are given.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 

@@ -270,7 +270,7 @@ fn dtw_recovers_a_known_warp() {
     assert!(mean_rev > 10.0 * mean.max(1.0), "{mean_rev}");
 }
 
-mod common;
+use crate::common;
 
 #[test]
 fn aligned_pairs_stay_within_one_split_and_follow_the_labels() {

@@ -3,7 +3,7 @@
 //! the same curve, refuses leaking source runs, and `eval` reports both branches and the
 //! alignment.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 

@@ -5,7 +5,7 @@
 
 #![cfg(feature = "render")]
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 

@@ -16,5 +16,7 @@ if [ -z "${WAYLAND_DISPLAY:-}${DISPLAY:-}${MESA_VK_DEVICE_SELECT:-}" ]; then
   export NODEVICE_SELECT=1
 fi
 cargo --config tools/test-profile.toml test --features rerun
-cargo --config tools/test-profile.toml test --no-default-features --features rerun --lib --bins \
-  --test layers
+# The second build is unoptimised (opt-level 0): it proves the build without `render` and runs
+# unit tests that take seconds, so optimising it would only add a minute of compiling.
+cargo --config tools/test-profile.toml --config profile.dev.opt-level=0 test --no-default-features \
+  --features rerun --lib --bins --test layers

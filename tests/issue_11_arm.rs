@@ -1,6 +1,6 @@
 //! Issue 11, item 1: the arm. Inverse kinematics follows every scripted TCP pose of the default
-//! scene's robot demonstrations (`scenes/pick_place_arm.toml`: the default scene plus the arm) within 1 mm and 1 degree, with joint limits respected and joint
-//! speeds within the URDF's velocity limits (so no flips between frames).
+//! scene's robot demonstrations (`scenes/pick_place.toml`) within 1 mm and 1 degree, with joint
+//! limits respected and joint speeds within the URDF's velocity limits (so no flips between frames).
 
 use crate::common;
 
@@ -11,7 +11,7 @@ use rayon::prelude::*;
 
 #[test]
 fn ik_reaches_every_scripted_tcp_of_100_seeds_within_limits_and_speeds() {
-    let scene = common::load("pick_place_arm");
+    let scene = common::load("pick_place");
     let arm = Arm::for_scene(&scene)
         .unwrap()
         .expect("the scene has an arm");

@@ -18,7 +18,13 @@ fn rejected(edit: impl FnOnce(&mut toml::Table), field: &str) -> String {
 
 #[test]
 fn shipped_scenes_validate() {
-    for name in ["pick_place", "tiny", "clutter", "everyday"] {
+    for name in [
+        "pick_place",
+        "pick_place_floating",
+        "tiny",
+        "clutter",
+        "everyday",
+    ] {
         let scene = common::load(name);
         assert_eq!(scene.name, name);
         assert!(scene.cameras.len() >= 2);
@@ -33,9 +39,11 @@ fn shipped_scenes_validate() {
         (454.24841, 453.82758, 320.31549, 175.66505)
     );
     let eye = overhead.eye_m.unwrap();
+    let from_centre =
+        (eye[0].powi(2) + eye[1].powi(2) + (eye[2] - default.table.height_m).powi(2)).sqrt();
     assert!(
-        (eye[2] - default.table.height_m - 1.0).abs() < 0.05,
-        "overhead camera about 1 m above the table"
+        (from_centre - 1.0).abs() < 0.05,
+        "overhead camera about 1 m from the table's centre, not {from_centre} m"
     );
     let tiny = common::load("tiny");
     assert!(

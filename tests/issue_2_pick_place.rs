@@ -6,6 +6,8 @@ use crate::common;
 
 use std::sync::OnceLock;
 
+use alignsim::arm::Arm;
+use alignsim::demo::with_arm;
 use alignsim::phase::{self, Phase};
 use alignsim::sim::TraceDigest;
 use alignsim::{Demo, Embodiment, Scene, run_demo, seed};
@@ -391,13 +393,20 @@ fn every_accepted_target_shape_is_picked_and_placed_by_both_embodiments() {
         ("tall cylinder", common::load("everyday")),
     ];
     for (name, scene) in &shapes {
+        // Where the scene has an arm (the default scene's variants), a robot demonstration
+        // succeeds only if the arm also reaches every frame's TCP, as `simulate` counts it.
+        let arm = Arm::for_scene(scene).unwrap();
+        assert_eq!(arm.is_some(), *name != "tall cylinder", "{name}");
         let jobs: Vec<(u64, Embodiment)> = (0..100)
             .flat_map(|e| Embodiment::ALL.map(|emb| (e, emb)))
             .collect();
         let runs: Vec<(Embodiment, bool, f64)> = jobs
             .par_iter()
             .map(|&(e, embodiment)| {
-                let demo = run_demo(scene, seed::episode_seed(4, e), embodiment);
+                let mut demo = run_demo(scene, seed::episode_seed(4, e), embodiment);
+                if let Some(arm) = &arm {
+                    demo = with_arm(demo, arm).unwrap();
+                }
                 (embodiment, demo.outcome.success, demo.label_agreement())
             })
             .collect();

@@ -383,20 +383,26 @@ fn clutter_scene_picks_among_distractors() {
 
 #[test]
 fn every_accepted_target_shape_is_picked_and_placed_by_both_embodiments() {
+    // (name, scene, whether it has an arm: the default scene's variants do).
     let shapes = [
         (
             "cylinder",
             common::round_target("cylinder", [0.02, 0.03], Some([0.04, 0.07])),
+            true,
         ),
-        ("sphere", common::round_target("sphere", [0.02, 0.03], None)),
+        (
+            "sphere",
+            common::round_target("sphere", [0.02, 0.03], None),
+            true,
+        ),
         // A bottle, grasped below its top (and a can, a cup and a box around it).
-        ("tall cylinder", common::load("everyday")),
+        ("tall cylinder", common::load("everyday"), false),
     ];
-    for (name, scene) in &shapes {
-        // Where the scene has an arm (the default scene's variants), a robot demonstration
-        // succeeds only if the arm also reaches every frame's TCP, as `simulate` counts it.
+    for (name, scene, has_arm) in &shapes {
+        // Where the scene has an arm, a robot demonstration succeeds only if the arm also
+        // reaches every frame's TCP, as `simulate` counts it.
         let arm = Arm::for_scene(scene).unwrap();
-        assert_eq!(arm.is_some(), *name != "tall cylinder", "{name}");
+        assert_eq!(arm.is_some(), *has_arm, "{name}");
         let jobs: Vec<(u64, Embodiment)> = (0..100)
             .flat_map(|e| Embodiment::ALL.map(|emb| (e, emb)))
             .collect();

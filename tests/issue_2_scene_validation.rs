@@ -45,6 +45,17 @@ fn shipped_scenes_validate() {
         (from_centre - 1.0).abs() < 0.05,
         "overhead camera about 1 m from the table's centre, not {from_centre} m"
     );
+    // The floating scene is the default before the arm: the README's figures measured on it
+    // hold for the default's physics, labels and timing only while nothing else differs.
+    let (mut now, mut before) = (tree("pick_place"), tree("pick_place_floating"));
+    for key in ["name", "cameras", "robot"] {
+        now.remove(key);
+        before.remove(key);
+    }
+    assert_eq!(
+        now, before,
+        "pick_place and pick_place_floating differ beyond cameras and arm"
+    );
     let tiny = common::load("tiny");
     assert!(
         tiny.cameras

@@ -1,5 +1,5 @@
-//! The integration tests, one module per issue file, built as one test binary: 33 binaries
-//! each linking the whole library took minutes of the suite's build. Run one file's tests with
+//! The integration tests, one module per issue file, built as one test binary: as 33 binaries
+//! at opt-level 3 they took about 270 CPU-s to compile, as one 90 s. Run one file's tests with
 //! `cargo test --test suite issue_11_arm::` (a name filter), one test by its name.
 
 mod common;

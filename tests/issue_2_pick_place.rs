@@ -396,7 +396,7 @@ fn every_accepted_target_shape_is_picked_and_placed_by_both_embodiments() {
             true,
         ),
         // A bottle, grasped below its top (and a can, a cup and a box around it).
-        ("tall cylinder", common::load("everyday"), false),
+        ("tall cylinder", common::load("everyday"), true),
     ];
     for (name, scene, has_arm) in &shapes {
         // Where the scene has an arm, a robot demonstration succeeds only if the arm also

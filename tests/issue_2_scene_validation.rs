@@ -56,6 +56,20 @@ fn shipped_scenes_validate() {
         now, before,
         "pick_place and pick_place_floating differ beyond cameras and arm"
     );
+    // The default's variants see it and move in it as the default does: a model trained on
+    // the default meets new objects there, not a new viewpoint or another robot (issue 8's
+    // cross-scene figure).
+    let default_tree = tree("pick_place");
+    for name in ["clutter", "everyday"] {
+        let variant = tree(name);
+        for key in ["cameras", "robot", "frame_rate_hz"] {
+            assert_eq!(
+                variant.get(key),
+                default_tree.get(key),
+                "{name}'s {key} differ from the default's"
+            );
+        }
+    }
     let tiny = common::load("tiny");
     assert!(
         tiny.cameras

@@ -6,9 +6,13 @@ use crate::common;
 
 use std::path::{Path, PathBuf};
 
+use alignsim::data::SampleIndex;
+use alignsim::data::index::IndexOptions;
 use alignsim::model::params::save_tensors;
 use alignsim::model::resnet::ResNet18;
-use alignsim::train::human::human_class_weights;
+use alignsim::scene::Embodiment;
+use alignsim::train::HumanConfig;
+use alignsim::train::human::{ImageBackbone, human_class_weights};
 use candle_core::Device;
 use common::dataset::{self, Spec};
 
@@ -324,25 +328,24 @@ fn a_partial_config_keeps_the_human_defaults_and_unknown_keys_are_named() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// Four fabricated human episodes of `frames` frames (one user) in `dir/data`.
+fn four_human_episodes(dir: &Path, frames: usize) -> (PathBuf, Spec) {
+    let spec = Spec {
+        episodes: 4,
+        frames,
+        human: true,
+        users: vec![1],
+    };
+    (dataset::fabricate(&dir.join("data"), &spec), spec)
+}
+
 /// The side camera of the shipped scenes.
 const SIDE: &str = "036422060215";
 
 #[test]
 fn extra_cameras_add_the_same_moments_seen_by_another_camera() {
-    use alignsim::data::SampleIndex;
-    use alignsim::data::index::IndexOptions;
-    use alignsim::scene::Embodiment;
-    use alignsim::train::HumanConfig;
-    use alignsim::train::human::ImageBackbone;
-
     let dir = common::temp_dir("human-views");
-    let spec = Spec {
-        episodes: 4,
-        frames: 16,
-        human: true,
-        users: vec![1],
-    };
-    let data = dataset::fabricate(&dir.join("data"), &spec);
+    let (data, spec) = four_human_episodes(&dir, 16);
     // Mirrored, 60 ms after each frame of the labelled camera: the nearest moment to a frame
     // is the side camera's previous frame, 40 ms earlier (half the 100 ms gap accepted).
     dataset::add_view(&data, SIDE, 60, spec.frames);
@@ -469,6 +472,102 @@ fn extra_cameras_add_the_same_moments_seen_by_another_camera() {
         Some((test_episodes * spec.frames) as u64),
         "every test frame predicted from both cameras"
     );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `[backbone] pool = "average_max"`: twice the features, the average block as before, the
+/// maximum block never below it (ReLU maps); its own cache entries (a cache filled by the
+/// average pool is not read for it, and its entries are read back); refused for end-to-end
+/// kinds; `--pool average-max` from the CLI reaches config.json and the head's input.
+#[test]
+fn average_max_pool_doubles_the_features_with_its_own_cache_entries() {
+    use alignsim::model::Pool;
+    use alignsim::train::config::BackboneKind;
+
+    let dir = common::temp_dir("human-pool");
+    let (data, _) = four_human_episodes(&dir, 12);
+    let options = IndexOptions {
+        embodiments: vec![Embodiment::Human],
+        ..IndexOptions::default()
+    };
+    let index = SampleIndex::build(std::slice::from_ref(&data), &options).unwrap();
+    let samples = &index.samples[..10];
+    let weights = resnet18_weights(&dir, "resnet18-random", 5);
+    let mut config = HumanConfig::default();
+    config.backbone.kind = BackboneKind::Resnet18;
+    config.backbone.weights = Some(weights.clone());
+    // 64 px: a 2 x 2 map, so the maximum is not the average.
+    config.backbone.image_size = Some(64);
+    let average = ImageBackbone::load(&config, 0, &Device::Cpu).unwrap();
+    config.backbone.pool = Pool::AverageMax;
+    config.validate().unwrap();
+    let both = ImageBackbone::load(&config, 0, &Device::Cpu).unwrap();
+    assert_eq!((average.dim(), both.dim()), (512, 1024));
+
+    // One entry per distinct frame file (the fabricated frames repeat).
+    let frames: std::collections::BTreeSet<_> = samples
+        .iter()
+        .map(|s| alignsim::data::features::color_digest(&index, s).unwrap())
+        .collect();
+    assert!(frames.len() > 2);
+    let cache = dir.join("cache");
+    let key = (cache.as_path(), average.weights_sha256.as_str());
+    let a = average
+        .features(&index, samples, Some(key), |_, _| {})
+        .unwrap();
+    assert_eq!(walk(&cache), frames.len());
+    let b = both
+        .features(&index, samples, Some(key), |_, _| {})
+        .unwrap();
+    assert_eq!(walk(&cache), 2 * frames.len(), "entries of its own");
+    let mut larger = 0;
+    for i in 0..samples.len() {
+        let (mean, max) = b[i * 1024..(i + 1) * 1024].split_at(512);
+        assert_eq!(mean, &a[i * 512..(i + 1) * 512], "the average block");
+        for k in 0..512 {
+            assert!(max[k] >= mean[k] * (1.0 - 1e-6), "frame {i} channel {k}");
+            larger += usize::from(max[k] > mean[k] * 1.01);
+        }
+    }
+    assert!(
+        larger > 100,
+        "{larger} features have a maximum above their mean"
+    );
+    let again = both
+        .features(&index, samples, Some(key), |_, _| {})
+        .unwrap();
+    assert_eq!((again, walk(&cache)), (b, 2 * frames.len()), "read back");
+
+    config.backbone.kind = BackboneKind::Resnet18Scratch;
+    let error = config.validate().unwrap_err().to_string();
+    assert!(
+        error.contains("backbone.pool = \"average_max\"") && error.contains("frozen"),
+        "{error}"
+    );
+    let toml = dir.join("pool.toml");
+    std::fs::write(&toml, "[backbone]\npool = \"max\"\n").unwrap();
+    let error = HumanConfig::load(&toml).unwrap_err().to_string();
+    assert!(
+        error.contains("max") && error.contains("average_max"),
+        "{error}"
+    );
+
+    let cfg = dir.join("human.toml");
+    std::fs::write(&cfg, CONFIG.replace("image_size = 32", "image_size = 64")).unwrap();
+    let run = dir.join("run");
+    common::assert_success(&train(
+        &data,
+        &run,
+        &cfg,
+        &weights,
+        2,
+        &["--pool", "average-max"],
+    ));
+    let rc = read_json(&run.join("config.json"));
+    assert_eq!(rc["sequence"]["head"]["input"], 1024);
+    assert_eq!(rc["human"]["backbone"]["pool"], "average_max");
+    let report = eval_test(&run);
+    assert!(report["frames"].as_u64().unwrap() > 0);
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -281,6 +281,15 @@ enum BackboneChoice {
     SmallCnn,
 }
 
+#[derive(Clone, Copy, ValueEnum)]
+enum PoolChoice {
+    /// The global average of each channel.
+    Average,
+    /// The global average, then each channel's maximum (twice the features).
+    #[value(name = "average-max", alias = "average_max")]
+    AverageMax,
+}
+
 #[derive(Args)]
 struct HumanArgs {
     /// Dataset folder; repeat for several. Human episodes (`..._human`) are used.
@@ -303,6 +312,10 @@ struct HumanArgs {
     /// the config's `[backbone] extra_cameras`.
     #[arg(long = "extra-camera", value_name = "SERIAL")]
     extra_cameras: Vec<String>,
+    /// How a frozen backbone's last feature map becomes a vector (default average, the
+    /// paper's); replaces the config's `[backbone] pool`.
+    #[arg(long, value_enum)]
+    pool: Option<PoolChoice>,
     /// Backbone weights (safetensors or a PyTorch .pth such as torchvision's resnet18-*.pth).
     #[arg(long)]
     backbone_weights: Option<PathBuf>,
@@ -534,6 +547,12 @@ fn train_human(args: &HumanArgs) -> anyhow::Result<ExitCode> {
             .backbone
             .extra_cameras
             .clone_from(&args.extra_cameras);
+    }
+    if let Some(pool) = args.pool {
+        config.backbone.pool = match pool {
+            PoolChoice::Average => alignsim::model::Pool::Average,
+            PoolChoice::AverageMax => alignsim::model::Pool::AverageMax,
+        };
     }
     if let Some(w) = &args.backbone_weights {
         config.backbone.weights = Some(w.clone());

@@ -177,12 +177,11 @@ pub fn robot_features(
     )
 }
 
-/// A frozen image backbone's features (row-major, `samples.len()` x dim) of every sample's
-/// colour frame, resized to `image_size` and ImageNet-normalised; read from `features` where
-/// it holds them and stored there otherwise.
+/// A frozen image backbone's features, pooled by its pool (row-major, `samples.len()` x dim x
+/// the pool's factor), of every sample's colour frame, resized to its image size and
+/// ImageNet-normalised; read from `features` where it holds them and stored there otherwise.
 pub fn image_features(
-    backbone: &crate::model::Backbone,
-    image_size: u32,
+    extractor: &crate::train::human::ImageBackbone,
     index: &SampleIndex,
     samples: &[Sample],
     batch_size: usize,
@@ -190,10 +189,11 @@ pub fn image_features(
     on_batch: impl FnMut(usize, usize),
 ) -> Result<Vec<f32>, crate::train::TrainError> {
     use rayon::prelude::*;
+    let (backbone, pool, image_size) = (&extractor.backbone, extractor.pool, extractor.image_size);
     let side = image_size as usize;
     cached_rows(
         samples.len(),
-        backbone.dim(),
+        backbone.dim() * pool.factor(),
         batch_size,
         features,
         |i| crate::data::features::color_digest(index, &samples[i]),
@@ -216,7 +216,7 @@ pub fn image_features(
             )
             .map_err(ModelError::from)?;
             Ok(backbone
-                .forward(&tensor)?
+                .forward_pooled(&tensor, pool)?
                 .to_vec2::<f32>()
                 .map_err(ModelError::from)?)
         },

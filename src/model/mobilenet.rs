@@ -127,8 +127,14 @@ impl MobileNetV2 {
         })
     }
 
-    /// Pooled features (B, 1280) of normalised images (B, 3, H, W).
+    /// Pooled features (B, 1280) of normalised images (B, 3, H, W): the global average of
+    /// [`MobileNetV2::feature_map`].
     pub fn forward(&self, images: &Tensor) -> Result<Tensor, ModelError> {
+        Ok(self.feature_map(images)?.mean(3)?.mean(2)?)
+    }
+
+    /// The last layer's activations (B, 1280, H/32, W/32) before pooling.
+    pub fn feature_map(&self, images: &Tensor) -> Result<Tensor, ModelError> {
         let (_, c, h, w) = images.dims4()?;
         if c != 3 || h < 32 || w < 32 {
             return Err(ModelError::Input(format!(
@@ -151,7 +157,6 @@ impl MobileNetV2 {
             }
             x = if *residual { (x + y)? } else { y };
         }
-        let x = relu6(&self.last, &x)?;
-        Ok(x.mean(3)?.mean(2)?)
+        Ok(relu6(&self.last, &x)?)
     }
 }

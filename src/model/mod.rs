@@ -28,7 +28,7 @@ pub mod small_cnn;
 pub mod winograd;
 
 pub use adam::{Adam, AdamConfig};
-pub use backbone::Backbone;
+pub use backbone::{Backbone, Pool};
 pub use params::{Init, Params};
 pub use perceiver::{AttentionPath, Perceiver, PerceiverConfig};
 pub use sequence::{RecurrencePath, SequenceHead, SequenceHeadConfig};

@@ -116,8 +116,14 @@ impl ResNet18 {
         Ok(self)
     }
 
-    /// Pooled features (B, 512) of normalised images (B, 3, H, W), BatchNorm in eval mode.
+    /// Pooled features (B, 512) of normalised images (B, 3, H, W), BatchNorm in eval mode:
+    /// the global average of [`ResNet18::feature_map`].
     pub fn forward(&self, images: &Tensor) -> Result<Tensor, ModelError> {
+        Ok(global_average(&self.feature_map(images)?)?)
+    }
+
+    /// `layer4`'s output (B, 512, H/32, W/32) before pooling, BatchNorm in eval mode.
+    pub fn feature_map(&self, images: &Tensor) -> Result<Tensor, ModelError> {
         check_images(images)?;
         let owned;
         let convs = match &self.folded {
@@ -139,15 +145,20 @@ impl ResNet18 {
     /// affine), BatchNorm in `mode`: the path of `--backbone resnet18-scratch`.
     pub fn forward_t(&self, images: &Tensor, mode: BnMode) -> Result<Tensor, ModelError> {
         check_images(images)?;
-        body(images, true, |x, c, after| {
+        let map = body(images, true, |x, c, after| {
             let y = conv_bn(&self.params, c.conv, c.bn, x, c.stride, c.padding, mode)?;
             let y = match after.residual {
                 Some(r) => (y + r)?,
                 None => y,
             };
             if after.relu { y.relu() } else { Ok(y) }
-        })
+        })?;
+        Ok(global_average(&map)?)
     }
+}
+
+fn global_average(map: &Tensor) -> candle_core::Result<Tensor> {
+    map.mean(3)?.mean(2)
 }
 
 fn check_images(images: &Tensor) -> Result<(), ModelError> {
@@ -265,7 +276,7 @@ const NOTHING: Epilogue<'static> = Epilogue {
 };
 
 /// ResNet-18's topology: `conv` runs one convolution + BatchNorm (folded or live) and its
-/// epilogue, in the order of [`ResNet18::frozen`]'s list; returns the global average pool.
+/// epilogue, in the order of [`ResNet18::frozen`]'s list; returns `layer4`'s output.
 fn body(
     images: &Tensor,
     differentiable: bool,
@@ -325,7 +336,7 @@ fn body(
             },
         )?;
     }
-    Ok(x.mean(3)?.mean(2)?)
+    Ok(x)
 }
 
 #[cfg(test)]

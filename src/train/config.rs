@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use super::TrainError;
 use crate::data::index::IndexOptions;
 use crate::data::{RobotInputs, SamplerKind, SplitConfig};
-use crate::model::{AdamConfig, DeviceChoice, PerceiverConfig, SequenceHeadConfig};
+use crate::model::{AdamConfig, DeviceChoice, PerceiverConfig, Pool, SequenceHeadConfig};
 
 /// The optimisation loop. Defaults are the paper's robot branch where it states them.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -327,6 +327,15 @@ pub struct BackboneConfig {
     /// camera's, one block per camera. Default none. Frozen backbones only.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub extra_cameras: Vec<String>,
+    /// How the last feature map becomes a vector: `average` (default, the paper's) or
+    /// `average_max` (the average, then each channel's maximum: twice the features). Frozen
+    /// backbones only.
+    #[serde(skip_serializing_if = "is_average")]
+    pub pool: Pool,
+}
+
+fn is_average(pool: &Pool) -> bool {
+    *pool == Pool::Average
 }
 
 impl Default for BackboneConfig {
@@ -336,6 +345,7 @@ impl Default for BackboneConfig {
             weights: None,
             image_size: None,
             extra_cameras: Vec::new(),
+            pool: Pool::Average,
         }
     }
 }
@@ -362,6 +372,17 @@ impl BackboneConfig {
                 &format!(
                     "none with kind {} (extra views are for frozen backbones: mobilenet_v2, \
                      resnet18)",
+                    self.kind.name()
+                ),
+            );
+        }
+        if self.pool != Pool::Average && self.kind.end_to_end() {
+            return bad(
+                "pool",
+                format!("\"{}\"", self.pool.name()),
+                &format!(
+                    "average with kind {} (other pools are for frozen backbones: \
+                     mobilenet_v2, resnet18)",
                     self.kind.name()
                 ),
             );

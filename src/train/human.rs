@@ -24,7 +24,7 @@ use crate::model::mobilenet::MobileNetV2;
 use crate::model::params::Params;
 use crate::model::resnet::ResNet18;
 use crate::model::small_cnn::SmallCnn;
-use crate::model::{Adam, Backbone, SequenceHead};
+use crate::model::{Adam, Backbone, Pool, SequenceHead};
 use crate::phase::Phase;
 use crate::scene::Embodiment;
 
@@ -56,6 +56,8 @@ pub struct ImageBackbone {
     /// Serials of the cameras whose features follow the labelled camera's (see
     /// `BackboneConfig::extra_cameras`).
     pub extra_cameras: Vec<String>,
+    /// How each view's last feature map is pooled (`BackboneConfig::pool`).
+    pub pool: Pool,
 }
 
 impl ImageBackbone {
@@ -123,23 +125,33 @@ impl ImageBackbone {
             weights_sha256,
             image_size: b.image_size(),
             extra_cameras: b.extra_cameras.clone(),
+            pool: b.pool,
         })
     }
 
-    /// Features per frame the head gets: the backbone's per camera seen.
+    /// Features per frame the head gets: the pooled backbone's per camera seen.
     pub fn dim(&self) -> usize {
-        self.backbone.dim() * (1 + self.extra_cameras.len())
+        self.view_dim() * (1 + self.extra_cameras.len())
+    }
+
+    /// Features per camera seen.
+    fn view_dim(&self) -> usize {
+        self.backbone.dim() * self.pool.factor()
     }
 
     /// The feature cache of this backbone under `cache_dir`, keyed by `identity` (the frozen
     /// weights' hash, or a trained run's model hash).
     pub fn feature_cache(&self, cache_dir: &Path, identity: &str) -> FeatureCache {
-        let identity = format!(
+        let mut identity = format!(
             "image-backbone/{:?}/{}/{}",
             self.kind.name(),
             identity,
             self.image_size
         );
+        // The average pool keeps the key it had before pools were configurable.
+        if self.pool != Pool::Average {
+            identity += &format!("/pool={}", self.pool.name());
+        }
         FeatureCache::new(&cache_dir.join(FEATURE_CACHE_DIR), identity.as_bytes())
     }
 
@@ -173,8 +185,7 @@ impl ImageBackbone {
                 }
             };
             per_view.push(image_features(
-                &self.backbone,
-                self.image_size,
+                self,
                 view_index,
                 view_samples,
                 16,
@@ -185,7 +196,7 @@ impl ImageBackbone {
         if views == 1 {
             return Ok(per_view.pop().unwrap_or_default());
         }
-        let dim = self.backbone.dim();
+        let dim = self.view_dim();
         let mut out = Vec::with_capacity(samples.len() * dim * views);
         for i in 0..samples.len() {
             for view in &per_view {

@@ -130,7 +130,7 @@ impl MobileNetV2 {
     /// Pooled features (B, 1280) of normalised images (B, 3, H, W): the global average of
     /// [`MobileNetV2::feature_map`].
     pub fn forward(&self, images: &Tensor) -> Result<Tensor, ModelError> {
-        Ok(self.feature_map(images)?.mean(3)?.mean(2)?)
+        Ok(super::Pool::Average.apply(&self.feature_map(images)?)?)
     }
 
     /// The last layer's activations (B, 1280, H/32, W/32) before pooling.

@@ -12,9 +12,9 @@
 
 use candle_core::{Device, Tensor};
 
-use super::ModelError;
 use super::conv::{BnMode, FoldedConv, bn_specs, conv_bn, conv_spec};
 use super::params::{Init, Params};
+use super::{ModelError, Pool};
 
 /// (prefix, in channels, out channels, stride) of every basic block, in order.
 fn blocks() -> Vec<(String, usize, usize, usize)> {
@@ -119,7 +119,7 @@ impl ResNet18 {
     /// Pooled features (B, 512) of normalised images (B, 3, H, W), BatchNorm in eval mode:
     /// the global average of [`ResNet18::feature_map`].
     pub fn forward(&self, images: &Tensor) -> Result<Tensor, ModelError> {
-        Ok(global_average(&self.feature_map(images)?)?)
+        Ok(Pool::Average.apply(&self.feature_map(images)?)?)
     }
 
     /// `layer4`'s output (B, 512, H/32, W/32) before pooling, BatchNorm in eval mode.
@@ -153,12 +153,8 @@ impl ResNet18 {
             };
             if after.relu { y.relu() } else { Ok(y) }
         })?;
-        Ok(global_average(&map)?)
+        Ok(Pool::Average.apply(&map)?)
     }
-}
-
-fn global_average(map: &Tensor) -> candle_core::Result<Tensor> {
-    map.mean(3)?.mean(2)
 }
 
 fn check_images(images: &Tensor) -> Result<(), ModelError> {

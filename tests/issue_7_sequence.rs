@@ -25,6 +25,7 @@ fn config(input: usize, hidden: usize, layers: usize, bidirectional: bool) -> Se
         dropout: 0.7,
         classes: 3,
         deltas: false,
+        standardize: false,
     }
 }
 

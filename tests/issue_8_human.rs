@@ -571,6 +571,137 @@ fn average_max_pool_doubles_the_features_with_its_own_cache_entries() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `[head] standardize = true` (with `deltas`): the run's model holds the train split's
+/// per-feature mean and standard deviation and its frame-to-frame changes' root mean square,
+/// recomputed here from the frozen features of the split's train episodes; they never train
+/// (the same in every epoch's checkpoint and after a resume); eval runs; refused for an
+/// end-to-end backbone and for a joint run's fresh head.
+#[test]
+fn standardize_keeps_the_train_splits_statistics_with_the_weights() {
+    use alignsim::data::{Split, SplitName};
+    use alignsim::model::InputNorm;
+
+    let dir = common::temp_dir("human-standardize");
+    let (data, _) = four_human_episodes(&dir, 12);
+    let weights = resnet18_weights(&dir, "resnet18-random", 6);
+    let cfg = dir.join("human.toml");
+    std::fs::write(
+        &cfg,
+        CONFIG.replace(
+            "dropout = 0.2",
+            "dropout = 0.2\nstandardize = true\ndeltas = true",
+        ),
+    )
+    .unwrap();
+    let run = dir.join("run");
+    common::assert_success(&train(&data, &run, &cfg, &weights, 2, &[]));
+    let rc = read_json(&run.join("config.json"));
+    assert_eq!(rc["sequence"]["head"]["standardize"], true);
+
+    // The statistics from scratch: the split's train frames, in index order.
+    let index = SampleIndex::build(
+        std::slice::from_ref(&data),
+        &IndexOptions {
+            embodiments: vec![Embodiment::Human],
+            ..IndexOptions::default()
+        },
+    )
+    .unwrap();
+    let split: Split =
+        serde_json::from_str(&std::fs::read_to_string(run.join("split.json")).unwrap()).unwrap();
+    let train_samples = index.samples_of(&split.episodes_in(&index, SplitName::Train).unwrap());
+    let mut config = HumanConfig::load(&cfg).unwrap();
+    config.backbone.weights = Some(weights.clone());
+    let backbone = ImageBackbone::load(&config, 0, &Device::Cpu).unwrap();
+    let features = backbone
+        .features(&index, &train_samples, None, |_, _| {})
+        .unwrap();
+    let dim = backbone.dim();
+    let n = train_samples.len() as f64;
+    let features = features.as_slice();
+    let column = |j: usize| (0..train_samples.len()).map(move |k| features[k * dim + j] as f64);
+    let mean: Vec<f64> = (0..dim).map(|j| column(j).sum::<f64>() / n).collect();
+    let std: Vec<f64> = (0..dim)
+        .map(|j| (column(j).map(|x| (x - mean[j]).powi(2)).sum::<f64>() / n).sqrt())
+        .collect();
+    let rms: Vec<f64> = (0..dim)
+        .map(|j| {
+            let changes: Vec<f64> = (1..train_samples.len())
+                .filter(|&k| train_samples[k].episode == train_samples[k - 1].episode)
+                .map(|k| (features[k * dim + j] - features[(k - 1) * dim + j]) as f64)
+                .collect();
+            (changes.iter().map(|d| d * d).sum::<f64>() / changes.len() as f64).sqrt()
+        })
+        .collect();
+    let floored = |v: &[f64]| -> Vec<f64> {
+        let floor = InputNorm::FLOOR * v.iter().sum::<f64>() / v.len() as f64;
+        v.iter().map(|s| s.max(floor)).collect()
+    };
+    // The best model's tensors, or a checkpoint's (named `param.*` beside Adam's moments).
+    let stats_in = |path: &Path, prefix: &str| {
+        let t = candle_core::safetensors::load(path, &Device::Cpu).unwrap();
+        ["input_norm.mean", "input_norm.std", "input_norm.delta_rms"].map(|name| {
+            let v = t[&format!("{prefix}{name}")].to_vec1::<f32>().unwrap();
+            v.into_iter().map(f64::from).collect::<Vec<f64>>()
+        })
+    };
+    let stats = |path: &Path| stats_in(path, "");
+    let last_checkpoint = || {
+        let entries = std::fs::read_dir(run.join("checkpoint")).unwrap();
+        let paths: Vec<PathBuf> = entries
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|e| e == "safetensors"))
+            .collect();
+        assert_eq!(paths.len(), 1, "{paths:?}");
+        stats_in(&paths[0], "param.")
+    };
+    let saved = stats(&run.join("model.safetensors"));
+    for (name, got, want) in [
+        ("mean", &saved[0], mean),
+        ("std", &saved[1], floored(&std)),
+        ("delta_rms", &saved[2], floored(&rms)),
+    ] {
+        assert_eq!(got.len(), dim);
+        for j in 0..dim {
+            let tolerance = 1e-5 * (1.0 + want[j].abs());
+            assert!(
+                (got[j] - want[j]).abs() < tolerance,
+                "{name}[{j}]: {} vs {}",
+                got[j],
+                want[j]
+            );
+        }
+    }
+    assert!(std.iter().any(|&s| s > 1e-3), "the features vary");
+    assert_eq!(last_checkpoint(), saved, "epoch 2 kept the statistics");
+    common::assert_success(&train(&data, &run, &cfg, &weights, 3, &["--resume"]));
+    assert_eq!(
+        read_json(&run.join("checkpoint/state.json"))["epochs_done"],
+        3
+    );
+    assert_eq!(last_checkpoint(), saved, "and so did the resumed epoch 3");
+    assert_eq!(stats(&run.join("model.safetensors")), saved);
+    assert!(eval_test(&run)["frames"].as_u64().unwrap() > 0);
+
+    let mut e2e = HumanConfig::load(&cfg).unwrap();
+    e2e.backbone.kind = alignsim::train::config::BackboneKind::SmallCnn;
+    e2e.backbone.image_size = Some(32);
+    let error = e2e.validate().unwrap_err().to_string();
+    assert!(
+        error.contains("head.standardize") && error.contains("frozen"),
+        "{error}"
+    );
+    let mut joint = alignsim::train::joint::JointConfig::default();
+    joint.robot.frames_run = Some(dir.join("frames-run"));
+    joint.human.head.standardize = true;
+    let error = joint.validate().unwrap_err().to_string();
+    assert!(
+        error.contains("human.head.standardize") && error.contains("init_human"),
+        "{error}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn best_by_picks_the_epoch_of_the_named_validation_figure() {
     let dir = common::temp_dir("human-best-by");

@@ -31,7 +31,7 @@ pub use adam::{Adam, AdamConfig};
 pub use backbone::{Backbone, Pool};
 pub use params::{Init, Params};
 pub use perceiver::{AttentionPath, Perceiver, PerceiverConfig};
-pub use sequence::{RecurrencePath, SequenceHead, SequenceHeadConfig};
+pub use sequence::{InputNorm, RecurrencePath, SequenceHead, SequenceHeadConfig};
 
 use candle_core::Device;
 

@@ -49,6 +49,13 @@ pub struct SequenceHeadConfig {
     /// [x_t, x_t - x_(t-1)] (zero change at the first frame), so motion is an input rather
     /// than something the recurrence must learn to subtract. Default false (the paper's head).
     pub deltas: bool,
+    /// Standardise the LSTM's input per feature with statistics of the training frames,
+    /// kept with the weights as `input_norm.mean` and `input_norm.std` (and, with `deltas`,
+    /// the changes by their own root mean square, `input_norm.delta_rms`), never trained: the
+    /// frozen backbone's features (and their far smaller frame-to-frame changes) reach the
+    /// LSTM at unit scale. Set by [`SequenceHead::set_input_norm`]; until then the identity.
+    /// Default false (the paper's head takes raw features).
+    pub standardize: bool,
 }
 
 impl Default for SequenceHeadConfig {
@@ -62,6 +69,7 @@ impl Default for SequenceHeadConfig {
             dropout: 0.7,
             classes: 8,
             deltas: false,
+            standardize: false,
         }
     }
 }
@@ -134,7 +142,88 @@ impl SequenceHeadConfig {
         specs.push(("head.1.bias".into(), vec![mid], linear(lstm_out)));
         specs.push(("head.4.weight".into(), vec![self.classes, mid], linear(mid)));
         specs.push(("head.4.bias".into(), vec![self.classes], linear(mid)));
+        if self.standardize {
+            let f = self.input;
+            specs.push((NORM_MEAN.into(), vec![f], Init::Zeros));
+            specs.push((NORM_STD.into(), vec![f], Init::Constant(1.0)));
+            if self.deltas {
+                specs.push((NORM_DELTA_RMS.into(), vec![f], Init::Constant(1.0)));
+            }
+        }
         specs
+    }
+}
+
+/// Names of the input standardisation's statistics (see `SequenceHeadConfig::standardize`).
+pub const NORM_MEAN: &str = "input_norm.mean";
+pub const NORM_STD: &str = "input_norm.std";
+pub const NORM_DELTA_RMS: &str = "input_norm.delta_rms";
+
+/// Per-feature statistics of training features for `SequenceHeadConfig::standardize`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct InputNorm {
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+    /// Root mean square of the frame-to-frame changes (used with `deltas`).
+    pub delta_rms: Vec<f32>,
+}
+
+impl InputNorm {
+    /// A scale is never below this fraction of the features' mean scale: a feature (nearly)
+    /// constant on the training frames is not blown up where it does vary.
+    pub const FLOOR: f64 = 0.05;
+
+    /// Statistics of `features` (row-major, frames x `dim`), where `sequence[k]` names the
+    /// sequence frame k belongs to and consecutive frames of one sequence are consecutive
+    /// rows: mean and (population) standard deviation per feature, and the root mean square
+    /// of the change between consecutive frames of a sequence. Scales are floored at
+    /// [`InputNorm::FLOOR`] times their mean over features. Sums are in f64.
+    pub fn fit(features: &[f32], dim: usize, sequence: &[u32]) -> Result<InputNorm, ModelError> {
+        let frames = sequence.len();
+        if dim == 0 || frames == 0 || features.len() != frames * dim {
+            return Err(ModelError::Input(format!(
+                "input statistics: {} values for {frames} frames of {dim} features",
+                features.len()
+            )));
+        }
+        let row = |k: usize| &features[k * dim..(k + 1) * dim];
+        let mut sum = vec![0f64; dim];
+        let mut sum_sq = vec![0f64; dim];
+        let mut delta_sq = vec![0f64; dim];
+        let mut changes = 0usize;
+        for k in 0..frames {
+            for (j, &x) in row(k).iter().enumerate() {
+                sum[j] += x as f64;
+                sum_sq[j] += x as f64 * x as f64;
+            }
+            if k > 0 && sequence[k] == sequence[k - 1] {
+                changes += 1;
+                for (j, (&x, &p)) in row(k).iter().zip(row(k - 1)).enumerate() {
+                    let d = x as f64 - p as f64;
+                    delta_sq[j] += d * d;
+                }
+            }
+        }
+        let n = frames as f64;
+        let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
+        let std: Vec<f64> = (0..dim)
+            .map(|j| (sum_sq[j] / n - mean[j] * mean[j]).max(0.0).sqrt())
+            .collect();
+        let rms: Vec<f64> = delta_sq
+            .iter()
+            .map(|s| (s / changes.max(1) as f64).sqrt())
+            .collect();
+        let floored = |v: Vec<f64>| -> Vec<f32> {
+            let floor = Self::FLOOR * v.iter().sum::<f64>() / dim as f64;
+            // All-constant features: unit scale (nothing to standardise).
+            let floor = if floor > 0.0 { floor } else { 1.0 };
+            v.into_iter().map(|s| s.max(floor) as f32).collect()
+        };
+        Ok(InputNorm {
+            mean: mean.into_iter().map(|m| m as f32).collect(),
+            std: floored(std),
+            delta_rms: floored(rms),
+        })
     }
 }
 
@@ -188,6 +277,34 @@ impl SequenceHead {
         Ok(SequenceHead { config, params })
     }
 
+    /// Stores the input standardisation's statistics (a head with `standardize`).
+    pub fn set_input_norm(&self, norm: &InputNorm) -> Result<(), ModelError> {
+        if !self.config.standardize {
+            return Err(ModelError::Input(
+                "the head does not standardise its input (standardize = false)".into(),
+            ));
+        }
+        let mut parts = vec![(NORM_MEAN, &norm.mean), (NORM_STD, &norm.std)];
+        if self.config.deltas {
+            parts.push((NORM_DELTA_RMS, &norm.delta_rms));
+        }
+        for (name, values) in parts {
+            if values.len() != self.config.input {
+                return Err(ModelError::Input(format!(
+                    "{name}: {} values, the head takes {}",
+                    values.len(),
+                    self.config.input
+                )));
+            }
+            let var = self
+                .params
+                .var(name)
+                .expect("standardize has its statistics");
+            var.set(&Tensor::from_slice(values, values.len(), var.device())?)?;
+        }
+        Ok(())
+    }
+
     /// Logits (B, T, classes) for features (B, T, input) with `mask` (B, T), 1 for real frames
     /// and 0 for padding. `dropout`: the training stream for the head's dropout masks (`None`:
     /// evaluation, no dropout).
@@ -225,6 +342,18 @@ impl SequenceHead {
         } else {
             features.clone()
         };
+        if self.config.standardize {
+            // Statistics, not parameters: detached, so no gradient reaches them and the
+            // optimiser leaves them alone.
+            let stat = |name: &str| self.params.get(name).detach();
+            let (mut shift, mut scale) = (stat(NORM_MEAN), stat(NORM_STD));
+            if self.config.deltas {
+                // The change part is already centred (the difference of two frames).
+                shift = Tensor::cat(&[&shift, &shift.zeros_like()?], 0)?;
+                scale = Tensor::cat(&[&scale, &stat(NORM_DELTA_RMS)], 0)?;
+            }
+            x = x.broadcast_sub(&shift)?.broadcast_div(&scale)?;
+        }
         for layer in 0..self.config.layers {
             let outputs = self
                 .config
@@ -331,7 +460,94 @@ impl SequenceHead {
 mod tests {
     use candle_core::{Device, Tensor};
 
-    use super::{SequenceHead, SequenceHeadConfig};
+    use super::{InputNorm, NORM_DELTA_RMS, NORM_MEAN, NORM_STD, SequenceHead, SequenceHeadConfig};
+
+    /// The statistics of a hand-checked example: two sequences (frames 0-2 and 3-4) of two
+    /// features, the second constant, so its scales are the floor.
+    #[test]
+    fn input_statistics_are_the_frames_mean_std_and_in_sequence_change() {
+        let features = [1.0, 5.0, 2.0, 5.0, 4.0, 5.0, 0.0, 5.0, 3.0, 5.0];
+        let norm = InputNorm::fit(&features, 2, &[7, 7, 7, 9, 9]).unwrap();
+        // Feature 0: mean 2, variance (1 + 0 + 4 + 4 + 1) / 5 = 2.
+        assert!((norm.mean[0] - 2.0).abs() < 1e-6 && (norm.mean[1] - 5.0).abs() < 1e-6);
+        assert!((norm.std[0] - 2f32.sqrt()).abs() < 1e-6);
+        // Changes within a sequence only: 1, 2 and 3 (not 4 -> 0 across sequences).
+        let rms = ((1.0 + 4.0 + 9.0) / 3.0f32).sqrt();
+        assert!((norm.delta_rms[0] - rms).abs() < 1e-6);
+        // The constant feature: FLOOR x the mean scale over the two features.
+        let floor = |s: f32| (InputNorm::FLOOR as f32) * s / 2.0;
+        assert!((norm.std[1] - floor(2f32.sqrt())).abs() < 1e-6);
+        assert!((norm.delta_rms[1] - floor(rms)).abs() < 1e-6);
+        assert!(
+            InputNorm::fit(&features, 2, &[7, 7]).is_err(),
+            "frames x dim checked"
+        );
+    }
+
+    /// A standardising head with `deltas` equals the same parameters fed
+    /// [(x_t - mean) / std, (x_t - x_(t-1)) / delta_rms] by hand; its statistics get no
+    /// gradient, and before they are set it is the plain head.
+    #[test]
+    fn a_standardising_head_sees_unit_scale_inputs_and_never_trains_its_statistics() {
+        let device = Device::Cpu;
+        let config = |input, deltas, standardize| SequenceHeadConfig {
+            input,
+            hidden: 5,
+            deltas,
+            standardize,
+            ..SequenceHeadConfig::default()
+        };
+        let with = SequenceHead::new(config(3, true, true), 7, &device).unwrap();
+        let plain = SequenceHead::new(config(3, true, false), 7, &device).unwrap();
+        let by_hand = SequenceHead::new(config(6, false, false), 7, &device).unwrap();
+        let (b, t) = (2, 4);
+        let values: Vec<f32> = (0..b * t * 3)
+            .map(|i| (i * i % 11) as f32 / 5.0 - 1.0 + (i % 3) as f32 * 4.0)
+            .collect();
+        let x = Tensor::from_vec(values.clone(), (b, t, 3), &device).unwrap();
+        let mask = Tensor::ones((b, t), candle_core::DType::F32, &device).unwrap();
+        let unset = with.forward(&x, &mask, None).unwrap();
+        assert!(
+            crate::model::max_abs_diff(&unset, &plain.forward(&x, &mask, None).unwrap()) < 1e-6
+        );
+
+        let norm = InputNorm {
+            mean: vec![0.5, 4.0, 9.0],
+            std: vec![2.0, 0.5, 4.0],
+            delta_rms: vec![0.25, 1.0, 8.0],
+        };
+        with.set_input_norm(&norm).unwrap();
+        assert!(
+            plain.set_input_norm(&norm).is_err(),
+            "only a standardising head"
+        );
+        let mut stacked = Vec::new();
+        for s in 0..b {
+            for k in 0..t {
+                let at = |k: usize| &values[(s * t + k) * 3..(s * t + k + 1) * 3];
+                stacked.extend((0..3).map(|j| (at(k)[j] - norm.mean[j]) / norm.std[j]));
+                let previous = at(k.saturating_sub(1));
+                stacked.extend((0..3).map(|j| (at(k)[j] - previous[j]) / norm.delta_rms[j]));
+            }
+        }
+        let x2 = Tensor::from_vec(stacked, (b, t, 6), &device).unwrap();
+        let a = with.forward(&x, &mask, None).unwrap();
+        let c = by_hand.forward(&x2, &mask, None).unwrap();
+        assert!(crate::model::max_abs_diff(&a, &c) < 1e-5);
+        assert!(
+            crate::model::max_abs_diff(&a, &unset) > 1e-3,
+            "the statistics act"
+        );
+
+        let grads = a.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        for name in [NORM_MEAN, NORM_STD, NORM_DELTA_RMS] {
+            assert!(
+                grads.get(with.params.get(name)).is_none(),
+                "{name} got a gradient"
+            );
+        }
+        assert!(grads.get(with.params.get("lstm.weight_ih_l0")).is_some());
+    }
 
     /// A head with `deltas` equals the same parameters fed [x_t, x_t - x_(t-1)] by hand.
     #[test]

@@ -425,6 +425,10 @@ pub struct HeadSettings {
     /// Frame-to-frame feature changes as a second input (see `SequenceHeadConfig::deltas`).
     /// Default false. With `window`, a window's first frame has zero change.
     pub deltas: bool,
+    /// Standardise the head's input per feature with the train split's statistics (see
+    /// `SequenceHeadConfig::standardize`; frozen backbones only). Default false (the paper's
+    /// head takes raw features).
+    pub standardize: bool,
 }
 
 impl Default for HeadSettings {
@@ -437,6 +441,7 @@ impl Default for HeadSettings {
             dropout: head.dropout,
             window: None,
             deltas: head.deltas,
+            standardize: head.standardize,
         }
     }
 }
@@ -450,6 +455,7 @@ impl HeadSettings {
             bidirectional: self.bidirectional,
             dropout: self.dropout,
             deltas: self.deltas,
+            standardize: self.standardize,
             ..SequenceHeadConfig::default()
         }
     }
@@ -525,6 +531,17 @@ impl HumanConfig {
         self.backbone.validate("backbone")?;
         if self.head.window == Some(0) {
             return bad("head.window", "0".into(), "at least 1 frame (or absent)");
+        }
+        if self.head.standardize && self.backbone.kind.end_to_end() {
+            return bad(
+                "head.standardize",
+                "true".into(),
+                &format!(
+                    "false with backbone kind {} (the statistics are fitted once, on frozen \
+                     features: mobilenet_v2, resnet18)",
+                    self.backbone.kind.name()
+                ),
+            );
         }
         self.head
             .head(1)

@@ -24,7 +24,7 @@ use crate::model::mobilenet::MobileNetV2;
 use crate::model::params::Params;
 use crate::model::resnet::ResNet18;
 use crate::model::small_cnn::SmallCnn;
-use crate::model::{Adam, Backbone, Pool, SequenceHead};
+use crate::model::{Adam, Backbone, InputNorm, Pool, SequenceHead};
 use crate::phase::Phase;
 use crate::scene::Embodiment;
 
@@ -389,6 +389,11 @@ pub fn train_human(
             .map(|d| (d, backbone.weights_sha256.as_str()));
         let features = backbone.features(&index, &all, cache, &mut on_batch)?;
         let (train, val) = features.split_at(train_samples.len() * backbone.dim());
+        // A resumed run keeps the statistics its checkpoint holds.
+        if head.config.standardize && state.epochs_done == 0 {
+            let episodes: Vec<u32> = train_samples.iter().map(|s| s.episode).collect();
+            head.set_input_norm(&InputNorm::fit(train, backbone.dim(), &episodes)?)?;
+        }
         fit(
             FrameInputs::Features { train, val },
             &mut adam,

@@ -127,6 +127,15 @@ impl JointConfig {
                 self.human.backbone.kind.name().replace('_', "-")
             )));
         }
+        if self.human.head.standardize && self.init_human.is_none() {
+            return Err(TrainError::Config(
+                "human.head.standardize: a joint run's fresh human head does not fit input \
+                 statistics; train the human branch with it (`train human`, [head] \
+                 standardize = true) and give that run as init_human, whose statistics the \
+                 joint run keeps"
+                    .into(),
+            ));
+        }
         for (name, head) in [
             ("human.head", &self.human.head),
             ("robot.head", &self.robot.head),
@@ -272,6 +281,7 @@ impl JointModel {
                         dropout: settings.dropout,
                         window: None,
                         deltas: false,
+                        standardize: false,
                     },
                 };
                 load_sequence_model(run_r, &rc, device)?

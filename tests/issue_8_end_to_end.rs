@@ -274,14 +274,6 @@ fn small_cnn_running_statistics_follow_pytorch() {
     // PyTorch: running_mean = 0.9 * 0 + 0.1 * mean, running_var = 0.9 * 1 + 0.1 * unbiased var
     // of the first convolution's output, per channel.
     let y = conv2d(&images, model.params.get("conv1.weight"), 2, 2).unwrap();
-    let channel = |c: usize| -> Vec<f32> {
-        y.narrow(1, c, 1)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap()
-    };
     let out = model.forward_t(&images, BnMode::Train).unwrap();
     assert_eq!(out.dims(), &[3, 256]);
     let mean = model
@@ -295,10 +287,7 @@ fn small_cnn_running_statistics_follow_pytorch() {
         .to_vec1::<f32>()
         .unwrap();
     for c in [0, 7, 31] {
-        let v = channel(c);
-        let n = v.len() as f64;
-        let m = v.iter().map(|&x| f64::from(x)).sum::<f64>() / n;
-        let unbiased = v.iter().map(|&x| (f64::from(x) - m).powi(2)).sum::<f64>() / (n - 1.0);
+        let (m, unbiased) = channel_mean_var(&y, c);
         assert!(
             (f64::from(mean[c]) - BN_MOMENTUM * m).abs() < 1e-5,
             "channel {c} mean"
@@ -325,6 +314,73 @@ fn small_cnn_running_statistics_follow_pytorch() {
         after < 0.1 * before,
         "eval after convergence: {after} vs {before} before"
     );
+}
+
+/// Channel `c`'s mean and unbiased variance over batch and positions of (B, C, H, W), in f64.
+fn channel_mean_var(y: &Tensor, c: usize) -> (f64, f64) {
+    let v: Vec<f64> = y
+        .narrow(1, c, 1)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+        .into_iter()
+        .map(f64::from)
+        .collect();
+    let n = v.len() as f64;
+    let m = v.iter().sum::<f64>() / n;
+    (
+        m,
+        v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0),
+    )
+}
+
+#[test]
+fn cumulative_batch_norm_statistics_are_the_plain_average_over_batches() {
+    use alignsim::model::conv::BnMode;
+    use alignsim::model::small_cnn::SmallCnn;
+    let model = SmallCnn::new(5, &Device::Cpu).unwrap();
+    let batches = [
+        randn(&[3, 3, 32, 32], 21),
+        randn(&[2, 3, 32, 32], 22).affine(2.0, 0.5).unwrap(),
+        randn(&[4, 3, 32, 32], 23).affine(0.5, -0.3).unwrap(),
+    ];
+    // A train-mode pass first, so that batch 0 must replace, not blend with, what is there.
+    model.forward_t(&batches[2], BnMode::Train).unwrap();
+    for (k, b) in batches.iter().enumerate() {
+        let cumulative = model.forward_t(b, BnMode::Cumulative(k)).unwrap();
+        // The forward itself normalises with the batch's statistics, as in train mode.
+        let other = SmallCnn::new(5, &Device::Cpu).unwrap();
+        let train = other.forward_t(b, BnMode::Train).unwrap();
+        assert!(max_diff(&cumulative, &train) < 1e-5, "batch {k}");
+    }
+    // bn1's input is the first convolution's output: per channel, the mean over batches of
+    // each batch's mean and unbiased variance (candle's convolution, f64 sums).
+    let weight = model.params.get("conv1.weight");
+    let stats: Vec<Vec<(f64, f64)>> = batches
+        .iter()
+        .map(|b| {
+            let y = b.conv2d(weight, 2, 2, 1, 1).unwrap();
+            (0..32).map(|c| channel_mean_var(&y, c)).collect()
+        })
+        .collect();
+    let read = |name: &str| model.params.get(name).to_vec1::<f32>().unwrap();
+    let (mean, var) = (read("bn1.running_mean"), read("bn1.running_var"));
+    for c in 0..32 {
+        let want_mean = stats.iter().map(|s| s[c].0).sum::<f64>() / 3.0;
+        let want_var = stats.iter().map(|s| s[c].1).sum::<f64>() / 3.0;
+        assert!(
+            (f64::from(mean[c]) - want_mean).abs() < 1e-4 * (1.0 + want_mean.abs()),
+            "channel {c} mean {} vs {want_mean}",
+            mean[c]
+        );
+        assert!(
+            (f64::from(var[c]) - want_var).abs() < 1e-4 * want_var,
+            "channel {c} var {} vs {want_var}",
+            var[c]
+        );
+    }
 }
 
 use crate::common;
@@ -488,5 +544,114 @@ fn resnet18_scratch_trains_end_to_end_without_weights() {
         .output()
         .unwrap();
     common::assert_success(&output);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn precise_bn_saves_the_batch_statistics_of_the_saved_weights_and_leaves_training_alone() {
+    use alignsim::data::features::sequences;
+    use alignsim::data::images::ImageStore;
+
+    let dir = common::temp_dir("precise-bn");
+    let data = dataset::fabricate(&dir.join("data"), &Spec::default());
+    let plain_cfg = dir.join("cnn.toml");
+    std::fs::write(&plain_cfg, END_TO_END).unwrap();
+    let (plain, precise) = (dir.join("plain"), dir.join("precise"));
+    common::assert_success(&train_small_cnn(&data, &plain, &plain_cfg, 3, &[]));
+    common::assert_success(&train_small_cnn(
+        &data,
+        &precise,
+        &plain_cfg,
+        3,
+        &["--precise-bn"],
+    ));
+    let rc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(precise.join("config.json")).unwrap())
+            .unwrap();
+    assert_eq!(rc["human"]["backbone"]["precise_bn"], true);
+
+    // Training never reads the running statistics: the same steps, losses and weights.
+    let train_side = |run: &std::path::Path| -> Vec<(f64, f64)> {
+        common::curve(run)
+            .iter()
+            .map(|e| {
+                (
+                    e["train_loss"].as_f64().unwrap(),
+                    e["train_accuracy"].as_f64().unwrap(),
+                )
+            })
+            .collect()
+    };
+    assert_eq!(train_side(&plain), train_side(&precise));
+    let checkpoint = |run: &std::path::Path| {
+        let entries = std::fs::read_dir(run.join("checkpoint")).unwrap();
+        let path = entries
+            .map(|e| e.unwrap().path())
+            .find(|p| p.extension().is_some_and(|e| e == "safetensors"))
+            .unwrap();
+        candle_core::safetensors::load(path, &Device::Cpu).unwrap()
+    };
+    let (a, b) = (checkpoint(&plain), checkpoint(&precise));
+    for (name, t) in &a {
+        if name.starts_with("param.") && !name.contains(".running_") {
+            assert_eq!(max_diff(t, &b[name]), 0.0, "{name}");
+        }
+    }
+
+    // bn1 of the last checkpoint, recomputed: the train split's episodes in index order,
+    // `batch_size` (4) sequences a batch, each batch's per-channel mean and unbiased variance
+    // of the saved conv1 weights' output (candle's convolution), averaged over batches.
+    let (index, train) = common::human_train_samples(&data, &precise);
+    let images = ImageStore::decode(&index, &train, 32, |_, _| {}).unwrap();
+    let weight = &b["param.backbone.conv1.weight"];
+    let chunks: Vec<Vec<usize>> = sequences(&train, None)
+        .chunks(4)
+        .map(|c| c.concat())
+        .collect();
+    assert!(chunks.len() >= 2, "{} train batches", chunks.len());
+    let mut want = vec![(0f64, 0f64); 32];
+    let batches = chunks.len() as f64;
+    for rows in &chunks {
+        let x = Tensor::from_vec(
+            images.normalized(rows),
+            (rows.len(), 3, 32, 32),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let y = x.conv2d(weight, 2, 2, 1, 1).unwrap();
+        for (c, w) in want.iter_mut().enumerate() {
+            let (m, v) = channel_mean_var(&y, c);
+            w.0 += m / batches;
+            w.1 += v / batches;
+        }
+    }
+    let (want_mean, want_var): (Vec<f64>, Vec<f64>) = want.into_iter().unzip();
+    let close = |t: &Tensor, want: &[f64]| {
+        t.to_vec1::<f32>()
+            .unwrap()
+            .iter()
+            .zip(want)
+            .all(|(&g, &w)| (f64::from(g) - w).abs() < 1e-4 * (1.0 + w.abs()))
+    };
+    assert!(close(&b["param.backbone.bn1.running_mean"], &want_mean));
+    assert!(close(&b["param.backbone.bn1.running_var"], &want_var));
+    // The running average of the plain run lags behind its weights.
+    assert!(!close(&a["param.backbone.bn1.running_var"], &want_var));
+
+    // A frozen backbone's BatchNorm is not trained: the option is refused, naming the field.
+    let frozen = dir.join("frozen.toml");
+    std::fs::write(
+        &frozen,
+        "[backbone]\nkind = \"mobilenet_v2\"\nprecise_bn = true\n",
+    )
+    .unwrap();
+    let output = train_small_cnn(&data, &dir.join("refused"), &frozen, 1, &[]);
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("backbone.precise_bn"), "{stderr}");
+    assert!(
+        !dir.join("refused").exists(),
+        "nothing written for a refused config"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -578,7 +578,6 @@ fn average_max_pool_doubles_the_features_with_its_own_cache_entries() {
 /// end-to-end backbone and for a joint run's fresh head.
 #[test]
 fn standardize_keeps_the_train_splits_statistics_with_the_weights() {
-    use alignsim::data::{Split, SplitName};
     use alignsim::model::InputNorm;
 
     let dir = common::temp_dir("human-standardize");
@@ -599,17 +598,7 @@ fn standardize_keeps_the_train_splits_statistics_with_the_weights() {
     assert_eq!(rc["sequence"]["head"]["standardize"], true);
 
     // The statistics from scratch: the split's train frames, in index order.
-    let index = SampleIndex::build(
-        std::slice::from_ref(&data),
-        &IndexOptions {
-            embodiments: vec![Embodiment::Human],
-            ..IndexOptions::default()
-        },
-    )
-    .unwrap();
-    let split: Split =
-        serde_json::from_str(&std::fs::read_to_string(run.join("split.json")).unwrap()).unwrap();
-    let train_samples = index.samples_of(&split.episodes_in(&index, SplitName::Train).unwrap());
+    let (index, train_samples) = common::human_train_samples(&data, &run);
     let mut config = HumanConfig::load(&cfg).unwrap();
     config.backbone.weights = Some(weights.clone());
     let backbone = ImageBackbone::load(&config, 0, &Device::Cpu).unwrap();

@@ -218,6 +218,12 @@ fn quickstart_without_pretrained_weights_trains_a_small_cnn_and_the_joint_run_fr
         rc["joint"]["config"]["human"]["backbone"]["kind"],
         "small_cnn"
     );
+    // Its BatchNorm statistics are those of its final weights (PreciseBN), not a lagging
+    // running average: the frozen CNN normalises as it was trained to.
+    assert_eq!(
+        json(&out.join("human/config.json"))["human"]["backbone"]["precise_bn"],
+        true
+    );
     assert_eq!(
         rc["joint"]["human_backbone_sha256"],
         sha256_hex(&human_model)

@@ -126,7 +126,7 @@ fn human_toml(args: &QuickstartArgs) -> String {
     format!(
         "# alignsim quickstart: no pretrained backbone in the user cache, so the human branch's \
          small CNN is trained end to end first; the joint runs freeze it.\n{SPLIT}\
-         [backbone]\nkind = \"small_cnn\"\n[head]\nbidirectional = true\ndropout = 0.5\n\
+         [backbone]\nkind = \"small_cnn\"\nprecise_bn = true\n[head]\nbidirectional = true\ndropout = 0.5\n\
          [train]\nseed = {}\nepochs = {}\nearly_stopping_patience = 15\noptimizer = {{ lr = 0.001 }}\n",
         args.seed, args.joint_epochs
     )

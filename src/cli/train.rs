@@ -316,6 +316,11 @@ struct HumanArgs {
     /// paper's); replaces the config's `[backbone] pool`.
     #[arg(long, value_enum)]
     pool: Option<PoolChoice>,
+    /// PreciseBN for an end-to-end backbone: recompute its BatchNorm running statistics over
+    /// the train batches after each epoch, with that epoch's weights (the config's
+    /// `[backbone] precise_bn = true`).
+    #[arg(long)]
+    precise_bn: bool,
     /// Backbone weights (safetensors or a PyTorch .pth such as torchvision's resnet18-*.pth).
     #[arg(long)]
     backbone_weights: Option<PathBuf>,
@@ -554,6 +559,9 @@ fn train_human(args: &HumanArgs) -> anyhow::Result<ExitCode> {
             PoolChoice::AverageMax => alignsim::model::Pool::AverageMax,
         };
     }
+    if args.precise_bn {
+        config.backbone.precise_bn = true;
+    }
     if let Some(w) = &args.backbone_weights {
         config.backbone.weights = Some(w.clone());
     }
@@ -653,6 +661,9 @@ pub fn reporter(bar: &ProgressBar, terminal: bool) -> impl FnMut(Progress) + '_ 
         }
         Progress::Validating { batch, batches } => {
             bar.set_message(format!("validating {batch}/{batches}"));
+        }
+        Progress::Statistics { batch, batches } => {
+            bar.set_message(format!("BatchNorm statistics {batch}/{batches}"));
         }
         Progress::Features { batch, batches } => {
             if terminal {

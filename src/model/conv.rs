@@ -393,6 +393,11 @@ pub enum BnMode {
     Train,
     /// Running statistics (PyTorch's `eval()`).
     Eval,
+    /// Batch statistics, as in `Train`, but the running statistics become the plain average
+    /// over batches: this is batch `k` (from 0), so running = (k running + batch) / (k + 1)
+    /// (PyTorch's `momentum=None`). Batch 0 replaces them. Recomputing them this way over the
+    /// train set with fixed weights is PreciseBN.
+    Cumulative(usize),
 }
 
 /// PyTorch's BatchNorm momentum: running = (1 - m) running + m batch.
@@ -401,7 +406,7 @@ pub const BN_MOMENTUM: f64 = 0.1;
 /// A convolution (bias-free, groups 1) followed by BatchNorm in `mode`, on live parameters
 /// (gradients reach `{conv}.weight`, `{bn}.weight` and `{bn}.bias`). In train mode the running
 /// statistics are updated as PyTorch does: the unbiased batch variance (n / (n - 1)) with
-/// momentum [`BN_MOMENTUM`].
+/// momentum [`BN_MOMENTUM`]; in cumulative mode with momentum 1 / (k + 1).
 pub fn conv_bn(
     params: &Params,
     conv: &str,
@@ -414,7 +419,11 @@ pub fn conv_bn(
     let y = super::im2col::conv2d(x, params.get(&format!("{conv}.weight")), stride, padding)?;
     let p = |n: &str| params.get(&format!("{bn}.{n}"));
     match mode {
-        BnMode::Train => {
+        BnMode::Train | BnMode::Cumulative(_) => {
+            let momentum = match mode {
+                BnMode::Cumulative(k) => 1.0 / (k as f64 + 1.0),
+                _ => BN_MOMENTUM,
+            };
             let stats = super::im2col::BatchStats::default();
             let out = super::im2col::batch_norm_train(&y, p("weight"), p("bias"), BN_EPS, &stats)?;
             let (b, _, h, w) = y.dims4()?;
@@ -430,8 +439,8 @@ pub fn conv_bn(
                     .var(&format!("{bn}.{name}"))
                     .expect("BatchNorm running statistics are parameters");
                 let batch = Tensor::from_vec(batch, var.dims(), device)?;
-                let next = ((var.as_tensor() * (1.0 - BN_MOMENTUM))?
-                    + (batch * (BN_MOMENTUM * correction))?)?;
+                let next =
+                    ((var.as_tensor() * (1.0 - momentum))? + (batch * (momentum * correction))?)?;
                 var.set(&next)
             };
             update("running_mean", mean, 1.0)?;

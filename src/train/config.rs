@@ -332,6 +332,14 @@ pub struct BackboneConfig {
     /// backbones only.
     #[serde(skip_serializing_if = "is_average")]
     pub pool: Pool,
+    /// PreciseBN for the end-to-end kinds: after each epoch's steps, the BatchNorm running
+    /// statistics are recomputed as the average batch statistics over the train sequences
+    /// (in batches of `train.batch_size`) with the epoch's final weights, so validation, the
+    /// checkpoint and the best model normalise with statistics of their own weights instead
+    /// of a running average that lags behind them. Costs one more forward pass over the train
+    /// frames per epoch; training itself is unchanged. Default false.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub precise_bn: bool,
 }
 
 fn is_average(pool: &Pool) -> bool {
@@ -346,6 +354,7 @@ impl Default for BackboneConfig {
             image_size: None,
             extra_cameras: Vec::new(),
             pool: Pool::Average,
+            precise_bn: false,
         }
     }
 }
@@ -383,6 +392,17 @@ impl BackboneConfig {
                 &format!(
                     "average with kind {} (other pools are for frozen backbones: \
                      mobilenet_v2, resnet18)",
+                    self.kind.name()
+                ),
+            );
+        }
+        if self.precise_bn && !self.kind.end_to_end() {
+            return bad(
+                "precise_bn",
+                "true".into(),
+                &format!(
+                    "false with kind {} (its BatchNorm is frozen; precise_bn is for the \
+                     end-to-end kinds: small_cnn, resnet18_scratch)",
                     self.kind.name()
                 ),
             );

@@ -378,6 +378,7 @@ pub fn train_human(
             backbone: &backbone.backbone,
             train: &train_images,
             val: &val_images,
+            precise_bn: config.backbone.precise_bn,
         };
         fit(inputs, &mut adam, &mut state, progress)?;
     } else {

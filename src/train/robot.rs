@@ -37,6 +37,11 @@ pub enum Progress {
         batch: usize,
         batches: usize,
     },
+    /// BatchNorm statistics recomputed over the train batches so far (`precise_bn`).
+    Statistics {
+        batch: usize,
+        batches: usize,
+    },
     /// Frame features computed (or read from the cache) so far.
     Features {
         batch: usize,

@@ -287,6 +287,9 @@ pub enum FrameInputs<'a> {
         backbone: &'a Backbone,
         train: &'a ImageStore,
         val: &'a ImageStore,
+        /// After each epoch's steps, recompute the BatchNorm running statistics over the
+        /// train sequences with the epoch's final weights (`[backbone] precise_bn`).
+        precise_bn: bool,
     },
 }
 
@@ -363,12 +366,66 @@ impl FrameInputs<'_> {
         }
     }
 
+    /// PreciseBN: the backbone's BatchNorm running statistics become the average of its batch
+    /// statistics over `sequences` (train positions) in chunks of `batch_size` sequences, the
+    /// batches training normalises with, under the current weights. A no-op for frozen
+    /// features or without `precise_bn`.
+    fn recompute_bn_statistics(
+        &self,
+        sequences: &[Vec<usize>],
+        batch_size: usize,
+        progress: &mut dyn FnMut(Progress),
+    ) -> Result<(), TrainError> {
+        let FrameInputs::Images {
+            backbone,
+            train,
+            precise_bn: true,
+            ..
+        } = self
+        else {
+            return Ok(());
+        };
+        recompute_bn_statistics(backbone, train, sequences, batch_size, progress)
+    }
+
     fn train_features(&self) -> &[f32] {
         match self {
             FrameInputs::Features { train, .. } => train,
             FrameInputs::Images { .. } => &[],
         }
     }
+}
+
+/// Sets `backbone`'s BatchNorm running statistics to the plain average of its batch statistics
+/// over `sequences` (positions in `images`) taken `batch_size` sequences at a time, in order
+/// ([`BnMode::Cumulative`]), with the weights as they are: PreciseBN (Wu & Johnson, "Rethinking
+/// 'Batch' in BatchNorm", 2021). Eval mode then normalises with statistics of the weights it
+/// runs, where the running average of training lags behind weights that moved since.
+pub fn recompute_bn_statistics(
+    backbone: &Backbone,
+    images: &ImageStore,
+    sequences: &[Vec<usize>],
+    batch_size: usize,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<(), TrainError> {
+    let side = images.side() as usize;
+    let device = backbone.device();
+    let batches = sequences.len().div_ceil(batch_size.max(1));
+    for (k, chunk) in sequences.chunks(batch_size.max(1)).enumerate() {
+        let positions: Vec<usize> = chunk.iter().flatten().copied().collect();
+        let batch = Tensor::from_vec(
+            images.normalized(&positions),
+            (positions.len(), 3, side, side),
+            device,
+        )
+        .map_err(ModelError::from)?;
+        backbone.forward_t(&batch, BnMode::Cumulative(k))?;
+        progress(Progress::Statistics {
+            batch: k + 1,
+            batches,
+        });
+    }
+    Ok(())
 }
 
 /// The epochs of a sequence head from `state` on: each a seeded shuffled pass over the training
@@ -461,6 +518,7 @@ pub fn fit_head(
                 loss: loss_value,
             });
         }
+        inputs.recompute_bn_statistics(&train_sequences, t.batch_size, progress)?;
         let val_features = inputs.val_features(t.batch_size)?;
         let probs = predict_sequence(head, &val_features, val_samples, t.batch_size)?;
         let labels: Vec<Phase> = val_samples.iter().map(|s| s.label).collect();

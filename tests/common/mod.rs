@@ -112,6 +112,27 @@ pub fn curve(run: &Path) -> Vec<serde_json::Value> {
         .collect()
 }
 
+/// The human sample index of `data` and the train samples of a human run's `split.json`, in
+/// index order (the order `train human` holds them in).
+pub fn human_train_samples(
+    data: &Path,
+    run: &Path,
+) -> (alignsim::data::SampleIndex, Vec<alignsim::data::Sample>) {
+    use alignsim::data::{SampleIndex, Split, SplitName, index::IndexOptions};
+    let index = SampleIndex::build(
+        std::slice::from_ref(&data.to_path_buf()),
+        &IndexOptions {
+            embodiments: vec![alignsim::scene::Embodiment::Human],
+            ..IndexOptions::default()
+        },
+    )
+    .unwrap();
+    let split: Split =
+        serde_json::from_str(&std::fs::read_to_string(run.join("split.json")).unwrap()).unwrap();
+    let train = index.samples_of(&split.episodes_in(&index, SplitName::Train).unwrap());
+    (index, train)
+}
+
 /// Panics with the command's stderr unless it succeeded.
 pub fn assert_success(output: &std::process::Output) {
     assert!(

@@ -583,6 +583,28 @@ fn precise_bn_saves_the_batch_statistics_of_the_saved_weights_and_leaves_trainin
             .collect()
     };
     assert_eq!(train_side(&plain), train_side(&precise));
+    // Resumed after epoch 2 (with the same backbone settings, as a resume requires): the same
+    // curve and model.
+    let resumed = dir.join("resumed");
+    common::assert_success(&train_small_cnn(
+        &data,
+        &resumed,
+        &plain_cfg,
+        2,
+        &["--precise-bn"],
+    ));
+    common::assert_success(&train_small_cnn(
+        &data,
+        &resumed,
+        &plain_cfg,
+        3,
+        &["--resume", "--precise-bn"],
+    ));
+    assert_eq!(common::curve(&resumed), common::curve(&precise));
+    assert_eq!(
+        std::fs::read(resumed.join("model.safetensors")).unwrap(),
+        std::fs::read(precise.join("model.safetensors")).unwrap()
+    );
     let checkpoint = |run: &std::path::Path| {
         let entries = std::fs::read_dir(run.join("checkpoint")).unwrap();
         let path = entries

@@ -400,6 +400,18 @@ pub enum BnMode {
     Cumulative(usize),
 }
 
+impl BnMode {
+    /// How far the running statistics move towards the batch's (running = (1 - m) running +
+    /// m batch); `None` in eval mode, which normalises with them instead.
+    fn running_momentum(self) -> Option<f64> {
+        match self {
+            BnMode::Train => Some(BN_MOMENTUM),
+            BnMode::Cumulative(k) => Some(1.0 / (k as f64 + 1.0)),
+            BnMode::Eval => None,
+        }
+    }
+}
+
 /// PyTorch's BatchNorm momentum: running = (1 - m) running + m batch.
 pub const BN_MOMENTUM: f64 = 0.1;
 
@@ -418,12 +430,8 @@ pub fn conv_bn(
 ) -> candle_core::Result<Tensor> {
     let y = super::im2col::conv2d(x, params.get(&format!("{conv}.weight")), stride, padding)?;
     let p = |n: &str| params.get(&format!("{bn}.{n}"));
-    match mode {
-        BnMode::Train | BnMode::Cumulative(_) => {
-            let momentum = match mode {
-                BnMode::Cumulative(k) => 1.0 / (k as f64 + 1.0),
-                _ => BN_MOMENTUM,
-            };
+    match mode.running_momentum() {
+        Some(momentum) => {
             let stats = super::im2col::BatchStats::default();
             let out = super::im2col::batch_norm_train(&y, p("weight"), p("bias"), BN_EPS, &stats)?;
             let (b, _, h, w) = y.dims4()?;
@@ -451,7 +459,7 @@ pub fn conv_bn(
             )?;
             Ok(out)
         }
-        BnMode::Eval => {
+        None => {
             let c = y.dim(1)?;
             let shape = (1, c, 1, 1);
             let scale = p("weight")

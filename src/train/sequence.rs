@@ -315,10 +315,7 @@ impl FrameInputs<'_> {
                 let positions: Vec<usize> =
                     sequences.iter().flat_map(|s| s.iter().copied()).collect();
                 let n = positions.len();
-                let side = train.side() as usize;
-                let images =
-                    Tensor::from_vec(train.normalized(&positions), (n, 3, side, side), device)
-                        .map_err(ModelError::from)?;
+                let images = image_batch(train, &positions, device)?;
                 let features = backbone.forward_t(&images, BnMode::Train)?;
                 let zero =
                     Tensor::zeros((1, dim), features.dtype(), device).map_err(ModelError::from)?;
@@ -348,17 +345,10 @@ impl FrameInputs<'_> {
         match self {
             FrameInputs::Features { val, .. } => Ok(std::borrow::Cow::Borrowed(val)),
             FrameInputs::Images { backbone, val, .. } => {
-                let side = val.side() as usize;
-                let device = backbone.device();
                 let mut out = Vec::with_capacity(val.len() * backbone.dim());
                 let rows: Vec<usize> = (0..val.len()).collect();
                 for chunk in rows.chunks(batch_size.max(1) * 16) {
-                    let images = Tensor::from_vec(
-                        val.normalized(chunk),
-                        (chunk.len(), 3, side, side),
-                        device,
-                    )
-                    .map_err(ModelError::from)?;
+                    let images = image_batch(val, chunk, backbone.device())?;
                     out.extend(backbone.forward(&images)?.flatten_all()?.to_vec1::<f32>()?);
                 }
                 Ok(std::borrow::Cow::Owned(out))
@@ -366,10 +356,12 @@ impl FrameInputs<'_> {
         }
     }
 
-    /// PreciseBN: the backbone's BatchNorm running statistics become the average of its batch
-    /// statistics over `sequences` (train positions) in chunks of `batch_size` sequences, the
-    /// batches training normalises with, under the current weights. A no-op for frozen
-    /// features or without `precise_bn`.
+    /// PreciseBN (Wu & Johnson, "Rethinking 'Batch' in BatchNorm", 2021): with `precise_bn`,
+    /// the backbone's BatchNorm running statistics become the plain average of its batch
+    /// statistics over `sequences` (train positions) taken `batch_size` sequences at a time,
+    /// in order ([`BnMode::Cumulative`]), under the weights as they are. Eval mode then
+    /// normalises with statistics of the weights it runs, where the running average of
+    /// training lags behind weights that moved since. A no-op for frozen features.
     fn recompute_bn_statistics(
         &self,
         sequences: &[Vec<usize>],
@@ -385,7 +377,17 @@ impl FrameInputs<'_> {
         else {
             return Ok(());
         };
-        recompute_bn_statistics(backbone, train, sequences, batch_size, progress)
+        let batches = sequences.len().div_ceil(batch_size.max(1));
+        for (k, chunk) in sequences.chunks(batch_size.max(1)).enumerate() {
+            let positions: Vec<usize> = chunk.concat();
+            let images = image_batch(train, &positions, backbone.device())?;
+            backbone.forward_t(&images, BnMode::Cumulative(k))?;
+            progress(Progress::Statistics {
+                batch: k + 1,
+                batches,
+            });
+        }
+        Ok(())
     }
 
     fn train_features(&self) -> &[f32] {
@@ -396,36 +398,13 @@ impl FrameInputs<'_> {
     }
 }
 
-/// Sets `backbone`'s BatchNorm running statistics to the plain average of its batch statistics
-/// over `sequences` (positions in `images`) taken `batch_size` sequences at a time, in order
-/// ([`BnMode::Cumulative`]), with the weights as they are: PreciseBN (Wu & Johnson, "Rethinking
-/// 'Batch' in BatchNorm", 2021). Eval mode then normalises with statistics of the weights it
-/// runs, where the running average of training lags behind weights that moved since.
-pub fn recompute_bn_statistics(
-    backbone: &Backbone,
-    images: &ImageStore,
-    sequences: &[Vec<usize>],
-    batch_size: usize,
-    progress: &mut dyn FnMut(Progress),
-) -> Result<(), TrainError> {
-    let side = images.side() as usize;
-    let device = backbone.device();
-    let batches = sequences.len().div_ceil(batch_size.max(1));
-    for (k, chunk) in sequences.chunks(batch_size.max(1)).enumerate() {
-        let positions: Vec<usize> = chunk.iter().flatten().copied().collect();
-        let batch = Tensor::from_vec(
-            images.normalized(&positions),
-            (positions.len(), 3, side, side),
-            device,
-        )
-        .map_err(ModelError::from)?;
-        backbone.forward_t(&batch, BnMode::Cumulative(k))?;
-        progress(Progress::Statistics {
-            batch: k + 1,
-            batches,
-        });
-    }
-    Ok(())
+/// Normalised images (rows.len(), 3, S, S) of `rows` of `store`.
+fn image_batch(store: &ImageStore, rows: &[usize], device: &Device) -> Result<Tensor, TrainError> {
+    let side = store.side() as usize;
+    Ok(
+        Tensor::from_vec(store.normalized(rows), (rows.len(), 3, side, side), device)
+            .map_err(ModelError::from)?,
+    )
 }
 
 /// The epochs of a sequence head from `state` on: each a seeded shuffled pass over the training

@@ -479,8 +479,10 @@ fn extra_cameras_add_the_same_moments_seen_by_another_camera() {
 /// maximum block never below it (ReLU maps); its own cache entries (a cache filled by the
 /// average pool is not read for it, and its entries are read back); refused for end-to-end
 /// kinds; `--pool average-max` from the CLI reaches config.json and the head's input.
+/// `pool = "grid_2x2"` likewise: four times the features, on a 2 x 2 map the cells
+/// themselves, so their mean is the average pool's; its own cache entries; `--pool grid-2x2`.
 #[test]
-fn average_max_pool_doubles_the_features_with_its_own_cache_entries() {
+fn other_pools_widen_the_features_with_their_own_cache_entries() {
     use alignsim::model::Pool;
     use alignsim::train::config::BackboneKind;
 
@@ -512,13 +514,14 @@ fn average_max_pool_doubles_the_features_with_its_own_cache_entries() {
     assert!(frames.len() > 2);
     let cache = dir.join("cache");
     let key = (cache.as_path(), average.weights_sha256.as_str());
-    let a = average
-        .features(&index, samples, Some(key), |_, _| {})
-        .unwrap();
+    let features = |backbone: &ImageBackbone| {
+        backbone
+            .features(&index, samples, Some(key), |_, _| {})
+            .unwrap()
+    };
+    let a = features(&average);
     assert_eq!(walk(&cache), frames.len());
-    let b = both
-        .features(&index, samples, Some(key), |_, _| {})
-        .unwrap();
+    let b = features(&both);
     assert_eq!(walk(&cache), 2 * frames.len(), "entries of its own");
     let mut larger = 0;
     for i in 0..samples.len() {
@@ -533,10 +536,38 @@ fn average_max_pool_doubles_the_features_with_its_own_cache_entries() {
         larger > 100,
         "{larger} features have a maximum above their mean"
     );
-    let again = both
-        .features(&index, samples, Some(key), |_, _| {})
-        .unwrap();
-    assert_eq!((again, walk(&cache)), (b, 2 * frames.len()), "read back");
+    let again = features(&both);
+    assert_eq!(
+        (again, walk(&cache)),
+        (b.clone(), 2 * frames.len()),
+        "read back"
+    );
+
+    config.backbone.pool = Pool::Grid2x2;
+    config.validate().unwrap();
+    let grid = ImageBackbone::load(&config, 0, &Device::Cpu).unwrap();
+    assert_eq!(grid.dim(), 2048);
+    let g = features(&grid);
+    assert_eq!(walk(&cache), 3 * frames.len(), "entries of its own");
+    let mut uneven = 0;
+    for i in 0..samples.len() {
+        let cells = &g[i * 2048..(i + 1) * 2048];
+        for k in 0..512 {
+            let four = &cells[4 * k..4 * k + 4];
+            let mean = four.iter().map(|&v| f64::from(v)).sum::<f64>() / 4.0;
+            let average = f64::from(a[i * 512 + k]);
+            assert!(
+                (mean - average).abs() <= 1e-5 * average.abs().max(1e-3),
+                "frame {i} channel {k}: cells {four:?}, average {average}"
+            );
+            // Each cell is one map value, so the largest is the average-max pool's maximum.
+            let largest = four.iter().copied().fold(f32::MIN, f32::max);
+            assert_eq!(largest, b[i * 1024 + 512 + k], "frame {i} channel {k}");
+            uneven += usize::from(largest > four.iter().copied().fold(f32::MAX, f32::min));
+        }
+    }
+    assert!(uneven > 100, "{uneven} channels differ between cells");
+    config.backbone.pool = Pool::AverageMax;
 
     config.backbone.kind = BackboneKind::Resnet18Scratch;
     let error = config.validate().unwrap_err().to_string();
@@ -554,20 +585,18 @@ fn average_max_pool_doubles_the_features_with_its_own_cache_entries() {
 
     let cfg = dir.join("human.toml");
     std::fs::write(&cfg, CONFIG.replace("image_size = 32", "image_size = 64")).unwrap();
-    let run = dir.join("run");
-    common::assert_success(&train(
-        &data,
-        &run,
-        &cfg,
-        &weights,
-        2,
-        &["--pool", "average-max"],
-    ));
-    let rc = read_json(&run.join("config.json"));
-    assert_eq!(rc["sequence"]["head"]["input"], 1024);
-    assert_eq!(rc["human"]["backbone"]["pool"], "average_max");
-    let report = eval_test(&run);
-    assert!(report["frames"].as_u64().unwrap() > 0);
+    for (flag, name, input) in [
+        ("average-max", "average_max", 1024),
+        ("grid-2x2", "grid_2x2", 2048),
+    ] {
+        let run = dir.join(format!("run-{name}"));
+        common::assert_success(&train(&data, &run, &cfg, &weights, 2, &["--pool", flag]));
+        let rc = read_json(&run.join("config.json"));
+        assert_eq!(rc["sequence"]["head"]["input"], input);
+        assert_eq!(rc["human"]["backbone"]["pool"], name);
+        let report = eval_test(&run);
+        assert!(report["frames"].as_u64().unwrap() > 0);
+    }
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -288,6 +288,9 @@ enum PoolChoice {
     /// The global average, then each channel's maximum (twice the features).
     #[value(name = "average-max", alias = "average_max")]
     AverageMax,
+    /// The average over each cell of a 2 x 2 grid on the map (four times the features).
+    #[value(name = "grid-2x2", alias = "grid_2x2")]
+    Grid2x2,
 }
 
 #[derive(Args)]
@@ -557,6 +560,7 @@ fn train_human(args: &HumanArgs) -> anyhow::Result<ExitCode> {
         config.backbone.pool = match pool {
             PoolChoice::Average => alignsim::model::Pool::Average,
             PoolChoice::AverageMax => alignsim::model::Pool::AverageMax,
+            PoolChoice::Grid2x2 => alignsim::model::Pool::Grid2x2,
         };
     }
     if args.precise_bn {

@@ -23,6 +23,13 @@ pub enum Pool {
     /// few cells wide of the map is a small share of the average; its strongest responses
     /// survive the maximum.
     AverageMax,
+    /// The average over each cell of a 2 x 2 grid on the map (4 C values, channel-major:
+    /// channel k's cells top-left, top-right, bottom-left, bottom-right), cells bounded as
+    /// PyTorch's `adaptive_avg_pool2d` bounds them (on MobileNetV2's 7 x 7 map, rows and
+    /// columns 0..4 and 3..7). Keeps where in the image a response is: a hand that moves a
+    /// pixel or two shifts weight between cells, which the global average hides.
+    #[serde(rename = "grid_2x2")]
+    Grid2x2,
 }
 
 impl Pool {
@@ -31,6 +38,7 @@ impl Pool {
         match self {
             Pool::Average => "average",
             Pool::AverageMax => "average_max",
+            Pool::Grid2x2 => "grid_2x2",
         }
     }
 
@@ -39,17 +47,42 @@ impl Pool {
         match self {
             Pool::Average => 1,
             Pool::AverageMax => 2,
+            Pool::Grid2x2 => 4,
         }
     }
 
     /// (B, C, h, w) -> (B, C x [`Pool::factor`]).
     pub fn apply(self, map: &Tensor) -> candle_core::Result<Tensor> {
-        let average = map.mean(3)?.mean(2)?;
         match self {
-            Pool::Average => Ok(average),
-            Pool::AverageMax => Tensor::cat(&[&average, &map.flatten_from(2)?.max(2)?], 1),
+            Pool::Average => map.mean(3)?.mean(2),
+            Pool::AverageMax => {
+                Tensor::cat(&[&map.mean(3)?.mean(2)?, &map.flatten_from(2)?.max(2)?], 1)
+            }
+            Pool::Grid2x2 => {
+                let (_, _, h, w) = map.dims4()?;
+                let mut cells = Vec::with_capacity(4);
+                for (row, rows) in adaptive_bounds(h, 2).into_iter().enumerate() {
+                    let band = map.narrow(2, rows.0, rows.1 - rows.0)?;
+                    for (column, columns) in adaptive_bounds(w, 2).into_iter().enumerate() {
+                        debug_assert_eq!(cells.len(), row * 2 + column);
+                        let cell = band.narrow(3, columns.0, columns.1 - columns.0)?;
+                        cells.push(cell.mean(3)?.mean(2)?.unsqueeze(2)?);
+                    }
+                }
+                // (B, C, 4) -> (B, 4 C), channel-major.
+                Tensor::cat(&cells, 2)?.flatten_from(1)
+            }
         }
     }
+}
+
+/// PyTorch's adaptive pooling bounds: `cells` half-open ranges over `0..len`, cell i from
+/// floor(i len / cells) to ceil((i + 1) len / cells), neighbours overlapping when `cells`
+/// does not divide `len`.
+fn adaptive_bounds(len: usize, cells: usize) -> Vec<(usize, usize)> {
+    (0..cells)
+        .map(|i| (i * len / cells, ((i + 1) * len).div_ceil(cells)))
+        .collect()
 }
 
 /// Normalised images (B, 3, S, S) -> pooled features (B, dim).
@@ -148,6 +181,83 @@ mod tests {
                 means.chain(maxima).collect()
             })
             .collect()
+    }
+
+    /// Per image, channel-major, the mean of each channel over the four cells of a 2 x 2 grid
+    /// on the map (B, C, h, w), by loops, with the cell bounds computed in floating point
+    /// (floor(i n / 2), ceil((i + 1) n / 2)).
+    fn grid_by_loops(map: &Tensor) -> Vec<Vec<f32>> {
+        let (b, c, h, w) = map.dims4().unwrap();
+        let values = map.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let bounds = |n: usize, i: usize| {
+            let n = n as f64;
+            let i = i as f64;
+            (
+                (i * n / 2.0).floor() as usize,
+                ((i + 1.0) * n / 2.0).ceil() as usize,
+            )
+        };
+        let mut out = vec![Vec::new(); b];
+        for (image, features) in out.iter_mut().enumerate() {
+            for k in 0..c {
+                for cell in 0..4 {
+                    let (r0, r1) = bounds(h, cell / 2);
+                    let (c0, c1) = bounds(w, cell % 2);
+                    let mut sum = 0f64;
+                    for r in r0..r1 {
+                        for col in c0..c1 {
+                            sum += f64::from(values[((image * c + k) * h + r) * w + col]);
+                        }
+                    }
+                    features.push((sum / ((r1 - r0) * (c1 - c0)) as f64) as f32);
+                }
+            }
+        }
+        out
+    }
+
+    /// The 2 x 2 grid pool: a hand-computed 2 x 3 map; loops over random 7 x 7 (MobileNetV2's
+    /// at 224 px, overlapping cells) and 3 x 5 maps; MobileNetV2's own `forward_pooled`.
+    #[test]
+    fn grid_pool_averages_each_cell_of_a_two_by_two_grid() {
+        let device = Device::Cpu;
+        // Rows 0..1 and 1..2; columns 0..2 and 1..3 (the middle column in both cells).
+        let map = Tensor::new(&[[[[1f32, 2., 3.], [4., 5., 6.]]]], &device).unwrap();
+        let pooled = Pool::Grid2x2.apply(&map).unwrap().to_vec2::<f32>().unwrap();
+        assert_eq!(pooled, vec![vec![1.5, 2.5, 4.5, 5.5]]);
+        for (h, w) in [(7, 7), (3, 5)] {
+            let map = Tensor::randn(0f32, 1.0, (2, 3, h, w), &device).unwrap();
+            let got = Pool::Grid2x2.apply(&map).unwrap().to_vec2::<f32>().unwrap();
+            for (image, (got, want)) in got.iter().zip(grid_by_loops(&map)).enumerate() {
+                assert_eq!(got.len(), 12);
+                for (k, (&g, &w)) in got.iter().zip(&want).enumerate() {
+                    assert!(
+                        (g - w).abs() <= 1e-5,
+                        "{h}x{w} image {image} feature {k}: {g} vs {w}"
+                    );
+                }
+            }
+        }
+        let backbone = Backbone::MobileNetV2(MobileNetV2::new(4, &device).unwrap());
+        let images = Tensor::randn(0f32, 1.0, (1, 3, 224, 224), &device).unwrap();
+        let Backbone::MobileNetV2(m) = &backbone else {
+            unreachable!()
+        };
+        let map = m.feature_map(&images).unwrap();
+        assert_eq!(map.dims()[2..], [7, 7]);
+        let got = backbone
+            .forward_pooled(&images, Pool::Grid2x2)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
+        let want = grid_by_loops(&map);
+        assert_eq!(got[0].len(), 4 * backbone.dim());
+        for (k, (&g, &w)) in got[0].iter().zip(&want[0]).enumerate() {
+            assert!(
+                (g - w).abs() <= 1e-5 * w.abs().max(1.0),
+                "feature {k}: {g} vs {w}"
+            );
+        }
     }
 
     /// The average-max pool of both frozen backbones is [their own average-pooled forward |

@@ -327,9 +327,10 @@ pub struct BackboneConfig {
     /// camera's, one block per camera. Default none. Frozen backbones only.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub extra_cameras: Vec<String>,
-    /// How the last feature map becomes a vector: `average` (default, the paper's) or
-    /// `average_max` (the average, then each channel's maximum: twice the features). Frozen
-    /// backbones only.
+    /// How the last feature map becomes a vector: `average` (default, the paper's),
+    /// `average_max` (the average, then each channel's maximum: twice the features) or
+    /// `grid_2x2` (the average over each cell of a 2 x 2 grid: four times the features).
+    /// Frozen backbones only.
     #[serde(skip_serializing_if = "is_average")]
     pub pool: Pool,
     /// PreciseBN for the end-to-end kinds: after each epoch's steps, the BatchNorm running

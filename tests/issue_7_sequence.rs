@@ -575,6 +575,37 @@ fn train_robot_with_a_sequence_table_reuses_the_split_resumes_and_evaluates() {
         })
         .count() as f64;
     assert!((report["frame_accuracy"].as_f64().unwrap() - correct / 16.0).abs() < 1e-12);
+    // The one-frame-tolerant accuracy, recomputed from the rows: a prediction counts when it
+    // is the label of its frame or of the episode's frame before or after.
+    let mut episodes: std::collections::BTreeMap<&str, Vec<(u32, &str, &str)>> =
+        std::collections::BTreeMap::new();
+    for line in &lines[1..] {
+        let f: Vec<&str> = line.split(',').collect();
+        episodes
+            .entry(f[1])
+            .or_default()
+            .push((f[2].parse().unwrap(), f[3], f[4]));
+    }
+    let mut near = 0;
+    for rows in episodes.values_mut() {
+        rows.sort();
+        for (i, &(_, _, predicted)) in rows.iter().enumerate() {
+            let window = &rows[i.saturating_sub(1)..(i + 2).min(rows.len())];
+            near += usize::from(window.iter().any(|&(_, label, _)| label == predicted));
+        }
+    }
+    let segments = &report["segments"];
+    assert_eq!(segments["episodes"].as_u64(), Some(episodes.len() as u64));
+    assert_eq!(segments["tolerance_frames"], 1);
+    assert!(
+        (segments["tolerant_accuracy"].as_f64().unwrap() - near as f64 / 16.0).abs() < 1e-12,
+        "{segments}"
+    );
+    for threshold in ["0.10", "0.25", "0.50"] {
+        let f1 = segments["f1_at"][threshold].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&f1), "{segments}");
+    }
+    assert!((0.0..=1.0).contains(&segments["edit_score"].as_f64().unwrap()));
 
     // Retraining the frames run invalidates the head.
     std::fs::write(frames.join("model.safetensors"), b"changed").unwrap();

@@ -8,7 +8,8 @@ use clap::{Args, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use alignsim::data::{Mix, SamplerKind, SplitBy, SplitName};
-use alignsim::eval::{Evaluation, predict_robot, predict_sequence};
+use alignsim::eval::metrics::argmax;
+use alignsim::eval::{Evaluation, predict_robot, predict_sequence, segment_metrics};
 use alignsim::model::DeviceChoice;
 use alignsim::phase::Phase;
 use alignsim::train::config::BackboneKind;
@@ -748,6 +749,8 @@ struct EvalReport<'a> {
     episodes: usize,
     #[serde(flatten)]
     evaluation: &'a Evaluation,
+    /// Within-episode figures: one-frame-tolerant accuracy, edit score, segmental F1.
+    segments: alignsim::eval::SegmentMetrics,
 }
 
 pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
@@ -850,6 +853,14 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         split: split_name,
         episodes: episodes.len(),
         evaluation: &evaluation,
+        segments: segment_metrics(
+            &samples,
+            &probs
+                .iter()
+                .map(|p| Phase::ALL[argmax(p)])
+                .collect::<Vec<_>>(),
+            1,
+        ),
     };
     if let Some(path) = &args.predictions {
         alignsim::fsio::write_atomic(path, predictions_csv(&index, &samples, &probs).as_bytes())?;
@@ -871,9 +882,16 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         );
         for phase in Phase::ALL {
             if let Some(a) = evaluation.per_class_accuracy.get(phase.name()) {
-                println!("  {:<13} {:.4}", phase.name(), a);
+                let near = report.segments.tolerant_per_class_accuracy[phase.name()];
+                println!("  {:<13} {a:.4}  (within a frame {near:.4})", phase.name());
             }
         }
+        let s = &report.segments;
+        println!(
+            "within a frame of a label: {:.4}; edit score {:.4}; segmental F1@0.10/0.25/0.50 \
+             {:.4} / {:.4} / {:.4}",
+            s.tolerant_accuracy, s.edit_score, s.f1_at["0.10"], s.f1_at["0.25"], s.f1_at["0.50"]
+        );
         println!("report: {}", files.report.display());
     }
     Ok(ExitCode::SUCCESS)
@@ -991,7 +1009,7 @@ fn predictions_csv(
     out.push('\n');
     for (sample, p) in samples.iter().zip(probs) {
         let episode = &index.episodes[sample.episode as usize];
-        let predicted = alignsim::eval::metrics::argmax(p);
+        let predicted = argmax(p);
         write!(
             out,
             "{},{},{},{},{}",

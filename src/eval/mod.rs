@@ -1,13 +1,16 @@
 //! Evaluation: predictions of a trained model over a split ([`predict_robot`]; a frozen frame
 //! model's features, [`robot_features`], and a sequence head over them, [`predict_sequence`]),
 //! the metrics the
-//! issue names ([`metrics::Evaluation`]) and readable PNG plots ([`plots`]).
+//! issue names ([`metrics::Evaluation`]), segment-level figures within episodes
+//! ([`segments`]) and readable PNG plots ([`plots`]).
 
 pub mod metrics;
 pub mod plots;
 pub mod report;
+pub mod segments;
 
 pub use metrics::Evaluation;
+pub use segments::{SegmentMetrics, segment_metrics};
 
 use candle_core::Tensor;
 

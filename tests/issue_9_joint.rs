@@ -135,6 +135,14 @@ fn train_joint_fits_both_branches_aligns_resumes_and_evaluates() {
         text.contains(&format!("| human frame accuracy | {h:.3} | 0.639 |")),
         "{text}"
     );
+    // Each branch's figures within episodes: one episode per pair, and a prediction right
+    // on its own frame is right within a frame.
+    for branch in ["human", "robot"] {
+        let segments = &report[format!("{branch}_segments")];
+        assert_eq!(segments["episodes"], report["pairs"], "{branch}");
+        let near = segments["tolerant_accuracy"].as_f64().unwrap();
+        assert!(near >= report[branch]["frame_accuracy"].as_f64().unwrap() && near <= 1.0);
+    }
 
     // DTW alignment trains too (timelines from the branches' own predictions).
     let dtw = dir.join("dtw");

@@ -103,6 +103,11 @@ impl Evaluation {
     }
 }
 
+/// The phase of each row's largest probability.
+pub fn argmax_phases(probs: &[[f32; Phase::COUNT]]) -> Vec<Phase> {
+    probs.iter().map(|p| Phase::ALL[argmax(p)]).collect()
+}
+
 /// Index of the largest probability (the first on ties).
 pub fn argmax(p: &[f32]) -> usize {
     let mut best = 0;

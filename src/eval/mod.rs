@@ -9,7 +9,7 @@ pub mod plots;
 pub mod report;
 pub mod segments;
 
-pub use metrics::Evaluation;
+pub use metrics::{Evaluation, argmax_phases};
 pub use segments::{SegmentMetrics, segment_metrics};
 
 use candle_core::Tensor;

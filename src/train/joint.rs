@@ -29,7 +29,7 @@ use crate::data::features::SequenceBatch;
 use crate::data::index::IndexOptions;
 use crate::data::pairs::{AlignedPair, AlignmentMethod, aligned_pairs};
 use crate::data::{Sample, SampleIndex, Split, SplitConfig, SplitName};
-use crate::eval::{Evaluation, predict_sequence};
+use crate::eval::{Evaluation, SegmentMetrics, argmax_phases, predict_sequence, segment_metrics};
 use crate::model::alignment::soft_alignment;
 use crate::model::{Adam, ModelError, Params, SequenceHead, SequenceHeadConfig};
 use crate::phase::Phase;
@@ -829,6 +829,9 @@ pub struct JointEvaluation {
     pub dtw_error: Option<DtwError>,
     pub human: Evaluation,
     pub robot: Evaluation,
+    /// Each branch's figures within episodes (one-frame tolerance, edit score, F1@k).
+    pub human_segments: SegmentMetrics,
+    pub robot_segments: SegmentMetrics,
 }
 
 /// DTW timelines (from predictions) against the label-based ones, in robot frames: per
@@ -937,6 +940,8 @@ fn evaluate_pairs(
         dtw_error,
         human: Evaluation::new(&labels(&human), &probs.human, &weights.human),
         robot: Evaluation::new(&labels(&robot), &probs.robot, &weights.robot),
+        human_segments: segment_metrics(&human, &argmax_phases(&probs.human), 1),
+        robot_segments: segment_metrics(&robot, &argmax_phases(&probs.robot), 1),
     };
     Ok((evaluation, probs))
 }

@@ -593,6 +593,15 @@ fn precise_bn_saves_the_batch_statistics_of_the_saved_weights_and_leaves_trainin
         2,
         &["--precise-bn"],
     ));
+    // Without --precise-bn the resume is refused, naming the field and both values.
+    let output = train_small_cnn(&data, &resumed, &plain_cfg, 3, &["--resume"]);
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("backbone.precise_bn = unset (the run has true)")
+            && !stderr.contains("backbone.kind"),
+        "{stderr}"
+    );
     common::assert_success(&train_small_cnn(
         &data,
         &resumed,

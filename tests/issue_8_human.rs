@@ -186,7 +186,14 @@ fn train_human_runs_resumes_caches_and_evaluates() {
     let other = resnet18_weights(&dir, "resnet18-other", 8);
     let output = train(&data, &resumed, &config, &other, 6, &["--resume"]);
     assert!(!output.status.success());
-    assert!(String::from_utf8_lossy(&output.stderr).contains("keeps its backbone"));
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("keeps its backbone")
+            && stderr.contains("backbone.weights = \"")
+            && stderr.contains("resnet18-other")
+            && !stderr.contains("backbone.kind"),
+        "{stderr}"
+    );
     // The run's own weights file changed on disk: refused too.
     std::fs::copy(&other, &weights).unwrap();
     let output = train(&data, &resumed, &config, &weights, 6, &["--resume"]);

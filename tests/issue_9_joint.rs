@@ -489,3 +489,78 @@ fn a_joint_run_gives_its_human_head_the_extra_camera_features() {
     assert!(out.join("eval_test.json").exists());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A joint run started from a standardised human run (`init_human`, `[head] standardize` and
+/// `deltas`): its human head keeps that run's input statistics bit for bit through training,
+/// and evaluation normalises with them (scaling the saved standard deviations changes the
+/// human branch's loss, and putting them back restores it).
+#[test]
+fn a_joint_run_from_a_standardised_human_run_keeps_and_uses_its_statistics() {
+    use alignsim::model::sequence::{NORM_DELTA_RMS, NORM_MEAN, NORM_STD};
+
+    let dir = common::temp_dir("joint-standardize");
+    let s = setup(&dir);
+    let human_config = dir.join("human.toml");
+    std::fs::write(
+        &human_config,
+        "[backbone]\nkind = \"resnet18\"\nimage_size = 32\n\n[head]\nhidden = 16\n\
+         dropout = 0.1\ndeltas = true\nstandardize = true\n\n[train]\nbatch_size = 4\n",
+    )
+    .unwrap();
+    let human = dir.join("human");
+    common::assert_success(&alignsim(
+        &["train", "human", "--epochs", "2"],
+        &[
+            ("--data", &s.data),
+            ("--out", &human),
+            ("--config", &human_config),
+            ("--backbone-weights", &s.weights),
+        ],
+    ));
+    let out = dir.join("run");
+    common::assert_success(&alignsim(
+        &["train", "joint", "--epochs", "3"],
+        &[
+            ("--data", &s.data),
+            ("--out", &out),
+            ("--config", &s.config),
+            ("--frames-run", &s.frames),
+            ("--init-human", &human),
+        ],
+    ));
+    let load = |path: &Path| candle_core::safetensors::load(path, &Device::Cpu).unwrap();
+    let values = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let initial = load(&human.join("model.safetensors"));
+    let joint_path = out.join("model.safetensors");
+    let mut joint = load(&joint_path);
+    for name in [NORM_MEAN, NORM_STD, NORM_DELTA_RMS] {
+        let key = format!("human.{name}");
+        let got = joint
+            .get(&key)
+            .unwrap_or_else(|| panic!("{key}: {:?}", joint.keys()));
+        assert_eq!(values(got), values(&initial[name]), "{key}");
+    }
+    // The head itself trained on.
+    assert_ne!(
+        values(&joint["human.head.4.bias"]),
+        values(&initial["head.4.bias"])
+    );
+
+    let human_loss = || {
+        let output = alignsim(&["eval", "--json"], &[("--run", &out), ("--data", &s.data)]);
+        common::assert_success(&output);
+        let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+        report["human"]["loss"].as_f64().unwrap()
+    };
+    let loss = human_loss();
+    let key = format!("human.{NORM_STD}");
+    let std = joint[&key].clone();
+    joint.insert(key.clone(), (&std * 10.0).unwrap());
+    candle_core::safetensors::save(&joint, &joint_path).unwrap();
+    let scaled = human_loss();
+    assert!((scaled - loss).abs() > 1e-4, "{loss} vs {scaled}");
+    joint.insert(key, std);
+    candle_core::safetensors::save(&joint, &joint_path).unwrap();
+    assert_eq!(human_loss(), loss);
+    std::fs::remove_dir_all(&dir).ok();
+}

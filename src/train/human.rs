@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use candle_core::Device;
 
 use super::TrainError;
-use super::config::{BackboneKind, HumanConfig};
+use super::config::{BackboneConfig, BackboneKind, HumanConfig};
 use super::epochs::{self, run_error};
 use super::robot::Progress;
 use super::run::{RunConfig, RunState, SequenceRun};
@@ -232,6 +232,33 @@ pub fn human_index(data: &[PathBuf], options: &IndexOptions) -> Result<SampleInd
 }
 
 /// Trains (or resumes) a human run; returns its final state.
+/// The `backbone.*` fields where `given` differs from `trained`, as
+/// `backbone.FIELD = GIVEN (the run has TRAINED)`, `;`-separated; a field left at its default
+/// reads `unset`.
+fn backbone_differences(trained: &BackboneConfig, given: &BackboneConfig) -> String {
+    let fields = |c: &BackboneConfig| match serde_json::to_value(c) {
+        Ok(serde_json::Value::Object(map)) => map,
+        _ => serde_json::Map::new(),
+    };
+    let (trained, given) = (fields(trained), fields(given));
+    let mut names: Vec<&String> = trained.keys().chain(given.keys()).collect();
+    names.sort();
+    names.dedup();
+    let show = |v: Option<&serde_json::Value>| v.map_or("unset".to_string(), |v| v.to_string());
+    names
+        .into_iter()
+        .filter(|name| trained.get(*name) != given.get(*name))
+        .map(|name| {
+            format!(
+                "backbone.{name} = {} (the run has {})",
+                show(given.get(name)),
+                show(trained.get(name))
+            )
+        })
+        .collect::<Vec<_>>()
+        .join("; ")
+}
+
 pub fn train_human(
     request: &HumanRequest,
     progress: &mut dyn FnMut(Progress),
@@ -247,9 +274,9 @@ pub fn train_human(
                 return Err(run_error(
                     out,
                     format!(
-                        "was trained with backbone {:?}; a resumed run keeps its backbone \
-                         (given {:?})",
-                        c.backbone, request.config.backbone
+                        "was trained with other backbone settings; a resumed run keeps its \
+                         backbone (repeat them or leave them out): {}",
+                        backbone_differences(&c.backbone, &request.config.backbone)
                     ),
                 ));
             }

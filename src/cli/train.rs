@@ -9,7 +9,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use alignsim::data::{Mix, SamplerKind, SplitBy, SplitName};
 use alignsim::eval::metrics::argmax;
-use alignsim::eval::{Evaluation, predict_robot, predict_sequence, segment_metrics};
+use alignsim::eval::{Evaluation, argmax_phases, predict_robot, predict_sequence, segment_metrics};
 use alignsim::model::DeviceChoice;
 use alignsim::phase::Phase;
 use alignsim::train::config::BackboneKind;
@@ -853,14 +853,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         split: split_name,
         episodes: episodes.len(),
         evaluation: &evaluation,
-        segments: segment_metrics(
-            &samples,
-            &probs
-                .iter()
-                .map(|p| Phase::ALL[argmax(p)])
-                .collect::<Vec<_>>(),
-            1,
-        ),
+        segments: segment_metrics(&samples, &argmax_phases(&probs), 1),
     };
     if let Some(path) = &args.predictions {
         alignsim::fsio::write_atomic(path, predictions_csv(&index, &samples, &probs).as_bytes())?;

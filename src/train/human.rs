@@ -231,7 +231,6 @@ pub fn human_index(data: &[PathBuf], options: &IndexOptions) -> Result<SampleInd
     Ok(SampleIndex::build(data, &options)?)
 }
 
-/// Trains (or resumes) a human run; returns its final state.
 /// The `backbone.*` fields where `given` differs from `trained`, as
 /// `backbone.FIELD = GIVEN (the run has TRAINED)`, `;`-separated; a field left at its default
 /// reads `unset`.
@@ -259,6 +258,7 @@ fn backbone_differences(trained: &BackboneConfig, given: &BackboneConfig) -> Str
         .join("; ")
 }
 
+/// Trains (or resumes) a human run; returns its final state.
 pub fn train_human(
     request: &HumanRequest,
     progress: &mut dyn FnMut(Progress),

@@ -32,19 +32,6 @@ pub enum AlignError {
     },
 }
 
-/// Maximal runs of one label: (phase, first frame, length).
-fn runs(labels: &[Phase]) -> Vec<(Phase, usize, usize)> {
-    let mut start = 0;
-    phase::segments(labels)
-        .into_iter()
-        .map(|(p, len)| {
-            let run = (p, start, len);
-            start += len;
-            run
-        })
-        .collect()
-}
-
 /// The longest common subsequence of two phase-run lists (by phase), as index pairs in order.
 fn matched_runs(h: &[(Phase, usize, usize)], r: &[(Phase, usize, usize)]) -> Vec<(usize, usize)> {
     let (n, m) = (h.len(), r.len());
@@ -87,7 +74,7 @@ pub fn progress_timeline(human: &[Phase], robot: &[Phase]) -> Result<Timeline, A
             robot: robot.len(),
         });
     }
-    let (h, r) = (runs(human), runs(robot));
+    let (h, r) = (phase::runs(human), phase::runs(robot));
     let matched = matched_runs(&h, &r);
     if matched.is_empty() {
         return Err(AlignError::NoCommonPhase {

@@ -227,6 +227,19 @@ pub fn segments(labels: &[Phase]) -> Vec<(Phase, usize)> {
     out
 }
 
+/// Maximal runs of one label: (phase, first frame, length).
+pub fn runs(labels: &[Phase]) -> Vec<(Phase, usize, usize)> {
+    let mut start = 0;
+    segments(labels)
+        .into_iter()
+        .map(|(p, len)| {
+            let run = (p, start, len);
+            start += len;
+            run
+        })
+        .collect()
+}
+
 /// Frames per phase, indexed canonically.
 pub fn histogram(labels: &[Phase]) -> [usize; Phase::COUNT] {
     let mut counts = [0; Phase::COUNT];

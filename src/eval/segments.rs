@@ -47,18 +47,14 @@ struct Segment {
 }
 
 fn segments(phases: &[Phase]) -> Vec<Segment> {
-    let mut out: Vec<Segment> = Vec::new();
-    for (i, &phase) in phases.iter().enumerate() {
-        match out.last_mut() {
-            Some(last) if last.phase == phase => last.end = i + 1,
-            _ => out.push(Segment {
-                phase,
-                start: i,
-                end: i + 1,
-            }),
-        }
-    }
-    out
+    crate::phase::runs(phases)
+        .into_iter()
+        .map(|(phase, start, length)| Segment {
+            phase,
+            start,
+            end: start + length,
+        })
+        .collect()
 }
 
 fn levenshtein(a: &[Phase], b: &[Phase]) -> usize {

@@ -61,10 +61,10 @@ impl Pool {
             Pool::Grid2x2 => {
                 let (_, _, h, w) = map.dims4()?;
                 let mut cells = Vec::with_capacity(4);
-                for (row, rows) in adaptive_bounds(h, 2).into_iter().enumerate() {
+                // Row-major over the grid: top-left, top-right, bottom-left, bottom-right.
+                for rows in adaptive_bounds(h, 2) {
                     let band = map.narrow(2, rows.0, rows.1 - rows.0)?;
-                    for (column, columns) in adaptive_bounds(w, 2).into_iter().enumerate() {
-                        debug_assert_eq!(cells.len(), row * 2 + column);
+                    for columns in adaptive_bounds(w, 2) {
                         let cell = band.narrow(3, columns.0, columns.1 - columns.0)?;
                         cells.push(cell.mean(3)?.mean(2)?.unsqueeze(2)?);
                     }

@@ -598,7 +598,7 @@ fn precise_bn_saves_the_batch_statistics_of_the_saved_weights_and_leaves_trainin
     assert!(!output.status.success());
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(
-        stderr.contains("backbone.precise_bn = unset (the run has true)")
+        stderr.contains("backbone.precise_bn = false (the run has true)")
             && !stderr.contains("backbone.kind"),
         "{stderr}"
     );

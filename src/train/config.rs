@@ -427,6 +427,15 @@ impl BackboneConfig {
             _ => 224,
         })
     }
+
+    /// The same settings with the input side spelt out (`image_size = 224` and no
+    /// `image_size` are one backbone): compare these, not the configs as written.
+    pub fn resolved(&self) -> BackboneConfig {
+        BackboneConfig {
+            image_size: Some(self.image_size()),
+            ..self.clone()
+        }
+    }
 }
 
 /// The LSTM head of the human branch. Defaults are the paper's.

@@ -232,12 +232,23 @@ pub fn human_index(data: &[PathBuf], options: &IndexOptions) -> Result<SampleInd
 }
 
 /// The `backbone.*` fields where `given` differs from `trained`, as
-/// `backbone.FIELD = GIVEN (the run has TRAINED)`, `;`-separated; a field left at its default
-/// reads `unset`.
+/// `backbone.FIELD = GIVEN (the run has TRAINED)`, `;`-separated. Fields left at their
+/// defaults read as the default's value (`false`, `"average"`, the kind's input side).
 fn backbone_differences(trained: &BackboneConfig, given: &BackboneConfig) -> String {
-    let fields = |c: &BackboneConfig| match serde_json::to_value(c) {
-        Ok(serde_json::Value::Object(map)) => map,
-        _ => serde_json::Map::new(),
+    let fields = |c: &BackboneConfig| {
+        let mut map = match serde_json::to_value(c.resolved()) {
+            Ok(serde_json::Value::Object(map)) => map,
+            _ => serde_json::Map::new(),
+        };
+        // Serialisation skips these at their defaults; name the value they stand for.
+        let default = BackboneConfig::default();
+        map.entry("extra_cameras")
+            .or_insert_with(|| serde_json::json!(default.extra_cameras));
+        map.entry("pool")
+            .or_insert_with(|| serde_json::json!(default.pool));
+        map.entry("precise_bn")
+            .or_insert_with(|| serde_json::json!(default.precise_bn));
+        map
     };
     let (trained, given) = (fields(trained), fields(given));
     let mut names: Vec<&String> = trained.keys().chain(given.keys()).collect();
@@ -268,7 +279,7 @@ pub fn train_human(
     let config = match &existing {
         Some((rc, _, _)) => {
             let mut c = rc.human_config(out)?.clone();
-            if request.config.backbone != c.backbone
+            if request.config.backbone.resolved() != c.backbone.resolved()
                 && request.config.backbone != HumanConfig::default().backbone
             {
                 return Err(run_error(
@@ -533,4 +544,50 @@ pub fn predict_human(
         on_batch,
     )?;
     crate::eval::predict_sequence(&head, &features, samples, 16)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::config::BackboneKind;
+
+    #[test]
+    fn backbone_differences_name_each_field_with_default_values_spelt_out() {
+        let trained = BackboneConfig {
+            kind: BackboneKind::SmallCnn,
+            precise_bn: true,
+            ..BackboneConfig::default()
+        };
+        let given = BackboneConfig {
+            kind: BackboneKind::SmallCnn,
+            image_size: Some(96),
+            ..BackboneConfig::default()
+        };
+        assert_eq!(
+            backbone_differences(&trained, &given),
+            "backbone.image_size = 96 (the run has 64); \
+             backbone.precise_bn = false (the run has true)"
+        );
+        let pooled = BackboneConfig {
+            pool: crate::model::Pool::Grid2x2,
+            extra_cameras: vec!["036422060215".into()],
+            ..BackboneConfig::default()
+        };
+        assert_eq!(
+            backbone_differences(&pooled, &BackboneConfig::default()),
+            "backbone.extra_cameras = [] (the run has [\"036422060215\"]); \
+             backbone.pool = \"average\" (the run has \"grid_2x2\")"
+        );
+        // The input side written out is the default one: the same backbone, nothing to name.
+        let explicit = BackboneConfig {
+            image_size: Some(224),
+            ..BackboneConfig::default()
+        };
+        assert_ne!(explicit, BackboneConfig::default());
+        assert_eq!(explicit.resolved(), BackboneConfig::default().resolved());
+        assert_eq!(
+            backbone_differences(&explicit, &BackboneConfig::default()),
+            ""
+        );
+    }
 }

@@ -796,3 +796,186 @@ fn best_by_picks_the_epoch_of_the_named_validation_figure() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `[backbone] motion_grid = [cols, rows]`: each view's backbone features, then its block flow
+/// against the previous frame of its stream, exactly as `data::motion` computes it from the
+/// decoded frames (zeros on a stream's first frame; zero energy where a frame repeats the one
+/// before it); cache entries of their own, keyed by both frames, read back; refused for
+/// end-to-end kinds and outside 1-64 cells; `--motion-grid 4x3` reaches config.json, the
+/// head's input and eval, and a resume with another grid is refused naming both.
+#[test]
+fn motion_grid_appends_flow_against_the_previous_frame_with_cache_entries_of_its_own() {
+    use alignsim::data::motion;
+    use alignsim::train::config::BackboneKind;
+
+    let dir = common::temp_dir("human-motion");
+    let (data, spec) = four_human_episodes(&dir, 12);
+    let options = IndexOptions {
+        embodiments: vec![Embodiment::Human],
+        ..IndexOptions::default()
+    };
+    let index = SampleIndex::build(std::slice::from_ref(&data), &options).unwrap();
+    let samples = &index.samples[..];
+    let weights = resnet18_weights(&dir, "resnet18-random", 5);
+    let mut config = HumanConfig::default();
+    config.backbone.kind = BackboneKind::Resnet18;
+    config.backbone.weights = Some(weights.clone());
+    config.backbone.image_size = Some(32);
+    let plain = ImageBackbone::load(&config, 0, &Device::Cpu).unwrap();
+    config.backbone.motion_grid = Some([4, 3]);
+    config.validate().unwrap();
+    let moving = ImageBackbone::load(&config, 0, &Device::Cpu).unwrap();
+    let m = motion::dim(4, 3);
+    assert_eq!((plain.dim(), moving.dim(), m), (512, 512 + 72, 72));
+
+    let cache = dir.join("cache");
+    let key = (cache.as_path(), plain.weights_sha256.as_str());
+    let a = plain
+        .features(&index, samples, Some(key), |_, _| {})
+        .unwrap();
+    let appearance_entries = walk(&cache);
+    let mut reported = Vec::new();
+    let f = moving
+        .features(&index, samples, Some(key), |done, total| {
+            reported.push((done, total))
+        })
+        .unwrap();
+    // 48 samples: 3 appearance batches of 16 and 1 motion batch of 64, counted as one job.
+    let expected: Vec<_> = (1..=4).map(|done| (done, 4)).collect();
+    assert_eq!(reported, expected, "progress over both passes");
+    let digest = |s: &alignsim::data::Sample| alignsim::data::features::color_digest(&index, s);
+    let pairs: std::collections::BTreeSet<_> = samples
+        .iter()
+        .map(|s| {
+            let prev = (s.frame > 0).then(|| {
+                digest(&alignsim::data::Sample {
+                    frame: s.frame - 1,
+                    ..*s
+                })
+                .unwrap()
+            });
+            (prev, digest(s).unwrap())
+        })
+        .collect();
+    assert_eq!(
+        walk(&cache),
+        appearance_entries + pairs.len(),
+        "one entry per distinct (previous, current) frame pair; the backbone's are reused"
+    );
+    let decode = |s: &alignsim::data::Sample| {
+        let e = &index.episodes[s.episode as usize];
+        e.episode
+            .decode(
+                e.camera,
+                s.frame as usize,
+                alignsim::episode::Decode::ColorOnly,
+            )
+            .unwrap()
+    };
+    let (w, h) = (dataset::WIDTH as usize, dataset::HEIGHT as usize);
+    let (mut moved, mut still) = (0, 0);
+    for (i, s) in samples.iter().enumerate() {
+        let row = &f[i * (512 + m)..(i + 1) * (512 + m)];
+        assert_eq!(
+            &row[..512],
+            &a[i * 512..(i + 1) * 512],
+            "the backbone block"
+        );
+        let cur = decode(s);
+        let expected = if s.frame == 0 {
+            vec![0.0; m]
+        } else {
+            let prev = decode(&alignsim::data::Sample {
+                frame: s.frame - 1,
+                ..*s
+            });
+            motion::motion_features(Some(&prev.color_rgb), &cur.color_rgb, w, h, 4, 3)
+        };
+        assert_eq!(&row[512..], expected.as_slice(), "frame {}", s.frame);
+        if s.frame > 0 {
+            // Energy is every third value; a repeated frame has none anywhere.
+            let energy: f32 = row[512..].iter().skip(2).step_by(3).sum();
+            if energy > 0.0 {
+                moved += 1;
+            } else {
+                still += 1;
+            }
+        }
+    }
+    assert!(moved > 0 && still > 0, "moved {moved}, still {still}");
+    let again = moving
+        .features(&index, samples, Some(key), |_, _| {})
+        .unwrap();
+    assert_eq!(again, f, "read back");
+    assert_eq!(walk(&cache), appearance_entries + pairs.len());
+
+    config.backbone.motion_grid = Some([0, 3]);
+    let error = config.validate().unwrap_err().to_string();
+    assert!(
+        error.contains("backbone.motion_grid = [0, 3]") && error.contains("1 to 64"),
+        "{error}"
+    );
+    config.backbone.motion_grid = Some([4, 3]);
+    config.backbone.kind = BackboneKind::SmallCnn;
+    let error = config.validate().unwrap_err().to_string();
+    assert!(
+        error.contains("backbone.motion_grid = [4, 3]") && error.contains("frozen"),
+        "{error}"
+    );
+
+    let cfg = dir.join("human.toml");
+    std::fs::write(&cfg, CONFIG).unwrap();
+    let run = dir.join("run");
+    common::assert_success(&train(
+        &data,
+        &run,
+        &cfg,
+        &weights,
+        2,
+        &["--motion-grid", "4x3"],
+    ));
+    let rc = read_json(&run.join("config.json"));
+    assert_eq!(rc["sequence"]["head"]["input"], 512 + 72);
+    assert_eq!(
+        rc["human"]["backbone"]["motion_grid"],
+        serde_json::json!([4, 3])
+    );
+    let report = eval_test(&run);
+    let test_episodes = read_json(&run.join("split.json"))["test"]
+        .as_array()
+        .unwrap()
+        .len();
+    assert_eq!(
+        report["frames"].as_u64(),
+        Some((test_episodes * spec.frames) as u64)
+    );
+    let output = train(
+        &data,
+        &run,
+        &cfg,
+        &weights,
+        3,
+        &["--resume", "--motion-grid", "2x2"],
+    );
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("backbone.motion_grid = [2,2] (the run has [4,3])"),
+        "{stderr}"
+    );
+    let output = train(
+        &data,
+        &dir.join("bad"),
+        &cfg,
+        &weights,
+        1,
+        &["--motion-grid", "4by3"],
+    );
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("COLSxROWS") && stderr.contains("4by3"),
+        "{stderr}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -325,6 +325,11 @@ struct HumanArgs {
     /// `[backbone] precise_bn = true`).
     #[arg(long)]
     precise_bn: bool,
+    /// Motion features after each view's frozen backbone features: block-wise optical flow
+    /// against the previous frame over a COLSxROWS grid, e.g. 8x6 (the config's `[backbone]
+    /// motion_grid = [cols, rows]`).
+    #[arg(long, value_name = "COLSxROWS", value_parser = parse_grid)]
+    motion_grid: Option<[u32; 2]>,
     /// Backbone weights (safetensors or a PyTorch .pth such as torchvision's resnet18-*.pth).
     #[arg(long)]
     backbone_weights: Option<PathBuf>,
@@ -539,6 +544,14 @@ fn split_by(choice: SplitByChoice) -> SplitBy {
     }
 }
 
+/// `COLSxROWS` (e.g. `8x6`) as `[cols, rows]`.
+fn parse_grid(value: &str) -> Result<[u32; 2], String> {
+    let parsed = value
+        .split_once(['x', 'X'])
+        .and_then(|(c, r)| Some([c.trim().parse().ok()?, r.trim().parse().ok()?]));
+    parsed.ok_or_else(|| format!("expected COLSxROWS such as 8x6, got {value:?}"))
+}
+
 fn train_human(args: &HumanArgs) -> anyhow::Result<ExitCode> {
     super::prepare_lerobot(&args.data)?;
     let mut config = match &args.config {
@@ -566,6 +579,9 @@ fn train_human(args: &HumanArgs) -> anyhow::Result<ExitCode> {
     }
     if args.precise_bn {
         config.backbone.precise_bn = true;
+    }
+    if let Some(grid) = args.motion_grid {
+        config.backbone.motion_grid = Some(grid);
     }
     if let Some(w) = &args.backbone_weights {
         config.backbone.weights = Some(w.clone());

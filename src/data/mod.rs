@@ -10,6 +10,7 @@ pub mod cache;
 pub mod features;
 pub mod images;
 pub mod index;
+pub mod motion;
 pub mod pairs;
 pub mod sampler;
 pub mod source;

@@ -180,6 +180,90 @@ pub fn robot_features(
     )
 }
 
+/// Motion features (`crate::data::motion`, row-major, `samples.len()` x
+/// `motion::dim(cols, rows)`) of every sample's colour frame against the frame before it in
+/// its camera stream; read from `features` where it holds them (keyed by both frames'
+/// contents) and stored there otherwise.
+pub fn motion_features(
+    index: &SampleIndex,
+    samples: &[Sample],
+    (cols, rows): (usize, usize),
+    batch_size: usize,
+    features: Option<&FeatureCache>,
+    on_batch: impl FnMut(usize, usize),
+) -> Result<Vec<f32>, crate::train::TrainError> {
+    use crate::data::features::color_digest;
+    use rayon::prelude::*;
+    use sha2::{Digest, Sha256};
+    let previous = |s: &Sample| {
+        (s.frame > 0).then(|| Sample {
+            frame: s.frame - 1,
+            ..*s
+        })
+    };
+    cached_rows(
+        samples.len(),
+        crate::data::motion::dim(cols, rows),
+        batch_size,
+        features,
+        |i| {
+            let mut hasher = Sha256::new();
+            hasher.update(color_digest(index, &samples[i])?);
+            match previous(&samples[i]) {
+                Some(p) => hasher.update(color_digest(index, &p)?),
+                None => hasher.update(b"first frame"),
+            }
+            Ok(hasher.finalize().into())
+        },
+        |wanted| {
+            wanted
+                .par_iter()
+                .map(|&i| -> Result<Vec<f32>, crate::train::TrainError> {
+                    let decode = |s: &Sample| {
+                        let e = &index.episodes[s.episode as usize];
+                        e.episode
+                            .decode(
+                                e.camera,
+                                s.frame as usize,
+                                crate::episode::Decode::ColorOnly,
+                            )
+                            .map_err(crate::data::DataError::from)
+                    };
+                    let cur = decode(&samples[i])?;
+                    let prev = previous(&samples[i]).map(|p| decode(&p)).transpose()?;
+                    if let Some(p) = &prev
+                        && (p.width, p.height) != (cur.width, cur.height)
+                    {
+                        return Err(crate::data::DataError::Invalid(format!(
+                            "{}: frame {} is {}x{}, the frame before it {}x{}: motion \
+                             features need one size per stream",
+                            index.episodes[samples[i].episode as usize]
+                                .episode
+                                .dir
+                                .display(),
+                            samples[i].frame,
+                            cur.width,
+                            cur.height,
+                            p.width,
+                            p.height
+                        ))
+                        .into());
+                    }
+                    Ok(crate::data::motion::motion_features(
+                        prev.as_ref().map(|p| p.color_rgb.as_slice()),
+                        &cur.color_rgb,
+                        cur.width as usize,
+                        cur.height as usize,
+                        cols,
+                        rows,
+                    ))
+                })
+                .collect()
+        },
+        on_batch,
+    )
+}
+
 /// A frozen image backbone's features, pooled by its pool (row-major, `samples.len()` x dim x
 /// the pool's factor), of every sample's colour frame, resized to its image size and
 /// ImageNet-normalised; read from `features` where it holds them and stored there otherwise.

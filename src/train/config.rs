@@ -341,6 +341,13 @@ pub struct BackboneConfig {
     /// frames per epoch; training itself is unchanged. Default false.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub precise_bn: bool,
+    /// Motion features per view (`[cols, rows]`): block-wise Lucas-Kanade optical flow between
+    /// each frame and the one before it in its camera stream, at the stored resolution and 4x
+    /// coarser, over a `cols` x `rows` grid (`crate::data::motion`; 6 values per cell), after
+    /// the view's backbone features. Default none (the paper's appearance features only).
+    /// Frozen backbones only.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub motion_grid: Option<[u32; 2]>,
 }
 
 fn is_average(pool: &Pool) -> bool {
@@ -356,6 +363,7 @@ impl Default for BackboneConfig {
             extra_cameras: Vec::new(),
             pool: Pool::Average,
             precise_bn: false,
+            motion_grid: None,
         }
     }
 }
@@ -407,6 +415,26 @@ impl BackboneConfig {
                     self.kind.name()
                 ),
             );
+        }
+        if let Some([cols, rows]) = self.motion_grid {
+            if self.kind.end_to_end() {
+                return bad(
+                    "motion_grid",
+                    format!("[{cols}, {rows}]"),
+                    &format!(
+                        "none with kind {} (motion features are for frozen backbones: \
+                         mobilenet_v2, resnet18)",
+                        self.kind.name()
+                    ),
+                );
+            }
+            if !(1..=64).contains(&cols) || !(1..=64).contains(&rows) {
+                return bad(
+                    "motion_grid",
+                    format!("[{cols}, {rows}]"),
+                    "[cols, rows], each 1 to 64 cells",
+                );
+            }
         }
         for (k, serial) in self.extra_cameras.iter().enumerate() {
             if serial.is_empty() || self.extra_cameras[..k].contains(serial) {

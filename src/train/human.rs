@@ -19,7 +19,7 @@ use crate::data::images::ImageStore;
 use crate::data::index::IndexOptions;
 use crate::data::{Sample, SampleIndex, Split, SplitName};
 use crate::episode::manifest::sha256_hex;
-use crate::eval::image_features;
+use crate::eval::{image_features, motion_features};
 use crate::model::mobilenet::MobileNetV2;
 use crate::model::params::Params;
 use crate::model::resnet::ResNet18;
@@ -58,6 +58,9 @@ pub struct ImageBackbone {
     pub extra_cameras: Vec<String>,
     /// How each view's last feature map is pooled (`BackboneConfig::pool`).
     pub pool: Pool,
+    /// Motion features after each view's backbone features (`BackboneConfig::motion_grid`):
+    /// (cols, rows).
+    pub motion_grid: Option<(usize, usize)>,
 }
 
 impl ImageBackbone {
@@ -126,6 +129,7 @@ impl ImageBackbone {
             image_size: b.image_size(),
             extra_cameras: b.extra_cameras.clone(),
             pool: b.pool,
+            motion_grid: b.motion_grid.map(|[c, r]| (c as usize, r as usize)),
         })
     }
 
@@ -134,9 +138,15 @@ impl ImageBackbone {
         self.view_dim() * (1 + self.extra_cameras.len())
     }
 
-    /// Features per camera seen.
+    /// Features per camera seen: the pooled backbone's, then the motion features.
     fn view_dim(&self) -> usize {
-        self.backbone.dim() * self.pool.factor()
+        self.backbone.dim() * self.pool.factor() + self.motion_dim()
+    }
+
+    /// Motion features per camera seen (0 without `motion_grid`).
+    fn motion_dim(&self) -> usize {
+        self.motion_grid
+            .map_or(0, |(cols, rows)| crate::data::motion::dim(cols, rows))
     }
 
     /// The feature cache of this backbone under `cache_dir`, keyed by `identity` (the frozen
@@ -156,15 +166,19 @@ impl ImageBackbone {
     }
 
     fn describe(&self) -> String {
+        let motion = self.motion_grid.map_or(String::new(), |(cols, rows)| {
+            format!(" with {cols}x{rows} motion features")
+        });
         match &self.weights {
-            Some(path) => format!("{} ({})", self.kind.name(), path.display()),
-            None => format!("{} (seeded random start)", self.kind.name()),
+            Some(path) => format!("{} ({}){motion}", self.kind.name(), path.display()),
+            None => format!("{} (seeded random start){motion}", self.kind.name()),
         }
     }
 
     /// Eval-mode features of `samples` (row-major, samples x [`ImageBackbone::dim`]: the
-    /// labelled camera's, then each extra camera's at the nearest moment), through the cache
-    /// under `cache` = (folder, identity) if given.
+    /// labelled camera's, then each extra camera's at the nearest moment; each view's motion
+    /// features after its backbone features), through the cache under `cache` = (folder,
+    /// identity) if given.
     pub fn features(
         &self,
         index: &SampleIndex,
@@ -172,9 +186,23 @@ impl ImageBackbone {
         cache: Option<(&Path, &str)>,
         mut on_batch: impl FnMut(usize, usize),
     ) -> Result<Vec<f32>, TrainError> {
+        let motion_cache = cache.zip(self.motion_grid).map(|((dir, _), (cols, rows))| {
+            FeatureCache::new(
+                &dir.join(FEATURE_CACHE_DIR),
+                format!("motion/{}/{cols}x{rows}", crate::data::motion::VERSION).as_bytes(),
+            )
+        });
         let cache = cache.map(|(dir, identity)| self.feature_cache(dir, identity));
         let views = 1 + self.extra_cameras.len();
+        // Progress counts the batches of every pass (appearance, then motion, per view).
+        let (image_batch, motion_batch) = (16, 64);
+        let per_view = samples.len().div_ceil(image_batch)
+            + self
+                .motion_grid
+                .map_or(0, |_| samples.len().div_ceil(motion_batch));
+        let total = views * per_view;
         let mut per_view = Vec::with_capacity(views);
+        let mut done = 0;
         for v in 0..views {
             let moved;
             let (view_index, view_samples) = match v.checked_sub(1) {
@@ -184,14 +212,35 @@ impl ImageBackbone {
                     (&moved.0, moved.1.as_slice())
                 }
             };
-            per_view.push(image_features(
+            let appearance = image_features(
                 self,
                 view_index,
                 view_samples,
-                16,
+                image_batch,
                 cache.as_ref(),
-                |batch, batches| on_batch(v * batches + batch, views * batches),
-            )?);
+                |batch, _| on_batch(done + batch, total),
+            )?;
+            done += samples.len().div_ceil(image_batch);
+            let Some((cols, rows)) = self.motion_grid else {
+                per_view.push(appearance);
+                continue;
+            };
+            let motion = motion_features(
+                view_index,
+                view_samples,
+                (cols, rows),
+                motion_batch,
+                motion_cache.as_ref(),
+                |batch, _| on_batch(done + batch, total),
+            )?;
+            done += samples.len().div_ceil(motion_batch);
+            let (a, m) = (self.view_dim() - self.motion_dim(), self.motion_dim());
+            let mut joined = Vec::with_capacity(samples.len() * (a + m));
+            for i in 0..samples.len() {
+                joined.extend_from_slice(&appearance[i * a..(i + 1) * a]);
+                joined.extend_from_slice(&motion[i * m..(i + 1) * m]);
+            }
+            per_view.push(joined);
         }
         if views == 1 {
             return Ok(per_view.pop().unwrap_or_default());
@@ -248,6 +297,8 @@ fn backbone_differences(trained: &BackboneConfig, given: &BackboneConfig) -> Str
             .or_insert_with(|| serde_json::json!(default.pool));
         map.entry("precise_bn")
             .or_insert_with(|| serde_json::json!(default.precise_bn));
+        map.entry("motion_grid")
+            .or_insert_with(|| serde_json::json!(default.motion_grid));
         map
     };
     let (trained, given) = (fields(trained), fields(given));

@@ -909,6 +909,49 @@ fn motion_grid_appends_flow_against_the_previous_frame_with_cache_entries_of_its
     assert_eq!(again, f, "read back");
     assert_eq!(walk(&cache), appearance_entries + pairs.len());
 
+    // With an extra camera each view carries its own motion block, from its own stream: the
+    // side view's equals what a side-camera index gives alone (mirrored frames, other flow).
+    dataset::add_view(&data, SIDE, 0, spec.frames);
+    let index = SampleIndex::build(std::slice::from_ref(&data), &options).unwrap();
+    let side_index = SampleIndex::build(
+        std::slice::from_ref(&data),
+        &IndexOptions {
+            camera: Some(SIDE.into()),
+            ..options.clone()
+        },
+    )
+    .unwrap();
+    assert_eq!(side_index.samples, index.samples);
+    let own = moving.features(&index, samples, None, |_, _| {}).unwrap();
+    let side = moving
+        .features(&side_index, &side_index.samples, None, |_, _| {})
+        .unwrap();
+    config.backbone.kind = BackboneKind::Resnet18;
+    config.backbone.extra_cameras = vec![SIDE.into()];
+    config.validate().unwrap();
+    let two = ImageBackbone::load(&config, 0, &Device::Cpu).unwrap();
+    assert_eq!(two.dim(), 2 * (512 + m));
+    let both = two.features(&index, samples, None, |_, _| {}).unwrap();
+    let v = 512 + m;
+    for i in 0..samples.len() {
+        assert_eq!(both[2 * v * i..2 * v * i + v], own[i * v..(i + 1) * v]);
+        assert_eq!(
+            both[2 * v * i + v..2 * v * (i + 1)],
+            side[i * v..(i + 1) * v]
+        );
+    }
+    let motion_of = |f: &[f32]| -> Vec<f32> {
+        f.chunks_exact(v)
+            .flat_map(|row| row[512..].to_vec())
+            .collect()
+    };
+    assert_ne!(
+        motion_of(&own),
+        motion_of(&side),
+        "the mirrored view moves otherwise"
+    );
+    config.backbone.extra_cameras.clear();
+
     config.backbone.motion_grid = Some([0, 3]);
     let error = config.validate().unwrap_err().to_string();
     assert!(

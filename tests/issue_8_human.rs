@@ -862,16 +862,8 @@ fn motion_grid_appends_flow_against_the_previous_frame_with_cache_entries_of_its
         appearance_entries + pairs.len(),
         "one entry per distinct (previous, current) frame pair; the backbone's are reused"
     );
-    let decode = |s: &alignsim::data::Sample| {
-        let e = &index.episodes[s.episode as usize];
-        e.episode
-            .decode(
-                e.camera,
-                s.frame as usize,
-                alignsim::episode::Decode::ColorOnly,
-            )
-            .unwrap()
-    };
+    let decode =
+        |s: &alignsim::data::Sample| alignsim::data::images::color_frame(&index, s).unwrap();
     let (w, h) = (dataset::WIDTH as usize, dataset::HEIGHT as usize);
     let (mut moved, mut still) = (0, 0);
     for (i, s) in samples.iter().enumerate() {

@@ -45,18 +45,26 @@ pub fn preprocess(rgb: &[u8], width: u32, height: u32, size: u32) -> Result<Vec<
     Ok(out)
 }
 
+/// The decoded colour frame of a sample (its camera's stored frame, colour only).
+pub fn color_frame(
+    index: &SampleIndex,
+    sample: &Sample,
+) -> Result<crate::episode::Frame, DataError> {
+    let e = &index.episodes[sample.episode as usize];
+    Ok(e.episode.decode(
+        e.camera,
+        sample.frame as usize,
+        crate::episode::Decode::ColorOnly,
+    )?)
+}
+
 /// The colour frame of a sample, resized.
 pub fn resized_frame(
     index: &SampleIndex,
     sample: &Sample,
     size: u32,
 ) -> Result<Vec<u8>, DataError> {
-    let e = &index.episodes[sample.episode as usize];
-    let frame = e.episode.decode(
-        e.camera,
-        sample.frame as usize,
-        crate::episode::Decode::ColorOnly,
-    )?;
+    let frame = color_frame(index, sample)?;
     resize_rgb(&frame.color_rgb, frame.width, frame.height, size)
 }
 

@@ -219,16 +219,7 @@ pub fn motion_features(
             wanted
                 .par_iter()
                 .map(|&i| -> Result<Vec<f32>, crate::train::TrainError> {
-                    let decode = |s: &Sample| {
-                        let e = &index.episodes[s.episode as usize];
-                        e.episode
-                            .decode(
-                                e.camera,
-                                s.frame as usize,
-                                crate::episode::Decode::ColorOnly,
-                            )
-                            .map_err(crate::data::DataError::from)
-                    };
+                    let decode = |s: &Sample| crate::data::images::color_frame(index, s);
                     let cur = decode(&samples[i])?;
                     let prev = previous(&samples[i]).map(|p| decode(&p)).transpose()?;
                     if let Some(p) = &prev

@@ -140,7 +140,12 @@ impl ImageBackbone {
 
     /// Features per camera seen: the pooled backbone's, then the motion features.
     fn view_dim(&self) -> usize {
-        self.backbone.dim() * self.pool.factor() + self.motion_dim()
+        self.appearance_dim() + self.motion_dim()
+    }
+
+    /// The pooled backbone's features per camera seen.
+    fn appearance_dim(&self) -> usize {
+        self.backbone.dim() * self.pool.factor()
     }
 
     /// Motion features per camera seen (0 without `motion_grid`).
@@ -234,7 +239,7 @@ impl ImageBackbone {
                 |batch, _| on_batch(done + batch, total),
             )?;
             done += samples.len().div_ceil(motion_batch);
-            let (a, m) = (self.view_dim() - self.motion_dim(), self.motion_dim());
+            let (a, m) = (self.appearance_dim(), self.motion_dim());
             let mut joined = Vec::with_capacity(samples.len() * (a + m));
             for i in 0..samples.len() {
                 joined.extend_from_slice(&appearance[i * a..(i + 1) * a]);

@@ -1014,3 +1014,153 @@ fn motion_grid_appends_flow_against_the_previous_frame_with_cache_entries_of_its
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `tools/onset_visibility.py` against the library's own reading of the same episodes: each
+/// first frame of a lift, its effector displacement since the previous frame in millimetres and
+/// in each camera's stored pixels (the episode's calibration, `Camera::project`), and with a
+/// predictions file the right and wrong counts.
+#[test]
+fn onset_visibility_measures_each_first_frame_as_the_library_projects_it() {
+    use alignsim::episode::Episode;
+    use alignsim::phase::Phase;
+    use nalgebra::Point3;
+
+    let Some(python) = common::numpy_python() else {
+        return;
+    };
+    let dir = common::RemovedAfter(common::temp_dir("onset-visibility"));
+    let data = dir.join("data");
+    common::assert_success(
+        &common::alignsim()
+            .args(["generate", "--scene", "scenes/tiny.toml", "--episodes", "3"])
+            .args(["--seed", "11", "--embodiment", "human", "--out"])
+            .arg(&data)
+            .output()
+            .unwrap(),
+    );
+    let cameras = ["104122061850", SIDE];
+
+    // Expected, from the library: per episode, per first lifting frame, (mm, px per camera).
+    let mut expected = Vec::new();
+    let mut lifting_frames = 0;
+    let mut names: Vec<String> = std::fs::read_dir(&data)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with("_human"))
+        .collect();
+    names.sort();
+    for name in &names {
+        let episode = Episode::open(&data.join(name)).unwrap();
+        let (trace, ticks) = episode.trace().unwrap();
+        let labels: Vec<Phase> = episode.labels.iter().map(|(_, l)| l.unwrap()).collect();
+        assert_eq!(labels.len(), ticks.len(), "{name}");
+        lifting_frames += labels.iter().filter(|&&l| l == Phase::Lifting).count();
+        for i in 1..labels.len() {
+            if labels[i] != Phase::Lifting || labels[i - 1] == Phase::Lifting {
+                continue;
+            }
+            let at = |f: usize| Point3::from(trace.ticks[ticks[f]].effector_position_m);
+            let (a, b) = (at(i - 1), at(i));
+            let px: Vec<f64> = cameras
+                .iter()
+                .map(|serial| {
+                    let stream = &episode.cameras[episode.camera_index(serial).unwrap()];
+                    let k = stream.intrinsics.unwrap();
+                    let pose = stream.world_to_camera.unwrap();
+                    let (pa, pb) = (
+                        k.project(&(pose * a)).unwrap(),
+                        k.project(&(pose * b)).unwrap(),
+                    );
+                    (pb[0] - pa[0]).hypot(pb[1] - pa[1])
+                })
+                .collect();
+            expected.push((name.clone(), i, (b - a).norm() * 1000.0, px));
+        }
+    }
+    assert!(!expected.is_empty(), "the tiny episodes lift");
+
+    // Predictions: the first lift of the first episode right, every other first frame wrong.
+    let mut csv = String::from("root,episode,frame,label,predicted\n");
+    for name in &names {
+        let episode = Episode::open(&data.join(name)).unwrap();
+        for (f, (_, label)) in episode.labels.iter().enumerate() {
+            let label = label.unwrap();
+            let first = expected.iter().position(|e| &e.0 == name && e.1 == f);
+            let predicted = match first {
+                Some(0) => Phase::Lifting,
+                Some(_) => Phase::Grasping,
+                None => label,
+            };
+            csv += &format!("0,{name},{f},{},{}\n", label.name(), predicted.name());
+        }
+    }
+    let predictions = dir.join("predictions.csv");
+    std::fs::write(&predictions, csv).unwrap();
+
+    let tool = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/onset_visibility.py");
+    let output = std::process::Command::new(&python)
+        .arg(&tool)
+        .arg("--data")
+        .arg(&data)
+        .arg("--predictions")
+        .arg(&predictions)
+        .args(["--json", "--below-px", "1000"])
+        .output()
+        .unwrap();
+    common::assert_success(&output);
+    let json: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let summary = &json["summary"];
+    assert_eq!(summary["phase_frames"], lifting_frames);
+    assert_eq!(summary["first_frames"], expected.len());
+    assert_eq!(summary["right"], 1);
+    assert_eq!(summary["wrong"], expected.len() - 1);
+    assert_eq!(
+        summary["first_frames_below"],
+        expected.len(),
+        "all under 1000 px"
+    );
+    let rows = json["first_frames"].as_array().unwrap();
+    assert_eq!(rows.len(), expected.len());
+    for (name, frame, mm, px) in &expected {
+        let row = rows
+            .iter()
+            .find(|r| r["episode"] == name.as_str() && r["frame"] == *frame)
+            .unwrap_or_else(|| panic!("{name} frame {frame} missing: {rows:?}"));
+        let close = |got: &serde_json::Value, want: f64| {
+            let got = got.as_f64().unwrap();
+            assert!(
+                (got - want).abs() <= 1e-6 * want.max(1.0),
+                "{name} {frame}: {got} vs {want}"
+            );
+        };
+        close(&row["moved_mm"], *mm);
+        for (c, want) in px.iter().enumerate() {
+            close(&row["px"][c], *want);
+        }
+    }
+    // Sorted by the better view's displacement.
+    let best: Vec<f64> = rows
+        .iter()
+        .map(|r| {
+            r["px"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|p| p.as_f64().unwrap())
+                .fold(0.0, f64::max)
+        })
+        .collect();
+    assert!(best.windows(2).all(|w| w[0] <= w[1]), "{best:?}");
+
+    // A camera the calibration does not have is named.
+    let bad = std::process::Command::new(&python)
+        .arg(&tool)
+        .arg("--data")
+        .arg(&data)
+        .args(["--camera", "999"])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    let error = String::from_utf8_lossy(&bad.stderr);
+    assert!(error.contains("extrinsics.npy: no camera 999"), "{error}");
+}

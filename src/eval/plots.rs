@@ -410,8 +410,15 @@ pub fn class_bars(
             .margin(20)
             .x_label_area_size(60)
             .y_label_area_size(70)
-            // Headroom above 1 for the legend, so it never covers a bar.
-            .build_cartesian_2d(0.0f64..Phase::COUNT as f64, 0.0f64..1.3)
+            // Headroom above 1 for the legend, so it never covers a bar; the axis, its ticks
+            // and the grid span only where an accuracy can be: 0 to 1 in tenths.
+            .build_cartesian_2d(
+                0.0f64..Phase::COUNT as f64,
+                (0.0f64..1.3)
+                    .with_key_points((0..=10).map(|k| f64::from(k) / 10.0).collect())
+                    .with_light_points((0..=20).map(|k| f64::from(k) / 20.0))
+                    .partial_axis(0.0..1.0),
+            )
             .map_err(|e| error(path, e))?;
         chart
             .configure_mesh()
@@ -425,14 +432,7 @@ pub fn class_bars(
                     String::new()
                 }
             })
-            .y_labels(14)
-            .y_label_formatter(&|y| {
-                if *y <= 1.0 + 1e-9 {
-                    format!("{y:.1}")
-                } else {
-                    String::new()
-                }
-            })
+            .y_label_formatter(&|y| format!("{y:.1}"))
             .x_desc("phase (a 0 marks an accuracy of zero; no bar: no frames of that class)")
             .y_desc("accuracy")
             .label_style((FONT, 16).into_font())

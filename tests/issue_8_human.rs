@@ -1016,9 +1016,9 @@ fn motion_grid_appends_flow_against_the_previous_frame_with_cache_entries_of_its
 }
 
 /// `tools/onset_visibility.py` against the library's own reading of the same episodes: each
-/// first frame of a lift, its effector displacement since the previous frame in millimetres and
-/// in each camera's stored pixels (the episode's calibration, `Camera::project`), and with a
-/// predictions file the right and wrong counts.
+/// first frame of a phase, its effector displacement and aperture change since the previous
+/// frame in millimetres, the displacement in each camera's stored pixels (the episode's
+/// calibration, `Intrinsics::project`), and with a predictions file the right and wrong counts.
 #[test]
 fn onset_visibility_measures_each_first_frame_as_the_library_projects_it() {
     use alignsim::episode::Episode;
@@ -1039,54 +1039,113 @@ fn onset_visibility_measures_each_first_frame_as_the_library_projects_it() {
             .unwrap(),
     );
     let cameras = ["104122061850", SIDE];
-
-    // Expected, from the library: per episode, per first lifting frame, (mm, px per camera).
-    let mut expected = Vec::new();
-    let mut lifting_frames = 0;
     let mut names: Vec<String> = std::fs::read_dir(&data)
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
         .filter(|n| n.ends_with("_human"))
         .collect();
     names.sort();
-    for name in &names {
-        let episode = Episode::open(&data.join(name)).unwrap();
-        let (trace, ticks) = episode.trace().unwrap();
-        let labels: Vec<Phase> = episode.labels.iter().map(|(_, l)| l.unwrap()).collect();
-        assert_eq!(labels.len(), ticks.len(), "{name}");
-        lifting_frames += labels.iter().filter(|&&l| l == Phase::Lifting).count();
-        for i in 1..labels.len() {
-            if labels[i] != Phase::Lifting || labels[i - 1] == Phase::Lifting {
-                continue;
-            }
-            let at = |f: usize| Point3::from(trace.ticks[ticks[f]].effector_position_m);
-            let (a, b) = (at(i - 1), at(i));
-            let px: Vec<f64> = cameras
-                .iter()
-                .map(|serial| {
-                    let stream = &episode.cameras[episode.camera_index(serial).unwrap()];
-                    let k = stream.intrinsics.unwrap();
-                    let pose = stream.world_to_camera.unwrap();
-                    let (pa, pb) = (
-                        k.project(&(pose * a)).unwrap(),
-                        k.project(&(pose * b)).unwrap(),
-                    );
-                    (pb[0] - pa[0]).hypot(pb[1] - pa[1])
-                })
-                .collect();
-            expected.push((name.clone(), i, (b - a).norm() * 1000.0, px));
-        }
-    }
-    assert!(!expected.is_empty(), "the tiny episodes lift");
+    let episodes: Vec<Episode> = names
+        .iter()
+        .map(|n| Episode::open(&data.join(n)).unwrap())
+        .collect();
+    let labels_of =
+        |e: &Episode| -> Vec<Phase> { e.labels.iter().map(|(_, l)| l.unwrap()).collect() };
 
+    // Expected, from the library: the phase's frames, and per first frame (episode, frame,
+    // displacement mm, aperture change mm, displacement px per camera).
+    type Row = (String, usize, f64, f64, Vec<f64>);
+    let measure = |phase: Phase| -> (usize, Vec<Row>) {
+        let (mut frames, mut rows) = (0, Vec::new());
+        for (name, episode) in names.iter().zip(&episodes) {
+            let (trace, ticks) = episode.trace().unwrap();
+            let labels = labels_of(episode);
+            assert_eq!(labels.len(), ticks.len(), "{name}");
+            frames += labels.iter().filter(|&&l| l == phase).count();
+            for i in 1..labels.len() {
+                if labels[i] != phase || labels[i - 1] == phase {
+                    continue;
+                }
+                let tick = |f: usize| &trace.ticks[ticks[f]];
+                let (a, b) = (
+                    Point3::from(tick(i - 1).effector_position_m),
+                    Point3::from(tick(i).effector_position_m),
+                );
+                let px = cameras
+                    .iter()
+                    .map(|serial| {
+                        let stream = &episode.cameras[episode.camera_index(serial).unwrap()];
+                        let (k, pose) =
+                            (stream.intrinsics.unwrap(), stream.world_to_camera.unwrap());
+                        let (pa, pb) = (
+                            k.project(&(pose * a)).unwrap(),
+                            k.project(&(pose * b)).unwrap(),
+                        );
+                        (pb[0] - pa[0]).hypot(pb[1] - pa[1])
+                    })
+                    .collect();
+                let aperture_mm = (tick(i).aperture_m - tick(i - 1).aperture_m) * 1000.0;
+                rows.push((name.clone(), i, (b - a).norm() * 1000.0, aperture_mm, px));
+            }
+        }
+        (frames, rows)
+    };
+    let tool = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/onset_visibility.py");
+    let run = |extra: &[&str]| {
+        let output = std::process::Command::new(&python)
+            .arg(&tool)
+            .arg("--data")
+            .arg(&data)
+            .args(extra)
+            .output()
+            .unwrap();
+        common::assert_success(&output);
+        serde_json::from_slice::<serde_json::Value>(&output.stdout).unwrap()
+    };
+    let check = |json: &serde_json::Value, (frames, expected): &(usize, Vec<Row>)| {
+        let summary = &json["summary"];
+        assert_eq!(summary["phase_frames"], *frames);
+        assert_eq!(summary["first_frames"], expected.len());
+        assert_eq!(summary["episodes"], names.len());
+        let rows = json["first_frames"].as_array().unwrap();
+        assert_eq!(rows.len(), expected.len());
+        for (name, frame, mm, aperture_mm, px) in expected {
+            let row = rows
+                .iter()
+                .find(|r| r["episode"] == name.as_str() && r["frame"] == *frame)
+                .unwrap_or_else(|| panic!("{name} frame {frame} missing: {rows:?}"));
+            let close = |got: &serde_json::Value, want: f64| {
+                let got = got.as_f64().unwrap();
+                let tolerance = 1e-6 * want.abs().max(1.0);
+                assert!(
+                    (got - want).abs() <= tolerance,
+                    "{name} {frame}: {got} vs {want}"
+                );
+            };
+            close(&row["moved_mm"], *mm);
+            close(&row["aperture_mm"], *aperture_mm);
+            for (c, want) in px.iter().enumerate() {
+                close(&row["px"][c], *want);
+            }
+        }
+        // Sorted by the better view's displacement.
+        let best: Vec<f64> = rows
+            .iter()
+            .map(|r| {
+                let px = r["px"].as_array().unwrap();
+                px.iter().map(|p| p.as_f64().unwrap()).fold(0.0, f64::max)
+            })
+            .collect();
+        assert!(best.windows(2).all(|w| w[0] <= w[1]), "{best:?}");
+    };
+
+    let lifts = measure(Phase::Lifting);
+    assert!(!lifts.1.is_empty(), "the tiny episodes lift");
     // Predictions: the first lift of the first episode right, every other first frame wrong.
     let mut csv = String::from("root,episode,frame,label,predicted\n");
-    for name in &names {
-        let episode = Episode::open(&data.join(name)).unwrap();
-        for (f, (_, label)) in episode.labels.iter().enumerate() {
-            let label = label.unwrap();
-            let first = expected.iter().position(|e| &e.0 == name && e.1 == f);
-            let predicted = match first {
+    for (name, episode) in names.iter().zip(&episodes) {
+        for (f, label) in labels_of(episode).into_iter().enumerate() {
+            let predicted = match lifts.1.iter().position(|e| &e.0 == name && e.1 == f) {
                 Some(0) => Phase::Lifting,
                 Some(_) => Phase::Grasping,
                 None => label,
@@ -1096,61 +1155,31 @@ fn onset_visibility_measures_each_first_frame_as_the_library_projects_it() {
     }
     let predictions = dir.join("predictions.csv");
     std::fs::write(&predictions, csv).unwrap();
-
-    let tool = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/onset_visibility.py");
-    let output = std::process::Command::new(&python)
-        .arg(&tool)
-        .arg("--data")
-        .arg(&data)
-        .arg("--predictions")
-        .arg(&predictions)
-        .args(["--json", "--below-px", "1000"])
-        .output()
-        .unwrap();
-    common::assert_success(&output);
-    let json: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let json = run(&[
+        "--predictions",
+        predictions.to_str().unwrap(),
+        "--json",
+        "--below-px",
+        "1000",
+    ]);
+    check(&json, &lifts);
     let summary = &json["summary"];
-    assert_eq!(summary["phase_frames"], lifting_frames);
-    assert_eq!(summary["first_frames"], expected.len());
     assert_eq!(summary["right"], 1);
-    assert_eq!(summary["wrong"], expected.len() - 1);
+    assert_eq!(summary["wrong"], lifts.1.len() - 1);
     assert_eq!(
         summary["first_frames_below"],
-        expected.len(),
+        lifts.1.len(),
         "all under 1000 px"
     );
-    let rows = json["first_frames"].as_array().unwrap();
-    assert_eq!(rows.len(), expected.len());
-    for (name, frame, mm, px) in &expected {
-        let row = rows
-            .iter()
-            .find(|r| r["episode"] == name.as_str() && r["frame"] == *frame)
-            .unwrap_or_else(|| panic!("{name} frame {frame} missing: {rows:?}"));
-        let close = |got: &serde_json::Value, want: f64| {
-            let got = got.as_f64().unwrap();
-            assert!(
-                (got - want).abs() <= 1e-6 * want.max(1.0),
-                "{name} {frame}: {got} vs {want}"
-            );
-        };
-        close(&row["moved_mm"], *mm);
-        for (c, want) in px.iter().enumerate() {
-            close(&row["px"][c], *want);
-        }
-    }
-    // Sorted by the better view's displacement.
-    let best: Vec<f64> = rows
-        .iter()
-        .map(|r| {
-            r["px"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|p| p.as_f64().unwrap())
-                .fold(0.0, f64::max)
-        })
-        .collect();
-    assert!(best.windows(2).all(|w| w[0] <= w[1]), "{best:?}");
+    assert_eq!(summary["wrong_below"], lifts.1.len() - 1);
+
+    // Another phase, over every episode: the grasps, whose first frames close the digits.
+    let grasps = measure(Phase::Grasping);
+    assert!(
+        grasps.1.iter().any(|r| r.3 < 0.0),
+        "a grasp's first frame closes the digits"
+    );
+    check(&run(&["--phase", "grasping", "--json"]), &grasps);
 
     // A camera the calibration does not have is named.
     let bad = std::process::Command::new(&python)

@@ -8,7 +8,10 @@ frame of the phase the effector's displacement between the two frames' ticks, in
 and in stored-frame pixels of each camera (projected with the episode's calibration), sorted
 by the larger of the pixel figures. With `--predictions` (`alignsim eval --predictions`) each
 row also says what the model predicted there and the next frame, and the summary compares
-the right and wrong first frames.
+the right and wrong first frames. The displacement is the effector's (the TCP), the signal of
+the phases the labeller starts at a motion onset (reaching, lifting, transporting, placing);
+grasping and releasing start at the aperture's onsets: for them read `aperture_mm`, the change
+in the opening between the digits over the same two frames.
 
 Usage: onset_visibility.py --data DIR [--predictions FILE.csv] [--phase lifting]
            [--camera SERIAL ...] [--width PX] [--below-px 1.0] [--json]
@@ -97,6 +100,7 @@ def main():
         if len(ticks) != len(labels):
             sys.exit(f"{episode_dir}: {len(labels)} labels but {len(ticks)} frame ticks")
         position = trace["effector_position_m"]
+        aperture = np.ravel(trace["aperture_m"])
         calib = args.data / "calib" / calib_of[name]
         intrinsics, extrinsics = load(calib / "intrinsics.npy"), load(calib / "extrinsics.npy")
         views = []
@@ -120,6 +124,7 @@ def main():
                     "frame": i,
                     "moved_mm": float(np.linalg.norm(b - a) * 1000.0),
                     "rise_mm": float((b[2] - a[2]) * 1000.0),
+                    "aperture_mm": float((aperture[ticks[i]] - aperture[ticks[i - 1]]) * 1000.0),
                     "px": px,
                     "predicted": predicted[name].get(i),
                     "predicted_next": predicted[name].get(i + 1),
@@ -151,11 +156,12 @@ def main():
     if args.json:
         print(json.dumps({"summary": summary, "first_frames": rows}, indent=2))
         return
-    header = f"{'episode':48} {'frame':>5} {'moved_mm':>8} {'rise_mm':>8} "
+    header = f"{'episode':48} {'frame':>5} {'moved_mm':>8} {'rise_mm':>8} {'aperture_mm':>11} "
     header += " ".join(f"{'px ' + s[-4:]:>8}" for s in cameras)
     print(header + ("  predicted (next)" if args.predictions else ""))
     for r in rows:
         line = f"{r['episode']:48} {r['frame']:5} {r['moved_mm']:8.2f} {r['rise_mm']:8.2f} "
+        line += f"{r['aperture_mm']:11.2f} "
         line += " ".join(f"{p:8.2f}" for p in r["px"])
         if args.predictions:
             line += f"  {r['predicted']} ({r['predicted_next']})"

@@ -402,6 +402,45 @@ early_stopping_patience = 100
 optimizer = { lr = 0.01, weight_decay = 0.0 }
 "#;
 
+/// Eight fabricated human episodes of 16 frames (one user) in `dir/data`.
+fn eight_episodes(dir: &std::path::Path) -> std::path::PathBuf {
+    dataset::fabricate(
+        &dir.join("data"),
+        &Spec {
+            episodes: 8,
+            frames: 16,
+            human: true,
+            users: vec![1],
+        },
+    )
+}
+
+/// The saved CNN's second convolution moved away from the run's seeded start.
+fn assert_cnn_trained(model: &std::collections::BTreeMap<String, Tensor>, rc: &serde_json::Value) {
+    let initial = alignsim::model::small_cnn::SmallCnn::new(
+        alignsim::seed::derive(rc["human"]["train"]["seed"].as_u64().unwrap(), 4),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let moved = max_diff(
+        &model["backbone.conv2.weight"],
+        initial.params.get("conv2.weight"),
+    );
+    assert!(moved > 1e-3, "the CNN's weights were trained ({moved})");
+}
+
+/// `alignsim eval --run RUN --split SPLIT --json`, parsed.
+fn eval_json(run: &std::path::Path, split: &str) -> serde_json::Value {
+    let output = common::alignsim()
+        .args(["eval", "--run"])
+        .arg(run)
+        .args(["--split", split, "--json"])
+        .output()
+        .unwrap();
+    common::assert_success(&output);
+    serde_json::from_slice(&output.stdout).unwrap()
+}
+
 fn train_small_cnn(
     data: &std::path::Path,
     out: &std::path::Path,
@@ -425,15 +464,7 @@ fn train_small_cnn(
 #[test]
 fn a_small_cnn_trained_end_to_end_fits_its_sequences_resumes_and_evaluates() {
     let dir = common::temp_dir("end-to-end");
-    let data = dataset::fabricate(
-        &dir.join("data"),
-        &Spec {
-            episodes: 8,
-            frames: 16,
-            human: true,
-            users: vec![1],
-        },
-    );
+    let data = eight_episodes(&dir);
     let config = dir.join("cnn.toml");
     std::fs::write(&config, END_TO_END).unwrap();
     let straight = dir.join("straight");
@@ -468,16 +499,7 @@ fn a_small_cnn_trained_end_to_end_fits_its_sequences_resumes_and_evaluates() {
         }
     }
     assert!(model.contains_key("lstm.weight_ih_l0") && model.contains_key("head.4.weight"));
-    let initial = alignsim::model::small_cnn::SmallCnn::new(
-        alignsim::seed::derive(rc["human"]["train"]["seed"].as_u64().unwrap(), 4),
-        &Device::Cpu,
-    )
-    .unwrap();
-    let moved = max_diff(
-        &model["backbone.conv2.weight"],
-        initial.params.get("conv2.weight"),
-    );
-    assert!(moved > 1e-3, "the CNN's weights were trained ({moved})");
+    assert_cnn_trained(&model, &rc);
 
     // Resumed from epoch 5: the same curve and model, bit for bit.
     let resumed = dir.join("resumed");
@@ -495,14 +517,7 @@ fn a_small_cnn_trained_end_to_end_fits_its_sequences_resumes_and_evaluates() {
         std::fs::read(straight.join("model.safetensors")).unwrap()
     );
 
-    let output = common::alignsim()
-        .args(["eval", "--run"])
-        .arg(&straight)
-        .args(["--split", "test", "--json"])
-        .output()
-        .unwrap();
-    common::assert_success(&output);
-    let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let report = eval_json(&straight, "test");
     assert_eq!(report["frames"].as_u64(), Some(16));
     assert!(report["frame_accuracy"].as_f64().unwrap() > 0.3, "{report}");
     std::fs::remove_dir_all(&dir).ok();
@@ -685,4 +700,90 @@ fn precise_bn_saves_the_batch_statistics_of_the_saved_weights_and_leaves_trainin
         "nothing written for a refused config"
     );
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `[backbone] motion_grid` with an end-to-end kind: the motion features, computed once, join
+/// the small CNN's output before the head; `[head] standardize` standardises them alone (the
+/// CNN's features pass with mean 0 and scale 1); the CNN still trains; and `eval` on the val
+/// split, which recomputes everything through the backbone's features path, gives the loss
+/// the best epoch validated with.
+#[test]
+fn a_small_cnn_with_motion_features_joins_them_after_its_output_and_evaluates_as_it_validated() {
+    use alignsim::model::sequence::{NORM_MEAN, NORM_STD};
+
+    let dir = common::RemovedAfter(common::temp_dir("end-to-end-motion"));
+    let data = eight_episodes(&dir);
+    let config = dir.join("cnn.toml");
+    let text = END_TO_END
+        .replace("image_size = 32", "image_size = 32\nmotion_grid = [4, 3]")
+        .replace("dropout = 0.0", "dropout = 0.0\nstandardize = true");
+    std::fs::write(&config, text).unwrap();
+    let run = dir.join("run");
+    common::assert_success(&train_small_cnn(&data, &run, &config, 6, &[]));
+    let rc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
+    let (cnn_dim, motion_dim) = (256, alignsim::data::motion::dim(4, 3));
+    assert_eq!(rc["sequence"]["head"]["input"], cnn_dim + motion_dim);
+    assert_eq!(
+        rc["human"]["backbone"]["motion_grid"],
+        serde_json::json!([4, 3])
+    );
+
+    // The statistics: identity over the CNN's features, the train split's motion features'
+    // own after them.
+    let model = alignsim::model::params::read_tensors(&run.join("model.safetensors"), &Device::Cpu)
+        .unwrap();
+    let (index, train) = common::human_train_samples(&data, &run);
+    let motion =
+        alignsim::eval::motion_features(&index, &train, (4, 3), 64, None, |_, _| {}).unwrap();
+    assert!(
+        motion.iter().any(|&x| x != 0.0),
+        "the fabricated frames move"
+    );
+    let episodes: Vec<u32> = train.iter().map(|s| s.episode).collect();
+    let fitted = alignsim::model::InputNorm::fit(&motion, motion_dim, &episodes).unwrap();
+    let mean = model[NORM_MEAN].to_vec1::<f32>().unwrap();
+    let std = model[NORM_STD].to_vec1::<f32>().unwrap();
+    assert!(mean[..cnn_dim].iter().all(|&m| m == 0.0));
+    assert!(std[..cnn_dim].iter().all(|&s| s == 1.0));
+    assert_eq!(mean[cnn_dim..], fitted.mean[..]);
+    assert_eq!(std[cnn_dim..], fitted.std[..]);
+
+    // The CNN trained with the head.
+    assert_cnn_trained(&model, &rc);
+
+    let curve = common::curve(&run);
+    let best = curve
+        .iter()
+        .rev()
+        .find(|e| e["best"] == true)
+        .expect("a best epoch");
+    let report = eval_json(&run, "val");
+    let (evaluated, validated) = (
+        report["loss"].as_f64().unwrap(),
+        best["val_loss"].as_f64().unwrap(),
+    );
+    assert!(
+        (evaluated - validated).abs() < 1e-4 * validated.max(1.0),
+        "eval's val loss {evaluated} against the best epoch's {validated}"
+    );
+    assert_eq!(
+        report["frame_accuracy"].as_f64().unwrap(),
+        best["val_accuracy"].as_f64().unwrap()
+    );
+
+    // Without motion features an end-to-end head has nothing to standardise.
+    let plain = dir.join("plain.toml");
+    std::fs::write(
+        &plain,
+        END_TO_END.replace("dropout = 0.0", "dropout = 0.0\nstandardize = true"),
+    )
+    .unwrap();
+    let refused = train_small_cnn(&data, &dir.join("refused"), &plain, 1, &[]);
+    assert!(!refused.status.success());
+    let error = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        error.contains("head.standardize") && error.contains("no motion_grid"),
+        "{error}"
+    );
 }

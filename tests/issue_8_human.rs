@@ -952,11 +952,10 @@ fn motion_grid_appends_flow_against_the_previous_frame_with_cache_entries_of_its
     );
     config.backbone.motion_grid = Some([4, 3]);
     config.backbone.kind = BackboneKind::SmallCnn;
-    let error = config.validate().unwrap_err().to_string();
-    assert!(
-        error.contains("backbone.motion_grid = [4, 3]") && error.contains("frozen"),
-        "{error}"
-    );
+    config.backbone.image_size = None;
+    config
+        .validate()
+        .expect("an end-to-end backbone takes motion features too");
 
     let cfg = dir.join("human.toml");
     std::fs::write(&cfg, CONFIG).unwrap();

@@ -325,9 +325,9 @@ struct HumanArgs {
     /// `[backbone] precise_bn = true`).
     #[arg(long)]
     precise_bn: bool,
-    /// Motion features after each view's frozen backbone features: block-wise optical flow
-    /// against the previous frame over a COLSxROWS grid, e.g. 8x6 (the config's `[backbone]
-    /// motion_grid = [cols, rows]`).
+    /// Motion features after each view's backbone features (frozen, or trained end to end):
+    /// block-wise optical flow against the previous frame over a COLSxROWS grid, e.g. 16x9 (the
+    /// config's `[backbone] motion_grid = [cols, rows]`).
     #[arg(long, value_name = "COLSxROWS", value_parser = parse_grid)]
     motion_grid: Option<[u32; 2]>,
     /// Backbone weights (safetensors or a PyTorch .pth such as torchvision's resnet18-*.pth).

@@ -227,6 +227,24 @@ impl InputNorm {
     }
 }
 
+impl InputNorm {
+    /// Statistics that pass the first `passed` features as they are (mean 0, scale 1) and
+    /// standardise those after them with `rest`: an end-to-end backbone's output, which trains
+    /// and so has no fixed statistics, followed by inputs that do not train.
+    pub fn pass_then(passed: usize, rest: InputNorm) -> InputNorm {
+        let join = |fill: f32, tail: Vec<f32>| {
+            std::iter::repeat_n(fill, passed)
+                .chain(tail)
+                .collect::<Vec<f32>>()
+        };
+        InputNorm {
+            mean: join(0.0, rest.mean),
+            std: join(1.0, rest.std),
+            delta_rms: join(1.0, rest.delta_rms),
+        }
+    }
+}
+
 /// `x W^T + b` over the last axis of (B, T, F), as one (B T, F) matrix product: one GEMM and a
 /// plain weight gradient instead of B broadcast products whose gradients are then summed.
 fn linear(x: &Tensor, w: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
@@ -581,5 +599,36 @@ mod tests {
         let c = by_hand.forward(&x2, &mask, None).unwrap();
         assert!(crate::model::max_abs_diff(&a, &c) < 1e-6);
         assert!(crate::model::max_abs(&a).unwrap() > 1e-3);
+    }
+    /// Passed features keep their values through the head's standardisation; the rest are
+    /// standardised with the fitted statistics.
+    #[test]
+    fn pass_then_leaves_the_passed_features_alone_and_standardises_the_rest() {
+        let fitted = InputNorm::fit(&[1.0, 3.0, 5.0], 1, &[0, 0, 0]).unwrap();
+        let norm = InputNorm::pass_then(2, fitted.clone());
+        assert_eq!(norm.mean, vec![0.0, 0.0, fitted.mean[0]]);
+        assert_eq!(norm.std, vec![1.0, 1.0, fitted.std[0]]);
+        assert_eq!(norm.delta_rms, vec![1.0, 1.0, fitted.delta_rms[0]]);
+        let config = |standardize| SequenceHeadConfig {
+            input: 3,
+            hidden: 4,
+            standardize,
+            ..SequenceHeadConfig::default()
+        };
+        let plain = SequenceHead::new(config(false), 5, &Device::Cpu).unwrap();
+        let with = SequenceHead::new(config(true), 5, &Device::Cpu).unwrap();
+        with.set_input_norm(&norm).unwrap();
+        let x = Tensor::new(&[[[0.5f32, -2.0, 3.0], [1.5, 0.25, 5.0]]], &Device::Cpu).unwrap();
+        let mask = Tensor::ones((1, 2), candle_core::DType::F32, &Device::Cpu).unwrap();
+        // By hand: the third feature standardised, the first two as they are.
+        let (m, s) = (fitted.mean[0], fitted.std[0]);
+        let by_hand = Tensor::new(
+            &[[[0.5f32, -2.0, (3.0 - m) / s], [1.5, 0.25, (5.0 - m) / s]]],
+            &Device::Cpu,
+        )
+        .unwrap();
+        let a = with.forward(&x, &mask, None).unwrap();
+        let b = plain.forward(&by_hand, &mask, None).unwrap();
+        assert!(crate::model::max_abs_diff(&a, &b) < 1e-6);
     }
 }

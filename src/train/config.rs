@@ -345,7 +345,8 @@ pub struct BackboneConfig {
     /// each frame and the one before it in its camera stream, at the stored resolution and 4x
     /// coarser, over a `cols` x `rows` grid (`crate::data::motion`; 6 values per cell), after
     /// the view's backbone features. Default none (the paper's appearance features only).
-    /// Frozen backbones only.
+    /// With an end-to-end kind they are computed once, like frozen features, and join the
+    /// trained backbone's output before the head.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub motion_grid: Option<[u32; 2]>,
 }
@@ -416,25 +417,14 @@ impl BackboneConfig {
                 ),
             );
         }
-        if let Some([cols, rows]) = self.motion_grid {
-            if self.kind.end_to_end() {
-                return bad(
-                    "motion_grid",
-                    format!("[{cols}, {rows}]"),
-                    &format!(
-                        "none with kind {} (motion features are for frozen backbones: \
-                         mobilenet_v2, resnet18)",
-                        self.kind.name()
-                    ),
-                );
-            }
-            if !(1..=64).contains(&cols) || !(1..=64).contains(&rows) {
-                return bad(
-                    "motion_grid",
-                    format!("[{cols}, {rows}]"),
-                    "[cols, rows], each 1 to 64 cells",
-                );
-            }
+        if let Some([cols, rows]) = self.motion_grid
+            && (!(1..=64).contains(&cols) || !(1..=64).contains(&rows))
+        {
+            return bad(
+                "motion_grid",
+                format!("[{cols}, {rows}]"),
+                "[cols, rows], each 1 to 64 cells",
+            );
         }
         for (k, serial) in self.extra_cameras.iter().enumerate() {
             if serial.is_empty() || self.extra_cameras[..k].contains(serial) {
@@ -484,8 +474,9 @@ pub struct HeadSettings {
     /// Default false. With `window`, a window's first frame has zero change.
     pub deltas: bool,
     /// Standardise the head's input per feature with the train split's statistics (see
-    /// `SequenceHeadConfig::standardize`; frozen backbones only). Default false (the paper's
-    /// head takes raw features).
+    /// `SequenceHeadConfig::standardize`). With an end-to-end backbone only its motion
+    /// features are standardised (`backbone.motion_grid` required): the trained backbone's
+    /// own features pass as they are. Default false (the paper's head takes raw features).
     pub standardize: bool,
 }
 
@@ -590,13 +581,17 @@ impl HumanConfig {
         if self.head.window == Some(0) {
             return bad("head.window", "0".into(), "at least 1 frame (or absent)");
         }
-        if self.head.standardize && self.backbone.kind.end_to_end() {
+        if self.head.standardize
+            && self.backbone.kind.end_to_end()
+            && self.backbone.motion_grid.is_none()
+        {
             return bad(
                 "head.standardize",
                 "true".into(),
                 &format!(
-                    "false with backbone kind {} (the statistics are fitted once, on frozen \
-                     features: mobilenet_v2, resnet18)",
+                    "false with backbone kind {} and no motion_grid (the statistics are \
+                     fitted once, on inputs that do not train: frozen features, or an \
+                     end-to-end backbone's motion features)",
                     self.backbone.kind.name()
                 ),
             );

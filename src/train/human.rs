@@ -13,7 +13,7 @@ use super::config::{BackboneConfig, BackboneKind, HumanConfig};
 use super::epochs::{self, run_error};
 use super::robot::Progress;
 use super::run::{RunConfig, RunState, SequenceRun};
-use super::sequence::{FEATURE_CACHE_DIR, FrameInputs, SequenceFit, fit_head, mix_of};
+use super::sequence::{FEATURE_CACHE_DIR, FixedRows, FrameInputs, SequenceFit, fit_head, mix_of};
 use crate::data::features::FeatureCache;
 use crate::data::images::ImageStore;
 use crate::data::index::IndexOptions;
@@ -170,6 +170,17 @@ impl ImageBackbone {
         FeatureCache::new(&cache_dir.join(FEATURE_CACHE_DIR), identity.as_bytes())
     }
 
+    /// The motion features' cache under `cache_dir` (`None` without `motion_grid`). Keyed by
+    /// the grid and the features' version, not by the backbone: runs of any backbone share it.
+    fn motion_cache(&self, cache_dir: &Path) -> Option<FeatureCache> {
+        self.motion_grid.map(|(cols, rows)| {
+            FeatureCache::new(
+                &cache_dir.join(FEATURE_CACHE_DIR),
+                format!("motion/{}/{cols}x{rows}", crate::data::motion::VERSION).as_bytes(),
+            )
+        })
+    }
+
     fn describe(&self) -> String {
         let motion = self.motion_grid.map_or(String::new(), |(cols, rows)| {
             format!(" with {cols}x{rows} motion features")
@@ -191,16 +202,11 @@ impl ImageBackbone {
         cache: Option<(&Path, &str)>,
         mut on_batch: impl FnMut(usize, usize),
     ) -> Result<Vec<f32>, TrainError> {
-        let motion_cache = cache.zip(self.motion_grid).map(|((dir, _), (cols, rows))| {
-            FeatureCache::new(
-                &dir.join(FEATURE_CACHE_DIR),
-                format!("motion/{}/{cols}x{rows}", crate::data::motion::VERSION).as_bytes(),
-            )
-        });
+        let motion_cache = cache.and_then(|(dir, _)| self.motion_cache(dir));
         let cache = cache.map(|(dir, identity)| self.feature_cache(dir, identity));
         let views = 1 + self.extra_cameras.len();
         // Progress counts the batches of every pass (appearance, then motion, per view).
-        let (image_batch, motion_batch) = (16, 64);
+        let (image_batch, motion_batch) = (16, MOTION_BATCH);
         let per_view = samples.len().div_ceil(image_batch)
             + self
                 .motion_grid
@@ -260,6 +266,9 @@ impl ImageBackbone {
         Ok(out)
     }
 }
+
+/// Frames per batch of the motion features (decoded and computed together).
+const MOTION_BATCH: usize = 64;
 
 /// The human branch's class weights: total / (classes x count); absent classes weigh 0.
 pub fn human_class_weights(counts: &[usize]) -> Vec<f64> {
@@ -468,11 +477,45 @@ pub fn train_human(
         let side = backbone.image_size;
         let train_images = ImageStore::decode(&index, &train_samples, side, &mut on_batch)?;
         let val_images = ImageStore::decode(&index, &val_samples, side, &mut on_batch)?;
+        // Motion features do not train: computed once (through the cache), joined after the
+        // backbone's output at every step.
+        let motion = match backbone.motion_grid {
+            None => None,
+            Some(grid) => {
+                let cache = request
+                    .cache_dir
+                    .as_deref()
+                    .and_then(|d| backbone.motion_cache(d));
+                let mut rows = |samples: &[Sample]| {
+                    motion_features(
+                        &index,
+                        samples,
+                        grid,
+                        MOTION_BATCH,
+                        cache.as_ref(),
+                        &mut on_batch,
+                    )
+                };
+                Some((rows(&train_samples)?, rows(&val_samples)?))
+            }
+        };
+        let (a, m) = (backbone.appearance_dim(), backbone.motion_dim());
+        if let Some((train, _)) = &motion
+            && head.config.standardize
+            && state.epochs_done == 0
+        {
+            let episodes: Vec<u32> = train_samples.iter().map(|s| s.episode).collect();
+            let fitted = InputNorm::fit(train, m, &episodes)?;
+            head.set_input_norm(&InputNorm::pass_then(a, fitted))?;
+        }
         let inputs = FrameInputs::Images {
             backbone: &backbone.backbone,
             train: &train_images,
             val: &val_images,
             precise_bn: config.backbone.precise_bn,
+            fixed: motion
+                .as_ref()
+                .map(|(train, val)| FixedRows { train, val, dim: m }),
         };
         fit(inputs, &mut adam, &mut state, progress)?;
     } else {

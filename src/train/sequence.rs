@@ -290,7 +290,50 @@ pub enum FrameInputs<'a> {
         /// After each epoch's steps, recompute the BatchNorm running statistics over the
         /// train sequences with the epoch's final weights (`[backbone] precise_bn`).
         precise_bn: bool,
+        /// Inputs computed once (motion features), joined after the backbone's output.
+        fixed: Option<FixedRows<'a>>,
     },
+}
+
+/// Per-frame inputs that do not train, row-major (samples, `dim`), aligned with the train and
+/// val samples: an end-to-end backbone's motion features.
+#[derive(Clone, Copy)]
+pub struct FixedRows<'a> {
+    pub train: &'a [f32],
+    pub val: &'a [f32],
+    pub dim: usize,
+}
+
+impl FixedRows<'_> {
+    /// `rows` of `values` as a (rows.len(), dim) tensor.
+    fn tensor(
+        &self,
+        values: &[f32],
+        rows: &[usize],
+        device: &Device,
+    ) -> Result<Tensor, TrainError> {
+        let d = self.dim;
+        let data: Vec<f32> = rows
+            .iter()
+            .flat_map(|&r| values[r * d..(r + 1) * d].iter().copied())
+            .collect();
+        Ok(Tensor::from_vec(data, (rows.len(), d), device).map_err(ModelError::from)?)
+    }
+}
+
+/// The backbone's features of `rows`, then their fixed inputs if any: (rows.len(), dim).
+fn joined(
+    features: Tensor,
+    fixed: Option<(&FixedRows<'_>, &[f32])>,
+    rows: &[usize],
+) -> Result<Tensor, TrainError> {
+    match fixed {
+        None => Ok(features),
+        Some((f, values)) => {
+            let extra = f.tensor(values, rows, features.device())?;
+            Ok(Tensor::cat(&[&features, &extra], 1)?)
+        }
+    }
 }
 
 impl FrameInputs<'_> {
@@ -309,14 +352,21 @@ impl FrameInputs<'_> {
                     .map_err(ModelError::from)?)
             }
             FrameInputs::Images {
-                backbone, train, ..
+                backbone,
+                train,
+                fixed,
+                ..
             } => {
                 // Real frames in batch-major order, as `real_rows` lists them.
                 let positions: Vec<usize> =
                     sequences.iter().flat_map(|s| s.iter().copied()).collect();
                 let n = positions.len();
                 let images = image_batch(train, &positions, device)?;
-                let features = backbone.forward_t(&images, BnMode::Train)?;
+                let features = joined(
+                    backbone.forward_t(&images, BnMode::Train)?,
+                    fixed.as_ref().map(|f| (f, f.train)),
+                    &positions,
+                )?;
                 let zero =
                     Tensor::zeros((1, dim), features.dtype(), device).map_err(ModelError::from)?;
                 let mut next = 0u32;
@@ -344,12 +394,23 @@ impl FrameInputs<'_> {
     fn val_features(&self, batch_size: usize) -> Result<std::borrow::Cow<'_, [f32]>, TrainError> {
         match self {
             FrameInputs::Features { val, .. } => Ok(std::borrow::Cow::Borrowed(val)),
-            FrameInputs::Images { backbone, val, .. } => {
-                let mut out = Vec::with_capacity(val.len() * backbone.dim());
+            FrameInputs::Images {
+                backbone,
+                val,
+                fixed,
+                ..
+            } => {
+                let dim = backbone.dim() + fixed.as_ref().map_or(0, |f| f.dim);
+                let mut out = Vec::with_capacity(val.len() * dim);
                 let rows: Vec<usize> = (0..val.len()).collect();
                 for chunk in rows.chunks(batch_size.max(1) * 16) {
                     let images = image_batch(val, chunk, backbone.device())?;
-                    out.extend(backbone.forward(&images)?.flatten_all()?.to_vec1::<f32>()?);
+                    let features = joined(
+                        backbone.forward(&images)?,
+                        fixed.as_ref().map(|f| (f, f.val)),
+                        chunk,
+                    )?;
+                    out.extend(features.flatten_all()?.to_vec1::<f32>()?);
                 }
                 Ok(std::borrow::Cow::Owned(out))
             }
@@ -579,4 +640,31 @@ pub fn load_sequence_model(
     let head = SequenceHead::new(sequence.head.clone(), 0, device)?;
     head.params.load_file(&epochs::best_model(run_dir)?)?;
     Ok((frames, head))
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{Device, Tensor};
+
+    use super::{FixedRows, joined};
+
+    /// Each row's fixed inputs (by its position in the split) come after its backbone features.
+    #[test]
+    fn fixed_rows_join_after_the_backbone_features_of_the_same_samples() {
+        let train = [10.0f32, 11.0, 20.0, 21.0, 30.0, 31.0];
+        let fixed = FixedRows {
+            train: &train,
+            val: &[],
+            dim: 2,
+        };
+        let features = Tensor::new(&[[1.0f32], [2.0]], &Device::Cpu).unwrap();
+        let rows = [2, 0];
+        let out = joined(features.clone(), Some((&fixed, fixed.train)), &rows).unwrap();
+        assert_eq!(
+            out.to_vec2::<f32>().unwrap(),
+            vec![vec![1.0, 30.0, 31.0], vec![2.0, 10.0, 11.0]]
+        );
+        let plain = joined(features, None, &rows).unwrap();
+        assert_eq!(plain.to_vec2::<f32>().unwrap(), vec![vec![1.0], vec![2.0]]);
+    }
 }

@@ -1090,14 +1090,17 @@ fn onset_visibility_measures_each_first_frame_as_the_library_projects_it() {
         (frames, rows)
     };
     let tool = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/onset_visibility.py");
-    let run = |extra: &[&str]| {
-        let output = std::process::Command::new(&python)
+    let tool_output = |extra: &[&str]| {
+        std::process::Command::new(&python)
             .arg(&tool)
             .arg("--data")
             .arg(&data)
             .args(extra)
             .output()
-            .unwrap();
+            .unwrap()
+    };
+    let run = |extra: &[&str]| {
+        let output = tool_output(extra);
         common::assert_success(&output);
         serde_json::from_slice::<serde_json::Value>(&output.stdout).unwrap()
     };
@@ -1140,12 +1143,32 @@ fn onset_visibility_measures_each_first_frame_as_the_library_projects_it() {
 
     let lifts = measure(Phase::Lifting);
     assert!(!lifts.1.is_empty(), "the tiny episodes lift");
-    // Predictions: the first lift of the first episode right, every other first frame wrong.
+    // A threshold between the smallest and the largest better-view displacement (above all
+    // of them with a single lift), so the counts below it are not all or nothing.
+    let best: Vec<f64> = lifts
+        .1
+        .iter()
+        .map(|r| r.4.iter().copied().fold(0.0, f64::max))
+        .collect();
+    let (lo, hi) = best.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), &b| {
+        (lo.min(b), hi.max(b))
+    });
+    let threshold = if best.len() > 1 {
+        (lo + hi) / 2.0
+    } else {
+        hi + 1.0
+    };
+    let below = |rows: &[f64]| rows.iter().filter(|&&b| b < threshold).count();
+    // Predictions: the lift that moved least right (below the threshold wherever two differ),
+    // every other first frame wrong.
+    let right = (0..best.len())
+        .min_by(|&a, &b| best[a].total_cmp(&best[b]))
+        .unwrap();
     let mut csv = String::from("root,episode,frame,label,predicted\n");
     for (name, episode) in names.iter().zip(&episodes) {
         for (f, label) in labels_of(episode).into_iter().enumerate() {
             let predicted = match lifts.1.iter().position(|e| &e.0 == name && e.1 == f) {
-                Some(0) => Phase::Lifting,
+                Some(k) if k == right => Phase::Lifting,
                 Some(_) => Phase::Grasping,
                 None => label,
             };
@@ -1159,18 +1182,16 @@ fn onset_visibility_measures_each_first_frame_as_the_library_projects_it() {
         predictions.to_str().unwrap(),
         "--json",
         "--below-px",
-        "1000",
+        &threshold.to_string(),
     ]);
     check(&json, &lifts);
     let summary = &json["summary"];
     assert_eq!(summary["right"], 1);
     assert_eq!(summary["wrong"], lifts.1.len() - 1);
-    assert_eq!(
-        summary["first_frames_below"],
-        lifts.1.len(),
-        "all under 1000 px"
-    );
-    assert_eq!(summary["wrong_below"], lifts.1.len() - 1);
+    assert_eq!(summary["first_frames_below"], below(&best));
+    let right_below = below(&best[right..=right]);
+    assert_eq!(summary["right_below"], right_below);
+    assert_eq!(summary["wrong_below"], below(&best) - right_below);
 
     // Another phase, over every episode: the grasps, whose first frames close the digits.
     let grasps = measure(Phase::Grasping);
@@ -1181,13 +1202,7 @@ fn onset_visibility_measures_each_first_frame_as_the_library_projects_it() {
     check(&run(&["--phase", "grasping", "--json"]), &grasps);
 
     // A camera the calibration does not have is named.
-    let bad = std::process::Command::new(&python)
-        .arg(&tool)
-        .arg("--data")
-        .arg(&data)
-        .args(["--camera", "999"])
-        .output()
-        .unwrap();
+    let bad = tool_output(&["--camera", "999"]);
     assert!(!bad.status.success());
     let error = String::from_utf8_lossy(&bad.stderr);
     assert!(error.contains("extrinsics.npy: no camera 999"), "{error}");

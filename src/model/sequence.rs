@@ -225,9 +225,7 @@ impl InputNorm {
             delta_rms: floored(rms),
         })
     }
-}
 
-impl InputNorm {
     /// Statistics that pass the first `passed` features as they are (mean 0, scale 1) and
     /// standardise those after them with `rest`: an end-to-end backbone's output, which trains
     /// and so has no fixed statistics, followed by inputs that do not train.
@@ -600,6 +598,7 @@ mod tests {
         assert!(crate::model::max_abs_diff(&a, &c) < 1e-6);
         assert!(crate::model::max_abs(&a).unwrap() > 1e-3);
     }
+
     /// Passed features keep their values through the head's standardisation; the rest are
     /// standardised with the fitted statistics.
     #[test]

@@ -304,36 +304,23 @@ pub struct FixedRows<'a> {
     pub dim: usize,
 }
 
-impl FixedRows<'_> {
-    /// `rows` of `values` as a (rows.len(), dim) tensor.
-    fn tensor(
-        &self,
-        values: &[f32],
-        rows: &[usize],
-        device: &Device,
-    ) -> Result<Tensor, TrainError> {
-        let d = self.dim;
-        let data: Vec<f32> = rows
-            .iter()
-            .flat_map(|&r| values[r * d..(r + 1) * d].iter().copied())
-            .collect();
-        Ok(Tensor::from_vec(data, (rows.len(), d), device).map_err(ModelError::from)?)
-    }
-}
-
-/// The backbone's features of `rows`, then their fixed inputs if any: (rows.len(), dim).
+/// The backbone's features of `rows`, then those rows of the fixed inputs `(values, dim)` if
+/// any: (rows.len(), features' width + dim).
 fn joined(
     features: Tensor,
-    fixed: Option<(&FixedRows<'_>, &[f32])>,
+    fixed: Option<(&[f32], usize)>,
     rows: &[usize],
 ) -> Result<Tensor, TrainError> {
-    match fixed {
-        None => Ok(features),
-        Some((f, values)) => {
-            let extra = f.tensor(values, rows, features.device())?;
-            Ok(Tensor::cat(&[&features, &extra], 1)?)
-        }
-    }
+    let Some((values, dim)) = fixed else {
+        return Ok(features);
+    };
+    let data: Vec<f32> = rows
+        .iter()
+        .flat_map(|&r| values[r * dim..(r + 1) * dim].iter().copied())
+        .collect();
+    let extra =
+        Tensor::from_vec(data, (rows.len(), dim), features.device()).map_err(ModelError::from)?;
+    Ok(Tensor::cat(&[&features, &extra], 1)?)
 }
 
 impl FrameInputs<'_> {
@@ -364,7 +351,7 @@ impl FrameInputs<'_> {
                 let images = image_batch(train, &positions, device)?;
                 let features = joined(
                     backbone.forward_t(&images, BnMode::Train)?,
-                    fixed.as_ref().map(|f| (f, f.train)),
+                    fixed.map(|f| (f.train, f.dim)),
                     &positions,
                 )?;
                 let zero =
@@ -407,7 +394,7 @@ impl FrameInputs<'_> {
                     let images = image_batch(val, chunk, backbone.device())?;
                     let features = joined(
                         backbone.forward(&images)?,
-                        fixed.as_ref().map(|f| (f, f.val)),
+                        fixed.map(|f| (f.val, f.dim)),
                         chunk,
                     )?;
                     out.extend(features.flatten_all()?.to_vec1::<f32>()?);
@@ -646,20 +633,15 @@ pub fn load_sequence_model(
 mod tests {
     use candle_core::{Device, Tensor};
 
-    use super::{FixedRows, joined};
+    use super::joined;
 
     /// Each row's fixed inputs (by its position in the split) come after its backbone features.
     #[test]
     fn fixed_rows_join_after_the_backbone_features_of_the_same_samples() {
         let train = [10.0f32, 11.0, 20.0, 21.0, 30.0, 31.0];
-        let fixed = FixedRows {
-            train: &train,
-            val: &[],
-            dim: 2,
-        };
         let features = Tensor::new(&[[1.0f32], [2.0]], &Device::Cpu).unwrap();
         let rows = [2, 0];
-        let out = joined(features.clone(), Some((&fixed, fixed.train)), &rows).unwrap();
+        let out = joined(features.clone(), Some((&train, 2)), &rows).unwrap();
         assert_eq!(
             out.to_vec2::<f32>().unwrap(),
             vec![vec![1.0, 30.0, 31.0], vec![2.0, 10.0, 11.0]]

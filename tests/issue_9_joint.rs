@@ -490,33 +490,24 @@ fn a_joint_run_gives_its_human_head_the_extra_camera_features() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// A joint run started from a standardised human run (`init_human`, `[head] standardize` and
-/// `deltas`): its human head keeps that run's input statistics bit for bit through training,
-/// and evaluation normalises with them (scaling the saved standard deviations changes the
-/// human branch's loss, and putting them back restores it).
-#[test]
-fn a_joint_run_from_a_standardised_human_run_keeps_and_uses_its_statistics() {
-    use alignsim::model::sequence::{NORM_DELTA_RMS, NORM_MEAN, NORM_STD};
-
-    let dir = common::temp_dir("joint-standardize");
-    let s = setup(&dir);
+/// A human run (`human_toml`, 2 epochs) on the setup's data, then a joint run (3 epochs)
+/// started from it: their folders `dir/human` and `dir/run`.
+fn human_then_joint(
+    dir: &Path,
+    s: &Setup,
+    human_toml: &str,
+    extra: &[(&str, &Path)],
+) -> (std::path::PathBuf, std::path::PathBuf) {
     let human_config = dir.join("human.toml");
-    std::fs::write(
-        &human_config,
-        "[backbone]\nkind = \"resnet18\"\nimage_size = 32\n\n[head]\nhidden = 16\n\
-         dropout = 0.1\ndeltas = true\nstandardize = true\n\n[train]\nbatch_size = 4\n",
-    )
-    .unwrap();
+    std::fs::write(&human_config, human_toml).unwrap();
     let human = dir.join("human");
-    common::assert_success(&alignsim(
-        &["train", "human", "--epochs", "2"],
-        &[
-            ("--data", &s.data),
-            ("--out", &human),
-            ("--config", &human_config),
-            ("--backbone-weights", &s.weights),
-        ],
-    ));
+    let mut paths = vec![
+        ("--data", s.data.as_path()),
+        ("--out", &human),
+        ("--config", &human_config),
+    ];
+    paths.extend_from_slice(extra);
+    common::assert_success(&alignsim(&["train", "human", "--epochs", "2"], &paths));
     let out = dir.join("run");
     common::assert_success(&alignsim(
         &["train", "joint", "--epochs", "3"],
@@ -528,6 +519,26 @@ fn a_joint_run_from_a_standardised_human_run_keeps_and_uses_its_statistics() {
             ("--init-human", &human),
         ],
     ));
+    (human, out)
+}
+
+/// A joint run started from a standardised human run (`init_human`, `[head] standardize` and
+/// `deltas`): its human head keeps that run's input statistics bit for bit through training,
+/// and evaluation normalises with them (scaling the saved standard deviations changes the
+/// human branch's loss, and putting them back restores it).
+#[test]
+fn a_joint_run_from_a_standardised_human_run_keeps_and_uses_its_statistics() {
+    use alignsim::model::sequence::{NORM_DELTA_RMS, NORM_MEAN, NORM_STD};
+
+    let dir = common::temp_dir("joint-standardize");
+    let s = setup(&dir);
+    let (human, out) = human_then_joint(
+        &dir,
+        &s,
+        "[backbone]\nkind = \"resnet18\"\nimage_size = 32\n\n[head]\nhidden = 16\n\
+         dropout = 0.1\ndeltas = true\nstandardize = true\n\n[train]\nbatch_size = 4\n",
+        &[("--backbone-weights", &s.weights)],
+    );
     let load = |path: &Path| candle_core::safetensors::load(path, &Device::Cpu).unwrap();
     let values = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     let initial = load(&human.join("model.safetensors"));
@@ -563,4 +574,131 @@ fn a_joint_run_from_a_standardised_human_run_keeps_and_uses_its_statistics() {
     candle_core::safetensors::save(&joint, &joint_path).unwrap();
     assert_eq!(human_loss(), loss);
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Per (episode, frame): the probabilities of a predictions CSV's rows, those of `branch` only
+/// when the file has a branch column.
+fn predicted(
+    csv: &Path,
+    branch: Option<&str>,
+) -> std::collections::BTreeMap<(String, u32), Vec<f64>> {
+    let text = std::fs::read_to_string(csv).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let column = |name: &str| header.iter().position(|&h| h == name);
+    let (episode, frame) = (column("episode").unwrap(), column("frame").unwrap());
+    let first_p = column("p_reaching").unwrap();
+    assert_eq!(header.len(), first_p + 8, "{header:?}");
+    lines
+        .map(|line| line.split(',').collect::<Vec<&str>>())
+        .filter(|row| match (branch, column("branch")) {
+            (Some(b), Some(k)) => row[k] == b,
+            _ => true,
+        })
+        .map(|row| {
+            (
+                (row[episode].to_string(), row[frame].parse().unwrap()),
+                row[first_p..].iter().map(|p| p.parse().unwrap()).collect(),
+            )
+        })
+        .collect()
+}
+
+/// A joint run started from a small CNN trained end to end with motion features and
+/// `standardize`: the frozen CNN's features and the motion block reach its human head as they
+/// reached the human run's, so the joint run's trained human head, put back into the human
+/// run, predicts every frame as the joint run's evaluation did. The joint run's
+/// `eval --predictions` file holds both branches' frames.
+#[test]
+fn a_joint_run_from_a_small_cnn_with_motion_features_feeds_its_head_as_the_human_run_did() {
+    let dir = common::RemovedAfter(common::temp_dir("joint-cnn-motion"));
+    let s = setup(&dir);
+    let (human, joint) = human_then_joint(
+        &dir,
+        &s,
+        "[backbone]\nkind = \"small_cnn\"\nimage_size = 32\nmotion_grid = [4, 3]\n\n\
+         [head]\nhidden = 16\ndropout = 0.1\ndeltas = true\nstandardize = true\n\n\
+         [train]\nbatch_size = 4\n",
+        &[],
+    );
+    let rc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(joint.join("config.json")).unwrap()).unwrap();
+    let backbone = &rc["joint"]["config"]["human"]["backbone"];
+    assert_eq!(backbone["kind"], "small_cnn");
+    assert_eq!(backbone["motion_grid"], serde_json::json!([4, 3]));
+    assert_eq!(
+        rc["joint"]["human_head"]["input"],
+        256 + alignsim::data::motion::dim(4, 3)
+    );
+
+    let joint_csv = dir.join("joint.csv");
+    let output = alignsim(
+        &["eval", "--split", "all", "--json"],
+        &[
+            ("--run", &joint),
+            ("--data", &s.data),
+            ("--predictions", &joint_csv),
+        ],
+    );
+    common::assert_success(&output);
+    let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let joint_human = predicted(&joint_csv, Some("human"));
+    let joint_robot = predicted(&joint_csv, Some("robot"));
+    assert_eq!(
+        joint_human.len() as u64,
+        report["human"]["frames"].as_u64().unwrap()
+    );
+    assert_eq!(
+        joint_robot.len() as u64,
+        report["robot"]["frames"].as_u64().unwrap()
+    );
+    assert!(joint_human.keys().all(|(e, _)| e.ends_with("_human")));
+    assert!(joint_robot.keys().all(|(e, _)| !e.ends_with("_human")));
+
+    // The joint run's human head (and the statistics it kept) with the human run's CNN.
+    let read = |path: &Path| alignsim::model::params::read_tensors(path, &Device::Cpu).unwrap();
+    let initial = read(&human.join("model.safetensors"));
+    let trained = read(&joint.join("model.safetensors"));
+    let mut swapped: std::collections::HashMap<String, candle_core::Tensor> = initial
+        .iter()
+        .filter(|(k, _)| k.starts_with("backbone."))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    for (key, value) in &trained {
+        if let Some(name) = key.strip_prefix("human.") {
+            assert!(initial.contains_key(name), "{name} is a human-run tensor");
+            assert!(swapped.insert(name.to_string(), value.clone()).is_none());
+        }
+    }
+    assert_eq!(swapped.len(), initial.len(), "every human-run tensor");
+    assert_ne!(
+        trained["human.head.4.bias"].to_vec1::<f32>().unwrap(),
+        initial["head.4.bias"].to_vec1::<f32>().unwrap(),
+        "the joint run trained the head"
+    );
+    candle_core::safetensors::save(&swapped, human.join("model.safetensors")).unwrap();
+    let human_csv = dir.join("human.csv");
+    common::assert_success(&alignsim(
+        &["eval", "--split", "all"],
+        &[
+            ("--run", &human),
+            ("--data", &s.data),
+            ("--predictions", &human_csv),
+        ],
+    ));
+    let alone = predicted(&human_csv, None);
+    assert_eq!(
+        alone.keys().collect::<Vec<_>>(),
+        joint_human.keys().collect::<Vec<_>>()
+    );
+    let mut worst = 0.0f64;
+    for (key, p) in &alone {
+        for (a, b) in p.iter().zip(&joint_human[key]) {
+            worst = worst.max((a - b).abs());
+        }
+    }
+    assert!(
+        worst <= 2e-5,
+        "the two paths' probabilities differ by {worst}"
+    );
 }

@@ -752,8 +752,8 @@ pub struct EvalArgs {
     /// Voxel cache folder (as for `train robot --cache`).
     #[arg(long)]
     cache: Option<PathBuf>,
-    /// Also write every frame's prediction as CSV (episode, frame, label, predicted, one
-    /// probability column per class).
+    /// Also write every frame's prediction as CSV (root, episode, frame, label, predicted, one
+    /// probability column per class; a joint run's rows lead with `branch`, human or robot).
     #[arg(long, value_name = "FILE")]
     predictions: Option<PathBuf>,
 }
@@ -872,7 +872,18 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         segments: segment_metrics(&samples, &argmax_phases(&probs), 1),
     };
     if let Some(path) = &args.predictions {
-        alignsim::fsio::write_atomic(path, predictions_csv(&index, &samples, &probs).as_bytes())?;
+        let rows = samples.iter().zip(&probs).map(|(sample, probs)| {
+            let episode = &index.episodes[sample.episode as usize];
+            PredictionRow {
+                branch: None,
+                root: episode.root,
+                episode: &episode.name,
+                frame: sample.frame as usize,
+                label: sample.label,
+                probs,
+            }
+        });
+        alignsim::fsio::write_atomic(path, predictions_csv(false, rows).as_bytes())?;
     }
     let json = serde_json::to_string_pretty(&report)?;
     alignsim::fsio::write_atomic(
@@ -969,6 +980,9 @@ fn eval_joint(args: &EvalArgs, data: &[PathBuf]) -> anyhow::Result<ExitCode> {
         &mut report,
     )?;
     drop(report);
+    if let Some(path) = &args.predictions {
+        alignsim::fsio::write_atomic(path, joint_predictions_csv(&result.traces).as_bytes())?;
+    }
     let evaluation = &result.evaluation;
     if args.json {
         println!("{json}");
@@ -1004,37 +1018,94 @@ fn eval_joint(args: &EvalArgs, data: &[PathBuf]) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// One CSV row per frame: where it came from, its label, the argmax and the probabilities.
-fn predictions_csv(
-    index: &alignsim::data::SampleIndex,
-    samples: &[alignsim::data::Sample],
-    probs: &[[f32; Phase::COUNT]],
+/// One frame of a predictions CSV.
+struct PredictionRow<'a> {
+    /// `human` or `robot` in a joint run's file; `None` in a single branch's.
+    branch: Option<&'static str>,
+    root: usize,
+    episode: &'a str,
+    frame: usize,
+    label: Phase,
+    probs: &'a [f32; Phase::COUNT],
+}
+
+/// One CSV row per frame: where it came from (a joint run's rows lead with their branch), its
+/// label, the argmax and the probabilities.
+fn predictions_csv<'a>(
+    branches: bool,
+    rows: impl IntoIterator<Item = PredictionRow<'a>>,
 ) -> String {
     use std::fmt::Write;
-    let mut out = String::from("root,episode,frame,label,predicted");
+    let mut out = String::from(if branches { "branch," } else { "" });
+    out.push_str("root,episode,frame,label,predicted");
     for phase in Phase::ALL {
         write!(out, ",p_{}", phase.name()).expect("write to String");
     }
     out.push('\n');
-    for (sample, p) in samples.iter().zip(probs) {
-        let episode = &index.episodes[sample.episode as usize];
-        let predicted = argmax(p);
+    for row in rows {
+        if let Some(branch) = row.branch {
+            write!(out, "{branch},").expect("write to String");
+        }
         write!(
             out,
             "{},{},{},{},{}",
-            episode.root,
-            episode.name,
-            sample.frame,
-            sample.label.name(),
-            Phase::ALL[predicted].name()
+            row.root,
+            row.episode,
+            row.frame,
+            row.label.name(),
+            Phase::ALL[argmax(row.probs)].name()
         )
         .expect("write to String");
-        for v in p {
+        for v in row.probs {
             write!(out, ",{v:.5}").expect("write to String");
         }
         out.push('\n');
     }
     out
+}
+
+/// A joint run's predictions CSV: per pair, its human frames, then its robot frames.
+fn joint_predictions_csv(traces: &[alignsim::train::joint::PairTrace]) -> String {
+    let name = |dir: &std::path::Path| {
+        dir.file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    };
+    let names: Vec<[String; 2]> = traces
+        .iter()
+        .map(|t| [name(&t.human_episode), name(&t.robot_episode)])
+        .collect();
+    let mut rows = Vec::new();
+    for (t, [human, robot]) in traces.iter().zip(&names) {
+        for (branch, episode, frames, labels, probs) in [
+            (
+                "human",
+                human,
+                &t.human_frames,
+                &t.human_labels,
+                &t.human_probs,
+            ),
+            (
+                "robot",
+                robot,
+                &t.robot_frames,
+                &t.robot_labels,
+                &t.robot_probs,
+            ),
+        ] {
+            for ((&frame, &label), probs) in frames.iter().zip(labels).zip(probs) {
+                rows.push(PredictionRow {
+                    branch: Some(branch),
+                    root: t.root,
+                    episode,
+                    frame,
+                    label,
+                    probs,
+                });
+            }
+        }
+    }
+    predictions_csv(true, rows)
 }
 
 #[derive(Args)]

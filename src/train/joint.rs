@@ -849,6 +849,8 @@ pub struct DtwError {
 #[derive(Clone, Debug)]
 pub struct PairTrace {
     pub key: String,
+    /// Index of the pair's root in the evaluated data (both twins share it).
+    pub root: usize,
     /// The episodes' folder paths and, per sample, its frame index in the episode's camera
     /// stream.
     pub human_episode: PathBuf,
@@ -887,6 +889,7 @@ fn traces(
         .enumerate()
         .map(|(k, p)| PairTrace {
             key: p.key.clone(),
+            root: index.episodes[p.human_episode as usize].root,
             human_episode: dir(&p.human),
             robot_episode: dir(&p.robot),
             human_frames: frames(&p.human),

@@ -576,8 +576,8 @@ fn a_joint_run_from_a_standardised_human_run_keeps_and_uses_its_statistics() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// Per (episode, frame): the probabilities of a predictions CSV's rows, those of `branch` only
-/// when the file has a branch column.
+/// Per (episode, frame): the probabilities of a predictions CSV's rows; with `branch`, only
+/// that branch's rows of a file that must have a branch column.
 fn predicted(
     csv: &Path,
     branch: Option<&str>,
@@ -589,11 +589,12 @@ fn predicted(
     let (episode, frame) = (column("episode").unwrap(), column("frame").unwrap());
     let first_p = column("p_reaching").unwrap();
     assert_eq!(header.len(), first_p + 8, "{header:?}");
+    let branch_column = column("branch");
     lines
         .map(|line| line.split(',').collect::<Vec<&str>>())
-        .filter(|row| match (branch, column("branch")) {
-            (Some(b), Some(k)) => row[k] == b,
-            _ => true,
+        .filter(|row| match branch {
+            Some(b) => row[branch_column.expect("a branch column")] == b,
+            None => true,
         })
         .map(|row| {
             (

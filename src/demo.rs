@@ -4,13 +4,13 @@
 
 use serde::Serialize;
 
-use crate::arm::{Arm, ArmError};
 use crate::label::{self, LabelParams};
-use crate::phase::Phase;
 use crate::scene::{Embodiment, Scene};
-use crate::script::Plan;
-use crate::seed::{self, Stream};
-use crate::sim::{EffectorGeometry, SceneInstance, TickRecord, Trace, World};
+use crate::synth::arm::{Arm, ArmError};
+use crate::synth::script::Plan;
+use crate::synth::sim::{EffectorGeometry, SceneInstance, TickRecord, Trace, World};
+use crate::vocab::phase::Phase;
+use crate::vocab::seed::{self, Stream};
 
 /// Physics time given to the objects to settle on the table before the script starts.
 const SETTLE_S: f64 = 0.25;
@@ -87,7 +87,7 @@ impl Demo {
     pub fn frame_tcps(&self) -> Vec<nalgebra::Isometry3<f64>> {
         self.frame_ticks
             .iter()
-            .map(|&t| crate::camera::rh20t_tcp(&self.trace.ticks[t].effector_pose()))
+            .map(|&t| crate::scene::camera::rh20t_tcp(&self.trace.ticks[t].effector_pose()))
             .collect()
     }
 
@@ -290,11 +290,11 @@ pub fn tick_noise_agreement(
     (diagonal as f64 / total.max(1) as f64, confusion)
 }
 
-/// Agreement of the proprioception labeller ([`crate::proprio`]) with the full-state labels
+/// Agreement of the proprioception labeller ([`crate::label::proprio`]) with the full-state labels
 /// at one noise level.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct ProprioAgreement {
-    pub noise: crate::proprio::ProprioNoise,
+    pub noise: crate::label::proprio::ProprioNoise,
     /// Samples compared (all episodes).
     pub samples: usize,
     /// Fraction of samples whose labels agree.
@@ -310,13 +310,13 @@ pub struct ProprioAgreement {
 /// Runs the robot demonstrations of episodes `0..episodes` (seeds from `seed`), samples each
 /// trace as noisy proprioception at every noise level (the noise seeded per episode and by the
 /// level's position jitter)
-/// and compares [`crate::proprio::label_proprio`] with the full-state labels at the same ticks.
+/// and compares [`crate::label::proprio::label_proprio`] with the full-state labels at the same ticks.
 pub fn proprio_agreement(
     scene: &Scene,
     episodes: u64,
     seed: u64,
-    noises: &[crate::proprio::ProprioNoise],
-    params: &crate::proprio::ProprioParams,
+    noises: &[crate::label::proprio::ProprioNoise],
+    params: &crate::label::proprio::ProprioParams,
 ) -> Vec<ProprioAgreement> {
     use rayon::prelude::*;
     let per_episode: Vec<Vec<[Vec<Phase>; 2]>> = (0..episodes)
@@ -331,12 +331,12 @@ pub fn proprio_agreement(
                     // Seeded by the level itself (in micrometres), so a level's figures do not
                     // depend on which other levels are asked for.
                     let level = (noise.position_sd_m * 1e6).round() as u64;
-                    let (ticks, samples) = crate::proprio::samples_from_trace(
+                    let (ticks, samples) = crate::label::proprio::samples_from_trace(
                         &demo.trace,
                         noise,
                         seed::derive(episode_seed, 0x9B0_0000 + level),
                     );
-                    let got = crate::proprio::label_proprio(&samples, params);
+                    let got = crate::label::proprio::label_proprio(&samples, params);
                     [ticks.iter().map(|&t| truth[t]).collect(), got]
                 })
                 .collect()

@@ -7,21 +7,21 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
-use crate::arm::{Arm, ArmError};
-use crate::camera::{self, Camera};
 use crate::demo::{Demo, FrameSampling, run_demo_sampled, with_arm};
-use crate::episode::manifest::sha256_hex;
-use crate::episode::write::FileHashes;
-use crate::episode::{
+use crate::formats::episode::manifest::sha256_hex;
+use crate::formats::episode::write::FileHashes;
+use crate::formats::episode::{
     EpisodeEntry, EpisodeError, EpisodeInfo, ImageFormat, JobSettings, Manifest, PairEntry,
     PartialEpisode, Shard, layout, write_calib,
 };
-use crate::fsio::{WriteError, write_atomic};
-use crate::phase::Phase;
 use crate::render::{RenderError, RenderScene, Renderer, View};
+use crate::scene::camera::{self, Camera};
 use crate::scene::{Embodiment, Scene};
-use crate::seed;
-use crate::sim::EffectorGeometry;
+use crate::synth::arm::{Arm, ArmError};
+use crate::synth::sim::EffectorGeometry;
+use crate::vocab::fsio::{WriteError, write_atomic};
+use crate::vocab::phase::Phase;
+use crate::vocab::seed;
 
 /// Attempts per episode with `retry_failed` before the last failure is kept.
 pub const MAX_ATTEMPTS: u32 = 10;

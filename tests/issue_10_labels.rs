@@ -5,8 +5,8 @@
 
 use std::path::{Path, PathBuf};
 
-use alignsim::phase::Phase;
-use alignsim::rh20t::{LabelFile, LabelMatch};
+use alignsim::formats::rh20t::{LabelFile, LabelMatch};
+use alignsim::vocab::phase::Phase;
 
 const DIRTY: &str = "Timestamp,ID \r\n\
 1629448209593,nothing\r\n\
@@ -128,17 +128,9 @@ fn bad_headers_and_timestamps_are_errors_naming_file_and_line() {
 }
 
 fn label_dir() -> Option<PathBuf> {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/rh20t_phase_labels");
-    if dir.is_dir() {
-        return Some(dir);
-    }
-    // The shared data sits beside a checkout, not in it (a clean clone has none): skip, as
-    // ../shared/data/README.md asks.
-    println!(
-        "skipped: {} not found (the shared RH20T labels)",
-        dir.display()
-    );
-    None
+    // The shared data sits beside a checkout, not in it: a skip locally, as
+    // ../shared/data/README.md asks, and a failure in CI, which has it.
+    super::common::shared_label_dir("issue_10_labels")
 }
 
 #[test]

@@ -2,7 +2,7 @@
 //! negative or overflowing shapes and exponential memo expansion are errors, never panics or
 //! unbounded allocations; arbitrary and mutated real bytes never panic (property tests).
 
-use alignsim::npy::{self, Array, ArrayData, Value};
+use alignsim::formats::npy::{self, Array, ArrayData, Value};
 use proptest::prelude::*;
 
 const PROTO: u8 = 0x80;

@@ -6,9 +6,9 @@ use crate::common;
 
 use std::path::PathBuf;
 
-use alignsim::phase::Phase;
-use alignsim::proprio::{ProprioNoise, ProprioParams};
-use alignsim::rh20t::{Dataset, ReadOptions};
+use alignsim::formats::rh20t::{Dataset, ReadOptions};
+use alignsim::label::proprio::{ProprioNoise, ProprioParams};
+use alignsim::vocab::phase::Phase;
 
 #[test]
 fn noisy_10hz_proprioception_agrees_with_the_full_state_labels() {

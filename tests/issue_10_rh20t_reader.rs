@@ -7,9 +7,9 @@ use crate::common;
 
 use std::path::Path;
 
-use alignsim::episode::{Decode, FrameSource};
-use alignsim::phase::Phase;
-use alignsim::rh20t::{Dataset, ReadOptions};
+use alignsim::formats::episode::{Decode, FrameSource};
+use alignsim::formats::rh20t::{Dataset, ReadOptions};
+use alignsim::vocab::phase::Phase;
 use common::rh20t::*;
 use common::{alignsim, assert_success, numpy_python, other_numpy_python, temp_dir};
 
@@ -219,7 +219,8 @@ fn extract_decodes_the_videos_and_inspect_prints_json() {
     let dir = temp_dir("rh20t-extract");
     let (root, labels) = build(&dir, &py);
     let out = dir.join("extracted");
-    let summary = alignsim::rh20t::extract::extract(&root, None, &out, &mut |_, _, _| {}).unwrap();
+    let summary =
+        alignsim::formats::rh20t::extract::extract(&root, None, &out, &mut |_, _, _| {}).unwrap();
     assert_eq!(
         (summary.scenes, summary.color_frames, summary.depth_frames),
         (4, FRAMES, FRAMES)
@@ -279,7 +280,8 @@ fn extract_decodes_the_videos_and_inspect_prints_json() {
     }
     assert_eq!(dataset.inspection().labelled_frames, 7 + FRAMES);
     // A rerun skips what is there.
-    let again = alignsim::rh20t::extract::extract(&root, None, &out, &mut |_, _, _| {}).unwrap();
+    let again =
+        alignsim::formats::rh20t::extract::extract(&root, None, &out, &mut |_, _, _| {}).unwrap();
     assert_eq!((again.scenes, again.skipped), (0, 4));
 
     let output = alignsim()
@@ -318,7 +320,7 @@ fn truncated_and_mutated_videos_are_errors_not_panics_or_hangs() {
     let dir = temp_dir("rh20t-mp4-mutations");
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("color.mp4");
-    let mut writer = alignsim::video::Mp4H264Writer::create(&path, W, H, 10).unwrap();
+    let mut writer = alignsim::formats::video::Mp4H264Writer::create(&path, W, H, 10).unwrap();
     for k in 0..FRAMES {
         writer.push_rgb(&picture(k, 1)).unwrap();
     }
@@ -343,8 +345,8 @@ fn truncated_and_mutated_videos_are_errors_not_panics_or_hangs() {
         }
         std::fs::write(&bad, &b).unwrap();
         let outcome = std::panic::catch_unwind(|| {
-            let probe = alignsim::video::probe(&bad);
-            let decode = alignsim::video::decode_each(&bad, true, |_, _| Ok(()));
+            let probe = alignsim::formats::video::probe(&bad);
+            let decode = alignsim::formats::video::decode_each(&bad, true, |_, _| Ok(()));
             (probe.is_ok(), decode)
         });
         let (_, decode) = outcome.unwrap_or_else(|_| panic!("case {case} panicked"));
@@ -360,7 +362,7 @@ fn truncated_and_mutated_videos_are_errors_not_panics_or_hangs() {
     assert!(errors > 100);
     // The unmutated file decodes every frame.
     assert_eq!(
-        alignsim::video::decode_each(&path, false, |_, _| Ok(())).unwrap(),
+        alignsim::formats::video::decode_each(&path, false, |_, _| Ok(())).unwrap(),
         FRAMES
     );
     std::fs::remove_dir_all(&dir).ok();

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use alignsim::data::index::IndexOptions;
 use alignsim::data::sampler::{epoch_order_mixed, mixed_order};
 use alignsim::data::{DataSource, SampleIndex, SamplerKind};
-use alignsim::phase::Phase;
+use alignsim::vocab::phase::Phase;
 use common::dataset::{self, Spec};
 use common::rh20t as fixture;
 use rand::SeedableRng;
@@ -76,7 +76,7 @@ fn robot_frames_without_depth_are_skipped_and_failed_demos_left_out() {
         "{err}"
     );
     let extracted = dir.join("extracted");
-    alignsim::rh20t::extract::extract(&root, None, &extracted, &mut |_, _, _| {}).unwrap();
+    alignsim::formats::rh20t::extract::extract(&root, None, &extracted, &mut |_, _, _| {}).unwrap();
     let spec = PathBuf::from(format!(
         "rh20t:{}:labels={}:camera={}",
         extracted.display(),

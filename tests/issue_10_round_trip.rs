@@ -5,10 +5,10 @@
 
 use crate::common;
 
-use alignsim::episode::manifest::sha256_hex;
-use alignsim::episode::{Dataset as Episodes, Decode, ImageFormat};
+use alignsim::formats::episode::manifest::sha256_hex;
+use alignsim::formats::episode::{Dataset as Episodes, Decode, ImageFormat};
+use alignsim::formats::rh20t::{Dataset, ReadOptions};
 use alignsim::generate::{self, GenerateOptions};
-use alignsim::rh20t::{Dataset, ReadOptions};
 use alignsim::{Embodiment, FrameSampling};
 use common::temp_dir;
 
@@ -74,7 +74,8 @@ fn the_rh20t_reader_reads_our_export_as_the_episode_reader_does() {
     // Our export's TCP (per camera) goes back into the table frame through the extrinsics:
     // what the proprioception labeller reads is the simulated TCP and aperture.
     for scene in dataset.scenes.iter().filter(|s| !s.entry.name.human) {
-        let samples = alignsim::rh20t::proprio::frame_samples(&scene.episode, 0).unwrap();
+        let samples =
+            alignsim::formats::rh20t::proprio_labels::frame_samples(&scene.episode, 0).unwrap();
         let (trace, frame_ticks) = scene.episode.trace().unwrap();
         assert_eq!(samples.len(), frame_ticks.len());
         for ((_, sample), &tick) in samples.iter().zip(&frame_ticks) {
@@ -94,12 +95,12 @@ fn the_rh20t_reader_reads_our_export_as_the_episode_reader_does() {
             .as_f64()
             .unwrap();
         let read = |file: &str| {
-            alignsim::npy::read(&std::fs::read(episode.dir.join(file)).unwrap()).unwrap()
+            alignsim::formats::npy::read(&std::fs::read(episode.dir.join(file)).unwrap()).unwrap()
         };
         let base = read("transformed/force_torque_base.npy");
         let cams = read("transformed/force_torque.npy");
         let serial = &episode.cameras[0].serial;
-        let rows = |v: &alignsim::npy::Value, s: &str| -> Vec<(u64, Vec<f64>)> {
+        let rows = |v: &alignsim::formats::npy::Value, s: &str| -> Vec<(u64, Vec<f64>)> {
             v.get(s)
                 .unwrap()
                 .as_list()
@@ -121,7 +122,7 @@ fn the_rh20t_reader_reads_our_export_as_the_episode_reader_does() {
         let (base, cam) = (rows(&base, serial), rows(&cams, serial));
         assert_eq!(base.len(), episode.cameras[0].color.len());
         let r = episode.cameras[0].world_to_camera.unwrap().rotation;
-        let weight = mass * alignsim::sim::trace::GRAVITY_MPS2;
+        let weight = mass * alignsim::synth::sim::trace::GRAVITY_MPS2;
         let mut carried = Vec::new();
         for ((ts, f), (_, g)) in base.iter().zip(&cam) {
             let rotated = r * nalgebra::Vector3::new(f[0], f[1], f[2]);
@@ -184,7 +185,7 @@ fn tiny_with_in_hand() -> (alignsim::Scene, toml::Table) {
     (common::parse(&tree).unwrap(), tree)
 }
 
-fn matrix_of(value: &alignsim::npy::Value) -> nalgebra::Matrix4<f64> {
+fn matrix_of(value: &alignsim::formats::npy::Value) -> nalgebra::Matrix4<f64> {
     let data = value.as_array().unwrap().data.to_f64().unwrap();
     assert_eq!(data.len(), 16);
     nalgebra::Matrix4::from_row_slice(&data)
@@ -222,7 +223,7 @@ fn the_in_hand_camera_rides_on_the_gripper_and_gives_rh20t_api_its_robot_base() 
     );
     let episodes = Episodes::open(&out).unwrap();
     let read = |path: std::path::PathBuf| {
-        alignsim::npy::read(&std::fs::read(&path).unwrap())
+        alignsim::formats::npy::read(&std::fs::read(&path).unwrap())
             .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
     };
     let open = |human: bool| {
@@ -259,7 +260,7 @@ fn the_in_hand_camera_rides_on_the_gripper_and_gives_rh20t_api_its_robot_base() 
 
     // transformed/tcp.npy: in the in-hand camera the TCP is its constant mount in the robot
     // episode; in the human one the camera is parked, so the hand's TCP moves in its view.
-    let tcp_rows = |episode: &alignsim::episode::Episode| -> Vec<nalgebra::Matrix4<f64>> {
+    let tcp_rows = |episode: &alignsim::formats::episode::Episode| -> Vec<nalgebra::Matrix4<f64>> {
         read(episode.dir.join("transformed/tcp.npy"))
             .get(IN_HAND)
             .unwrap()
@@ -298,7 +299,7 @@ fn the_in_hand_camera_rides_on_the_gripper_and_gives_rh20t_api_its_robot_base() 
     // camera (tc_mat's 0.2915 m minus the palm top's height above the TCP) in every robot
     // frame, while the table below the gripper comes and goes with the lift.
     let c = robot.camera_index(IN_HAND).unwrap();
-    let k = alignsim::camera::Intrinsics::from_spec(
+    let k = alignsim::scene::camera::Intrinsics::from_spec(
         scene.cameras.iter().find(|c| c.name == IN_HAND).unwrap(),
     );
     let palm_top_m = 0.5 * scene.gripper.finger_length_m + scene.gripper.palm_size_m[2];

@@ -4,8 +4,8 @@
 
 use crate::common;
 
-use alignsim::arm::Arm;
-use alignsim::camera::rh20t_tcp;
+use alignsim::scene::camera::rh20t_tcp;
+use alignsim::synth::arm::Arm;
 use alignsim::{Embodiment, run_demo};
 use rayon::prelude::*;
 
@@ -156,9 +156,9 @@ fn bad_robot_specs_are_refused_naming_the_field() {
 #[test]
 fn generated_robot_episodes_record_joint_angles_that_reproduce_the_tcp() {
     use alignsim::demo::FrameSampling;
-    use alignsim::episode::ImageFormat;
+    use alignsim::formats::episode::ImageFormat;
+    use alignsim::formats::npy::{self, Value};
     use alignsim::generate::{GenerateOptions, generate};
-    use alignsim::npy::{self, Value};
     use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
     let scene = with_robot("tiny", RIZON).unwrap();
@@ -224,8 +224,8 @@ fn generated_robot_episodes_record_joint_angles_that_reproduce_the_tcp() {
 /// Pixels whose centre (OpenCV: pixel i's centre at u = i) lies inside a projected triangle of
 /// the arm's link meshes as the URDF ships them (unsimplified), each at its link's pose.
 #[cfg(feature = "render")]
-fn projected_mask(arm: &Arm, q: &[f64], camera: &alignsim::camera::Camera) -> Vec<bool> {
-    use alignsim::arm::mesh::read_stl;
+fn projected_mask(arm: &Arm, q: &[f64], camera: &alignsim::scene::camera::Camera) -> Vec<bool> {
+    use alignsim::synth::arm::mesh::read_stl;
     use nalgebra::Point3;
     let intrinsics = &camera.intrinsics;
     let (w, h) = (intrinsics.width as usize, intrinsics.height as usize);
@@ -281,8 +281,8 @@ fn projected_mask(arm: &Arm, q: &[f64], camera: &alignsim::camera::Camera) -> Ve
 #[cfg(feature = "render")]
 #[test]
 fn the_rendered_arm_silhouette_matches_its_projected_meshes() {
-    use alignsim::camera::{Camera, Intrinsics, look_at};
     use alignsim::render::{Lighting, RenderScene, Renderer, View};
+    use alignsim::scene::camera::{Camera, Intrinsics, look_at};
     use nalgebra::{Point3, Vector3};
 
     // Root on the floor and no coupling, so neither column nor coupling is drawn: only the
@@ -375,9 +375,9 @@ fn the_rendered_arm_silhouette_matches_its_projected_meshes() {
 #[cfg(feature = "render")]
 #[test]
 fn a_parked_arm_carries_the_gripper_at_its_tcp() {
-    use alignsim::camera::rh20t_tcp;
     use alignsim::render::{Attachment, RenderScene};
-    use alignsim::sim::{EffectorGeometry, SceneInstance};
+    use alignsim::scene::camera::rh20t_tcp;
+    use alignsim::synth::sim::{EffectorGeometry, SceneInstance};
     use nalgebra::Vector3;
 
     let scene = with_robot("tiny", RIZON).unwrap();
@@ -422,7 +422,7 @@ fn a_parked_arm_carries_the_gripper_at_its_tcp() {
 /// of the Rizon beside a scene file gives the built-in arm's kinematics, its meshes from the copy.
 #[test]
 fn a_urdf_file_resolves_against_the_scene_file() {
-    use alignsim::arm::MeshSource;
+    use alignsim::synth::arm::MeshSource;
     let dir = common::temp_dir("issue_11_arm_urdf");
     let robot_dir = dir.join("robot");
     std::fs::create_dir_all(robot_dir.join("graphics")).unwrap();

@@ -6,11 +6,11 @@
 
 use crate::common;
 
-use alignsim::phase::Phase;
 use alignsim::render::{Attachment, RenderScene};
 use alignsim::scene::{Embodiment, Scene};
-use alignsim::sim::Shape;
-use alignsim::{Demo, run_demo, seed};
+use alignsim::synth::sim::Shape;
+use alignsim::vocab::phase::Phase;
+use alignsim::{Demo, run_demo, vocab::seed};
 use nalgebra::{Isometry3, Point3, Vector3};
 use parry3d::query;
 use parry3d::shape::{Ball, Capsule, Cuboid, Cylinder};
@@ -158,7 +158,7 @@ fn skin_and_sleeve_vary_per_episode() {
     let scene = common::load("pick_place");
     let colours: Vec<(Vec<[f64; 3]>, u64)> = (0..6)
         .map(|e| {
-            let layout = alignsim::sim::SceneInstance::sample(&scene, e);
+            let layout = alignsim::synth::sim::SceneInstance::sample(&scene, e);
             let render = RenderScene::for_episode(&scene, &layout, Embodiment::Human, e);
             let mut found = Vec::new();
             for object in &render.objects {

@@ -3,8 +3,8 @@
 //! of the labels with script intent, per tick, on the default scene.
 
 use alignsim::label::TickNoise;
-use alignsim::phase::Phase;
 use alignsim::scene::{Embodiment, Scene};
+use alignsim::vocab::phase::Phase;
 
 const EPISODES: u64 = 8;
 

@@ -4,11 +4,11 @@
 
 use crate::common;
 
-use alignsim::phase::Phase;
 use alignsim::scene::{Embodiment, Scene};
-use alignsim::script::Plan;
-use alignsim::seed::{self, Stream};
-use alignsim::sim::{EffectorGeometry, SceneInstance};
+use alignsim::synth::script::Plan;
+use alignsim::synth::sim::{EffectorGeometry, SceneInstance};
+use alignsim::vocab::phase::Phase;
+use alignsim::vocab::seed::{self, Stream};
 use nalgebra::Vector3;
 
 /// The plan of `layout_seed`'s layout with the script stream of `script_seed`.

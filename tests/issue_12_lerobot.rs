@@ -11,10 +11,10 @@ use std::path::Path;
 use std::process::Command;
 
 use alignsim::FrameSampling;
-use alignsim::episode::manifest::sha256_hex;
-use alignsim::episode::{Dataset, Decode, ImageFormat, layout};
+use alignsim::formats::episode::manifest::sha256_hex;
+use alignsim::formats::episode::{Dataset, Decode, ImageFormat, layout};
+use alignsim::formats::video::VideoFrames;
 use alignsim::generate::{self, GenerateOptions};
-use alignsim::video::VideoFrames;
 
 fn options(sampling: FrameSampling) -> GenerateOptions {
     common::tiny_job(2, 5, ImageFormat::Jpg, sampling)
@@ -33,8 +33,7 @@ fn pyarrow_python() -> Option<String> {
         "tools/pyarrow_venv.sh failed (no PyPI?): {}",
         String::from_utf8_lossy(&out.stderr)
     );
-    assert!(std::env::var("CI").as_deref() != Ok("true"), "{reason}");
-    println!("skipped: {reason}");
+    common::skip("pyarrow_python", &reason);
     None
 }
 
@@ -120,14 +119,17 @@ fn export_is_complete_for_an_independent_reader_and_holds_the_episodes() {
     for (e, starts) in subtasks.iter().enumerate() {
         assert_eq!(found["subtasks"][e]["starts"], serde_json::json!(starts));
     }
-    assert_eq!(found["tasks"], serde_json::json!([alignsim::lerobot::TASK]));
+    assert_eq!(
+        found["tasks"],
+        serde_json::json!([alignsim::formats::lerobot::TASK])
+    );
 
     // The first episode's state is its trace's TCP (in RH20T's axes, as tcp_base.npy) and
     // opening at the frame ticks.
     let (trace, ticks) = first.trace().unwrap();
     for k in 0..3 {
         let r = &trace.ticks[ticks[k]];
-        let tcp = alignsim::camera::rh20t_tcp(&r.effector_pose());
+        let tcp = alignsim::scene::camera::rh20t_tcp(&r.effector_pose());
         let (p, q) = (tcp.translation.vector, tcp.rotation);
         let want = [p.x, p.y, p.z, q.w, q.i, q.j, q.k, r.aperture_m];
         for (got, want) in found["state_first_rows"][k]
@@ -158,7 +160,7 @@ fn export_is_complete_for_an_independent_reader_and_holds_the_episodes() {
             .iter()
             .map(|&z| (f64::from(z) * units).round() as u16)
             .collect();
-        let png = alignsim::rgbd::depth_png(&depth, frame.width, frame.height).unwrap();
+        let png = alignsim::vocab::rgbd::depth_png(&depth, frame.width, frame.height).unwrap();
         assert_eq!(
             found["first_depth_png_sha256"][format!("observation.depth.{}", stream.serial)],
             serde_json::json!(sha256_hex(&png))
@@ -474,9 +476,9 @@ fn data_lerobot_reads_a_dataset_through_a_cached_import() {
     common::assert_success(&run);
 
     let cache = root.join("cache");
-    let first = alignsim::lerobot::cached_import(&lrdir, &cache, &|_, _| {}).unwrap();
+    let first = alignsim::formats::lerobot::cached_import(&lrdir, &cache, &|_, _| {}).unwrap();
     assert_eq!(first.imported.as_ref().map(|s| s.episodes), Some(8));
-    let again = alignsim::lerobot::cached_import(&lrdir, &cache, &|_, _| {}).unwrap();
+    let again = alignsim::formats::lerobot::cached_import(&lrdir, &cache, &|_, _| {}).unwrap();
     assert!(again.imported.is_none());
     assert_eq!(
         (&again.folder, &again.digest),
@@ -486,7 +488,7 @@ fn data_lerobot_reads_a_dataset_through_a_cached_import() {
     let options = IndexOptions::default();
     let a = SampleIndex::build(std::slice::from_ref(&dir), &options).unwrap();
     let b = SampleIndex::build(std::slice::from_ref(&first.folder), &options).unwrap();
-    let labels = |index: &SampleIndex| -> Vec<(String, u32, alignsim::phase::Phase)> {
+    let labels = |index: &SampleIndex| -> Vec<(String, u32, alignsim::vocab::phase::Phase)> {
         index
             .samples
             .iter()

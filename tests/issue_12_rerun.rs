@@ -10,7 +10,7 @@ use std::path::Path;
 use std::process::Command;
 
 use alignsim::FrameSampling;
-use alignsim::episode::{Dataset, ImageFormat};
+use alignsim::formats::episode::{Dataset, ImageFormat};
 use alignsim::generate;
 
 /// The python of tools/rerun_venv.sh; `None` (a printed skip) only outside CI.
@@ -26,8 +26,7 @@ fn rerun_python() -> Option<String> {
         "tools/rerun_venv.sh failed (no PyPI?): {}",
         String::from_utf8_lossy(&out.stderr)
     );
-    assert!(std::env::var("CI").as_deref() != Ok("true"), "{reason}");
-    println!("skipped: {reason}");
+    common::skip("rerun_python", &reason);
     None
 }
 

@@ -11,9 +11,9 @@ use std::path::Path;
 use alignsim::FrameSampling;
 use alignsim::data::SampleIndex;
 use alignsim::data::index::IndexOptions;
-use alignsim::episode::read::stored_frame_bytes;
-use alignsim::episode::write::DepthVideoError;
-use alignsim::episode::{Dataset, FrameSource, ImageFormat, layout};
+use alignsim::formats::episode::read::stored_frame_bytes;
+use alignsim::formats::episode::write::DepthVideoError;
+use alignsim::formats::episode::{Dataset, FrameSource, ImageFormat, layout};
 use alignsim::generate::{self, GenerateOptions};
 
 fn options(format: ImageFormat) -> GenerateOptions {
@@ -37,8 +37,8 @@ fn video_episodes_read_back_within_the_depth_error_they_record() {
         std::fs::read(root.join("mp4-1").join(layout::MANIFEST_FILE)).unwrap()
     );
     let (exact_bytes, video_bytes) = (
-        alignsim::fsio::dir_bytes(&exact_dir),
-        alignsim::fsio::dir_bytes(&video_dir),
+        alignsim::vocab::fsio::dir_bytes(&exact_dir),
+        alignsim::vocab::fsio::dir_bytes(&video_dir),
     );
     println!("PNG layout {exact_bytes} bytes, video layout {video_bytes} bytes");
     assert!(

@@ -6,11 +6,11 @@ use crate::common;
 
 use std::sync::OnceLock;
 
-use alignsim::arm::Arm;
 use alignsim::demo::with_arm;
-use alignsim::phase::{self, Phase};
-use alignsim::sim::TraceDigest;
-use alignsim::{Demo, Embodiment, Scene, run_demo, seed};
+use alignsim::synth::arm::Arm;
+use alignsim::synth::sim::TraceDigest;
+use alignsim::vocab::phase::{self, Phase};
+use alignsim::{Demo, Embodiment, Scene, run_demo, vocab::seed};
 use rayon::prelude::*;
 
 /// What the tests keep of one demonstration (the full traces of 200 demos would be ~300 MB).

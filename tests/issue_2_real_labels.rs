@@ -4,19 +4,10 @@
 
 use std::path::PathBuf;
 
-use alignsim::phase::{self, Phase};
+use alignsim::vocab::phase::{self, Phase};
 
 fn label_dir() -> Option<PathBuf> {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/rh20t_phase_labels");
-    if dir.is_dir() {
-        Some(dir)
-    } else {
-        println!(
-            "skipped: {} not found (the shared RH20T labels are not on this machine)",
-            dir.display()
-        );
-        None
-    }
+    super::common::shared_label_dir("issue_2_real_labels")
 }
 
 /// (timestamp, raw ID) rows of one CSV, header checked.

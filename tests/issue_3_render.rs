@@ -7,12 +7,12 @@ use crate::common;
 
 use std::path::{Path, PathBuf};
 
-use alignsim::camera::{Camera, Intrinsics, look_at};
 use alignsim::render::mesh::Mesh;
 use alignsim::render::{
     Attachment, Lighting, Material, RenderObject, RenderScene, Renderer, RgbdImage, View,
 };
-use alignsim::{Embodiment, Phase, run_demo, seed};
+use alignsim::scene::camera::{Camera, Intrinsics, look_at};
+use alignsim::{Embodiment, Phase, run_demo, vocab::seed};
 use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
 
 /// The RH20T camera of the default scene (reference.md: 640x360).

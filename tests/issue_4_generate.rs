@@ -11,8 +11,8 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use alignsim::episode::manifest::sha256_hex;
-use alignsim::episode::{Dataset, ImageFormat, Shard, layout};
+use alignsim::formats::episode::manifest::sha256_hex;
+use alignsim::formats::episode::{Dataset, ImageFormat, Shard, layout};
 use alignsim::generate::{self, GenerateOptions};
 use alignsim::render::{RenderScene, Renderer, View};
 use alignsim::{Embodiment, FrameSampling, Phase, Scene, run_demo_sampled};
@@ -35,7 +35,7 @@ fn options(scene: Scene, episodes: u64, workers: usize) -> GenerateOptions {
     }
 }
 
-fn run(out: &Path, options: &GenerateOptions) -> alignsim::episode::Manifest {
+fn run(out: &Path, options: &GenerateOptions) -> alignsim::formats::episode::Manifest {
     generate::generate(out, options, &|_| {}).unwrap()
 }
 
@@ -194,13 +194,7 @@ fn round_trip_reads_back_what_was_rendered() {
 
 #[test]
 fn numpy_reads_every_generated_npy() {
-    let Some(python) = ["python3", "/usr/bin/python3"].into_iter().find(|p| {
-        Command::new(p)
-            .args(["-c", "import numpy"])
-            .output()
-            .is_ok_and(|o| o.status.success())
-    }) else {
-        println!("skipped: no python3 with numpy (run tools/setup.sh)");
+    let Some(python) = common::numpy_python() else {
         return;
     };
     let out = temp_dir("numpy");
@@ -452,18 +446,21 @@ fn oversampling_multiplies_the_named_phases_frames() {
     let mut uniform = [0usize; Phase::COUNT];
     let mut dense = [0usize; Phase::COUNT];
     for e in 0..6 {
-        let seed = alignsim::seed::episode_seed(1, e);
+        let seed = alignsim::vocab::seed::episode_seed(1, e);
         for embodiment in Embodiment::ALL {
             let a = run_demo_sampled(&scene, seed, embodiment, &FrameSampling::default());
             let b = run_demo_sampled(&scene, seed, embodiment, &sampling);
             assert_eq!(a.trace, b.trace, "sampling changes frames, not physics");
             for (c, n) in uniform
                 .iter_mut()
-                .zip(alignsim::phase::histogram(&a.labels))
+                .zip(alignsim::vocab::phase::histogram(&a.labels))
             {
                 *c += n;
             }
-            for (c, n) in dense.iter_mut().zip(alignsim::phase::histogram(&b.labels)) {
+            for (c, n) in dense
+                .iter_mut()
+                .zip(alignsim::vocab::phase::histogram(&b.labels))
+            {
                 *c += n;
             }
             // Timestamps stay strictly increasing.
@@ -520,7 +517,7 @@ fn failed_episodes_are_kept_flagged_or_retried() {
         ..options(scene, 8, 2)
     };
     let manifest = run(&kept, &base);
-    let failed: Vec<&alignsim::episode::EpisodeEntry> = manifest
+    let failed: Vec<&alignsim::formats::episode::EpisodeEntry> = manifest
         .episodes
         .iter()
         .flat_map(|p| &p.episodes)
@@ -564,13 +561,13 @@ fn failed_episodes_are_kept_flagged_or_retried() {
             .flat_map(|p| &p.episodes)
             .all(|e| e.success)
     );
-    let replaced: Vec<&alignsim::episode::PairEntry> =
+    let replaced: Vec<&alignsim::formats::episode::PairEntry> =
         manifest.episodes.iter().filter(|p| p.attempt > 0).collect();
     assert!(!replaced.is_empty());
     for pair in replaced {
         assert_ne!(
             pair.seed,
-            alignsim::seed::episode_seed(7, pair.index),
+            alignsim::vocab::seed::episode_seed(7, pair.index),
             "a retry uses a fresh seed"
         );
     }
@@ -666,7 +663,8 @@ fn shard_auto_reads_the_cluster_array_variables() {
     assert!(status.success());
     // Task 2 of an array numbered from 1 is shard 1 of 2: episode 1 only.
     let manifest =
-        alignsim::episode::Manifest::read(&out.join("manifest.shard-1-of-2.json")).unwrap();
+        alignsim::formats::episode::Manifest::read(&out.join("manifest.shard-1-of-2.json"))
+            .unwrap();
     assert_eq!(
         manifest
             .episodes
@@ -696,7 +694,7 @@ fn shard_auto_reads_the_cluster_array_variables() {
         .unwrap();
     assert!(k8s.success());
     generate::merge(&out).unwrap();
-    let merged = alignsim::episode::Manifest::read(&out.join("manifest.json")).unwrap();
+    let merged = alignsim::formats::episode::Manifest::read(&out.join("manifest.json")).unwrap();
     assert_eq!(
         merged.episodes.iter().map(|p| p.index).collect::<Vec<_>>(),
         vec![0, 1, 2]

@@ -8,7 +8,7 @@ use common::{numpy_python, temp_dir};
 
 use std::process::Command;
 
-use alignsim::npy::{self, Array, ArrayData, Value};
+use alignsim::formats::npy::{self, Array, ArrayData, Value};
 
 fn python(interpreter: &str, script: &str) -> String {
     let output = Command::new(interpreter)

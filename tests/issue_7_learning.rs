@@ -7,7 +7,6 @@ use crate::common;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use alignsim::camera::Intrinsics;
 use alignsim::data::index::IndexOptions;
 use alignsim::data::sampler::epoch_order;
 use alignsim::data::{
@@ -15,8 +14,9 @@ use alignsim::data::{
 };
 use alignsim::geometry::{DepthView, VOXEL_CHANNELS, VoxelConfig, Voxelizer, reference};
 use alignsim::model::{Adam, AdamConfig, AttentionPath, Perceiver, PerceiverConfig};
-use alignsim::phase::Phase;
+use alignsim::scene::camera::Intrinsics;
 use alignsim::train::{inverse_frequency_weights, weighted_cross_entropy};
+use alignsim::vocab::phase::Phase;
 use candle_core::{Device, Tensor};
 use common::dataset::{self, Spec};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
@@ -254,7 +254,11 @@ fn splits_never_leak_an_episode_and_keep_pairs_together() {
         .unwrap();
     let frame = human
         .episode
-        .decode(human.camera, 0, alignsim::episode::Decode::ColorOnly)
+        .decode(
+            human.camera,
+            0,
+            alignsim::formats::episode::Decode::ColorOnly,
+        )
         .unwrap();
     assert_eq!(frame.embodiment, alignsim::Embodiment::Human);
     assert!(frame.episode.ends_with("_human") && frame.episode == human.name);

@@ -236,8 +236,7 @@ fn mobilenet_checkpoint() -> Option<std::path::PathBuf> {
         "{} is missing: run `python3 tools/fetch_mobilenet_v2.py` (tools/setup.sh does)",
         path.display()
     );
-    assert!(std::env::var("CI").as_deref() != Ok("true"), "{reason}");
-    eprintln!("skipping: {reason}");
+    common::skip("mobilenet_checkpoint", &reason);
     None
 }
 

@@ -418,7 +418,7 @@ fn eight_episodes(dir: &std::path::Path) -> std::path::PathBuf {
 /// The saved CNN's second convolution moved away from the run's seeded start.
 fn assert_cnn_trained(model: &std::collections::BTreeMap<String, Tensor>, rc: &serde_json::Value) {
     let initial = alignsim::model::small_cnn::SmallCnn::new(
-        alignsim::seed::derive(rc["human"]["train"]["seed"].as_u64().unwrap(), 4),
+        alignsim::vocab::seed::derive(rc["human"]["train"]["seed"].as_u64().unwrap(), 4),
         &Device::Cpu,
     )
     .unwrap();
@@ -556,7 +556,7 @@ fn resnet18_scratch_trains_end_to_end_without_weights() {
     // the whole ResNet, not only the head): Adam at lr 0.01 moves each weight that gets a
     // gradient by about 0.01 a step. The BatchNorm statistics move by other means.
     let initial = alignsim::model::resnet::ResNet18::new(
-        alignsim::seed::derive(rc["human"]["train"]["seed"].as_u64().unwrap(), 4),
+        alignsim::vocab::seed::derive(rc["human"]["train"]["seed"].as_u64().unwrap(), 4),
         &Device::Cpu,
     )
     .unwrap();
@@ -755,7 +755,7 @@ fn a_small_cnn_with_motion_features_joins_them_after_its_output_and_evaluates_as
         .unwrap();
     let (index, train) = common::human_train_samples(&data, &run);
     let motion =
-        alignsim::eval::motion_features(&index, &train, (4, 3), 64, None, |_, _| {}).unwrap();
+        alignsim::infer::motion_features(&index, &train, (4, 3), 64, None, |_, _| {}).unwrap();
     assert!(
         motion.iter().any(|&x| x != 0.0),
         "the fabricated frames move"

@@ -8,11 +8,12 @@ use std::path::{Path, PathBuf};
 
 use alignsim::data::SampleIndex;
 use alignsim::data::index::IndexOptions;
+use alignsim::infer::ImageBackbone;
 use alignsim::model::params::save_tensors;
 use alignsim::model::resnet::ResNet18;
+use alignsim::run::config::HumanConfig;
 use alignsim::scene::Embodiment;
-use alignsim::train::HumanConfig;
-use alignsim::train::human::{ImageBackbone, human_class_weights};
+use alignsim::train::human::human_class_weights;
 use candle_core::Device;
 use common::dataset::{self, Spec};
 
@@ -350,7 +351,7 @@ fn a_partial_config_keeps_the_human_defaults_and_unknown_keys_are_named() {
         "[head]\nbidirectional = true\n[train]\noptimizer = { lr = 0.001 }\n",
     )
     .unwrap();
-    let c = alignsim::train::HumanConfig::load(&path).unwrap();
+    let c = alignsim::run::config::HumanConfig::load(&path).unwrap();
     assert!(c.head.bidirectional);
     assert_eq!(c.head.hidden, 128);
     assert_eq!(c.train.optimizer.lr, 0.001);
@@ -361,7 +362,7 @@ fn a_partial_config_keeps_the_human_defaults_and_unknown_keys_are_named() {
     assert_eq!(c.train.plateau_factor, 1.0);
     assert_eq!(c.train.epochs, 500);
     std::fs::write(&path, "[head]\nhiden = 64\n").unwrap();
-    let error = alignsim::train::HumanConfig::load(&path)
+    let error = alignsim::run::config::HumanConfig::load(&path)
         .unwrap_err()
         .to_string();
     assert!(
@@ -411,7 +412,7 @@ fn the_feature_cache_is_read_back_and_misses_when_a_frame_or_the_weights_change(
     let index = human_index(&data);
     let samples = &index.samples[..24];
     let mut config = HumanConfig::default();
-    config.backbone.kind = alignsim::train::config::BackboneKind::Resnet18;
+    config.backbone.kind = alignsim::run::config::BackboneKind::Resnet18;
     config.backbone.weights = Some(resnet18_weights(&dir, "resnet18-a", 5));
     config.backbone.image_size = Some(32);
     let a = ImageBackbone::load(&config, 0, &Device::Cpu).unwrap();
@@ -561,7 +562,7 @@ fn extra_cameras_add_the_same_moments_seen_by_another_camera() {
     let index = SampleIndex::build(std::slice::from_ref(&data), &human(None)).unwrap();
     let weights = resnet18_weights(&dir, "resnet18-random", 7);
     let mut config = HumanConfig::default();
-    config.backbone.kind = alignsim::train::config::BackboneKind::Resnet18;
+    config.backbone.kind = alignsim::run::config::BackboneKind::Resnet18;
     config.backbone.weights = Some(weights.clone());
     config.backbone.image_size = Some(32);
     let one = ImageBackbone::load(&config, 0, &Device::Cpu).unwrap();
@@ -613,7 +614,7 @@ fn extra_cameras_add_the_same_moments_seen_by_another_camera() {
         error.contains(&format!("camera {SIDE} has no frame within 50 ms")),
         "{error}"
     );
-    config.backbone.kind = alignsim::train::config::BackboneKind::SmallCnn;
+    config.backbone.kind = alignsim::run::config::BackboneKind::SmallCnn;
     let error = config.validate().unwrap_err().to_string();
     assert!(error.contains("backbone.extra_cameras"), "{error}");
 
@@ -656,7 +657,7 @@ fn extra_cameras_add_the_same_moments_seen_by_another_camera() {
 #[test]
 fn other_pools_widen_the_features_with_their_own_cache_entries() {
     use alignsim::model::Pool;
-    use alignsim::train::config::BackboneKind;
+    use alignsim::run::config::BackboneKind;
 
     let dir = common::temp_dir("human-pool");
     let (data, _) = four_human_episodes(&dir, 12);
@@ -870,14 +871,14 @@ fn standardize_keeps_the_train_splits_statistics_with_the_weights() {
     assert!(eval_test(&run)["frames"].as_u64().unwrap() > 0);
 
     let mut e2e = HumanConfig::load(&cfg).unwrap();
-    e2e.backbone.kind = alignsim::train::config::BackboneKind::SmallCnn;
+    e2e.backbone.kind = alignsim::run::config::BackboneKind::SmallCnn;
     e2e.backbone.image_size = Some(32);
     let error = e2e.validate().unwrap_err().to_string();
     assert!(
         error.contains("head.standardize") && error.contains("frozen"),
         "{error}"
     );
-    let mut joint = alignsim::train::joint::JointConfig::default();
+    let mut joint = alignsim::run::config::JointConfig::default();
     joint.robot.frames_run = Some(dir.join("frames-run"));
     joint.human.head.standardize = true;
     let error = joint.validate().unwrap_err().to_string();
@@ -946,7 +947,7 @@ fn best_by_picks_the_epoch_of_the_named_validation_figure() {
     assert_ne!(best_epochs[0], best_epochs[1], "{best_epochs:?}");
     let cfg = dir.join("bad.toml");
     std::fs::write(&cfg, "[train]\nbest_by = \"f1\"\n").unwrap();
-    let error = alignsim::train::HumanConfig::load(&cfg)
+    let error = alignsim::run::config::HumanConfig::load(&cfg)
         .unwrap_err()
         .to_string();
     assert!(
@@ -967,7 +968,7 @@ fn best_by_picks_the_epoch_of_the_named_validation_figure() {
 #[test]
 fn motion_grid_appends_flow_against_the_previous_frame_with_cache_entries_of_its_own() {
     use alignsim::data::motion;
-    use alignsim::train::config::BackboneKind;
+    use alignsim::run::config::BackboneKind;
 
     let dir = common::temp_dir("human-motion");
     let (data, spec) = four_human_episodes(&dir, 12);
@@ -1177,8 +1178,8 @@ fn motion_grid_appends_flow_against_the_previous_frame_with_cache_entries_of_its
 /// calibration, `Intrinsics::project`), and with a predictions file the right and wrong counts.
 #[test]
 fn onset_visibility_measures_each_first_frame_as_the_library_projects_it() {
-    use alignsim::episode::Episode;
-    use alignsim::phase::Phase;
+    use alignsim::formats::episode::Episode;
+    use alignsim::vocab::phase::Phase;
     use nalgebra::Point3;
 
     let Some(python) = common::numpy_python() else {

@@ -3,8 +3,8 @@
 //! of different lengths, and DTW recovering a known warp.
 
 use alignsim::Phase;
+use alignsim::align::soft::soft_alignment;
 use alignsim::align::{AlignError, Scores, dtw_probabilities, progress_timeline, timeline_error};
-use alignsim::model::alignment::soft_alignment;
 use candle_core::{Device, Tensor, Var};
 
 fn probs(values: &[f32]) -> [f32; 8] {

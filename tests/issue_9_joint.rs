@@ -307,8 +307,8 @@ fn experiment_joint_vs_independent_tabulates_both_variants_over_seeds() {
 
 #[test]
 fn an_early_stopped_run_is_done_and_a_run_short_of_its_epochs_is_not() {
+    use alignsim::run::{RunState, config::TrainSettings};
     use alignsim::train::epochs::already_done;
-    use alignsim::train::{RunState, TrainSettings};
     let t = TrainSettings {
         epochs: 60,
         early_stopping_patience: 30,

@@ -9,7 +9,7 @@ use crate::common;
 
 use std::path::Path;
 
-use alignsim::episode::manifest::sha256_hex;
+use alignsim::formats::episode::manifest::sha256_hex;
 
 /// A small budget: 10 pairs of the tiny scene, a few hundred robot draws.
 fn quickstart(out: &Path, cache: Option<&Path>) -> std::process::Output {
@@ -44,7 +44,7 @@ fn json(path: &Path) -> serde_json::Value {
 
 /// The MobileNetV2 checkpoint `tools/setup.sh` fetches, or a skip (a failure under CI=true).
 fn have_mobilenet() -> bool {
-    let path = alignsim::train::human::default_mobilenet_weights().unwrap();
+    let path = alignsim::infer::default_mobilenet_weights().unwrap();
     if path.exists() {
         return true;
     }
@@ -52,8 +52,7 @@ fn have_mobilenet() -> bool {
         "{} is missing: run `python3 tools/fetch_mobilenet_v2.py` (tools/setup.sh does)",
         path.display()
     );
-    assert!(std::env::var("CI").as_deref() != Ok("true"), "{reason}");
-    eprintln!("skipping: {reason}");
+    common::skip("have_mobilenet", &reason);
     false
 }
 

@@ -15,8 +15,31 @@ cd "$(dirname "$0")/.."
 if [ -z "${WAYLAND_DISPLAY:-}${DISPLAY:-}${MESA_VK_DEVICE_SELECT:-}" ]; then
   export NODEVICE_SELECT=1
 fi
-cargo --config tools/test-profile.toml test --features rerun
+# Every test that cannot find a prerequisite goes through tests/common's `skip`, which fails
+# under CI=true and otherwise records itself here; the summary below counts both.
+skipped_log=target/tmp/skipped-tests.txt
+mkdir -p target/tmp
+rm -f "$skipped_log"
+log=$(mktemp)
+trap 'rm -f "$log"' EXIT
+cargo --config tools/test-profile.toml test --features rerun 2>&1 | tee "$log"
 # The second build is unoptimised (opt-level 0): it proves the build without `render` and runs
 # unit tests that take seconds, so optimising it would only add a minute of compiling.
 cargo --config tools/test-profile.toml --config profile.dev.opt-level=0 test --no-default-features \
-  --features rerun --lib --bins --test layers
+  --features rerun --lib --bins --test layers 2>&1 | tee -a "$log"
+# The count of what ran, from cargo's own result lines (a run that printed none ran nothing).
+totals=$(grep -E '^test result: ' "$log" | sed -E 's/.* ([0-9]+) passed; ([0-9]+) failed; ([0-9]+) ignored.*/\1 \2 \3/' |
+  awk '{p += $1; f += $2; i += $3} END {print p + 0, f + 0, i + 0}')
+read -r passed failed ignored <<<"$totals"
+skips=0
+if [ -f "$skipped_log" ]; then
+  skips=$(wc -l <"$skipped_log")
+  echo "tests that skipped for a missing prerequisite:" >&2
+  sed 's/^/  /' "$skipped_log" >&2
+fi
+if [ "$passed" -eq 0 ]; then
+  echo "test.sh: no test ran" >&2
+  exit 1
+fi
+echo "test.sh: $ignored ignored by cargo (#[ignore])"
+echo "suite: $passed passed, $failed failed, $skips skipped"

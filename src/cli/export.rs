@@ -6,7 +6,7 @@ use std::process::ExitCode;
 use clap::{Args, Subcommand};
 
 use super::EmbodimentChoice;
-use alignsim::lerobot::{self, ExportOptions};
+use alignsim::formats::lerobot::{self, ExportOptions};
 
 #[derive(Args)]
 pub struct ExportArgs {

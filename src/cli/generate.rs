@@ -11,9 +11,9 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
-use alignsim::episode::manifest::sha256_hex;
-use alignsim::episode::write::DepthVideoError;
-use alignsim::episode::{Dataset, ImageFormat, Manifest, Shard, layout};
+use alignsim::formats::episode::manifest::sha256_hex;
+use alignsim::formats::episode::write::DepthVideoError;
+use alignsim::formats::episode::{Dataset, ImageFormat, Manifest, Shard, layout};
 use alignsim::generate::{self, GenerateOptions, Progress};
 use alignsim::{Embodiment, FrameSampling, Phase, Scene};
 
@@ -274,7 +274,9 @@ struct Inspection {
 pub fn inspect(args: &InspectArgs) -> anyhow::Result<ExitCode> {
     let dataset = Dataset::open(&args.dir)?;
     let mut problems = Vec::new();
-    let import_path = args.dir.join(alignsim::lerobot::import::IMPORT_FILE);
+    let import_path = args
+        .dir
+        .join(alignsim::formats::lerobot::import::IMPORT_FILE);
     let imported: Option<serde_json::Value> = if import_path.exists() {
         Some(serde_json::from_slice(&std::fs::read(&import_path)?)?)
     } else {

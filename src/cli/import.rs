@@ -5,8 +5,8 @@ use std::process::ExitCode;
 
 use clap::{Args, Subcommand, ValueEnum};
 
-use alignsim::episode::ImageFormat;
-use alignsim::lerobot::{self, ImportOptions};
+use alignsim::formats::episode::ImageFormat;
+use alignsim::formats::lerobot::{self, ImportOptions};
 
 #[derive(Args)]
 pub struct ImportArgs {

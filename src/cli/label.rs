@@ -8,9 +8,9 @@ use std::process::ExitCode;
 use anyhow::{Context, bail};
 use clap::Args;
 
-use alignsim::phase::Phase;
-use alignsim::proprio::{ProprioNoise, ProprioParams};
-use alignsim::rh20t::{Dataset, ReadOptions};
+use alignsim::formats::rh20t::{Dataset, ReadOptions};
+use alignsim::label::proprio::{ProprioNoise, ProprioParams};
+use alignsim::vocab::phase::Phase;
 
 #[derive(Args)]
 pub struct LabelArgs {
@@ -148,7 +148,7 @@ fn label(args: &LabelArgs, params: &ProprioParams) -> anyhow::Result<ExitCode> {
         .clone()
         .unwrap_or_else(|| args.target.join("proprio_labels"));
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
-    let report = alignsim::rh20t::proprio::label_dataset(&dataset, &out, params)?;
+    let report = alignsim::formats::rh20t::proprio_labels::label_dataset(&dataset, &out, params)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(ExitCode::SUCCESS);

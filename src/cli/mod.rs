@@ -119,11 +119,12 @@ pub fn prepare_lerobot(data: &[std::path::PathBuf]) -> anyhow::Result<()> {
         let Ok(DataSource::Lerobot(lrdir)) = DataSource::parse(value) else {
             continue;
         };
-        let cache = alignsim::fsio::cache_root().ok_or_else(|| {
+        let cache = alignsim::vocab::fsio::cache_root().ok_or_else(|| {
             anyhow::anyhow!("--data {}: set ALIGNSIM_CACHE or HOME", value.display())
         })?;
         let bar = count_bar("episodes");
-        let cached = alignsim::lerobot::cached_import(&lrdir, &cache, &bar_progress(&bar))?;
+        let cached =
+            alignsim::formats::lerobot::cached_import(&lrdir, &cache, &bar_progress(&bar))?;
         bar.finish_and_clear();
         if let Some(summary) = cached.imported {
             eprintln!(
@@ -171,7 +172,7 @@ fn command() -> clap::Command {
     let version = format!(
         "{} (episode format version {})",
         env!("CARGO_PKG_VERSION"),
-        alignsim::episode::FORMAT_VERSION
+        alignsim::formats::episode::FORMAT_VERSION
     );
     Cli::command().version(version)
 }
@@ -262,7 +263,7 @@ mod tests {
         assert!(
             cli.render_version().contains(&format!(
                 "episode format version {}",
-                alignsim::episode::FORMAT_VERSION
+                alignsim::formats::episode::FORMAT_VERSION
             )),
             "{}",
             cli.render_version()

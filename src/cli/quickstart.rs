@@ -14,8 +14,10 @@ use indicatif::ProgressBar;
 use serde::Serialize;
 
 use alignsim::data::SplitName;
-use alignsim::train::RobotConfig;
-use alignsim::train::joint::{JointConfig, JointEvaluation, JointRequest};
+use alignsim::eval::joint::JointEvaluation;
+use alignsim::run::config::JointConfig;
+use alignsim::run::config::RobotConfig;
+use alignsim::train::joint::JointRequest;
 
 use super::EmbodimentChoice;
 use super::generate::{FormatChoice, GenerateArgs};
@@ -179,7 +181,9 @@ pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
 
     // 1. Data: both embodiments of every episode, one folder.
     let t = Instant::now();
-    let complete = data.join(alignsim::episode::layout::MANIFEST_FILE).exists();
+    let complete = data
+        .join(alignsim::formats::episode::layout::MANIFEST_FILE)
+        .exists();
     stage(&format!(
         "1/5 data: {} episode pairs of {} into {}{}",
         args.episodes,
@@ -224,7 +228,7 @@ pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
         frames_run.display()
     ));
     let robot_config = robot_config(args)?;
-    alignsim::fsio::write_atomic(
+    alignsim::vocab::fsio::write_atomic(
         &out.join("robot.toml"),
         format!(
             "# alignsim quickstart: the robot branch's per-frame model (RobotConfig::motion_recipe).\n{}",
@@ -253,7 +257,7 @@ pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
 
     // 3. The human branch: the pretrained backbone if tools/setup.sh fetched it, else a small
     // CNN trained end to end (then frozen).
-    let weights = alignsim::train::human::default_mobilenet_weights().filter(|p| p.exists());
+    let weights = alignsim::infer::default_mobilenet_weights().filter(|p| p.exists());
     let (human, human_backbone) = match weights {
         Some(w) => {
             stage("3/5 human branch: the ImageNet-pretrained MobileNetV2, frozen");
@@ -271,14 +275,14 @@ pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
                 human_run.display()
             ));
             let config_path = out.join("human.toml");
-            alignsim::fsio::write_atomic(&config_path, human_toml(args).as_bytes())?;
+            alignsim::vocab::fsio::write_atomic(&config_path, human_toml(args).as_bytes())?;
             let bar = ProgressBar::hidden();
             let mut report = reporter(&bar, terminal);
             alignsim::train::human::train_human(
                 &alignsim::train::human::HumanRequest {
                     data: vec![data.clone()],
                     out: human_run.clone(),
-                    config: alignsim::train::HumanConfig::load(&config_path)?,
+                    config: alignsim::run::config::HumanConfig::load(&config_path)?,
                     resume: true,
                     cache_dir: Some(cache.clone()),
                 },
@@ -313,7 +317,7 @@ pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
             run_dir.display()
         ));
         let config_path = out.join(format!("{name}.toml"));
-        alignsim::fsio::write_atomic(
+        alignsim::vocab::fsio::write_atomic(
             &config_path,
             joint_toml(args, &frames_run, &human, lambda).as_bytes(),
         )?;
@@ -366,7 +370,7 @@ pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
         stages,
         seconds: started.elapsed().as_secs_f64(),
     };
-    alignsim::fsio::write_atomic(
+    alignsim::vocab::fsio::write_atomic(
         &out.join("summary.json"),
         serde_json::to_string_pretty(&summary)?.as_bytes(),
     )?;

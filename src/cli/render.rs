@@ -8,7 +8,7 @@ use clap::Args;
 use serde::Serialize;
 
 use alignsim::render::{RenderScene, Renderer, View, write_atomic};
-use alignsim::{Embodiment, Phase, Scene, run_demo, seed};
+use alignsim::{Embodiment, Phase, Scene, run_demo, vocab::seed};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum OneEmbodiment {
@@ -72,7 +72,7 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<ExitCode> {
     let scene = Scene::load(&args.scene)?;
     let embodiment = Embodiment::from(args.embodiment);
     let episode_seed = seed::episode_seed(args.seed, args.episode);
-    let arm = alignsim::arm::Arm::for_scene(&scene)?;
+    let arm = alignsim::synth::arm::Arm::for_scene(&scene)?;
     let mut demo = run_demo(&scene, episode_seed, embodiment);
     if let Some(arm) = &arm {
         demo = alignsim::demo::with_arm(demo, arm)?;
@@ -98,8 +98,9 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<ExitCode> {
     if let Some(arm) = &arm {
         render_scene.add_arm(arm)?;
         if embodiment == Embodiment::Human {
-            render_scene
-                .add_parked_gripper(&alignsim::sim::EffectorGeometry::gripper(&scene.gripper));
+            render_scene.add_parked_gripper(&alignsim::synth::sim::EffectorGeometry::gripper(
+                &scene.gripper,
+            ));
         }
     }
     let poses = render_scene.frame_poses(&demo, frame);
@@ -107,14 +108,14 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<ExitCode> {
     tracing::info!("adapter {}", renderer.adapter_summary());
     renderer.load(&render_scene);
     // Riding cameras where they are at this frame (parked at the start in human episodes).
-    let cameras = alignsim::camera::cameras_at_frame(
+    let cameras = alignsim::scene::camera::cameras_at_frame(
         &render_scene.cameras,
         embodiment,
         &match &arm {
             Some(arm) => arm.tcp(&arm.park_rad)?,
-            None => alignsim::camera::rh20t_tcp(&demo.plan.start_tcp()),
+            None => alignsim::scene::camera::rh20t_tcp(&demo.plan.start_tcp()),
         },
-        &alignsim::camera::rh20t_tcp(&demo.trace.ticks[tick].effector_pose()),
+        &alignsim::scene::camera::rh20t_tcp(&demo.trace.ticks[tick].effector_pose()),
     );
     let views: Vec<View<'_>> = cameras
         .iter()

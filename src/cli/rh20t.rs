@@ -7,7 +7,7 @@ use anyhow::Context;
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use alignsim::rh20t::{self, Dataset, ReadOptions};
+use alignsim::formats::rh20t::{self, Dataset, ReadOptions};
 
 #[derive(Args)]
 pub struct Rh20tArgs {
@@ -98,7 +98,7 @@ fn inspect(args: &InspectArgs) -> anyhow::Result<ExitCode> {
                 .as_deref()
                 .unwrap_or("104122061850, else each scene's first")
         );
-        for phase in alignsim::phase::Phase::ALL.map(|p| p.name()) {
+        for phase in alignsim::vocab::phase::Phase::ALL.map(|p| p.name()) {
             let count = summary.phase_frames.get(phase).copied().unwrap_or(0);
             let share = count as f64 / summary.labelled_frames.max(1) as f64;
             println!("    {phase:<12} {count:>7}  {:5.1} %", 100.0 * share);

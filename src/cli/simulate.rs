@@ -10,8 +10,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use serde::Serialize;
 
-use alignsim::phase::{self, Phase};
-use alignsim::{Embodiment, Scene, run_demo, seed};
+use alignsim::vocab::phase::{self, Phase};
+use alignsim::{Embodiment, Scene, run_demo, vocab::seed};
 
 use super::EmbodimentChoice;
 
@@ -95,7 +95,7 @@ pub fn run(args: &SimulateArgs) -> anyhow::Result<ExitCode> {
             .expect("static template"),
     );
     // With an arm, a robot demonstration whose TCP it cannot reach counts as failed.
-    let arm = alignsim::arm::Arm::for_scene(&scene)?;
+    let arm = alignsim::synth::arm::Arm::for_scene(&scene)?;
     let started = Instant::now();
     let episodes: Vec<EpisodeReport> = pool.install(|| {
         jobs.par_iter()

@@ -9,14 +9,19 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use alignsim::data::{Mix, SamplerKind, SplitBy, SplitName};
 use alignsim::eval::metrics::argmax;
-use alignsim::eval::{Evaluation, argmax_phases, predict_robot, predict_sequence, segment_metrics};
+use alignsim::eval::{Evaluation, argmax_phases, segment_metrics};
+use alignsim::infer::{predict_robot, predict_sequence};
 use alignsim::model::DeviceChoice;
-use alignsim::phase::Phase;
-use alignsim::train::config::BackboneKind;
+use alignsim::run::config::BackboneKind;
+use alignsim::run::{
+    self,
+    config::{HumanConfig, RobotConfig},
+};
+use alignsim::train::Progress;
 use alignsim::train::human::{HumanRequest, human_index, predict_human};
 use alignsim::train::robot::{RobotRequest, load_robot_model, robot_index};
 use alignsim::train::sequence::load_sequence_model;
-use alignsim::train::{HumanConfig, Progress, RobotConfig, run};
+use alignsim::vocab::phase::Phase;
 
 #[derive(Args)]
 pub struct TrainArgs {
@@ -461,9 +466,9 @@ fn train_joint(args: &JointArgs) -> anyhow::Result<ExitCode> {
 }
 
 /// The joint configuration: the config file (or defaults) with the flags over it.
-fn joint_config(args: &JointFlags) -> anyhow::Result<alignsim::train::joint::JointConfig> {
+fn joint_config(args: &JointFlags) -> anyhow::Result<alignsim::run::config::JointConfig> {
     use alignsim::data::pairs::AlignmentMethod;
-    use alignsim::train::joint::JointConfig;
+    use alignsim::run::config::JointConfig;
     let mut config = match &args.config {
         Some(path) => JointConfig::load(path)?,
         None => JointConfig::default(),
@@ -509,7 +514,7 @@ fn parse_mix(text: &str) -> Result<Mix, String> {
 
 /// The flags every branch shares, over the config file's values.
 fn common_flags(
-    t: &mut alignsim::train::TrainSettings,
+    t: &mut alignsim::run::config::TrainSettings,
     epochs: Option<usize>,
     seed: Option<u64>,
     batch_size: Option<usize>,
@@ -525,7 +530,7 @@ fn common_flags(
     }
 }
 
-fn finished(out: &std::path::Path, state: &alignsim::train::RunState) -> anyhow::Result<ExitCode> {
+fn finished(out: &std::path::Path, state: &alignsim::run::RunState) -> anyhow::Result<ExitCode> {
     eprintln!(
         "run {}: {} epochs, best epoch {} (val loss {:.4})",
         out.display(),
@@ -775,17 +780,17 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         DeviceArg::Cuda => DeviceChoice::Cuda,
     };
     let device = device_choice.device()?;
-    let run_config: alignsim::train::RunConfig = run::read_json(&args.run, run::CONFIG_FILE)?;
+    let run_config: alignsim::run::RunConfig = run::read_json(&args.run, run::CONFIG_FILE)?;
     let data: Vec<PathBuf> = if args.data.is_empty() {
         run_config.data.iter().map(|r| r.path.clone()).collect()
     } else {
         args.data.clone()
     };
     super::prepare_lerobot(&data)?;
-    if run_config.branch == "joint" {
+    if run_config.branch == run::Branch::Joint {
         return eval_joint(args, &data);
     }
-    let human = run_config.branch == "human";
+    let human = run_config.branch == run::Branch::Human;
     let index = if human {
         human_index(&data, &run_config.human_config(&args.run)?.data)?
     } else {
@@ -859,7 +864,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
     let history = run::read_metrics(&args.run)?;
     let files = alignsim::eval::report::branch_report(
         &args.run,
-        &run_config.branch,
+        run_config.branch.name(),
         split_name,
         &evaluation,
         &history,
@@ -883,10 +888,10 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
                 probs,
             }
         });
-        alignsim::fsio::write_atomic(path, predictions_csv(false, rows).as_bytes())?;
+        alignsim::vocab::fsio::write_atomic(path, predictions_csv(false, rows).as_bytes())?;
     }
     let json = serde_json::to_string_pretty(&report)?;
-    alignsim::fsio::write_atomic(
+    alignsim::vocab::fsio::write_atomic(
         &args.run.join(format!("eval_{split_name}.json")),
         json.as_bytes(),
     )?;
@@ -928,12 +933,12 @@ pub fn evaluate_joint_run(
     cache: Option<&std::path::Path>,
     progress: &mut dyn FnMut(Progress),
 ) -> anyhow::Result<(
-    alignsim::train::joint::JointResult,
+    alignsim::eval::joint::JointResult,
     alignsim::eval::report::ReportFiles,
     String,
 )> {
     let result = alignsim::train::joint::evaluate_joint(run_dir, data, split, cache, progress)?;
-    let run_config: alignsim::train::RunConfig = run::read_json(run_dir, run::CONFIG_FILE)?;
+    let run_config: alignsim::run::RunConfig = run::read_json(run_dir, run::CONFIG_FILE)?;
     let describe = run_config
         .joint
         .as_ref()
@@ -946,14 +951,14 @@ pub fn evaluate_joint_run(
         run: String,
         split: &'a str,
         #[serde(flatten)]
-        evaluation: &'a alignsim::train::joint::JointEvaluation,
+        evaluation: &'a alignsim::eval::joint::JointEvaluation,
     }
     let json = serde_json::to_string_pretty(&JointReport {
         run: run_dir.display().to_string(),
         split: split_name,
         evaluation: &result.evaluation,
     })?;
-    alignsim::fsio::write_atomic(
+    alignsim::vocab::fsio::write_atomic(
         &run_dir.join(format!("eval_{split_name}.json")),
         json.as_bytes(),
     )?;
@@ -981,7 +986,10 @@ fn eval_joint(args: &EvalArgs, data: &[PathBuf]) -> anyhow::Result<ExitCode> {
     )?;
     drop(report);
     if let Some(path) = &args.predictions {
-        alignsim::fsio::write_atomic(path, joint_predictions_csv(&result.traces).as_bytes())?;
+        alignsim::vocab::fsio::write_atomic(
+            path,
+            joint_predictions_csv(&result.traces).as_bytes(),
+        )?;
     }
     let evaluation = &result.evaluation;
     if args.json {
@@ -1065,7 +1073,7 @@ fn predictions_csv<'a>(
 }
 
 /// A joint run's predictions CSV: per pair, its human frames, then its robot frames.
-fn joint_predictions_csv(traces: &[alignsim::train::joint::PairTrace]) -> String {
+fn joint_predictions_csv(traces: &[alignsim::eval::joint::PairTrace]) -> String {
     let name = |dir: &std::path::Path| {
         dir.file_name()
             .map(|n| n.to_string_lossy().into_owned())

@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use clap::Args;
 
-use alignsim::view::{self, ViewOptions};
+use alignsim::viz::recording::{self, ViewOptions};
 
 #[derive(Args)]
 pub struct ViewArgs {
@@ -36,7 +36,7 @@ pub struct ViewArgs {
 pub fn run(args: &ViewArgs) -> anyhow::Result<ExitCode> {
     let bar = super::count_bar("frames");
     let started = std::time::Instant::now();
-    let summary = view::record(
+    let summary = recording::record(
         &args.dir,
         &args.out,
         &ViewOptions {

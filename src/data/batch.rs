@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use super::DataError;
 use super::cache::VoxelCache;
 use super::index::{Sample, SampleIndex};
-use crate::episode::Decode;
+use crate::formats::episode::Decode;
 use crate::geometry::{DepthView, VOXEL_CHANNELS, VoxelConfig, Voxelizer};
 
 /// What the robot model sees per sample.
@@ -88,7 +88,7 @@ fn frame_bytes(
             message: format!("no depth image at timestamp {ts}"),
         })?;
     let read = |p: &std::path::Path, k: usize| {
-        crate::episode::read::stored_frame_bytes(p, k).map_err(|err| DataError::Frame {
+        crate::formats::episode::read::stored_frame_bytes(p, k).map_err(|err| DataError::Frame {
             episode: e.episode.dir.display().to_string(),
             frame,
             message: err.to_string(),
@@ -130,7 +130,7 @@ fn voxelize_frame(
             stream.serial
         ),
     })?;
-    let intrinsics = crate::camera::Intrinsics {
+    let intrinsics = crate::scene::camera::Intrinsics {
         width: frame_data.width,
         height: frame_data.height,
         ..intrinsics

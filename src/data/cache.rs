@@ -115,7 +115,7 @@ impl VoxelCache {
         let parent = path.parent().expect("entries live in a subfolder");
         std::fs::create_dir_all(parent)
             .map_err(|e| DataError::Invalid(format!("cannot create {}: {e}", parent.display())))?;
-        crate::fsio::write_atomic_shared(path, &bytes)
+        crate::vocab::fsio::write_atomic_shared(path, &bytes)
             .map_err(|e| DataError::Invalid(e.to_string()))
     }
 }

@@ -75,7 +75,7 @@ impl FeatureCache {
         let parent = path.parent().expect("entries live in a subfolder");
         std::fs::create_dir_all(parent)
             .map_err(|e| DataError::Invalid(format!("cannot create {}: {e}", parent.display())))?;
-        crate::fsio::write_atomic_shared(path, &bytes)
+        crate::vocab::fsio::write_atomic_shared(path, &bytes)
             .map_err(|e| DataError::Invalid(e.to_string()))
     }
 }
@@ -157,17 +157,15 @@ impl SequenceBatch {
 }
 
 /// SHA-256 of a sample's stored colour frame (the human branch's feature cache key; see
-/// [`crate::episode::read::stored_frame_bytes`]).
+/// [`crate::formats::episode::read::stored_frame_bytes`]).
 pub fn color_digest(index: &super::SampleIndex, sample: &Sample) -> Result<[u8; 32], DataError> {
     let e = &index.episodes[sample.episode as usize];
     let (_, path) = &e.episode.cameras[e.camera].color[sample.frame as usize];
-    let bytes =
-        crate::episode::read::stored_frame_bytes(path, sample.frame as usize).map_err(|err| {
-            DataError::Frame {
-                episode: e.episode.dir.display().to_string(),
-                frame: sample.frame as usize,
-                message: err.to_string(),
-            }
+    let bytes = crate::formats::episode::read::stored_frame_bytes(path, sample.frame as usize)
+        .map_err(|err| DataError::Frame {
+            episode: e.episode.dir.display().to_string(),
+            frame: sample.frame as usize,
+            message: err.to_string(),
         })?;
     Ok(Sha256::digest(&bytes).into())
 }

@@ -49,12 +49,12 @@ pub fn preprocess(rgb: &[u8], width: u32, height: u32, size: u32) -> Result<Vec<
 pub fn color_frame(
     index: &SampleIndex,
     sample: &Sample,
-) -> Result<crate::episode::Frame, DataError> {
+) -> Result<crate::formats::episode::Frame, DataError> {
     let e = &index.episodes[sample.episode as usize];
     Ok(e.episode.decode(
         e.camera,
         sample.frame as usize,
-        crate::episode::Decode::ColorOnly,
+        crate::formats::episode::Decode::ColorOnly,
     )?)
 }
 

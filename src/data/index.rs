@@ -7,9 +7,9 @@ use serde::{Deserialize, Serialize};
 
 use super::DataError;
 use super::source::{DataSource, Mix, kind_index};
-use crate::episode::{Dataset, Episode, FrameSource, layout};
-use crate::phase::Phase;
+use crate::formats::episode::{Dataset, Episode, FrameSource, layout};
 use crate::scene::Embodiment;
+use crate::vocab::phase::Phase;
 
 /// One episode of the index.
 #[derive(Clone, Debug)]
@@ -95,7 +95,7 @@ pub struct SampleIndex {
     /// Labelled robot frames without a depth frame (skipped: the robot models need depth).
     pub without_depth: usize,
     /// What RH20T sources reported (missing calib, unmatched timestamps, failed demos, ...).
-    pub problems: Vec<crate::episode::Problem>,
+    pub problems: Vec<crate::formats::episode::Problem>,
 }
 
 /// Opens the wanted episodes of an episode folder at `dir` (`--data` value `named`, for
@@ -176,7 +176,7 @@ impl SampleIndex {
                         let bytes = std::fs::read(&manifest).map_err(|e| {
                             DataError::Invalid(format!("cannot read {}: {e}", manifest.display()))
                         })?;
-                        Some(crate::episode::manifest::sha256_hex(&bytes))
+                        Some(crate::formats::episode::manifest::sha256_hex(&bytes))
                     } else {
                         None
                     };
@@ -189,14 +189,15 @@ impl SampleIndex {
                     opened = open_folder(root, root, options, &wanted)?;
                 }
                 DataSource::Lerobot(lrdir) => {
-                    let cache_root = crate::fsio::cache_root().ok_or_else(|| {
+                    let cache_root = crate::vocab::fsio::cache_root().ok_or_else(|| {
                         DataError::Invalid(format!(
                             "--data {}: no cache folder for the import (set ALIGNSIM_CACHE or HOME)",
                             root.display()
                         ))
                     })?;
-                    let cached = crate::lerobot::cached_import(lrdir, &cache_root, &|_, _| {})
-                        .map_err(|e| DataError::Invalid(e.to_string()))?;
+                    let cached =
+                        crate::formats::lerobot::cached_import(lrdir, &cache_root, &|_, _| {})
+                            .map_err(|e| DataError::Invalid(e.to_string()))?;
                     // The dataset's digest identifies it wherever it lies.
                     index.roots.push(RootInfo {
                         path: source.normalised(),
@@ -212,9 +213,10 @@ impl SampleIndex {
                     if read.camera.is_none() {
                         read.camera.clone_from(&options.camera);
                     }
-                    let dataset = crate::rh20t::Dataset::open(rh20t_root, &read).map_err(|e| {
-                        DataError::Invalid(format!("--data {}: {e}", root.display()))
-                    })?;
+                    let dataset =
+                        crate::formats::rh20t::Dataset::open(rh20t_root, &read).map_err(|e| {
+                            DataError::Invalid(format!("--data {}: {e}", root.display()))
+                        })?;
                     index.roots.push(RootInfo {
                         path: source.normalised(),
                         manifest_sha256: None,
@@ -340,7 +342,7 @@ impl SampleIndex {
                 let other = &view.episodes[s.episode as usize];
                 let t = own.episode.cameras[own.camera].color[s.frame as usize].0;
                 let stream = &other.episode.cameras[other.camera];
-                let nearest = crate::episode::read::nearest_in_sorted(
+                let nearest = crate::formats::episode::read::nearest_in_sorted(
                     &stream.color,
                     t,
                     stream.tolerance_ms,

@@ -22,7 +22,7 @@ pub use sampler::SamplerKind;
 pub use source::{DataSource, Mix};
 pub use split::{Split, SplitBy, SplitConfig, SplitName};
 
-use crate::episode::EpisodeError;
+use crate::formats::episode::EpisodeError;
 
 /// Why data could not be indexed, split or decoded.
 #[derive(Debug, thiserror::Error)]

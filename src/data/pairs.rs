@@ -7,8 +7,8 @@ use std::collections::BTreeMap;
 
 use super::{DataError, Sample, SampleIndex, Split, SplitName};
 use crate::align::{self, Timeline};
-use crate::phase::Phase;
 use crate::scene::Embodiment;
+use crate::vocab::phase::Phase;
 
 /// Where a pair's common timeline comes from.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]

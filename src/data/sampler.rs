@@ -7,7 +7,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::index::Sample;
-use crate::phase::Phase;
+use crate::vocab::phase::Phase;
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -20,7 +20,7 @@ pub enum SamplerKind {
 }
 
 fn epoch_rng(seed: u64, epoch: u64) -> ChaCha8Rng {
-    ChaCha8Rng::seed_from_u64(crate::seed::derive(seed, 0x5A4D_0000 + epoch))
+    ChaCha8Rng::seed_from_u64(crate::vocab::seed::derive(seed, 0x5A4D_0000 + epoch))
 }
 
 /// Positions into `samples` for one epoch of `size` draws (default: `samples.len()`).

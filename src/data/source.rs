@@ -1,13 +1,13 @@
 //! What a `--data` value names: an alignsim folder (`DIR`), real RH20T data
 //! (`rh20t:ROOT[:labels=DIR][:camera=SERIAL][:depth_root=DIR][:include_failed]`), or a LeRobot
-//! v3 dataset (`lerobot:LRDIR`, read through a cached import: [`crate::lerobot::cache`]). The value
+//! v3 dataset (`lerobot:LRDIR`, read through a cached import: [`crate::formats::lerobot::cache`]). The value
 //! travels through runs as the path it was given (split.json records the normalised spec), so
 //! every train/eval/experiment command takes either.
 
 use std::path::{Path, PathBuf};
 
 use super::DataError;
-use crate::rh20t::ReadOptions;
+use crate::formats::rh20t::ReadOptions;
 
 /// The prefix of an RH20T `--data` value.
 pub const RH20T_PREFIX: &str = "rh20t:";
@@ -19,7 +19,7 @@ pub const LEROBOT_PREFIX: &str = "lerobot:";
 pub enum DataSource {
     /// alignsim's output (or anything in its layout).
     Synthetic(PathBuf),
-    /// The RH20T release (see [`crate::rh20t::Dataset`]).
+    /// The RH20T release (see [`crate::formats::rh20t::Dataset`]).
     Rh20t { root: PathBuf, options: ReadOptions },
     /// A LeRobot v3 dataset folder (holding `meta/info.json`).
     Lerobot(PathBuf),

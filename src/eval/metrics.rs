@@ -4,7 +4,7 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use crate::phase::Phase;
+use crate::vocab::phase::Phase;
 
 /// Frame-level evaluation. `confusion[t][p]` counts frames of true class t predicted as p
 /// (canonical order, `class_order`); every other figure is derived from it.

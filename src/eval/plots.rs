@@ -8,7 +8,7 @@ use plotters::prelude::*;
 use plotters::style::FontStyle;
 
 use super::Evaluation;
-use crate::train::EpochMetrics;
+use crate::run::EpochMetrics;
 
 const FONT: &str = "alignsim-sans";
 static FONT_BYTES: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
@@ -386,11 +386,11 @@ pub fn curves(history: &[EpochMetrics], path: &Path, title: &str) -> Result<(), 
 /// Per-class accuracy as grouped bars: one group per class (canonical order), one bar per
 /// series (name, accuracy per class; NaN for a class without frames, drawn as no bar).
 pub fn class_bars(
-    series: &[(String, [f64; crate::phase::Phase::COUNT])],
+    series: &[(String, [f64; crate::vocab::phase::Phase::COUNT])],
     path: &Path,
     title: &str,
 ) -> Result<(), PlotError> {
-    use crate::phase::Phase;
+    use crate::vocab::phase::Phase;
     register_font();
     let temporary = path.with_extension("partial.png");
     // Pairs of dark and light shades: series 2k and 2k + 1 are a variant and its reference.
@@ -482,7 +482,7 @@ pub fn class_bars(
 }
 
 /// One colour per phase (canonical order), shared by every per-class line and band.
-pub const PHASE_COLORS: [RGBColor; crate::phase::Phase::COUNT] = [
+pub const PHASE_COLORS: [RGBColor; crate::vocab::phase::Phase::COUNT] = [
     RGBColor(31, 119, 180),
     RGBColor(214, 39, 40),
     RGBColor(255, 127, 14),
@@ -498,15 +498,15 @@ pub const PHASE_COLORS: [RGBColor; crate::phase::Phase::COUNT] = [
 /// classes agree. `steps[t]` = (P_H, P_R, true human phase, true robot phase) at step t.
 pub fn alignment_trace(
     steps: &[(
-        [f32; crate::phase::Phase::COUNT],
-        [f32; crate::phase::Phase::COUNT],
-        crate::phase::Phase,
-        crate::phase::Phase,
+        [f32; crate::vocab::phase::Phase::COUNT],
+        [f32; crate::vocab::phase::Phase::COUNT],
+        crate::vocab::phase::Phase,
+        crate::vocab::phase::Phase,
     )],
     path: &Path,
     title: &str,
 ) -> Result<(), PlotError> {
-    use crate::phase::Phase;
+    use crate::vocab::phase::Phase;
     let n = steps.len().max(1) as f64;
     draw_png(path, (1500, 1000), |root| {
         let root = root

@@ -7,11 +7,12 @@
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
+use super::EvalError;
 use super::Evaluation;
+use super::joint::{JointResult, PairTrace};
 use super::plots;
-use crate::phase::Phase;
-use crate::train::joint::{JointResult, PairTrace};
-use crate::train::{EpochMetrics, TrainError, run};
+use crate::run::{self, EpochMetrics};
+use crate::vocab::phase::Phase;
 
 /// The paper's per-class test accuracy of the human model (reference.md, "Numbers reported
 /// upstream"), canonical class order.
@@ -52,9 +53,9 @@ fn cell(v: f64) -> String {
     }
 }
 
-fn plots_dir(run_dir: &Path) -> Result<PathBuf, TrainError> {
+fn plots_dir(run_dir: &Path) -> Result<PathBuf, EvalError> {
     let dir = run_dir.join(run::PLOTS_DIR);
-    std::fs::create_dir_all(&dir).map_err(|e| crate::fsio::WriteError {
+    std::fs::create_dir_all(&dir).map_err(|e| crate::vocab::fsio::WriteError {
         path: dir.display().to_string(),
         source: e,
     })?;
@@ -73,7 +74,7 @@ fn images(out: &mut String, run_dir: &Path, plots: &[PathBuf]) {
 }
 
 /// The curves PNG, if the run has recorded epochs.
-fn curves(dir: &Path, history: &[EpochMetrics]) -> Result<Vec<PathBuf>, TrainError> {
+fn curves(dir: &Path, history: &[EpochMetrics]) -> Result<Vec<PathBuf>, EvalError> {
     if history.is_empty() {
         return Ok(Vec::new());
     }
@@ -116,7 +117,7 @@ pub fn branch_report(
     split: &str,
     evaluation: &Evaluation,
     history: &[EpochMetrics],
-) -> Result<ReportFiles, TrainError> {
+) -> Result<ReportFiles, EvalError> {
     let dir = plots_dir(run_dir)?;
     let what = format!("{} frames, {split} split", evaluation.frames);
     let (paper_classes, paper_accuracy) = if branch == "human" {
@@ -178,14 +179,14 @@ fn write_report(
     split: &str,
     text: String,
     plots: Vec<PathBuf>,
-) -> Result<ReportFiles, TrainError> {
+) -> Result<ReportFiles, EvalError> {
     // The test split's report is the run's report; other splits get their own file.
     let report = if split == "test" {
         run_dir.join("report.md")
     } else {
         run_dir.join(format!("report_{split}.md"))
     };
-    crate::fsio::write_atomic(&report, text.as_bytes())?;
+    crate::vocab::fsio::write_atomic(&report, text.as_bytes())?;
     Ok(ReportFiles { report, plots })
 }
 
@@ -215,7 +216,7 @@ pub fn joint_report(
     describe: &str,
     result: &JointResult,
     history: &[EpochMetrics],
-) -> Result<ReportFiles, TrainError> {
+) -> Result<ReportFiles, EvalError> {
     let dir = plots_dir(run_dir)?;
     let e = &result.evaluation;
     let mut files = Vec::new();

@@ -11,7 +11,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 use crate::data::Sample;
-use crate::phase::Phase;
+use crate::vocab::phase::Phase;
 
 /// IoU thresholds of [`SegmentMetrics::f1_at`].
 pub const F1_THRESHOLDS: [f64; 3] = [0.10, 0.25, 0.50];
@@ -47,7 +47,7 @@ struct Segment {
 }
 
 fn segments(phases: &[Phase]) -> Vec<Segment> {
-    crate::phase::runs(phases)
+    crate::vocab::phase::runs(phases)
         .into_iter()
         .map(|(phase, start, length)| Segment {
             phase,
@@ -180,7 +180,7 @@ pub fn segment_metrics(
 mod tests {
     use super::{levenshtein, segment_metrics};
     use crate::data::Sample;
-    use crate::phase::Phase;
+    use crate::vocab::phase::Phase;
 
     const A: Phase = Phase::Reaching;
     const B: Phase = Phase::Grasping;

@@ -15,7 +15,7 @@ use nalgebra::Isometry3;
 
 pub use voxel::{SparseVoxels, VoxelConfig, VoxelError, Voxelizer};
 
-use crate::camera::Intrinsics;
+use crate::scene::camera::Intrinsics;
 
 /// Channels per voxel token, in this order: mean x, y, z (metres), mean r, g, b ([-1, 1]),
 /// i / V, j / V, k / V (i along x, j along y, k along z), occupancy (1 if any point).

@@ -14,7 +14,6 @@ mod simd;
 
 pub mod adam;
 pub mod affine_attention;
-pub mod alignment;
 pub mod backbone;
 pub mod conv;
 pub mod im2col;

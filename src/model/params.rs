@@ -143,7 +143,8 @@ impl Params {
         self.load_from(&source, &path.display().to_string())
     }
 
-    fn device(&self) -> &Device {
+    /// The device the parameters live on (the CPU for a model without any).
+    pub fn device(&self) -> &Device {
         self.vars
             .values()
             .next()

@@ -17,7 +17,7 @@ use super::mesh::Vertex;
 use super::scene::RenderScene;
 use super::texture::{self, TEXTURE_SIZE};
 use super::{RenderError, RgbdImage};
-use crate::camera::{Camera, Intrinsics, look_at};
+use crate::scene::camera::{Camera, Intrinsics, look_at};
 
 /// Views queued on the device before the oldest is read back.
 pub const FRAMES_IN_FLIGHT: usize = 3;
@@ -833,7 +833,7 @@ impl Renderer {
         };
         // What the depth camera makes of the rendered z.
         let sensed = |view: &View<'_>, mut image: RgbdImage| {
-            crate::sensor::apply(
+            crate::synth::sensor::apply(
                 &scene.depth_model,
                 &mut image,
                 &view.camera.intrinsics,

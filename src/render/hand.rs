@@ -14,7 +14,7 @@ use parry3d::query;
 use parry3d::shape::{Ball, Capsule, Cuboid, Cylinder, Shape as ParryShape};
 
 use crate::scene::HandSpec;
-use crate::sim::Shape;
+use crate::synth::sim::Shape;
 
 /// Outward lean of an open digit from straight down (rad).
 const OPEN_LEAN_RAD: f64 = 0.9;

@@ -14,8 +14,8 @@ pub mod texture;
 pub use gpu::{FRAMES_IN_FLIGHT, NEAR_M, Renderer, View, camera_view_proj};
 pub use scene::{Attachment, Lighting, Material, RenderObject, RenderScene};
 
-pub use crate::fsio::write_atomic;
-pub use crate::rgbd::RgbdImage;
+pub use crate::vocab::fsio::write_atomic;
+pub use crate::vocab::rgbd::RgbdImage;
 
 /// Why rendering failed.
 #[derive(Debug, thiserror::Error)]
@@ -32,5 +32,5 @@ pub enum RenderError {
     #[error("a view gives {got} object poses, the loaded scene has {expected} objects")]
     PoseCount { expected: usize, got: usize },
     #[error(transparent)]
-    Write(#[from] crate::fsio::WriteError),
+    Write(#[from] crate::vocab::fsio::WriteError),
 }

@@ -10,13 +10,13 @@ use rand::{Rng, SeedableRng};
 
 use super::hand::HandRig;
 use super::mesh::{Mesh, Vertex};
-use crate::arm::{Arm, ArmError, LinkVisual};
-use crate::camera::Camera;
 use crate::demo::Demo;
+use crate::scene::camera::Camera;
 use crate::scene::{Embodiment, LightKind, Range, Scene, TextureKind};
-use crate::seed::{self, Stream};
-use crate::sim::effector::{EffectorGeometry, PartShape};
-use crate::sim::{SceneInstance, Shape, TickRecord};
+use crate::synth::arm::{Arm, ArmError, LinkVisual};
+use crate::synth::sim::effector::{EffectorGeometry, PartShape};
+use crate::synth::sim::{SceneInstance, Shape, TickRecord};
+use crate::vocab::seed::{self, Stream};
 
 /// What an object's pose follows.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -95,7 +95,7 @@ pub struct RenderScene {
     pub shadow_radius_m: f64,
     /// Depth noise standard deviation at 1 m (0 = off).
     pub depth_noise_at_1m_m: f64,
-    /// The depth camera model applied to every rendered view ([`crate::sensor`]).
+    /// The depth camera model applied to every rendered view ([`crate::synth::sensor`]).
     pub depth_model: crate::scene::DepthSpec,
     /// Digit geometry, to pose digits from their openings.
     digits: Option<DigitLayout>,
@@ -148,7 +148,8 @@ fn link_mesh(visual: &LinkVisual) -> Result<Arc<Mesh>, ArmError> {
     if let Some(mesh) = cache.lock().expect("mesh cache").get(&key) {
         return Ok(mesh.clone());
     }
-    let triangles = crate::arm::mesh::read_stl(&visual.mesh, visual.scale)?.simplified(LINK_CELL_M);
+    let triangles =
+        crate::synth::arm::mesh::read_stl(&visual.mesh, visual.scale)?.simplified(LINK_CELL_M);
     let mesh = Arc::new(Mesh {
         vertices: triangles
             .positions_m
@@ -524,7 +525,7 @@ impl RenderScene {
         let palm = arm.flange_to_tcp
             * Isometry3::from_parts(
                 Translation3::identity(),
-                crate::camera::tcp_axes_in_palm().inverse(),
+                crate::scene::camera::tcp_axes_in_palm().inverse(),
             );
         let (palm_material, digit_material) = gripper_materials();
         for part in &geometry.palm_parts {

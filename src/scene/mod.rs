@@ -4,7 +4,9 @@
 //! World frame: metres, z up, origin on the floor below the table's centre; the table top is the
 //! plane z = `table.height_m`. Horizontal positions on the table (`center_m`) are world x, y.
 //! Everything random in a scene is a [`Range`] or [`DurationDist`] sampled per episode from the
-//! episode's seed (see `crate::script::EpisodeSetup`).
+//! episode's seed (see `crate::synth::script::EpisodeSetup`).
+
+pub mod camera;
 
 mod range;
 pub(crate) mod validate;
@@ -107,7 +109,7 @@ pub enum DepthModelKind {
     /// An active-stereo RealSense D400-series camera (RH20T's D415 and D435): disparity noise
     /// (so z noise grows with z squared), sub-pixel disparity quantisation, invalid (0) pixels
     /// where the second imager is occluded (beside depth edges), on steep and on dark
-    /// surfaces, and outside the working range. See [`crate::sensor`].
+    /// surfaces, and outside the working range. See [`crate::synth::sensor`].
     Realsense,
 }
 

@@ -9,18 +9,47 @@ use std::path::Path;
 use candle_core::Tensor;
 
 use super::TrainError;
-use super::config::{BestBy, TrainSettings};
-use super::run::{self, EpochMetrics, RunConfig, RunState};
 use crate::data::Split;
 use crate::eval::Evaluation;
 use crate::model::params::{read_tensors, save_tensors};
 use crate::model::{Adam, Params};
+use crate::run::config::{BestBy, TrainSettings};
+use crate::run::{self, Branch, EpochMetrics, RunConfig, RunState};
 
+/// What the loop reports as it goes (the CLI draws bars or prints lines from these).
+#[derive(Clone, Debug)]
+pub enum Progress {
+    Info(String),
+    EpochStart {
+        epoch: usize,
+        epochs: usize,
+        batches: usize,
+    },
+    Batch {
+        batch: usize,
+        batches: usize,
+        loss: f64,
+    },
+    Validating {
+        batch: usize,
+        batches: usize,
+    },
+    /// BatchNorm statistics recomputed over the train batches so far (`precise_bn`).
+    Statistics {
+        batch: usize,
+        batches: usize,
+    },
+    /// Frame features computed (or read from the cache) so far.
+    Features {
+        batch: usize,
+        batches: usize,
+    },
+    EpochEnd(EpochMetrics),
+}
+
+/// An error about the run folder `run`.
 pub fn run_error(run: &Path, message: impl Into<String>) -> TrainError {
-    TrainError::Run {
-        path: run.display().to_string(),
-        message: message.into(),
-    }
+    crate::run::run_error(run, message).into()
 }
 
 /// The run to continue (`Some`, with `resume` and a state file) or `None` for a new run in an
@@ -28,7 +57,7 @@ pub fn run_error(run: &Path, message: impl Into<String>) -> TrainError {
 pub fn open(
     out: &Path,
     resume: bool,
-    branch: &str,
+    branch: Branch,
 ) -> Result<Option<(RunConfig, Split, RunState)>, TrainError> {
     if resume && out.join(run::STATE_FILE).exists() {
         let run_config: RunConfig = run::read_json(out, run::CONFIG_FILE)?;
@@ -82,12 +111,12 @@ pub fn resume_or_create(
     split: &Split,
     lr: f64,
     new_config: impl FnOnce() -> RunConfig,
-    progress: &mut dyn FnMut(super::robot::Progress),
+    progress: &mut dyn FnMut(Progress),
 ) -> Result<(RunConfig, RunState), TrainError> {
     match existing {
         Some((rc, state)) => {
             restore(out, &state, params, adam)?;
-            progress(super::robot::Progress::Info(format!(
+            progress(Progress::Info(format!(
                 "resuming after epoch {}",
                 state.epochs_done
             )));
@@ -157,7 +186,7 @@ pub fn restore(
     params: &Params,
     adam: &mut Adam,
 ) -> Result<(), TrainError> {
-    let tensors = read_tensors(&out.join(&state.checkpoint), params_device(params))?;
+    let tensors = read_tensors(&out.join(&state.checkpoint), params.device())?;
     let mut model = BTreeMap::new();
     let mut moments = BTreeMap::new();
     for (k, v) in tensors {
@@ -173,13 +202,6 @@ pub fn restore(
     params.load_from(&model, &state.checkpoint)?;
     adam.load_state(&moments, state.adam_step, state.lr, &state.checkpoint)?;
     Ok(())
-}
-
-fn params_device(params: &Params) -> &candle_core::Device {
-    params
-        .vars()
-        .next()
-        .map_or(&candle_core::Device::Cpu, |(_, v)| v.device())
 }
 
 /// The NaN guard: a non-finite loss stops the run, naming the last good checkpoint.

@@ -17,12 +17,14 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use super::joint::{JointConfig, JointEvaluation, JointRequest, evaluate_joint, train_joint};
-use super::robot::Progress;
-use super::{RobotConfig, TrainError};
+use super::TrainError;
+use super::epochs::Progress;
+use super::joint::{JointRequest, evaluate_joint, train_joint};
 use crate::data::SplitName;
+use crate::eval::joint::JointEvaluation;
 use crate::eval::plots;
-use crate::phase::Phase;
+use crate::run::config::{JointConfig, RobotConfig};
+use crate::vocab::phase::Phase;
 
 /// A joint-vs-independent request.
 pub struct JointVsIndependent {
@@ -367,7 +369,7 @@ fn write_table(
 ) -> Result<(), TrainError> {
     use std::fmt::Write;
     let json = serde_json::to_string_pretty(table).expect("serialisable");
-    crate::fsio::write_atomic(&out.join(format!("{stem}.json")), json.as_bytes())?;
+    crate::vocab::fsio::write_atomic(&out.join(format!("{stem}.json")), json.as_bytes())?;
     let plot = if stem == "joint_vs_independent" {
         "per_class_accuracy.png".to_string()
     } else {
@@ -393,7 +395,7 @@ fn write_table(
         md.push('\n');
     }
     writeln!(md, "\n![per-class accuracy]({plot})").expect("write to String");
-    crate::fsio::write_atomic(&out.join(format!("{stem}.md")), md.as_bytes())?;
+    crate::vocab::fsio::write_atomic(&out.join(format!("{stem}.md")), md.as_bytes())?;
     let shown = &table.columns[table.columns.len().saturating_sub(2)..];
     let mut series = Vec::new();
     for branch in ["human", "robot"] {
@@ -434,7 +436,7 @@ fn manifest_scenes(roots: &[PathBuf]) -> (Vec<String>, Vec<String>) {
     let mut scenes = Vec::new();
     let mut oversample = Vec::new();
     for root in roots {
-        let path = root.join(crate::episode::layout::MANIFEST_FILE);
+        let path = root.join(crate::formats::episode::layout::MANIFEST_FILE);
         let job = std::fs::read_to_string(&path)
             .ok()
             .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
@@ -545,7 +547,7 @@ pub fn augment(
                 request.cache_dir.as_deref(),
                 progress,
             )?;
-            let rc: super::RunConfig = super::run::read_json(&run, super::run::CONFIG_FILE)?;
+            let rc: super::RunConfig = crate::run::read_json(&run, crate::run::CONFIG_FILE)?;
             if s == 0
                 && let Some(j) = &rc.joint
             {

@@ -9,203 +9,34 @@
 //! (CE_h + CE_r - lambda S_soft on the val pairs) picks the best model.
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
 
-use super::config::{BackboneConfig, HeadSettings, HumanConfig, TrainSettings, overlay};
 use super::epochs::{self, run_error};
-use super::human::{ImageBackbone, human_class_weights, load_human_model};
-use super::robot::Progress;
-use super::run::{self, RunConfig, RunState};
+use super::epochs::{Progress, ValSummary};
+use super::fit::{Fit, Step, StepLoss, fit, weights_tensor};
+use super::human::{human_class_weights, load_human_model};
 use super::sequence::{FrameModel, load_sequence_model, real_row_loss};
 use super::{TrainError, inverse_frequency_weights};
+use crate::align::soft::soft_alignment;
 use crate::align::{self, Scores};
 use crate::data::features::SequenceBatch;
 use crate::data::index::IndexOptions;
 use crate::data::pairs::{AlignedPair, AlignmentMethod, aligned_pairs};
-use crate::data::{Sample, SampleIndex, Split, SplitConfig, SplitName};
-use crate::eval::{Evaluation, SegmentMetrics, argmax_phases, predict_sequence, segment_metrics};
-use crate::model::alignment::soft_alignment;
-use crate::model::{Adam, ModelError, Params, SequenceHead, SequenceHeadConfig};
-use crate::phase::Phase;
-
-/// `[human]`: the frozen backbone and the head (ignored with `init_human`, which brings its own).
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct JointHuman {
-    pub backbone: BackboneConfig,
-    pub head: HeadSettings,
-}
-
-/// `[robot]`: the per-frame robot run whose frozen features the head reads, and the head
-/// (both taken from `init_robot` when given).
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct JointRobot {
-    pub frames_run: Option<PathBuf>,
-    pub head: HeadSettings,
-}
-
-/// A joint run's configuration (TOML: top-level keys plus `[data]`, `[split]`, `[human]`,
-/// `[robot]`, `[train]`).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct JointConfig {
-    pub data: IndexOptions,
-    pub split: SplitConfig,
-    pub human: JointHuman,
-    pub robot: JointRobot,
-    /// Where each pair's common timeline comes from. Default progress.
-    pub alignment: AlignmentMethod,
-    /// Weight of the alignment term. Default 1.
-    pub lambda: f64,
-    pub init_human: Option<PathBuf>,
-    pub init_robot: Option<PathBuf>,
-    /// Defaults: the human branch's (Adam lr 1e-4, weight decay 1e-3, 16 pairs per step, up to
-    /// 500 epochs, early stopping after 50).
-    pub train: TrainSettings,
-}
-
-impl Default for JointConfig {
-    fn default() -> JointConfig {
-        JointConfig {
-            data: IndexOptions::default(),
-            split: SplitConfig::default(),
-            human: JointHuman::default(),
-            robot: JointRobot::default(),
-            alignment: AlignmentMethod::Progress,
-            lambda: 1.0,
-            init_human: None,
-            init_robot: None,
-            train: HumanConfig::default().train,
-        }
-    }
-}
-
-impl JointConfig {
-    pub fn load(path: &Path) -> Result<JointConfig, TrainError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| TrainError::Config(format!("cannot read {}: {e}", path.display())))?;
-        let table: toml::Table = toml::from_str(&text)
-            .map_err(|e| TrainError::Config(format!("{}: {e}", path.display())))?;
-        let mut merged = toml::Table::try_from(JointConfig::default())
-            .map_err(|e| TrainError::Config(e.to_string()))?;
-        overlay(&mut merged, table);
-        merged
-            .try_into()
-            .map_err(|e: toml::de::Error| TrainError::Config(format!("{}: {e}", path.display())))
-    }
-
-    /// Checks every field that does not need the init or frames runs.
-    pub fn validate(&self) -> Result<(), TrainError> {
-        if !self.lambda.is_finite() || self.lambda < 0.0 {
-            return Err(TrainError::Config(format!(
-                "lambda = {}: expected a finite value >= 0",
-                self.lambda
-            )));
-        }
-        if self.robot.frames_run.is_none() && self.init_robot.is_none() {
-            return Err(TrainError::Config(
-                "robot.frames_run: the robot branch reads a per-frame robot run's frozen \
-                 features; name one (or pass --init-robot with a robot sequence run)"
-                    .into(),
-            ));
-        }
-        self.human.backbone.validate("human.backbone")?;
-        if self.human.backbone.kind.end_to_end() && self.init_human.is_none() {
-            return Err(TrainError::Config(format!(
-                "human.backbone.kind = {}: joint training reads frozen human features \
-                 (mobilenet_v2 or resnet18); an end-to-end backbone must be trained first \
-                 (`alignsim train human --backbone {}`) and given as init_human, whose trained \
-                 backbone is then frozen",
-                self.human.backbone.kind.name(),
-                self.human.backbone.kind.name().replace('_', "-")
-            )));
-        }
-        if self.human.head.standardize && self.init_human.is_none() {
-            return Err(TrainError::Config(
-                "human.head.standardize: a joint run's fresh human head does not fit input \
-                 statistics; train the human branch with it (`train human`, [head] \
-                 standardize = true) and give that run as init_human, whose statistics the \
-                 joint run keeps"
-                    .into(),
-            ));
-        }
-        for (name, head) in [
-            ("human.head", &self.human.head),
-            ("robot.head", &self.robot.head),
-        ] {
-            if head.window.is_some() {
-                return Err(TrainError::Config(format!(
-                    "{name}.window: joint training aligns whole episodes"
-                )));
-            }
-            head.head(1).validate().map_err(|e| {
-                TrainError::Config(e.to_string().replace("sequence.", &format!("{name}.")))
-            })?;
-        }
-        self.train.validate()?;
-        self.train.check_whole_episodes()?;
-        Ok(())
-    }
-}
-
-/// What a joint run adds to `RUN/config.json`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct JointRecord {
-    /// The configuration as trained: `robot.frames_run`, `[human]` and the heads resolved from
-    /// the init runs when they were given.
-    pub config: JointConfig,
-    pub human_head: SequenceHeadConfig,
-    pub robot_head: SequenceHeadConfig,
-    /// SHA-256 of the frozen human backbone weights and of the frames run's model.
-    pub human_backbone_sha256: String,
-    pub robot_frames_sha256: String,
-    pub human_class_weights: Vec<f64>,
-    pub robot_class_weights: Vec<f64>,
-    pub human_class_counts: Vec<usize>,
-    pub robot_class_counts: Vec<usize>,
-    pub train_pairs: usize,
-    pub val_pairs: usize,
-}
-
-impl JointRecord {
-    /// One line on how the run was trained, for reports.
-    pub fn describe(&self) -> String {
-        let c = &self.config;
-        format!(
-            "Trained jointly with lambda {} ({:?} timelines) on {} train / {} val pairs: an LSTM \
-             head ({} hidden{}) over frozen {} features for the human branch, an LSTM head ({} \
-             hidden{}) over the frozen Perceiver of `{}` for the robot branch.",
-            c.lambda,
-            c.alignment,
-            self.train_pairs,
-            self.val_pairs,
-            self.human_head.hidden,
-            if self.human_head.bidirectional {
-                ", bidirectional"
-            } else {
-                ""
-            },
-            c.human.backbone.kind.name(),
-            self.robot_head.hidden,
-            if self.robot_head.bidirectional {
-                ", bidirectional"
-            } else {
-                ""
-            },
-            c.robot
-                .frames_run
-                .as_deref()
-                .map_or_else(String::new, |p| p.display().to_string()),
-        )
-    }
-}
+use crate::data::{Sample, SampleIndex, Split, SplitName};
+use crate::eval::joint::{DtwError, JointEvaluation, JointResult, PairTrace};
+use crate::eval::{Evaluation, argmax_phases, segment_metrics};
+use crate::infer::ImageBackbone;
+use crate::infer::predict_sequence;
+use crate::model::{Adam, ModelError, Params, SequenceHead};
+use crate::run::config::{
+    HeadSettings, HumanConfig, JointConfig, JointHuman, JointRecord, JointRobot,
+};
+use crate::run::{self, Branch, RunConfig, RunState};
+use crate::vocab::phase::Phase;
 
 /// Both branches: frozen parts, heads, and the parameters that train (`human.*`, `robot.*`).
 pub struct JointModel {
@@ -229,7 +60,7 @@ impl JointModel {
         let (backbone, human_head) = match (&config.init_human, from_init) {
             (Some(run_h), true) => {
                 let rc: RunConfig = run::read_json(run_h, run::CONFIG_FILE)?;
-                if rc.branch != "human" {
+                if rc.branch != Branch::Human {
                     return Err(run_error(run_h, "init_human must be a human run"));
                 }
                 let h = rc.human_config(run_h)?;
@@ -257,7 +88,7 @@ impl JointModel {
                 };
                 let head = SequenceHead::new(
                     config.human.head.head(backbone.dim()),
-                    crate::seed::derive(seed, 0x101),
+                    crate::vocab::seed::derive(seed, 0x101),
                     device,
                 )?;
                 (backbone, head)
@@ -295,7 +126,7 @@ impl JointModel {
                 let frames = FrameModel::load(&frames_run, device)?;
                 let head = SequenceHead::new(
                     config.robot.head.head(frames.robot.model.width),
-                    crate::seed::derive(seed, 0x102),
+                    crate::vocab::seed::derive(seed, 0x102),
                     device,
                 )?;
                 (frames, head)
@@ -484,7 +315,7 @@ pub fn train_joint(
     progress: &mut dyn FnMut(Progress),
 ) -> Result<RunState, TrainError> {
     let out = &request.out;
-    let existing = epochs::open(out, request.resume, "joint")?;
+    let existing = epochs::open(out, request.resume, Branch::Joint)?;
     let mut config = match &existing {
         Some((rc, _, _)) => {
             let mut c = joint_record(out, rc)?.config.clone();
@@ -566,7 +397,7 @@ pub fn train_joint(
         || RunConfig {
             joint: Some(record),
             ..RunConfig::new(
-                "joint",
+                Branch::Joint,
                 index.roots.clone(),
                 Vec::new(),
                 &[],
@@ -608,18 +439,33 @@ pub fn train_joint(
             .collect();
         (kinds, config.data.mix.kind_weights())
     });
-    fit_joint(
-        JointFit {
+    let device = model.params.device().clone();
+    let (train_h, train_r) = concat(&train_pairs);
+    let (off_h, off_r) = offsets(&train_pairs);
+    let mut step = JointStep {
+        model: &model,
+        config: &config,
+        weights: &weights,
+        w_h: weights_tensor(&weights.human, &device)?,
+        w_r: weights_tensor(&weights.robot, &device)?,
+        train_h,
+        train_r,
+        off_h,
+        off_r,
+        train_pairs: &mut train_pairs,
+        train_features: &train_features,
+        val_pairs: &mut val_pairs,
+        val_features: &val_features,
+        mix,
+        rng: ChaCha8Rng::seed_from_u64(0),
+    };
+    fit(
+        &mut step,
+        Fit {
             out,
-            model: &model,
+            params: &model.params,
             adam: &mut adam,
-            config: &config,
-            weights: &weights,
-            train_pairs: &mut train_pairs,
-            train_features: &train_features,
-            val_pairs: &mut val_pairs,
-            val_features: &val_features,
-            mix,
+            train: &config.train,
         },
         &mut state,
         progress,
@@ -627,23 +473,26 @@ pub fn train_joint(
     Ok(state)
 }
 
-struct JointFit<'a> {
-    out: &'a Path,
+/// Both heads' step: CE_h + CE_r - lambda S_soft on the pairs' common timelines.
+struct JointStep<'a> {
     model: &'a JointModel,
-    adam: &'a mut Adam,
     config: &'a JointConfig,
     weights: &'a Branches<Vec<f64>>,
+    w_h: Tensor,
+    w_r: Tensor,
+    /// The train pairs' samples end to end, and each pair's offset into them, per branch.
+    train_h: Vec<Sample>,
+    train_r: Vec<Sample>,
+    off_h: Vec<usize>,
+    off_r: Vec<usize>,
     train_pairs: &'a mut [AlignedPair],
     train_features: &'a Branches<Vec<f32>>,
     val_pairs: &'a mut [AlignedPair],
     val_features: &'a Branches<Vec<f32>>,
     /// `--mix`: the source kind of every train pair (its robot episode's) and kind weights.
     mix: Option<(Vec<usize>, Vec<f64>)>,
-}
-
-fn weights_tensor(w: &[f64], device: &Device) -> Result<Tensor, TrainError> {
-    let v: Vec<f32> = w.iter().map(|&x| x as f32).collect();
-    Ok(Tensor::new(v.as_slice(), device).map_err(ModelError::from)?)
+    /// The epoch's random stream: its order, then both heads' dropout masks.
+    rng: ChaCha8Rng,
 }
 
 /// One branch's padded batch and its flat logits (batch * steps, classes).
@@ -659,7 +508,7 @@ fn branch_step(
     sequences: &[Vec<usize>],
     rng: &mut ChaCha8Rng,
 ) -> Result<BranchStep, TrainError> {
-    let device = head.params.get("head.4.bias").device().clone();
+    let device = head.params.device().clone();
     let dim = head.config.input;
     let refs: Vec<&[usize]> = sequences.iter().map(Vec::as_slice).collect();
     let batch = SequenceBatch::new(features, dim, samples, &refs);
@@ -677,199 +526,98 @@ fn branch_step(
     Ok(BranchStep { logits, batch })
 }
 
-fn fit_joint(
-    fit: JointFit<'_>,
-    state: &mut RunState,
-    progress: &mut dyn FnMut(Progress),
-) -> Result<(), TrainError> {
-    let JointFit {
-        out,
-        model,
-        adam,
-        config,
-        weights,
-        train_pairs,
-        train_features,
-        val_pairs,
-        val_features,
-        mix,
-    } = fit;
-    let t = &config.train;
-    let device = model.params.get("human.head.4.bias").device().clone();
-    let w_h = weights_tensor(&weights.human, &device)?;
-    let w_r = weights_tensor(&weights.robot, &device)?;
-    let (train_h, train_r) = concat(train_pairs);
-    let (off_h, off_r) = offsets(train_pairs);
-    let lambda = config.lambda;
-    for epoch in state.epochs_done + 1..=t.epochs {
-        let started = Instant::now();
-        if config.alignment == AlignmentMethod::Dtw {
-            let probs = predict(model, train_features, train_pairs, t.batch_size)?;
-            dtw_timelines(train_pairs, &probs)?;
+impl Step for JointStep<'_> {
+    fn order(&mut self, epoch: usize) -> Result<Vec<usize>, TrainError> {
+        let t = &self.config.train;
+        if self.config.alignment == AlignmentMethod::Dtw {
+            let probs = predict(
+                self.model,
+                self.train_features,
+                self.train_pairs,
+                t.batch_size,
+            )?;
+            dtw_timelines(self.train_pairs, &probs)?;
         }
-        let mut rng =
-            ChaCha8Rng::seed_from_u64(crate::seed::derive(t.seed, 0x701_0000 + epoch as u64));
-        let order: Vec<usize> = match &mix {
+        self.rng = ChaCha8Rng::seed_from_u64(crate::vocab::seed::derive(
+            t.seed,
+            0x701_0000 + epoch as u64,
+        ));
+        let pairs = self.train_pairs.len();
+        Ok(match &self.mix {
             Some((kinds, weights)) => {
-                crate::data::sampler::mixed_order(kinds, weights, train_pairs.len(), &mut rng)
+                crate::data::sampler::mixed_order(kinds, weights, pairs, &mut self.rng)
             }
             None => {
-                let mut order: Vec<usize> = (0..train_pairs.len()).collect();
-                order.shuffle(&mut rng);
+                let mut order: Vec<usize> = (0..pairs).collect();
+                order.shuffle(&mut self.rng);
                 order
             }
-        };
-        let batches = order.len().div_ceil(t.batch_size);
-        progress(Progress::EpochStart {
-            epoch,
-            epochs: t.epochs,
-            batches,
-        });
-        let (mut loss_sum, mut seen) = (0.0f64, 0usize);
-        // Correct and seen frames per branch; the epoch's accuracy is their mean (as for val).
-        let (mut ok, mut frames_seen) = ([0usize; 2], [0usize; 2]);
-        for (b, chunk) in order.chunks(t.batch_size).enumerate() {
-            let seqs_h: Vec<Vec<usize>> = chunk
-                .iter()
-                .map(|&p| (off_h[p]..off_h[p] + train_pairs[p].human.len()).collect())
-                .collect();
-            let seqs_r: Vec<Vec<usize>> = chunk
-                .iter()
-                .map(|&p| (off_r[p]..off_r[p] + train_pairs[p].robot.len()).collect())
-                .collect();
-            let h = branch_step(
-                &model.human_head,
-                &train_features.human,
-                &train_h,
-                &seqs_h,
-                &mut rng,
-            )?;
-            let r = branch_step(
-                &model.robot_head,
-                &train_features.robot,
-                &train_r,
-                &seqs_r,
-                &mut rng,
-            )?;
-            let (ce_h, ok_h, n_h) = real_row_loss(&h.logits, &h.batch, &w_h)?;
-            let (ce_r, ok_r, n_r) = real_row_loss(&r.logits, &r.batch, &w_r)?;
-            let timeline: Vec<(usize, usize)> = chunk
-                .iter()
-                .enumerate()
-                .flat_map(|(k, &p)| {
-                    let (sh, sr) = (h.batch.steps, r.batch.steps);
-                    train_pairs[p]
-                        .timeline
-                        .iter()
-                        .map(move |&(i, j)| (k * sh + i, k * sr + j))
-                })
-                .collect();
-            let soft = soft_alignment(&h.logits, &r.logits, &timeline)?;
-            let loss = ((&ce_h + &ce_r)? - (&soft * lambda)?)?;
-            let loss_value = f64::from(loss.to_scalar::<f32>()?);
-            epochs::check_finite(out, state, epoch, b + 1, loss_value)?;
-            let grads = loss.backward()?;
-            adam.step(&grads)?;
-            ok[0] += ok_h;
-            ok[1] += ok_r;
-            frames_seen[0] += n_h;
-            frames_seen[1] += n_r;
-            let frames = n_h + n_r;
-            seen += frames;
-            loss_sum += loss_value * frames as f64;
-            progress(Progress::Batch {
-                batch: b + 1,
-                batches,
-                loss: loss_value,
-            });
-        }
-        let (val, _) = evaluate_pairs(model, val_features, val_pairs, config, weights)?;
-        let summary = epochs::ValSummary {
-            loss: val.human.loss + val.robot.loss - lambda * val.scores.alignment_soft,
+        })
+    }
+
+    fn loss(&mut self, chunk: &[usize]) -> Result<StepLoss, TrainError> {
+        let pairs = &*self.train_pairs;
+        let seqs_h: Vec<Vec<usize>> = chunk
+            .iter()
+            .map(|&p| (self.off_h[p]..self.off_h[p] + pairs[p].human.len()).collect())
+            .collect();
+        let seqs_r: Vec<Vec<usize>> = chunk
+            .iter()
+            .map(|&p| (self.off_r[p]..self.off_r[p] + pairs[p].robot.len()).collect())
+            .collect();
+        let model = self.model;
+        let h = branch_step(
+            &model.human_head,
+            &self.train_features.human,
+            &self.train_h,
+            &seqs_h,
+            &mut self.rng,
+        )?;
+        let r = branch_step(
+            &model.robot_head,
+            &self.train_features.robot,
+            &self.train_r,
+            &seqs_r,
+            &mut self.rng,
+        )?;
+        let (ce_h, ok_h, n_h) = real_row_loss(&h.logits, &h.batch, &self.w_h)?;
+        let (ce_r, ok_r, n_r) = real_row_loss(&r.logits, &r.batch, &self.w_r)?;
+        let timeline: Vec<(usize, usize)> = chunk
+            .iter()
+            .enumerate()
+            .flat_map(|(k, &p)| {
+                let (sh, sr) = (h.batch.steps, r.batch.steps);
+                pairs[p]
+                    .timeline
+                    .iter()
+                    .map(move |&(i, j)| (k * sh + i, k * sr + j))
+            })
+            .collect();
+        let soft = soft_alignment(&h.logits, &r.logits, &timeline)?;
+        let loss = ((&ce_h + &ce_r)? - (&soft * self.config.lambda)?)?;
+        Ok(StepLoss {
+            loss,
+            branches: vec![(ok_h, n_h), (ok_r, n_r)],
+        })
+    }
+
+    fn validate(&mut self, _progress: &mut dyn FnMut(Progress)) -> Result<ValSummary, TrainError> {
+        let (val, _) = evaluate_pairs(
+            self.model,
+            self.val_features,
+            self.val_pairs,
+            self.config,
+            self.weights,
+        )?;
+        Ok(ValSummary {
+            loss: val.human.loss + val.robot.loss - self.config.lambda * val.scores.alignment_soft,
             accuracy: 0.5 * (val.human.frame_accuracy + val.robot.frame_accuracy),
             macro_accuracy: 0.5 * (val.human.macro_accuracy + val.robot.macro_accuracy),
             frames: val.human.frames + val.robot.frames,
             alignment: Some(val.scores),
             finite: val.human.is_finite() && val.robot.is_finite(),
-        };
-        let (metrics, stop) = epochs::finish(
-            out,
-            state,
-            &model.params,
-            adam,
-            t,
-            epochs::EpochResult {
-                epoch,
-                val: summary,
-                train_loss: loss_sum / seen.max(1) as f64,
-                train_accuracy: 0.5
-                    * (ok[0] as f64 / frames_seen[0].max(1) as f64
-                        + ok[1] as f64 / frames_seen[1].max(1) as f64),
-                train_samples: seen,
-                seconds: started.elapsed().as_secs_f64(),
-            },
-        )?;
-        progress(Progress::EpochEnd(metrics));
-        if let Some(reason) = stop {
-            progress(Progress::Info(reason));
-            break;
-        }
+        })
     }
-    Ok(())
-}
-
-/// Both branches' metrics and the alignment on a set of pairs.
-#[derive(Clone, Debug, Serialize)]
-pub struct JointEvaluation {
-    pub pairs: usize,
-    pub alignment: AlignmentMethod,
-    #[serde(flatten)]
-    pub scores: Scores,
-    /// With a label-based alignment: how far DTW on the branches' predictions lands from it.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub dtw_error: Option<DtwError>,
-    pub human: Evaluation,
-    pub robot: Evaluation,
-    /// Each branch's figures within episodes (one-frame tolerance, edit score, F1@k).
-    pub human_segments: SegmentMetrics,
-    pub robot_segments: SegmentMetrics,
-}
-
-/// DTW timelines (from predictions) against the label-based ones, in robot frames: per
-/// reference step, the distance to the nearest robot frame DTW pairs with that human frame.
-#[derive(Clone, Copy, Debug, Serialize)]
-pub struct DtwError {
-    pub mean_robot_frames: f64,
-    pub worst_robot_frames: usize,
-    /// The mean as a fraction of the pairs' mean robot sequence length.
-    pub mean_fraction_of_length: f64,
-}
-
-/// One evaluated pair as the report draws it: both branches' labels and probabilities per
-/// frame, and the common timeline (human frame, robot frame) they were scored on.
-#[derive(Clone, Debug)]
-pub struct PairTrace {
-    pub key: String,
-    /// Index of the pair's root in the evaluated data (both twins share it).
-    pub root: usize,
-    /// The episodes' folder paths and, per sample, its frame index in the episode's camera
-    /// stream.
-    pub human_episode: PathBuf,
-    pub robot_episode: PathBuf,
-    pub human_frames: Vec<usize>,
-    pub robot_frames: Vec<usize>,
-    pub human_labels: Vec<Phase>,
-    pub robot_labels: Vec<Phase>,
-    pub human_probs: Vec<[f32; Phase::COUNT]>,
-    pub robot_probs: Vec<[f32; Phase::COUNT]>,
-    pub timeline: align::Timeline,
-}
-
-/// A joint run's evaluation and, per pair, what it was computed from.
-#[derive(Clone, Debug)]
-pub struct JointResult {
-    pub evaluation: JointEvaluation,
-    pub traces: Vec<PairTrace>,
 }
 
 fn traces(

@@ -1,42 +1,33 @@
-//! Training loops and the run folder they write. A run is a folder:
-//!
-//! ```text
-//! RUN/config.json        everything to rebuild model and preprocessing: branch, config, data
-//!                        roots with their manifest hashes, class weights, alignsim version
-//! RUN/split.json         the episode split (reused by `eval`)
-//! RUN/metrics.jsonl      one line per finished epoch
-//! RUN/model.safetensors  the best checkpoint so far (lowest val loss); after early stopping
-//!                        or the last epoch, the model the run delivers
-//! RUN/checkpoint/        epoch-NNNN.safetensors (parameters + optimiser moments) and
-//!                        state.json naming it: what `--resume` continues from
-//! ```
-//!
-//! Every file is written through a temporary name and a rename, and state.json only ever names
-//! a checkpoint that is complete, so a run killed at any moment (kill -9 included) resumes to
-//! the same curve as an uninterrupted run: sampling is seeded per epoch and nothing else is
-//! random.
+//! Training loops: the robot per-frame run ([`robot`]), sequence heads over frozen frame
+//! features ([`sequence`]), the human branch ([`human`]), joint training by the alignment score
+//! ([`joint`]), what every loop shares at an epoch's edges ([`epochs`]: open or resume, NaN
+//! guard, best model, checkpoint, stopping), and experiments and sweeps over them. Each loop
+//! writes a run folder ([`crate::run`]), resumable to the same curve.
 
-pub mod config;
 pub mod epochs;
 pub mod experiment;
+pub mod fit;
 pub mod human;
 pub mod joint;
 pub mod robot;
-pub mod run;
 pub mod sequence;
 pub mod sweep;
 
-pub use config::{HumanConfig, RobotConfig, TrainSettings};
-pub use robot::{Progress, train_robot};
-pub use run::{EpochMetrics, RunConfig, RunState};
+pub use epochs::Progress;
+pub use robot::RobotRequest;
 
 use crate::data::DataError;
 use crate::model::ModelError;
+use crate::run::{self, RunConfig, RunState};
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
     #[error("config: {0}")]
     Config(String),
+    #[error(transparent)]
+    RunFolder(#[from] crate::run::RunError),
+    #[error(transparent)]
+    Eval(#[from] crate::eval::EvalError),
     #[error(transparent)]
     Data(#[from] DataError),
     #[error(transparent)]
@@ -44,11 +35,9 @@ pub enum TrainError {
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
     #[error(transparent)]
-    Write(#[from] crate::fsio::WriteError),
+    Write(#[from] crate::vocab::fsio::WriteError),
     #[error(transparent)]
     Plot(#[from] crate::eval::plots::PlotError),
-    #[error("run {path}: {message}")]
-    Run { path: String, message: String },
     #[error(
         "training diverged at epoch {epoch}, batch {batch}: the loss is {loss}; stopped. The \
          last good checkpoint is {checkpoint}; model.safetensors holds the best model so far"
@@ -65,6 +54,24 @@ pub enum TrainError {
          {checkpoint}; model.safetensors holds the best model so far"
     )]
     DivergedInValidation { epoch: usize, checkpoint: String },
+}
+
+/// Trains (or resumes) a robot run, per-frame or a sequence head over a frames run's
+/// features (`[sequence]`, or a resumed sequence run); returns its final state.
+pub fn train_robot(
+    request: &RobotRequest,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<RunState, TrainError> {
+    let resuming_sequence = request.resume
+        && request.out.join(run::STATE_FILE).exists()
+        && run::read_json::<RunConfig>(&request.out, run::CONFIG_FILE)?
+            .sequence
+            .is_some();
+    if request.config.sequence.is_some() || resuming_sequence {
+        sequence::train_robot_sequence(request, progress)
+    } else {
+        robot::train_frames(request, progress)
+    }
 }
 
 /// Inverse-frequency class weights normalised to sum to 1 (absent classes weigh 0), the robot

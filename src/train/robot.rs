@@ -2,53 +2,23 @@
 //! reduce-on-plateau, early stopping that keeps the best checkpoint, resumable at every epoch.
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 
-use super::config::RobotConfig;
-use super::epochs;
-use super::run::{self, EpochMetrics, RunConfig, RunState};
+use super::epochs::{self, Progress, ValSummary};
+use super::fit::{Fit, Step, StepLoss, fit, weights_tensor};
 use super::{TrainError, inverse_frequency_weights, weighted_cross_entropy};
 use crate::data::cache::VoxelCache;
 use crate::data::index::IndexOptions;
 use crate::data::sampler::{epoch_order, epoch_order_mixed};
 use crate::data::{Sample, SampleIndex, Split, SplitName};
-use crate::eval::{Evaluation, predict_robot};
-use crate::model::{Adam, ModelError, Perceiver};
-use crate::phase::Phase;
+use crate::eval::Evaluation;
+use crate::infer::{batch_mask, predict_robot};
+use crate::model::{Adam, AttentionPath, ModelError, Perceiver};
+use crate::run::config::RobotConfig;
+use crate::run::{self, Branch, RunConfig, RunState};
 use crate::scene::Embodiment;
-
-/// What the loop reports as it goes (the CLI draws bars or prints lines from these).
-#[derive(Clone, Debug)]
-pub enum Progress {
-    Info(String),
-    EpochStart {
-        epoch: usize,
-        epochs: usize,
-        batches: usize,
-    },
-    Batch {
-        batch: usize,
-        batches: usize,
-        loss: f64,
-    },
-    Validating {
-        batch: usize,
-        batches: usize,
-    },
-    /// BatchNorm statistics recomputed over the train batches so far (`precise_bn`).
-    Statistics {
-        batch: usize,
-        batches: usize,
-    },
-    /// Frame features computed (or read from the cache) so far.
-    Features {
-        batch: usize,
-        batches: usize,
-    },
-    EpochEnd(EpochMetrics),
-}
+use crate::vocab::phase::Phase;
 
 /// A training request: the data roots, the run folder and its configuration.
 pub struct RobotRequest {
@@ -80,21 +50,13 @@ pub fn spaced(samples: &[Sample], max: Option<usize>) -> Vec<Sample> {
     }
 }
 
-/// Trains (or resumes) a run; returns its final state.
-pub fn train_robot(
+/// Trains (or resumes) a per-frame run (no `[sequence]`); returns its final state.
+pub fn train_frames(
     request: &RobotRequest,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<RunState, TrainError> {
-    let resuming_sequence = request.resume
-        && request.out.join(run::STATE_FILE).exists()
-        && run::read_json::<RunConfig>(&request.out, run::CONFIG_FILE)?
-            .sequence
-            .is_some();
-    if request.config.sequence.is_some() || resuming_sequence {
-        return super::sequence::train_robot_sequence(request, progress);
-    }
     let out = &request.out;
-    let (run_config, split, mut state) = match epochs::open(out, request.resume, "robot")? {
+    let (run_config, split, mut state) = match epochs::open(out, request.resume, Branch::Robot)? {
         Some((rc, split, state)) => (Some(rc), Some(split), Some(state)),
         None => (None, None, None),
     };
@@ -131,7 +93,7 @@ pub fn train_robot(
     let class_weights = inverse_frequency_weights(&counts);
     let model = Perceiver::new(
         config.model.clone(),
-        crate::seed::derive(config.train.seed, 1),
+        crate::vocab::seed::derive(config.train.seed, 1),
         &device,
     )?;
     let mut adam = Adam::new(&model.params, config.train.optimizer.clone())?;
@@ -145,7 +107,7 @@ pub fn train_robot(
         || RunConfig {
             robot: Some(config.clone()),
             ..RunConfig::new(
-                "robot",
+                Branch::Robot,
                 index.roots.clone(),
                 class_weights.clone(),
                 &counts,
@@ -165,26 +127,59 @@ pub fn train_robot(
         val_episodes.len(),
         run_config.parameters
     )));
-    let weights = Tensor::new(
-        class_weights
-            .iter()
-            .map(|&w| w as f32)
-            .collect::<Vec<_>>()
-            .as_slice(),
-        &device,
-    )
-    .map_err(ModelError::from)?;
     let cache = request
         .cache_dir
         .as_ref()
         .map(|dir| VoxelCache::new(dir, &config.inputs.voxels));
-    let t = &config.train;
-    let train_kinds = index.kinds_of(&train_samples);
-    for epoch in state.epochs_done + 1..=t.epochs {
-        let started = Instant::now();
-        let order = if config.data.mix.is_empty() {
+    let mut step = FramesStep {
+        model: &model,
+        config: &config,
+        index: &index,
+        train_kinds: index.kinds_of(&train_samples),
+        train_samples: &train_samples,
+        val_samples: &val_samples,
+        class_weights: &class_weights,
+        weights: weights_tensor(&class_weights, &device)?,
+        cache,
+        device: device.clone(),
+        path,
+    };
+    fit(
+        &mut step,
+        Fit {
+            out,
+            params: &model.params,
+            adam: &mut adam,
+            train: &config.train,
+        },
+        &mut state,
+        progress,
+    )?;
+    Ok(state)
+}
+
+/// The per-frame Perceiver's step: voxelised frames in, weighted cross-entropy out.
+struct FramesStep<'a> {
+    model: &'a Perceiver,
+    config: &'a RobotConfig,
+    index: &'a SampleIndex,
+    train_samples: &'a [Sample],
+    /// The source kind of every train sample (`--mix`).
+    train_kinds: Vec<usize>,
+    val_samples: &'a [Sample],
+    class_weights: &'a [f64],
+    weights: Tensor,
+    cache: Option<VoxelCache>,
+    device: Device,
+    path: AttentionPath,
+}
+
+impl Step for FramesStep<'_> {
+    fn order(&mut self, epoch: usize) -> Result<Vec<usize>, TrainError> {
+        let (c, t) = (self.config, &self.config.train);
+        Ok(if c.data.mix.is_empty() {
             epoch_order(
-                &train_samples,
+                self.train_samples,
                 t.sampler,
                 t.samples_per_epoch,
                 t.seed,
@@ -192,103 +187,64 @@ pub fn train_robot(
             )
         } else {
             epoch_order_mixed(
-                &train_samples,
-                &train_kinds,
-                &config.data.mix.kind_weights(),
+                self.train_samples,
+                &self.train_kinds,
+                &c.data.mix.kind_weights(),
                 t.sampler,
                 t.samples_per_epoch,
                 t.seed,
                 epoch as u64,
             )
-        };
-        let batches = order.len().div_ceil(t.batch_size);
-        progress(Progress::EpochStart {
-            epoch,
-            epochs: t.epochs,
-            batches,
-        });
-        let (mut loss_sum, mut correct, mut seen) = (0.0f64, 0usize, 0usize);
-        for (b, chunk) in order.chunks(t.batch_size).enumerate() {
-            let samples: Vec<Sample> = chunk.iter().map(|&i| train_samples[i]).collect();
-            let batch = config
-                .inputs
-                .batch_cached(&index, &samples, cache.as_ref())?;
-            let mask = batch_mask(&batch, &device)?;
-            let tokens = Tensor::from_vec(
-                batch.values,
-                (batch.batch, batch.tokens, batch.channels),
-                &device,
-            )
-            .map_err(ModelError::from)?;
-            let labels = Tensor::new(batch.labels.as_slice(), &device).map_err(ModelError::from)?;
-            let logits = model.forward(&tokens, mask.as_ref(), path)?;
-            let loss = weighted_cross_entropy(&logits, &labels, &weights)?;
-            let loss_value = f64::from(loss.to_scalar::<f32>()?);
-            epochs::check_finite(out, &state, epoch, b + 1, loss_value)?;
-            let grads = loss.backward()?;
-            adam.step(&grads)?;
-            let predicted = logits.argmax(1)?.to_vec1::<u32>()?;
-            correct += predicted
-                .iter()
-                .zip(&batch.labels)
-                .filter(|(a, b)| a == b)
-                .count();
-            seen += samples.len();
-            loss_sum += loss_value * samples.len() as f64;
-            progress(Progress::Batch {
-                batch: b + 1,
-                batches,
-                loss: loss_value,
-            });
-        }
+        })
+    }
+
+    fn loss(&mut self, items: &[usize]) -> Result<StepLoss, TrainError> {
+        let device = &self.device;
+        let samples: Vec<Sample> = items.iter().map(|&i| self.train_samples[i]).collect();
+        let batch = self
+            .config
+            .inputs
+            .batch_cached(self.index, &samples, self.cache.as_ref())?;
+        let mask = batch_mask(&batch, device)?;
+        let tokens = Tensor::from_vec(
+            batch.values,
+            (batch.batch, batch.tokens, batch.channels),
+            device,
+        )
+        .map_err(ModelError::from)?;
+        let labels = Tensor::new(batch.labels.as_slice(), device).map_err(ModelError::from)?;
+        let logits = self.model.forward(&tokens, mask.as_ref(), self.path)?;
+        let loss = weighted_cross_entropy(&logits, &labels, &self.weights)?;
+        let predicted = logits.argmax(1)?.to_vec1::<u32>()?;
+        let correct = predicted
+            .iter()
+            .zip(&batch.labels)
+            .filter(|(a, b)| a == b)
+            .count();
+        Ok(StepLoss {
+            loss,
+            branches: vec![(correct, samples.len())],
+        })
+    }
+
+    fn validate(&mut self, progress: &mut dyn FnMut(Progress)) -> Result<ValSummary, TrainError> {
         let probs = predict_robot(
-            &model,
-            &config.inputs,
-            &index,
-            &val_samples,
-            t.batch_size,
-            path,
-            cache.as_ref(),
+            self.model,
+            &self.config.inputs,
+            self.index,
+            self.val_samples,
+            self.config.train.batch_size,
+            self.path,
+            self.cache.as_ref(),
             |batch, batches| progress(Progress::Validating { batch, batches }),
         )?;
-        let labels: Vec<Phase> = val_samples.iter().map(|s| s.label).collect();
-        let val = Evaluation::new(&labels, &probs, &class_weights);
-        let (metrics, stop) = epochs::finish(
-            out,
-            &mut state,
-            &model.params,
-            &mut adam,
-            t,
-            epochs::EpochResult {
-                epoch,
-                val: epochs::ValSummary::of(&val),
-                train_loss: loss_sum / seen.max(1) as f64,
-                train_accuracy: correct as f64 / seen.max(1) as f64,
-                train_samples: seen,
-                seconds: started.elapsed().as_secs_f64(),
-            },
-        )?;
-        progress(Progress::EpochEnd(metrics));
-        if let Some(reason) = stop {
-            progress(Progress::Info(reason));
-            break;
-        }
+        let labels: Vec<Phase> = self.val_samples.iter().map(|s| s.label).collect();
+        Ok(ValSummary::of(&Evaluation::new(
+            &labels,
+            &probs,
+            self.class_weights,
+        )))
     }
-    Ok(state)
-}
-
-/// The batch's padding mask as a tensor (sparse tokens only).
-pub fn batch_mask(
-    batch: &crate::data::VoxelBatch,
-    device: &Device,
-) -> Result<Option<Tensor>, TrainError> {
-    Ok(match &batch.mask {
-        Some(m) => Some(
-            Tensor::from_vec(m.clone(), (batch.batch, batch.tokens), device)
-                .map_err(ModelError::from)?,
-        ),
-        None => None,
-    })
 }
 
 /// Loads a finished (or running) run's best model.

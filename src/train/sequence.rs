@@ -5,38 +5,37 @@
 //! cache) and every epoch is one shuffled pass over the training episodes (or windows).
 
 use std::path::Path;
-use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 
-use super::config::TrainSettings;
 use super::epochs::{self, run_error};
-use super::robot::{Progress, RobotRequest, load_robot_model, robot_index};
-use super::run::{self, RunConfig, RunState, SequenceRun};
+use super::epochs::{Progress, ValSummary};
+use super::fit::{Fit, Step, StepLoss, fit, weights_tensor};
+use super::robot::{RobotRequest, load_robot_model, robot_index};
 use super::{TrainError, inverse_frequency_weights, weighted_cross_entropy};
 use crate::data::cache::VoxelCache;
 use crate::data::features::{FeatureCache, SequenceBatch, sequences};
 use crate::data::images::ImageStore;
 use crate::data::sampler::mixed_order;
 use crate::data::{Sample, SampleIndex, Split, SplitName};
-use crate::episode::manifest::sha256_hex;
-use crate::eval::{Evaluation, predict_sequence, robot_features};
+use crate::eval::Evaluation;
+use crate::formats::episode::manifest::sha256_hex;
+use crate::infer::{FEATURE_CACHE_DIR, predict_sequence, robot_features};
 use crate::model::conv::BnMode;
 use crate::model::params::Params;
 use crate::model::{Adam, Backbone, ModelError, Perceiver, SequenceHead};
-use crate::phase::Phase;
-
-/// Subfolder of `--cache` holding frame features.
-pub const FEATURE_CACHE_DIR: &str = "features";
+use crate::run::config::TrainSettings;
+use crate::run::{self, Branch, RunConfig, RunState, SequenceRun};
+use crate::vocab::phase::Phase;
 
 /// The frozen frame model of a sequence run and what identifies it.
 pub struct FrameModel {
     pub run_config: RunConfig,
     /// The frames run's robot configuration.
-    pub robot: crate::train::RobotConfig,
+    pub robot: crate::run::config::RobotConfig,
     pub model: Perceiver,
     pub model_sha256: String,
 }
@@ -83,7 +82,7 @@ impl FrameModel {
         let robot = &self.robot;
         let voxels = cache_dir.map(|dir| VoxelCache::new(dir, &robot.inputs.voxels));
         let features = cache_dir.map(|dir| self.feature_cache(dir));
-        robot_features(
+        Ok(robot_features(
             &self.model,
             &robot.inputs,
             index,
@@ -93,7 +92,7 @@ impl FrameModel {
             voxels.as_ref(),
             features.as_ref(),
             &mut on_batch,
-        )
+        )?)
     }
 }
 
@@ -103,7 +102,7 @@ pub fn train_robot_sequence(
     progress: &mut dyn FnMut(Progress),
 ) -> Result<RunState, TrainError> {
     let out = &request.out;
-    let existing = epochs::open(out, request.resume, "robot")?;
+    let existing = epochs::open(out, request.resume, Branch::Robot)?;
     let mut config = match &existing {
         Some((rc, _, _)) => {
             if rc.sequence.is_none() {
@@ -167,7 +166,7 @@ pub fn train_robot_sequence(
     let head_config = settings.head(config.model.width, config.model.classes);
     let head = SequenceHead::new(
         head_config.clone(),
-        crate::seed::derive(config.train.seed, 2),
+        crate::vocab::seed::derive(config.train.seed, 2),
         &device,
     )?;
     let mut adam = Adam::new(&head.params, config.train.optimizer.clone())?;
@@ -185,7 +184,7 @@ pub fn train_robot_sequence(
                 frozen_sha256: frames.model_sha256.clone(),
             }),
             ..RunConfig::new(
-                "robot",
+                Branch::Robot,
                 index.roots.clone(),
                 class_weights.clone(),
                 &counts,
@@ -459,7 +458,7 @@ fn image_batch(store: &ImageStore, rows: &[usize], device: &Device) -> Result<Te
 /// sequences (episodes or windows), dropout from the same seeded stream, loss on real frames
 /// only, validation on whole episodes, bookkeeping by [`epochs::finish`].
 pub fn fit_head(
-    fit: SequenceFit<'_>,
+    request: SequenceFit<'_>,
     state: &mut RunState,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<(), TrainError> {
@@ -468,110 +467,126 @@ pub fn fit_head(
         head,
         adam,
         train: t,
+        window,
         class_weights,
         params,
         train_samples,
         val_samples,
         inputs,
         mix,
-        ..
-    } = fit;
-    let train_features = inputs.train_features();
-    let feature_dim = if train_features.is_empty() {
-        0
-    } else {
-        head.config.input
-    };
-    let device = head.params.get("head.4.bias").device().clone();
-    let dim = head.config.input;
-    let weights = Tensor::new(
-        class_weights
-            .iter()
-            .map(|&w| w as f32)
-            .collect::<Vec<_>>()
-            .as_slice(),
-        &device,
-    )
-    .map_err(ModelError::from)?;
-    let train_sequences = sequences(train_samples, fit.window);
+    } = request;
+    let device = head.params.device().clone();
+    let train_sequences = sequences(train_samples, window);
     let sequence_kinds: Vec<usize> = match &mix {
         Some((kinds, _)) => train_sequences.iter().map(|s| kinds[s[0]]).collect(),
         None => Vec::new(),
     };
-    for epoch in state.epochs_done + 1..=t.epochs {
-        let started = Instant::now();
-        let mut rng =
-            ChaCha8Rng::seed_from_u64(crate::seed::derive(t.seed, 0x5E0_0000 + epoch as u64));
-        let order: Vec<usize> = match &mix {
-            Some((_, weights)) => {
-                mixed_order(&sequence_kinds, weights, train_sequences.len(), &mut rng)
-            }
-            None => {
-                let mut order: Vec<usize> = (0..train_sequences.len()).collect();
-                order.shuffle(&mut rng);
-                order
-            }
-        };
-        let batches = order.len().div_ceil(t.batch_size);
-        progress(Progress::EpochStart {
-            epoch,
-            epochs: t.epochs,
-            batches,
-        });
-        let (mut loss_sum, mut correct, mut seen) = (0.0f64, 0usize, 0usize);
-        for (b, chunk) in order.chunks(t.batch_size).enumerate() {
-            let refs: Vec<&[usize]> = chunk
-                .iter()
-                .map(|&i| train_sequences[i].as_slice())
-                .collect();
-            let batch = SequenceBatch::new(train_features, feature_dim, train_samples, &refs);
-            let x = inputs.batch(&batch, &refs, dim, &device)?;
-            let mask = Tensor::from_vec(batch.mask.clone(), (batch.batch, batch.steps), &device)
-                .map_err(ModelError::from)?;
-            let logits = head
-                .forward(&x, &mask, Some(&mut rng))?
-                .reshape((batch.batch * batch.steps, head.config.classes))?;
-            let (loss, ok, frames) = real_row_loss(&logits, &batch, &weights)?;
-            let loss_value = f64::from(loss.to_scalar::<f32>()?);
-            epochs::check_finite(out, state, epoch, b + 1, loss_value)?;
-            let grads = loss.backward()?;
-            adam.step(&grads)?;
-            correct += ok;
-            seen += frames;
-            loss_sum += loss_value * frames as f64;
-            progress(Progress::Batch {
-                batch: b + 1,
-                batches,
-                loss: loss_value,
-            });
-        }
-        inputs.recompute_bn_statistics(&train_sequences, t.batch_size, progress)?;
-        let val_features = inputs.val_features(t.batch_size)?;
-        let probs = predict_sequence(head, &val_features, val_samples, t.batch_size)?;
-        let labels: Vec<Phase> = val_samples.iter().map(|s| s.label).collect();
-        let val = Evaluation::new(&labels, &probs, class_weights);
-        let (metrics, stop) = epochs::finish(
+    let mut step = HeadStep {
+        head,
+        train: t,
+        class_weights,
+        train_samples,
+        val_samples,
+        inputs,
+        mix_weights: mix.map(|(_, weights)| weights),
+        sequence_kinds,
+        train_sequences,
+        weights: weights_tensor(class_weights, &device)?,
+        device,
+        rng: ChaCha8Rng::seed_from_u64(0),
+    };
+    fit(
+        &mut step,
+        Fit {
             out,
-            state,
             params,
             adam,
-            t,
-            epochs::EpochResult {
-                epoch,
-                val: epochs::ValSummary::of(&val),
-                train_loss: loss_sum / seen.max(1) as f64,
-                train_accuracy: correct as f64 / seen.max(1) as f64,
-                train_samples: seen,
-                seconds: started.elapsed().as_secs_f64(),
-            },
-        )?;
-        progress(Progress::EpochEnd(metrics));
-        if let Some(reason) = stop {
-            progress(Progress::Info(reason));
-            break;
-        }
+            train: t,
+        },
+        state,
+        progress,
+    )
+}
+
+/// A sequence head's step: padded batches of train sequences, the weighted cross-entropy over
+/// their real frames.
+struct HeadStep<'a> {
+    head: &'a SequenceHead,
+    train: &'a TrainSettings,
+    class_weights: &'a [f64],
+    train_samples: &'a [Sample],
+    val_samples: &'a [Sample],
+    inputs: FrameInputs<'a>,
+    /// `--mix`: the weight of every source kind, and the kind of every train sequence.
+    mix_weights: Option<Vec<f64>>,
+    sequence_kinds: Vec<usize>,
+    train_sequences: Vec<Vec<usize>>,
+    weights: Tensor,
+    device: Device,
+    /// The epoch's random stream: its order, then its dropout masks.
+    rng: ChaCha8Rng,
+}
+
+impl Step for HeadStep<'_> {
+    fn order(&mut self, epoch: usize) -> Result<Vec<usize>, TrainError> {
+        self.rng = ChaCha8Rng::seed_from_u64(crate::vocab::seed::derive(
+            self.train.seed,
+            0x5E0_0000 + epoch as u64,
+        ));
+        Ok(match &self.mix_weights {
+            Some(weights) => mixed_order(
+                &self.sequence_kinds,
+                weights,
+                self.train_sequences.len(),
+                &mut self.rng,
+            ),
+            None => {
+                let mut order: Vec<usize> = (0..self.train_sequences.len()).collect();
+                order.shuffle(&mut self.rng);
+                order
+            }
+        })
     }
-    Ok(())
+
+    fn loss(&mut self, items: &[usize]) -> Result<StepLoss, TrainError> {
+        let train_features = self.inputs.train_features();
+        let dim = self.head.config.input;
+        let feature_dim = if train_features.is_empty() { 0 } else { dim };
+        let refs: Vec<&[usize]> = items
+            .iter()
+            .map(|&i| self.train_sequences[i].as_slice())
+            .collect();
+        let batch = SequenceBatch::new(train_features, feature_dim, self.train_samples, &refs);
+        let x = self.inputs.batch(&batch, &refs, dim, &self.device)?;
+        let mask = Tensor::from_vec(batch.mask.clone(), (batch.batch, batch.steps), &self.device)
+            .map_err(ModelError::from)?;
+        let logits = self
+            .head
+            .forward(&x, &mask, Some(&mut self.rng))?
+            .reshape((batch.batch * batch.steps, self.head.config.classes))?;
+        let (loss, ok, frames) = real_row_loss(&logits, &batch, &self.weights)?;
+        Ok(StepLoss {
+            loss,
+            branches: vec![(ok, frames)],
+        })
+    }
+
+    fn after_steps(&mut self, progress: &mut dyn FnMut(Progress)) -> Result<(), TrainError> {
+        self.inputs
+            .recompute_bn_statistics(&self.train_sequences, self.train.batch_size, progress)
+    }
+
+    fn validate(&mut self, _progress: &mut dyn FnMut(Progress)) -> Result<ValSummary, TrainError> {
+        let batch_size = self.train.batch_size;
+        let val_features = self.inputs.val_features(batch_size)?;
+        let probs = predict_sequence(self.head, &val_features, self.val_samples, batch_size)?;
+        let labels: Vec<Phase> = self.val_samples.iter().map(|s| s.label).collect();
+        Ok(ValSummary::of(&Evaluation::new(
+            &labels,
+            &probs,
+            self.class_weights,
+        )))
+    }
 }
 
 /// Weighted cross-entropy of a padded batch's flat logits (batch * steps, classes) over its

@@ -22,10 +22,10 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::TrainError;
-use super::config::HumanConfig;
+use super::epochs::Progress;
 use super::human::{HumanRequest, evaluate_human, train_human};
-use super::robot::Progress;
 use crate::data::SplitName;
+use crate::run::config::HumanConfig;
 
 /// The values to combine; an empty list keeps the base configuration's value.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -134,10 +134,7 @@ pub fn run_sweep(
     progress: &mut dyn FnMut(Progress),
 ) -> Result<SweepReport, TrainError> {
     let combos = config.combinations()?;
-    std::fs::create_dir_all(out).map_err(|e| TrainError::Run {
-        path: out.display().to_string(),
-        message: e.to_string(),
-    })?;
+    std::fs::create_dir_all(out).map_err(|e| super::epochs::run_error(out, e.to_string()))?;
     let mut rows = Vec::new();
     for (i, c) in combos.iter().enumerate() {
         let name = format!("run-{:03}", i + 1);
@@ -190,8 +187,8 @@ pub fn run_sweep(
         best,
         rows,
     };
-    super::run::write_json(out, "sweep.json", &report)?;
-    crate::fsio::write_atomic(&out.join("sweep.md"), markdown(&report).as_bytes())?;
+    crate::run::write_json(out, "sweep.json", &report)?;
+    crate::vocab::fsio::write_atomic(&out.join("sweep.md"), markdown(&report).as_bytes())?;
     Ok(report)
 }
 

@@ -4,8 +4,8 @@
 
 use std::path::{Path, PathBuf};
 
-use alignsim::npy::{self, Array, Value};
-use alignsim::phase::Phase;
+use alignsim::formats::npy::{self, Array, Value};
+use alignsim::vocab::phase::Phase;
 
 pub const SERIAL: &str = "104122061850";
 pub const WIDTH: u32 = 64;

@@ -168,6 +168,42 @@ pub fn assert_report(run: &Path) -> (String, Vec<PathBuf>) {
     (text, linked)
 }
 
+/// The one way a test skips: a missing prerequisite (a python, a venv, the shared data, a
+/// fetched checkpoint) is printed with its reason and recorded in
+/// `target/tmp/skipped-tests.txt` (tools/test.sh counts them), and is a failure under
+/// `CI=true`, where tools/setup.sh must have installed everything.
+pub fn skip(test: &str, reason: &str) {
+    assert!(
+        std::env::var("CI").as_deref() != Ok("true"),
+        "{test}: cannot skip under CI=true: {reason}"
+    );
+    println!("skipped {test}: {reason}");
+    let log = Path::new(env!("CARGO_TARGET_TMPDIR")).join("skipped-tests.txt");
+    let line = format!("{test}: {}\n", reason.replace('\n', " "));
+    use std::io::Write;
+    if let Ok(mut f) = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log)
+    {
+        let _ = f.write_all(line.as_bytes());
+    }
+}
+
+/// The shared RH20T phase labels (`../shared/data/rh20t_phase_labels`, beside a checkout and
+/// in CI), or a [`skip`].
+pub fn shared_label_dir(test: &str) -> Option<PathBuf> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/rh20t_phase_labels");
+    if dir.is_dir() {
+        return Some(dir);
+    }
+    skip(
+        test,
+        &format!("{} not found (the shared RH20T labels)", dir.display()),
+    );
+    None
+}
+
 /// A python3 that can import numpy; `None` (with a printed reason) without one, which under
 /// CI=true is a failure (tools/setup.sh installs python3-numpy).
 pub fn numpy_python() -> Option<String> {
@@ -181,9 +217,7 @@ pub fn numpy_python() -> Option<String> {
             return Some(candidate.to_string());
         }
     }
-    let reason = "no python3 with numpy (run tools/setup.sh)";
-    assert!(std::env::var("CI").as_deref() != Ok("true"), "{reason}");
-    println!("skipped: {reason}");
+    skip("numpy_python", "no python3 with numpy (run tools/setup.sh)");
     None
 }
 
@@ -206,16 +240,19 @@ pub fn other_numpy_python(python: &str) -> Option<String> {
             Some(String::from_utf8_lossy(&out.stdout).trim().to_string())
         }
         Ok(out) => {
-            println!(
-                "skipped NumPy {other}.x: tools/numpy_venv.sh failed: {}",
-                String::from_utf8_lossy(&out.stderr)
+            skip(
+                &format!("NumPy {other}.x"),
+                &format!(
+                    "tools/numpy_venv.sh failed: {}",
+                    String::from_utf8_lossy(&out.stderr)
+                ),
             );
             None
         }
         Err(e) => {
-            println!(
-                "skipped NumPy {other}.x: cannot run {}: {e}",
-                script.display()
+            skip(
+                &format!("NumPy {other}.x"),
+                &format!("cannot run {}: {e}", script.display()),
             );
             None
         }
@@ -227,13 +264,13 @@ pub fn other_numpy_python(python: &str) -> Option<String> {
 pub fn tiny_job(
     episodes: u64,
     seed: u64,
-    format: alignsim::episode::ImageFormat,
+    format: alignsim::formats::episode::ImageFormat,
     sampling: alignsim::FrameSampling,
 ) -> alignsim::generate::GenerateOptions {
     let text = std::fs::read(scene_path("tiny")).expect("shipped scene is readable");
     alignsim::generate::GenerateOptions {
         scene_file: "scenes/tiny.toml".into(),
-        scene_sha256: alignsim::episode::manifest::sha256_hex(&text),
+        scene_sha256: alignsim::formats::episode::manifest::sha256_hex(&text),
         scene: load("tiny"),
         episodes,
         seed,

@@ -107,11 +107,17 @@ fn write(path: &Path, bytes: &[u8]) {
 }
 
 fn jpg(path: &Path, rgb: &[u8]) {
-    write(path, &alignsim::rgbd::color_jpeg(rgb, W, H, 95).unwrap());
+    write(
+        path,
+        &alignsim::vocab::rgbd::color_jpeg(rgb, W, H, 95).unwrap(),
+    );
 }
 
 fn png16(path: &Path, units: &[u16]) {
-    write(path, &alignsim::rgbd::depth_png(units, W, H).unwrap());
+    write(
+        path,
+        &alignsim::vocab::rgbd::depth_png(units, W, H).unwrap(),
+    );
 }
 
 /// A pickle npy naming `os.system` (never to be executed), as a hostile file would.
@@ -254,13 +260,16 @@ pub fn build(root: &Path, python: &str) -> (PathBuf, PathBuf) {
     let cam = human.join(format!("cam_{CAM_A}"));
     std::fs::create_dir_all(&cam).unwrap();
     let mut color =
-        alignsim::video::Mp4H264Writer::create(&cam.join("color.mp4"), W, H, 10).unwrap();
+        alignsim::formats::video::Mp4H264Writer::create(&cam.join("color.mp4"), W, H, 10).unwrap();
     let mut depth =
-        alignsim::video::Mp4H264Writer::create(&cam.join("depth.mp4"), W, 2 * H, 10).unwrap();
+        alignsim::formats::video::Mp4H264Writer::create(&cam.join("depth.mp4"), W, 2 * H, 10)
+            .unwrap();
     for k in 0..FRAMES {
         color.push_rgb(&picture(k, 0x22)).unwrap();
         depth
-            .push_luma(&alignsim::video::planes_from_depth(&depth_units(k, 1)))
+            .push_luma(&alignsim::formats::video::planes_from_depth(&depth_units(
+                k, 1,
+            )))
             .unwrap();
     }
     assert_eq!(color.finish().unwrap(), FRAMES as u64);

@@ -11,13 +11,13 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use alignsim::camera::Intrinsics;
 use alignsim::geometry::{DepthView, VoxelConfig, Voxelizer};
 use alignsim::model::resnet::ResNet18;
 use alignsim::model::{
     Adam, AdamConfig, AttentionPath, Perceiver, PerceiverConfig, RecurrencePath, SequenceHead,
     SequenceHeadConfig,
 };
+use alignsim::scene::camera::Intrinsics;
 
 #[derive(Args)]
 pub struct VoxelizeBenchArgs {

@@ -8,7 +8,7 @@ use clap::Args;
 use serde::Serialize;
 
 use alignsim::render::{RenderScene, Renderer, View};
-use alignsim::{Embodiment, Scene, run_demo, seed};
+use alignsim::{Embodiment, Scene, run_demo, vocab::seed};
 
 #[derive(Args)]
 pub struct GenerateBenchArgs {
@@ -62,7 +62,7 @@ pub fn generate(args: &GenerateBenchArgs) -> anyhow::Result<ExitCode> {
     let started = Instant::now();
     let result = super::super::generate::run_job(&out, &options);
     let wall_s = started.elapsed().as_secs_f64();
-    let bytes_written = alignsim::fsio::dir_bytes(&out);
+    let bytes_written = alignsim::vocab::fsio::dir_bytes(&out);
     std::fs::remove_dir_all(&out).ok();
     let (manifest, frames_written, frames_per_s) = result?;
     let report = GenerateBench {
@@ -137,7 +137,7 @@ pub fn render(args: &RenderBenchArgs) -> anyhow::Result<ExitCode> {
     let arm = if args.no_arm {
         None
     } else {
-        alignsim::arm::Arm::for_scene(&scene)?
+        alignsim::synth::arm::Arm::for_scene(&scene)?
     };
     let embodiment = Embodiment::from(args.embodiment);
     let mut demo = run_demo(&scene, episode_seed, embodiment);
@@ -146,8 +146,9 @@ pub fn render(args: &RenderBenchArgs) -> anyhow::Result<ExitCode> {
         demo = alignsim::demo::with_arm(demo, arm)?;
         render_scene.add_arm(arm)?;
         if embodiment == Embodiment::Human {
-            render_scene
-                .add_parked_gripper(&alignsim::sim::EffectorGeometry::gripper(&scene.gripper));
+            render_scene.add_parked_gripper(&alignsim::synth::sim::EffectorGeometry::gripper(
+                &scene.gripper,
+            ));
         }
     }
     let triangles = render_scene

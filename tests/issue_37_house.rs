@@ -96,9 +96,15 @@ fn every_results_page_states_its_provenance_and_is_linked() {
             .find(|l| l.starts_with("> **Provenance.**"))
             .unwrap_or_else(|| panic!("{name}: no provenance line"));
         assert!(date.is_match(provenance), "{name}: no date: {provenance}");
-        assert!(commit.is_match(provenance), "{name}: no commit: {provenance}");
+        assert!(
+            commit.is_match(provenance),
+            "{name}: no commit: {provenance}"
+        );
         for field in ["Machine:", "Scene:", "Command:"] {
-            assert!(provenance.contains(field), "{name}: no {field} {provenance}");
+            assert!(
+                provenance.contains(field),
+                "{name}: no {field} {provenance}"
+            );
         }
         assert!(
             text.contains("> **Status:**"),

@@ -47,6 +47,7 @@ fn export(dir: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
 }
 
 #[test]
+#[allow(clippy::too_many_lines)] // Issue 37: not split yet.
 fn export_is_complete_for_an_independent_reader_and_holds_the_episodes() {
     let Some(python) = pyarrow_python() else {
         return;
@@ -260,6 +261,7 @@ fn same_pose(a: &[f64; 7], b: &[f64; 7]) -> bool {
 }
 
 #[test]
+#[allow(clippy::too_many_lines)] // Issue 37: not split yet.
 fn import_gives_back_the_exported_episodes_and_reads_other_label_sources() {
     let Some(python) = pyarrow_python() else {
         return;

@@ -966,6 +966,7 @@ fn best_by_picks_the_epoch_of_the_named_validation_figure() {
 /// end-to-end kinds and outside 1-64 cells; `--motion-grid 4x3` reaches config.json, the
 /// head's input and eval, and a resume with another grid is refused naming both.
 #[test]
+#[allow(clippy::too_many_lines)] // Issue 37: not split yet.
 fn motion_grid_appends_flow_against_the_previous_frame_with_cache_entries_of_its_own() {
     use alignsim::data::motion;
     use alignsim::run::config::BackboneKind;
@@ -1177,6 +1178,7 @@ fn motion_grid_appends_flow_against_the_previous_frame_with_cache_entries_of_its
 /// frame in millimetres, the displacement in each camera's stored pixels (the episode's
 /// calibration, `Intrinsics::project`), and with a predictions file the right and wrong counts.
 #[test]
+#[allow(clippy::too_many_lines)] // Issue 37: not split yet.
 fn onset_visibility_measures_each_first_frame_as_the_library_projects_it() {
     use alignsim::formats::episode::Episode;
     use alignsim::vocab::phase::Phase;

@@ -15,6 +15,15 @@ cd "$(dirname "$0")/.."
 if [ -z "${WAYLAND_DISPLAY:-}${DISPLAY:-}${MESA_VK_DEVICE_SELECT:-}" ]; then
   export NODEVICE_SELECT=1
 fi
+# The build is also the lint: clippy with warnings denied (tools/clippy-wrapper.sh).
+if command -v clippy-driver >/dev/null; then
+  export RUSTC_WORKSPACE_WRAPPER="$PWD/tools/clippy-wrapper.sh"
+elif [ "${CI:-}" = true ]; then
+  echo "test.sh: clippy-driver not found (rustup component add clippy); CI lints every build" >&2
+  exit 1
+else
+  echo "test.sh: clippy-driver not found: building without the lint" >&2
+fi
 # Every test that cannot find a prerequisite goes through tests/common's `skip`, which fails
 # under CI=true and otherwise records itself here; the summary below counts both.
 skipped_log=target/tmp/skipped-tests.txt

@@ -271,6 +271,103 @@ struct Inspection {
     problems: Vec<String>,
 }
 
+/// An episode's camera streams against its labels, each other and the calibration; the
+/// cameras and resolution seen so far are updated.
+fn check_cameras(
+    name: &str,
+    episode: &alignsim::formats::episode::Episode,
+    cameras: &mut Vec<String>,
+    resolution: &mut Option<[u32; 2]>,
+    problems: &mut Vec<String>,
+) {
+    for camera in &episode.cameras {
+        if !cameras.contains(&camera.serial) {
+            cameras.push(camera.serial.clone());
+        }
+        if camera.color.len() != episode.labels.len() {
+            problems.push(format!(
+                "{name}: cam_{} has {} colour frames, labels.csv {} rows",
+                camera.serial,
+                camera.color.len(),
+                episode.labels.len()
+            ));
+        }
+        if camera.depth.len() != camera.color.len() {
+            problems.push(format!(
+                "{name}: cam_{} has {} depth and {} colour frames",
+                camera.serial,
+                camera.depth.len(),
+                camera.color.len()
+            ));
+        }
+        if camera.intrinsics.is_none() {
+            problems.push(format!(
+                "{name}: cam_{}: no intrinsics in calib",
+                camera.serial
+            ));
+        }
+        match *resolution {
+            None => *resolution = Some([camera.width, camera.height]),
+            Some(r) if r != [camera.width, camera.height] => problems.push(format!(
+                "{name}: cam_{} is {}x{}, others {}x{}",
+                camera.serial, camera.width, camera.height, r[0], r[1]
+            )),
+            _ => {}
+        }
+    }
+}
+
+/// `inspect`'s text form.
+fn print_inspection(report: &Inspection) {
+    println!(
+        "{}: {} episodes ({} pairs), success rate {:.3}",
+        report.dir, report.episodes, report.pairs, report.success_rate
+    );
+    if let Some(imported) = &report.imported {
+        println!(
+            "  imported from LeRobot {} ({}), labels from {}",
+            imported["source"].as_str().unwrap_or("?"),
+            imported["codebase_version"].as_str().unwrap_or("?"),
+            imported["labels_from"].as_str().unwrap_or("?")
+        );
+    }
+    if let Some([w, h]) = report.resolution {
+        println!("  cameras {} at {w}x{h}", report.cameras.join(", "));
+    }
+    for (name, summary) in [("robot", &report.robot), ("human", &report.human)] {
+        if summary.episodes == 0 {
+            continue;
+        }
+        println!(
+            "  {name}: {} episodes, {}/{} succeeded, {} frames",
+            summary.episodes, summary.successes, summary.episodes, summary.frames
+        );
+        for phase in Phase::ALL {
+            let n = summary.phase_frames[phase.name()];
+            println!(
+                "    {:13} {:7} ({:5.1} %)",
+                phase.name(),
+                n,
+                100.0 * n as f64 / summary.frames.max(1) as f64
+            );
+        }
+    }
+    if let Some(e) = report.video_depth_error {
+        let share = |n: u64| 100.0 * n as f64 / e.pixels.max(1) as f64;
+        println!(
+            "  stored as H.264 video; depth pixels exact {:.2} %, within 1 unit {:.3} %, \
+             256+ units off {:.3} % (max {} units)",
+            share(e.exact),
+            share(e.within_1_unit),
+            share(e.over_255_units),
+            e.max_units
+        );
+    }
+    for problem in &report.problems {
+        println!("  problem: {problem}");
+    }
+}
+
 pub fn inspect(args: &InspectArgs) -> anyhow::Result<ExitCode> {
     let dataset = Dataset::open(&args.dir)?;
     let mut problems = Vec::new();
@@ -346,41 +443,7 @@ pub fn inspect(args: &InspectArgs) -> anyhow::Result<ExitCode> {
                     .or_insert(0) += 1;
             }
         }
-        for camera in &episode.cameras {
-            if !cameras.contains(&camera.serial) {
-                cameras.push(camera.serial.clone());
-            }
-            if camera.color.len() != episode.labels.len() {
-                problems.push(format!(
-                    "{name}: cam_{} has {} colour frames, labels.csv {} rows",
-                    camera.serial,
-                    camera.color.len(),
-                    episode.labels.len()
-                ));
-            }
-            if camera.depth.len() != camera.color.len() {
-                problems.push(format!(
-                    "{name}: cam_{} has {} depth and {} colour frames",
-                    camera.serial,
-                    camera.depth.len(),
-                    camera.color.len()
-                ));
-            }
-            if camera.intrinsics.is_none() {
-                problems.push(format!(
-                    "{name}: cam_{}: no intrinsics in calib",
-                    camera.serial
-                ));
-            }
-            match resolution {
-                None => resolution = Some([camera.width, camera.height]),
-                Some(r) if r != [camera.width, camera.height] => problems.push(format!(
-                    "{name}: cam_{} is {}x{}, others {}x{}",
-                    camera.serial, camera.width, camera.height, r[0], r[1]
-                )),
-                _ => {}
-            }
-        }
+        check_cameras(name, &episode, &mut cameras, &mut resolution, &mut problems);
     }
     for summary in summaries.values_mut() {
         summary.success_rate = summary.successes as f64 / summary.episodes.max(1) as f64;
@@ -409,53 +472,7 @@ pub fn inspect(args: &InspectArgs) -> anyhow::Result<ExitCode> {
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
-        println!(
-            "{}: {} episodes ({} pairs), success rate {:.3}",
-            report.dir, report.episodes, report.pairs, report.success_rate
-        );
-        if let Some(imported) = &report.imported {
-            println!(
-                "  imported from LeRobot {} ({}), labels from {}",
-                imported["source"].as_str().unwrap_or("?"),
-                imported["codebase_version"].as_str().unwrap_or("?"),
-                imported["labels_from"].as_str().unwrap_or("?")
-            );
-        }
-        if let Some([w, h]) = report.resolution {
-            println!("  cameras {} at {w}x{h}", report.cameras.join(", "));
-        }
-        for (name, summary) in [("robot", &report.robot), ("human", &report.human)] {
-            if summary.episodes == 0 {
-                continue;
-            }
-            println!(
-                "  {name}: {} episodes, {}/{} succeeded, {} frames",
-                summary.episodes, summary.successes, summary.episodes, summary.frames
-            );
-            for phase in Phase::ALL {
-                let n = summary.phase_frames[phase.name()];
-                println!(
-                    "    {:13} {:7} ({:5.1} %)",
-                    phase.name(),
-                    n,
-                    100.0 * n as f64 / summary.frames.max(1) as f64
-                );
-            }
-        }
-        if let Some(e) = report.video_depth_error {
-            let share = |n: u64| 100.0 * n as f64 / e.pixels.max(1) as f64;
-            println!(
-                "  stored as H.264 video; depth pixels exact {:.2} %, within 1 unit {:.3} %, \
-                 256+ units off {:.3} % (max {} units)",
-                share(e.exact),
-                share(e.within_1_unit),
-                share(e.over_255_units),
-                e.max_units
-            );
-        }
-        for problem in &report.problems {
-            println!("  problem: {problem}");
-        }
+        print_inspection(&report);
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -166,20 +166,9 @@ fn stage(name: &str) {
     eprintln!("\n== {name}");
 }
 
-pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
-    let started = Instant::now();
-    let mut stages = Vec::new();
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("cannot create {}", args.out.display()))?;
-    let out = args
-        .out
-        .canonicalize()
-        .with_context(|| format!("cannot resolve {}", args.out.display()))?;
-    let data = out.join("data");
-    let cache = out.join("cache");
-    let terminal = std::io::stderr().is_terminal();
-
-    // 1. Data: both embodiments of every episode, one folder.
+/// Stage 1: both embodiments of every episode into `data` (a finished job is checked, an
+/// unfinished one resumed).
+fn generate_data(args: &QuickstartArgs, data: &Path) -> anyhow::Result<Stage> {
     let t = Instant::now();
     let complete = data
         .join(alignsim::formats::episode::layout::MANIFEST_FILE)
@@ -199,7 +188,7 @@ pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
         scene: args.scene.clone(),
         episodes: args.episodes,
         seed: args.seed,
-        out: data.clone(),
+        out: data.to_path_buf(),
         embodiment: EmbodimentChoice::Both,
         workers: args.workers,
         shard: None,
@@ -210,15 +199,122 @@ pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
         retry_failed: true,
     };
     let options = super::generate::options(&generate)?;
-    let (manifest, frames, _) = super::generate::run_job(&data, &options)?;
+    let (manifest, frames, _) = super::generate::run_job(data, &options)?;
     eprintln!(
         "{} episode pairs, {frames} camera frames written this time",
         manifest.episodes.len()
     );
-    stages.push(Stage {
+    Ok(Stage {
         stage: "generate",
         seconds: t.elapsed().as_secs_f64(),
-    });
+    })
+}
+
+/// Stage 3: the human branch's backbone, and how the report names it: the ImageNet-pretrained
+/// MobileNetV2 when `tools/setup.sh` fetched it, else a small CNN trained end to end here.
+fn human_branch(
+    args: &QuickstartArgs,
+    out: &Path,
+    data: &Path,
+    cache: &Path,
+    terminal: bool,
+    stages: &mut Vec<Stage>,
+) -> anyhow::Result<(HumanSource, String)> {
+    let weights = alignsim::infer::default_mobilenet_weights().filter(|p| p.exists());
+    Ok(match weights {
+        Some(w) => {
+            stage("3/5 human branch: the ImageNet-pretrained MobileNetV2, frozen");
+            (
+                HumanSource::Pretrained,
+                format!("mobilenet_v2 (ImageNet-pretrained, {})", w.display()),
+            )
+        }
+        None => {
+            let t = Instant::now();
+            let human_run = out.join("human");
+            stage(&format!(
+                "3/5 human small CNN, trained end to end: {} (no pretrained MobileNetV2 in the \
+                 user cache; tools/setup.sh fetches it)",
+                human_run.display()
+            ));
+            let config_path = out.join("human.toml");
+            alignsim::vocab::fsio::write_atomic(&config_path, human_toml(args).as_bytes())?;
+            let bar = ProgressBar::hidden();
+            let mut report = reporter(&bar, terminal);
+            alignsim::train::human::train_human(
+                &alignsim::train::human::HumanRequest {
+                    data: vec![data.to_path_buf()],
+                    out: human_run.clone(),
+                    config: alignsim::run::config::HumanConfig::load(&config_path)?,
+                    resume: true,
+                    cache_dir: Some(cache.to_path_buf()),
+                },
+                &mut report,
+            )?;
+            stages.push(Stage {
+                stage: "human small-CNN run",
+                seconds: t.elapsed().as_secs_f64(),
+            });
+            (
+                HumanSource::Run(human_run.clone()),
+                format!(
+                    "small_cnn trained end to end in {} (no pretrained weights found; run \
+                     tools/setup.sh for the ImageNet-pretrained MobileNetV2)",
+                    human_run.display()
+                ),
+            )
+        }
+    })
+}
+
+/// The closing lines on the terminal.
+fn print_summary(summary: &Summary, evaluation: &JointEvaluation) {
+    println!(
+        "\nquickstart done in {:.1} min: {}",
+        summary.seconds / 60.0,
+        summary.out.display()
+    );
+    println!("  human backbone: {}", summary.human_backbone);
+    println!(
+        "  {} held-out test pairs ({} human, {} robot frames)",
+        summary.test_pairs, evaluation.human.frames, evaluation.robot.frames
+    );
+    for h in [&summary.joint, &summary.independent] {
+        println!(
+            "  {:<28} S {:.3}  agreement {:.3}  human acc {:.3} (macro {:.3})  robot acc {:.3} \
+             (macro {:.3})",
+            if h.lambda > 0.0 {
+                format!("joint (lambda {}):", h.lambda)
+            } else {
+                "independent (lambda 0):".to_string()
+            },
+            h.alignment_score,
+            h.agreement,
+            h.human_frame_accuracy,
+            h.human_macro_accuracy,
+            h.robot_frame_accuracy,
+            h.robot_macro_accuracy
+        );
+    }
+    println!("  report: {}", summary.report.display());
+    println!("  summary: {}", summary.out.join("summary.json").display());
+}
+
+pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
+    let started = Instant::now();
+    let mut stages = Vec::new();
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let out = args
+        .out
+        .canonicalize()
+        .with_context(|| format!("cannot resolve {}", args.out.display()))?;
+    let data = out.join("data");
+    let cache = out.join("cache");
+    let terminal = std::io::stderr().is_terminal();
+
+    // 1. Data: both embodiments of every episode, one folder.
+    stages.push(generate_data(args, &data)?);
 
     // 2. The robot branch's per-frame model (its frozen features feed the robot head).
     let t = Instant::now();
@@ -257,51 +353,7 @@ pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
 
     // 3. The human branch: the pretrained backbone if tools/setup.sh fetched it, else a small
     // CNN trained end to end (then frozen).
-    let weights = alignsim::infer::default_mobilenet_weights().filter(|p| p.exists());
-    let (human, human_backbone) = match weights {
-        Some(w) => {
-            stage("3/5 human branch: the ImageNet-pretrained MobileNetV2, frozen");
-            (
-                HumanSource::Pretrained,
-                format!("mobilenet_v2 (ImageNet-pretrained, {})", w.display()),
-            )
-        }
-        None => {
-            let t = Instant::now();
-            let human_run = out.join("human");
-            stage(&format!(
-                "3/5 human small CNN, trained end to end: {} (no pretrained MobileNetV2 in the \
-                 user cache; tools/setup.sh fetches it)",
-                human_run.display()
-            ));
-            let config_path = out.join("human.toml");
-            alignsim::vocab::fsio::write_atomic(&config_path, human_toml(args).as_bytes())?;
-            let bar = ProgressBar::hidden();
-            let mut report = reporter(&bar, terminal);
-            alignsim::train::human::train_human(
-                &alignsim::train::human::HumanRequest {
-                    data: vec![data.clone()],
-                    out: human_run.clone(),
-                    config: alignsim::run::config::HumanConfig::load(&config_path)?,
-                    resume: true,
-                    cache_dir: Some(cache.clone()),
-                },
-                &mut report,
-            )?;
-            stages.push(Stage {
-                stage: "human small-CNN run",
-                seconds: t.elapsed().as_secs_f64(),
-            });
-            (
-                HumanSource::Run(human_run.clone()),
-                format!(
-                    "small_cnn trained end to end in {} (no pretrained weights found; run \
-                     tools/setup.sh for the ImageNet-pretrained MobileNetV2)",
-                    human_run.display()
-                ),
-            )
-        }
-    };
+    let (human, human_backbone) = human_branch(args, &out, &data, &cache, terminal, &mut stages)?;
     eprintln!("human backbone: {human_backbone}");
     let mut headlines = Vec::new();
     let mut results = Vec::new();
@@ -374,34 +426,6 @@ pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
         &out.join("summary.json"),
         serde_json::to_string_pretty(&summary)?.as_bytes(),
     )?;
-    println!(
-        "\nquickstart done in {:.1} min: {}",
-        summary.seconds / 60.0,
-        out.display()
-    );
-    println!("  human backbone: {human_backbone}");
-    println!(
-        "  {test_pairs} held-out test pairs ({} human, {} robot frames)",
-        results[0].1.human.frames, results[0].1.robot.frames
-    );
-    for h in [&summary.joint, &summary.independent] {
-        println!(
-            "  {:<28} S {:.3}  agreement {:.3}  human acc {:.3} (macro {:.3})  robot acc {:.3} \
-             (macro {:.3})",
-            if h.lambda > 0.0 {
-                format!("joint (lambda {}):", h.lambda)
-            } else {
-                "independent (lambda 0):".to_string()
-            },
-            h.alignment_score,
-            h.agreement,
-            h.human_frame_accuracy,
-            h.human_macro_accuracy,
-            h.robot_frame_accuracy,
-            h.robot_macro_accuracy
-        );
-    }
-    println!("  report: {}", report.display());
-    println!("  summary: {}", out.join("summary.json").display());
+    print_summary(&summary, &results[0].1);
     Ok(ExitCode::SUCCESS)
 }

@@ -160,6 +160,15 @@ impl ImageBackbone {
         })
     }
 
+    /// What a run with this backbone trains, for its first progress line.
+    pub fn what_trains(&self) -> String {
+        if self.kind.end_to_end() {
+            format!("head and {} trained end to end", self.describe())
+        } else {
+            format!("head over frozen {}", self.describe())
+        }
+    }
+
     pub fn describe(&self) -> String {
         let motion = self.motion_grid.map_or(String::new(), |(cols, rows)| {
             format!(" with {cols}x{rows} motion features")

@@ -12,7 +12,7 @@ use super::hand::HandRig;
 use super::mesh::{Mesh, Vertex};
 use crate::demo::Demo;
 use crate::scene::camera::Camera;
-use crate::scene::{Embodiment, LightKind, Range, Scene, TextureKind};
+use crate::scene::{Embodiment, LightKind, Range, Scene, TableSpec, TextureKind};
 use crate::synth::arm::{Arm, ArmError, LinkVisual};
 use crate::synth::sim::effector::{EffectorGeometry, PartShape};
 use crate::synth::sim::{SceneInstance, Shape, TickRecord};
@@ -192,6 +192,131 @@ const SKIN_TONES: [[f64; 3]; 5] = [
     [0.30, 0.18, 0.12],
 ];
 
+/// The scene's lights with this episode's draws: the first directional light casts shadows
+/// (its direction tilted within the appearance range); ambient lights add up.
+fn draw_lighting(scene: &Scene, rng: &mut rand_chacha::ChaCha8Rng) -> Lighting {
+    // Lights: the first directional light casts shadows; ambient lights add up.
+    let mut lighting = Lighting {
+        direction: Vector3::new(0.0, 0.0, -1.0),
+        intensity: 0.8,
+        color: [1.0; 3],
+        ambient: 0.0,
+    };
+    let mut have_key = false;
+    for light in &scene.lights {
+        let intensity = light.intensity.sample(rng);
+        match light.kind {
+            LightKind::Ambient => lighting.ambient += intensity,
+            LightKind::Directional if !have_key => {
+                let stated = Vector3::from(light.direction.expect("validated")).normalize();
+                lighting.direction =
+                    tilt(&stated, scene.appearance.light_direction_jitter_rad, rng);
+                lighting.intensity = intensity;
+                lighting.color = light.color;
+                have_key = true;
+            }
+            LightKind::Directional => {}
+        }
+    }
+    if scene.lights.is_empty() {
+        lighting.ambient = 0.3;
+    }
+    lighting
+}
+
+/// The scene's cameras, each fixed camera jittered within the appearance ranges (a camera on
+/// the gripper keeps its calibrated mount).
+fn jittered_cameras(scene: &Scene, rng: &mut rand_chacha::ChaCha8Rng) -> Vec<Camera> {
+    scene
+        .cameras
+        .iter()
+        .map(|spec| {
+            let mut camera = Camera::from_spec(spec);
+            let p = scene.appearance.camera_position_jitter_m;
+            let r = scene.appearance.camera_rotation_jitter_rad;
+            let shift = Vector3::new(
+                Range::symmetric(p).sample(rng),
+                Range::symmetric(p).sample(rng),
+                Range::symmetric(p).sample(rng),
+            );
+            let turn = UnitQuaternion::from_euler_angles(
+                Range::symmetric(r).sample(rng),
+                Range::symmetric(r).sample(rng),
+                Range::symmetric(r).sample(rng),
+            );
+            if camera.tcp_to_camera.is_some() {
+                // A camera on the gripper keeps its calibrated mount (the draws above
+                // still happen, so each camera's jitter depends only on its position in
+                // the list).
+                return camera;
+            }
+            // Move the centre in the world, turn about the camera's own axes.
+            let center = camera.center() + shift;
+            let rotation = turn * camera.world_to_camera.rotation;
+            camera.world_to_camera =
+                Isometry3::from_parts(Translation3::from(-(rotation * center.coords)), rotation);
+            camera
+        })
+        .collect()
+}
+
+/// The floor (no shadow) and the table with its four legs.
+fn floor_and_table(
+    table: &TableSpec,
+    (floor_gray, floor_texture): (f64, TextureKind),
+    (table_color, table_texture): ([f64; 3], TextureKind),
+) -> Vec<RenderObject> {
+    let mut objects = Vec::new();
+    let world = Attachment::World;
+    objects.push(RenderObject {
+        mesh: Mesh::plane(4.0),
+        attachment: world,
+        local: Isometry3::identity(),
+        material: Material {
+            color: [floor_gray; 3],
+            texture: floor_texture,
+            texture_scale_per_m: 0.5,
+            specular: 0.05,
+            shininess: 8.0,
+        },
+        casts_shadow: false,
+    });
+    let top_z = table.height_m - 0.5 * table.thickness_m;
+    objects.push(RenderObject {
+        mesh: Mesh::cuboid([
+            0.5 * table.size_m[0],
+            0.5 * table.size_m[1],
+            0.5 * table.thickness_m,
+        ]),
+        attachment: world,
+        local: Isometry3::translation(0.0, 0.0, top_z),
+        material: Material {
+            color: table_color,
+            texture: table_texture,
+            texture_scale_per_m: 0.8,
+            specular: 0.2,
+            shininess: 24.0,
+        },
+        casts_shadow: true,
+    });
+    // Four legs, inset from the corners.
+    let leg_height = table.height_m - table.thickness_m;
+    for (sx, sy) in [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)] {
+        objects.push(RenderObject {
+            mesh: Mesh::cuboid([0.025, 0.025, 0.5 * leg_height]),
+            attachment: world,
+            local: Isometry3::translation(
+                sx * (0.5 * table.size_m[0] - 0.06),
+                sy * (0.5 * table.size_m[1] - 0.06),
+                0.5 * leg_height,
+            ),
+            material: Material::plain(table_color.map(|c| 0.6 * c)),
+            casts_shadow: true,
+        });
+    }
+    objects
+}
+
 impl RenderScene {
     /// A scene with the given objects, light and cameras and no effector.
     pub fn new(
@@ -242,115 +367,14 @@ impl RenderScene {
         let floor_gray = rng.random_range(0.35..=0.6);
         let skin = SKIN_TONES[rng.random_range(0..SKIN_TONES.len())];
 
-        // Lights: the first directional light casts shadows; ambient lights add up.
-        let mut lighting = Lighting {
-            direction: Vector3::new(0.0, 0.0, -1.0),
-            intensity: 0.8,
-            color: [1.0; 3],
-            ambient: 0.0,
-        };
-        let mut have_key = false;
-        for light in &scene.lights {
-            let intensity = light.intensity.sample(&mut rng);
-            match light.kind {
-                LightKind::Ambient => lighting.ambient += intensity,
-                LightKind::Directional if !have_key => {
-                    let stated = Vector3::from(light.direction.expect("validated")).normalize();
-                    lighting.direction =
-                        tilt(&stated, appearance.light_direction_jitter_rad, &mut rng);
-                    lighting.intensity = intensity;
-                    lighting.color = light.color;
-                    have_key = true;
-                }
-                LightKind::Directional => {}
-            }
-        }
-        if scene.lights.is_empty() {
-            lighting.ambient = 0.3;
-        }
+        let lighting = draw_lighting(scene, &mut rng);
+        let cameras = jittered_cameras(scene, &mut rng);
 
-        let cameras = scene
-            .cameras
-            .iter()
-            .map(|spec| {
-                let mut camera = Camera::from_spec(spec);
-                let p = appearance.camera_position_jitter_m;
-                let r = appearance.camera_rotation_jitter_rad;
-                let shift = Vector3::new(
-                    Range::symmetric(p).sample(&mut rng),
-                    Range::symmetric(p).sample(&mut rng),
-                    Range::symmetric(p).sample(&mut rng),
-                );
-                let turn = UnitQuaternion::from_euler_angles(
-                    Range::symmetric(r).sample(&mut rng),
-                    Range::symmetric(r).sample(&mut rng),
-                    Range::symmetric(r).sample(&mut rng),
-                );
-                if camera.tcp_to_camera.is_some() {
-                    // A camera on the gripper keeps its calibrated mount (the draws above
-                    // still happen, so each camera's jitter depends only on its position in
-                    // the list).
-                    return camera;
-                }
-                // Move the centre in the world, turn about the camera's own axes.
-                let center = camera.center() + shift;
-                let rotation = turn * camera.world_to_camera.rotation;
-                camera.world_to_camera = Isometry3::from_parts(
-                    Translation3::from(-(rotation * center.coords)),
-                    rotation,
-                );
-                camera
-            })
-            .collect();
-
-        let mut objects = Vec::new();
-        let world = Attachment::World;
-        objects.push(RenderObject {
-            mesh: Mesh::plane(4.0),
-            attachment: world,
-            local: Isometry3::identity(),
-            material: Material {
-                color: [floor_gray; 3],
-                texture: floor_texture,
-                texture_scale_per_m: 0.5,
-                specular: 0.05,
-                shininess: 8.0,
-            },
-            casts_shadow: false,
-        });
-        let top_z = table.height_m - 0.5 * table.thickness_m;
-        objects.push(RenderObject {
-            mesh: Mesh::cuboid([
-                0.5 * table.size_m[0],
-                0.5 * table.size_m[1],
-                0.5 * table.thickness_m,
-            ]),
-            attachment: world,
-            local: Isometry3::translation(0.0, 0.0, top_z),
-            material: Material {
-                color: table_color,
-                texture: table_texture,
-                texture_scale_per_m: 0.8,
-                specular: 0.2,
-                shininess: 24.0,
-            },
-            casts_shadow: true,
-        });
-        // Four legs, inset from the corners.
-        let leg_height = table.height_m - table.thickness_m;
-        for (sx, sy) in [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)] {
-            objects.push(RenderObject {
-                mesh: Mesh::cuboid([0.025, 0.025, 0.5 * leg_height]),
-                attachment: world,
-                local: Isometry3::translation(
-                    sx * (0.5 * table.size_m[0] - 0.06),
-                    sy * (0.5 * table.size_m[1] - 0.06),
-                    0.5 * leg_height,
-                ),
-                material: Material::plain(table_color.map(|c| 0.6 * c)),
-                casts_shadow: true,
-            });
-        }
+        let mut objects = floor_and_table(
+            table,
+            (floor_gray, floor_texture),
+            (table_color, table_texture),
+        );
         objects.push(RenderObject {
             mesh: shape_mesh(&layout.target.shape),
             attachment: Attachment::Target,

@@ -100,6 +100,96 @@ fn backbone_differences(trained: &BackboneConfig, given: &BackboneConfig) -> Str
         .join("; ")
 }
 
+/// A resumed run's configuration: the recorded one with the requested epochs; other backbone
+/// settings than it was trained with are an error (a resumed run keeps its backbone).
+fn resumed_config(request: &HumanRequest, rc: &RunConfig) -> Result<HumanConfig, TrainError> {
+    let mut c = rc.human_config(&request.out)?.clone();
+    if request.config.backbone.resolved() != c.backbone.resolved()
+        && request.config.backbone != HumanConfig::default().backbone
+    {
+        return Err(run_error(
+            &request.out,
+            format!(
+                "was trained with other backbone settings; a resumed run keeps its \
+                 backbone (repeat them or leave them out): {}",
+                backbone_differences(&c.backbone, &request.config.backbone)
+            ),
+        ));
+    }
+    c.train.epochs = request.config.train.epochs.max(c.train.epochs);
+    Ok(c)
+}
+
+/// A resumed frozen-backbone run must read the weights it started with.
+fn check_frozen_weights(
+    out: &Path,
+    rc: &RunConfig,
+    backbone: &ImageBackbone,
+) -> Result<(), TrainError> {
+    let recorded = rc.sequence.as_ref().map(|s| s.frozen_sha256.as_str());
+    if recorded != Some(backbone.weights_sha256.as_str()) {
+        return Err(run_error(
+            out,
+            format!(
+                "backbone weights {} differ from those this run started with",
+                backbone.describe()
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// An end-to-end run's motion features of the train and val samples (`None` without
+/// `motion_grid`). They do not train: computed once (through the cache), joined after the
+/// backbone's output at every step.
+fn fixed_motion(
+    index: &SampleIndex,
+    backbone: &ImageBackbone,
+    cache_dir: Option<&Path>,
+    parts: [&[Sample]; 2],
+    on_batch: &mut dyn FnMut(usize, usize),
+) -> Result<Option<[Vec<f32>; 2]>, TrainError> {
+    let Some(grid) = backbone.motion_grid else {
+        return Ok(None);
+    };
+    let cache = cache_dir.and_then(|d| backbone.motion_cache(d));
+    let mut rows = |samples: &[Sample]| {
+        motion_features(
+            index,
+            samples,
+            grid,
+            MOTION_BATCH,
+            cache.as_ref(),
+            &mut *on_batch,
+        )
+    };
+    Ok(Some([rows(parts[0])?, rows(parts[1])?]))
+}
+
+/// With `[head] standardize`, fits the head's input statistics on the train rows (`dims` =
+/// (leading features that pass as they are, standardised features after them)) when the run
+/// starts; a resumed run keeps the statistics its checkpoint holds.
+fn fit_input_norm(
+    head: &SequenceHead,
+    state: &RunState,
+    train_rows: &[f32],
+    (pass, standardised): (usize, usize),
+    train_samples: &[Sample],
+) -> Result<(), TrainError> {
+    if !head.config.standardize || state.epochs_done != 0 {
+        return Ok(());
+    }
+    let episodes: Vec<u32> = train_samples.iter().map(|s| s.episode).collect();
+    let fitted = InputNorm::fit(train_rows, standardised, &episodes)?;
+    let norm = if pass == 0 {
+        fitted
+    } else {
+        InputNorm::pass_then(pass, fitted)
+    };
+    head.set_input_norm(&norm)?;
+    Ok(())
+}
+
 /// Trains (or resumes) a human run; returns its final state.
 pub fn train_human(
     request: &HumanRequest,
@@ -108,23 +198,7 @@ pub fn train_human(
     let out = &request.out;
     let existing = epochs::open(out, request.resume, Branch::Human)?;
     let config = match &existing {
-        Some((rc, _, _)) => {
-            let mut c = rc.human_config(out)?.clone();
-            if request.config.backbone.resolved() != c.backbone.resolved()
-                && request.config.backbone != HumanConfig::default().backbone
-            {
-                return Err(run_error(
-                    out,
-                    format!(
-                        "was trained with other backbone settings; a resumed run keeps its \
-                         backbone (repeat them or leave them out): {}",
-                        backbone_differences(&c.backbone, &request.config.backbone)
-                    ),
-                ));
-            }
-            c.train.epochs = request.config.train.epochs.max(c.train.epochs);
-            c
-        }
+        Some((rc, _, _)) => resumed_config(request, rc)?,
         None => request.config.clone(),
     };
     config.validate()?;
@@ -142,16 +216,7 @@ pub fn train_human(
     if let Some((rc, _, _)) = &existing
         && !end_to_end
     {
-        let recorded = rc.sequence.as_ref().map(|s| s.frozen_sha256.as_str());
-        if recorded != Some(backbone.weights_sha256.as_str()) {
-            return Err(run_error(
-                out,
-                format!(
-                    "backbone weights {} differ from those this run started with",
-                    backbone.describe()
-                ),
-            ));
-        }
+        check_frozen_weights(out, rc, &backbone)?;
     }
     let split = match &existing {
         Some((_, split, _)) => split.clone(),
@@ -214,11 +279,7 @@ pub fn train_human(
         val_samples.len(),
         val_episodes.len(),
         run_config.parameters,
-        if end_to_end {
-            format!("head and {} trained end to end", backbone.describe())
-        } else {
-            format!("head over frozen {}", backbone.describe())
-        }
+        backbone.what_trains()
     )));
     let train_kinds = index.kinds_of(&train_samples);
     let mut on_batch = |batch, batches| progress(Progress::Features { batch, batches });
@@ -246,36 +307,18 @@ pub fn train_human(
         let side = backbone.image_size;
         let train_images = ImageStore::decode(&index, &train_samples, side, &mut on_batch)?;
         let val_images = ImageStore::decode(&index, &val_samples, side, &mut on_batch)?;
-        // Motion features do not train: computed once (through the cache), joined after the
-        // backbone's output at every step.
-        let motion = match backbone.motion_grid {
-            None => None,
-            Some(grid) => {
-                let cache = request
-                    .cache_dir
-                    .as_deref()
-                    .and_then(|d| backbone.motion_cache(d));
-                let mut rows = |samples: &[Sample]| {
-                    motion_features(
-                        &index,
-                        samples,
-                        grid,
-                        MOTION_BATCH,
-                        cache.as_ref(),
-                        &mut on_batch,
-                    )
-                };
-                Some((rows(&train_samples)?, rows(&val_samples)?))
-            }
-        };
+        let motion = fixed_motion(
+            &index,
+            &backbone,
+            request.cache_dir.as_deref(),
+            [&train_samples, &val_samples],
+            &mut on_batch,
+        )?;
         let (a, m) = (backbone.appearance_dim(), backbone.motion_dim());
-        if let Some((train, _)) = &motion
-            && head.config.standardize
-            && state.epochs_done == 0
-        {
-            let episodes: Vec<u32> = train_samples.iter().map(|s| s.episode).collect();
-            let fitted = InputNorm::fit(train, m, &episodes)?;
-            head.set_input_norm(&InputNorm::pass_then(a, fitted))?;
+        if let Some([train, _]) = &motion {
+            // The trained backbone's features pass as they are; the motion block is
+            // standardised.
+            fit_input_norm(&head, &state, train, (a, m), &train_samples)?;
         }
         let inputs = FrameInputs::Images {
             backbone: &backbone.backbone,
@@ -284,23 +327,18 @@ pub fn train_human(
             precise_bn: config.backbone.precise_bn,
             fixed: motion
                 .as_ref()
-                .map(|(train, val)| FixedRows { train, val, dim: m }),
+                .map(|[train, val]| FixedRows { train, val, dim: m }),
         };
         fit(inputs, &mut adam, &mut state, progress)?;
     } else {
-        let mut all = train_samples.clone();
-        all.extend_from_slice(&val_samples);
+        let all = [train_samples.as_slice(), val_samples.as_slice()].concat();
         let cache = request
             .cache_dir
             .as_deref()
             .map(|d| (d, backbone.weights_sha256.as_str()));
         let features = backbone.features(&index, &all, cache, &mut on_batch)?;
         let (train, val) = features.split_at(train_samples.len() * backbone.dim());
-        // A resumed run keeps the statistics its checkpoint holds.
-        if head.config.standardize && state.epochs_done == 0 {
-            let episodes: Vec<u32> = train_samples.iter().map(|s| s.episode).collect();
-            head.set_input_norm(&InputNorm::fit(train, backbone.dim(), &episodes)?)?;
-        }
+        fit_input_norm(&head, &state, train, (0, backbone.dim()), &train_samples)?;
         fit(
             FrameInputs::Features { train, val },
             &mut adam,

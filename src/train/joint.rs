@@ -309,6 +309,65 @@ fn check_no_leak(
     Ok(())
 }
 
+/// Refuses a frames or init run that trained or validated on one of this run's test pairs.
+fn check_sources(
+    index: &SampleIndex,
+    split: &Split,
+    config: &JointConfig,
+) -> Result<(), TrainError> {
+    let frames_run = config.robot.frames_run.clone().expect("resolved by build");
+    let mut sources = vec![(frames_run, "the robot frames run")];
+    if let Some(r) = &config.init_human {
+        sources.push((r.clone(), "init_human"));
+    }
+    if let Some(r) = &config.init_robot {
+        sources.push((r.clone(), "init_robot"));
+    }
+    for (source, what) in &sources {
+        check_no_leak(index, split, source, what)?;
+    }
+    Ok(())
+}
+
+/// The train and val parts' aligned pairs; an error naming what to generate when either has none.
+fn train_and_val_pairs(
+    index: &SampleIndex,
+    split: &Split,
+    config: &JointConfig,
+) -> Result<(Vec<AlignedPair>, Vec<AlignedPair>), TrainError> {
+    let train_pairs = aligned_pairs(index, split, SplitName::Train, config.alignment)?;
+    let val_pairs = aligned_pairs(index, split, SplitName::Val, config.alignment)?;
+    if train_pairs.is_empty() || val_pairs.is_empty() {
+        return Err(TrainError::Config(format!(
+            "joint training needs human/robot twin pairs in the train and val splits (found {} \
+             and {}); generate both embodiments into one folder (`alignsim generate \
+             --embodiment both`)",
+            train_pairs.len(),
+            val_pairs.len()
+        )));
+    }
+    Ok((train_pairs, val_pairs))
+}
+
+/// `--mix`: the source kind of every train pair (its robot episode's) and the kinds' weights.
+fn pair_mix(
+    index: &SampleIndex,
+    train_pairs: &[AlignedPair],
+    config: &JointConfig,
+) -> Option<(Vec<usize>, Vec<f64>)> {
+    (!config.data.mix.is_empty()).then(|| {
+        let kinds = train_pairs
+            .iter()
+            .map(|p| {
+                crate::data::source::kind_index(
+                    index.episodes[p.robot_episode as usize].source_kind,
+                )
+            })
+            .collect();
+        (kinds, config.data.mix.kind_weights())
+    })
+}
+
 /// Trains (or resumes) a joint run; returns its final state.
 pub fn train_joint(
     request: &JointRequest,
@@ -344,28 +403,8 @@ pub fn train_joint(
         Some((_, split, _)) => split.clone(),
         None => Split::new(&index, &config.split)?,
     };
-    let frames_run = config.robot.frames_run.clone().expect("resolved by build");
-    let mut sources = vec![(frames_run, "the robot frames run")];
-    if let Some(r) = &config.init_human {
-        sources.push((r.clone(), "init_human"));
-    }
-    if let Some(r) = &config.init_robot {
-        sources.push((r.clone(), "init_robot"));
-    }
-    for (source, what) in &sources {
-        check_no_leak(&index, &split, source, what)?;
-    }
-    let mut train_pairs = aligned_pairs(&index, &split, SplitName::Train, config.alignment)?;
-    let mut val_pairs = aligned_pairs(&index, &split, SplitName::Val, config.alignment)?;
-    if train_pairs.is_empty() || val_pairs.is_empty() {
-        return Err(TrainError::Config(format!(
-            "joint training needs human/robot twin pairs in the train and val splits (found {} \
-             and {}); generate both embodiments into one folder (`alignsim generate \
-             --embodiment both`)",
-            train_pairs.len(),
-            val_pairs.len()
-        )));
-    }
+    check_sources(&index, &split, &config)?;
+    let (mut train_pairs, mut val_pairs) = train_and_val_pairs(&index, &split, &config)?;
     let (train_h, train_r) = concat(&train_pairs);
     let counts_h = SampleIndex::class_counts(&train_h);
     let counts_r = SampleIndex::class_counts(&train_r);
@@ -428,19 +467,8 @@ pub fn train_joint(
     let cache = request.cache_dir.as_deref();
     let train_features = model.features(&index, &train_pairs, cache, progress)?;
     let val_features = model.features(&index, &val_pairs, cache, progress)?;
-    let mix = (!config.data.mix.is_empty()).then(|| {
-        let kinds = train_pairs
-            .iter()
-            .map(|p| {
-                crate::data::source::kind_index(
-                    index.episodes[p.robot_episode as usize].source_kind,
-                )
-            })
-            .collect();
-        (kinds, config.data.mix.kind_weights())
-    });
+    let mix = pair_mix(&index, &train_pairs, &config);
     let device = model.params.device().clone();
-    let (train_h, train_r) = concat(&train_pairs);
     let (off_h, off_r) = offsets(&train_pairs);
     let mut step = JointStep {
         model: &model,

@@ -189,80 +189,92 @@ fn log_episode(
             }
         }
         for &c in cameras {
-            let stream = &episode.cameras[c];
-            let path = format!("{prefix}/world/{}", layout::camera_dir(&stream.serial));
-            let frame = episode.decode(c, k, Decode::Both)?;
-            // The camera's pose: for one riding on the gripper it follows the TCP (the world
-            // TCP through this camera's view of it); else its calibration pose.
-            let camera_to_world = match (&world_tcp, frame.tcp) {
-                (Some(world), Some(in_camera)) => Some(world * pose7(&in_camera).inverse()),
-                _ => stream.world_to_camera.map(|w| w.inverse()),
-            };
-            if let Some(pose) = &camera_to_world {
-                rec.log(path.as_str(), &transform(pose)).map_err(err)?;
-            }
-            let jpeg =
-                crate::vocab::rgbd::color_jpeg(&frame.color_rgb, frame.width, frame.height, 90)
-                    .map_err(ViewError::Invalid)?;
-            rec.log(
-                format!("{path}/color"),
-                &rerun::EncodedImage::new(jpeg)
-                    .with_media_type(rerun::components::MediaType::jpeg()),
-            )
-            .map_err(err)?;
-            if !frame.depth_m.is_empty() {
-                let units = layout::depth_units_per_m(&stream.serial);
-                let depth: Vec<u16> = frame
-                    .depth_m
-                    .iter()
-                    .map(|&z| (f64::from(z) * units).round().clamp(0.0, 65535.0) as u16)
-                    .collect();
-                // As a 16-bit PNG: a fifth of the raw image's bytes.
-                let png = crate::vocab::rgbd::depth_png(&depth, frame.width, frame.height)
-                    .map_err(|e| ViewError::Invalid(e.to_string()))?;
-                rec.log(
-                    format!("{path}/depth"),
-                    &rerun::EncodedDepthImage::new(png)
-                        .with_media_type(rerun::components::MediaType::png())
-                        .with_meter(units as f32),
-                )
-                .map_err(err)?;
-                if let (Some(intrinsics), Some(pose)) = (stream.intrinsics, &camera_to_world) {
-                    let intrinsics = crate::scene::camera::Intrinsics {
-                        width: frame.width,
-                        height: frame.height,
-                        ..intrinsics
-                    };
-                    let cloud = back_project(&DepthView {
-                        intrinsics: &intrinsics,
-                        color_rgb: &frame.color_rgb,
-                        depth_m: &frame.depth_m,
-                        camera_to_world: Some(pose),
-                    })
-                    .map_err(|e| ViewError::Invalid(e.to_string()))?;
-                    let stride = options.point_stride.max(1);
-                    let points: Vec<[f32; 3]> =
-                        cloud.xyz_m.iter().step_by(stride).copied().collect();
-                    let colors: Vec<rerun::Color> = cloud
-                        .rgb
-                        .iter()
-                        .step_by(stride)
-                        .map(|c| {
-                            let byte = |v: f32| ((v + 1.0) * 127.5).round().clamp(0.0, 255.0) as u8;
-                            rerun::Color::from_rgb(byte(c[0]), byte(c[1]), byte(c[2]))
-                        })
-                        .collect();
-                    rec.log(
-                        format!("{prefix}/world/points/{}", stream.serial),
-                        &rerun::Points3D::new(points).with_colors(colors),
-                    )
-                    .map_err(err)?;
-                }
-            }
+            log_camera_frame(rec, prefix, episode, (c, k), world_tcp.as_ref(), options)?;
         }
         progress(k + 1, frames);
     }
     Ok(frames)
+}
+
+/// Frame `k` of camera `c`: its pose (following the TCP for a camera riding on the gripper),
+/// colour, depth and back-projected points.
+fn log_camera_frame(
+    rec: &rerun::RecordingStream,
+    prefix: &str,
+    episode: &Episode,
+    (c, k): (usize, usize),
+    world_tcp: Option<&Isometry3<f64>>,
+    options: &ViewOptions,
+) -> Result<(), ViewError> {
+    let err = rerun_error;
+    let stream = &episode.cameras[c];
+    let path = format!("{prefix}/world/{}", layout::camera_dir(&stream.serial));
+    let frame = episode.decode(c, k, Decode::Both)?;
+    // The camera's pose: for one riding on the gripper it follows the TCP (the world
+    // TCP through this camera's view of it); else its calibration pose.
+    let camera_to_world = match (world_tcp, frame.tcp) {
+        (Some(world), Some(in_camera)) => Some(world * pose7(&in_camera).inverse()),
+        _ => stream.world_to_camera.map(|w| w.inverse()),
+    };
+    if let Some(pose) = &camera_to_world {
+        rec.log(path.as_str(), &transform(pose)).map_err(err)?;
+    }
+    let jpeg = crate::vocab::rgbd::color_jpeg(&frame.color_rgb, frame.width, frame.height, 90)
+        .map_err(ViewError::Invalid)?;
+    rec.log(
+        format!("{path}/color"),
+        &rerun::EncodedImage::new(jpeg).with_media_type(rerun::components::MediaType::jpeg()),
+    )
+    .map_err(err)?;
+    if !frame.depth_m.is_empty() {
+        let units = layout::depth_units_per_m(&stream.serial);
+        let depth: Vec<u16> = frame
+            .depth_m
+            .iter()
+            .map(|&z| (f64::from(z) * units).round().clamp(0.0, 65535.0) as u16)
+            .collect();
+        // As a 16-bit PNG: a fifth of the raw image's bytes.
+        let png = crate::vocab::rgbd::depth_png(&depth, frame.width, frame.height)
+            .map_err(|e| ViewError::Invalid(e.to_string()))?;
+        rec.log(
+            format!("{path}/depth"),
+            &rerun::EncodedDepthImage::new(png)
+                .with_media_type(rerun::components::MediaType::png())
+                .with_meter(units as f32),
+        )
+        .map_err(err)?;
+        if let (Some(intrinsics), Some(pose)) = (stream.intrinsics, &camera_to_world) {
+            let intrinsics = crate::scene::camera::Intrinsics {
+                width: frame.width,
+                height: frame.height,
+                ..intrinsics
+            };
+            let cloud = back_project(&DepthView {
+                intrinsics: &intrinsics,
+                color_rgb: &frame.color_rgb,
+                depth_m: &frame.depth_m,
+                camera_to_world: Some(pose),
+            })
+            .map_err(|e| ViewError::Invalid(e.to_string()))?;
+            let stride = options.point_stride.max(1);
+            let points: Vec<[f32; 3]> = cloud.xyz_m.iter().step_by(stride).copied().collect();
+            let colors: Vec<rerun::Color> = cloud
+                .rgb
+                .iter()
+                .step_by(stride)
+                .map(|c| {
+                    let byte = |v: f32| ((v + 1.0) * 127.5).round().clamp(0.0, 255.0) as u8;
+                    rerun::Color::from_rgb(byte(c[0]), byte(c[1]), byte(c[2]))
+                })
+                .collect();
+            rec.log(
+                format!("{prefix}/world/points/{}", stream.serial),
+                &rerun::Points3D::new(points).with_colors(colors),
+            )
+            .map_err(err)?;
+        }
+    }
+    Ok(())
 }
 
 /// Records episodes of `dir` into the rerun file `out` (written beside it and renamed when

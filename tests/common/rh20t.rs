@@ -137,6 +137,7 @@ pub fn foreign_global_npy() -> Vec<u8> {
 
 /// Builds the tree under `root` (`root/RH20T_cfg2/...`, labels in `root/labels`) with the given
 /// python's NumPy; returns (dataset root, labels dir). Panics if NumPy fails.
+#[allow(clippy::too_many_lines)] // Issue 37: not split yet.
 pub fn build(root: &Path, python: &str) -> (PathBuf, PathBuf) {
     let cfg = root.join("RH20T_cfg2");
     let mut spec: Vec<J> = Vec::new();

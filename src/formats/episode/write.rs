@@ -630,39 +630,7 @@ impl PartialEpisode {
             &prefix,
         )?;
         if demo.embodiment == Embodiment::Robot {
-            // transformed/gripper.npy: element 0 is the width in mm (measured; commanded).
-            let max_mm = demo.trace.context.max_opening_m * 1000.0;
-            let (width_mm, command_mm): (Vec<f64>, Vec<f64>) = demo
-                .frame_ticks
-                .iter()
-                .map(|&tick| {
-                    let record = &demo.trace.ticks[tick];
-                    (
-                        record.aperture_m * 1000.0,
-                        (2000.0 * record.digit_target_m).clamp(0.0, max_mm),
-                    )
-                })
-                .unzip();
-            let per_time = gripper_samples(&ts, &width_mm, &command_mm);
-            self.write_per_serial(layout::GRIPPER_FILE, &per_time, &prefix)?;
-        }
-        if demo.embodiment == Embodiment::Robot {
-            self.write_force_torque(demo, info.cameras, &ts, &frame_tcp, &prefix)?;
-        }
-        if demo.embodiment == Embodiment::Robot && !demo.arm_q_rad.is_empty() {
-            // transformed/joint.npy: the arm's joint angles per frame, keyed as gripper.npy.
-            let per_time = Value::Dict(
-                ts.iter()
-                    .zip(&demo.arm_q_rad)
-                    .map(|(&t, q)| {
-                        (
-                            Value::Int(t as i64),
-                            Value::Array(Array::f64(vec![q.len()], q.clone())),
-                        )
-                    })
-                    .collect(),
-            );
-            self.write_per_serial(layout::JOINT_FILE, &per_time, &prefix)?;
+            self.write_robot_signals(info, &ts, &frame_tcp, &prefix)?;
         }
         let trace = trace_to_value(&demo.trace, &demo.frame_ticks);
         write_file(
@@ -688,23 +656,7 @@ impl PartialEpisode {
         } else {
             end
         };
-        let cameras: Vec<serde_json::Value> = info
-            .cameras
-            .iter()
-            .map(|c| {
-                let k = &c.intrinsics;
-                let mut entry = json!({"serial": c.name, "width": k.width, "height": k.height, "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "world_to_camera": c.world_to_camera_rows(), "depth_units_per_m": layout::depth_units_per_m(&c.name)});
-                if let Some(mount) = &c.tcp_to_camera {
-                    // world_to_camera is then the calibration pose; per frame it is
-                    // tcp_to_camera times the inverse of that frame's TCP.
-                    let m = mount.to_homogeneous();
-                    let rows: [[f64; 4]; 4] =
-                        std::array::from_fn(|r| std::array::from_fn(|col| m[(r, col)]));
-                    entry["tcp_to_camera"] = json!(rows);
-                }
-                entry
-            })
-            .collect();
+        let cameras = camera_metadata(info.cameras);
         let oversample: BTreeMap<&str, f64> = Phase::ALL
             .iter()
             .filter(|p| info.sampling.factors[p.index()] != 1.0)
@@ -767,4 +719,70 @@ impl PartialEpisode {
         };
         Ok((entry, self.hashes))
     }
+
+    /// A robot episode's gripper, force-torque and (with an arm) joint files.
+    fn write_robot_signals(
+        &mut self,
+        info: &EpisodeInfo<'_>,
+        ts: &[u64],
+        frame_tcp: &[Isometry3<f64>],
+        prefix: &str,
+    ) -> Result<(), EpisodeError> {
+        let demo = info.demo;
+        {
+            // transformed/gripper.npy: element 0 is the width in mm (measured; commanded).
+            let max_mm = demo.trace.context.max_opening_m * 1000.0;
+            let (width_mm, command_mm): (Vec<f64>, Vec<f64>) = demo
+                .frame_ticks
+                .iter()
+                .map(|&tick| {
+                    let record = &demo.trace.ticks[tick];
+                    (
+                        record.aperture_m * 1000.0,
+                        (2000.0 * record.digit_target_m).clamp(0.0, max_mm),
+                    )
+                })
+                .unzip();
+            let per_time = gripper_samples(ts, &width_mm, &command_mm);
+            self.write_per_serial(layout::GRIPPER_FILE, &per_time, prefix)?;
+        }
+        self.write_force_torque(demo, info.cameras, ts, frame_tcp, prefix)?;
+        if !demo.arm_q_rad.is_empty() {
+            // transformed/joint.npy: the arm's joint angles per frame, keyed as gripper.npy.
+            let per_time = Value::Dict(
+                ts.iter()
+                    .zip(&demo.arm_q_rad)
+                    .map(|(&t, q)| {
+                        (
+                            Value::Int(t as i64),
+                            Value::Array(Array::f64(vec![q.len()], q.clone())),
+                        )
+                    })
+                    .collect(),
+            );
+            self.write_per_serial(layout::JOINT_FILE, &per_time, prefix)?;
+        }
+        Ok(())
+    }
+}
+
+/// Each camera's exact intrinsics and calibration pose for `metadata.json` (and, for a camera
+/// riding on the gripper, its mount).
+fn camera_metadata(cameras: &[Camera]) -> Vec<serde_json::Value> {
+    cameras
+            .iter()
+            .map(|c| {
+                let k = &c.intrinsics;
+                let mut entry = json!({"serial": c.name, "width": k.width, "height": k.height, "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "world_to_camera": c.world_to_camera_rows(), "depth_units_per_m": layout::depth_units_per_m(&c.name)});
+                if let Some(mount) = &c.tcp_to_camera {
+                    // world_to_camera is then the calibration pose; per frame it is
+                    // tcp_to_camera times the inverse of that frame's TCP.
+                    let m = mount.to_homogeneous();
+                    let rows: [[f64; 4]; 4] =
+                        std::array::from_fn(|r| std::array::from_fn(|col| m[(r, col)]));
+                    entry["tcp_to_camera"] = json!(rows);
+                }
+                entry
+            })
+            .collect()
 }

@@ -444,6 +444,7 @@ fn episode_labels(
 
 /// Imports a LeRobot v3 dataset at `lrdir` into a new episode folder `out`.
 /// `progress(done, total)` is called after each episode.
+#[allow(clippy::too_many_lines)] // Issue 37: not split yet.
 pub fn import(
     lrdir: &Path,
     out: &Path,

@@ -525,6 +525,7 @@ impl FeatureStats {
 
 /// Exports the episodes of `dir` to a LeRobot v3.0 dataset at `out` (which must not exist).
 /// `progress(done, total)` is called after each episode.
+#[allow(clippy::too_many_lines)] // Issue 37: not split yet.
 pub fn export(
     dir: &Path,
     out: &Path,

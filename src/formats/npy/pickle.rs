@@ -807,6 +807,8 @@ impl<'a> Reader<'a> {
         ids.iter().map(|&c| self.tree(c, path, budget)).collect()
     }
 
+    // One arm per pickle opcode: the interpreter's dispatch reads best as one `match`.
+    #[allow(clippy::too_many_lines)]
     fn run(mut self) -> Result<Value, NpyError> {
         loop {
             let op = self.u8()?;

@@ -357,26 +357,15 @@ impl Plan {
         let leg1 = 0.75 * timing.reaching_s;
         let t = b.clock_s;
         match &draws {
-            Some(d) => {
-                // A curved reach: two overlapping sub-movements through a via-point off the
-                // straight line, sideways or upwards (never down towards the table).
-                let line = pregrasp - home;
-                let side = line.cross(&Vector3::z()).try_normalize(1e-9);
-                let side = side.unwrap_or_else(Vector3::x);
-                let up = side.cross(&line).normalize();
-                let size = line.norm() * motion.variation.via_offset_fraction;
-                let via = home + line * d.via_along + (side * d.via_side + up * d.via_up) * size;
-                let (first_end, second_start) = d.reach_split;
-                b.move_to(via, t, first_end * leg1, skew(0));
-                b.move_to(
-                    pregrasp,
-                    t + second_start * leg1,
-                    (1.0 - second_start) * leg1,
-                    skew(1),
-                );
-                variation.via_m = Some(via.into());
-                variation.hesitation = d.hesitation;
-            }
+            Some(d) => curved_reach(
+                &mut b,
+                d,
+                [home, pregrasp],
+                (t, leg1),
+                motion.variation.via_offset_fraction,
+                &skew,
+                &mut variation,
+            ),
             None => b.move_to(pregrasp, t, leg1, 0.0),
         }
         b.turn(-turns[0], t, leg1, skew(2));
@@ -416,34 +405,15 @@ impl Plan {
             );
         }
         let hold = vec![(0.0, squeeze)];
-        let lift_start = b.clock_s;
-        match &draws {
-            Some(d) if d.diagonal && timing.holding_s.is_none() => {
-                // A diagonal carry: the transport starts 60 % into the lift's time and the
-                // lift goes on into the transport's first part (`overlap` of it); the two
-                // keep their combined time, and the intended boundary is where the motion
-                // turns more horizontal than vertical.
-                let (lift, transport) = (timing.lifting_s, timing.transporting_s);
-                let o = d.overlap;
-                b.move_to(lifted, lift_start, lift + o * transport, skew(4));
-                let transport_start = lift_start + 0.6 * lift;
-                let end = lift_start + lift + transport;
-                b.move_to(above_place, transport_start, end - transport_start, skew(5));
-                let boundary = b.horizontal_from(transport_start, end);
-                b.phase(Phase::Lifting, boundary - lift_start, hold.clone());
-                b.phase(Phase::Transporting, end - boundary, hold.clone());
-                variation.diagonal_overlap = Some(o);
-            }
-            _ => {
-                b.move_to(lifted, lift_start, timing.lifting_s, skew(4));
-                b.phase(Phase::Lifting, timing.lifting_s, hold.clone());
-                if let Some(holding) = timing.holding_s {
-                    b.phase(Phase::Holding, holding, hold.clone());
-                }
-                b.move_to(above_place, b.clock_s, timing.transporting_s, skew(5));
-                b.phase(Phase::Transporting, timing.transporting_s, hold.clone());
-            }
-        }
+        carry(
+            &mut b,
+            draws.as_ref(),
+            &timing,
+            [lifted, above_place],
+            &hold,
+            &skew,
+            &mut variation,
+        );
         b.move_to(placed, b.clock_s, timing.placing_s, skew(6));
         b.phase(Phase::Placing, timing.placing_s, hold);
         // A gripper's release command lets go of the squeeze at once, then opens; a hand
@@ -562,6 +532,76 @@ fn path_at(start_m: Vector3<f64>, moves: &[SubMove<Vector3<f64>>], time_s: f64) 
             .iter()
             .map(|m| m.displacement * m.progress(time_s))
             .sum::<Vector3<f64>>()
+}
+
+/// A curved reach from `home` to `pregrasp`: two overlapping sub-movements through a
+/// via-point off the straight line (`via_offset_fraction` of its length), sideways or upwards
+/// (never down towards the table), over `duration` seconds from `t`.
+fn curved_reach(
+    b: &mut TimelineBuilder,
+    d: &Draws,
+    [home, pregrasp]: [Vector3<f64>; 2],
+    (t, duration): (f64, f64),
+    via_offset_fraction: f64,
+    skew: &dyn Fn(usize) -> f64,
+    variation: &mut Variation,
+) {
+    let line = pregrasp - home;
+    let side = line.cross(&Vector3::z()).try_normalize(1e-9);
+    let side = side.unwrap_or_else(Vector3::x);
+    let up = side.cross(&line).normalize();
+    let size = line.norm() * via_offset_fraction;
+    let via = home + line * d.via_along + (side * d.via_side + up * d.via_up) * size;
+    let (first_end, second_start) = d.reach_split;
+    b.move_to(via, t, first_end * duration, skew(0));
+    b.move_to(
+        pregrasp,
+        t + second_start * duration,
+        (1.0 - second_start) * duration,
+        skew(1),
+    );
+    variation.via_m = Some(via.into());
+    variation.hesitation = d.hesitation;
+}
+
+/// The carry after the grasp: lift to `lifted`, hold (if the timing has one), transport to
+/// `above_place`; with a diagonal carry drawn (and no hold), the transport starts
+/// 60 % into the lift's time and the lift goes on into the transport's first part (`overlap`
+/// of it); the two keep their combined time, and the intended boundary is where the motion
+/// turns more horizontal than vertical.
+fn carry(
+    b: &mut TimelineBuilder,
+    draws: Option<&Draws>,
+    timing: &Timing,
+    [lifted, above_place]: [Vector3<f64>; 2],
+    hold: &[(f64, f64)],
+    skew: &dyn Fn(usize) -> f64,
+    variation: &mut Variation,
+) {
+    let lift_start = b.clock_s;
+    match draws {
+        Some(d) if d.diagonal && timing.holding_s.is_none() => {
+            let (lift, transport) = (timing.lifting_s, timing.transporting_s);
+            let o = d.overlap;
+            b.move_to(lifted, lift_start, lift + o * transport, skew(4));
+            let transport_start = lift_start + 0.6 * lift;
+            let end = lift_start + lift + transport;
+            b.move_to(above_place, transport_start, end - transport_start, skew(5));
+            let boundary = b.horizontal_from(transport_start, end);
+            b.phase(Phase::Lifting, boundary - lift_start, hold.to_vec());
+            b.phase(Phase::Transporting, end - boundary, hold.to_vec());
+            variation.diagonal_overlap = Some(o);
+        }
+        _ => {
+            b.move_to(lifted, lift_start, timing.lifting_s, skew(4));
+            b.phase(Phase::Lifting, timing.lifting_s, hold.to_vec());
+            if let Some(holding) = timing.holding_s {
+                b.phase(Phase::Holding, holding, hold.to_vec());
+            }
+            b.move_to(above_place, b.clock_s, timing.transporting_s, skew(5));
+            b.phase(Phase::Transporting, timing.transporting_s, hold.to_vec());
+        }
+    }
 }
 
 /// Builds a plan: phases back to back on `clock_s`, and sub-movements towards successive

@@ -12,7 +12,7 @@ use std::process::Command;
 
 use alignsim::FrameSampling;
 use alignsim::formats::episode::manifest::sha256_hex;
-use alignsim::formats::episode::{Dataset, Decode, ImageFormat, layout};
+use alignsim::formats::episode::{CameraStream, Dataset, Decode, Episode, ImageFormat, layout};
 use alignsim::formats::video::VideoFrames;
 use alignsim::generate::{self, GenerateOptions};
 
@@ -46,8 +46,69 @@ fn export(dir: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
         .unwrap()
 }
 
+/// The first frame's depth PNG of every camera is the encoding of the source depth.
+fn assert_first_depth_is_lossless(first: &Episode, found: &serde_json::Value) {
+    for stream in &first.cameras {
+        let frame = first
+            .decode(
+                first.camera_index(&stream.serial).unwrap(),
+                0,
+                Decode::DepthOnly,
+            )
+            .unwrap();
+        let units = layout::depth_units_per_m(&stream.serial);
+        let depth: Vec<u16> = frame
+            .depth_m
+            .iter()
+            .map(|&z| (f64::from(z) * units).round() as u16)
+            .collect();
+        let png = alignsim::vocab::rgbd::depth_png(&depth, frame.width, frame.height).unwrap();
+        assert_eq!(
+            found["first_depth_png_sha256"][format!("observation.depth.{}", stream.serial)],
+            serde_json::json!(sha256_hex(&png))
+        );
+    }
+}
+
+/// Each camera's video holds all `frames` frames in episode order; the second episode's first
+/// frame is at its from_timestamp (`first_length` frames in) and looks like the source frame.
+fn assert_videos_hold_every_frame(
+    out: &Path,
+    dataset: &Dataset,
+    found: &serde_json::Value,
+    (frames, first_length, fps): (usize, usize, f64),
+) {
+    let first = dataset.open_episode(&dataset.episodes[0].0).unwrap();
+    for stream in &first.cameras {
+        let key = format!("observation.images.{}", stream.serial);
+        let path = out.join(format!("videos/{key}/chunk-000/file-000.mp4"));
+        let mut video = VideoFrames::open(&path).unwrap();
+        assert_eq!(video.len(), frames);
+        let from = found["video_from_timestamps"][&key].as_array().unwrap();
+        let e = 1;
+        let at = (from[e].as_f64().unwrap() * fps).round() as usize;
+        assert_eq!(at, first_length);
+        let episode = dataset.open_episode(&dataset.episodes[e].0).unwrap();
+        let source = episode
+            .decode(
+                episode.camera_index(&stream.serial).unwrap(),
+                0,
+                Decode::ColorOnly,
+            )
+            .unwrap();
+        let decoded = video.frame(at, true).unwrap();
+        let squared: f64 = source
+            .color_rgb
+            .iter()
+            .zip(&decoded.rgb)
+            .map(|(a, b)| (f64::from(*a) - f64::from(*b)).powi(2))
+            .sum();
+        let psnr = 10.0 * (255.0f64.powi(2) * source.color_rgb.len() as f64 / squared).log10();
+        assert!(psnr > 30.0, "{key}: episode {e} frame 0 at {psnr:.1} dB");
+    }
+}
+
 #[test]
-#[allow(clippy::too_many_lines)] // Issue 37: not split yet.
 fn export_is_complete_for_an_independent_reader_and_holds_the_episodes() {
     let Some(python) = pyarrow_python() else {
         return;
@@ -147,56 +208,11 @@ fn export_is_complete_for_an_independent_reader_and_holds_the_episodes() {
     }
 
     // Depth is lossless: the first frame's PNG is the encoding of the source depth.
-    for stream in &first.cameras {
-        let frame = first
-            .decode(
-                first.camera_index(&stream.serial).unwrap(),
-                0,
-                Decode::DepthOnly,
-            )
-            .unwrap();
-        let units = layout::depth_units_per_m(&stream.serial);
-        let depth: Vec<u16> = frame
-            .depth_m
-            .iter()
-            .map(|&z| (f64::from(z) * units).round() as u16)
-            .collect();
-        let png = alignsim::vocab::rgbd::depth_png(&depth, frame.width, frame.height).unwrap();
-        assert_eq!(
-            found["first_depth_png_sha256"][format!("observation.depth.{}", stream.serial)],
-            serde_json::json!(sha256_hex(&png))
-        );
-    }
+    assert_first_depth_is_lossless(&first, &found);
 
     // Each camera's video holds every frame in episode order; an episode's first frame is
     // at its from_timestamp and looks like the source frame.
-    for stream in &first.cameras {
-        let key = format!("observation.images.{}", stream.serial);
-        let path = out.join(format!("videos/{key}/chunk-000/file-000.mp4"));
-        let mut video = VideoFrames::open(&path).unwrap();
-        assert_eq!(video.len(), phases.len());
-        let from = found["video_from_timestamps"][&key].as_array().unwrap();
-        let e = 1;
-        let at = (from[e].as_f64().unwrap() * fps).round() as usize;
-        assert_eq!(at, lengths[0]);
-        let episode = dataset.open_episode(&dataset.episodes[e].0).unwrap();
-        let source = episode
-            .decode(
-                episode.camera_index(&stream.serial).unwrap(),
-                0,
-                Decode::ColorOnly,
-            )
-            .unwrap();
-        let decoded = video.frame(at, true).unwrap();
-        let squared: f64 = source
-            .color_rgb
-            .iter()
-            .zip(&decoded.rgb)
-            .map(|(a, b)| (f64::from(*a) - f64::from(*b)).powi(2))
-            .sum();
-        let psnr = 10.0 * (255.0f64.powi(2) * source.color_rgb.len() as f64 / squared).log10();
-        assert!(psnr > 30.0, "{key}: episode {e} frame 0 at {psnr:.1} dB");
-    }
+    assert_videos_hold_every_frame(&out, &dataset, &found, (phases.len(), lengths[0], fps));
 
     // Refusals: an existing folder, an unknown camera, uneven frame times.
     let again = export(&dir, &out, &[]);
@@ -260,8 +276,63 @@ fn same_pose(a: &[f64; 7], b: &[f64; 7]) -> bool {
     (0..7).all(|i| (a[i] - if i >= 3 { sign * b[i] } else { b[i] }).abs() < 1e-6)
 }
 
+/// One camera of a source episode against its import: intrinsics and pose within 1e-9, the
+/// same joins (TCP, gripper), depth exact and colour nearest its own source frame; returns the
+/// worst colour PSNR of the frames compared.
+fn assert_same_camera(
+    name: &str,
+    (a, b): (&Episode, &Episode),
+    (ca, cb): (&CameraStream, &CameraStream),
+) -> f64 {
+    let mut worst = f64::INFINITY;
+    assert_eq!(ca.serial, cb.serial);
+    let (ka, kb) = (ca.intrinsics.unwrap(), cb.intrinsics.unwrap());
+    assert_eq!((ka.width, ka.height), (kb.width, kb.height));
+    for (x, y) in [
+        (ka.fx, kb.fx),
+        (ka.fy, kb.fy),
+        (ka.cx, kb.cx),
+        (ka.cy, kb.cy),
+    ] {
+        assert!((x - y).abs() < 1e-9, "{name} {}: {x} vs {y}", ca.serial);
+    }
+    let (pa, pb) = (ca.world_to_camera.unwrap(), cb.world_to_camera.unwrap());
+    assert!((pa.to_homogeneous() - pb.to_homogeneous()).abs().max() < 1e-9);
+    assert_eq!(ca.joins.len(), cb.joins.len());
+    for (ja, jb) in ca.joins.iter().zip(&cb.joins) {
+        assert!(
+            same_pose(&ja.tcp.unwrap(), &jb.tcp.unwrap()),
+            "{name}: {ja:?} {jb:?}"
+        );
+        match (ja.gripper_width_mm, jb.gripper_width_mm) {
+            (Some(x), Some(y)) => assert!((x - y).abs() < 1e-2, "{x} vs {y} mm"),
+            (None, None) => {}
+            other => panic!("{name}: gripper {other:?}"),
+        }
+    }
+    let c = a.camera_index(&ca.serial).unwrap();
+    for k in [0, a.frame_count() / 2, a.frame_count() - 1] {
+        let fa = a.decode(c, k, Decode::Both).unwrap();
+        let fb = b.decode(c, k, Decode::Both).unwrap();
+        assert_eq!(fa.depth_m, fb.depth_m, "{name} {} frame {k}", ca.serial);
+        let own = psnr(&fa.color_rgb, &fb.color_rgb);
+        worst = worst.min(own);
+        // Its own frame, not a neighbour (a neighbour alone can pass a PSNR bound):
+        // where a neighbour differs from it by more than the codec's loss, the frame
+        // read back is nearer its own source.
+        for j in [k.wrapping_sub(1), k + 1] {
+            if let Ok(next) = a.decode(c, j, Decode::ColorOnly)
+                && psnr(&next.color_rgb, &fa.color_rgb) < own - 3.0
+            {
+                let to_neighbour = psnr(&next.color_rgb, &fb.color_rgb);
+                assert!(own > to_neighbour, "{name} frame {k}: {own} {to_neighbour}");
+            }
+        }
+    }
+    worst
+}
+
 #[test]
-#[allow(clippy::too_many_lines)] // Issue 37: not split yet.
 fn import_gives_back_the_exported_episodes_and_reads_other_label_sources() {
     let Some(python) = pyarrow_python() else {
         return;
@@ -321,50 +392,7 @@ fn import_gives_back_the_exported_episodes_and_reads_other_label_sources() {
         );
         assert_eq!(a.cameras.len(), b.cameras.len());
         for (ca, cb) in a.cameras.iter().zip(&b.cameras) {
-            assert_eq!(ca.serial, cb.serial);
-            let (ka, kb) = (ca.intrinsics.unwrap(), cb.intrinsics.unwrap());
-            assert_eq!((ka.width, ka.height), (kb.width, kb.height));
-            for (x, y) in [
-                (ka.fx, kb.fx),
-                (ka.fy, kb.fy),
-                (ka.cx, kb.cx),
-                (ka.cy, kb.cy),
-            ] {
-                assert!((x - y).abs() < 1e-9, "{name} {}: {x} vs {y}", ca.serial);
-            }
-            let (pa, pb) = (ca.world_to_camera.unwrap(), cb.world_to_camera.unwrap());
-            assert!((pa.to_homogeneous() - pb.to_homogeneous()).abs().max() < 1e-9);
-            assert_eq!(ca.joins.len(), cb.joins.len());
-            for (ja, jb) in ca.joins.iter().zip(&cb.joins) {
-                assert!(
-                    same_pose(&ja.tcp.unwrap(), &jb.tcp.unwrap()),
-                    "{name}: {ja:?} {jb:?}"
-                );
-                match (ja.gripper_width_mm, jb.gripper_width_mm) {
-                    (Some(x), Some(y)) => assert!((x - y).abs() < 1e-2, "{x} vs {y} mm"),
-                    (None, None) => {}
-                    other => panic!("{name}: gripper {other:?}"),
-                }
-            }
-            let c = a.camera_index(&ca.serial).unwrap();
-            for k in [0, a.frame_count() / 2, a.frame_count() - 1] {
-                let fa = a.decode(c, k, Decode::Both).unwrap();
-                let fb = b.decode(c, k, Decode::Both).unwrap();
-                assert_eq!(fa.depth_m, fb.depth_m, "{name} {} frame {k}", ca.serial);
-                let own = psnr(&fa.color_rgb, &fb.color_rgb);
-                worst_psnr = worst_psnr.min(own);
-                // Its own frame, not a neighbour (a neighbour alone can pass a PSNR bound):
-                // where a neighbour differs from it by more than the codec's loss, the frame
-                // read back is nearer its own source.
-                for j in [k.wrapping_sub(1), k + 1] {
-                    if let Ok(next) = a.decode(c, j, Decode::ColorOnly)
-                        && psnr(&next.color_rgb, &fa.color_rgb) < own - 3.0
-                    {
-                        let to_neighbour = psnr(&next.color_rgb, &fb.color_rgb);
-                        assert!(own > to_neighbour, "{name} frame {k}: {own} {to_neighbour}");
-                    }
-                }
-            }
+            worst_psnr = worst_psnr.min(assert_same_camera(name, (&a, &b), (ca, cb)));
         }
     }
     assert!(worst_psnr > 30.0, "colour at {worst_psnr:.1} dB");

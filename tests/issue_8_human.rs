@@ -959,6 +959,97 @@ fn best_by_picks_the_epoch_of_the_named_validation_figure() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// Each row of `f` (motion features after the 512 backbone features `a`) against
+/// `data::motion` on the decoded frames: zeros on a stream's first frame, no energy where a
+/// frame repeats the one before it, and both kinds present.
+fn assert_motion_blocks(index: &SampleIndex, f: &[f32], a: &[f32], m: usize) {
+    use alignsim::data::motion;
+    let decode =
+        |s: &alignsim::data::Sample| alignsim::data::images::color_frame(index, s).unwrap();
+    let (w, h) = (dataset::WIDTH as usize, dataset::HEIGHT as usize);
+    let samples = &index.samples[..];
+    let (mut moved, mut still) = (0, 0);
+    for (i, s) in samples.iter().enumerate() {
+        let row = &f[i * (512 + m)..(i + 1) * (512 + m)];
+        assert_eq!(
+            &row[..512],
+            &a[i * 512..(i + 1) * 512],
+            "the backbone block"
+        );
+        let cur = decode(s);
+        let expected = if s.frame == 0 {
+            vec![0.0; m]
+        } else {
+            let prev = decode(&alignsim::data::Sample {
+                frame: s.frame - 1,
+                ..*s
+            });
+            motion::motion_features(Some(&prev.color_rgb), &cur.color_rgb, w, h, 4, 3)
+        };
+        assert_eq!(&row[512..], expected.as_slice(), "frame {}", s.frame);
+        if s.frame > 0 {
+            // Energy is every third value; a repeated frame has none anywhere.
+            let energy: f32 = row[512..].iter().skip(2).step_by(3).sum();
+            if energy > 0.0 {
+                moved += 1;
+            } else {
+                still += 1;
+            }
+        }
+    }
+    assert!(moved > 0 && still > 0, "moved {moved}, still {still}");
+}
+
+/// With the side camera as an extra view (`data` holds it), each view carries its own motion
+/// block from its own stream: the side view's equals what a side-camera index gives alone.
+fn assert_each_view_has_its_own_motion(
+    data: &Path,
+    samples: &[alignsim::data::Sample],
+    config: &mut HumanConfig,
+    moving: &ImageBackbone,
+    m: usize,
+) {
+    use alignsim::run::config::BackboneKind;
+    let index = human_index(data);
+    let side_index = SampleIndex::build(
+        &[data.to_path_buf()],
+        &IndexOptions {
+            camera: Some(SIDE.into()),
+            ..human_options()
+        },
+    )
+    .unwrap();
+    assert_eq!(side_index.samples, index.samples);
+    let own = moving.features(&index, samples, None, |_, _| {}).unwrap();
+    let side = moving
+        .features(&side_index, &side_index.samples, None, |_, _| {})
+        .unwrap();
+    config.backbone.kind = BackboneKind::Resnet18;
+    config.backbone.extra_cameras = vec![SIDE.into()];
+    config.validate().unwrap();
+    let two = ImageBackbone::load(config, 0, &Device::Cpu).unwrap();
+    assert_eq!(two.dim(), 2 * (512 + m));
+    let both = two.features(&index, samples, None, |_, _| {}).unwrap();
+    let v = 512 + m;
+    for i in 0..samples.len() {
+        assert_eq!(both[2 * v * i..2 * v * i + v], own[i * v..(i + 1) * v]);
+        assert_eq!(
+            both[2 * v * i + v..2 * v * (i + 1)],
+            side[i * v..(i + 1) * v]
+        );
+    }
+    let motion_of = |f: &[f32]| -> Vec<f32> {
+        f.chunks_exact(v)
+            .flat_map(|row| row[512..].to_vec())
+            .collect()
+    };
+    assert_ne!(
+        motion_of(&own),
+        motion_of(&side),
+        "the mirrored view moves otherwise"
+    );
+}
+
 /// `[backbone] motion_grid = [cols, rows]`: each view's backbone features, then its block flow
 /// against the previous frame of its stream, exactly as `data::motion` computes it from the
 /// decoded frames (zeros on a stream's first frame; zero energy where a frame repeats the one
@@ -966,7 +1057,6 @@ fn best_by_picks_the_epoch_of_the_named_validation_figure() {
 /// end-to-end kinds and outside 1-64 cells; `--motion-grid 4x3` reaches config.json, the
 /// head's input and eval, and a resume with another grid is refused naming both.
 #[test]
-#[allow(clippy::too_many_lines)] // Issue 37: not split yet.
 fn motion_grid_appends_flow_against_the_previous_frame_with_cache_entries_of_its_own() {
     use alignsim::data::motion;
     use alignsim::run::config::BackboneKind;
@@ -1021,39 +1111,7 @@ fn motion_grid_appends_flow_against_the_previous_frame_with_cache_entries_of_its
         appearance_entries + pairs.len(),
         "one entry per distinct (previous, current) frame pair; the backbone's are reused"
     );
-    let decode =
-        |s: &alignsim::data::Sample| alignsim::data::images::color_frame(&index, s).unwrap();
-    let (w, h) = (dataset::WIDTH as usize, dataset::HEIGHT as usize);
-    let (mut moved, mut still) = (0, 0);
-    for (i, s) in samples.iter().enumerate() {
-        let row = &f[i * (512 + m)..(i + 1) * (512 + m)];
-        assert_eq!(
-            &row[..512],
-            &a[i * 512..(i + 1) * 512],
-            "the backbone block"
-        );
-        let cur = decode(s);
-        let expected = if s.frame == 0 {
-            vec![0.0; m]
-        } else {
-            let prev = decode(&alignsim::data::Sample {
-                frame: s.frame - 1,
-                ..*s
-            });
-            motion::motion_features(Some(&prev.color_rgb), &cur.color_rgb, w, h, 4, 3)
-        };
-        assert_eq!(&row[512..], expected.as_slice(), "frame {}", s.frame);
-        if s.frame > 0 {
-            // Energy is every third value; a repeated frame has none anywhere.
-            let energy: f32 = row[512..].iter().skip(2).step_by(3).sum();
-            if energy > 0.0 {
-                moved += 1;
-            } else {
-                still += 1;
-            }
-        }
-    }
-    assert!(moved > 0 && still > 0, "moved {moved}, still {still}");
+    assert_motion_blocks(&index, &f, &a, m);
     let again = moving
         .features(&index, samples, Some(key), |_, _| {})
         .unwrap();
@@ -1063,44 +1121,7 @@ fn motion_grid_appends_flow_against_the_previous_frame_with_cache_entries_of_its
     // With an extra camera each view carries its own motion block, from its own stream: the
     // side view's equals what a side-camera index gives alone (mirrored frames, other flow).
     dataset::add_view(&data, SIDE, 0, spec.frames);
-    let index = human_index(&data);
-    let side_index = SampleIndex::build(
-        std::slice::from_ref(&data),
-        &IndexOptions {
-            camera: Some(SIDE.into()),
-            ..human_options()
-        },
-    )
-    .unwrap();
-    assert_eq!(side_index.samples, index.samples);
-    let own = moving.features(&index, samples, None, |_, _| {}).unwrap();
-    let side = moving
-        .features(&side_index, &side_index.samples, None, |_, _| {})
-        .unwrap();
-    config.backbone.kind = BackboneKind::Resnet18;
-    config.backbone.extra_cameras = vec![SIDE.into()];
-    config.validate().unwrap();
-    let two = ImageBackbone::load(&config, 0, &Device::Cpu).unwrap();
-    assert_eq!(two.dim(), 2 * (512 + m));
-    let both = two.features(&index, samples, None, |_, _| {}).unwrap();
-    let v = 512 + m;
-    for i in 0..samples.len() {
-        assert_eq!(both[2 * v * i..2 * v * i + v], own[i * v..(i + 1) * v]);
-        assert_eq!(
-            both[2 * v * i + v..2 * v * (i + 1)],
-            side[i * v..(i + 1) * v]
-        );
-    }
-    let motion_of = |f: &[f32]| -> Vec<f32> {
-        f.chunks_exact(v)
-            .flat_map(|row| row[512..].to_vec())
-            .collect()
-    };
-    assert_ne!(
-        motion_of(&own),
-        motion_of(&side),
-        "the mirrored view moves otherwise"
-    );
+    assert_each_view_has_its_own_motion(&data, samples, &mut config, &moving, m);
     config.backbone.extra_cameras.clear();
 
     config.backbone.motion_grid = Some([0, 3]);
@@ -1173,16 +1194,130 @@ fn motion_grid_appends_flow_against_the_previous_frame_with_cache_entries_of_its
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// The counts of `tools/onset_visibility.py`'s summary that a branch's rows reproduce.
+const SUMMARY_COUNTS: [&str; 5] = [
+    "right",
+    "wrong",
+    "first_frames_below",
+    "right_below",
+    "wrong_below",
+];
+
+/// A joint run's predictions file made from a single-branch one: a leading branch column, the
+/// rows as human rows, and one robot row of an episode the data folder does not hold.
+fn joint_predictions(predictions: &Path, out: &Path) -> PathBuf {
+    let mut joint = String::from("branch,");
+    for (k, line) in std::fs::read_to_string(predictions)
+        .unwrap()
+        .lines()
+        .enumerate()
+    {
+        joint += &format!("{}{line}\n", if k == 0 { "" } else { "human," });
+    }
+    joint += "robot,0,task_0001_user_0001_scene_0001_cfg_0001,0,lifting,grasping\n";
+    std::fs::write(out, joint).unwrap();
+    out.to_path_buf()
+}
+
+/// One first frame of a phase as `tools/onset_visibility.py` reports it: (episode, frame,
+/// displacement mm, aperture change mm, displacement px per camera).
+type OnsetRow = (String, usize, f64, f64, Vec<f64>);
+
+/// Expected, from the library: the phase's frames over `episodes`, and a row per first frame
+/// of the phase (the effector projected through each camera's calibration).
+fn first_frame_rows(
+    names: &[String],
+    episodes: &[alignsim::formats::episode::Episode],
+    cameras: &[&str],
+    phase: alignsim::vocab::phase::Phase,
+) -> (usize, Vec<OnsetRow>) {
+    use alignsim::vocab::phase::Phase;
+    use nalgebra::Point3;
+    let (mut frames, mut rows) = (0, Vec::new());
+    for (name, episode) in names.iter().zip(episodes) {
+        let (trace, ticks) = episode.trace().unwrap();
+        let labels: Vec<Phase> = episode.labels.iter().map(|(_, l)| l.unwrap()).collect();
+        assert_eq!(labels.len(), ticks.len(), "{name}");
+        frames += labels.iter().filter(|&&l| l == phase).count();
+        for i in 1..labels.len() {
+            if labels[i] != phase || labels[i - 1] == phase {
+                continue;
+            }
+            let tick = |f: usize| &trace.ticks[ticks[f]];
+            let (a, b) = (
+                Point3::from(tick(i - 1).effector_position_m),
+                Point3::from(tick(i).effector_position_m),
+            );
+            let px = cameras
+                .iter()
+                .map(|serial| {
+                    let stream = &episode.cameras[episode.camera_index(serial).unwrap()];
+                    let (k, pose) = (stream.intrinsics.unwrap(), stream.world_to_camera.unwrap());
+                    let (pa, pb) = (
+                        k.project(&(pose * a)).unwrap(),
+                        k.project(&(pose * b)).unwrap(),
+                    );
+                    (pb[0] - pa[0]).hypot(pb[1] - pa[1])
+                })
+                .collect();
+            let aperture_mm = (tick(i).aperture_m - tick(i - 1).aperture_m) * 1000.0;
+            rows.push((name.clone(), i, (b - a).norm() * 1000.0, aperture_mm, px));
+        }
+    }
+    (frames, rows)
+}
+
+/// The tool's JSON against the expected rows of `episodes` episodes, sorted by the better
+/// view's displacement.
+fn check_onsets(
+    json: &serde_json::Value,
+    (frames, expected): &(usize, Vec<OnsetRow>),
+    episodes: usize,
+) {
+    let summary = &json["summary"];
+    assert_eq!(summary["phase_frames"], *frames);
+    assert_eq!(summary["first_frames"], expected.len());
+    assert_eq!(summary["episodes"], episodes);
+    let rows = json["first_frames"].as_array().unwrap();
+    assert_eq!(rows.len(), expected.len());
+    for (name, frame, mm, aperture_mm, px) in expected {
+        let row = rows
+            .iter()
+            .find(|r| r["episode"] == name.as_str() && r["frame"] == *frame)
+            .unwrap_or_else(|| panic!("{name} frame {frame} missing: {rows:?}"));
+        let close = |got: &serde_json::Value, want: f64| {
+            let got = got.as_f64().unwrap();
+            let tolerance = 1e-6 * want.abs().max(1.0);
+            assert!(
+                (got - want).abs() <= tolerance,
+                "{name} {frame}: {got} vs {want}"
+            );
+        };
+        close(&row["moved_mm"], *mm);
+        close(&row["aperture_mm"], *aperture_mm);
+        for (c, want) in px.iter().enumerate() {
+            close(&row["px"][c], *want);
+        }
+    }
+    // Sorted by the better view's displacement.
+    let best: Vec<f64> = rows
+        .iter()
+        .map(|r| {
+            let px = r["px"].as_array().unwrap();
+            px.iter().map(|p| p.as_f64().unwrap()).fold(0.0, f64::max)
+        })
+        .collect();
+    assert!(best.windows(2).all(|w| w[0] <= w[1]), "{best:?}");
+}
+
 /// `tools/onset_visibility.py` against the library's own reading of the same episodes: each
 /// first frame of a phase, its effector displacement and aperture change since the previous
 /// frame in millimetres, the displacement in each camera's stored pixels (the episode's
 /// calibration, `Intrinsics::project`), and with a predictions file the right and wrong counts.
 #[test]
-#[allow(clippy::too_many_lines)] // Issue 37: not split yet.
 fn onset_visibility_measures_each_first_frame_as_the_library_projects_it() {
     use alignsim::formats::episode::Episode;
     use alignsim::vocab::phase::Phase;
-    use nalgebra::Point3;
 
     let Some(python) = common::numpy_python() else {
         return;
@@ -1213,42 +1348,7 @@ fn onset_visibility_measures_each_first_frame_as_the_library_projects_it() {
 
     // Expected, from the library: the phase's frames, and per first frame (episode, frame,
     // displacement mm, aperture change mm, displacement px per camera).
-    type Row = (String, usize, f64, f64, Vec<f64>);
-    let measure = |phase: Phase| -> (usize, Vec<Row>) {
-        let (mut frames, mut rows) = (0, Vec::new());
-        for (name, episode) in names.iter().zip(&episodes) {
-            let (trace, ticks) = episode.trace().unwrap();
-            let labels = labels_of(episode);
-            assert_eq!(labels.len(), ticks.len(), "{name}");
-            frames += labels.iter().filter(|&&l| l == phase).count();
-            for i in 1..labels.len() {
-                if labels[i] != phase || labels[i - 1] == phase {
-                    continue;
-                }
-                let tick = |f: usize| &trace.ticks[ticks[f]];
-                let (a, b) = (
-                    Point3::from(tick(i - 1).effector_position_m),
-                    Point3::from(tick(i).effector_position_m),
-                );
-                let px = cameras
-                    .iter()
-                    .map(|serial| {
-                        let stream = &episode.cameras[episode.camera_index(serial).unwrap()];
-                        let (k, pose) =
-                            (stream.intrinsics.unwrap(), stream.world_to_camera.unwrap());
-                        let (pa, pb) = (
-                            k.project(&(pose * a)).unwrap(),
-                            k.project(&(pose * b)).unwrap(),
-                        );
-                        (pb[0] - pa[0]).hypot(pb[1] - pa[1])
-                    })
-                    .collect();
-                let aperture_mm = (tick(i).aperture_m - tick(i - 1).aperture_m) * 1000.0;
-                rows.push((name.clone(), i, (b - a).norm() * 1000.0, aperture_mm, px));
-            }
-        }
-        (frames, rows)
-    };
+    let measure = |phase: Phase| first_frame_rows(&names, &episodes, &cameras, phase);
     let tool = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/onset_visibility.py");
     let tool_output = |extra: &[&str]| {
         std::process::Command::new(&python)
@@ -1264,41 +1364,8 @@ fn onset_visibility_measures_each_first_frame_as_the_library_projects_it() {
         common::assert_success(&output);
         serde_json::from_slice::<serde_json::Value>(&output.stdout).unwrap()
     };
-    let check = |json: &serde_json::Value, (frames, expected): &(usize, Vec<Row>)| {
-        let summary = &json["summary"];
-        assert_eq!(summary["phase_frames"], *frames);
-        assert_eq!(summary["first_frames"], expected.len());
-        assert_eq!(summary["episodes"], names.len());
-        let rows = json["first_frames"].as_array().unwrap();
-        assert_eq!(rows.len(), expected.len());
-        for (name, frame, mm, aperture_mm, px) in expected {
-            let row = rows
-                .iter()
-                .find(|r| r["episode"] == name.as_str() && r["frame"] == *frame)
-                .unwrap_or_else(|| panic!("{name} frame {frame} missing: {rows:?}"));
-            let close = |got: &serde_json::Value, want: f64| {
-                let got = got.as_f64().unwrap();
-                let tolerance = 1e-6 * want.abs().max(1.0);
-                assert!(
-                    (got - want).abs() <= tolerance,
-                    "{name} {frame}: {got} vs {want}"
-                );
-            };
-            close(&row["moved_mm"], *mm);
-            close(&row["aperture_mm"], *aperture_mm);
-            for (c, want) in px.iter().enumerate() {
-                close(&row["px"][c], *want);
-            }
-        }
-        // Sorted by the better view's displacement.
-        let best: Vec<f64> = rows
-            .iter()
-            .map(|r| {
-                let px = r["px"].as_array().unwrap();
-                px.iter().map(|p| p.as_f64().unwrap()).fold(0.0, f64::max)
-            })
-            .collect();
-        assert!(best.windows(2).all(|w| w[0] <= w[1]), "{best:?}");
+    let check = |json: &serde_json::Value, expected: &(usize, Vec<OnsetRow>)| {
+        check_onsets(json, expected, names.len());
     };
 
     let lifts = measure(Phase::Lifting);
@@ -1356,17 +1423,7 @@ fn onset_visibility_measures_each_first_frame_as_the_library_projects_it() {
     // A joint run's file: a leading branch column, and robot rows of episodes this folder does
     // not hold. It needs --branch; --branch human measures the human rows as above, and a
     // single-branch file refuses --branch.
-    let mut joint = String::from("branch,");
-    for (k, line) in std::fs::read_to_string(&predictions)
-        .unwrap()
-        .lines()
-        .enumerate()
-    {
-        joint += &format!("{}{line}\n", if k == 0 { "" } else { "human," });
-    }
-    joint += "robot,0,task_0001_user_0001_scene_0001_cfg_0001,0,lifting,grasping\n";
-    let joint_file = dir.join("joint.csv");
-    std::fs::write(&joint_file, joint).unwrap();
+    let joint_file = joint_predictions(&predictions, &dir.join("joint.csv"));
     let joint_args = ["--predictions", joint_file.to_str().unwrap(), "--json"];
     let refused = tool_output(&joint_args);
     assert!(!refused.status.success());
@@ -1383,13 +1440,7 @@ fn onset_visibility_measures_each_first_frame_as_the_library_projects_it() {
     .concat());
     check(&human, &lifts);
     assert_eq!(human["summary"]["branch"], "human");
-    for key in [
-        "right",
-        "wrong",
-        "first_frames_below",
-        "right_below",
-        "wrong_below",
-    ] {
+    for key in SUMMARY_COUNTS {
         assert_eq!(human["summary"][key], summary[key], "{key}");
     }
     let robot = tool_output(&[&joint_args[..], &["--branch", "robot"]].concat());

@@ -135,9 +135,107 @@ pub fn foreign_global_npy() -> Vec<u8> {
     out
 }
 
+/// The robot scene's frames (extracted layout): camera A with one frame missing its depth,
+/// camera B offset in time.
+fn robot_frames(robot: &Path) {
+    for k in 0..FRAMES {
+        let a = robot.join(format!("cam_{CAM_A}"));
+        jpg(
+            &a.join(format!("color/{}.jpg", color_ts(k))),
+            &picture(k, 0),
+        );
+        if k != NO_DEPTH_FRAME {
+            png16(
+                &a.join(format!("depth/{}.png", color_ts(k) + 2)),
+                &depth_units(k, 1),
+            );
+        }
+        let b = robot.join(format!("cam_{CAM_B}"));
+        let tb = color_ts(k) + B_OFFSET_MS;
+        jpg(&b.join(format!("color/{tb}.jpg")), &picture(k, 0x55));
+        png16(&b.join(format!("depth/{tb}.png")), &depth_units(k, 4));
+    }
+}
+
+/// The human twin as RH20T's raw release has it: `color.mp4`, two-plane `depth.mp4` and
+/// `timestamps.npy`, camera A only.
+fn raw_human_scene(cfg: &Path, npy: &mut dyn FnMut(PathBuf, J, bool)) {
+    let human = cfg.join(HUMAN);
+    write(
+        &human.join("metadata.json"),
+        json!({"calib": CALIB, "rating": 8}).to_string().as_bytes(),
+    );
+    let cam = human.join(format!("cam_{CAM_A}"));
+    std::fs::create_dir_all(&cam).unwrap();
+    let mut color =
+        alignsim::formats::video::Mp4H264Writer::create(&cam.join("color.mp4"), W, H, 10).unwrap();
+    let mut depth =
+        alignsim::formats::video::Mp4H264Writer::create(&cam.join("depth.mp4"), W, 2 * H, 10)
+            .unwrap();
+    for k in 0..FRAMES {
+        color.push_rgb(&picture(k, 0x22)).unwrap();
+        depth
+            .push_luma(&alignsim::formats::video::planes_from_depth(&depth_units(
+                k, 1,
+            )))
+            .unwrap();
+    }
+    assert_eq!(color.finish().unwrap(), FRAMES as u64);
+    assert_eq!(depth.finish().unwrap(), FRAMES as u64);
+    let listed: Vec<u64> = (0..FRAMES).map(human_ts).collect();
+    npy(
+        cam.join("timestamps.npy"),
+        json!({"$dict": [["color", listed], ["depth", listed]]}),
+        false,
+    );
+}
+
+/// A failed demonstration (rating 1) whose calib folder is missing.
+fn failed_scene(cfg: &Path) {
+    let failed = cfg.join(FAILED);
+    write(
+        &failed.join("metadata.json"),
+        json!({"calib": 1_600_000_000_000u64, "rating": 1})
+            .to_string()
+            .as_bytes(),
+    );
+    for k in 0..3 {
+        let a = failed.join(format!("cam_{CAM_A}"));
+        jpg(
+            &a.join(format!("color/{}.jpg", color_ts(k) + 10_000)),
+            &picture(k, 9),
+        );
+        png16(
+            &a.join(format!("depth/{}.png", color_ts(k) + 10_000)),
+            &depth_units(k, 1),
+        );
+    }
+}
+
+/// The upstream-format label CSVs of the robot and the human scene into `labels`.
+fn write_labels(labels: &Path) {
+    let mut text = String::from("Timestamp,ID\n");
+    for k in [1, 0, 2, 3, 4, 5, 6, 7] {
+        let ts = color_ts(k) + if k % 2 == 1 { 3 } else { 0 };
+        text.push_str(&format!("{ts},{}\n", ROBOT_LABELS[k].unwrap_or("")));
+    }
+    write(
+        &labels.join("Camera_1_Labelled_Robot_0004.csv"),
+        text.as_bytes(),
+    );
+    let mut text = String::from("Timestamp,ID\n");
+    for k in 0..FRAMES {
+        let id = if k < 4 { "reaching" } else { "grasping" };
+        text.push_str(&format!("{},{id}\n", human_ts(k)));
+    }
+    write(
+        &labels.join("Camera_1_Labelled_Human_0004.csv"),
+        text.as_bytes(),
+    );
+}
+
 /// Builds the tree under `root` (`root/RH20T_cfg2/...`, labels in `root/labels`) with the given
 /// python's NumPy; returns (dataset root, labels dir). Panics if NumPy fails.
-#[allow(clippy::too_many_lines)] // Issue 37: not split yet.
 pub fn build(root: &Path, python: &str) -> (PathBuf, PathBuf) {
     let cfg = root.join("RH20T_cfg2");
     let mut spec: Vec<J> = Vec::new();
@@ -183,23 +281,7 @@ pub fn build(root: &Path, python: &str) -> (PathBuf, PathBuf) {
             .to_string()
             .as_bytes(),
     );
-    for k in 0..FRAMES {
-        let a = robot.join(format!("cam_{CAM_A}"));
-        jpg(
-            &a.join(format!("color/{}.jpg", color_ts(k))),
-            &picture(k, 0),
-        );
-        if k != NO_DEPTH_FRAME {
-            png16(
-                &a.join(format!("depth/{}.png", color_ts(k) + 2)),
-                &depth_units(k, 1),
-            );
-        }
-        let b = robot.join(format!("cam_{CAM_B}"));
-        let tb = color_ts(k) + B_OFFSET_MS;
-        jpg(&b.join(format!("color/{tb}.jpg")), &picture(k, 0x55));
-        png16(&b.join(format!("depth/{tb}.png")), &depth_units(k, 4));
-    }
+    robot_frames(&robot);
     for (serial, offset) in [(CAM_A, 0), (CAM_B, B_OFFSET_MS)] {
         let listed: Vec<u64> = (0..FRAMES).map(|k| color_ts(k) + offset).collect();
         npy(
@@ -253,54 +335,10 @@ pub fn build(root: &Path, python: &str) -> (PathBuf, PathBuf) {
     );
 
     // The human twin: raw release (videos + timestamps.npy), camera A only.
-    let human = cfg.join(HUMAN);
-    write(
-        &human.join("metadata.json"),
-        json!({"calib": CALIB, "rating": 8}).to_string().as_bytes(),
-    );
-    let cam = human.join(format!("cam_{CAM_A}"));
-    std::fs::create_dir_all(&cam).unwrap();
-    let mut color =
-        alignsim::formats::video::Mp4H264Writer::create(&cam.join("color.mp4"), W, H, 10).unwrap();
-    let mut depth =
-        alignsim::formats::video::Mp4H264Writer::create(&cam.join("depth.mp4"), W, 2 * H, 10)
-            .unwrap();
-    for k in 0..FRAMES {
-        color.push_rgb(&picture(k, 0x22)).unwrap();
-        depth
-            .push_luma(&alignsim::formats::video::planes_from_depth(&depth_units(
-                k, 1,
-            )))
-            .unwrap();
-    }
-    assert_eq!(color.finish().unwrap(), FRAMES as u64);
-    assert_eq!(depth.finish().unwrap(), FRAMES as u64);
-    let listed: Vec<u64> = (0..FRAMES).map(human_ts).collect();
-    npy(
-        cam.join("timestamps.npy"),
-        json!({"$dict": [["color", listed], ["depth", listed]]}),
-        false,
-    );
+    raw_human_scene(&cfg, &mut npy);
 
     // A failed demonstration whose calib folder is missing.
-    let failed = cfg.join(FAILED);
-    write(
-        &failed.join("metadata.json"),
-        json!({"calib": 1_600_000_000_000u64, "rating": 1})
-            .to_string()
-            .as_bytes(),
-    );
-    for k in 0..3 {
-        let a = failed.join(format!("cam_{CAM_A}"));
-        jpg(
-            &a.join(format!("color/{}.jpg", color_ts(k) + 10_000)),
-            &picture(k, 9),
-        );
-        png16(
-            &a.join(format!("depth/{}.png", color_ts(k) + 10_000)),
-            &depth_units(k, 1),
-        );
-    }
+    failed_scene(&cfg);
 
     // Broken files: no metadata, a truncated tcp.npy, a pickle with a foreign global.
     let broken = cfg.join(BROKEN);
@@ -347,23 +385,6 @@ pub fn build(root: &Path, python: &str) -> (PathBuf, PathBuf) {
     // Labels: the robot scene's camera-A frames, rows out of order, odd frames 3 ms off,
     // one blank ID, a trailing space; the human scene's frames exact.
     let labels = root.join("labels");
-    let mut text = String::from("Timestamp,ID\n");
-    for k in [1, 0, 2, 3, 4, 5, 6, 7] {
-        let ts = color_ts(k) + if k % 2 == 1 { 3 } else { 0 };
-        text.push_str(&format!("{ts},{}\n", ROBOT_LABELS[k].unwrap_or("")));
-    }
-    write(
-        &labels.join("Camera_1_Labelled_Robot_0004.csv"),
-        text.as_bytes(),
-    );
-    let mut text = String::from("Timestamp,ID\n");
-    for k in 0..FRAMES {
-        let id = if k < 4 { "reaching" } else { "grasping" };
-        text.push_str(&format!("{},{id}\n", human_ts(k)));
-    }
-    write(
-        &labels.join("Camera_1_Labelled_Human_0004.csv"),
-        text.as_bytes(),
-    );
+    write_labels(&labels);
     (root.to_path_buf(), labels)
 }

@@ -444,7 +444,6 @@ fn episode_labels(
 
 /// Imports a LeRobot v3 dataset at `lrdir` into a new episode folder `out`.
 /// `progress(done, total)` is called after each episode.
-#[allow(clippy::too_many_lines)] // Issue 37: not split yet.
 pub fn import(
     lrdir: &Path,
     out: &Path,
@@ -457,6 +456,78 @@ pub fn import(
             "already exists (the import writes a new folder)",
         ));
     }
+    let info = read_info(lrdir)?;
+    let (episodes_dir, episode_rows) = read_episode_rows(lrdir)?;
+    let label_source = label_source(&info, &episode_rows[0])?;
+    let partial = out.with_file_name(format!(
+        "{}.partial",
+        out.file_name()
+            .map_or("import".into(), |n| n.to_string_lossy())
+    ));
+    if partial.exists() {
+        std::fs::remove_dir_all(&partial).map_err(|e| write_error(&partial, e))?;
+    }
+    std::fs::create_dir_all(&partial).map_err(|e| write_error(&partial, e))?;
+    let import = Import {
+        lrdir,
+        options,
+        info: &info,
+        label_source: &label_source,
+        episodes_dir,
+        partial: &partial,
+    };
+    let written = (|| -> Result<(usize, usize), LeRobotError> {
+        let mut open = Open {
+            data_file: None,
+            videos: info.cameras.iter().map(|_| None).collect(),
+            names: BTreeSet::new(),
+            calibs: BTreeSet::new(),
+        };
+        let (mut frames, mut labelled) = (0, 0);
+        for (e, episode_row) in episode_rows.iter().enumerate() {
+            let (n, l) = import.episode(&mut open, episode_row)?;
+            frames += n;
+            labelled += l;
+            progress(e + 1, episode_rows.len());
+        }
+        write_import_record(&import, episode_rows.len(), frames, labelled)?;
+        Ok((frames, labelled))
+    })();
+    let (frames, labelled_frames) = match written {
+        Ok(counts) => counts,
+        Err(e) => {
+            std::fs::remove_dir_all(&partial).ok();
+            return Err(e);
+        }
+    };
+    std::fs::rename(&partial, out).map_err(|e| write_error(out, e))?;
+    Ok(ImportSummary {
+        episodes: episode_rows.len(),
+        frames,
+        labelled_frames,
+        cameras: info.cameras.into_iter().map(|c| c.name).collect(),
+        labels_from: label_source.name().to_string(),
+        bytes: crate::vocab::fsio::dir_bytes(out),
+    })
+}
+
+/// What `meta/info.json` says that the import needs.
+struct DatasetInfo {
+    /// The file itself, for errors.
+    path: PathBuf,
+    version: String,
+    fps: f64,
+    features: Map<String, Value>,
+    data_path: String,
+    video_path: Option<String>,
+    /// Colour features, each with its depth feature if there is one.
+    cameras: Vec<CameraFeature>,
+    /// `observation.state` has alignsim's names (TCP pose, then the gripper opening).
+    tcp_known: bool,
+}
+
+/// Reads and checks `meta/info.json`.
+fn read_info(lrdir: &Path) -> Result<DatasetInfo, LeRobotError> {
     let info_path = lrdir.join("meta/info.json");
     let info: Value = std::fs::read(&info_path)
         .map_err(|e| invalid(&info_path, format!("{e} (not a LeRobot dataset?)")))
@@ -537,7 +608,20 @@ pub fn import(
         .and_then(|f| f["names"].as_array())
         .map(|n| n.iter().filter_map(Value::as_str).collect());
     let tcp_known = state_names.as_deref() == Some(&STATE_NAMES[..]);
+    Ok(DatasetInfo {
+        version: version.to_string(),
+        fps,
+        features: features.clone(),
+        data_path: data_path.to_string(),
+        video_path: video_path.map(str::to_string),
+        cameras,
+        tcp_known,
+        path: info_path,
+    })
+}
 
+/// The episode rows of `meta/episodes`, sorted by `episode_index` (each checked to have one).
+fn read_episode_rows(lrdir: &Path) -> Result<(PathBuf, Vec<Map<String, Value>>), LeRobotError> {
     let episodes_dir = lrdir.join("meta/episodes");
     let mut episode_rows = Vec::new();
     for file in parquet_files(&episodes_dir)? {
@@ -546,7 +630,6 @@ pub fn import(
     if episode_rows.is_empty() {
         return Err(invalid(&episodes_dir, "no episode rows"));
     }
-    let episode_index = |row: &Map<String, Value>| row.get("episode_index").and_then(Value::as_i64);
     if let Some(bad) = episode_rows.iter().position(|r| episode_index(r).is_none()) {
         return Err(invalid(
             &episodes_dir,
@@ -554,11 +637,37 @@ pub fn import(
         ));
     }
     episode_rows.sort_by_key(|r| episode_index(r).expect("checked"));
+    Ok((episodes_dir, episode_rows))
+}
 
-    let label_source = if let Some(f) = features.get("phase_index") {
+fn episode_index(row: &Map<String, Value>) -> Option<i64> {
+    row.get("episode_index").and_then(Value::as_i64)
+}
+
+/// An episode row's integer `key`, or an error naming the episode and the key.
+fn row_u64(
+    row: &Map<String, Value>,
+    key: &str,
+    dir: &Path,
+    index: i64,
+) -> Result<u64, LeRobotError> {
+    row.get(key).and_then(Value::as_u64).ok_or_else(|| {
+        invalid(
+            dir,
+            format!("episode {index}: `{key}` is missing or not an integer"),
+        )
+    })
+}
+
+/// Where the labels come from: `phase_index`, the subtask columns, language rows, or nowhere.
+fn label_source(
+    info: &DatasetInfo,
+    first_row: &Map<String, Value>,
+) -> Result<LabelSource, LeRobotError> {
+    Ok(if let Some(f) = info.features.get("phase_index") {
         let names = f["names"].as_array().ok_or_else(|| {
             invalid(
-                &info_path,
+                &info.path,
                 "phase_index: expected `names` (one phase name per value)",
             )
         })?;
@@ -568,415 +677,493 @@ pub fn import(
                 .map(|n| phase_named(n.as_str().unwrap_or(""), "info.json phase_index names"))
                 .collect::<Result<_, _>>()?,
         )
-    } else if episode_rows[0].contains_key("subtask_names") {
+    } else if first_row.contains_key("subtask_names") {
         LabelSource::SubtaskColumns
-    } else if features.contains_key("language_persistent") {
+    } else if info.features.contains_key("language_persistent") {
         LabelSource::Language
     } else {
         LabelSource::None
-    };
-    let labels_from = match &label_source {
-        LabelSource::Column(_) => "phase_index",
-        LabelSource::SubtaskColumns => "subtask columns",
-        LabelSource::Language => "language_persistent",
-        LabelSource::None => "none",
-    };
-
-    let partial = out.with_file_name(format!(
-        "{}.partial",
-        out.file_name()
-            .map_or("import".into(), |n| n.to_string_lossy())
-    ));
-    if partial.exists() {
-        std::fs::remove_dir_all(&partial).map_err(|e| write_error(&partial, e))?;
-    }
-    std::fs::create_dir_all(&partial).map_err(|e| write_error(&partial, e))?;
-    let written = (|| -> Result<(usize, usize), LeRobotError> {
-        let mut frames_total = 0;
-        let mut labelled = 0;
-        let mut names = BTreeSet::new();
-        let mut data_file: Option<(PathBuf, BTreeMap<i64, Vec<FrameRow>>)> = None;
-        // Per camera, the video file open now (episodes come in file order).
-        let mut videos: Vec<Option<(PathBuf, VideoFrames)>> =
-            cameras.iter().map(|_| None).collect();
-        let mut calibs = BTreeSet::new();
-        for (e, episode_row) in episode_rows.iter().enumerate() {
-            let index = episode_index(episode_row).expect("checked");
-            let get_u64 = |key: &str| {
-                episode_row.get(key).and_then(Value::as_u64).ok_or_else(|| {
-                    invalid(
-                        &episodes_dir,
-                        format!("episode {index}: `{key}` is missing or not an integer"),
-                    )
-                })
-            };
-            // This episode's frame rows.
-            let path = lrdir.join(fill(
-                data_path,
-                None,
-                get_u64("data/chunk_index")?,
-                get_u64("data/file_index")?,
-            ));
-            if data_file.as_ref().is_none_or(|(p, _)| *p != path) {
-                data_file = Some((path.clone(), read_data_file(&path, &cameras)?));
-            }
-            let rows = data_file
-                .as_mut()
-                .expect("loaded")
-                .1
-                .remove(&index)
-                .unwrap_or_default();
-            let human = episode_row
-                .get("alignsim/embodiment")
-                .and_then(Value::as_str)
-                == Some("human");
-            let name = episode_row
-                .get("alignsim/episode")
-                .and_then(Value::as_str)
-                .filter(|n| parse_episode_name(n).is_some_and(|p| p.human == human))
-                .map(str::to_string)
-                .unwrap_or_else(|| {
-                    format!(
-                        "task_0000_user_0000_scene_{:04}_cfg_0000{}",
-                        index + 1,
-                        if human { "_human" } else { "" }
-                    )
-                });
-            if !names.insert(name.clone()) {
-                return Err(invalid(
-                    &episodes_dir,
-                    format!("episode {index}: a second episode named {name}"),
-                ));
-            }
-            let n = rows.len();
-            if let Some(length) = episode_row.get("length").and_then(Value::as_u64)
-                && length as usize != n
-            {
-                return Err(invalid(
-                    &path,
-                    format!("episode {index}: {n} frame rows, meta/episodes says length {length}"),
-                ));
-            }
-            if n == 0 {
-                return Err(invalid(&path, format!("episode {index}: no frame rows")));
-            }
-            if let Some(k) = (0..n).find(|&k| rows[k].frame_index != k as i64) {
-                return Err(invalid(
-                    &path,
-                    format!(
-                        "episode {index}: frame_index {} where {k} was expected (frames missing or repeated)",
-                        rows[k].frame_index
-                    ),
-                ));
-            }
-            let metadata: Value = match episode_row.get("alignsim/metadata").and_then(Value::as_str)
-            {
-                Some(text) => serde_json::from_str(text).map_err(|err| {
-                    invalid(
-                        &episodes_dir,
-                        format!("episode {index}: alignsim/metadata: {err}"),
-                    )
-                })?,
-                None => Value::Null,
-            };
-            let start_ms = episode_row
-                .get("alignsim/start_ms")
-                .and_then(Value::as_u64)
-                .unwrap_or_else(|| {
-                    let embodiment = if human {
-                        Embodiment::Human
-                    } else {
-                        Embodiment::Robot
-                    };
-                    layout::episode_start_ms(index as u64, embodiment)
-                });
-            let ts: Vec<u64> = rows
-                .iter()
-                .map(|r| start_ms + (r.timestamp_s * 1000.0).round().max(0.0) as u64)
-                .collect();
-            if let Some(k) = ts.windows(2).position(|w| w[1] <= w[0]) {
-                return Err(invalid(
-                    &path,
-                    format!(
-                        "episode {index}: frame {} is not later than frame {k} (timestamps {} and {} s)",
-                        k + 1,
-                        rows[k + 1].timestamp_s,
-                        rows[k].timestamp_s
-                    ),
-                ));
-            }
-            let labels = episode_labels(&label_source, &rows, episode_row, &name)?;
-            let dir = partial.join(&name);
-            let write = |relative: &str, bytes: &[u8]| -> Result<(), LeRobotError> {
-                let path = dir.join(relative);
-                std::fs::create_dir_all(path.parent().expect("in the episode"))
-                    .map_err(|e| write_error(&path, e))?;
-                std::fs::write(&path, bytes).map_err(|e| write_error(&path, e))
-            };
-
-            // Frames, camera by camera.
-            let serials: Vec<String> = cameras.iter().map(|c| c.name.clone()).collect();
-            for (c, camera) in cameras.iter().enumerate() {
-                let cam = layout::camera_dir(&camera.name);
-                let video = match camera.store {
-                    ColorStore::Video => {
-                        let key = &camera.key;
-                        let chunk = get_u64(&format!("videos/{key}/chunk_index"))?;
-                        let file = get_u64(&format!("videos/{key}/file_index"))?;
-                        let from = episode_row
-                            .get(&format!("videos/{key}/from_timestamp"))
-                            .and_then(Value::as_f64)
-                            .ok_or_else(|| {
-                                invalid(
-                                    &episodes_dir,
-                                    format!("episode {index}: no videos/{key}/from_timestamp"),
-                                )
-                            })?;
-                        let path =
-                            lrdir.join(fill(video_path.expect("checked"), Some(key), chunk, file));
-                        if videos[c].as_ref().is_none_or(|(open, _)| *open != path) {
-                            let frames = VideoFrames::open(&path).map_err(|err| {
-                                invalid(
-                                    &path,
-                                    format!(
-                                        "{err} (codec in info.json: {}; only H.264 is read)",
-                                        features[key]["info"]["video.codec"]
-                                            .as_str()
-                                            .unwrap_or("not given")
-                                    ),
-                                )
-                            })?;
-                            videos[c] = Some((path, frames));
-                        }
-                        Some(from)
-                    }
-                    ColorStore::Image => None,
-                };
-                let units_out = layout::depth_units_per_m(&camera.name);
-                for (k, row) in rows.iter().enumerate() {
-                    let (rgb, width, height) = match &video {
-                        Some(from) => {
-                            let at = ((from + row.timestamp_s) * fps).round() as usize;
-                            let (path, frames) = videos[c].as_mut().expect("opened above");
-                            if at >= frames.len() {
-                                return Err(invalid(
-                                    path,
-                                    format!(
-                                        "episode {index} frame {k}: video frame {at} of {} (from_timestamp {from} + timestamp {})",
-                                        frames.len(),
-                                        row.timestamp_s
-                                    ),
-                                ));
-                            }
-                            let frame = frames.frame(at, true)?;
-                            (frame.rgb, frame.width, frame.height)
-                        }
-                        None => {
-                            let bytes = row.color[c].as_ref().ok_or_else(|| {
-                                invalid(
-                                    &path,
-                                    format!("episode {index} frame {k}: no {} image", camera.key),
-                                )
-                            })?;
-                            let image = image::load_from_memory(bytes)
-                                .map_err(|err| {
-                                    invalid(
-                                        &path,
-                                        format!("episode {index} frame {k}: {}: {err}", camera.key),
-                                    )
-                                })?
-                                .to_rgb8();
-                            let (w, h) = image.dimensions();
-                            (image.into_raw(), w, h)
-                        }
-                    };
-                    let t = ts[k];
-                    let color_name =
-                        format!("{cam}/color/{t}.{}", options.image_format.extension());
-                    let encoded = match options.image_format {
-                        ImageFormat::Jpg => crate::vocab::rgbd::color_jpeg(
-                            &rgb,
-                            width,
-                            height,
-                            crate::formats::episode::write::JPEG_QUALITY,
-                        )
-                        .map_err(|err| invalid(&dir.join(&color_name), err))?,
-                        _ => crate::vocab::rgbd::color_png(&rgb, width, height)
-                            .map_err(|err| invalid(&dir.join(&color_name), err))?,
-                    };
-                    write(&color_name, &encoded)?;
-                    if let Some((depth_key, units_in)) = &camera.depth {
-                        let bytes = row.depth[c].as_ref().ok_or_else(|| {
-                            invalid(
-                                &path,
-                                format!("episode {index} frame {k}: no {depth_key} image"),
-                            )
-                        })?;
-                        let png = depth_png(bytes, *units_in, units_out, (width, height)).map_err(
-                            |err| {
-                                invalid(
-                                    &path,
-                                    format!("episode {index} frame {k}: {depth_key}: {err}"),
-                                )
-                            },
-                        )?;
-                        write(&format!("{cam}/depth/{t}.png"), &png)?;
-                    }
-                }
-                let list = || Npy::List(ts.iter().map(|&t| Npy::Int(t as i64)).collect());
-                let mut entries = vec![("color", list())];
-                if camera.depth.is_some() {
-                    entries.push(("depth", list()));
-                }
-                write(
-                    &format!("{cam}/{}", layout::TIMESTAMPS_FILE),
-                    &npy::write_object(&Npy::dict(entries)),
-                )?;
-            }
-
-            // labels.csv, as the generator writes it.
-            if labels.iter().any(Option::is_some) {
-                let mut csv = String::from("Timestamp,ID\n");
-                for (t, label) in ts.iter().zip(&labels) {
-                    csv.push_str(&format!("{t},{}\n", label.map_or("", |p| p.name())));
-                }
-                write(layout::LABELS_FILE, csv.as_bytes())?;
-            }
-            labelled += labels.iter().filter(|l| l.is_some()).count();
-
-            // TCP and gripper from the state, when it is alignsim's.
-            let alignsim_cameras = metadata_cameras(&metadata);
-            if tcp_known {
-                let state: Vec<Vec<f64>> = rows
-                    .iter()
-                    .enumerate()
-                    .map(|(k, r)| {
-                        r.state.clone().filter(|s| s.len() == 8).ok_or_else(|| {
-                            invalid(
-                                &path,
-                                format!(
-                                    "episode {index} frame {k}: observation.state is not 8 numbers"
-                                ),
-                            )
-                        })
-                    })
-                    .collect::<Result<_, _>>()?;
-                let poses: Vec<Isometry3<f64>> = state.iter().map(|s| pose_from(s)).collect();
-                use crate::formats::episode::write::{gripper_samples, per_serial, tcp_samples};
-                write(
-                    layout::TCP_BASE_FILE,
-                    &npy::write_object(&per_serial(&serials, &tcp_samples(&ts, &poses))),
-                )?;
-                if !alignsim_cameras.is_empty() {
-                    // Per camera: the TCP in its frame (a camera riding on the gripper sees it
-                    // at its mount), as the generator writes transformed/tcp.npy.
-                    let tcp = Npy::Dict(
-                        alignsim_cameras
-                            .iter()
-                            .filter(|c| serials.contains(&c.name))
-                            .map(|c| {
-                                let in_camera: Vec<Isometry3<f64>> = poses
-                                    .iter()
-                                    .map(|p| c.at_tcp(p).world_to_camera * p)
-                                    .collect();
-                                (Npy::str(&c.name), tcp_samples(&ts, &in_camera))
-                            })
-                            .collect(),
-                    );
-                    write(layout::TCP_FILE, &npy::write_object(&tcp))?;
-                }
-                if !human {
-                    let width_mm: Vec<f64> = state.iter().map(|s| s[7] * 1000.0).collect();
-                    let command_mm: Vec<f64> = rows
-                        .iter()
-                        .zip(&width_mm)
-                        .map(|(r, w)| {
-                            r.action
-                                .as_ref()
-                                .filter(|a| a.len() == 8)
-                                .map_or(*w, |a| a[7] * 1000.0)
-                        })
-                        .collect();
-                    write(
-                        layout::GRIPPER_FILE,
-                        &npy::write_object(&per_serial(
-                            &serials,
-                            &gripper_samples(&ts, &width_mm, &command_mm),
-                        )),
-                    )?;
-                }
-            }
-
-            // Calibration from an alignsim export's camera records.
-            let mut metadata = metadata;
-            let calib = metadata["calib"].as_u64();
-            if let Some(calib) = calib.filter(|_| !alignsim_cameras.is_empty())
-                && calibs.insert(calib)
-            {
-                write_calib(&partial, calib, &alignsim_cameras)?;
-            }
-            if !metadata.is_object() {
-                metadata = json!({
-                    "start_time": ts[0],
-                    "end_time": ts[n - 1],
-                    "alignsim": {
-                        "embodiment": if human { "human" } else { "robot" },
-                        "frames": n,
-                    },
-                });
-            }
-            metadata["lerobot_import"] = json!({
-                "source": lrdir.display().to_string(),
-                "episode_index": index,
-                "labels_from": labels_from,
-            });
-            // The frames are files now; what the source episode's videos lost stays on record.
-            if let Some(video) = metadata["alignsim"]
-                .as_object_mut()
-                .and_then(|a| a.remove("video"))
-            {
-                metadata["lerobot_import"]["source_video"] = video;
-            }
-            let mut text = serde_json::to_string_pretty(&metadata).expect("JSON serialises");
-            text.push('\n');
-            write(layout::METADATA_FILE, text.as_bytes())?;
-            frames_total += n;
-            progress(e + 1, episode_rows.len());
-        }
-        let record = json!({
-            "source": lrdir.display().to_string(),
-            "codebase_version": version,
-            "fps": fps,
-            "episodes": episode_rows.len(),
-            "frames": frames_total,
-            "labelled_frames": labelled,
-            "labels_from": labels_from,
-            "cameras": cameras.iter().map(|c| &c.name).collect::<Vec<_>>(),
-            "tcp": tcp_known,
-            "alignsim_version": env!("CARGO_PKG_VERSION"),
-        });
-        let mut text = serde_json::to_string_pretty(&record).expect("JSON serialises");
-        text.push('\n');
-        let path = partial.join(IMPORT_FILE);
-        std::fs::write(&path, text).map_err(|e| write_error(&path, e))?;
-        Ok((frames_total, labelled))
-    })();
-    let (frames, labelled_frames) = match written {
-        Ok(counts) => counts,
-        Err(e) => {
-            std::fs::remove_dir_all(&partial).ok();
-            return Err(e);
-        }
-    };
-    std::fs::rename(&partial, out).map_err(|e| write_error(out, e))?;
-    Ok(ImportSummary {
-        episodes: episode_rows.len(),
-        frames,
-        labelled_frames,
-        cameras: cameras.into_iter().map(|c| c.name).collect(),
-        labels_from: labels_from.to_string(),
-        bytes: crate::vocab::fsio::dir_bytes(out),
     })
+}
+
+impl LabelSource {
+    /// How `lerobot_import.json` and the summary name it.
+    fn name(&self) -> &'static str {
+        match self {
+            LabelSource::Column(_) => "phase_index",
+            LabelSource::SubtaskColumns => "subtask columns",
+            LabelSource::Language => "language_persistent",
+            LabelSource::None => "none",
+        }
+    }
+}
+
+/// What every episode's import reads.
+struct Import<'a> {
+    lrdir: &'a Path,
+    options: &'a ImportOptions,
+    info: &'a DatasetInfo,
+    label_source: &'a LabelSource,
+    episodes_dir: PathBuf,
+    partial: &'a Path,
+}
+
+/// What carries from one episode to the next: the data file and each camera's video open now
+/// (episodes come in file order), the episode names and calibrations written.
+struct Open {
+    data_file: Option<(PathBuf, BTreeMap<i64, Vec<FrameRow>>)>,
+    videos: Vec<Option<(PathBuf, VideoFrames)>>,
+    names: BTreeSet<String>,
+    calibs: BTreeSet<u64>,
+}
+
+/// One episode's frame rows and where they go.
+struct EpisodeFrames<'r> {
+    index: i64,
+    row: &'r Map<String, Value>,
+    rows: Vec<FrameRow>,
+    /// The data file the rows came from, for errors.
+    path: PathBuf,
+    ts: Vec<u64>,
+    dir: PathBuf,
+}
+
+impl EpisodeFrames<'_> {
+    fn write(&self, relative: &str, bytes: &[u8]) -> Result<(), LeRobotError> {
+        let path = self.dir.join(relative);
+        std::fs::create_dir_all(path.parent().expect("in the episode"))
+            .map_err(|e| write_error(&path, e))?;
+        std::fs::write(&path, bytes).map_err(|e| write_error(&path, e))
+    }
+}
+
+impl Import<'_> {
+    /// One episode into the partial folder; returns its frames and labelled frames.
+    fn episode(
+        &self,
+        open: &mut Open,
+        episode_row: &Map<String, Value>,
+    ) -> Result<(usize, usize), LeRobotError> {
+        let info = self.info;
+        let index = episode_index(episode_row).expect("checked");
+        let get_u64 = |key: &str| row_u64(episode_row, key, &self.episodes_dir, index);
+        // This episode's frame rows.
+        let path = self.lrdir.join(fill(
+            &info.data_path,
+            None,
+            get_u64("data/chunk_index")?,
+            get_u64("data/file_index")?,
+        ));
+        if open.data_file.as_ref().is_none_or(|(p, _)| *p != path) {
+            open.data_file = Some((path.clone(), read_data_file(&path, &info.cameras)?));
+        }
+        let rows = open
+            .data_file
+            .as_mut()
+            .expect("loaded")
+            .1
+            .remove(&index)
+            .unwrap_or_default();
+        let human = episode_row
+            .get("alignsim/embodiment")
+            .and_then(Value::as_str)
+            == Some("human");
+        let name = episode_row
+            .get("alignsim/episode")
+            .and_then(Value::as_str)
+            .filter(|n| parse_episode_name(n).is_some_and(|p| p.human == human))
+            .map(str::to_string)
+            .unwrap_or_else(|| {
+                format!(
+                    "task_0000_user_0000_scene_{:04}_cfg_0000{}",
+                    index + 1,
+                    if human { "_human" } else { "" }
+                )
+            });
+        if !open.names.insert(name.clone()) {
+            return Err(invalid(
+                &self.episodes_dir,
+                format!("episode {index}: a second episode named {name}"),
+            ));
+        }
+        let n = rows.len();
+        if let Some(length) = episode_row.get("length").and_then(Value::as_u64)
+            && length as usize != n
+        {
+            return Err(invalid(
+                &path,
+                format!("episode {index}: {n} frame rows, meta/episodes says length {length}"),
+            ));
+        }
+        if n == 0 {
+            return Err(invalid(&path, format!("episode {index}: no frame rows")));
+        }
+        if let Some(k) = (0..n).find(|&k| rows[k].frame_index != k as i64) {
+            return Err(invalid(
+                &path,
+                format!(
+                    "episode {index}: frame_index {} where {k} was expected (frames missing or repeated)",
+                    rows[k].frame_index
+                ),
+            ));
+        }
+        let metadata: Value = match episode_row.get("alignsim/metadata").and_then(Value::as_str) {
+            Some(text) => serde_json::from_str(text).map_err(|err| {
+                invalid(
+                    &self.episodes_dir,
+                    format!("episode {index}: alignsim/metadata: {err}"),
+                )
+            })?,
+            None => Value::Null,
+        };
+        let start_ms = episode_row
+            .get("alignsim/start_ms")
+            .and_then(Value::as_u64)
+            .unwrap_or_else(|| {
+                let embodiment = if human {
+                    Embodiment::Human
+                } else {
+                    Embodiment::Robot
+                };
+                layout::episode_start_ms(index as u64, embodiment)
+            });
+        let ts: Vec<u64> = rows
+            .iter()
+            .map(|r| start_ms + (r.timestamp_s * 1000.0).round().max(0.0) as u64)
+            .collect();
+        if let Some(k) = ts.windows(2).position(|w| w[1] <= w[0]) {
+            return Err(invalid(
+                &path,
+                format!(
+                    "episode {index}: frame {} is not later than frame {k} (timestamps {} and {} s)",
+                    k + 1,
+                    rows[k + 1].timestamp_s,
+                    rows[k].timestamp_s
+                ),
+            ));
+        }
+        let labels = episode_labels(self.label_source, &rows, episode_row, &name)?;
+        let dir = self.partial.join(&name);
+        let episode = EpisodeFrames {
+            index,
+            row: episode_row,
+            rows,
+            path,
+            ts,
+            dir,
+        };
+        let write = |relative: &str, bytes: &[u8]| episode.write(relative, bytes);
+        let ts = &episode.ts;
+
+        // Frames, camera by camera.
+        let serials: Vec<String> = info.cameras.iter().map(|c| c.name.clone()).collect();
+        for (c, camera) in info.cameras.iter().enumerate() {
+            self.camera_frames(open, &episode, c, camera)?;
+        }
+
+        // labels.csv, as the generator writes it.
+        if labels.iter().any(Option::is_some) {
+            let mut csv = String::from("Timestamp,ID\n");
+            for (t, label) in ts.iter().zip(&labels) {
+                csv.push_str(&format!("{t},{}\n", label.map_or("", |p| p.name())));
+            }
+            write(layout::LABELS_FILE, csv.as_bytes())?;
+        }
+        let labelled = labels.iter().filter(|l| l.is_some()).count();
+
+        // TCP and gripper from the state, when it is alignsim's.
+        let alignsim_cameras = metadata_cameras(&metadata);
+        self.state_files(&episode, &serials, &alignsim_cameras, human)?;
+
+        // Calibration from an alignsim export's camera records.
+        let calib = metadata["calib"].as_u64();
+        if let Some(calib) = calib.filter(|_| !alignsim_cameras.is_empty())
+            && open.calibs.insert(calib)
+        {
+            write_calib(self.partial, calib, &alignsim_cameras)?;
+        }
+        let metadata = self.imported_metadata(metadata, &episode, human);
+        let mut text = serde_json::to_string_pretty(&metadata).expect("JSON serialises");
+        text.push('\n');
+        write(layout::METADATA_FILE, text.as_bytes())?;
+        Ok((n, labelled))
+    }
+
+    /// The episode's `metadata.json`: the export's (minus its video record, kept as
+    /// `source_video`) or a minimal one, with `lerobot_import` saying where it came from.
+    fn imported_metadata(
+        &self,
+        mut metadata: Value,
+        episode: &EpisodeFrames<'_>,
+        human: bool,
+    ) -> Value {
+        let (ts, n) = (&episode.ts, episode.ts.len());
+        if !metadata.is_object() {
+            metadata = json!({
+                "start_time": ts[0],
+                "end_time": ts[n - 1],
+                "alignsim": {
+                    "embodiment": if human { "human" } else { "robot" },
+                    "frames": n,
+                },
+            });
+        }
+        metadata["lerobot_import"] = json!({
+            "source": self.lrdir.display().to_string(),
+            "episode_index": episode.index,
+            "labels_from": self.label_source.name(),
+        });
+        // The frames are files now; what the source episode's videos lost stays on record.
+        if let Some(video) = metadata["alignsim"]
+            .as_object_mut()
+            .and_then(|a| a.remove("video"))
+        {
+            metadata["lerobot_import"]["source_video"] = video;
+        }
+        metadata
+    }
+
+    /// One camera's frames of an episode (colour as files, depth PNGs) and its timestamps.
+    fn camera_frames(
+        &self,
+        open: &mut Open,
+        episode: &EpisodeFrames<'_>,
+        c: usize,
+        camera: &CameraFeature,
+    ) -> Result<(), LeRobotError> {
+        let info = self.info;
+        let (index, episode_row, rows, path, ts) = (
+            episode.index,
+            episode.row,
+            &episode.rows,
+            &episode.path,
+            &episode.ts,
+        );
+        let dir = &episode.dir;
+        let get_u64 = |key: &str| row_u64(episode_row, key, &self.episodes_dir, index);
+        let write = |relative: &str, bytes: &[u8]| episode.write(relative, bytes);
+        let cam = layout::camera_dir(&camera.name);
+        let video = match camera.store {
+            ColorStore::Video => {
+                let key = &camera.key;
+                let chunk = get_u64(&format!("videos/{key}/chunk_index"))?;
+                let file = get_u64(&format!("videos/{key}/file_index"))?;
+                let from = episode_row
+                    .get(&format!("videos/{key}/from_timestamp"))
+                    .and_then(Value::as_f64)
+                    .ok_or_else(|| {
+                        invalid(
+                            &self.episodes_dir,
+                            format!("episode {index}: no videos/{key}/from_timestamp"),
+                        )
+                    })?;
+                let path = self.lrdir.join(fill(
+                    info.video_path.as_deref().expect("checked"),
+                    Some(key),
+                    chunk,
+                    file,
+                ));
+                if open.videos[c]
+                    .as_ref()
+                    .is_none_or(|(open, _)| *open != path)
+                {
+                    let frames = VideoFrames::open(&path).map_err(|err| {
+                        invalid(
+                            &path,
+                            format!(
+                                "{err} (codec in info.json: {}; only H.264 is read)",
+                                info.features[key]["info"]["video.codec"]
+                                    .as_str()
+                                    .unwrap_or("not given")
+                            ),
+                        )
+                    })?;
+                    open.videos[c] = Some((path, frames));
+                }
+                Some(from)
+            }
+            ColorStore::Image => None,
+        };
+        let units_out = layout::depth_units_per_m(&camera.name);
+        for (k, row) in rows.iter().enumerate() {
+            let (rgb, width, height) = match &video {
+                Some(from) => {
+                    let at = ((from + row.timestamp_s) * info.fps).round() as usize;
+                    let (path, frames) = open.videos[c].as_mut().expect("opened above");
+                    if at >= frames.len() {
+                        return Err(invalid(
+                            path,
+                            format!(
+                                "episode {index} frame {k}: video frame {at} of {} (from_timestamp {from} + timestamp {})",
+                                frames.len(),
+                                row.timestamp_s
+                            ),
+                        ));
+                    }
+                    let frame = frames.frame(at, true)?;
+                    (frame.rgb, frame.width, frame.height)
+                }
+                None => {
+                    let bytes = row.color[c].as_ref().ok_or_else(|| {
+                        invalid(
+                            path,
+                            format!("episode {index} frame {k}: no {} image", camera.key),
+                        )
+                    })?;
+                    let image = image::load_from_memory(bytes)
+                        .map_err(|err| {
+                            invalid(
+                                path,
+                                format!("episode {index} frame {k}: {}: {err}", camera.key),
+                            )
+                        })?
+                        .to_rgb8();
+                    let (w, h) = image.dimensions();
+                    (image.into_raw(), w, h)
+                }
+            };
+            let t = ts[k];
+            let color_name = format!("{cam}/color/{t}.{}", self.options.image_format.extension());
+            let encoded = match self.options.image_format {
+                ImageFormat::Jpg => crate::vocab::rgbd::color_jpeg(
+                    &rgb,
+                    width,
+                    height,
+                    crate::formats::episode::write::JPEG_QUALITY,
+                )
+                .map_err(|err| invalid(&dir.join(&color_name), err))?,
+                _ => crate::vocab::rgbd::color_png(&rgb, width, height)
+                    .map_err(|err| invalid(&dir.join(&color_name), err))?,
+            };
+            write(&color_name, &encoded)?;
+            if let Some((depth_key, units_in)) = &camera.depth {
+                let bytes = row.depth[c].as_ref().ok_or_else(|| {
+                    invalid(
+                        path,
+                        format!("episode {index} frame {k}: no {depth_key} image"),
+                    )
+                })?;
+                let png =
+                    depth_png(bytes, *units_in, units_out, (width, height)).map_err(|err| {
+                        invalid(
+                            path,
+                            format!("episode {index} frame {k}: {depth_key}: {err}"),
+                        )
+                    })?;
+                write(&format!("{cam}/depth/{t}.png"), &png)?;
+            }
+        }
+        let list = || Npy::List(ts.iter().map(|&t| Npy::Int(t as i64)).collect());
+        let mut entries = vec![("color", list())];
+        if camera.depth.is_some() {
+            entries.push(("depth", list()));
+        }
+        write(
+            &format!("{cam}/{}", layout::TIMESTAMPS_FILE),
+            &npy::write_object(&Npy::dict(entries)),
+        )?;
+        Ok(())
+    }
+
+    /// `transformed/tcp_base.npy`, `tcp.npy` (with an alignsim export's cameras) and, for a robot
+    /// episode, `gripper.npy`, from `observation.state` when it has alignsim's names.
+    fn state_files(
+        &self,
+        episode: &EpisodeFrames<'_>,
+        serials: &[String],
+        alignsim_cameras: &[Camera],
+        human: bool,
+    ) -> Result<(), LeRobotError> {
+        let (index, rows, path, ts) = (episode.index, &episode.rows, &episode.path, &episode.ts);
+        let write = |relative: &str, bytes: &[u8]| episode.write(relative, bytes);
+        if self.info.tcp_known {
+            let state: Vec<Vec<f64>> = rows
+                .iter()
+                .enumerate()
+                .map(|(k, r)| {
+                    r.state.clone().filter(|s| s.len() == 8).ok_or_else(|| {
+                        invalid(
+                            path,
+                            format!(
+                                "episode {index} frame {k}: observation.state is not 8 numbers"
+                            ),
+                        )
+                    })
+                })
+                .collect::<Result<_, _>>()?;
+            let poses: Vec<Isometry3<f64>> = state.iter().map(|s| pose_from(s)).collect();
+            use crate::formats::episode::write::{gripper_samples, per_serial, tcp_samples};
+            write(
+                layout::TCP_BASE_FILE,
+                &npy::write_object(&per_serial(serials, &tcp_samples(ts, &poses))),
+            )?;
+            if !alignsim_cameras.is_empty() {
+                // Per camera: the TCP in its frame (a camera riding on the gripper sees it
+                // at its mount), as the generator writes transformed/tcp.npy.
+                let tcp = Npy::Dict(
+                    alignsim_cameras
+                        .iter()
+                        .filter(|c| serials.contains(&c.name))
+                        .map(|c| {
+                            let in_camera: Vec<Isometry3<f64>> = poses
+                                .iter()
+                                .map(|p| c.at_tcp(p).world_to_camera * p)
+                                .collect();
+                            (Npy::str(&c.name), tcp_samples(ts, &in_camera))
+                        })
+                        .collect(),
+                );
+                write(layout::TCP_FILE, &npy::write_object(&tcp))?;
+            }
+            if !human {
+                let width_mm: Vec<f64> = state.iter().map(|s| s[7] * 1000.0).collect();
+                let command_mm: Vec<f64> = rows
+                    .iter()
+                    .zip(&width_mm)
+                    .map(|(r, w)| {
+                        r.action
+                            .as_ref()
+                            .filter(|a| a.len() == 8)
+                            .map_or(*w, |a| a[7] * 1000.0)
+                    })
+                    .collect();
+                write(
+                    layout::GRIPPER_FILE,
+                    &npy::write_object(&per_serial(
+                        serials,
+                        &gripper_samples(ts, &width_mm, &command_mm),
+                    )),
+                )?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// `lerobot_import.json` at the top of the partial folder: what was imported from where.
+fn write_import_record(
+    import: &Import<'_>,
+    episodes: usize,
+    frames: usize,
+    labelled: usize,
+) -> Result<(), LeRobotError> {
+    let (lrdir, info, label_source) = (import.lrdir, import.info, import.label_source);
+    let record = json!({
+        "source": lrdir.display().to_string(),
+        "codebase_version": info.version,
+        "fps": info.fps,
+        "episodes": episodes,
+        "frames": frames,
+        "labelled_frames": labelled,
+        "labels_from": label_source.name(),
+        "cameras": info.cameras.iter().map(|c| &c.name).collect::<Vec<_>>(),
+        "tcp": info.tcp_known,
+        "alignsim_version": env!("CARGO_PKG_VERSION"),
+    });
+    let mut text = serde_json::to_string_pretty(&record).expect("JSON serialises");
+    text.push('\n');
+    let path = import.partial.join(IMPORT_FILE);
+    std::fs::write(&path, text).map_err(|e| write_error(&path, e))
 }
 
 /// A depth image as alignsim stores it: the 16-bit PNG as it is when the units agree, else

@@ -27,7 +27,7 @@ use arrow_schema::{DataType, Field, Fields, Schema};
 use parquet::arrow::ArrowWriter;
 use serde_json::{Value, json};
 
-use crate::formats::episode::{Dataset, Decode, Episode, EpisodeError, layout};
+use crate::formats::episode::{Dataset, Decode, Episode, EpisodeError, Manifest, layout};
 use crate::formats::video::{Encoding, Mp4H264Writer, VideoError};
 use crate::scene::Embodiment;
 use crate::vocab::phase::Phase;
@@ -410,6 +410,16 @@ struct CameraVideos {
 }
 
 impl CameraVideos {
+    /// A camera's videos, none open yet.
+    fn new(serial: &str) -> CameraVideos {
+        CameraVideos {
+            key: color_key(serial),
+            file: 0,
+            writer: None,
+            frames_in_file: 0,
+        }
+    }
+
     fn begin_episode(
         &mut self,
         root: &Path,
@@ -476,6 +486,26 @@ struct FeatureStats {
 }
 
 impl FeatureStats {
+    /// The non-image features of an episode's frames (`e` its episode index, `index` its first
+    /// frame's dataset index).
+    fn push_frames(&mut self, frames: &EpisodeFrames, e: usize, index: usize, fps: u32) {
+        for k in 0..frames.phases.len() {
+            self.state.push(&frames.state[k].map(f64::from));
+            self.action.push(&frames.action[k].map(f64::from));
+            self.phase.push(&[frames.phases[k].index() as f64]);
+            let t = k as f32 / fps as f32;
+            for (s, v) in self.scalars.iter_mut().zip([
+                f64::from(t),
+                k as f64,
+                e as f64,
+                (index + k) as f64,
+                0.0,
+            ]) {
+                s.push(&[v]);
+            }
+        }
+    }
+
     fn new(cameras: usize) -> FeatureStats {
         FeatureStats {
             state: VectorStats::new(8),
@@ -525,7 +555,6 @@ impl FeatureStats {
 
 /// Exports the episodes of `dir` to a LeRobot v3.0 dataset at `out` (which must not exist).
 /// `progress(done, total)` is called after each episode.
-#[allow(clippy::too_many_lines)] // Issue 37: not split yet.
 pub fn export(
     dir: &Path,
     out: &Path,
@@ -546,51 +575,16 @@ pub fn export(
             layout::MANIFEST_FILE
         ))
     })?;
-    let names: Vec<String> = dataset
-        .episodes
-        .iter()
-        .filter(|(_, n)| {
-            let embodiment = if n.human {
-                Embodiment::Human
-            } else {
-                Embodiment::Robot
-            };
-            options.embodiments.is_empty() || options.embodiments.contains(&embodiment)
-        })
-        .map(|(name, _)| name.clone())
-        .collect();
-    if names.is_empty() {
-        return Err(LeRobotError::Invalid(format!(
-            "{}: no episodes of the chosen embodiment",
-            dir.display()
-        )));
-    }
+    let names = chosen_episodes(&dataset, options, dir)?;
     let first = dataset.open_episode(&names[0])?;
     let cameras: Vec<String> = if options.cameras.is_empty() {
         first.cameras.iter().map(|c| c.serial.clone()).collect()
     } else {
         options.cameras.clone()
     };
-    let size_of = |episode: &Episode, serial: &str, name: &str| {
-        episode
-            .camera_index(serial)
-            .ok()
-            .map(|c| (c, episode.cameras[c].width, episode.cameras[c].height))
-            .ok_or_else(|| {
-                LeRobotError::Invalid(format!(
-                    "{name}: no camera {serial} (cameras: {})",
-                    episode
-                        .cameras
-                        .iter()
-                        .map(|c| c.serial.as_str())
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                ))
-            })
-    };
     let sizes: Vec<(u32, u32)> = cameras
         .iter()
-        .map(|s| size_of(&first, s, &names[0]).map(|(_, w, h)| (w, h)))
+        .map(|s| camera_size(&first, s, &names[0]).map(|(_, w, h)| (w, h)))
         .collect::<Result<_, _>>()?;
     let fps = frame_rate(&first, &names[0])?;
 
@@ -608,15 +602,7 @@ pub fn export(
     let written = (|| -> Result<usize, LeRobotError> {
         let schema = data_schema(&cameras, options.language);
         let mut data_files = ParquetFiles::new(&partial, DATA_PATH, schema.clone());
-        let mut videos: Vec<CameraVideos> = cameras
-            .iter()
-            .map(|s| CameraVideos {
-                key: color_key(s),
-                file: 0,
-                writer: None,
-                frames_in_file: 0,
-            })
-            .collect();
+        let mut videos: Vec<CameraVideos> = cameras.iter().map(|s| CameraVideos::new(s)).collect();
         let mut totals = FeatureStats::new(cameras.len());
         let mut episode_rows: Vec<Value> = Vec::new();
         let mut index = 0usize;
@@ -640,7 +626,7 @@ pub fn export(
                 .collect();
             let mut video_spans = Vec::new();
             for (c, serial) in cameras.iter().enumerate() {
-                let (camera, w, h) = size_of(&episode, serial, name)?;
+                let (camera, w, h) = camera_size(&episode, serial, name)?;
                 if (w, h) != sizes[c] {
                     return Err(LeRobotError::Invalid(format!(
                         "{name}: camera {serial} is {w}x{h}, the first episode's {}x{}",
@@ -649,127 +635,38 @@ pub fn export(
                 }
                 let (file, from_frame) = videos[c].begin_episode(&partial, w, h, fps)?;
                 video_spans.push((file, from_frame));
-                let units = layout::depth_units_per_m(serial);
-                for k in 0..n {
-                    let frame = episode.decode(camera, k, Decode::Both)?;
-                    let writer = videos[c].writer.as_mut().expect("opened by begin_episode");
-                    writer.push_rgb(&frame.color_rgb)?;
-                    stats.color[c].push_u8(&frame.color_rgb);
-                    let depth: Vec<u16> = frame
-                        .depth_m
-                        .iter()
-                        .map(|&z| (f64::from(z) * units).round().clamp(0.0, 65535.0) as u16)
-                        .collect();
-                    stats.depth[c].push_u16(&depth);
-                    let png = crate::vocab::rgbd::depth_png(&depth, w, h)
-                        .map_err(|e| LeRobotError::Invalid(format!("{name}: depth PNG: {e}")))?;
-                    let column = &mut depth_columns[c];
-                    column
-                        .field_builder::<BinaryBuilder>(0)
-                        .expect("bytes field")
-                        .append_value(&png);
-                    column
-                        .field_builder::<StringBuilder>(1)
-                        .expect("path field")
-                        .append_null();
-                    column.append(true);
-                }
+                let writer = videos[c].writer.as_mut().expect("opened by begin_episode");
+                let camera_stats = (&mut stats.color[c], &mut stats.depth[c]);
+                camera_frames(
+                    &episode,
+                    (camera, serial, w, h, n),
+                    writer,
+                    camera_stats,
+                    &mut depth_columns[c],
+                    name,
+                )?;
                 videos[c].frames_in_file += n;
             }
-            // The frame rows.
-            let state_column = |rows: &[[f32; 8]]| -> ArrayRef {
-                let mut b = FixedSizeListBuilder::new(Float32Builder::new(), 8)
-                    .with_field(Arc::new(Field::new("item", DataType::Float32, true)));
-                for row in rows {
-                    b.values().append_slice(row);
-                    b.append(true);
-                }
-                Arc::new(b.finish())
-            };
-            let int_column = |values: Vec<i64>| -> ArrayRef {
-                let mut b = Int64Builder::new();
-                b.append_slice(&values);
-                Arc::new(b.finish())
-            };
-            let mut columns: Vec<ArrayRef> = vec![
-                state_column(&frames.state),
-                state_column(&frames.action),
-                int_column(frames.phases.iter().map(|p| p.index() as i64).collect()),
-            ];
             let runs = subtasks(&frames.phases);
-            if options.language {
-                columns.extend(language_columns(&runs, n, fps));
-            }
-            for mut d in depth_columns {
-                columns.push(Arc::new(d.finish()));
-            }
-            let mut ts = Float32Builder::new();
-            for k in 0..n {
-                ts.append_value(k as f32 / fps as f32);
-            }
-            columns.push(Arc::new(ts.finish()));
-            columns.push(int_column((0..n as i64).collect()));
-            columns.push(int_column(vec![e as i64; n]));
-            columns.push(int_column((index as i64..(index + n) as i64).collect()));
-            columns.push(int_column(vec![0; n]));
-            let batch = RecordBatch::try_new(schema.clone(), columns)
-                .map_err(|err| LeRobotError::Invalid(format!("{name}: {err}")))?;
+            let batch = frame_batch(
+                &schema,
+                &frames,
+                &runs,
+                depth_columns,
+                (e, index, fps, options.language),
+                name,
+            )?;
             let data_file = data_files.write(&batch, DATA_FILES_SIZE_IN_MB << 20)?;
 
-            for k in 0..n {
-                stats.state.push(&frames.state[k].map(f64::from));
-                stats.action.push(&frames.action[k].map(f64::from));
-                stats.phase.push(&[frames.phases[k].index() as f64]);
-                let t = k as f32 / fps as f32;
-                for (s, v) in stats.scalars.iter_mut().zip([
-                    f64::from(t),
-                    k as f64,
-                    e as f64,
-                    (index + k) as f64,
-                    0.0,
-                ]) {
-                    s.push(&[v]);
-                }
-            }
-            let meta = &episode.metadata["alignsim"];
-            let missing = |field: &str| {
-                LeRobotError::Invalid(format!(
-                    "{name}: metadata.json has no alignsim.{field} (not written by alignsim generate?)"
-                ))
-            };
-            let mut row = json!({
-                "episode_index": e,
-                "tasks": [TASK],
-                "length": n,
-                "data/chunk_index": data_file / CHUNKS_SIZE,
-                "data/file_index": data_file % CHUNKS_SIZE,
-                "dataset_from_index": index,
-                "dataset_to_index": index + n,
-                "meta/episodes/chunk_index": 0,
-                "meta/episodes/file_index": 0,
-                "subtask_names": runs.iter().map(|r| r.0.clone()).collect::<Vec<_>>(),
-                "subtask_start_frames": runs.iter().map(|r| r.1).collect::<Vec<_>>(),
-                "subtask_end_frames": runs.iter().map(|r| r.2).collect::<Vec<_>>(),
-                "alignsim/episode": name,
-                "alignsim/embodiment": if episode.name.human { "human" } else { "robot" },
-                "alignsim/scene_sha256": manifest.job.scene_sha256,
-                "alignsim/seed": meta["episode_seed"].as_u64().ok_or_else(|| missing("episode_seed"))?,
-                "alignsim/success": meta["success"].as_bool().ok_or_else(|| missing("success"))?,
-                // What `alignsim import lerobot` needs to give the episode back: its first
-                // frame's time (ms) and its metadata.json (cameras, calibration, layout).
-                "alignsim/start_ms": episode.labels[0].0,
-                "alignsim/metadata": episode.metadata.to_string(),
-            });
-            for (c, serial) in cameras.iter().enumerate() {
-                let key = color_key(serial);
-                let (file, from_frame) = video_spans[c];
-                row[format!("videos/{key}/chunk_index")] = json!(file / CHUNKS_SIZE);
-                row[format!("videos/{key}/file_index")] = json!(file % CHUNKS_SIZE);
-                row[format!("videos/{key}/from_timestamp")] =
-                    json!(from_frame as f64 / f64::from(fps));
-                row[format!("videos/{key}/to_timestamp")] =
-                    json!((from_frame + n) as f64 / f64::from(fps));
-            }
+            stats.push_frames(&frames, e, index, fps);
+            let mut row = episode_row(
+                &episode,
+                &manifest,
+                (e, index, n, data_file),
+                &runs,
+                (&cameras, &video_spans, fps),
+                name,
+            )?;
             // Per-episode statistics, as LeRobot's `stats/<feature>/<statistic>` columns.
             for (key, entry) in stats.to_json(&cameras) {
                 for (statistic, value) in entry.as_object().expect("statistics objects") {
@@ -790,113 +687,13 @@ pub fn export(
         write_episodes(&partial, &episode_rows)?;
         write_tasks(&partial)?;
 
-        // info.json and stats.json.
-        let (w0, h0) = sizes[0];
-        let mut features = serde_json::Map::new();
-        for (c, serial) in cameras.iter().enumerate() {
-            let (w, h) = sizes[c];
-            // RH20T's rule: D400 serials store millimetres, L515 ones quarter-millimetres.
-            let depth_unit = if layout::depth_units_per_m(serial) == 1000.0 {
-                "mm"
-            } else {
-                "0.25mm"
-            };
-            features.insert(
-                color_key(serial),
-                json!({
-                    "dtype": "video",
-                    "shape": [h, w, 3],
-                    "names": ["height", "width", "channels"],
-                    "info": {
-                        "video.height": h,
-                        "video.width": w,
-                        "video.codec": "h264",
-                        "video.pix_fmt": "yuv420p",
-                        "video.is_depth_map": false,
-                        "video.fps": fps,
-                        "video.channels": 3,
-                        "has_audio": false,
-                        "is_depth_map": false,
-                    },
-                }),
-            );
-            features.insert(
-                depth_key(serial),
-                json!({
-                    "dtype": "image",
-                    "shape": [h, w, 1],
-                    "names": ["height", "width", "channels"],
-                    "info": {
-                        "is_depth_map": true,
-                        "depth_unit": depth_unit,
-                        "encoding": "png16",
-                    },
-                }),
-            );
-        }
-        let vector =
-            |names: &[&str]| json!({"dtype": "float32", "shape": [names.len()], "names": names});
-        features.insert("observation.state".into(), vector(&STATE_NAMES));
-        features.insert("action".into(), vector(&STATE_NAMES));
-        features.insert(
-            "phase_index".into(),
-            json!({
-                "dtype": "int64",
-                "shape": [1],
-                "names": Phase::ALL.iter().map(|p| p.name()).collect::<Vec<_>>(),
-            }),
-        );
-        if options.language {
-            for key in ["language_persistent", "language_events"] {
-                features.insert(
-                    key.into(),
-                    json!({"dtype": "language", "shape": [1], "names": null}),
-                );
-            }
-        }
-        features.insert(
-            "timestamp".into(),
-            json!({"dtype": "float32", "shape": [1], "names": null}),
-        );
-        for key in ["frame_index", "episode_index", "index", "task_index"] {
-            features.insert(
-                key.into(),
-                json!({"dtype": "int64", "shape": [1], "names": null}),
-            );
-        }
-        // Who acts in the exported episodes.
-        let humans = names.iter().filter(|n| n.ends_with("_human")).count();
-        let robot_type = match humans {
-            0 => "alignsim_parallel_gripper",
-            h if h == names.len() => "human_hand",
-            _ => "alignsim_parallel_gripper_and_human_hand",
-        };
-        let info = json!({
-            "codebase_version": CODEBASE_VERSION,
-            "robot_type": robot_type,
-            "total_episodes": names.len(),
-            "total_frames": index,
-            "total_tasks": 1,
-            "chunks_size": CHUNKS_SIZE,
-            "data_files_size_in_mb": DATA_FILES_SIZE_IN_MB,
-            "video_files_size_in_mb": VIDEO_FILES_SIZE_IN_MB,
-            "fps": fps,
-            "splits": {"train": format!("0:{}", names.len())},
-            "data_path": DATA_PATH,
-            "video_path": VIDEO_PATH,
-            "features": features,
-            "alignsim": {
-                "source": dir.display().to_string(),
-                "scene_file": manifest.job.scene_file,
-                "scene_sha256": manifest.job.scene_sha256,
-                "generator_seed": manifest.job.generator_seed,
-                "image_size": [w0, h0],
-            },
-        });
-        write_json(&partial.join("meta/info.json"), &info)?;
-        write_json(
-            &partial.join("meta/stats.json"),
-            &Value::Object(totals.to_json(&cameras)),
+        write_info(
+            &partial,
+            (dir, &manifest),
+            &names,
+            (&cameras, &sizes, fps, options.language),
+            &totals,
+            index,
         )?;
         Ok(index)
     })();
@@ -915,6 +712,325 @@ pub fn export(
         cameras,
         bytes: crate::vocab::fsio::dir_bytes(out),
     })
+}
+
+/// The episodes of the chosen embodiments (all without a choice); an error when none is left.
+fn chosen_episodes(
+    dataset: &Dataset,
+    options: &ExportOptions,
+    dir: &Path,
+) -> Result<Vec<String>, LeRobotError> {
+    let names: Vec<String> = dataset
+        .episodes
+        .iter()
+        .filter(|(_, n)| {
+            let embodiment = if n.human {
+                Embodiment::Human
+            } else {
+                Embodiment::Robot
+            };
+            options.embodiments.is_empty() || options.embodiments.contains(&embodiment)
+        })
+        .map(|(name, _)| name.clone())
+        .collect();
+    if names.is_empty() {
+        return Err(LeRobotError::Invalid(format!(
+            "{}: no episodes of the chosen embodiment",
+            dir.display()
+        )));
+    }
+    Ok(names)
+}
+
+/// An episode's camera `serial`: its index and size, or an error naming the cameras there are.
+fn camera_size(
+    episode: &Episode,
+    serial: &str,
+    name: &str,
+) -> Result<(usize, u32, u32), LeRobotError> {
+    episode
+        .camera_index(serial)
+        .ok()
+        .map(|c| (c, episode.cameras[c].width, episode.cameras[c].height))
+        .ok_or_else(|| {
+            LeRobotError::Invalid(format!(
+                "{name}: no camera {serial} (cameras: {})",
+                episode
+                    .cameras
+                    .iter()
+                    .map(|c| c.serial.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ))
+        })
+}
+
+/// One camera's `n` frames of an episode: colour into its video, depth as 16-bit PNGs into the
+/// parquet column, both into the episode's statistics.
+fn camera_frames(
+    episode: &Episode,
+    (camera, serial, w, h, n): (usize, &str, u32, u32, usize),
+    writer: &mut Mp4H264Writer,
+    (color_stats, depth_stats): (&mut ImageStats, &mut ImageStats),
+    column: &mut StructBuilder,
+    name: &str,
+) -> Result<(), LeRobotError> {
+    let units = layout::depth_units_per_m(serial);
+    for k in 0..n {
+        let frame = episode.decode(camera, k, Decode::Both)?;
+        writer.push_rgb(&frame.color_rgb)?;
+        color_stats.push_u8(&frame.color_rgb);
+        let depth: Vec<u16> = frame
+            .depth_m
+            .iter()
+            .map(|&z| (f64::from(z) * units).round().clamp(0.0, 65535.0) as u16)
+            .collect();
+        depth_stats.push_u16(&depth);
+        let png = crate::vocab::rgbd::depth_png(&depth, w, h)
+            .map_err(|e| LeRobotError::Invalid(format!("{name}: depth PNG: {e}")))?;
+        column
+            .field_builder::<BinaryBuilder>(0)
+            .expect("bytes field")
+            .append_value(&png);
+        column
+            .field_builder::<StringBuilder>(1)
+            .expect("path field")
+            .append_null();
+        column.append(true);
+    }
+    Ok(())
+}
+
+/// An episode's frame rows as one record batch (state, action, phase, language, depth, then
+/// LeRobot's index columns), `e` its episode index and `index` its first frame's.
+fn frame_batch(
+    schema: &Arc<Schema>,
+    frames: &EpisodeFrames,
+    runs: &[(String, usize, usize)],
+    depth_columns: Vec<StructBuilder>,
+    (e, index, fps, language): (usize, usize, u32, bool),
+    name: &str,
+) -> Result<RecordBatch, LeRobotError> {
+    let n = frames.phases.len();
+    // The frame rows.
+    let state_column = |rows: &[[f32; 8]]| -> ArrayRef {
+        let mut b = FixedSizeListBuilder::new(Float32Builder::new(), 8)
+            .with_field(Arc::new(Field::new("item", DataType::Float32, true)));
+        for row in rows {
+            b.values().append_slice(row);
+            b.append(true);
+        }
+        Arc::new(b.finish())
+    };
+    let int_column = |values: Vec<i64>| -> ArrayRef {
+        let mut b = Int64Builder::new();
+        b.append_slice(&values);
+        Arc::new(b.finish())
+    };
+    let mut columns: Vec<ArrayRef> = vec![
+        state_column(&frames.state),
+        state_column(&frames.action),
+        int_column(frames.phases.iter().map(|p| p.index() as i64).collect()),
+    ];
+    if language {
+        columns.extend(language_columns(runs, n, fps));
+    }
+    for mut d in depth_columns {
+        columns.push(Arc::new(d.finish()));
+    }
+    let mut ts = Float32Builder::new();
+    for k in 0..n {
+        ts.append_value(k as f32 / fps as f32);
+    }
+    columns.push(Arc::new(ts.finish()));
+    columns.push(int_column((0..n as i64).collect()));
+    columns.push(int_column(vec![e as i64; n]));
+    columns.push(int_column((index as i64..(index + n) as i64).collect()));
+    columns.push(int_column(vec![0; n]));
+    let batch = RecordBatch::try_new(schema.clone(), columns)
+        .map_err(|err| LeRobotError::Invalid(format!("{name}: {err}")))?;
+    Ok(batch)
+}
+
+/// The episode's row of `meta/episodes`: its spans in the data and video files, its subtasks
+/// and what `import lerobot` needs to give it back.
+fn episode_row(
+    episode: &Episode,
+    manifest: &Manifest,
+    (e, index, n, data_file): (usize, usize, usize, usize),
+    runs: &[(String, usize, usize)],
+    (cameras, video_spans, fps): (&[String], &[(usize, usize)], u32),
+    name: &str,
+) -> Result<Value, LeRobotError> {
+    let meta = &episode.metadata["alignsim"];
+    let missing = |field: &str| {
+        LeRobotError::Invalid(format!(
+            "{name}: metadata.json has no alignsim.{field} (not written by alignsim generate?)"
+        ))
+    };
+    let mut row = json!({
+        "episode_index": e,
+        "tasks": [TASK],
+        "length": n,
+        "data/chunk_index": data_file / CHUNKS_SIZE,
+        "data/file_index": data_file % CHUNKS_SIZE,
+        "dataset_from_index": index,
+        "dataset_to_index": index + n,
+        "meta/episodes/chunk_index": 0,
+        "meta/episodes/file_index": 0,
+        "subtask_names": runs.iter().map(|r| r.0.clone()).collect::<Vec<_>>(),
+        "subtask_start_frames": runs.iter().map(|r| r.1).collect::<Vec<_>>(),
+        "subtask_end_frames": runs.iter().map(|r| r.2).collect::<Vec<_>>(),
+        "alignsim/episode": name,
+        "alignsim/embodiment": if episode.name.human { "human" } else { "robot" },
+        "alignsim/scene_sha256": manifest.job.scene_sha256,
+        "alignsim/seed": meta["episode_seed"].as_u64().ok_or_else(|| missing("episode_seed"))?,
+        "alignsim/success": meta["success"].as_bool().ok_or_else(|| missing("success"))?,
+        // What `alignsim import lerobot` needs to give the episode back: its first
+        // frame's time (ms) and its metadata.json (cameras, calibration, layout).
+        "alignsim/start_ms": episode.labels[0].0,
+        "alignsim/metadata": episode.metadata.to_string(),
+    });
+    for (c, serial) in cameras.iter().enumerate() {
+        let key = color_key(serial);
+        let (file, from_frame) = video_spans[c];
+        row[format!("videos/{key}/chunk_index")] = json!(file / CHUNKS_SIZE);
+        row[format!("videos/{key}/file_index")] = json!(file % CHUNKS_SIZE);
+        row[format!("videos/{key}/from_timestamp")] = json!(from_frame as f64 / f64::from(fps));
+        row[format!("videos/{key}/to_timestamp")] = json!((from_frame + n) as f64 / f64::from(fps));
+    }
+    Ok(row)
+}
+
+/// `info.json`'s `features`: per camera its video and depth images, then state, action,
+/// phase, language (with `--language`) and LeRobot's index columns.
+fn info_features(
+    cameras: &[String],
+    sizes: &[(u32, u32)],
+    fps: u32,
+    language: bool,
+) -> serde_json::Map<String, Value> {
+    let mut features = serde_json::Map::new();
+    for (c, serial) in cameras.iter().enumerate() {
+        let (w, h) = sizes[c];
+        // RH20T's rule: D400 serials store millimetres, L515 ones quarter-millimetres.
+        let depth_unit = if layout::depth_units_per_m(serial) == 1000.0 {
+            "mm"
+        } else {
+            "0.25mm"
+        };
+        features.insert(
+            color_key(serial),
+            json!({
+                "dtype": "video",
+                "shape": [h, w, 3],
+                "names": ["height", "width", "channels"],
+                "info": {
+                    "video.height": h,
+                    "video.width": w,
+                    "video.codec": "h264",
+                    "video.pix_fmt": "yuv420p",
+                    "video.is_depth_map": false,
+                    "video.fps": fps,
+                    "video.channels": 3,
+                    "has_audio": false,
+                    "is_depth_map": false,
+                },
+            }),
+        );
+        features.insert(
+            depth_key(serial),
+            json!({
+                "dtype": "image",
+                "shape": [h, w, 1],
+                "names": ["height", "width", "channels"],
+                "info": {
+                    "is_depth_map": true,
+                    "depth_unit": depth_unit,
+                    "encoding": "png16",
+                },
+            }),
+        );
+    }
+    let vector =
+        |names: &[&str]| json!({"dtype": "float32", "shape": [names.len()], "names": names});
+    features.insert("observation.state".into(), vector(&STATE_NAMES));
+    features.insert("action".into(), vector(&STATE_NAMES));
+    features.insert(
+        "phase_index".into(),
+        json!({
+            "dtype": "int64",
+            "shape": [1],
+            "names": Phase::ALL.iter().map(|p| p.name()).collect::<Vec<_>>(),
+        }),
+    );
+    if language {
+        for key in ["language_persistent", "language_events"] {
+            features.insert(
+                key.into(),
+                json!({"dtype": "language", "shape": [1], "names": null}),
+            );
+        }
+    }
+    features.insert(
+        "timestamp".into(),
+        json!({"dtype": "float32", "shape": [1], "names": null}),
+    );
+    for key in ["frame_index", "episode_index", "index", "task_index"] {
+        features.insert(
+            key.into(),
+            json!({"dtype": "int64", "shape": [1], "names": null}),
+        );
+    }
+    features
+}
+
+/// `meta/info.json` (the dataset's features, sizes and source) and `meta/stats.json`.
+fn write_info(
+    partial: &Path,
+    (dir, manifest): (&Path, &Manifest),
+    names: &[String],
+    (cameras, sizes, fps, language): (&[String], &[(u32, u32)], u32, bool),
+    totals: &FeatureStats,
+    frames: usize,
+) -> Result<(), LeRobotError> {
+    // info.json and stats.json.
+    let (w0, h0) = sizes[0];
+    let features = info_features(cameras, sizes, fps, language);
+    // Who acts in the exported episodes.
+    let humans = names.iter().filter(|n| n.ends_with("_human")).count();
+    let robot_type = match humans {
+        0 => "alignsim_parallel_gripper",
+        h if h == names.len() => "human_hand",
+        _ => "alignsim_parallel_gripper_and_human_hand",
+    };
+    let info = json!({
+        "codebase_version": CODEBASE_VERSION,
+        "robot_type": robot_type,
+        "total_episodes": names.len(),
+        "total_frames": frames,
+        "total_tasks": 1,
+        "chunks_size": CHUNKS_SIZE,
+        "data_files_size_in_mb": DATA_FILES_SIZE_IN_MB,
+        "video_files_size_in_mb": VIDEO_FILES_SIZE_IN_MB,
+        "fps": fps,
+        "splits": {"train": format!("0:{}", names.len())},
+        "data_path": DATA_PATH,
+        "video_path": VIDEO_PATH,
+        "features": features,
+        "alignsim": {
+            "source": dir.display().to_string(),
+            "scene_file": manifest.job.scene_file,
+            "scene_sha256": manifest.job.scene_sha256,
+            "generator_seed": manifest.job.generator_seed,
+            "image_size": [w0, h0],
+        },
+    });
+    write_json(&partial.join("meta/info.json"), &info)?;
+    write_json(
+        &partial.join("meta/stats.json"),
+        &Value::Object(totals.to_json(cameras)),
+    )
 }
 
 /// `meta/tasks.parquet`: `task_index` and `task`, with pandas metadata naming `task` the

@@ -111,10 +111,10 @@ impl ExperimentFlags {
     ) -> anyhow::Result<alignsim::train::experiment::JointVsIndependent> {
         Ok(alignsim::train::experiment::JointVsIndependent {
             data: data.to_vec(),
-            out: self.flags.out.clone(),
+            out: self.flags.run.out.clone(),
             config: joint_config(&self.flags)?,
             seeds: self.seeds,
-            cache_dir: self.flags.cache.clone(),
+            cache_dir: self.flags.run.cache.clone(),
         })
     }
 }
@@ -206,6 +206,81 @@ pub fn experiment(args: &ExperimentArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// The flags `train robot`, `train human` and `train joint` share (and the experiments,
+/// through the joint flags), over the config file's values.
+#[derive(Args)]
+struct RunFlags {
+    /// Run folder to create (or continue with --resume); an experiment's output folder.
+    #[arg(long)]
+    out: PathBuf,
+    /// TOML file with the branch's tables ([data], [split], [train] and the model's; every
+    /// default is stated in src/run/config.rs); flags override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Maximum epochs (default 150 for robot runs, 500 for human and joint ones; with
+    /// --resume, a larger value extends the run).
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Seed of initialisation, sampling and dropout (the split has its own, [split] seed).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Items per optimiser step: frames for a per-frame robot run (default 60, the paper's),
+    /// sequences or pairs otherwise (default 16).
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// What a train/val/test split keeps together (default episode: a robot episode and its
+    /// human twin).
+    #[arg(long, value_enum)]
+    split_by: Option<SplitByChoice>,
+    /// cpu (default) or cuda (needs a build with `--features cuda`).
+    #[arg(long, value_enum)]
+    device: Option<DeviceArg>,
+    /// Continue a stopped run from its last finished epoch.
+    #[arg(long)]
+    resume: bool,
+    /// Cache folder shared by runs: voxelised frames and frame features, keyed by the files'
+    /// contents and the settings that make them.
+    #[arg(long)]
+    cache: Option<PathBuf>,
+    /// Per-source sampling weights in training, e.g. `rh20t=1,synthetic=0.5` (default: every
+    /// sample alike; kinds synthetic, rh20t, lerobot). --data takes alignsim folders,
+    /// rh20t:ROOT[:labels=DIR][:camera=SERIAL] and lerobot:LRDIR (a LeRobot v3 dataset).
+    #[arg(long, value_parser = parse_mix)]
+    mix: Option<Mix>,
+}
+
+impl RunFlags {
+    /// The shared flags over a configuration's train settings, data options and split.
+    fn apply(
+        &self,
+        t: &mut alignsim::run::config::TrainSettings,
+        data: &mut alignsim::data::index::IndexOptions,
+        split: &mut alignsim::data::SplitConfig,
+    ) {
+        if let Some(e) = self.epochs {
+            t.epochs = e;
+        }
+        if let Some(s) = self.seed {
+            t.seed = s;
+        }
+        if let Some(b) = self.batch_size {
+            t.batch_size = b;
+        }
+        if let Some(d) = self.device {
+            t.device = match d {
+                DeviceArg::Cpu => DeviceChoice::Cpu,
+                DeviceArg::Cuda => DeviceChoice::Cuda,
+            };
+        }
+        if let Some(mix) = &self.mix {
+            data.mix = mix.clone();
+        }
+        if let Some(s) = self.split_by {
+            split.split_by = split_by(s);
+        }
+    }
+}
+
 #[derive(Args)]
 struct JointArgs {
     /// Dataset folder holding both embodiments (`generate --embodiment both`); repeat for
@@ -219,13 +294,8 @@ struct JointArgs {
 /// The joint run's flags besides its data.
 #[derive(Args)]
 struct JointFlags {
-    /// Run folder to create (or continue with --resume); an experiment's output folder.
-    #[arg(long)]
-    out: PathBuf,
-    /// TOML file: lambda, alignment, init_human, init_robot and [data], [split], [human]
-    /// (backbone, head), [robot] (frames_run, head), [train]; flags override it.
-    #[arg(long)]
-    config: Option<PathBuf>,
+    #[command(flatten)]
+    run: RunFlags,
     /// Weight of the alignment term (default 1).
     #[arg(long = "lambda")]
     lambda: Option<f64>,
@@ -247,29 +317,6 @@ struct JointFlags {
     /// Human backbone weights (safetensors or .pth).
     #[arg(long)]
     backbone_weights: Option<PathBuf>,
-    /// Maximum epochs (default 500; with --resume, a larger value extends the run).
-    #[arg(long)]
-    epochs: Option<usize>,
-    /// Seed of initialisation, shuffling and dropout (the split has its own, [split] seed).
-    #[arg(long)]
-    seed: Option<u64>,
-    /// Pairs per optimiser step (default 16).
-    #[arg(long)]
-    batch_size: Option<usize>,
-    /// Continue a stopped run from its last finished epoch.
-    #[arg(long)]
-    resume: bool,
-    /// Feature (and voxel) cache folder shared with the single-branch runs.
-    #[arg(long)]
-    cache: Option<PathBuf>,
-    /// Per-source sampling weights in training, e.g. `rh20t=1,synthetic=0.5` (default: every
-    /// sample alike; kinds synthetic, rh20t, lerobot). --data takes alignsim folders,
-    /// rh20t:ROOT[:labels=DIR][:camera=SERIAL] and lerobot:LRDIR (a LeRobot v3 dataset).
-    #[arg(long, value_parser = parse_mix)]
-    mix: Option<Mix>,
-    /// What a split keeps together (default episode: a robot episode and its human twin).
-    #[arg(long, value_enum)]
-    split_by: Option<SplitByChoice>,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -304,12 +351,8 @@ struct HumanArgs {
     /// Dataset folder; repeat for several. Human episodes (`..._human`) are used.
     #[arg(long, required = true)]
     data: Vec<PathBuf>,
-    /// Run folder to create (or continue with --resume).
-    #[arg(long)]
-    out: PathBuf,
-    /// TOML file with [data], [split], [backbone], [head] and [train] tables; flags override it.
-    #[arg(long)]
-    config: Option<PathBuf>,
+    #[command(flatten)]
+    run: RunFlags,
     /// Image backbone (default mobilenet_v2, frozen).
     #[arg(long, value_enum)]
     backbone: Option<BackboneChoice>,
@@ -338,30 +381,6 @@ struct HumanArgs {
     /// Backbone weights (safetensors or a PyTorch .pth such as torchvision's resnet18-*.pth).
     #[arg(long)]
     backbone_weights: Option<PathBuf>,
-    /// Maximum epochs (default 500; with --resume, a larger value extends the run).
-    #[arg(long)]
-    epochs: Option<usize>,
-    /// Seed of initialisation, shuffling and dropout (the split has its own, [split] seed).
-    #[arg(long)]
-    seed: Option<u64>,
-    /// Sequences per optimiser step (default 16).
-    #[arg(long)]
-    batch_size: Option<usize>,
-    /// What a split keeps together (default episode: a human episode and its robot twin).
-    #[arg(long, value_enum)]
-    split_by: Option<SplitByChoice>,
-    /// Continue a stopped run from its last finished epoch.
-    #[arg(long)]
-    resume: bool,
-    /// Keep backbone features in DIR/features/ and reuse them (shared by runs; keyed by the
-    /// backbone, its weights' hash, the input size and each frame's file contents).
-    #[arg(long)]
-    cache: Option<PathBuf>,
-    /// Per-source sampling weights in training, e.g. `rh20t=1,synthetic=0.5` (default: every
-    /// sample alike; kinds synthetic, rh20t, lerobot). --data takes alignsim folders,
-    /// rh20t:ROOT[:labels=DIR][:camera=SERIAL] and lerobot:LRDIR (a LeRobot v3 dataset).
-    #[arg(long, value_parser = parse_mix)]
-    mix: Option<Mix>,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -388,46 +407,14 @@ struct RobotArgs {
     /// Dataset folder (alignsim output or an RH20T configuration folder); repeat for several.
     #[arg(long, required = true)]
     data: Vec<PathBuf>,
-    /// Run folder to create (or continue with --resume).
-    #[arg(long)]
-    out: PathBuf,
-    /// TOML file with [data], [split], [model], [inputs] and [train] tables; flags override it.
-    #[arg(long)]
-    config: Option<PathBuf>,
-    /// Maximum epochs (default 150; with --resume, a larger value extends the run).
-    #[arg(long)]
-    epochs: Option<usize>,
-    /// Seed of initialisation and sampling (the split has its own, [split] seed).
-    #[arg(long)]
-    seed: Option<u64>,
-    /// Samples per optimiser step (default 60, the paper's).
-    #[arg(long)]
-    batch_size: Option<usize>,
-    /// What a train/val/test split keeps together (default episode: a robot episode and its
-    /// human twin).
-    #[arg(long, value_enum)]
-    split_by: Option<SplitByChoice>,
+    #[command(flatten)]
+    run: RunFlags,
     /// uniform (default) or balanced (each draw picks a class uniformly first).
     #[arg(long, value_enum)]
     sampler: Option<SamplerChoice>,
     /// Draws per epoch (default: one pass over the training frames).
     #[arg(long)]
     samples_per_epoch: Option<usize>,
-    /// cpu (default) or cuda (needs a build with `--features cuda`).
-    #[arg(long, value_enum)]
-    device: Option<DeviceArg>,
-    /// Continue a stopped run from its last finished epoch.
-    #[arg(long)]
-    resume: bool,
-    /// Keep voxelised frames in this folder and reuse them (shared by runs; keyed by file
-    /// contents and voxel settings).
-    #[arg(long)]
-    cache: Option<PathBuf>,
-    /// Per-source sampling weights in training, e.g. `rh20t=1,synthetic=0.5` (default: every
-    /// sample alike; kinds synthetic, rh20t, lerobot). --data takes alignsim folders,
-    /// rh20t:ROOT[:labels=DIR][:camera=SERIAL] and lerobot:LRDIR (a LeRobot v3 dataset).
-    #[arg(long, value_parser = parse_mix)]
-    mix: Option<Mix>,
 }
 
 pub fn train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
@@ -453,23 +440,23 @@ fn train_joint(args: &JointArgs) -> anyhow::Result<ExitCode> {
     let config = joint_config(flags)?;
     let request = alignsim::train::joint::JointRequest {
         data: args.data.clone(),
-        out: flags.out.clone(),
+        out: flags.run.out.clone(),
         config,
-        resume: flags.resume,
-        cache_dir: flags.cache.clone(),
+        resume: flags.run.resume,
+        cache_dir: flags.run.cache.clone(),
     };
     let terminal = std::io::stderr().is_terminal();
     let bar = ProgressBar::hidden();
     let mut report = reporter(&bar, terminal);
     let state = alignsim::train::joint::train_joint(&request, &mut report)?;
-    finished(&flags.out, &state)
+    finished(&flags.run.out, &state)
 }
 
 /// The joint configuration: the config file (or defaults) with the flags over it.
 fn joint_config(args: &JointFlags) -> anyhow::Result<alignsim::run::config::JointConfig> {
     use alignsim::data::pairs::AlignmentMethod;
     use alignsim::run::config::JointConfig;
-    let mut config = match &args.config {
+    let mut config = match &args.run.config {
         Some(path) => JointConfig::load(path)?,
         None => JointConfig::default(),
     };
@@ -498,36 +485,13 @@ fn joint_config(args: &JointFlags) -> anyhow::Result<alignsim::run::config::Join
     if let Some(w) = &args.backbone_weights {
         config.human.backbone.weights = Some(w.clone());
     }
-    common_flags(&mut config.train, args.epochs, args.seed, args.batch_size);
-    if let Some(mix) = &args.mix {
-        config.data.mix = mix.clone();
-    }
-    if let Some(s) = args.split_by {
-        config.split.split_by = split_by(s);
-    }
+    args.run
+        .apply(&mut config.train, &mut config.data, &mut config.split);
     Ok(config)
 }
 
 fn parse_mix(text: &str) -> Result<Mix, String> {
     Mix::parse(text).map_err(|e| e.to_string())
-}
-
-/// The flags every branch shares, over the config file's values.
-fn common_flags(
-    t: &mut alignsim::run::config::TrainSettings,
-    epochs: Option<usize>,
-    seed: Option<u64>,
-    batch_size: Option<usize>,
-) {
-    if let Some(e) = epochs {
-        t.epochs = e;
-    }
-    if let Some(s) = seed {
-        t.seed = s;
-    }
-    if let Some(b) = batch_size {
-        t.batch_size = b;
-    }
 }
 
 fn finished(out: &std::path::Path, state: &alignsim::run::RunState) -> anyhow::Result<ExitCode> {
@@ -559,7 +523,7 @@ fn parse_grid(value: &str) -> Result<[u32; 2], String> {
 
 fn train_human(args: &HumanArgs) -> anyhow::Result<ExitCode> {
     super::prepare_lerobot(&args.data)?;
-    let mut config = match &args.config {
+    let mut config = match &args.run.config {
         Some(path) => HumanConfig::load(path)?,
         None => HumanConfig::default(),
     };
@@ -591,36 +555,31 @@ fn train_human(args: &HumanArgs) -> anyhow::Result<ExitCode> {
     if let Some(w) = &args.backbone_weights {
         config.backbone.weights = Some(w.clone());
     }
-    let t = &mut config.train;
-    common_flags(t, args.epochs, args.seed, args.batch_size);
-    if let Some(mix) = &args.mix {
-        config.data.mix = mix.clone();
-    }
-    if let Some(s) = args.split_by {
-        config.split.split_by = split_by(s);
-    }
+    args.run
+        .apply(&mut config.train, &mut config.data, &mut config.split);
     let request = HumanRequest {
         data: args.data.clone(),
-        out: args.out.clone(),
+        out: args.run.out.clone(),
         config,
-        resume: args.resume,
-        cache_dir: args.cache.clone(),
+        resume: args.run.resume,
+        cache_dir: args.run.cache.clone(),
     };
     let terminal = std::io::stderr().is_terminal();
     let bar = ProgressBar::hidden();
     let mut report = reporter(&bar, terminal);
     let state = alignsim::train::human::train_human(&request, &mut report)?;
-    finished(&args.out, &state)
+    finished(&args.run.out, &state)
 }
 
 fn train_robot(args: &RobotArgs) -> anyhow::Result<ExitCode> {
     super::prepare_lerobot(&args.data)?;
-    let mut config = match &args.config {
+    let mut config = match &args.run.config {
         Some(path) => RobotConfig::load(path)?,
         None => RobotConfig::default(),
     };
+    args.run
+        .apply(&mut config.train, &mut config.data, &mut config.split);
     let t = &mut config.train;
-    common_flags(t, args.epochs, args.seed, args.batch_size);
     if let Some(n) = args.samples_per_epoch {
         t.samples_per_epoch = Some(n);
     }
@@ -630,30 +589,18 @@ fn train_robot(args: &RobotArgs) -> anyhow::Result<ExitCode> {
             SamplerChoice::Balanced => SamplerKind::Balanced,
         };
     }
-    if let Some(d) = args.device {
-        t.device = match d {
-            DeviceArg::Cpu => DeviceChoice::Cpu,
-            DeviceArg::Cuda => DeviceChoice::Cuda,
-        };
-    }
-    if let Some(mix) = &args.mix {
-        config.data.mix = mix.clone();
-    }
-    if let Some(s) = args.split_by {
-        config.split.split_by = split_by(s);
-    }
     let request = RobotRequest {
         data: args.data.clone(),
-        out: args.out.clone(),
+        out: args.run.out.clone(),
         config,
-        resume: args.resume,
-        cache_dir: args.cache.clone(),
+        resume: args.run.resume,
+        cache_dir: args.run.cache.clone(),
     };
     let terminal = std::io::stderr().is_terminal();
     let bar = ProgressBar::hidden();
     let mut report = reporter(&bar, terminal);
     let state = alignsim::train::train_robot(&request, &mut report)?;
-    finished(&args.out, &state)
+    finished(&args.run.out, &state)
 }
 
 /// Progress of a training loop: a bar per epoch (and for frame features) on a terminal, plain

@@ -718,7 +718,7 @@ struct Open {
 }
 
 /// One episode's frame rows and where they go.
-struct EpisodeFrames<'r> {
+struct ImportedEpisode<'r> {
     index: i64,
     row: &'r Map<String, Value>,
     rows: Vec<FrameRow>,
@@ -728,7 +728,7 @@ struct EpisodeFrames<'r> {
     dir: PathBuf,
 }
 
-impl EpisodeFrames<'_> {
+impl ImportedEpisode<'_> {
     fn write(&self, relative: &str, bytes: &[u8]) -> Result<(), LeRobotError> {
         let path = self.dir.join(relative);
         std::fs::create_dir_all(path.parent().expect("in the episode"))
@@ -844,7 +844,7 @@ impl Import<'_> {
         }
         let labels = episode_labels(self.label_source, &rows, episode_row, &name)?;
         let dir = self.partial.join(&name);
-        let episode = EpisodeFrames {
+        let episode = ImportedEpisode {
             index,
             row: episode_row,
             rows,
@@ -894,7 +894,7 @@ impl Import<'_> {
     fn imported_metadata(
         &self,
         mut metadata: Value,
-        episode: &EpisodeFrames<'_>,
+        episode: &ImportedEpisode<'_>,
         human: bool,
     ) -> Value {
         let (ts, n) = (&episode.ts, episode.ts.len());
@@ -927,7 +927,7 @@ impl Import<'_> {
     fn camera_frames(
         &self,
         open: &mut Open,
-        episode: &EpisodeFrames<'_>,
+        episode: &ImportedEpisode<'_>,
         c: usize,
         camera: &CameraFeature,
     ) -> Result<(), LeRobotError> {
@@ -1069,7 +1069,7 @@ impl Import<'_> {
     /// episode, `gripper.npy`, from `observation.state` when it has alignsim's names.
     fn state_files(
         &self,
-        episode: &EpisodeFrames<'_>,
+        episode: &ImportedEpisode<'_>,
         serials: &[String],
         alignsim_cameras: &[Camera],
         human: bool,

@@ -24,6 +24,7 @@
 //! - [`eval`]: metrics, a joint run's per-pair results, plots, reports.
 //! - [`train`]: training loops, experiments, sweeps.
 //! - [`viz`]: rerun recordings (feature `rerun`).
+//! - [`pipeline`]: the commands' work as library calls (evaluating a run folder).
 //!
 //! The reader and everything from [`geometry`] down build without the `render` feature.
 //! The `alignsim` binary's command line lives in `src/cli/` and is not part of the library.
@@ -63,6 +64,8 @@ pub mod eval;
 pub mod train;
 
 pub mod viz;
+
+pub mod pipeline;
 
 pub use demo::{Demo, FrameSampling, Outcome, run_demo, run_demo_sampled};
 pub use scene::{Embodiment, Scene};

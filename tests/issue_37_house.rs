@@ -117,3 +117,117 @@ fn every_results_page_states_its_provenance_and_is_linked() {
         );
     }
 }
+
+/// Every name and alias of a [`Choice`] table is what serde writes and reads for its value, so
+/// a flag takes exactly what a config file takes.
+fn check_choice<T>()
+where
+    T: alignsim::vocab::choice::Choice
+        + std::fmt::Debug
+        + serde::Serialize
+        + serde::de::DeserializeOwned,
+{
+    let type_name = std::any::type_name::<T>();
+    assert!(!T::CHOICES.is_empty(), "{type_name}: an empty table");
+    for c in T::CHOICES {
+        let written = serde_json::to_value(c.value).unwrap();
+        assert_eq!(
+            written,
+            serde_json::json!(c.name),
+            "{type_name}::{:?}",
+            c.value
+        );
+        for spelling in std::iter::once(&c.name).chain(c.aliases) {
+            let read: T = serde_json::from_value(serde_json::json!(spelling))
+                .unwrap_or_else(|e| panic!("{type_name}: serde refuses {spelling:?}: {e}"));
+            assert_eq!(read, c.value, "{type_name}: {spelling:?}");
+            assert_eq!(T::from_name(spelling), Some(c.value));
+        }
+        assert!(!c.help.is_empty(), "{type_name}::{:?} has no help", c.value);
+    }
+    let names: std::collections::BTreeSet<&str> = T::CHOICES
+        .iter()
+        .flat_map(|c| std::iter::once(c.name).chain(c.aliases.iter().copied()))
+        .collect();
+    let count: usize = T::CHOICES.iter().map(|c| 1 + c.aliases.len()).sum();
+    assert_eq!(
+        names.len(),
+        count,
+        "{type_name}: a spelling names two values"
+    );
+}
+
+#[test]
+fn every_choice_table_matches_its_serde_names() {
+    check_choice::<alignsim::data::SplitBy>();
+    check_choice::<alignsim::data::SamplerKind>();
+    check_choice::<alignsim::data::pairs::AlignmentMethod>();
+    check_choice::<alignsim::run::config::BackboneKind>();
+    check_choice::<alignsim::model::Pool>();
+    check_choice::<alignsim::model::DeviceChoice>();
+    check_choice::<alignsim::Embodiment>();
+    check_choice::<alignsim::pipeline::evaluate::EvalSplit>();
+}
+
+/// The flags built from the tables take every spelling the old clap enums took (kebab-case
+/// and snake_case), list them in `--help`, and refuse others naming the choices.
+#[test]
+fn choice_flags_take_both_spellings_and_name_the_choices() {
+    let help = super::common::alignsim()
+        .args(["train", "human", "--help"])
+        .output()
+        .unwrap();
+    assert!(help.status.success());
+    let help = String::from_utf8_lossy(&help.stdout);
+    for name in [
+        "mobilenet_v2",
+        "resnet18_scratch",
+        "small_cnn",
+        "average_max",
+        "grid_2x2",
+    ] {
+        assert!(
+            help.contains(name),
+            "`train human --help` lacks {name}:\n{help}"
+        );
+    }
+    // A bad value is refused by clap before any work, with the possible values named.
+    for (flag, value) in [
+        ("--backbone", "resnet18-scratch"),
+        ("--backbone", "resnet18_scratch"),
+        ("--pool", "grid-2x2"),
+        ("--pool", "average_max"),
+        ("--split-by", "user"),
+        ("--device", "cpu"),
+    ] {
+        let out = super::common::alignsim()
+            .args([
+                "train",
+                "human",
+                "--data",
+                "/nonexistent",
+                "--out",
+                "/nonexistent/run",
+            ])
+            .args([flag, value])
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !stderr.contains("invalid value"),
+            "{flag} {value} was refused: {stderr}"
+        );
+    }
+    let out = super::common::alignsim()
+        .args([
+            "train", "human", "--data", "d", "--out", "o", "--pool", "median",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("invalid value 'median'") && stderr.contains("grid_2x2"),
+        "{stderr}"
+    );
+}

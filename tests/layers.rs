@@ -18,7 +18,7 @@ use std::path::{Path, PathBuf};
 /// The library's top-level modules, lowest layer first (as `src/lib.rs` lists them).
 const LAYERS: &[&str] = &[
     "vocab", "scene", "synth", "label", "demo", "render", "formats", "generate", "geometry",
-    "model", "align", "data", "run", "infer", "eval", "train", "viz",
+    "model", "align", "data", "run", "infer", "eval", "train", "viz", "pipeline",
 ];
 
 /// Top-level modules only the listed ones may import (besides themselves and the CLI).

@@ -167,6 +167,21 @@ impl EmbodimentChoice {
     }
 }
 
+/// The value parser of a library [`Choice`](alignsim::vocab::choice::Choice) enum: its names
+/// and other spellings, each with its help line, so a flag takes what a config file takes.
+pub fn choice<T>() -> impl clap::builder::TypedValueParser<Value = T>
+where
+    T: alignsim::vocab::choice::Choice + Send + Sync,
+{
+    use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
+    PossibleValuesParser::new(T::CHOICES.iter().map(|c| {
+        PossibleValue::new(c.name)
+            .aliases(c.aliases.iter().copied())
+            .help(c.help)
+    }))
+    .map(|name| T::from_name(&name).expect("clap checked the name"))
+}
+
 /// The CLI as clap parses it; `--version` also names the episode format version.
 fn command() -> clap::Command {
     let version = format!(

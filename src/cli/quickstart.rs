@@ -15,13 +15,14 @@ use serde::Serialize;
 
 use alignsim::data::SplitName;
 use alignsim::eval::joint::JointEvaluation;
+use alignsim::pipeline::evaluate::evaluate_joint_run;
 use alignsim::run::config::JointConfig;
 use alignsim::run::config::RobotConfig;
 use alignsim::train::joint::JointRequest;
 
 use super::EmbodimentChoice;
 use super::generate::{FormatChoice, GenerateArgs};
-use super::train::{evaluate_joint_run, reporter};
+use super::train::reporter;
 
 #[derive(Args)]
 pub struct QuickstartArgs {

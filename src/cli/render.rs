@@ -10,21 +10,6 @@ use serde::Serialize;
 use alignsim::render::{RenderScene, Renderer, View, write_atomic};
 use alignsim::{Embodiment, Phase, Scene, run_demo, vocab::seed};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum OneEmbodiment {
-    Robot,
-    Human,
-}
-
-impl From<OneEmbodiment> for Embodiment {
-    fn from(value: OneEmbodiment) -> Self {
-        match value {
-            OneEmbodiment::Robot => Embodiment::Robot,
-            OneEmbodiment::Human => Embodiment::Human,
-        }
-    }
-}
-
 #[derive(Args)]
 pub struct RenderArgs {
     /// Scene file (TOML).
@@ -41,8 +26,8 @@ pub struct RenderArgs {
     #[arg(long)]
     out: PathBuf,
     /// Whose demonstration to draw: the gripper's or the human hand's.
-    #[arg(long, value_enum, default_value_t = OneEmbodiment::Robot)]
-    embodiment: OneEmbodiment,
+    #[arg(long, value_parser = super::choice::<Embodiment>(), default_value = "robot")]
+    embodiment: Embodiment,
     /// Frame index (default: the first Grasping frame).
     #[arg(long)]
     frame: Option<usize>,
@@ -70,7 +55,7 @@ struct CameraFile<'a> {
 
 pub fn run(args: &RenderArgs) -> anyhow::Result<ExitCode> {
     let scene = Scene::load(&args.scene)?;
-    let embodiment = Embodiment::from(args.embodiment);
+    let embodiment = args.embodiment;
     let episode_seed = seed::episode_seed(args.seed, args.episode);
     let arm = alignsim::synth::arm::Arm::for_scene(&scene)?;
     let mut demo = run_demo(&scene, episode_seed, embodiment);

@@ -23,6 +23,29 @@ pub enum AlignmentMethod {
     Dtw,
 }
 
+impl crate::vocab::choice::Choice for AlignmentMethod {
+    const CHOICES: &'static [crate::vocab::choice::Named<Self>] = &[
+        crate::vocab::choice::Named {
+            value: AlignmentMethod::Progress,
+            name: "progress",
+            aliases: &[],
+            help: "Synthetic pairs: physical phase segments by progress (the default)",
+        },
+        crate::vocab::choice::Named {
+            value: AlignmentMethod::Labels,
+            name: "labels",
+            aliases: &[],
+            help: "Labelled pairs: label segments by progress",
+        },
+        crate::vocab::choice::Named {
+            value: AlignmentMethod::Dtw,
+            name: "dtw",
+            aliases: &[],
+            help: "Unlabelled pairs: DTW between the branches' predictions, re-estimated every epoch",
+        },
+    ];
+}
+
 /// A human episode, its robot twin, their labelled frames in frame order and, for the
 /// label-based methods, their common timeline (positions into `human` and `robot`).
 #[derive(Clone, Debug)]

@@ -19,6 +19,23 @@ pub enum SamplerKind {
     Balanced,
 }
 
+impl crate::vocab::choice::Choice for SamplerKind {
+    const CHOICES: &'static [crate::vocab::choice::Named<Self>] = &[
+        crate::vocab::choice::Named {
+            value: SamplerKind::Uniform,
+            name: "uniform",
+            aliases: &[],
+            help: "Shuffled passes over the training set (the default)",
+        },
+        crate::vocab::choice::Named {
+            value: SamplerKind::Balanced,
+            name: "balanced",
+            aliases: &[],
+            help: "Each draw picks a class uniformly first, then a sample of it",
+        },
+    ];
+}
+
 fn epoch_rng(seed: u64, epoch: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(crate::vocab::seed::derive(seed, 0x5A4D_0000 + epoch))
 }

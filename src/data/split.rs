@@ -26,6 +26,29 @@ pub enum SplitBy {
     User,
 }
 
+impl crate::vocab::choice::Choice for SplitBy {
+    const CHOICES: &'static [crate::vocab::choice::Named<Self>] = &[
+        crate::vocab::choice::Named {
+            value: SplitBy::Episode,
+            name: "episode",
+            aliases: &[],
+            help: "An episode and its human/robot twin (the default)",
+        },
+        crate::vocab::choice::Named {
+            value: SplitBy::Scene,
+            name: "scene",
+            aliases: &[],
+            help: "All episodes of a scene number (within a root)",
+        },
+        crate::vocab::choice::Named {
+            value: SplitBy::User,
+            name: "user",
+            aliases: &[],
+            help: "All episodes of a user id (across roots)",
+        },
+    ];
+}
+
 /// Which part of a split.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]

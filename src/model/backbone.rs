@@ -22,24 +22,44 @@ pub enum Pool {
     /// The global average, then the global maximum of each channel (2 C values). A hand a
     /// few cells wide of the map is a small share of the average; its strongest responses
     /// survive the maximum.
+    #[serde(alias = "average-max")]
     AverageMax,
     /// The average over each cell of a 2 x 2 grid on the map (4 C values, channel-major:
     /// channel k's cells top-left, top-right, bottom-left, bottom-right), cells bounded as
     /// PyTorch's `adaptive_avg_pool2d` bounds them (on MobileNetV2's 7 x 7 map, rows and
     /// columns 0..4 and 3..7). Keeps where in the image a response is: a hand that moves a
     /// pixel or two shifts weight between cells, which the global average hides.
-    #[serde(rename = "grid_2x2")]
+    #[serde(rename = "grid_2x2", alias = "grid-2x2")]
     Grid2x2,
+}
+
+impl crate::vocab::choice::Choice for Pool {
+    const CHOICES: &'static [crate::vocab::choice::Named<Self>] = &[
+        crate::vocab::choice::Named {
+            value: Pool::Average,
+            name: "average",
+            aliases: &[],
+            help: "The global average of each channel (the paper's)",
+        },
+        crate::vocab::choice::Named {
+            value: Pool::AverageMax,
+            name: "average_max",
+            aliases: &["average-max"],
+            help: "The global average, then each channel's maximum (twice the features)",
+        },
+        crate::vocab::choice::Named {
+            value: Pool::Grid2x2,
+            name: "grid_2x2",
+            aliases: &["grid-2x2"],
+            help: "The average over each cell of a 2 x 2 grid on the map (four times the features)",
+        },
+    ];
 }
 
 impl Pool {
     /// The name configs use.
     pub fn name(self) -> &'static str {
-        match self {
-            Pool::Average => "average",
-            Pool::AverageMax => "average_max",
-            Pool::Grid2x2 => "grid_2x2",
-        }
+        crate::vocab::choice::Choice::choice_name(self)
     }
 
     /// Values per channel.

@@ -128,6 +128,23 @@ pub enum DeviceChoice {
     Cuda,
 }
 
+impl crate::vocab::choice::Choice for DeviceChoice {
+    const CHOICES: &'static [crate::vocab::choice::Named<Self>] = &[
+        crate::vocab::choice::Named {
+            value: DeviceChoice::Cpu,
+            name: "cpu",
+            aliases: &[],
+            help: "The CPU (the default)",
+        },
+        crate::vocab::choice::Named {
+            value: DeviceChoice::Cuda,
+            name: "cuda",
+            aliases: &[],
+            help: "The first NVIDIA GPU (needs a build with --features cuda)",
+        },
+    ];
+}
+
 impl DeviceChoice {
     pub fn device(self) -> Result<Device, ModelError> {
         match self {

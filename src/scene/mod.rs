@@ -544,6 +544,23 @@ pub enum Embodiment {
     Human,
 }
 
+impl crate::vocab::choice::Choice for Embodiment {
+    const CHOICES: &'static [crate::vocab::choice::Named<Self>] = &[
+        crate::vocab::choice::Named {
+            value: Embodiment::Robot,
+            name: "robot",
+            aliases: &[],
+            help: "The scripted gripper (or arm)",
+        },
+        crate::vocab::choice::Named {
+            value: Embodiment::Human,
+            name: "human",
+            aliases: &[],
+            help: "The human-hand stand-in",
+        },
+    ];
+}
+
 impl Embodiment {
     pub const ALL: [Embodiment; 2] = [Embodiment::Robot, Embodiment::Human];
 

@@ -44,6 +44,11 @@ pub enum Progress {
         batch: usize,
         batches: usize,
     },
+    /// Evaluation batches predicted so far (`pipeline::evaluate`).
+    Evaluating {
+        batch: usize,
+        batches: usize,
+    },
     EpochEnd(EpochMetrics),
 }
 

@@ -109,8 +109,8 @@ pub struct RenderBenchArgs {
     no_arm: bool,
     /// Whose demonstration to draw: the gripper (on its arm) or the drawn human hand (the arm
     /// parked).
-    #[arg(long, value_enum, default_value_t = crate::cli::render::OneEmbodiment::Robot)]
-    embodiment: crate::cli::render::OneEmbodiment,
+    #[arg(long, value_parser = crate::cli::choice::<alignsim::Embodiment>(), default_value = "robot")]
+    embodiment: alignsim::Embodiment,
     /// Print the figures as one JSON object on stdout.
     #[arg(long)]
     json: bool,
@@ -139,7 +139,7 @@ pub fn render(args: &RenderBenchArgs) -> anyhow::Result<ExitCode> {
     } else {
         alignsim::synth::arm::Arm::for_scene(&scene)?
     };
-    let embodiment = Embodiment::from(args.embodiment);
+    let embodiment = args.embodiment;
     let mut demo = run_demo(&scene, episode_seed, embodiment);
     let mut render_scene = RenderScene::for_episode(&scene, &demo.layout, embodiment, episode_seed);
     if let Some(arm) = &arm {

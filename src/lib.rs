@@ -24,7 +24,8 @@
 //! - [`eval`]: metrics, a joint run's per-pair results, plots, reports.
 //! - [`train`]: training loops, experiments, sweeps.
 //! - [`viz`]: rerun recordings (feature `rerun`).
-//! - [`pipeline`]: the commands' work as library calls (evaluating a run folder).
+//! - [`pipeline`]: the commands' work as library calls (evaluating a run folder; the
+//!   quickstart, feature `render`).
 //!
 //! The reader and everything from [`geometry`] down build without the `render` feature.
 //! The `alignsim` binary's command line lives in `src/cli/` and is not part of the library.

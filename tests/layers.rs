@@ -22,7 +22,7 @@ const LAYERS: &[&str] = &[
 ];
 
 /// Top-level modules only the listed ones may import (besides themselves and the CLI).
-const FEATURE_GATED: &[(&str, &[&str])] = &[("render", &["generate"]), ("generate", &[])];
+const FEATURE_GATED: &[(&str, &[&str])] = &[("render", &["generate"]), ("generate", &["pipeline"])];
 
 /// (module, a module it never imports), as issue 37 names them.
 const NEVERS: &[(&str, &str)] = &[

@@ -159,38 +159,45 @@ pub fn options(args: &GenerateArgs) -> anyhow::Result<GenerateOptions> {
     })
 }
 
-/// Runs a generation job with a progress bar; returns the manifest and the frames/s written.
-pub fn run_job(out: &Path, options: &GenerateOptions) -> anyhow::Result<(Manifest, usize, f64)> {
-    let bar = ProgressBar::new(0).with_style(
+/// Generation progress: the bar on a terminal; without one (cluster logs, CI) the bar is
+/// hidden and a line is logged every tenth of the pairs instead.
+pub fn generation_reporter(bar: &ProgressBar) -> impl Fn(Progress) + Sync + '_ {
+    bar.set_style(
         ProgressStyle::with_template(
             "{bar:30} {pos}/{len} episode pairs  {msg}  {elapsed_precise}",
         )
         .expect("static template"),
     );
     let started = Instant::now();
-    let last = std::sync::Mutex::new(0usize);
-    let report = |p: Progress| {
+    move |p: Progress| {
+        let rate = p.frames_written as f64 / started.elapsed().as_secs_f64();
         bar.set_length(p.pairs_total as u64);
         bar.set_position(p.pairs_done as u64);
-        bar.set_message(format!(
-            "{} frames, {:.1} frames/s",
-            p.frames_written,
-            p.frames_written as f64 / started.elapsed().as_secs_f64()
-        ));
-        *last.lock().expect("lock") = p.frames_written;
-        // Without a terminal (cluster logs, CI) the bar is hidden: log every tenth instead.
+        bar.set_message(format!("{} frames, {rate:.1} frames/s", p.frames_written));
+        if p.pairs_done == p.pairs_total {
+            bar.finish_and_clear();
+        }
         let tenth = (p.pairs_total / 10).max(1);
         if !std::io::stderr().is_terminal()
             && (p.pairs_done.is_multiple_of(tenth) || p.pairs_done == p.pairs_total)
         {
             eprintln!(
-                "{}/{} episode pairs, {} frames, {:.1} frames/s",
-                p.pairs_done,
-                p.pairs_total,
-                p.frames_written,
-                p.frames_written as f64 / started.elapsed().as_secs_f64()
+                "{}/{} episode pairs, {} frames, {rate:.1} frames/s",
+                p.pairs_done, p.pairs_total, p.frames_written,
             );
         }
+    }
+}
+
+/// Runs a generation job with a progress bar; returns the manifest and the frames/s written.
+pub fn run_job(out: &Path, options: &GenerateOptions) -> anyhow::Result<(Manifest, usize, f64)> {
+    let bar = ProgressBar::new(0);
+    let started = Instant::now();
+    let last = std::sync::Mutex::new(0usize);
+    let show = generation_reporter(&bar);
+    let report = |p: Progress| {
+        *last.lock().expect("lock") = p.frames_written;
+        show(p);
     };
     let manifest = generate::generate(out, options, &report)?;
     bar.finish_and_clear();

@@ -9,7 +9,7 @@ use std::path::Path;
 use candle_core::Tensor;
 
 use super::TrainError;
-use crate::data::Split;
+use crate::data::{Sample, SampleIndex, Split, SplitName};
 use crate::eval::Evaluation;
 use crate::model::params::{read_tensors, save_tensors};
 use crate::model::{Adam, Params};
@@ -50,6 +50,38 @@ pub enum Progress {
         batches: usize,
     },
     EpochEnd(EpochMetrics),
+}
+
+/// The train and val parts of a split of `index`: their episodes, their labelled samples and
+/// the train part's class counts.
+pub struct SplitSamples {
+    pub train_episodes: Vec<u32>,
+    pub val_episodes: Vec<u32>,
+    pub train: Vec<Sample>,
+    pub val: Vec<Sample>,
+    pub counts: [usize; crate::vocab::phase::Phase::COUNT],
+}
+
+impl SplitSamples {
+    /// `split`'s train and val parts; an error when the train part has no labelled `frames`
+    /// (what the branch trains on: "frames", "human frames").
+    pub fn new(index: &SampleIndex, split: &Split, frames: &str) -> Result<Self, TrainError> {
+        let train_episodes = split.episodes_in(index, SplitName::Train)?;
+        let val_episodes = split.episodes_in(index, SplitName::Val)?;
+        let train = index.samples_of(&train_episodes);
+        if train.is_empty() {
+            return Err(TrainError::Config(format!(
+                "the train split has no labelled {frames}"
+            )));
+        }
+        Ok(SplitSamples {
+            val: index.samples_of(&val_episodes),
+            counts: SampleIndex::class_counts(&train),
+            train,
+            train_episodes,
+            val_episodes,
+        })
+    }
 }
 
 /// An error about the run folder `run`.

@@ -9,8 +9,8 @@ use std::path::{Path, PathBuf};
 use candle_core::Device;
 
 use super::TrainError;
-use super::epochs::Progress;
 use super::epochs::{self, run_error};
+use super::epochs::{Progress, SplitSamples};
 use super::sequence::{FixedRows, FrameInputs, SequenceFit, fit_head, mix_of};
 use crate::data::images::ImageStore;
 use crate::data::index::IndexOptions;
@@ -222,16 +222,13 @@ pub fn train_human(
         Some((_, split, _)) => split.clone(),
         None => Split::new(&index, &config.split)?,
     };
-    let train_episodes = split.episodes_in(&index, SplitName::Train)?;
-    let val_episodes = split.episodes_in(&index, SplitName::Val)?;
-    let train_samples = index.samples_of(&train_episodes);
-    let val_samples = index.samples_of(&val_episodes);
-    if train_samples.is_empty() {
-        return Err(TrainError::Config(
-            "the train split has no labelled human frames".into(),
-        ));
-    }
-    let counts = SampleIndex::class_counts(&train_samples);
+    let SplitSamples {
+        train_episodes,
+        val_episodes,
+        train: train_samples,
+        val: val_samples,
+        counts,
+    } = SplitSamples::new(&index, &split, "human frames")?;
     let class_weights = human_class_weights(&counts);
     let head_config = config.head.head(backbone.dim());
     let head = SequenceHead::new(

@@ -5,13 +5,13 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 
-use super::epochs::{self, Progress, ValSummary};
+use super::epochs::{self, Progress, SplitSamples, ValSummary};
 use super::fit::{Fit, Step, StepLoss, fit, weights_tensor};
 use super::{TrainError, inverse_frequency_weights, weighted_cross_entropy};
 use crate::data::cache::VoxelCache;
 use crate::data::index::IndexOptions;
 use crate::data::sampler::{epoch_order, epoch_order_mixed};
-use crate::data::{Sample, SampleIndex, Split, SplitName};
+use crate::data::{Sample, SampleIndex, Split};
 use crate::eval::Evaluation;
 use crate::infer::{batch_mask, predict_robot};
 use crate::model::{Adam, AttentionPath, ModelError, Perceiver};
@@ -80,16 +80,14 @@ pub fn train_frames(
         Some(s) => s,
         None => Split::new(&index, &config.split)?,
     };
-    let train_episodes = split.episodes_in(&index, SplitName::Train)?;
-    let val_episodes = split.episodes_in(&index, SplitName::Val)?;
-    let train_samples = index.samples_of(&train_episodes);
-    let val_samples = spaced(&index.samples_of(&val_episodes), config.train.val_samples);
-    if train_samples.is_empty() {
-        return Err(TrainError::Config(
-            "the train split has no labelled frames".into(),
-        ));
-    }
-    let counts = SampleIndex::class_counts(&train_samples);
+    let SplitSamples {
+        train_episodes,
+        val_episodes,
+        train: train_samples,
+        val,
+        counts,
+    } = SplitSamples::new(&index, &split, "frames")?;
+    let val_samples = spaced(&val, config.train.val_samples);
     let class_weights = inverse_frequency_weights(&counts);
     let model = Perceiver::new(
         config.model.clone(),

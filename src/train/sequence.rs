@@ -12,7 +12,7 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 
 use super::epochs::{self, run_error};
-use super::epochs::{Progress, ValSummary};
+use super::epochs::{Progress, SplitSamples, ValSummary};
 use super::fit::{Fit, Step, StepLoss, fit, weights_tensor};
 use super::robot::{RobotRequest, load_robot_model, robot_index};
 use super::{TrainError, inverse_frequency_weights, weighted_cross_entropy};
@@ -20,7 +20,7 @@ use crate::data::cache::VoxelCache;
 use crate::data::features::{FeatureCache, SequenceBatch, sequences};
 use crate::data::images::ImageStore;
 use crate::data::sampler::mixed_order;
-use crate::data::{Sample, SampleIndex, Split, SplitName};
+use crate::data::{Sample, SampleIndex, Split};
 use crate::eval::Evaluation;
 use crate::formats::episode::manifest::sha256_hex;
 use crate::infer::{FEATURE_CACHE_DIR, predict_sequence, robot_features};
@@ -152,16 +152,13 @@ pub fn train_robot_sequence(
         &format!("the frames run {}", settings.frames_run.display()),
     )?;
     let split: Split = run::read_json(&settings.frames_run, run::SPLIT_FILE)?;
-    let train_episodes = split.episodes_in(&index, SplitName::Train)?;
-    let val_episodes = split.episodes_in(&index, SplitName::Val)?;
-    let train_samples = index.samples_of(&train_episodes);
-    let val_samples = index.samples_of(&val_episodes);
-    if train_samples.is_empty() {
-        return Err(TrainError::Config(
-            "the train split has no labelled frames".into(),
-        ));
-    }
-    let counts = SampleIndex::class_counts(&train_samples);
+    let SplitSamples {
+        train_episodes,
+        val_episodes,
+        train: train_samples,
+        val: val_samples,
+        counts,
+    } = SplitSamples::new(&index, &split, "frames")?;
     let class_weights = inverse_frequency_weights(&counts);
     let head_config = settings.head(config.model.width, config.model.classes);
     let head = SequenceHead::new(

@@ -24,6 +24,11 @@ elif [ "${CI:-}" = true ]; then
 else
   echo "test.sh: clippy-driver not found: building without the lint" >&2
 fi
+# A clean CI build compiles everything once: incremental compilation's bookkeeping only adds to
+# it (locally it keeps rebuilds after an edit short).
+if [ "${CI:-}" = true ]; then
+  export CARGO_INCREMENTAL=0
+fi
 # Every test that cannot find a prerequisite goes through tests/common's `skip`, which fails
 # under CI=true and otherwise records itself here; the summary below counts both.
 skipped_log=target/tmp/skipped-tests.txt

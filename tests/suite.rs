@@ -22,6 +22,7 @@ mod issue_2_pick_place;
 mod issue_2_real_labels;
 mod issue_2_scene_validation;
 mod issue_37_house;
+mod issue_38_generalise;
 mod issue_3_cli;
 mod issue_3_render;
 mod issue_4_generate;

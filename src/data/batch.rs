@@ -49,6 +49,33 @@ pub enum Tokens {
     Sparse,
 }
 
+/// The frame the voxel bounds are given in, and which cameras fill the grid.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+pub enum VoxelFrame {
+    /// The sample's camera alone, in its own optical frame (the paper's setting): any camera
+    /// move changes every voxel.
+    #[default]
+    Camera,
+    /// The episode's workspace frame (the calibration's world, the table marker), fused from
+    /// every fixed calibrated camera at the sample's moment (PerAct's input): each camera's
+    /// points are mapped by the inverse of its stored extrinsics, so a moved camera with its
+    /// calibration fills the same cells.
+    Workspace {
+        /// Camera serials to fuse; empty: every camera with extrinsics that is not mounted on
+        /// the hand (`tcp_to_camera` in alignsim's metadata). Name them for RH20T data, whose
+        /// in-hand camera the episode does not mark.
+        #[serde(default, skip_serializing_if = "Vec::is_empty")]
+        cameras: Vec<String>,
+    },
+}
+
+impl VoxelFrame {
+    pub fn is_camera(&self) -> bool {
+        *self == VoxelFrame::Camera
+    }
+}
+
 /// Preprocessing of robot samples.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -56,7 +83,15 @@ pub struct RobotInputs {
     pub voxels: VoxelConfig,
     pub input: RobotInput,
     pub tokens: Tokens,
+    /// Where the grid is (default the sample's camera frame); absent from configs that keep
+    /// the default, so those read and hash as before.
+    #[serde(skip_serializing_if = "VoxelFrame::is_camera")]
+    pub frame: VoxelFrame,
 }
+
+/// The workspace box [`RobotInputs::workspace`] uses: a 1 m cube over the table top of the
+/// shipped scenes (world frame, table top at z = 0.75 m), from 5 cm below it.
+pub const WORKSPACE_BOUNDS_M: ([f64; 3], [f64; 3]) = ([-0.5, -0.5, 0.7], [0.5, 0.5, 1.7]);
 
 /// A decoded batch: tokens (batch, tokens, channels) row-major, labels in canonical order, and
 /// for sparse tokens a mask (batch, tokens) with 1 for real tokens and 0 for padding.
@@ -76,8 +111,19 @@ fn frame_bytes(
     episode: u32,
     frame: usize,
 ) -> Result<(Vec<u8>, Vec<u8>), DataError> {
+    let camera = index.episodes[episode as usize].camera;
+    camera_frame_bytes(index, episode, camera, frame)
+}
+
+/// [`frame_bytes`] of frame `frame` of camera stream `camera`.
+fn camera_frame_bytes(
+    index: &SampleIndex,
+    episode: u32,
+    camera: usize,
+    frame: usize,
+) -> Result<(Vec<u8>, Vec<u8>), DataError> {
     let e = &index.episodes[episode as usize];
-    let stream = &e.episode.cameras[e.camera];
+    let stream = &e.episode.cameras[camera];
     let (ts, color_path) = &stream.color[frame];
     let depth_index = stream
         .depth
@@ -100,8 +146,136 @@ fn frame_bytes(
     ))
 }
 
+/// One view of a grid: a camera stream of the episode, its frame, and for the workspace
+/// frame the camera's pose in it.
+struct ViewRef {
+    camera: usize,
+    frame: usize,
+    camera_to_world: Option<nalgebra::Isometry3<f64>>,
+}
+
+/// The cameras whose frames at the moment of `frame` (of the sample's camera) fill its grid.
+fn grid_views(
+    index: &SampleIndex,
+    frame_kind: &VoxelFrame,
+    episode: u32,
+    frame: usize,
+) -> Result<Vec<ViewRef>, DataError> {
+    let e = &index.episodes[episode as usize];
+    let invalid = |message: String| DataError::Frame {
+        episode: e.episode.dir.display().to_string(),
+        frame,
+        message,
+    };
+    let VoxelFrame::Workspace { cameras } = frame_kind else {
+        return Ok(vec![ViewRef {
+            camera: e.camera,
+            frame,
+            camera_to_world: None,
+        }]);
+    };
+    let chosen: Vec<usize> = if cameras.is_empty() {
+        let in_hand = in_hand_serials(&e.episode.metadata);
+        (0..e.episode.cameras.len())
+            .filter(|&c| {
+                let stream = &e.episode.cameras[c];
+                stream.world_to_camera.is_some() && !in_hand.contains(&stream.serial.as_str())
+            })
+            .collect()
+    } else {
+        cameras
+            .iter()
+            .map(|serial| e.episode.camera_index(serial).map_err(invalid))
+            .collect::<Result<_, _>>()?
+    };
+    if chosen.is_empty() {
+        return Err(invalid(
+            "no fixed camera with extrinsics to fill a workspace grid".into(),
+        ));
+    }
+    let t = e.episode.cameras[e.camera].color[frame].0;
+    chosen
+        .into_iter()
+        .map(|camera| {
+            let stream = &e.episode.cameras[camera];
+            let pose = stream.world_to_camera.ok_or_else(|| {
+                invalid(format!(
+                    "camera {} has no extrinsics (calib/<metadata.calib>/extrinsics.npy)",
+                    stream.serial
+                ))
+            })?;
+            let nearest = crate::formats::episode::read::nearest_in_sorted(
+                &stream.color,
+                t,
+                stream.tolerance_ms,
+                |c| c.0,
+            )
+            .ok_or_else(|| {
+                invalid(format!(
+                    "camera {} has no frame within {} ms of timestamp {t}",
+                    stream.serial, stream.tolerance_ms
+                ))
+            })?;
+            Ok(ViewRef {
+                camera,
+                frame: nearest,
+                camera_to_world: Some(pose.inverse()),
+            })
+        })
+        .collect()
+}
+
+/// Serials alignsim's metadata marks as mounted on the hand (`tcp_to_camera`).
+fn in_hand_serials(metadata: &serde_json::Value) -> Vec<&str> {
+    metadata["alignsim"]["cameras"]
+        .as_array()
+        .map(|cameras| {
+            cameras
+                .iter()
+                .filter(|c| !c["tcp_to_camera"].is_null())
+                .filter_map(|c| c["serial"].as_str())
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Bytes of a pose for cache keys: its 4x4 matrix, row-major little-endian f64.
+fn pose_bytes(pose: Option<&nalgebra::Isometry3<f64>>) -> Vec<u8> {
+    pose.map(|p| {
+        p.to_homogeneous()
+            .transpose()
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect()
+    })
+    .unwrap_or_default()
+}
+
+/// The cache entry of a grid from `views` (a single camera-frame view keys as before).
+fn grid_entry(
+    cache: &VoxelCache,
+    index: &SampleIndex,
+    episode: u32,
+    views: &[ViewRef],
+) -> Result<std::path::PathBuf, DataError> {
+    if let [view] = views
+        && view.camera_to_world.is_none()
+    {
+        let (color, depth) = camera_frame_bytes(index, episode, view.camera, view.frame)?;
+        return Ok(cache.entry(&color, &depth));
+    }
+    let mut parts = vec![b"workspace".to_vec()];
+    for view in views {
+        let (color, depth) = camera_frame_bytes(index, episode, view.camera, view.frame)?;
+        parts.extend([pose_bytes(view.camera_to_world.as_ref()), color, depth]);
+    }
+    let parts: Vec<&[u8]> = parts.iter().map(Vec::as_slice).collect();
+    Ok(cache.entry_of(&parts))
+}
+
 fn voxelize_frame(
     index: &SampleIndex,
+    inputs: &RobotInputs,
     voxelizer: &mut Voxelizer,
     episode: u32,
     frame: usize,
@@ -109,10 +283,15 @@ fn voxelize_frame(
     cache: Option<&VoxelCache>,
 ) -> Result<(), DataError> {
     let e = &index.episodes[episode as usize];
+    let frame_error = |message: String| DataError::Frame {
+        episode: e.episode.dir.display().to_string(),
+        frame,
+        message,
+    };
+    let views = grid_views(index, &inputs.frame, episode, frame)?;
     let entry = match cache {
         Some(cache) => {
-            let (color, depth) = frame_bytes(index, episode, frame)?;
-            let entry = cache.entry(&color, &depth);
+            let entry = grid_entry(cache, index, episode, &views)?;
             if cache.load(&entry, voxelizer.config(), out)? {
                 return Ok(());
             }
@@ -120,34 +299,36 @@ fn voxelize_frame(
         }
         None => None,
     };
-    let frame_data = e.episode.decode(e.camera, frame, Decode::Both)?;
-    let stream = &e.episode.cameras[e.camera];
-    let intrinsics = stream.intrinsics.ok_or_else(|| DataError::Frame {
-        episode: e.episode.dir.display().to_string(),
-        frame,
-        message: format!(
-            "camera {} has no intrinsics (missing calib/<metadata.calib>/intrinsics.npy)",
-            stream.serial
-        ),
-    })?;
-    let intrinsics = crate::scene::camera::Intrinsics {
-        width: frame_data.width,
-        height: frame_data.height,
-        ..intrinsics
-    };
-    let view = DepthView {
-        intrinsics: &intrinsics,
-        color_rgb: &frame_data.color_rgb,
-        depth_m: &frame_data.depth_m,
-        camera_to_world: None,
-    };
-    voxelizer
-        .dense_into(&view, out)
-        .map_err(|error| DataError::Frame {
-            episode: e.episode.dir.display().to_string(),
-            frame,
-            message: error.to_string(),
+    let mut decoded = Vec::with_capacity(views.len());
+    for view in &views {
+        let frame_data = e.episode.decode(view.camera, view.frame, Decode::Both)?;
+        let stream = &e.episode.cameras[view.camera];
+        let intrinsics = stream.intrinsics.ok_or_else(|| {
+            frame_error(format!(
+                "camera {} has no intrinsics (missing calib/<metadata.calib>/intrinsics.npy)",
+                stream.serial
+            ))
         })?;
+        let intrinsics = crate::scene::camera::Intrinsics {
+            width: frame_data.width,
+            height: frame_data.height,
+            ..intrinsics
+        };
+        decoded.push((intrinsics, frame_data));
+    }
+    let depth_views: Vec<DepthView<'_>> = decoded
+        .iter()
+        .zip(&views)
+        .map(|((intrinsics, frame_data), view)| DepthView {
+            intrinsics,
+            color_rgb: &frame_data.color_rgb,
+            depth_m: &frame_data.depth_m,
+            camera_to_world: view.camera_to_world.as_ref(),
+        })
+        .collect();
+    voxelizer
+        .dense_views_into(&depth_views, out)
+        .map_err(|error| frame_error(error.to_string()))?;
     if let Some((cache, entry)) = entry {
         cache.store(&entry, voxelizer.config(), out)?;
     }
@@ -155,6 +336,23 @@ fn voxelize_frame(
 }
 
 impl RobotInputs {
+    /// Dense voxels of `cells` per axis over [`WORKSPACE_BOUNDS_M`], fused from every fixed
+    /// camera.
+    pub fn workspace(cells: usize) -> RobotInputs {
+        let (bounds_min_m, bounds_max_m) = WORKSPACE_BOUNDS_M;
+        RobotInputs {
+            voxels: VoxelConfig {
+                bounds_min_m,
+                bounds_max_m,
+                cells,
+            },
+            frame: VoxelFrame::Workspace {
+                cameras: Vec::new(),
+            },
+            ..RobotInputs::default()
+        }
+    }
+
     /// SHA-256 of every file a sample's input is computed from (its colour and depth images,
     /// and for the motion input those of the earlier frame too): a feature cache key that
     /// changes whenever the input could.
@@ -171,9 +369,19 @@ impl RobotInputs {
         }
         let mut hasher = Sha256::new();
         for f in frames {
-            let (color, depth) = frame_bytes(index, sample.episode, f)?;
-            hasher.update(Sha256::digest(&color));
-            hasher.update(Sha256::digest(&depth));
+            if self.frame.is_camera() {
+                let (color, depth) = frame_bytes(index, sample.episode, f)?;
+                hasher.update(Sha256::digest(&color));
+                hasher.update(Sha256::digest(&depth));
+                continue;
+            }
+            for view in grid_views(index, &self.frame, sample.episode, f)? {
+                let (color, depth) =
+                    camera_frame_bytes(index, sample.episode, view.camera, view.frame)?;
+                hasher.update(Sha256::digest(pose_bytes(view.camera_to_world.as_ref())));
+                hasher.update(Sha256::digest(&color));
+                hasher.update(Sha256::digest(&depth));
+            }
         }
         Ok(hasher.finalize().into())
     }
@@ -210,6 +418,7 @@ impl RobotInputs {
                     match &self.input {
                         RobotInput::Voxels => voxelize_frame(
                             index,
+                            self,
                             voxelizer,
                             sample.episode,
                             sample.frame as usize,
@@ -220,6 +429,7 @@ impl RobotInputs {
                             let frame = sample.frame as usize;
                             voxelize_frame(
                                 index,
+                                self,
                                 voxelizer,
                                 sample.episode,
                                 frame,
@@ -235,6 +445,7 @@ impl RobotInputs {
                             let earlier = frame.saturating_sub(*frames_back);
                             voxelize_frame(
                                 index,
+                                self,
                                 voxelizer,
                                 sample.episode,
                                 earlier,

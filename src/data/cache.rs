@@ -35,10 +35,17 @@ impl VoxelCache {
 
     /// The entry path for a frame given its colour and depth file bytes.
     pub fn entry(&self, color: &[u8], depth: &[u8]) -> PathBuf {
+        self.entry_of(&[color, depth])
+    }
+
+    /// The entry of a grid computed from several byte strings (a fused grid: each view's
+    /// pose, colour and depth), each hashed in turn after the config.
+    pub fn entry_of(&self, parts: &[&[u8]]) -> PathBuf {
         let mut hasher = Sha256::new();
         hasher.update(self.config_digest);
-        hasher.update(Sha256::digest(color));
-        hasher.update(Sha256::digest(depth));
+        for part in parts {
+            hasher.update(Sha256::digest(part));
+        }
         let key = format!("{:x}", hasher.finalize());
         self.dir.join(&key[..2]).join(format!("{key}.voxels"))
     }

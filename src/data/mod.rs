@@ -16,7 +16,7 @@ pub mod sampler;
 pub mod source;
 pub mod split;
 
-pub use batch::{RobotInput, RobotInputs, Tokens, VoxelBatch};
+pub use batch::{RobotInput, RobotInputs, Tokens, VoxelBatch, VoxelFrame};
 pub use index::{EpisodeRef, Sample, SampleIndex};
 pub use sampler::SamplerKind;
 pub use source::{DataSource, Mix};

@@ -26,8 +26,20 @@ pub fn bin(cloud: &PointCloud, config: &VoxelConfig) -> BTreeMap<usize, (u32, [f
 
 /// Dense tokens, `V^3 * VOXEL_CHANNELS` values.
 pub fn dense(view: &DepthView<'_>, config: &VoxelConfig) -> Result<Vec<f32>, VoxelError> {
+    dense_views(std::slice::from_ref(view), config)
+}
+
+/// Dense tokens of the union of several views' point clouds (each back-projected into the
+/// frame of the bounds by its `camera_to_world`), concatenated in view order.
+pub fn dense_views(views: &[DepthView<'_>], config: &VoxelConfig) -> Result<Vec<f32>, VoxelError> {
     config.validate()?;
-    let cells = bin(&back_project(view)?, config);
+    let mut union = PointCloud::default();
+    for view in views {
+        let cloud = back_project(view)?;
+        union.xyz_m.extend(cloud.xyz_m);
+        union.rgb.extend(cloud.rgb);
+    }
+    let cells = bin(&union, config);
     let mut out = Vec::with_capacity(config.voxel_count() * VOXEL_CHANNELS);
     for linear in 0..config.voxel_count() {
         let (count, sums) = cells.get(&linear).copied().unwrap_or_default();

@@ -199,9 +199,21 @@ impl Voxelizer {
         &self.config
     }
 
-    /// Bins every valid pixel; fills `touched` with the occupied cells, sorted.
-    fn accumulate(&mut self, view: &DepthView<'_>) -> Result<(), VoxelError> {
-        view.check()?;
+    /// Bins every valid pixel of every view (in view order, each in pixel order); fills
+    /// `touched` with the occupied cells, sorted.
+    fn accumulate(&mut self, views: &[DepthView<'_>]) -> Result<(), VoxelError> {
+        for view in views {
+            view.check()?;
+        }
+        for view in views {
+            self.add_view(view);
+        }
+        self.touched.sort_unstable();
+        Ok(())
+    }
+
+    /// Bins one checked view's valid pixels.
+    fn add_view(&mut self, view: &DepthView<'_>) {
         let rays = RayTable::new(view.intrinsics);
         let inverse_cell = self.config.inverse_cell_m();
         let width = view.intrinsics.width as usize;
@@ -235,8 +247,6 @@ impl Voxelizer {
                 s[6] += 1.0;
             }
         }
-        self.touched.sort_unstable();
-        Ok(())
     }
 
     fn clear(&mut self) {
@@ -261,8 +271,19 @@ impl Voxelizer {
 
     /// [`Voxelizer::dense`] into a caller's buffer of `V^3 * VOXEL_CHANNELS` values.
     pub fn dense_into(&mut self, view: &DepthView<'_>, out: &mut [f32]) -> Result<(), VoxelError> {
+        self.dense_views_into(std::slice::from_ref(view), out)
+    }
+
+    /// Dense tokens of several views fused into one grid (PerAct's input: every calibrated
+    /// camera, each mapped by its `camera_to_world` into the frame of the bounds): a cell's
+    /// means are over the points of all views, exactly the voxels of their union point cloud.
+    pub fn dense_views_into(
+        &mut self,
+        views: &[DepthView<'_>],
+        out: &mut [f32],
+    ) -> Result<(), VoxelError> {
         assert_eq!(out.len(), self.config.voxel_count() * VOXEL_CHANNELS);
-        let result = self.accumulate(view);
+        let result = self.accumulate(views);
         if result.is_ok() {
             for (linear, token) in out.chunks_exact_mut(VOXEL_CHANNELS).enumerate() {
                 token.copy_from_slice(&self.config.token(linear, 0, &[0.0; 6]));
@@ -285,7 +306,18 @@ impl Voxelizer {
         max_tokens: Option<usize>,
         seed: u64,
     ) -> Result<SparseVoxels, VoxelError> {
-        let result = self.accumulate(view);
+        self.sparse_views(std::slice::from_ref(view), max_tokens, seed)
+    }
+
+    /// [`Voxelizer::sparse`] of several views fused into one grid (as
+    /// [`Voxelizer::dense_views_into`] fuses them).
+    pub fn sparse_views(
+        &mut self,
+        views: &[DepthView<'_>],
+        max_tokens: Option<usize>,
+        seed: u64,
+    ) -> Result<SparseVoxels, VoxelError> {
+        let result = self.accumulate(views);
         let out = result.map(|()| {
             let occupied = self.touched.len();
             let chosen: Vec<u32> = match max_tokens {

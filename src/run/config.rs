@@ -239,6 +239,18 @@ impl RobotConfig {
             .voxels
             .validate()
             .map_err(|e| RunError::Config(format!("inputs.voxels: {e}")))?;
+        let paper = crate::geometry::VoxelConfig::default();
+        if !self.inputs.frame.is_camera()
+            && self.inputs.voxels.bounds_min_m == paper.bounds_min_m
+            && self.inputs.voxels.bounds_max_m == paper.bounds_max_m
+        {
+            let (lo, hi) = crate::data::batch::WORKSPACE_BOUNDS_M;
+            return Err(RunError::Config(format!(
+                "inputs.voxels: bounds_min_m/bounds_max_m are the paper's camera-frame box, but \
+                 inputs.frame is the workspace: give the workspace box (for the shipped scenes \
+                 {lo:?} to {hi:?})"
+            )));
+        }
         self.train.validate()?;
         let t = &self.train;
         let bad_top = |field: &str, value: &str, expected: &str| {

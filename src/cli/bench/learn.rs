@@ -45,6 +45,9 @@ struct VoxelizeBench {
     threads: usize,
     dense_v21: VoxelizeFigure,
     sparse_v100: VoxelizeFigure,
+    /// Two cameras fused in a workspace frame (each point mapped by its camera's pose): the
+    /// robot input of `inputs.frame = { kind = "workspace" }`; `ms_per_frame` is per grid.
+    fused_two_cameras_v21: VoxelizeFigure,
 }
 
 /// A 640x360 view at the paper's intrinsics of a table plane tilted away from the camera
@@ -102,6 +105,21 @@ pub fn voxelize(args: &VoxelizeBenchArgs) -> anyhow::Result<ExitCode> {
         tokens = sparse.sparse(&view, None, i as u64)?.len();
     }
     let sparse_ms = started.elapsed().as_secs_f64() * 1e3 / frames as f64;
+    // The same frame from two poses, both keeping the points inside the default box.
+    let poses = [
+        nalgebra::Isometry3::identity(),
+        nalgebra::Isometry3::rotation(nalgebra::Vector3::y() * 0.1),
+    ];
+    let views = poses.each_ref().map(|pose| DepthView {
+        camera_to_world: Some(pose),
+        ..view
+    });
+    dense.dense_views_into(&views, &mut out)?;
+    let started = Instant::now();
+    for _ in 0..frames {
+        dense.dense_views_into(&views, &mut out)?;
+    }
+    let fused_ms = started.elapsed().as_secs_f64() * 1e3 / frames as f64;
     let report = VoxelizeBench {
         width: k.width,
         height: k.height,
@@ -119,13 +137,21 @@ pub fn voxelize(args: &VoxelizeBenchArgs) -> anyhow::Result<ExitCode> {
             tokens,
             ms_per_frame: sparse_ms,
         },
+        fused_two_cameras_v21: VoxelizeFigure {
+            cells: 21,
+            output: "dense",
+            tokens: 21usize.pow(3),
+            ms_per_frame: fused_ms,
+        },
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         println!(
             "640x360 frame, one core: V=21 dense {dense_ms:.3} ms/frame, V=100 sparse \
-             {sparse_ms:.3} ms/frame ({tokens} occupied voxels)"
+             {sparse_ms:.3} ms/frame ({tokens} occupied voxels); two cameras fused in a \
+             workspace frame, V=21 dense {fused_ms:.3} ms/grid ({:.3} ms per camera)",
+            fused_ms / 2.0
         );
     }
     Ok(ExitCode::SUCCESS)

@@ -1,0 +1,363 @@
+//! Issue 38: robot voxels in a fixed workspace frame, fused from every calibrated camera, so a
+//! moved camera with its correct extrinsics sees the same grid.
+
+use alignsim::geometry::{DepthView, VOXEL_CHANNELS, VoxelConfig, Voxelizer, reference};
+use alignsim::scene::camera::Intrinsics;
+use nalgebra::{Isometry3, Point3, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+const SMALL: Intrinsics = Intrinsics {
+    width: 160,
+    height: 120,
+    fx: 150.0,
+    fy: 150.0,
+    cx: 79.5,
+    cy: 59.5,
+};
+
+/// A camera at `eye` looking at `target`, as camera-to-world in the optical convention (z
+/// forward, y down: world up is the image's up).
+fn looking_at(eye: [f64; 3], target: [f64; 3]) -> Isometry3<f64> {
+    Isometry3::face_towards(
+        &Point3::from(eye),
+        &Point3::from(target),
+        &-Vector3::z(), // the optical y axis points down
+    )
+}
+
+/// Random colour and depth in 0.5..1.5 m with a few holes.
+fn random_view(seed: u64) -> (Vec<u8>, Vec<f32>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let n = (SMALL.width * SMALL.height) as usize;
+    let depth = (0..n)
+        .map(|_| {
+            if rng.random_range(0..10) == 0 {
+                0.0
+            } else {
+                rng.random_range(0.5..1.5)
+            }
+        })
+        .collect();
+    let color = (0..3 * n).map(|_| rng.random()).collect();
+    (color, depth)
+}
+
+#[test]
+fn fused_views_are_the_voxels_of_their_union_point_cloud() {
+    let poses = [
+        looking_at([0.0, -0.6, 0.7], [0.0, 0.0, 0.0]),
+        looking_at([0.5, 0.3, 0.8], [0.0, 0.0, 0.05]),
+    ];
+    let frames = [random_view(1), random_view(2)];
+    let config = VoxelConfig {
+        bounds_min_m: [-0.6, -0.6, -0.2],
+        bounds_max_m: [0.6, 0.6, 1.0],
+        cells: 24,
+    };
+    let views: Vec<DepthView<'_>> = frames
+        .iter()
+        .zip(&poses)
+        .map(|((color, depth), pose)| DepthView {
+            intrinsics: &SMALL,
+            color_rgb: color,
+            depth_m: depth,
+            camera_to_world: Some(pose),
+        })
+        .collect();
+    let mut voxelizer = Voxelizer::new(config.clone()).unwrap();
+    let mut fused = vec![0.0f32; config.voxel_count() * VOXEL_CHANNELS];
+    voxelizer.dense_views_into(&views, &mut fused).unwrap();
+    // The reference: both clouds back-projected, concatenated, then binned with a map.
+    let union = reference::dense_views(&views, &config).unwrap();
+    assert_eq!(fused, union, "fused voxels differ from the union cloud's");
+    // Both views matter: cells only one of them fills exist, and the fused grid has more
+    // occupied cells than either alone.
+    let occupied = |tokens: &[f32]| -> Vec<bool> {
+        tokens.chunks(VOXEL_CHANNELS).map(|t| t[9] > 0.0).collect()
+    };
+    let alone: Vec<Vec<bool>> = views
+        .iter()
+        .map(|view| occupied(&voxelizer.dense(view).unwrap()))
+        .collect();
+    let both = occupied(&fused);
+    let count = |cells: &[bool]| cells.iter().filter(|&&c| c).count();
+    assert!(count(&both) > count(&alone[0]).max(count(&alone[1])));
+    for cell in 0..both.len() {
+        assert_eq!(both[cell], alone[0][cell] || alone[1][cell], "cell {cell}");
+    }
+    // The sparse form keeps the same occupied cells and tokens.
+    let sparse = voxelizer.sparse_views(&views, None, 0).unwrap();
+    assert_eq!(sparse.len(), count(&both));
+    for (token, &linear) in sparse
+        .tokens
+        .chunks(VOXEL_CHANNELS)
+        .zip(&sparse.voxel_index)
+    {
+        let l = linear as usize;
+        assert_eq!(token, &fused[l * VOXEL_CHANNELS..(l + 1) * VOXEL_CHANNELS]);
+    }
+    // A view whose buffers do not match its intrinsics fails the whole call, naming the size.
+    let short = DepthView {
+        depth_m: &frames[0].1[1..],
+        ..views[0]
+    };
+    let error = voxelizer
+        .dense_views_into(&[views[1], short], &mut fused)
+        .unwrap_err();
+    assert!(error.to_string().contains("160x120"), "{error}");
+}
+
+/// A static tabletop: a 0.4 m square table top at z = 0 and a 10 cm box on it, ray-cast from
+/// `camera_to_world` into metric depth along the optical axis (0 where a ray misses).
+fn ray_cast(camera_to_world: &Isometry3<f64>) -> (Vec<u8>, Vec<f32>) {
+    let k = SMALL;
+    let eye = camera_to_world.translation.vector;
+    let (box_min, box_max) = ([0.02, -0.05, 0.0], [0.12, 0.05, 0.1]);
+    let mut depth = Vec::new();
+    let mut color = Vec::new();
+    for v in 0..k.height {
+        for u in 0..k.width {
+            let ray = Vector3::new(
+                (f64::from(u) - k.cx) / k.fx,
+                (f64::from(v) - k.cy) / k.fy,
+                1.0,
+            );
+            let d = camera_to_world.rotation * ray; // t along d is the optical-axis depth
+            let mut hit: Option<(f64, [u8; 3])> = None;
+            // The box, by slabs.
+            let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
+            for a in 0..3 {
+                let (p, q) = ((box_min[a] - eye[a]) / d[a], (box_max[a] - eye[a]) / d[a]);
+                t0 = t0.max(p.min(q));
+                t1 = t1.min(p.max(q));
+            }
+            if t0 <= t1 && t0 > 0.0 {
+                hit = Some((t0, [200, 30, 30]));
+            }
+            // The table top.
+            let t = -eye.z / d.z;
+            let p = eye + t * d;
+            if t > 0.0 && p.x.abs() <= 0.2 && p.y.abs() <= 0.2 && hit.is_none_or(|(h, _)| t < h) {
+                hit = Some((t, [120, 120, 120]));
+            }
+            let (z, rgb) = hit.map_or((0.0, [0, 0, 0]), |(t, c)| (t as f32, c));
+            depth.push(z);
+            color.extend_from_slice(&rgb);
+        }
+    }
+    (color, depth)
+}
+
+/// Occupied cells of a dense grid, as (i, j, k).
+fn occupied_cells(config: &VoxelConfig, tokens: &[f32]) -> Vec<[usize; 3]> {
+    tokens
+        .chunks(VOXEL_CHANNELS)
+        .enumerate()
+        .filter(|(_, t)| t[9] > 0.0)
+        .map(|(l, _)| config.cell(l))
+        .collect()
+}
+
+/// The share of `a`'s cells with a cell of `b` at most one cell away on every axis.
+fn within_a_voxel(a: &[[usize; 3]], b: &[[usize; 3]]) -> f64 {
+    let near = a
+        .iter()
+        .filter(|p| {
+            b.iter()
+                .any(|q| (0..3).all(|axis| p[axis].abs_diff(q[axis]) <= 1))
+        })
+        .count();
+    near as f64 / a.len().max(1) as f64
+}
+
+#[test]
+fn a_moved_camera_with_its_extrinsics_sees_the_same_workspace_voxels() {
+    let config = VoxelConfig {
+        bounds_min_m: [-0.3, -0.3, -0.05],
+        bounds_max_m: [0.3, 0.3, 0.25],
+        cells: 24, // 2.5 cm across, 1.25 cm high
+    };
+    let nominal = looking_at([0.0, -0.35, 0.9], [0.0, 0.0, 0.0]);
+    // Moved 10 cm and turned 5 degrees about its own vertical axis.
+    let moved = {
+        let shifted = looking_at([0.07, -0.3, 0.96], [0.0, 0.0, 0.0]);
+        shifted * nalgebra::UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 5f64.to_radians())
+    };
+    assert!((moved.translation.vector - nominal.translation.vector).norm() > 0.09);
+    let grid = |frame: &(Vec<u8>, Vec<f32>), pose: Option<&Isometry3<f64>>| {
+        let view = DepthView {
+            intrinsics: &SMALL,
+            color_rgb: &frame.0,
+            depth_m: &frame.1,
+            camera_to_world: pose,
+        };
+        Voxelizer::new(config.clone())
+            .unwrap()
+            .dense(&view)
+            .unwrap()
+    };
+    let (a, b) = (ray_cast(&nominal), ray_cast(&moved));
+    let cells_a = occupied_cells(&config, &grid(&a, Some(&nominal)));
+    let cells_b = occupied_cells(&config, &grid(&b, Some(&moved)));
+    assert!(
+        cells_a.len() > 300,
+        "{} cells: the table is not in view",
+        cells_a.len()
+    );
+    let (ab, ba) = (
+        within_a_voxel(&cells_a, &cells_b),
+        within_a_voxel(&cells_b, &cells_a),
+    );
+    assert!(
+        ab >= 0.99 && ba >= 0.99,
+        "within a voxel: {ab:.3} / {ba:.3}"
+    );
+    // The box's top (z 0.1) is in the same layer of cells from both cameras.
+    let top = |cells: &[[usize; 3]]| cells.iter().map(|c| c[2]).max().unwrap();
+    assert_eq!(top(&cells_a), top(&cells_b));
+    // The check has teeth: the moved camera's depth placed with the nominal extrinsics (a
+    // stale calibration) misses by several voxels.
+    let stale = occupied_cells(&config, &grid(&b, Some(&nominal)));
+    let wrong = within_a_voxel(&stale, &cells_a);
+    assert!(wrong < 0.9, "a stale calibration still matched {wrong:.3}");
+}
+
+/// Frame 0 of a one-episode robot job on the tiny scene (two fixed cameras), optionally with
+/// the overhead camera moved, voxelised as `inputs` says.
+#[cfg(feature = "render")]
+fn tiny_grid(
+    dir: &std::path::Path,
+    move_overhead: bool,
+    inputs: &alignsim::data::RobotInputs,
+) -> Vec<[usize; 3]> {
+    use alignsim::formats::episode::ImageFormat;
+    if !dir.exists() {
+        let mut job =
+            crate::common::tiny_job(1, 3, ImageFormat::Png, alignsim::FrameSampling::default());
+        job.embodiments = vec![alignsim::Embodiment::Robot];
+        if move_overhead {
+            let overhead = &mut job.scene.cameras[0];
+            assert_eq!(overhead.name, "104122061850");
+            // 10 cm sideways and down, looking 4 cm off the old target: about 5 degrees.
+            overhead.eye_m = Some([0.08, -0.06, 1.72]);
+            overhead.look_at_m = Some([0.04, 0.0, 0.75]);
+        }
+        alignsim::generate::generate(dir, &job, &|_| {}).unwrap();
+    }
+    let index =
+        alignsim::train::robot::robot_index(&[dir.to_path_buf()], &Default::default()).unwrap();
+    let first = index.samples_of(&[0])[0];
+    assert_eq!(first.frame, 0);
+    let batch = inputs.batch(&index, &[first]).unwrap();
+    if !inputs.frame.is_camera() {
+        // The table top (z = 0.75 m) fills most occupied cells of a workspace grid.
+        let heights: Vec<f32> = batch
+            .values
+            .chunks(VOXEL_CHANNELS)
+            .filter(|t| t[9] > 0.0)
+            .map(|t| t[2])
+            .collect();
+        let on_table = heights.iter().filter(|&&z| (z - 0.75).abs() < 0.02).count();
+        assert!(
+            on_table * 2 > heights.len(),
+            "{on_table} of {} cells at the table top",
+            heights.len()
+        );
+    }
+    occupied_cells(&inputs.voxels, &batch.values)
+}
+
+/// The generated scene, not a ray cast: the tiny scene's first frame seen by its cameras at
+/// their nominal poses and with the overhead camera moved 10 cm: the workspace grid (both
+/// cameras fused) stays within a voxel; the paper's camera-frame grid of that camera does not.
+#[cfg(feature = "render")]
+#[test]
+fn a_generated_scene_keeps_its_workspace_grid_when_a_camera_moves() {
+    use alignsim::data::RobotInputs;
+    let root = crate::common::RemovedAfter(crate::common::temp_dir("issue38-moved-camera"));
+    let (nominal, moved) = (root.join("nominal"), root.join("moved"));
+    let workspace = RobotInputs::workspace(21);
+    let a = tiny_grid(&nominal, false, &workspace);
+    let b = tiny_grid(&moved, true, &workspace);
+    assert!(a.len() > 100, "{} occupied cells", a.len());
+    let (ab, ba) = (within_a_voxel(&a, &b), within_a_voxel(&b, &a));
+    assert!(
+        ab >= 0.97 && ba >= 0.97,
+        "workspace grid within a voxel: {ab:.3} / {ba:.3}"
+    );
+    let camera = RobotInputs::default();
+    let (ca, cb) = (
+        tiny_grid(&nominal, false, &camera),
+        tiny_grid(&moved, true, &camera),
+    );
+    let iou = |x: &[[usize; 3]], y: &[[usize; 3]]| {
+        let both = x.iter().filter(|c| y.contains(c)).count();
+        both as f64 / (x.len() + y.len() - both) as f64
+    };
+    // Exactly the same cells, measured: about 1.0 in the workspace frame, 0.15 in the camera's.
+    let (workspace_iou, camera_iou) = (iou(&a, &b), iou(&ca, &cb));
+    assert!(workspace_iou >= 0.9, "workspace grid IoU {workspace_iou:.3}");
+    assert!(camera_iou < 0.5, "camera-frame grid IoU {camera_iou:.3}: the move did not show");
+    // Naming the cameras: the overhead one alone is a subset of the fused grid.
+    let overhead = RobotInputs {
+        frame: alignsim::data::VoxelFrame::Workspace {
+            cameras: vec!["104122061850".into()],
+        },
+        ..RobotInputs::workspace(21)
+    };
+    let alone = tiny_grid(&nominal, false, &overhead);
+    assert!(alone.len() < a.len() && alone.iter().all(|c| a.contains(c)));
+    // An unknown serial is named.
+    let bad = RobotInputs {
+        frame: alignsim::data::VoxelFrame::Workspace {
+            cameras: vec!["000000000000".into()],
+        },
+        ..RobotInputs::workspace(21)
+    };
+    let index =
+        alignsim::train::robot::robot_index(std::slice::from_ref(&nominal), &Default::default())
+            .unwrap();
+    let error = bad.batch(&index, &index.samples_of(&[0])[..1]).unwrap_err();
+    assert!(error.to_string().contains("000000000000"), "{error}");
+}
+
+/// `[inputs] frame` in a robot config: the workspace frame reads from TOML, is written to the
+/// run's config only when asked for (older configs read and hash as before), and the paper's
+/// camera-frame box with it is refused naming the fields.
+#[test]
+fn the_workspace_frame_is_a_config_field_checked_against_the_box() {
+    use alignsim::data::VoxelFrame;
+    use alignsim::run::config::RobotConfig;
+    let dir = crate::common::RemovedAfter(crate::common::temp_dir("issue38-config"));
+    std::fs::create_dir_all(&*dir).unwrap();
+    let load = |text: &str| {
+        let path = dir.join("robot.toml");
+        std::fs::write(&path, text).unwrap();
+        RobotConfig::load(&path).and_then(|mut c| c.validate().map(|()| c))
+    };
+    let config = load(
+        "[inputs]\nframe = { kind = \"workspace\", cameras = [\"104122061850\"] }\n\
+         voxels = { bounds_min_m = [-0.5, -0.5, 0.7], bounds_max_m = [0.5, 0.5, 1.7], cells = 21 }\n",
+    )
+    .unwrap();
+    assert_eq!(
+        config.inputs.frame,
+        VoxelFrame::Workspace {
+            cameras: vec!["104122061850".into()]
+        }
+    );
+    let error = load("[inputs]\nframe = { kind = \"workspace\" }\n").unwrap_err();
+    let message = error.to_string();
+    assert!(
+        message.contains("inputs.voxels") && message.contains("bounds_min_m"),
+        "{message}"
+    );
+    let error = load("[inputs]\nframe = { kind = \"base\" }\n").unwrap_err();
+    assert!(error.to_string().contains("base"), "{error}");
+    // The default stays out of the serialised config, so existing runs' JSON is unchanged.
+    let default = serde_json::to_value(RobotConfig::default()).unwrap();
+    assert!(default["inputs"].get("frame").is_none(), "{default}");
+    let workspace = serde_json::to_value(&config).unwrap();
+    assert_eq!(workspace["inputs"]["frame"]["kind"], "workspace");
+}

@@ -297,8 +297,14 @@ fn a_generated_scene_keeps_its_workspace_grid_when_a_camera_moves() {
     };
     // Exactly the same cells, measured: about 1.0 in the workspace frame, 0.15 in the camera's.
     let (workspace_iou, camera_iou) = (iou(&a, &b), iou(&ca, &cb));
-    assert!(workspace_iou >= 0.9, "workspace grid IoU {workspace_iou:.3}");
-    assert!(camera_iou < 0.5, "camera-frame grid IoU {camera_iou:.3}: the move did not show");
+    assert!(
+        workspace_iou >= 0.9,
+        "workspace grid IoU {workspace_iou:.3}"
+    );
+    assert!(
+        camera_iou < 0.5,
+        "camera-frame grid IoU {camera_iou:.3}: the move did not show"
+    );
     // Naming the cameras: the overhead one alone is a subset of the fused grid.
     let overhead = RobotInputs {
         frame: alignsim::data::VoxelFrame::Workspace {

@@ -367,3 +367,84 @@ fn the_workspace_frame_is_a_config_field_checked_against_the_box() {
     let workspace = serde_json::to_value(&config).unwrap();
     assert_eq!(workspace["inputs"]["frame"]["kind"], "workspace");
 }
+
+/// `train robot` and `eval` on workspace inputs, end to end on a generated tiny-scene job: the
+/// run records the frame, the voxel cache fills with fused grids and is read back, and `eval`
+/// gives the same predictions from the cache as without it.
+#[cfg(feature = "render")]
+#[test]
+fn a_robot_run_trains_and_evaluates_on_workspace_voxels_through_the_cache() {
+    use crate::common;
+    let root = common::RemovedAfter(common::temp_dir("issue38-train"));
+    let data = root.join("data");
+    let mut job = common::tiny_job(
+        4,
+        11,
+        alignsim::formats::episode::ImageFormat::Jpg,
+        alignsim::FrameSampling::default(),
+    );
+    job.embodiments = vec![alignsim::Embodiment::Robot];
+    alignsim::generate::generate(&data, &job, &|_| {}).unwrap();
+    let config = root.join("robot.toml");
+    std::fs::write(
+        &config,
+        "[model]\nwidth = 32\nlatents = 8\nheads = 2\nhidden = 32\n\
+         [inputs]\nframe = { kind = \"workspace\" }\n\
+         voxels = { bounds_min_m = [-0.5, -0.5, 0.7], bounds_max_m = [0.5, 0.5, 1.7], cells = 8 }\n\
+         [split]\ntrain_fraction = 0.5\nval_fraction = 0.25\ntest_fraction = 0.25\n\
+         [train]\nbatch_size = 8\nsamples_per_epoch = 32\n",
+    )
+    .unwrap();
+    let (run, cache) = (root.join("run"), root.join("cache"));
+    let output = common::alignsim()
+        .args(["train", "robot", "--epochs", "1", "--data"])
+        .arg(&data)
+        .arg("--config")
+        .arg(&config)
+        .arg("--cache")
+        .arg(&cache)
+        .arg("--out")
+        .arg(&run)
+        .output()
+        .unwrap();
+    common::assert_success(&output);
+    let recorded: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("config.json")).unwrap()).unwrap();
+    assert_eq!(recorded["robot"]["inputs"]["frame"]["kind"], "workspace");
+    let cached = walk_count(&cache);
+    assert!(cached > 0, "no voxel cache entries");
+    let eval = |cache: Option<&std::path::Path>, csv: &str| {
+        let mut command = common::alignsim();
+        command
+            .args(["eval", "--run"])
+            .arg(&run)
+            .arg("--predictions")
+            .arg(root.join(csv));
+        if let Some(dir) = cache {
+            command.arg("--cache").arg(dir);
+        }
+        common::assert_success(&command.output().unwrap());
+        std::fs::read_to_string(root.join(csv)).unwrap()
+    };
+    let through_cache = eval(Some(&cache), "cached.csv");
+    let direct = eval(None, "direct.csv");
+    assert!(through_cache.lines().count() > 1);
+    assert_eq!(
+        through_cache, direct,
+        "cached fused grids predict differently"
+    );
+}
+
+/// Files below `dir`.
+#[cfg(feature = "render")]
+fn walk_count(dir: &std::path::Path) -> usize {
+    std::fs::read_dir(dir).map_or(0, |entries| {
+        entries
+            .flatten()
+            .map(|e| {
+                let path = e.path();
+                if path.is_dir() { walk_count(&path) } else { 1 }
+            })
+            .sum()
+    })
+}

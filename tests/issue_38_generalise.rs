@@ -270,7 +270,8 @@ fn tiny_grid(
 
 /// The generated scene, not a ray cast: the tiny scene's first frame seen by its cameras at
 /// their nominal poses and with the overhead camera moved 10 cm: the workspace grid (both
-/// cameras fused) stays within a voxel; the paper's camera-frame grid of that camera does not.
+/// cameras fused) keeps its cells (within a voxel, and IoU >= 0.9); the paper's camera-frame
+/// grid of that camera does not (IoU < 0.5).
 #[cfg(feature = "render")]
 #[test]
 fn a_generated_scene_keeps_its_workspace_grid_when_a_camera_moves() {

@@ -106,8 +106,6 @@ pub struct Quickstart {
 
 /// The split every stage shares: 60/20/20 by episode pair, so a small dataset still holds a
 /// few test pairs, and the joint runs' test pairs are never seen by the robot frames run.
-const SPLIT: &str = "[split]\ntrain_fraction = 0.6\nval_fraction = 0.2\ntest_fraction = 0.2\n";
-
 fn split() -> SplitConfig {
     SplitConfig {
         train_fraction: 0.6,
@@ -133,13 +131,23 @@ enum HumanSource {
     Run(PathBuf),
 }
 
+/// [`split`] as the `[split]` table of the configs the stages write.
+fn split_toml() -> String {
+    format!(
+        "[split]\n{}",
+        toml::to_string(&split()).expect("a split serialises")
+    )
+}
+
 fn human_toml(request: &QuickstartRequest) -> String {
     format!(
         "# alignsim quickstart: no pretrained backbone in the user cache, so the human branch's \
-         small CNN is trained end to end first; the joint runs freeze it.\n{SPLIT}\
+         small CNN is trained end to end first; the joint runs freeze it.\n{split}\
          [backbone]\nkind = \"small_cnn\"\nprecise_bn = true\n[head]\nbidirectional = true\ndropout = 0.5\n\
          [train]\nseed = {}\nepochs = {}\nearly_stopping_patience = 15\noptimizer = {{ lr = 0.001 }}\n",
-        request.seed, request.joint_epochs
+        request.seed,
+        request.joint_epochs,
+        split = split_toml()
     )
 }
 
@@ -162,12 +170,13 @@ fn joint_toml(
     format!(
         "# alignsim quickstart: both branches as LSTM heads over frozen features, trained \
          together on aligned pairs (loss CE_h + CE_r - lambda S_soft).\n\
-         lambda = {lambda:?}\nalignment = \"progress\"\n{top}{SPLIT}{table}\
+         lambda = {lambda:?}\nalignment = \"progress\"\n{top}{split}{table}\
          [robot]\nframes_run = {}\nhead = {{ hidden = 256, bidirectional = true, dropout = 0.3 }}\n\
          [train]\nseed = {}\nepochs = {}\nearly_stopping_patience = 30\noptimizer = {{ lr = 0.001 }}\n",
         path(frames_run),
         request.seed,
-        request.joint_epochs
+        request.joint_epochs,
+        split = split_toml()
     )
 }
 

@@ -1,13 +1,17 @@
 #!/usr/bin/env bash
-# The whole test suite, as CI runs it: every test with the default features (rendering on
-# lavapipe included) plus `rerun` (the `alignsim view` recordings, checked with rerun-sdk),
-# then the reader and the learning side without the `render` feature, as a researcher on a
-# cluster node without Vulkan builds them: the library and binary with their unit tests and the
-# layering test. The integration tests are not rerun there: none takes another path without
-# `render` (the ones that need it are compiled out), and rerun's crates already cost about ten
-# minutes of the suite's budget. Both runs are `cargo test`, so dependencies resolve to the
-# same features (dev-dependencies included) and are built once; tools/test-profile.toml builds
-# the crates only `rerun` needs without optimisation.
+# The whole test suite, as CI runs it, in three cargo runs that share one dependency build:
+# 1. every integration test (tests/suite.rs and tests/layers.rs) with the default features
+#    (rendering on lavapipe included) plus `rerun` (the `alignsim view` recordings, checked with
+#    rerun-sdk), optimised: they train models and run the CLI end to end;
+# 2. the library's unit tests with the same features, unoptimised: they take seconds, and a
+#    second optimised build of the crate as a test harness cost about 100 CPU-seconds;
+# 3. the reader and the learning side without the `render` feature, as a researcher on a cluster
+#    node without Vulkan builds them: the library and binary, the binary's unit tests and the
+#    layering test. The integration tests are not rerun there: none takes another path without
+#    `render` (the ones that need it are compiled out).
+# All three are `cargo test`, so dependencies resolve to the same features (dev-dependencies
+# included) and are built once; tools/test-profile.toml builds what the tests never need fast
+# (rerun's crates, compile-time code, ...) without optimisation.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 # As the CLI does for itself (src/main.rs): without a display, Mesa's device-select layer only
@@ -36,11 +40,12 @@ mkdir -p target/tmp
 rm -f "$skipped_log"
 log=$(mktemp)
 trap 'rm -f "$log"' EXIT
-cargo --config tools/test-profile.toml test --features rerun 2>&1 | tee "$log"
-# The second build is unoptimised (opt-level 0): it proves the build without `render` and runs
-# unit tests that take seconds, so optimising it would only add a minute of compiling.
-cargo --config tools/test-profile.toml --config profile.dev.opt-level=0 test --no-default-features \
-  --features rerun --lib --bins --test layers 2>&1 | tee -a "$log"
+cargo --config tools/test-profile.toml test --features rerun --test '*' 2>&1 | tee "$log"
+# Runs 2 and 3 are unoptimised (opt-level 0 for the crate; dependencies keep their profile).
+unoptimised=(--config tools/test-profile.toml --config profile.dev.opt-level=0)
+cargo "${unoptimised[@]}" test --features rerun --lib 2>&1 | tee -a "$log"
+cargo "${unoptimised[@]}" test --no-default-features --features rerun --bins --test layers 2>&1 |
+  tee -a "$log"
 # The count of what ran, from cargo's own result lines (a run that printed none ran nothing).
 totals=$(grep -E '^test result: ' "$log" | sed -E 's/.* ([0-9]+) passed; ([0-9]+) failed; ([0-9]+) ignored.*/\1 \2 \3/' |
   awk '{p += $1; f += $2; i += $3} END {print p + 0, f + 0, i + 0}')

@@ -45,21 +45,28 @@ fn heat(v: f64) -> RGBColor {
 /// Size of one heat-map panel.
 const MATRIX_PANEL: (u32, u32) = (1100, 900);
 
-/// Draws a PNG through a temporary name, renamed when complete: no half-written PNG ever sits
-/// under the final name.
+/// Draws a plot into an RGB buffer and writes it as a PNG (the `image` crate's encoder) through
+/// a temporary name, renamed when complete: no half-written PNG ever sits under the final name.
 fn draw_png(
     path: &Path,
     size: (u32, u32),
     draw: impl FnOnce(&DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>) -> Result<(), PlotError>,
 ) -> Result<(), PlotError> {
     register_font();
-    let temporary = path.with_extension("partial.png");
+    let (width, height) = size;
+    let mut pixels = vec![0u8; width as usize * height as usize * 3];
     {
-        let root = BitMapBackend::new(&temporary, size).into_drawing_area();
+        let root = BitMapBackend::with_buffer(&mut pixels, size).into_drawing_area();
         root.fill(&WHITE).map_err(|e| error(path, e))?;
         draw(&root)?;
         root.present().map_err(|e| error(path, e))?;
     }
+    let image = image::RgbImage::from_raw(width, height, pixels)
+        .unwrap_or_else(|| panic!("bug: a {width}x{height} plot buffer of the wrong size"));
+    let temporary = path.with_extension("partial.png");
+    image
+        .save_with_format(&temporary, image::ImageFormat::Png)
+        .map_err(|e| error(path, e))?;
     std::fs::rename(&temporary, path).map_err(|e| error(path, e))
 }
 
@@ -280,11 +287,7 @@ pub fn mean_probability(
 
 /// Train/val loss and accuracy per epoch, two panels.
 pub fn curves(history: &[EpochMetrics], path: &Path, title: &str) -> Result<(), PlotError> {
-    register_font();
-    let temporary = path.with_extension("partial.png");
-    {
-        let root = BitMapBackend::new(&temporary, (1400, 600)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| error(path, e))?;
+    draw_png(path, (1400, 600), |root| {
         let root = root
             .titled(title, (FONT, 28).into_font())
             .map_err(|e| error(path, e))?;
@@ -378,9 +381,8 @@ pub fn curves(history: &[EpochMetrics], path: &Path, title: &str) -> Result<(), 
                 .draw()
                 .map_err(|e| error(path, e))?;
         }
-        root.present().map_err(|e| error(path, e))?;
-    }
-    std::fs::rename(&temporary, path).map_err(|e| error(path, e))
+        Ok(())
+    })
 }
 
 /// Per-class accuracy as grouped bars: one group per class (canonical order), one bar per
@@ -391,8 +393,6 @@ pub fn class_bars(
     title: &str,
 ) -> Result<(), PlotError> {
     use crate::vocab::phase::Phase;
-    register_font();
-    let temporary = path.with_extension("partial.png");
     // Pairs of dark and light shades: series 2k and 2k + 1 are a variant and its reference.
     let colors = [
         RGBColor(31, 119, 180),
@@ -402,10 +402,8 @@ pub fn class_bars(
         RGBColor(214, 39, 40),
         RGBColor(255, 152, 150),
     ];
-    {
-        let root = BitMapBackend::new(&temporary, (1400, 650)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| error(path, e))?;
-        let mut chart = ChartBuilder::on(&root)
+    draw_png(path, (1400, 650), |root| {
+        let mut chart = ChartBuilder::on(root)
             .caption(title, (FONT, 26).into_font())
             .margin(20)
             .x_label_area_size(60)
@@ -476,9 +474,8 @@ pub fn class_bars(
             .border_style(BLACK)
             .draw()
             .map_err(|e| error(path, e))?;
-        root.present().map_err(|e| error(path, e))?;
-    }
-    std::fs::rename(&temporary, path).map_err(|e| error(path, e))
+        Ok(())
+    })
 }
 
 /// One colour per phase (canonical order), shared by every per-class line and band.

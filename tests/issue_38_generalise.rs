@@ -449,3 +449,400 @@ fn walk_count(dir: &std::path::Path) -> usize {
             .sum()
     })
 }
+
+// ---- Item 2: scene families ----
+
+/// The fields of one refused family scene: `(dotted path, new value)` edits of
+/// `scenes/family.toml`.
+fn family_errors(edits: &[(&str, toml::Value)]) -> Vec<String> {
+    let mut tree = crate::common::tree("family");
+    for (path, value) in edits {
+        // Set the field, adding it to its table when the file leaves it out.
+        let (parent, key) = path.rsplit_once('.').expect("a dotted path");
+        match crate::common::at(&mut tree, parent).as_table_mut() {
+            Some(table) => {
+                table.insert(key.into(), value.clone());
+            }
+            None => *crate::common::at(&mut tree, path) = value.clone(),
+        }
+    }
+    match crate::common::parse(&tree) {
+        Ok(_) => Vec::new(),
+        Err(e) => e
+            .validation_errors()
+            .iter()
+            .map(|v| v.field.clone())
+            .collect(),
+    }
+}
+
+#[test]
+fn a_family_with_out_of_range_fields_is_refused_naming_the_field() {
+    assert_eq!(
+        family_errors(&[]),
+        Vec::<String>::new(),
+        "the shipped family"
+    );
+    let float = toml::Value::Float;
+    let array = |v: &[f64]| toml::Value::Array(v.iter().map(|&x| float(x)).collect());
+    let cases: Vec<(Vec<(&str, toml::Value)>, &str)> = vec![
+        (
+            vec![("family.layout.mirror_probability", float(1.5))],
+            "family.layout.mirror_probability",
+        ),
+        (
+            vec![("family.layout.shift_m", array(&[0.03, -0.01]))],
+            "family.layout.shift_m[1]",
+        ),
+        // A bottle too wide for the gripper: the object entry is named, not `target`.
+        (
+            vec![("family.objects.3.radius_m", array(&[0.03, 0.06]))],
+            "family.objects[3].radius_m",
+        ),
+        (
+            vec![("family.objects.1.weight", float(-1.0))],
+            "family.objects[1].weight",
+        ),
+        // A place region over the spawn region of the same layout.
+        (
+            vec![(
+                "family.layout.layouts.2.place.center_m",
+                array(&[-0.18, 0.06]),
+            )],
+            "family.layout.layouts[2].place",
+        ),
+        // A spawn region off the table once the shift widens it.
+        (
+            vec![(
+                "family.layout.layouts.1.spawn.center_m",
+                array(&[-0.55, 0.0]),
+            )],
+            "family.layout.layouts[1].spawn.center_m[0]",
+        ),
+        (
+            vec![(
+                "family.distractors.count",
+                toml::Value::Array(vec![toml::Value::Integer(3), toml::Value::Integer(1)]),
+            )],
+            "family.distractors.count",
+        ),
+        // A distractor taller than the lift clears.
+        (
+            vec![("family.distractors.objects.2.height_m", array(&[0.2, 0.3]))],
+            "motion.lift_height_m",
+        ),
+        (
+            vec![("family.distractors.objects.1.radius_m", array(&[0.0, 0.02]))],
+            "family.distractors.objects[1].radius_m.min",
+        ),
+        (
+            vec![("family.cameras.rotation_range_rad", float(0.5))],
+            "family.cameras.rotation_range_rad",
+        ),
+        (
+            vec![("family.cameras.position_range_m", float(0.6))],
+            "family.cameras.position_range_m",
+        ),
+    ];
+    for (edits, field) in cases {
+        let errors = family_errors(&edits);
+        assert!(
+            errors.iter().any(|e| e == field),
+            "{edits:?}: expected an error naming {field}, got {errors:?}"
+        );
+    }
+    // Rigs naming a camera the scene does not have, the in-hand camera, one camera twice, a
+    // camera inside the table slab, and one 5 cm above the table that the 8 cm position range
+    // would move into it.
+    let mut tree = crate::common::tree("family");
+    let rigs: toml::Table = toml::from_str(
+        r#"
+        [[rigs]]
+        name = "wrong"
+        poses = [
+            { camera = "nope", eye_m = [0.0, 0.7, 1.5], look_at_m = [0.0, 0.0, 0.75] },
+            { camera = "104422070042", eye_m = [0.0, 0.7, 1.5], look_at_m = [0.0, 0.0, 0.75] },
+            { camera = "036422060215", eye_m = [0.0, 0.0, 0.74], look_at_m = [0.0, 0.0, 0.0] },
+            { camera = "036422060215", eye_m = [0.0, 0.7, 1.5], look_at_m = [0.0, 0.0, 0.75] },
+        ]
+        [[rigs]]
+        name = "low"
+        poses = [{ camera = "036422060215", eye_m = [0.0, 0.3, 0.8], look_at_m = [0.0, 0.0, 0.75] }]
+        "#,
+    )
+    .unwrap();
+    crate::common::at(&mut tree, "family.cameras")
+        .as_table_mut()
+        .unwrap()
+        .insert("rigs".into(), rigs["rigs"].clone());
+    let error = crate::common::parse(&tree).unwrap_err();
+    let fields: Vec<&str> = error
+        .validation_errors()
+        .iter()
+        .map(|e| e.field.as_str())
+        .collect();
+    for field in [
+        "family.cameras.rigs[0].poses[0].camera",
+        "family.cameras.rigs[0].poses[1].camera",
+        "family.cameras.rigs[0].poses[2].eye_m",
+        "family.cameras.rigs[0].poses[3].camera",
+        "family.cameras.position_range_m",
+    ] {
+        assert!(fields.contains(&field), "{field} in {fields:?}");
+    }
+    let moved: Vec<String> = error
+        .validation_errors()
+        .iter()
+        .filter(|e| e.field == "family.cameras.position_range_m")
+        .map(|e| e.expected.clone())
+        .collect();
+    assert!(
+        moved
+            .iter()
+            .any(|m| m.contains("family.cameras.rigs[1].poses[0]")),
+        "{moved:?}"
+    );
+    assert!(
+        moved.iter().all(|m| !m.contains("keeps cameras[")),
+        "the nominal cameras are clear: {moved:?}"
+    );
+    // The message names the file's field and what is allowed.
+    assert!(
+        error.to_string().contains("one of the scene's cameras"),
+        "{error}"
+    );
+}
+
+#[test]
+fn family_episodes_draw_their_own_object_layout_distractors_and_rig() {
+    use alignsim::synth::sim::{SceneInstance, Shape};
+    let scene = crate::common::load("family");
+    let family = scene
+        .family
+        .clone()
+        .expect("scenes/family.toml has [family]");
+    let seeds = 400u64;
+    let mut objects = std::collections::BTreeMap::<String, usize>::new();
+    let mut mirrored = 0;
+    let mut layouts = [0usize; 4];
+    let mut distractors = [0usize; 4];
+    for e in 0..seeds {
+        let seed = alignsim::vocab::seed::episode_seed(38, e);
+        let instance = SceneInstance::sample(&scene, seed);
+        assert_eq!(
+            instance,
+            SceneInstance::sample(&scene, seed),
+            "deterministic"
+        );
+        let draw = instance.family.clone().expect("a family draw");
+        *objects.entry(draw.object.clone()).or_default() += 1;
+        mirrored += usize::from(draw.mirrored);
+        layouts[draw.layout] += 1;
+        distractors[draw.distractors] += 1;
+        // The target starts in its drawn layout's (mirrored, shifted) spawn region.
+        let layout = family.layout.layouts[draw.layout];
+        let sign = if draw.mirrored { -1.0 } else { 1.0 };
+        for i in 0..2 {
+            let centre = if i == 0 {
+                sign * layout.spawn.center_m[0]
+            } else {
+                layout.spawn.center_m[1]
+            } + draw.shift_m[i];
+            assert!(draw.shift_m[i].abs() <= family.layout.shift_m[i]);
+            assert!(
+                (instance.target.position_m[i] - centre).abs()
+                    <= layout.spawn.half_extent_m[i] + 1e-12,
+                "seed {seed}: target at {:?}, draw {draw:?}",
+                instance.target.position_m
+            );
+        }
+        // The place target is on the other side of the table from the spawn, as the layout's.
+        assert!(
+            (instance.place_target_m[0] - instance.target.position_m[0]).signum()
+                == sign * (layout.place.center_m[0] - layout.spawn.center_m[0]).signum()
+        );
+        let shape_matches = match (draw.object.as_str(), &instance.target.shape) {
+            ("box", Shape::Box { .. }) | ("ball", Shape::Sphere { .. }) => true,
+            ("cylinder", Shape::Cylinder { height_m, .. }) => *height_m <= 0.07,
+            ("bottle", Shape::Cylinder { height_m, .. }) => *height_m >= 0.18,
+            _ => false,
+        };
+        assert!(shape_matches, "{draw:?}: {:?}", instance.target.shape);
+        assert!(instance.distractors.len() <= draw.distractors);
+    }
+    // Uniform weights over four objects and four layouts, mirror half the time, 0-3 distractors.
+    let n = seeds as f64;
+    for (name, count) in &objects {
+        assert!(
+            (*count as f64 / n - 0.25).abs() < 0.07,
+            "{name}: {count} of {seeds}"
+        );
+    }
+    assert_eq!(objects.len(), 4, "{objects:?}");
+    assert!((mirrored as f64 / n - 0.5).abs() < 0.08, "{mirrored}");
+    assert!(layouts.iter().all(|&c| c > 60), "{layouts:?}");
+    assert!(distractors.iter().all(|&c| c > 60), "{distractors:?}");
+
+    // Each fixed camera moves within the range around its nominal pose, differently per
+    // episode; the in-hand camera keeps its mount; the same seed gives the same rig.
+    let nominal: Vec<_> = scene
+        .cameras
+        .iter()
+        .map(alignsim::scene::camera::Camera::from_spec)
+        .collect();
+    let range = family.cameras.position_range_m;
+    let mut moved = Vec::new();
+    for e in 0..50 {
+        let seed = alignsim::vocab::seed::episode_seed(38, e);
+        let cameras = scene.episode_cameras(seed);
+        assert_eq!(cameras, scene.episode_cameras(seed));
+        for (camera, nominal) in cameras.iter().zip(&nominal) {
+            let offset = camera.center() - nominal.center();
+            if camera.tcp_to_camera.is_some() {
+                assert_eq!(camera, nominal);
+                continue;
+            }
+            assert!(offset.amax() <= range + 1e-9, "{}: {offset:?}", camera.name);
+            let angle = camera
+                .world_to_camera
+                .rotation
+                .angle_to(&nominal.world_to_camera.rotation);
+            // Three turns of up to r about the camera's axes: at most sqrt(3) r in all.
+            assert!(angle <= 3f64.sqrt() * family.cameras.rotation_range_rad + 1e-9);
+            moved.push(offset.norm());
+        }
+    }
+    let mean = moved.iter().sum::<f64>() / moved.len() as f64;
+    // Uniform per axis in [-r, r]: the mean distance is about 0.96 r.
+    assert!((mean / range - 0.96).abs() < 0.15, "mean move {mean}");
+
+    // A scene without [family] draws what it always drew.
+    let plain = crate::common::load("pick_place");
+    let instance = SceneInstance::sample(&plain, 5);
+    assert_eq!(instance.family, None);
+    let layout = plain.episode_layout(5);
+    assert_eq!(layout.target, plain.target);
+    assert_eq!(layout.place, plain.place);
+    let cameras = plain.episode_cameras(5);
+    assert_eq!(cameras, nominal);
+}
+
+/// Every object of the family is picked and placed by both embodiments, on either side and in
+/// every layout, with the arm reaching every frame.
+#[test]
+fn family_demonstrations_succeed_on_every_object_and_layout() {
+    use alignsim::demo::with_arm;
+    use alignsim::synth::arm::Arm;
+    use rayon::prelude::*;
+    let scene = crate::common::load("family");
+    let arm = Arm::for_scene(&scene)
+        .unwrap()
+        .expect("the family has the arm");
+    let jobs: Vec<(u64, alignsim::Embodiment)> = (0..48)
+        .flat_map(|e| alignsim::Embodiment::ALL.map(|emb| (e, emb)))
+        .collect();
+    let runs: Vec<_> = jobs
+        .par_iter()
+        .map(|&(e, embodiment)| {
+            let seed = alignsim::vocab::seed::episode_seed(381, e);
+            let demo = with_arm(alignsim::run_demo(&scene, seed, embodiment), &arm).unwrap();
+            let draw = demo.layout.family.clone().unwrap();
+            (
+                embodiment,
+                draw,
+                demo.outcome.success,
+                demo.label_agreement(),
+            )
+        })
+        .collect();
+    for embodiment in alignsim::Embodiment::ALL {
+        let mine: Vec<_> = runs.iter().filter(|r| r.0 == embodiment).collect();
+        let rate = mine.iter().filter(|r| r.2).count() as f64 / mine.len() as f64;
+        let failed: Vec<_> = mine.iter().filter(|r| !r.2).map(|r| &r.1).collect();
+        println!("{embodiment}: success {rate:.3}; failed: {failed:?}");
+        assert!(
+            rate >= 0.95,
+            "{embodiment}: success {rate}; failed {failed:?}"
+        );
+        let ok: Vec<f64> = mine.iter().filter(|r| r.2).map(|r| r.3).collect();
+        let agreement = ok.iter().sum::<f64>() / ok.len() as f64;
+        assert!(
+            agreement >= 0.95,
+            "{embodiment}: label agreement {agreement}"
+        );
+        // Both sides and every object came up, and each succeeded at least once.
+        for mirrored in [false, true] {
+            assert!(mine.iter().any(|r| r.1.mirrored == mirrored && r.2));
+        }
+        for object in ["box", "cylinder", "ball", "bottle"] {
+            assert!(
+                mine.iter().any(|r| r.1.object == object && r.2),
+                "{embodiment}: no successful {object}"
+            );
+        }
+    }
+}
+
+/// The held-out scenes differ from the default exactly as their names say.
+#[test]
+fn held_out_scenes_differ_from_the_default_only_as_named() {
+    use alignsim::scene::camera::Camera;
+    let load = |name: &str| {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("scenes/held_out")
+            .join(format!("{name}.toml"));
+        alignsim::Scene::load(&path).unwrap_or_else(|e| panic!("{name}: {e}"))
+    };
+    let default = crate::common::load("pick_place");
+    let same_but = |mut scene: alignsim::Scene, what: &str| {
+        scene.name = default.name.clone();
+        match what {
+            "layout" => {
+                scene.target.spawn = default.target.spawn;
+                scene.place = default.place;
+            }
+            _ => scene.cameras = default.cameras.clone(),
+        }
+        assert_eq!(scene, default, "{what}");
+    };
+    let mirrored = load("mirrored");
+    assert_eq!(
+        mirrored.target.spawn.center_m,
+        [
+            -default.target.spawn.center_m[0],
+            default.target.spawn.center_m[1]
+        ]
+    );
+    assert_eq!(
+        mirrored.place.center_m,
+        [-default.place.center_m[0], default.place.center_m[1]]
+    );
+    same_but(mirrored, "layout");
+
+    let moved = load("moved_rig");
+    for (a, b) in moved.cameras.iter().zip(&default.cameras) {
+        let (a, b) = (Camera::from_spec(a), Camera::from_spec(b));
+        if a.tcp_to_camera.is_some() {
+            assert_eq!(a, b);
+            continue;
+        }
+        let distance = (a.center() - b.center()).norm();
+        let angle = a
+            .world_to_camera
+            .rotation
+            .angle_to(&b.world_to_camera.rotation)
+            .to_degrees();
+        assert!((distance - 0.10).abs() < 1e-6, "{}: {distance}", a.name);
+        assert!((angle - 5.0).abs() < 1e-4, "{}: {angle}", a.name);
+    }
+    same_but(moved, "cameras");
+
+    let side = load("side_rig");
+    for (a, b) in side.cameras.iter().zip(&default.cameras) {
+        let (a, b) = (Camera::from_spec(a), Camera::from_spec(b));
+        if a.tcp_to_camera.is_none() {
+            assert!((a.center() - b.center()).norm() > 0.5, "{}", a.name);
+        }
+    }
+    same_but(side, "cameras");
+}

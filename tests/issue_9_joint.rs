@@ -302,6 +302,8 @@ fn experiment_joint_vs_independent_tabulates_both_variants_over_seeds() {
         "{md}"
     );
     assert!(out.join("cross_scene_per_class.png").exists());
+
+    check_generalise(&dir, &s, &out, &other, &cross, &curves_before);
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -702,4 +704,131 @@ fn a_joint_run_from_a_small_cnn_with_motion_features_feeds_its_head_as_the_human
         worst <= 2e-5,
         "the two paths' probabilities differ by {worst}"
     );
+}
+
+/// Issue 38: `experiment generalise` in the joint-vs-independent folder (after cross-scene).
+fn check_generalise(
+    dir: &Path,
+    s: &Setup,
+    out: &Path,
+    other: &Path,
+    cross: &serde_json::Value,
+    curves_before: &[serde_json::Value],
+) {
+    // Issue 38: generalise in the same folder reuses the runs and tabulates one row per
+    // evaluation set and variant, with its provenance and the majority-class baseline.
+    let second = dataset::fabricate(
+        &dir.join("second"),
+        &Spec {
+            episodes: 2,
+            frames: 12,
+            human: true,
+            users: vec![3],
+        },
+    );
+    let held_out = |name: &str, path: &Path| format!("{name}={}", path.display());
+    let output = alignsim(
+        &[
+            "experiment",
+            "generalise",
+            "--seeds",
+            "2",
+            "--epochs",
+            "3",
+            "--held-out",
+            &held_out("other", other),
+            "--held-out",
+            &held_out("second", &second),
+        ],
+        &[
+            ("--train", &s.data),
+            ("--out", out),
+            ("--config", &s.config),
+            ("--frames-run", &s.frames),
+            ("--backbone-weights", &s.weights),
+        ],
+    );
+    common::assert_success(&output);
+    assert_eq!(common::curve(&out.join("seed-0-joint")), curves_before);
+    let page: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("generalise.json")).unwrap())
+            .unwrap();
+    let rows = page["rows"].as_array().unwrap();
+    let sets: Vec<(&str, &str, u64)> = rows
+        .iter()
+        .map(|r| {
+            (
+                r["variant"].as_str().unwrap(),
+                r["set"].as_str().unwrap(),
+                r["pairs"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    let own = alignsim::train::generalise::OWN_TEST;
+    assert_eq!(
+        sets,
+        [
+            ("independent", own, 1),
+            ("independent", "other", 3),
+            ("independent", "second", 2),
+            ("joint", own, 1),
+            ("joint", "other", 3),
+            ("joint", "second", 2)
+        ]
+    );
+    // The same evaluations as the cross-scene table's.
+    assert_eq!(
+        rows[4]["metrics"]["agreement"],
+        cross["metrics"]["agreement"]["joint, other scene"]
+    );
+    for row in rows {
+        let majority = row["metrics"]["robot majority"]["mean"].as_f64().unwrap();
+        assert!(majority > 0.0 && majority <= 1.0, "{row}");
+    }
+    let provenance: Vec<String> = serde_json::from_value(page["provenance"].clone()).unwrap();
+    for key in ["date: ", "commit: ", "machine: ", "command: "] {
+        assert!(
+            provenance.iter().any(|l| l.starts_with(key)),
+            "{provenance:?}"
+        );
+    }
+    assert!(
+        provenance[3].contains("experiment generalise"),
+        "{provenance:?}"
+    );
+    let md = std::fs::read_to_string(out.join("generalise.md")).unwrap();
+    assert!(md.contains("- commit: "), "{md}");
+    assert!(
+        md.contains("| evaluation set | pairs | frames (human / robot) | robot acc |"),
+        "{md}"
+    );
+    assert!(
+        md.contains("| second | 2 |") && md.contains("robot majority"),
+        "{md}"
+    );
+    // A held-out scene that is training data is refused before anything trains.
+    let output = alignsim(
+        &[
+            "experiment",
+            "generalise",
+            "--seeds",
+            "2",
+            "--held-out",
+            &held_out("same", &s.data),
+        ],
+        &[
+            ("--train", &s.data),
+            ("--out", &dir.join("refused")),
+            ("--config", &s.config),
+            ("--frames-run", &s.frames),
+            ("--backbone-weights", &s.weights),
+        ],
+    );
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("held-out scene same") && stderr.contains("never trained on"),
+        "{stderr}"
+    );
+    assert!(!dir.join("refused").join("seed-0-joint").exists());
 }

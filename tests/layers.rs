@@ -556,6 +556,7 @@ fn cli_only_crates_stay_in_the_binary() {
             "anyhow",
             "clap",
             "indicatif",
+            "jiff",
             "tracing_subscriber",
             "crate::cli",
         ] {

@@ -53,6 +53,91 @@ enum ExperimentCommand {
     CrossScene(CrossSceneArgs),
     /// A small target set alone vs target + synthetic (train-only), on the target's test pairs.
     Augment(AugmentArgs),
+    /// Both variants trained on one scene or scene family, evaluated on its test pairs and on
+    /// every pair of each held-out scene: one row per scene, both branches, S and agreement
+    /// (`generalise.md` with its date, commit, machine and command).
+    Generalise(GeneraliseArgs),
+}
+
+#[derive(Args)]
+struct GeneraliseArgs {
+    /// Paired dataset of the training scene or family (repeat for several folders).
+    #[arg(long, required = true)]
+    train: Vec<PathBuf>,
+    /// A held-out scene's paired dataset as NAME=DIR (DIR alone names it by its folder);
+    /// repeat for each held-out scene, and NAME=DIR for each of one scene's folders.
+    #[arg(long = "held-out", required = true, value_name = "NAME=DIR")]
+    held_out: Vec<String>,
+    #[command(flatten)]
+    experiment: ExperimentFlags,
+}
+
+/// `--held-out` values grouped by name, in the order first given.
+fn held_out_sets(values: &[String]) -> anyhow::Result<Vec<alignsim::train::generalise::HeldOut>> {
+    let mut sets: Vec<alignsim::train::generalise::HeldOut> = Vec::new();
+    for value in values {
+        let (name, dir) = match value.split_once('=') {
+            Some((name, dir)) if !name.is_empty() && !dir.is_empty() => {
+                (name.to_string(), PathBuf::from(dir))
+            }
+            Some(_) => anyhow::bail!("--held-out {value}: expected NAME=DIR or DIR"),
+            None => {
+                let dir = PathBuf::from(value);
+                let name = dir
+                    .file_name()
+                    .map(|n| n.to_string_lossy().to_string())
+                    .ok_or_else(|| anyhow::anyhow!("--held-out {value}: no folder name"))?;
+                (name, dir)
+            }
+        };
+        match sets.iter_mut().find(|s| s.name == name) {
+            Some(set) => set.data.push(dir),
+            None => sets.push(alignsim::train::generalise::HeldOut {
+                name,
+                data: vec![dir],
+            }),
+        }
+    }
+    Ok(sets)
+}
+
+/// When, where and how a results table was made: the date (UTC), the commit of the working
+/// tree (with `+changes` when it differs from it), the machine and the exact command.
+fn provenance() -> Vec<String> {
+    let git = |args: &[&str]| {
+        std::process::Command::new("git")
+            .args(args)
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+    };
+    let commit = match git(&["rev-parse", "--short=12", "HEAD"]) {
+        Some(commit) => {
+            let dirty = git(&["status", "--porcelain", "--untracked-files=no"])
+                .is_some_and(|s| !s.is_empty());
+            format!("{commit}{}", if dirty { " +changes" } else { "" })
+        }
+        None => format!("unknown (alignsim {})", env!("CARGO_PKG_VERSION")),
+    };
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    let host = std::fs::read_to_string("/etc/hostname").unwrap_or_default();
+    let command: Vec<String> = std::env::args().collect();
+    vec![
+        format!(
+            "date: {}",
+            jiff::Timestamp::now().strftime("%Y-%m-%d %H:%M UTC")
+        ),
+        format!("commit: {commit}"),
+        format!(
+            "machine: {} ({cores} cores, {} {})",
+            host.trim(),
+            std::env::consts::OS,
+            std::env::consts::ARCH
+        ),
+        format!("command: `{}`", command.join(" ")),
+    ]
 }
 
 #[derive(Args)]
@@ -145,6 +230,34 @@ fn print_table(table: &alignsim::train::experiment::ExperimentTable, file: &std:
     println!("table: {}", file.display());
 }
 
+/// Prints a generalisation table's headline per row and where it is.
+fn print_generalise(table: &alignsim::train::generalise::GeneraliseTable, file: &std::path::Path) {
+    println!(
+        "generalise ({} seeds, lambda {}):",
+        table.seeds, table.lambda
+    );
+    for row in &table.rows {
+        let cell = |m: &str| {
+            row.metrics
+                .get(m)
+                .map_or("-".to_string(), |s| format!("{:.3}", s.mean))
+        };
+        println!(
+            "  {} on {} ({} pairs): robot {} (macro {}), human {} (macro {}), S {}, agreement {}",
+            row.variant,
+            row.set,
+            row.pairs,
+            cell("robot frame_accuracy"),
+            cell("robot macro_accuracy"),
+            cell("human frame_accuracy"),
+            cell("human macro_accuracy"),
+            cell("alignment_score"),
+            cell("agreement")
+        );
+    }
+    println!("table: {}", file.display());
+}
+
 pub fn experiment(args: &ExperimentArgs) -> anyhow::Result<ExitCode> {
     use alignsim::train::experiment::{self, CrossScene};
     let terminal = std::io::stderr().is_terminal();
@@ -189,6 +302,21 @@ pub fn experiment(args: &ExperimentArgs) -> anyhow::Result<ExitCode> {
             let table = experiment::augment(&request, &mut report)?;
             drop(report);
             print_table(&table, &request.out.join("augment.md"));
+        }
+        ExperimentCommand::Generalise(a) => {
+            let held_out = held_out_sets(&a.held_out)?;
+            super::prepare_lerobot(&a.train)?;
+            for set in &held_out {
+                super::prepare_lerobot(&set.data)?;
+            }
+            let request = alignsim::train::generalise::Generalise {
+                train: a.experiment.variants(&a.train)?,
+                held_out,
+                provenance: provenance(),
+            };
+            let table = alignsim::train::generalise::generalise(&request, &mut report)?;
+            drop(report);
+            print_generalise(&table, &request.train.out.join("generalise.md"));
         }
     }
     Ok(ExitCode::SUCCESS)

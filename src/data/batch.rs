@@ -175,7 +175,7 @@ fn grid_views(
         }]);
     };
     let chosen: Vec<usize> = if cameras.is_empty() {
-        let in_hand = in_hand_serials(&e.episode.metadata);
+        let in_hand = in_hand_serials(&e.episode.metadata, e.episode.name.cfg);
         (0..e.episode.cameras.len())
             .filter(|&c| {
                 let stream = &e.episode.cameras[c];
@@ -225,18 +225,17 @@ fn grid_views(
         .collect()
 }
 
-/// Serials alignsim's metadata marks as mounted on the hand (`tcp_to_camera`).
-fn in_hand_serials(metadata: &serde_json::Value) -> Vec<&str> {
-    metadata["alignsim"]["cameras"]
-        .as_array()
-        .map(|cameras| {
-            cameras
-                .iter()
-                .filter(|c| !c["tcp_to_camera"].is_null())
-                .filter_map(|c| c["serial"].as_str())
-                .collect()
-        })
-        .unwrap_or_default()
+/// Serials of the cameras on the hand: those alignsim's metadata marks (`tcp_to_camera`), or,
+/// for an episode without that metadata (RH20T's own), its configuration's in-hand cameras.
+fn in_hand_serials(metadata: &serde_json::Value, cfg: u32) -> Vec<&str> {
+    match metadata["alignsim"]["cameras"].as_array() {
+        Some(cameras) => cameras
+            .iter()
+            .filter(|c| !c["tcp_to_camera"].is_null())
+            .filter_map(|c| c["serial"].as_str())
+            .collect(),
+        None => crate::formats::rh20t::in_hand_serials(cfg).to_vec(),
+    }
 }
 
 /// Bytes of a pose for cache keys: its 4x4 matrix, row-major little-endian f64.
@@ -510,5 +509,23 @@ impl RobotInputs {
             labels,
             mask: Some(mask),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::in_hand_serials;
+
+    #[test]
+    fn in_hand_cameras_come_from_the_metadata_or_the_rh20t_configuration() {
+        let ours = serde_json::json!({"alignsim": {"cameras": [
+            {"serial": "a", "tcp_to_camera": null},
+            {"serial": "b", "tcp_to_camera": [[1.0]]},
+        ]}});
+        assert_eq!(in_hand_serials(&ours, 1), ["b"]);
+        let rh20t = serde_json::Value::Null;
+        assert_eq!(in_hand_serials(&rh20t, 1), ["043322070878"]);
+        assert_eq!(in_hand_serials(&rh20t, 5), ["104422070042", "135122079702"]);
+        assert!(in_hand_serials(&rh20t, 9).is_empty());
     }
 }

@@ -224,16 +224,21 @@ fn draw_lighting(scene: &Scene, rng: &mut rand_chacha::ChaCha8Rng) -> Lighting {
     lighting
 }
 
-/// The scene's cameras, each fixed camera jittered within the appearance ranges (a camera on
-/// the gripper keeps its calibrated mount).
-fn jittered_cameras(scene: &Scene, rng: &mut rand_chacha::ChaCha8Rng) -> Vec<Camera> {
+/// The episode's cameras (a family's drawn rig, else the scene's), each fixed camera jittered
+/// within the appearance ranges (a camera on the gripper keeps its calibrated mount).
+fn jittered_cameras(
+    scene: &Scene,
+    episode_seed: u64,
+    rng: &mut rand_chacha::ChaCha8Rng,
+) -> Vec<Camera> {
+    let p = scene.appearance.camera_position_jitter_m;
+    let r = scene.appearance.camera_rotation_jitter_rad;
     scene
-        .cameras
+        .episode_cameras(episode_seed)
         .iter()
-        .map(|spec| {
-            let mut camera = Camera::from_spec(spec);
-            let p = scene.appearance.camera_position_jitter_m;
-            let r = scene.appearance.camera_rotation_jitter_rad;
+        .map(|camera| {
+            // Every camera draws its jitter (a riding one ignores it), so each camera's jitter
+            // depends only on its position in the list.
             let shift = Vector3::new(
                 Range::symmetric(p).sample(rng),
                 Range::symmetric(p).sample(rng),
@@ -244,18 +249,7 @@ fn jittered_cameras(scene: &Scene, rng: &mut rand_chacha::ChaCha8Rng) -> Vec<Cam
                 Range::symmetric(r).sample(rng),
                 Range::symmetric(r).sample(rng),
             );
-            if camera.tcp_to_camera.is_some() {
-                // A camera on the gripper keeps its calibrated mount (the draws above
-                // still happen, so each camera's jitter depends only on its position in
-                // the list).
-                return camera;
-            }
-            // Move the centre in the world, turn about the camera's own axes.
-            let center = camera.center() + shift;
-            let rotation = turn * camera.world_to_camera.rotation;
-            camera.world_to_camera =
-                Isometry3::from_parts(Translation3::from(-(rotation * center.coords)), rotation);
-            camera
+            camera.moved(&shift, &turn)
         })
         .collect()
 }
@@ -368,7 +362,7 @@ impl RenderScene {
         let skin = SKIN_TONES[rng.random_range(0..SKIN_TONES.len())];
 
         let lighting = draw_lighting(scene, &mut rng);
-        let cameras = jittered_cameras(scene, &mut rng);
+        let cameras = jittered_cameras(scene, episode_seed, &mut rng);
 
         let mut objects = floor_and_table(
             table,

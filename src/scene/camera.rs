@@ -179,6 +179,20 @@ impl Camera {
         camera
     }
 
+    /// The camera with its centre moved by `shift_m` in the world and its axes turned by `turn`
+    /// about themselves (a camera riding on the gripper is returned as it is: it keeps its
+    /// calibrated mount).
+    pub fn moved(&self, shift_m: &Vector3<f64>, turn: &UnitQuaternion<f64>) -> Camera {
+        let mut camera = self.clone();
+        if self.tcp_to_camera.is_none() {
+            let center = self.center() + shift_m;
+            let rotation = turn * self.world_to_camera.rotation;
+            camera.world_to_camera =
+                Isometry3::from_parts(Translation3::from(-(rotation * center.coords)), rotation);
+        }
+        camera
+    }
+
     /// Camera centre in the world frame.
     pub fn center(&self) -> Point3<f64> {
         self.world_to_camera.inverse() * Point3::origin()

@@ -7,6 +7,7 @@
 //! episode's seed (see `crate::synth::script::EpisodeSetup`).
 
 pub mod camera;
+pub mod family;
 
 mod range;
 pub(crate) mod validate;
@@ -53,6 +54,10 @@ pub struct Scene {
     /// floats, as it did before arms).
     #[serde(default)]
     pub robot: Option<RobotSpec>,
+    /// A scene family: what each episode draws beyond the ranges above (layout, object, extra
+    /// distractors, camera rig; see [`family`]). Default: none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub family: Option<family::FamilySpec>,
 }
 
 /// Robots whose URDF and meshes ship inside alignsim (`robot.model`).
@@ -295,7 +300,7 @@ impl RegionSpec {
         (0..2).all(|i| (xy[i] - self.center_m[i]).abs() <= self.half_extent_m[i])
     }
 
-    fn overlaps(&self, other: &RegionSpec) -> bool {
+    pub(crate) fn overlaps(&self, other: &RegionSpec) -> bool {
         (0..2).all(|i| {
             (self.center_m[i] - other.center_m[i]).abs()
                 < self.half_extent_m[i] + other.half_extent_m[i]

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::{Matrix3, Matrix4, Point3, Vector3};
 
+use super::family::{self, FamilySpec};
 use super::{
     CameraSpec, DepthSpec, DurationDist, GripperSpec, HandSpec, LightKind, ObjectSpec, Range,
     RegionSpec, Scene, ShapeKind, TimingProfile,
@@ -309,6 +310,9 @@ impl Scene {
         }
         check_timing("timing.robot", &self.timing.robot, &mut check);
         check_timing("timing.human", &self.timing.human, &mut check);
+        if let Some(family) = &self.family {
+            self.check_family(family, &mut check);
+        }
         if check.errors.is_empty() {
             Ok(())
         } else {
@@ -953,4 +957,264 @@ fn check_timing(field: &str, profile: &TimingProfile, check: &mut Checker) {
             );
         }
     }
+}
+
+impl Scene {
+    /// `[family]`'s own fields, then every concrete scene the family can draw (each object in
+    /// each layout, regions widened by the shift, every distractor spec present) through the
+    /// scene checks above, their errors renamed to the family field they come from.
+    fn check_family(&self, family: &FamilySpec, check: &mut Checker) {
+        let layout = &family.layout;
+        check.within(
+            "family.layout.mirror_probability",
+            layout.mirror_probability,
+            0.0,
+            1.0,
+            true,
+        );
+        for i in 0..2 {
+            check.within(
+                &format!("family.layout.shift_m[{i}]"),
+                layout.shift_m[i],
+                0.0,
+                0.5,
+                true,
+            );
+        }
+        for (i, object) in family.objects.iter().enumerate() {
+            if object.name.trim().is_empty() {
+                check.fail(format!("family.objects[{i}].name"), &object.name, "a name");
+            }
+            check.within(
+                &format!("family.objects[{i}].weight"),
+                object.weight,
+                0.0,
+                1e6,
+                true,
+            );
+        }
+        if !family.objects.is_empty() && family.objects.iter().all(|o| o.weight <= 0.0) {
+            check.fail("family.objects", "weights", "at least one positive weight");
+        }
+        let [low, high] = family.distractors.count;
+        if low > high || high > 8 {
+            check.fail(
+                "family.distractors.count",
+                family.distractors.count,
+                "[min, max] with min <= max <= 8",
+            );
+        }
+        if high > 0 && family.distractors.objects.is_empty() {
+            check.fail(
+                "family.distractors.objects",
+                "[]",
+                "at least one object spec to draw distractors from",
+            );
+        }
+        self.check_rigs(&family.cameras, check);
+        self.check_family_variants(family, check);
+    }
+
+    fn check_rigs(&self, rigs: &family::RigFamily, check: &mut Checker) {
+        check.within(
+            "family.cameras.position_range_m",
+            rigs.position_range_m,
+            0.0,
+            0.5,
+            true,
+        );
+        check.within(
+            "family.cameras.rotation_range_rad",
+            rigs.rotation_range_rad,
+            0.0,
+            0.35,
+            true,
+        );
+        if !rigs.include_nominal && rigs.rigs.is_empty() {
+            check.fail(
+                "family.cameras.include_nominal",
+                false,
+                "true, or at least one [[family.cameras.rigs]] entry",
+            );
+        }
+        // Every fixed camera of every rig, with the field its pose came from.
+        let mut centers: Vec<(String, CameraSpec)> = self
+            .cameras
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| c.tcp_to_camera.is_none())
+            .map(|(i, c)| (format!("cameras[{i}]"), c.clone()))
+            .collect();
+        for (k, rig) in rigs.rigs.iter().enumerate() {
+            let field = format!("family.cameras.rigs[{k}]");
+            if rig.name.trim().is_empty() {
+                check.fail(format!("{field}.name"), &rig.name, "a name");
+            }
+            for (m, pose) in rig.poses.iter().enumerate() {
+                let field = format!("{field}.poses[{m}]");
+                if rig.poses[..m].iter().any(|q| q.camera == pose.camera) {
+                    check.fail(
+                        format!("{field}.camera"),
+                        &pose.camera,
+                        "a camera no other pose of this rig names",
+                    );
+                    continue;
+                }
+                match self.cameras.iter().find(|c| c.name == pose.camera) {
+                    Some(spec) if spec.tcp_to_camera.is_none() => {
+                        let posed = pose.applied_to(spec);
+                        self.check_camera(&field, &posed, check);
+                        centers.push((field, posed));
+                    }
+                    Some(_) => check.fail(
+                        format!("{field}.camera"),
+                        &pose.camera,
+                        "a fixed camera (one riding on the gripper keeps its mount)",
+                    ),
+                    None => check.fail(
+                        format!("{field}.camera"),
+                        &pose.camera,
+                        format!(
+                            "one of the scene's cameras: {}",
+                            self.cameras
+                                .iter()
+                                .map(|c| c.name.as_str())
+                                .collect::<Vec<_>>()
+                                .join(", ")
+                        ),
+                    ),
+                }
+            }
+        }
+        // The position range moves each centre within a cube, which must stay clear of the
+        // table slab and above the floor.
+        let p = rigs.position_range_m;
+        if p <= 0.0 {
+            return;
+        }
+        let table = &self.table;
+        let slab = [
+            [-0.5 * table.size_m[0], 0.5 * table.size_m[0]],
+            [-0.5 * table.size_m[1], 0.5 * table.size_m[1]],
+            [table.height_m - table.thickness_m, table.height_m],
+        ];
+        for (field, spec) in centers {
+            let center = super::camera::Camera::from_spec(&spec).center();
+            let meets_slab =
+                (0..3).all(|i| center[i] - p <= slab[i][1] && center[i] + p >= slab[i][0]);
+            if meets_slab || center.z - p <= 0.0 {
+                check.fail(
+                    "family.cameras.position_range_m",
+                    p,
+                    format!(
+                        "a range that keeps {field} (centre {:?}) out of the table slab and above the floor",
+                        center.coords.as_slice()
+                    ),
+                );
+            }
+        }
+    }
+
+    /// Every object of the family in every layout, the layout's regions widened by the shift
+    /// and every distractor spec present, checked as a scene of its own.
+    fn check_family_variants(&self, family: &FamilySpec, check: &mut Checker) {
+        let shift = family.layout.shift_m;
+        let widened = |region: &RegionSpec| RegionSpec {
+            center_m: region.center_m,
+            half_extent_m: [0, 1].map(|i| region.half_extent_m[i] + shift[i].max(0.0)),
+        };
+        let own_distractors = self.distractors.len();
+        let objects: Vec<(Option<usize>, ObjectSpec)> = if family.objects.is_empty() {
+            vec![(None, self.target.clone())]
+        } else {
+            family
+                .objects
+                .iter()
+                .enumerate()
+                .map(|(i, o)| (Some(i), o.spec(&self.target, self.target.spawn)))
+                .collect()
+        };
+        let base: Vec<(String, String)> = check
+            .errors
+            .iter()
+            .map(|e| (e.field.clone(), e.value.clone()))
+            .collect();
+        for (j, layout) in family::layouts(self, family).iter().enumerate() {
+            for (i, object) in &objects {
+                let mut variant = self.clone();
+                variant.family = None;
+                variant.target = ObjectSpec {
+                    spawn: widened(&layout.spawn),
+                    ..object.clone()
+                };
+                variant.place = widened(&layout.place);
+                variant
+                    .distractors
+                    .extend(family.distractors.objects.iter().cloned());
+                let Err(error) = variant.validate() else {
+                    continue;
+                };
+                for mut e in error.validation_errors().iter().cloned() {
+                    if base.contains(&(e.field.clone(), e.value.clone())) {
+                        continue;
+                    }
+                    let renamed = family_field(
+                        &e.field,
+                        *i,
+                        (!family.layout.layouts.is_empty()).then_some(j),
+                        own_distractors,
+                    );
+                    let context = match i {
+                        Some(i) => format!("family.objects[{i}] ({})", family.objects[*i].name),
+                        None => "the target".into(),
+                    };
+                    e.expected = format!(
+                        "{} (for {context} in layout {j}, regions widened by family.layout.shift_m)",
+                        e.expected
+                    );
+                    e.field = renamed;
+                    if !check.errors.contains(&e) {
+                        check.errors.push(e);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The family field a variant scene's error comes from: `target.<shape field>` from the object
+/// entry, `target.spawn` and `place` from the layout entry, the family's distractor specs from
+/// `family.distractors.objects`; anything else is the scene's own field.
+fn family_field(
+    field: &str,
+    object: Option<usize>,
+    layout: Option<usize>,
+    own_distractors: usize,
+) -> String {
+    if let Some(rest) = field.strip_prefix("target.spawn") {
+        return match layout {
+            Some(j) => format!("family.layout.layouts[{j}].spawn{rest}"),
+            None => field.to_string(),
+        };
+    }
+    if let Some(rest) = field.strip_prefix("place")
+        && (rest.is_empty() || rest.starts_with('.'))
+    {
+        return match layout {
+            Some(j) => format!("family.layout.layouts[{j}].place{rest}"),
+            None => field.to_string(),
+        };
+    }
+    if let (Some(rest), Some(i)) = (field.strip_prefix("target"), object) {
+        return format!("family.objects[{i}]{rest}");
+    }
+    if let Some(rest) = field.strip_prefix("distractors[") {
+        let (index, tail) = rest.split_once(']').unwrap_or((rest, ""));
+        if let Ok(k) = index.parse::<usize>()
+            && k >= own_distractors
+        {
+            return format!("family.distractors.objects[{}]{tail}", k - own_distractors);
+        }
+    }
+    field.to_string()
 }

@@ -61,7 +61,7 @@ pub struct Spread {
     pub std: f64,
 }
 
-fn spread(values: &[f64]) -> Spread {
+pub(super) fn spread(values: &[f64]) -> Spread {
     let n = values.len().max(1) as f64;
     let mean = values.iter().sum::<f64>() / n;
     let var = if values.len() > 1 {
@@ -113,10 +113,10 @@ impl ExperimentTable {
 const VARIANTS: [&str; 2] = ["independent", "joint"];
 
 /// One metric of an evaluation (NaN where it does not apply).
-type Metric = Box<dyn Fn(&JointEvaluation) -> f64>;
+pub(super) type Metric = Box<dyn Fn(&JointEvaluation) -> f64>;
 
 /// Metric rows in table order.
-fn metric_rows() -> Vec<(String, Metric)> {
+pub(super) fn metric_rows() -> Vec<(String, Metric)> {
     let mut rows: Vec<(String, Metric)> = vec![
         (
             "alignment_score".into(),
@@ -167,7 +167,7 @@ fn metric_rows() -> Vec<(String, Metric)> {
 
 /// Trains (or continues) both variants over the seeds under `request.out`
 /// (`seed-S-independent`, `seed-S-joint`); returns (variant, seed, run folder).
-fn train_variants(
+pub(super) fn train_variants(
     request: &JointVsIndependent,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<Vec<(&'static str, u64, PathBuf)>, TrainError> {

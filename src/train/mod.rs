@@ -7,6 +7,7 @@
 pub mod epochs;
 pub mod experiment;
 pub mod fit;
+pub mod generalise;
 pub mod human;
 pub mod joint;
 pub mod robot;

@@ -17,6 +17,11 @@ pub enum Stream {
     HumanScript,
     /// Appearance randomisation (colours, lights, camera jitter) for rendering.
     Appearance,
+    /// A scene family's layout and object draw (`[family]`): which object, layout, mirror and
+    /// shift, and which distractors. Shared by both embodiments.
+    FamilyLayout,
+    /// A scene family's camera rig draw (`[family.cameras]`). Shared by both embodiments.
+    FamilyRig,
 }
 
 impl Stream {
@@ -26,6 +31,8 @@ impl Stream {
             Stream::RobotScript => 2,
             Stream::HumanScript => 3,
             Stream::Appearance => 4,
+            Stream::FamilyLayout => 5,
+            Stream::FamilyRig => 6,
         }
     }
 }

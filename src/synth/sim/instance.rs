@@ -5,6 +5,7 @@
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::scene::family::LayoutDraw;
 use crate::scene::{ObjectSpec, Scene, ShapeKind};
 use crate::vocab::seed::{self, Stream};
 
@@ -57,6 +58,9 @@ pub struct SceneInstance {
     pub distractors: Vec<ObjectInstance>,
     /// Where the target's centre should end up, on the table (x, y).
     pub place_target_m: [f64; 2],
+    /// What a scene family drew for this episode (`None` without `[family]`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub family: Option<LayoutDraw>,
 }
 
 /// Footprint gap kept between sampled objects, and between distractors and the grasp/place
@@ -110,21 +114,27 @@ fn horizontal_distance(a: [f64; 3], b: [f64; 2]) -> f64 {
 }
 
 impl SceneInstance {
+    /// The place region this layout's target goes to: a family's drawn one, else the scene's.
+    pub fn place_region(&self, scene: &Scene) -> crate::scene::RegionSpec {
+        self.family.as_ref().map_or(scene.place, |draw| draw.place)
+    }
+
     /// Draws the layout of episode `episode_seed`.
     pub fn sample(scene: &Scene, episode_seed: u64) -> SceneInstance {
+        let specs = scene.episode_layout(episode_seed);
         let mut rng = seed::rng(episode_seed, Stream::Layout);
         let table_top_m = scene.table.height_m;
-        let target = sample_object(&scene.target, table_top_m, &mut rng);
+        let target = sample_object(&specs.target, table_top_m, &mut rng);
         // The place target keeps the whole footprint inside the place region.
         let margin = target.shape.footprint_radius_m();
         let place_target_m = [0, 1].map(|i| {
-            let free = (scene.place.half_extent_m[i] - margin).max(0.0);
-            scene.place.center_m[i] + free * rng.random_range(-1.0..=1.0)
+            let free = (specs.place.half_extent_m[i] - margin).max(0.0);
+            specs.place.center_m[i] + free * rng.random_range(-1.0..=1.0)
         });
         let mut distractors: Vec<ObjectInstance> = Vec::new();
         // Digits open around the target: keep distractors clear of the open hand too.
         let hand_reach_m = 0.5 * scene.gripper.max_opening_m.max(scene.hand.max_opening_m) + 0.03;
-        for spec in &scene.distractors {
+        for spec in &specs.distractors {
             // Rejection sampling; a distractor that finds no free spot is left out (logged),
             // which keeps crowded scenes valid instead of failing the episode.
             let placed = (0..MAX_LAYOUT_TRIES).find_map(|_| {
@@ -152,6 +162,7 @@ impl SceneInstance {
             target,
             distractors,
             place_target_m,
+            family: specs.draw,
         }
     }
 }

@@ -189,7 +189,7 @@ impl World {
             object_rest_center_z_m: layout.target.position_m[2],
             object_footprint_radius_m: layout.target.shape.footprint_radius_m(),
             max_opening_m: scene.max_opening_m(embodiment),
-            place_region: scene.place,
+            place_region: layout.place_region(scene),
         };
         World {
             gravity: Vector3::new(0.0, 0.0, -9.81),

@@ -551,6 +551,16 @@ fn a_family_with_out_of_range_fields_is_refused_naming_the_field() {
             "{edits:?}: expected an error naming {field}, got {errors:?}"
         );
     }
+    // An object's own problem is reported once per effector, not once per layout.
+    let bottle = family_errors(&[("family.objects.3.radius_m", array(&[0.03, 0.06]))]);
+    assert_eq!(
+        bottle
+            .iter()
+            .filter(|f| *f == "family.objects[3].radius_m")
+            .count(),
+        2,
+        "the gripper and the hand, in no particular layout: {bottle:?}"
+    );
     // Rigs naming a camera the scene does not have, the in-hand camera, one camera twice, a
     // camera inside the table slab, and one 5 cm above the table that the 8 cm position range
     // would move into it.

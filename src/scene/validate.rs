@@ -1164,14 +1164,23 @@ impl Scene {
                         (!family.layout.layouts.is_empty()).then_some(j),
                         own_distractors,
                     );
-                    let context = match i {
+                    let object = match i {
                         Some(i) => format!("family.objects[{i}] ({})", family.objects[*i].name),
                         None => "the target".into(),
                     };
-                    e.expected = format!(
-                        "{} (for {context} in layout {j}, regions widened by family.layout.shift_m)",
-                        e.expected
-                    );
+                    // Where the layout matters, name it; an object's own problem is reported
+                    // once, whatever the layout.
+                    let placed = ["target.spawn", "place", "distractors"]
+                        .iter()
+                        .any(|p| e.field.starts_with(p));
+                    e.expected = if placed {
+                        format!(
+                            "{} (for {object} in layout {j}, regions widened by family.layout.shift_m)",
+                            e.expected
+                        )
+                    } else {
+                        format!("{} (for {object})", e.expected)
+                    };
                     e.field = renamed;
                     if !check.errors.contains(&e) {
                         check.errors.push(e);

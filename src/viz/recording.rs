@@ -21,6 +21,13 @@
 use std::path::{Path, PathBuf};
 
 use nalgebra::{Isometry3, UnitQuaternion};
+use re_sdk::{RecordingStream, RecordingStreamBuilder};
+use re_sdk_types::archetypes::{
+    EncodedDepthImage, EncodedImage, Pinhole, Points3D, Scalars, StateChange, Transform3D,
+    ViewCoordinates,
+};
+use re_sdk_types::components::{Color, MediaType};
+use re_sdk_types::datatypes::Quaternion;
 
 use crate::formats::episode::{Dataset, Decode, Episode, EpisodeError, layout};
 use crate::geometry::{DepthView, back_project};
@@ -69,13 +76,13 @@ pub struct ViewSummary {
     pub bytes: u64,
 }
 
-fn quaternion(q: &UnitQuaternion<f64>) -> rerun::Quaternion {
-    rerun::Quaternion::from_wxyz([q.w as f32, q.i as f32, q.j as f32, q.k as f32])
+fn quaternion(q: &UnitQuaternion<f64>) -> Quaternion {
+    Quaternion::from_wxyz([q.w as f32, q.i as f32, q.j as f32, q.k as f32])
 }
 
-fn transform(pose: &Isometry3<f64>) -> rerun::Transform3D {
+fn transform(pose: &Isometry3<f64>) -> Transform3D {
     let t = pose.translation.vector;
-    rerun::Transform3D::from_translation([t.x as f32, t.y as f32, t.z as f32])
+    Transform3D::from_translation([t.x as f32, t.y as f32, t.z as f32])
         .with_quaternion(quaternion(&pose.rotation))
 }
 
@@ -91,7 +98,7 @@ fn pose7(v: &[f64; 7]) -> Isometry3<f64> {
 type Probabilities = Vec<(usize, [f32; Phase::COUNT])>;
 
 fn log_episode(
-    rec: &rerun::RecordingStream,
+    rec: &RecordingStream,
     prefix: &str,
     episode: &Episode,
     cameras: &[usize],
@@ -102,7 +109,7 @@ fn log_episode(
     let err = rerun_error;
     rec.log_static(
         format!("{prefix}/world"),
-        &rerun::ViewCoordinates::RIGHT_HAND_Z_UP(),
+        &ViewCoordinates::RIGHT_HAND_Z_UP(),
     )
     .map_err(err)?;
     let reference = episode.default_camera();
@@ -117,7 +124,7 @@ fn log_episode(
         if let Some(k) = stream.intrinsics {
             rec.log_static(
                 path.as_str(),
-                &rerun::Pinhole::from_focal_length_and_resolution(
+                &Pinhole::from_focal_length_and_resolution(
                     [k.fx as f32, k.fy as f32],
                     [stream.width as f32, stream.height as f32],
                 )
@@ -144,14 +151,14 @@ fn log_episode(
             rec.log(format!("{prefix}/world/tcp"), &transform(tcp))
                 .map_err(err)?;
             for (axis, v) in [("x_m", p.x), ("y_m", p.y), ("z_m", p.z)] {
-                rec.log(format!("{prefix}/tcp/{axis}"), &rerun::Scalars::single(v))
+                rec.log(format!("{prefix}/tcp/{axis}"), &Scalars::single(v))
                     .map_err(err)?;
             }
         }
         if let Some(width_mm) = join.gripper_width_mm {
             rec.log(
                 format!("{prefix}/gripper_width_mm"),
-                &rerun::Scalars::single(width_mm),
+                &Scalars::single(width_mm),
             )
             .map_err(err)?;
         }
@@ -160,7 +167,7 @@ fn log_episode(
         {
             rec.log(
                 format!("{prefix}/phase"),
-                &rerun::StateChange::new().with_state([phase.name()]),
+                &StateChange::new().with_state([phase.name()]),
             )
             .map_err(err)?;
             previous_phase = Some(phase);
@@ -171,7 +178,7 @@ fn log_episode(
             for phase in Phase::ALL {
                 rec.log(
                     format!("{prefix}/probability/{}", phase.name()),
-                    &rerun::Scalars::single(f64::from(p[phase.index()])),
+                    &Scalars::single(f64::from(p[phase.index()])),
                 )
                 .map_err(err)?;
             }
@@ -182,7 +189,7 @@ fn log_episode(
             if previous_predicted != Some(best) {
                 rec.log(
                     format!("{prefix}/predicted_phase"),
-                    &rerun::StateChange::new().with_state([best.name()]),
+                    &StateChange::new().with_state([best.name()]),
                 )
                 .map_err(err)?;
                 previous_predicted = Some(best);
@@ -199,7 +206,7 @@ fn log_episode(
 /// Frame `k` of camera `c`: its pose (following the TCP for a camera riding on the gripper),
 /// colour, depth and back-projected points.
 fn log_camera_frame(
-    rec: &rerun::RecordingStream,
+    rec: &RecordingStream,
     prefix: &str,
     episode: &Episode,
     (c, k): (usize, usize),
@@ -223,7 +230,7 @@ fn log_camera_frame(
         .map_err(ViewError::Invalid)?;
     rec.log(
         format!("{path}/color"),
-        &rerun::EncodedImage::new(jpeg).with_media_type(rerun::components::MediaType::jpeg()),
+        &EncodedImage::new(jpeg).with_media_type(MediaType::jpeg()),
     )
     .map_err(err)?;
     if !frame.depth_m.is_empty() {
@@ -238,8 +245,8 @@ fn log_camera_frame(
             .map_err(|e| ViewError::Invalid(e.to_string()))?;
         rec.log(
             format!("{path}/depth"),
-            &rerun::EncodedDepthImage::new(png)
-                .with_media_type(rerun::components::MediaType::png())
+            &EncodedDepthImage::new(png)
+                .with_media_type(MediaType::png())
                 .with_meter(units as f32),
         )
         .map_err(err)?;
@@ -258,18 +265,18 @@ fn log_camera_frame(
             .map_err(|e| ViewError::Invalid(e.to_string()))?;
             let stride = options.point_stride.max(1);
             let points: Vec<[f32; 3]> = cloud.xyz_m.iter().step_by(stride).copied().collect();
-            let colors: Vec<rerun::Color> = cloud
+            let colors: Vec<Color> = cloud
                 .rgb
                 .iter()
                 .step_by(stride)
                 .map(|c| {
                     let byte = |v: f32| ((v + 1.0) * 127.5).round().clamp(0.0, 255.0) as u8;
-                    rerun::Color::from_rgb(byte(c[0]), byte(c[1]), byte(c[2]))
+                    Color::from_rgb(byte(c[0]), byte(c[1]), byte(c[2]))
                 })
                 .collect();
             rec.log(
                 format!("{prefix}/world/points/{}", stream.serial),
-                &rerun::Points3D::new(points).with_colors(colors),
+                &Points3D::new(points).with_colors(colors),
             )
             .map_err(err)?;
         }
@@ -350,7 +357,7 @@ pub fn record(
             .map_or("recording.rrd".into(), |n| n.to_string_lossy())
     ));
     let written = (|| -> Result<(usize, Vec<String>), ViewError> {
-        let rec = rerun::RecordingStreamBuilder::new("alignsim")
+        let rec = RecordingStreamBuilder::new("alignsim")
             .save(&partial)
             .map_err(rerun_error)?;
         let mut frames = 0;
@@ -407,7 +414,7 @@ pub fn record(
                     ),
                 ];
                 for (key, v) in values {
-                    rec.log(format!("alignment/{key}"), &rerun::Scalars::single(v))
+                    rec.log(format!("alignment/{key}"), &Scalars::single(v))
                         .map_err(rerun_error)?;
                 }
             }

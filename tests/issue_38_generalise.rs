@@ -450,6 +450,133 @@ fn walk_count(dir: &std::path::Path) -> usize {
     })
 }
 
+// ---- Item 5: cross-configuration through the RH20T reader ----
+
+/// RH20T-style robot episodes of the tiny scene into `dir`, seen by rig A (the scene's cameras:
+/// cfg2's overhead 104122061850 and front 036422060215) or by rig B, as another configuration
+/// would place its cameras: other serials (one an L515, whose depth RH20T stores in
+/// quarter-millimetres), the overhead camera 10 cm off and tilted about 5 degrees, the second
+/// camera moved from the front to the front-right corner (about 30 degrees around the table).
+#[cfg(feature = "render")]
+fn rig_episodes(dir: &std::path::Path, episodes: u64, seed: u64, rig_b: bool) {
+    let mut job = crate::common::tiny_job(
+        episodes,
+        seed,
+        alignsim::formats::episode::ImageFormat::Jpg,
+        alignsim::FrameSampling::default(),
+    );
+    job.embodiments = vec![alignsim::Embodiment::Robot];
+    if rig_b {
+        let cameras = &mut job.scene.cameras;
+        assert_eq!(cameras.len(), 2);
+        cameras[0].name = "750612070851".into();
+        cameras[0].eye_m = Some([0.08, -0.06, 1.72]);
+        cameras[0].look_at_m = Some([0.04, 0.0, 0.75]);
+        cameras[1].name = "f0461559".into();
+        cameras[1].eye_m = Some([0.47, -0.82, 1.2]);
+        cameras[1].look_at_m = Some([0.0, 0.0, 0.78]);
+    }
+    alignsim::generate::generate(dir, &job, &|_| {}).unwrap();
+}
+
+/// Issue 38 item 5: a workspace-frame robot model trained through the RH20T reader
+/// (`--data rh20t:DIR`) on episodes of one camera rig scores far above the majority class on
+/// episodes of another rig (other serials, depth units and poses), read the same way: the
+/// reader's calib extrinsics put both rigs' voxels in the same grid.
+#[cfg(feature = "render")]
+#[test]
+fn a_model_trained_on_one_rh20t_rig_reads_another_rig() {
+    use crate::common;
+    let root = common::RemovedAfter(common::temp_dir("issue38-rigs"));
+    let (a, b) = (root.join("rig_a"), root.join("rig_b"));
+    rig_episodes(&a, 10, 21, false);
+    rig_episodes(&b, 4, 77, true);
+    // What the RH20T reader sees of each rig: its serials and the calib poses of its cameras.
+    let rig = |dir: &std::path::Path| {
+        let dataset = alignsim::formats::rh20t::Dataset::open(dir, &Default::default()).unwrap();
+        let episode = &dataset.scenes[0].episode;
+        episode
+            .cameras
+            .iter()
+            .map(|c| {
+                let pose = c.world_to_camera.expect("calib extrinsics").inverse();
+                (c.serial.clone(), pose.translation.vector)
+            })
+            .collect::<Vec<_>>()
+    };
+    let (rig_a, rig_b) = (rig(&a), rig(&b));
+    let position = |rig: &[(String, nalgebra::Vector3<f64>)], serial: &str| {
+        let found = rig.iter().find(|(s, _)| s == serial);
+        found
+            .unwrap_or_else(|| panic!("no camera {serial} in {rig:?}"))
+            .1
+    };
+    assert_eq!(rig_a.len(), 2);
+    assert_eq!(rig_b.len(), 2);
+    // (rig A's camera, the one in its place in rig B)
+    for (serial_a, serial_b) in [
+        ("104122061850", "750612070851"),
+        ("036422060215", "f0461559"),
+    ] {
+        let moved_m = (position(&rig_a, serial_a) - position(&rig_b, serial_b)).norm();
+        assert!(moved_m > 0.09, "{serial_b} moved only {moved_m:.3} m");
+    }
+    let spec = |dir: &std::path::Path| format!("rh20t:{}", dir.display());
+    let config = root.join("robot.toml");
+    std::fs::write(
+        &config,
+        "[model]\nwidth = 32\nlatents = 8\nheads = 2\nhidden = 32\n\
+         [inputs]\ntokens = \"sparse\"\ninput = { kind = \"motion\", frames_back = 2 }\n\
+         frame = { kind = \"workspace\" }\n\
+         voxels = { bounds_min_m = [-0.4, -0.4, 0.7], bounds_max_m = [0.4, 0.4, 1.3], cells = 16 }\n\
+         [split]\ntrain_fraction = 0.8\nval_fraction = 0.2\ntest_fraction = 0.0\n\
+         [train]\nseed = 1\nepochs = 20\nbatch_size = 16\nsamples_per_epoch = 480\nval_samples = 120\n\
+         optimizer = { lr = 0.002 }\n",
+    )
+    .unwrap();
+    let run = root.join("run");
+    let output = common::alignsim()
+        .args(["train", "robot", "--data", &spec(&a), "--config"])
+        .arg(&config)
+        .arg("--out")
+        .arg(&run)
+        .output()
+        .unwrap();
+    common::assert_success(&output);
+    let score = |data: &std::path::Path| {
+        let output = common::alignsim()
+            .args(["eval", "--run"])
+            .arg(&run)
+            .args(["--data", &spec(data), "--split", "all", "--json"])
+            .output()
+            .unwrap();
+        common::assert_success(&output);
+        let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+        let confusion: Vec<Vec<u64>> = serde_json::from_value(report["confusion"].clone()).unwrap();
+        let rows: Vec<u64> = confusion.iter().map(|r| r.iter().sum()).collect();
+        let frames: u64 = rows.iter().sum();
+        let majority = *rows.iter().max().unwrap() as f64 / frames as f64;
+        (
+            report["frame_accuracy"].as_f64().unwrap(),
+            report["macro_accuracy"].as_f64().unwrap(),
+            majority,
+            frames,
+        )
+    };
+    // Measured: 0.779 (macro 0.818) on rig B's 303 frames for seeds 1 and 2, majority 0.241;
+    // the paper's camera-frame input cannot move between rigs at all (see the grids above).
+    let (accuracy, macro_accuracy, majority, frames) = score(&b);
+    eprintln!(
+        "rig B: accuracy {accuracy:.3}, macro {macro_accuracy:.3}, majority {majority:.3} \
+         ({frames} frames)"
+    );
+    assert!(frames > 100, "{frames} frames of rig B");
+    assert!(
+        accuracy >= majority + 0.3 && macro_accuracy >= 0.5,
+        "rig B: accuracy {accuracy:.3} (majority {majority:.3}), macro {macro_accuracy:.3}"
+    );
+}
+
 // ---- Item 2: scene families ----
 
 /// The fields of one refused family scene: `(dotted path, new value)` edits of
@@ -738,7 +865,8 @@ fn family_episodes_draw_their_own_object_layout_distractors_and_rig() {
 }
 
 /// Every object of the family is picked and placed by both embodiments, on either side and in
-/// every layout, with the arm reaching every frame.
+/// every layout, with the arm reaching every frame (32 episodes: all four objects and both
+/// sides come up; issue 11's 100 seeds per shape are `issue_2_pick_place`'s).
 #[test]
 fn family_demonstrations_succeed_on_every_object_and_layout() {
     use alignsim::demo::with_arm;
@@ -748,7 +876,7 @@ fn family_demonstrations_succeed_on_every_object_and_layout() {
     let arm = Arm::for_scene(&scene)
         .unwrap()
         .expect("the family has the arm");
-    let jobs: Vec<(u64, alignsim::Embodiment)> = (0..48)
+    let jobs: Vec<(u64, alignsim::Embodiment)> = (0..32)
         .flat_map(|e| alignsim::Embodiment::ALL.map(|emb| (e, emb)))
         .collect();
     let runs: Vec<_> = jobs

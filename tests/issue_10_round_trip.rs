@@ -154,11 +154,11 @@ fn the_rh20t_reader_reads_our_export_as_the_episode_reader_does() {
     std::fs::remove_dir_all(&out).ok();
 }
 
-const IN_HAND: &str = "104422070042";
+pub(crate) const IN_HAND: &str = "104422070042";
 
 /// The tiny scene plus the default scene's in-hand camera (RH20T cfg2's), at the tiny cameras'
 /// 96 x 54.
-fn tiny_with_in_hand() -> (alignsim::Scene, toml::Table) {
+pub(crate) fn tiny_with_in_hand() -> (alignsim::Scene, toml::Table) {
     let mut tree = common::tree("tiny");
     let default = common::tree("pick_place");
     let mut camera = default["cameras"]

@@ -329,6 +329,123 @@ fn a_generated_scene_keeps_its_workspace_grid_when_a_camera_moves() {
     assert!(error.to_string().contains("000000000000"), "{error}");
 }
 
+/// Occupied cells of frame 0 of the first episode in `dir`, voxelised as `inputs` says.
+#[cfg(feature = "render")]
+fn first_frame_cells(
+    dir: &std::path::Path,
+    inputs: &alignsim::data::RobotInputs,
+) -> Vec<[usize; 3]> {
+    let index =
+        alignsim::train::robot::robot_index(&[dir.to_path_buf()], &Default::default()).unwrap();
+    let first = index.samples_of(&[0])[0];
+    let batch = inputs.batch(&index, &[first]).unwrap();
+    occupied_cells(&inputs.voxels, &batch.values)
+}
+
+/// `frame = { kind = "base" }`: the robot base comes from the in-hand camera's calibration
+/// (rh20t_api's `extrinsics_base_aligned`), so when the table marker, the calibration's world,
+/// is moved (every camera's extrinsics rewritten by NumPy as another RH20T calibration would
+/// give them, the calibration TCP in the base frame unchanged), the base grid keeps its cells
+/// while the workspace grid moves with the marker. On alignsim's own episodes the base is the
+/// world, so both grids agree there.
+#[cfg(feature = "render")]
+#[test]
+fn the_base_grid_stays_put_when_the_marker_moves() {
+    use alignsim::data::{RobotInputs, VoxelFrame};
+    let Some(python) = crate::common::numpy_python() else {
+        return;
+    };
+    let root = crate::common::RemovedAfter(crate::common::temp_dir("issue38-base"));
+    let (nominal, moved) = (root.join("nominal"), root.join("moved"));
+    let mut job = crate::common::tiny_job(
+        1,
+        3,
+        alignsim::formats::episode::ImageFormat::Png,
+        alignsim::FrameSampling::default(),
+    );
+    job.scene = crate::issue_10_round_trip::tiny_with_in_hand().0;
+    job.embodiments = vec![alignsim::Embodiment::Robot];
+    alignsim::generate::generate(&nominal, &job, &|_| {}).unwrap();
+    let copied = std::process::Command::new("cp")
+        .arg("-r")
+        .arg(&nominal)
+        .arg(&moved)
+        .status()
+        .unwrap();
+    assert!(copied.success());
+    // The marker 12 cm along x, 8 cm along y and 5 cm up, turned 20 degrees about z: every
+    // camera's world-to-camera E becomes E inv(W).
+    let calib = std::fs::read_dir(moved.join("calib"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path()
+        .join("extrinsics.npy");
+    let script = "import sys, numpy as np\n\
+        p = sys.argv[1]\n\
+        d = np.load(p, allow_pickle=True).item()\n\
+        a = np.radians(20.0)\n\
+        w = np.array([[np.cos(a), -np.sin(a), 0, 0.12], [np.sin(a), np.cos(a), 0, 0.08], [0, 0, 1, 0.05], [0, 0, 0, 1.0]])\n\
+        np.save(p, {k: np.stack([v[0] @ np.linalg.inv(w)]) for k, v in d.items()})\n";
+    let output = std::process::Command::new(&python)
+        .args(["-c", script])
+        .arg(&calib)
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let inputs = |frame: VoxelFrame| RobotInputs {
+        frame,
+        ..RobotInputs::workspace(21)
+    };
+    let base = inputs(VoxelFrame::Base { cameras: vec![] });
+    let workspace = inputs(VoxelFrame::Workspace { cameras: vec![] });
+    let (base_a, base_b) = (
+        first_frame_cells(&nominal, &base),
+        first_frame_cells(&moved, &base),
+    );
+    let (work_a, work_b) = (
+        first_frame_cells(&nominal, &workspace),
+        first_frame_cells(&moved, &workspace),
+    );
+    assert!(base_a.len() > 100, "{} occupied cells", base_a.len());
+    // alignsim's base is its world: the same grid.
+    assert_eq!(base_a, work_a);
+    let iou = |x: &[[usize; 3]], y: &[[usize; 3]]| {
+        let both = x.iter().filter(|c| y.contains(c)).count();
+        both as f64 / (x.len() + y.len() - both) as f64
+    };
+    let (base_iou, workspace_iou) = (iou(&base_a, &base_b), iou(&work_a, &work_b));
+    assert!(
+        base_iou >= 0.95 && within_a_voxel(&base_a, &base_b) >= 0.99,
+        "base grid after the marker moved: IoU {base_iou:.3}"
+    );
+    assert!(
+        workspace_iou < 0.5,
+        "workspace grid IoU {workspace_iou:.3}: the marker move did not show"
+    );
+    // An RH20T episode without the in-hand camera's calibration names what is missing.
+    let index =
+        alignsim::train::robot::robot_index(std::slice::from_ref(&nominal), &Default::default())
+            .unwrap();
+    let mut stripped = index.clone();
+    stripped.episodes[0].episode.metadata = serde_json::json!({});
+    stripped.episodes[0]
+        .episode
+        .calib
+        .world_to_camera
+        .retain(|(serial, _)| serial != crate::issue_10_round_trip::IN_HAND);
+    let error = base
+        .batch(&stripped, &stripped.samples_of(&[0])[..1])
+        .unwrap_err()
+        .to_string();
+    assert!(error.contains("in-hand camera 104422070042"), "{error}");
+}
+
 /// `[inputs] frame` in a robot config: the workspace frame reads from TOML, is written to the
 /// run's config only when asked for (older configs read and hash as before), and the paper's
 /// camera-frame box with it is refused naming the fields.
@@ -360,8 +477,20 @@ fn the_workspace_frame_is_a_config_field_checked_against_the_box() {
         message.contains("inputs.voxels") && message.contains("bounds_min_m"),
         "{message}"
     );
+    // The base frame too needs its box; an unknown frame is named.
     let error = load("[inputs]\nframe = { kind = \"base\" }\n").unwrap_err();
-    assert!(error.to_string().contains("base"), "{error}");
+    assert!(
+        error.to_string().contains("inputs.frame is base"),
+        "{error}"
+    );
+    let base = load(
+        "[inputs]\nframe = { kind = \"base\" }\n\
+         voxels = { bounds_min_m = [-0.5, -0.5, 0.7], bounds_max_m = [0.5, 0.5, 1.7], cells = 21 }\n",
+    )
+    .unwrap();
+    assert_eq!(base.inputs.frame, VoxelFrame::Base { cameras: vec![] });
+    let error = load("[inputs]\nframe = { kind = \"marker\" }\n").unwrap_err();
+    assert!(error.to_string().contains("marker"), "{error}");
     // The default stays out of the serialised config, so existing runs' JSON is unchanged.
     let default = serde_json::to_value(RobotConfig::default()).unwrap();
     assert!(default["inputs"].get("frame").is_none(), "{default}");

@@ -68,11 +68,29 @@ pub enum VoxelFrame {
         #[serde(default, skip_serializing_if = "Vec::is_empty")]
         cameras: Vec<String>,
     },
+    /// The robot's base frame (RH20T's aligned base, `Scene.extrinsics_base_aligned` in
+    /// rh20t_api), fused as `workspace` is: the base pose comes from the in-hand camera's
+    /// calibration, so the grid stays put when the table marker (the calibration's world)
+    /// moves between RH20T configurations. alignsim's own episodes without an in-hand camera
+    /// have their base at the world.
+    Base {
+        #[serde(default, skip_serializing_if = "Vec::is_empty")]
+        cameras: Vec<String>,
+    },
 }
 
 impl VoxelFrame {
     pub fn is_camera(&self) -> bool {
         *self == VoxelFrame::Camera
+    }
+
+    /// The `kind` as a config names it.
+    pub fn name(&self) -> &'static str {
+        match self {
+            VoxelFrame::Camera => "camera",
+            VoxelFrame::Workspace { .. } => "workspace",
+            VoxelFrame::Base { .. } => "base",
+        }
     }
 }
 
@@ -146,8 +164,8 @@ fn camera_frame_bytes(
     ))
 }
 
-/// One view of a grid: a camera stream of the episode, its frame, and for the workspace
-/// frame the camera's pose in it.
+/// One view of a grid: a camera stream of the episode, its frame, and for the workspace and
+/// base frames the camera's pose in that frame.
 struct ViewRef {
     camera: usize,
     frame: usize,
@@ -167,12 +185,20 @@ fn grid_views(
         frame,
         message,
     };
-    let VoxelFrame::Workspace { cameras } = frame_kind else {
-        return Ok(vec![ViewRef {
-            camera: e.camera,
-            frame,
-            camera_to_world: None,
-        }]);
+    let (cameras, world_to_frame) = match frame_kind {
+        VoxelFrame::Camera => {
+            return Ok(vec![ViewRef {
+                camera: e.camera,
+                frame,
+                camera_to_world: None,
+            }]);
+        }
+        VoxelFrame::Workspace { cameras } => (cameras, nalgebra::Isometry3::identity()),
+        VoxelFrame::Base { cameras } => {
+            let base = crate::formats::rh20t::robot_base(&e.episode)
+                .map_err(|m| invalid(format!("no robot base frame: {m}")))?;
+            (cameras, base.inverse())
+        }
     };
     let chosen: Vec<usize> = if cameras.is_empty() {
         let in_hand = in_hand_serials(&e.episode.metadata, e.episode.name.cfg);
@@ -219,7 +245,7 @@ fn grid_views(
             Ok(ViewRef {
                 camera,
                 frame: nearest,
-                camera_to_world: Some(pose.inverse()),
+                camera_to_world: Some(world_to_frame * pose.inverse()),
             })
         })
         .collect()

@@ -247,8 +247,9 @@ impl RobotConfig {
             let (lo, hi) = crate::data::batch::WORKSPACE_BOUNDS_M;
             return Err(RunError::Config(format!(
                 "inputs.voxels: bounds_min_m/bounds_max_m are the paper's camera-frame box, but \
-                 inputs.frame is the workspace: give the workspace box (for the shipped scenes \
-                 {lo:?} to {hi:?})"
+                 inputs.frame is {}: give the box in that frame (for the shipped scenes' \
+                 workspace {lo:?} to {hi:?})",
+                self.inputs.frame.name()
             )));
         }
         self.train.validate()?;

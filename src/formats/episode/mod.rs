@@ -14,7 +14,7 @@ use std::path::Path;
 pub use layout::FORMAT_VERSION;
 pub use manifest::{EpisodeEntry, JobSettings, Manifest, PairEntry, Shard};
 pub use read::{
-    CameraStream, Dataset, Decode, Episode, Frame, FrameJoin, FrameSource, OpenOptions,
+    Calib, CameraStream, Dataset, Decode, Episode, Frame, FrameJoin, FrameSource, OpenOptions,
 };
 pub use write::{EpisodeInfo, PartialEpisode, write_calib};
 

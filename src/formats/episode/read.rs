@@ -294,9 +294,44 @@ pub struct Episode {
     /// timestamp; empty when absent.
     pub labels: Vec<(u64, Option<Phase>)>,
     pub cameras: Vec<CameraStream>,
+    /// The calibration folder's poses (empty without one).
+    pub calib: Calib,
     /// What was missing or wrong but did not stop the reading (missing calib, unmatched
     /// timestamps, NaN rows; in lenient mode also unreadable files).
     pub problems: Vec<Problem>,
+}
+
+/// What `calib/<metadata.calib>/` says of poses: every serial's extrinsics (also of cameras
+/// without a `cam_<serial>` folder, such as an in-hand camera left out) and the calibration
+/// TCP (`tcp.npy`, its raw values: RH20T's robots store different conventions).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Calib {
+    pub world_to_camera: Vec<(String, Isometry3<f64>)>,
+    pub tcp: Option<Vec<f64>>,
+}
+
+impl Calib {
+    fn read(extrinsics: Option<&Value>, tcp: Option<&Value>) -> Calib {
+        let world_to_camera = match extrinsics {
+            Some(Value::Dict(entries)) => entries
+                .iter()
+                .filter_map(|(k, v)| Some((k.as_str()?.to_string(), isometry_from(v)?)))
+                .collect(),
+            _ => Vec::new(),
+        };
+        Calib {
+            world_to_camera,
+            tcp: tcp.and_then(array_f64),
+        }
+    }
+
+    /// The calibration extrinsics (world to camera) of `serial`.
+    pub fn world_to(&self, serial: &str) -> Option<&Isometry3<f64>> {
+        self.world_to_camera
+            .iter()
+            .find(|(s, _)| s == serial)
+            .map(|(_, pose)| pose)
+    }
 }
 
 fn parse_labels(path: &Path) -> Result<Vec<(u64, Option<Phase>)>, EpisodeError> {
@@ -798,6 +833,14 @@ impl Episode {
         };
         let intrinsics = load_calib("intrinsics.npy")?;
         let extrinsics = load_calib("extrinsics.npy")?;
+        // The calibration TCP only feeds the robot base frame: read when present, never a
+        // problem when absent or unreadable (the base frame then names what it lacks).
+        let calib_tcp = calib_dir
+            .as_ref()
+            .map(|c| c.join("tcp.npy"))
+            .filter(|p| p.exists())
+            .and_then(|p| read_npy(&p).ok());
+        let calib = Calib::read(extrinsics.as_ref(), calib_tcp.as_ref());
 
         let tcp_path = dir.join(layout::TCP_FILE);
         let tcp = if tcp_path.exists() {
@@ -872,6 +915,7 @@ impl Episode {
             metadata,
             labels,
             cameras,
+            calib,
             problems: problems.list,
         })
     }

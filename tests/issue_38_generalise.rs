@@ -393,11 +393,7 @@ fn the_base_grid_stays_put_when_the_marker_moves() {
         .arg(&calib)
         .output()
         .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    crate::common::assert_success(&output);
     let inputs = |frame: VoxelFrame| RobotInputs {
         frame,
         ..RobotInputs::workspace(21)

@@ -112,8 +112,9 @@ pub fn cameras_at_frame(
         .collect()
 }
 
-/// A rigid transform from a row-major 4x4 matrix (validated as rigid by the scene checks).
-fn isometry_from_rows(matrix: &[[f64; 4]; 4]) -> Isometry3<f64> {
+/// A rigid transform from a row-major 4x4 matrix (its rotation re-orthonormalised; the scene
+/// checks validate scene matrices as rigid).
+pub fn isometry_from_rows(matrix: &[[f64; 4]; 4]) -> Isometry3<f64> {
     let m = Matrix4::from_fn(|r, c| matrix[r][c]);
     let rotation = Rotation3::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned());
     Isometry3::from_parts(

@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion};
+use nalgebra::Isometry3;
 
 use super::layout::{self, CALIB_WIDTH, EpisodeName, parse_episode_name};
 use super::manifest::Manifest;
@@ -406,12 +406,8 @@ fn isometry_from(value: &Value) -> Option<Isometry3<f64>> {
     if m.len() < 16 {
         return None;
     }
-    let m = Matrix4::from_row_slice(&m[..16]);
-    let rotation: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
-    Some(Isometry3::from_parts(
-        Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
-        UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix(&rotation)),
-    ))
+    let rows: [[f64; 4]; 4] = std::array::from_fn(|r| std::array::from_fn(|c| m[4 * r + c]));
+    Some(crate::scene::camera::isometry_from_rows(&rows))
 }
 
 /// Open videos kept between frame requests (most recently used last), so reading an
@@ -897,7 +893,7 @@ impl Episode {
             };
             stream.intrinsics =
                 lookup(&intrinsics).and_then(|v| intrinsics_from(&v, stream.width, stream.height));
-            stream.world_to_camera = lookup(&extrinsics).and_then(|v| isometry_from(&v));
+            stream.world_to_camera = calib.world_to(&stream.serial).copied();
             if calib_dir.as_ref().is_some_and(|c| c.is_dir())
                 && (stream.intrinsics.is_none() || stream.world_to_camera.is_none())
             {

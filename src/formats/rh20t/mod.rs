@@ -54,6 +54,13 @@ pub fn configuration(cfg: u32) -> Option<&'static Configuration> {
         [0.0, 0.0, 1.0, 0.0],
         [0.0, 0.0, 0.0, 1.0],
     ];
+    // Configurations 6 and 7: the same arm, mount and cameras.
+    const KUKA: Configuration = Configuration {
+        robot: "kuka",
+        in_hand: &["135122075425", "135122070361"],
+        tc_mat: tc(QUARTER_TURN, [0.035, 0.055, 0.2]),
+        align_mat_base: IDENTITY,
+    };
     static CONFIGURATIONS: [Configuration; 7] = [
         Configuration {
             robot: "flexiv",
@@ -85,18 +92,8 @@ pub fn configuration(cfg: u32) -> Option<&'static Configuration> {
             tc_mat: tc(BACK_TURN, [0.033, -0.05, 0.09]),
             align_mat_base: IDENTITY,
         },
-        Configuration {
-            robot: "kuka",
-            in_hand: &["135122075425", "135122070361"],
-            tc_mat: tc(QUARTER_TURN, [0.035, 0.055, 0.2]),
-            align_mat_base: IDENTITY,
-        },
-        Configuration {
-            robot: "kuka",
-            in_hand: &["135122075425", "135122070361"],
-            tc_mat: tc(QUARTER_TURN, [0.035, 0.055, 0.2]),
-            align_mat_base: IDENTITY,
-        },
+        KUKA,
+        KUKA,
     ];
     cfg.checked_sub(1)
         .and_then(|i| CONFIGURATIONS.get(i as usize))
@@ -106,15 +103,6 @@ pub fn configuration(cfg: u32) -> Option<&'static Configuration> {
 /// configuration RH20T does not have.
 pub fn in_hand_serials(cfg: u32) -> &'static [&'static str] {
     configuration(cfg).map_or(&[], |c| c.in_hand)
-}
-
-/// A row-major 4x4 rigid transform as an isometry (its rotation re-orthonormalised).
-pub fn isometry_of_rows(m: &[[f64; 4]; 4]) -> Isometry3<f64> {
-    let rotation = Matrix3::from_fn(|r, c| m[r][c]);
-    Isometry3::from_parts(
-        Translation3::new(m[0][3], m[1][3], m[2][3]),
-        UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix(&rotation)),
-    )
 }
 
 /// A TCP pose as RH20T stores it: x y z (m), then a quaternion w x y z (7 values) or static
@@ -157,7 +145,9 @@ pub fn base_to_world(
     world_to_in_hand.inverse() * tcp_to_camera * calib_tcp_in_base.inverse() * align_mat_base
 }
 
-use nalgebra::{Isometry3, Matrix3, Quaternion, Rotation3, Translation3, UnitQuaternion};
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+
+use crate::scene::camera::isometry_from_rows;
 
 pub use reader::{Dataset, Inspection, ReadOptions, Scene, SceneEntry, discover};
 
@@ -210,9 +200,9 @@ pub fn robot_base(episode: &crate::formats::episode::Episode) -> Result<Isometry
     let tcp = tcp_pose(tcp).map_err(|e| format!("calib tcp.npy: {e}"))?;
     Ok(base_to_world(
         world_to_in_hand,
-        &isometry_of_rows(&tc_mat),
+        &isometry_from_rows(&tc_mat),
         &tcp,
-        &isometry_of_rows(&align),
+        &isometry_from_rows(&align),
     ))
 }
 
@@ -328,12 +318,12 @@ mod tests {
         for (cfg, tcp, expected) in cases {
             let conf = configuration(cfg).unwrap();
             let base = base_to_world(
-                &isometry_of_rows(&e_in_hand),
-                &isometry_of_rows(&conf.tc_mat),
+                &isometry_from_rows(&e_in_hand),
+                &isometry_from_rows(&conf.tc_mat),
                 &tcp_pose(tcp).unwrap(),
-                &isometry_of_rows(&conf.align_mat_base),
+                &isometry_from_rows(&conf.align_mat_base),
             );
-            let got = rows(&(isometry_of_rows(&e_fixed) * base).to_homogeneous());
+            let got = rows(&(isometry_from_rows(&e_fixed) * base).to_homogeneous());
             for r in 0..4 {
                 for c in 0..4 {
                     assert!(

@@ -773,7 +773,7 @@ fn other_pools_widen_the_features_with_their_own_cache_entries() {
 /// per-feature mean and standard deviation and its frame-to-frame changes' root mean square,
 /// recomputed here from the frozen features of the split's train episodes; they never train
 /// (the same in every epoch's checkpoint and after a resume); eval runs; refused for an
-/// end-to-end backbone and for a joint run's fresh head.
+/// end-to-end backbone.
 #[test]
 fn standardize_keeps_the_train_splits_statistics_with_the_weights() {
     use alignsim::model::InputNorm;
@@ -876,14 +876,6 @@ fn standardize_keeps_the_train_splits_statistics_with_the_weights() {
     let error = e2e.validate().unwrap_err().to_string();
     assert!(
         error.contains("head.standardize") && error.contains("frozen"),
-        "{error}"
-    );
-    let mut joint = alignsim::run::config::JointConfig::default();
-    joint.robot.frames_run = Some(dir.join("frames-run"));
-    joint.human.head.standardize = true;
-    let error = joint.validate().unwrap_err().to_string();
-    assert!(
-        error.contains("human.head.standardize") && error.contains("init_human"),
         "{error}"
     );
     std::fs::remove_dir_all(&dir).ok();

@@ -456,26 +456,14 @@ fn a_joint_run_gives_its_human_head_the_extra_camera_features() {
     let s = setup(&dir);
     // A second, mirrored view of every episode, in step with the labelled camera.
     dataset::add_view(&s.data, SIDE, 0, 16);
-    let config = dir.join("joint-views.toml");
-    std::fs::write(
-        &config,
-        JOINT_CONFIG.replace(
+    let out = two_epoch_joint_run(
+        &dir,
+        &s,
+        &JOINT_CONFIG.replace(
             r#"backbone = { kind = "resnet18", image_size = 32 }"#,
             r#"backbone = { kind = "resnet18", image_size = 32, extra_cameras = ["036422060215"] }"#,
         ),
-    )
-    .unwrap();
-    let out = dir.join("run");
-    common::assert_success(&alignsim(
-        &["train", "joint", "--epochs", "2"],
-        &[
-            ("--data", &s.data),
-            ("--out", &out),
-            ("--config", &config),
-            ("--frames-run", &s.frames),
-            ("--backbone-weights", &s.weights),
-        ],
-    ));
+    );
     let rc: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap()).unwrap();
     // ResNet-18's 512 features per camera, labelled camera first.
@@ -490,6 +478,24 @@ fn a_joint_run_gives_its_human_head_the_extra_camera_features() {
     ));
     assert!(out.join("eval_test.json").exists());
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A 2-epoch joint run (config `toml`) on the setup's data, in `dir/run`.
+fn two_epoch_joint_run(dir: &Path, s: &Setup, toml: &str) -> std::path::PathBuf {
+    let config = dir.join("joint-run.toml");
+    std::fs::write(&config, toml).unwrap();
+    let out = dir.join("run");
+    common::assert_success(&alignsim(
+        &["train", "joint", "--epochs", "2"],
+        &[
+            ("--data", &s.data),
+            ("--out", &out),
+            ("--config", &config),
+            ("--frames-run", &s.frames),
+            ("--backbone-weights", &s.weights),
+        ],
+    ));
+    out
 }
 
 /// A human run (`human_toml`, 2 epochs) on the setup's data, then a joint run (3 epochs)
@@ -831,4 +837,83 @@ fn check_generalise(
         "{stderr}"
     );
     assert!(!dir.join("refused").join("seed-0-joint").exists());
+}
+
+/// A fresh joint run with `standardize` on both heads (no init runs): each head's saved
+/// statistics are the per-feature mean and (floored) standard deviation of its branch's
+/// frozen features over the train pairs' frames, recomputed here from the backbone and the
+/// frames run; eval runs on them.
+#[test]
+fn a_fresh_joint_run_fits_each_standardised_heads_statistics_on_its_train_pairs() {
+    use alignsim::data::pairs::{AlignmentMethod, aligned_pairs};
+    use alignsim::data::{SampleIndex, Split, SplitName, index::IndexOptions};
+    use alignsim::infer::ImageBackbone;
+    use alignsim::model::InputNorm;
+    use alignsim::run::config::HumanConfig;
+    use alignsim::train::sequence::FrameModel;
+
+    let dir = common::RemovedAfter(common::temp_dir("joint-fresh-standardize"));
+    let s = setup(&dir);
+    let text = JOINT_CONFIG.replace(
+        "head = { hidden = 16, dropout = 0.1 }",
+        "head = { hidden = 16, dropout = 0.1, standardize = true }",
+    );
+    assert_eq!(text.matches("standardize = true").count(), 2);
+    let out = two_epoch_joint_run(&dir, &s, &text);
+
+    let index =
+        SampleIndex::build(std::slice::from_ref(&s.data), &IndexOptions::default()).unwrap();
+    let split: Split =
+        serde_json::from_str(&std::fs::read_to_string(out.join("split.json")).unwrap()).unwrap();
+    let pairs = aligned_pairs(&index, &split, SplitName::Train, AlignmentMethod::Progress).unwrap();
+    assert_eq!(pairs.len(), 7);
+    let human: Vec<_> = pairs.iter().flat_map(|p| p.human.clone()).collect();
+    let robot: Vec<_> = pairs.iter().flat_map(|p| p.robot.clone()).collect();
+    let mut human_config = HumanConfig::default();
+    human_config.backbone.kind = alignsim::run::config::BackboneKind::Resnet18;
+    human_config.backbone.image_size = Some(32);
+    human_config.backbone.weights = Some(s.weights.clone());
+    let backbone = ImageBackbone::load(&human_config, 0, &Device::Cpu).unwrap();
+    let human_features = backbone.features(&index, &human, None, |_, _| {}).unwrap();
+    let frames = FrameModel::load(&s.frames, &Device::Cpu).unwrap();
+    let robot_features = frames.features(&index, &robot, None, |_, _| {}).unwrap();
+
+    let saved =
+        candle_core::safetensors::load(out.join("model.safetensors"), &Device::Cpu).unwrap();
+    for (branch, features, frames_n) in [
+        ("human", &human_features, human.len()),
+        ("robot", &robot_features, robot.len()),
+    ] {
+        let dim = features.len() / frames_n;
+        assert_eq!(dim * frames_n, features.len());
+        let column = |j: usize| (0..frames_n).map(move |k| features[k * dim + j] as f64);
+        let n = frames_n as f64;
+        let mean: Vec<f64> = (0..dim).map(|j| column(j).sum::<f64>() / n).collect();
+        let std: Vec<f64> = (0..dim)
+            .map(|j| (column(j).map(|x| (x - mean[j]).powi(2)).sum::<f64>() / n).sqrt())
+            .collect();
+        let floor = InputNorm::FLOOR * std.iter().sum::<f64>() / dim as f64;
+        assert!(std.iter().any(|&v| v > 1e-3), "{branch}: the features vary");
+        for (name, want) in [
+            ("mean", mean),
+            ("std", std.iter().map(|v| v.max(floor)).collect()),
+        ] {
+            let key = format!("{branch}.input_norm.{name}");
+            let got = saved[&key].to_vec1::<f32>().unwrap();
+            assert_eq!(got.len(), dim, "{key}");
+            for j in 0..dim {
+                let tolerance = 1e-4 * (1.0 + want[j].abs());
+                assert!(
+                    (got[j] as f64 - want[j]).abs() < tolerance,
+                    "{key}[{j}]: {} vs {}",
+                    got[j],
+                    want[j]
+                );
+            }
+        }
+    }
+    let output = alignsim(&["eval", "--json"], &[("--run", &out), ("--data", &s.data)]);
+    common::assert_success(&output);
+    let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert!(report["human"]["frames"].as_u64().unwrap() > 0);
 }

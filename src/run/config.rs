@@ -754,15 +754,6 @@ impl JointConfig {
                 self.human.backbone.kind.name().replace('_', "-")
             )));
         }
-        if self.human.head.standardize && self.init_human.is_none() {
-            return Err(RunError::Config(
-                "human.head.standardize: a joint run's fresh human head does not fit input \
-                 statistics; train the human branch with it (`train human`, [head] \
-                 standardize = true) and give that run as init_human, whose statistics the \
-                 joint run keeps"
-                    .into(),
-            ));
-        }
         for (name, head) in [
             ("human.head", &self.human.head),
             ("robot.head", &self.robot.head),

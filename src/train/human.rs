@@ -169,7 +169,7 @@ fn fixed_motion(
 /// With `[head] standardize`, fits the head's input statistics on the train rows (`dims` =
 /// (leading features that pass as they are, standardised features after them)) when the run
 /// starts; a resumed run keeps the statistics its checkpoint holds.
-fn fit_input_norm(
+pub(super) fn fit_input_norm(
     head: &SequenceHead,
     state: &RunState,
     train_rows: &[f32],

@@ -18,7 +18,7 @@ use rand_chacha::ChaCha8Rng;
 use super::epochs::{self, run_error};
 use super::epochs::{Progress, ValSummary};
 use super::fit::{Fit, Step, StepLoss, fit, weights_tensor};
-use super::human::{human_class_weights, load_human_model};
+use super::human::{fit_input_norm, human_class_weights, load_human_model};
 use super::sequence::{FrameModel, load_sequence_model, real_row_loss};
 use super::{TrainError, inverse_frequency_weights};
 use crate::align::soft::soft_alignment;
@@ -467,6 +467,26 @@ pub fn train_joint(
     let cache = request.cache_dir.as_deref();
     let train_features = model.features(&index, &train_pairs, cache, progress)?;
     let val_features = model.features(&index, &val_pairs, cache, progress)?;
+    // A fresh head with `standardize` fits its input statistics on the train pairs' frames
+    // (an init run's head keeps its own; a resumed run, its checkpoint's).
+    for (fresh, head, rows, samples) in [
+        (
+            config.init_human.is_none(),
+            &model.human_head,
+            &train_features.human,
+            &train_h,
+        ),
+        (
+            config.init_robot.is_none(),
+            &model.robot_head,
+            &train_features.robot,
+            &train_r,
+        ),
+    ] {
+        if fresh {
+            fit_input_norm(head, &state, rows, (0, head.config.input), samples)?;
+        }
+    }
     let mix = pair_mix(&index, &train_pairs, &config);
     let device = model.params.device().clone();
     let (off_h, off_r) = offsets(&train_pairs);

@@ -1472,3 +1472,104 @@ fn onset_visibility_measures_each_first_frame_as_the_library_projects_it() {
     let error = String::from_utf8_lossy(&bad.stderr);
     assert!(error.contains("extrinsics.npy: no camera 999"), "{error}");
 }
+
+/// Issue 38 item 3: `[backbone] augment = { views = 2 }` (or `--augment-views 2`). The run
+/// caches the frozen features of exactly the views `AugmentConfig::draw` names for its seed
+/// and train episodes (recomputing them through the library adds no cache entry, while
+/// another seed's draws do), records the setting, trains (the loss falls), is deterministic
+/// (a second run from the cache writes the same model) and evaluates on clean frames. Out of
+/// range fields, an end-to-end backbone and a joint run are refused, each naming the field.
+#[test]
+fn augmented_views_are_the_drawn_ones_cached_and_trained_on() {
+    use alignsim::data::augment::AugmentConfig;
+
+    let dir = common::RemovedAfter(common::temp_dir("human-augment"));
+    let (data, _) = four_human_episodes(&dir, 12);
+    let weights = resnet18_weights(&dir, "resnet18-random", 6);
+    let cfg = dir.join("human.toml");
+    std::fs::write(&cfg, CONFIG).unwrap();
+    let cache = dir.join("cache");
+    let run = dir.join("run");
+    let flags = ["--augment-views", "2", "--cache", cache.to_str().unwrap()];
+    let output = train(&data, &run, &cfg, &weights, 6, &flags);
+    common::assert_success(&output);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("2 augmented views of each train episode"),
+        "{stderr}"
+    );
+    let rc = read_json(&run.join("config.json"));
+    assert_eq!(rc["human"]["backbone"]["augment"]["views"], 2);
+    let curve = common::curve(&run);
+    let loss = |e: &serde_json::Value| e["train_loss"].as_f64().unwrap();
+    assert!(loss(curve.last().unwrap()) < loss(&curve[0]), "{curve:?}");
+
+    let (index, train_samples) = common::human_train_samples(&data, &run);
+    let mut config = HumanConfig::load(&cfg).unwrap();
+    config.backbone.weights = Some(weights.clone());
+    let backbone = ImageBackbone::load(&config, 0, &Device::Cpu).unwrap();
+    let augment = AugmentConfig {
+        views: 2,
+        ..AugmentConfig::default()
+    };
+    let draws = |seed: u64, view: usize| -> Vec<_> {
+        train_samples
+            .iter()
+            .map(|s| {
+                let dir = &index.episodes[s.episode as usize].episode.dir;
+                augment.draw(seed, &dir.file_name().unwrap().to_string_lossy(), view)
+            })
+            .collect()
+    };
+    let identity = backbone.weights_sha256.clone();
+    let cached = Some((cache.as_path(), identity.as_str()));
+    let before = walk(&cache);
+    let clean = backbone
+        .features(&index, &train_samples, cached, |_, _| {})
+        .unwrap();
+    for view in [1, 2] {
+        let d = draws(rc["human"]["train"]["seed"].as_u64().unwrap(), view);
+        let from_cache = backbone
+            .features_augmented(&index, &train_samples, Some(&d), cached, |_, _| {})
+            .unwrap();
+        let fresh = backbone
+            .features_augmented(&index, &train_samples, Some(&d), None, |_, _| {})
+            .unwrap();
+        assert_eq!(from_cache, fresh, "view {view}");
+        assert_ne!(fresh, clean, "view {view} is not the clean frames");
+    }
+    assert_eq!(walk(&cache), before, "the run cached these views");
+    let other = draws(99, 1);
+    backbone
+        .features_augmented(&index, &train_samples, Some(&other), cached, |_, _| {})
+        .unwrap();
+    assert!(walk(&cache) > before, "another seed's draws are new");
+
+    let again = dir.join("again");
+    common::assert_success(&train(&data, &again, &cfg, &weights, 6, &flags));
+    assert_eq!(
+        std::fs::read(again.join("model.safetensors")).unwrap(),
+        std::fs::read(run.join("model.safetensors")).unwrap()
+    );
+    assert!(eval_test(&run)["frames"].as_u64().unwrap() > 0);
+
+    let mut bad = config.clone();
+    bad.backbone.augment = AugmentConfig {
+        min_scale: 1.5,
+        ..augment.clone()
+    };
+    let error = bad.validate().unwrap_err().to_string();
+    assert!(error.contains("backbone.augment.min_scale"), "{error}");
+    bad.backbone.augment = augment.clone();
+    bad.backbone.kind = alignsim::run::config::BackboneKind::SmallCnn;
+    let error = bad.validate().unwrap_err().to_string();
+    assert!(error.contains("backbone.augment.views"), "{error}");
+    let mut joint = alignsim::run::config::JointConfig::default();
+    joint.robot.frames_run = Some(dir.join("frames-run"));
+    joint.human.backbone.augment = augment;
+    let error = joint.validate().unwrap_err().to_string();
+    assert!(
+        error.contains("human.backbone.augment") && error.contains("init_human"),
+        "{error}"
+    );
+}

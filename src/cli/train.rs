@@ -464,6 +464,11 @@ struct HumanArgs {
     /// config's `[backbone] motion_grid = [cols, rows]`).
     #[arg(long, value_name = "COLSxROWS", value_parser = parse_grid)]
     motion_grid: Option<[u32; 2]>,
+    /// Augmented views of every train episode (a random crop and colour jitter per episode
+    /// and view; frozen backbones): each epoch trains on the clean frames or one view (the
+    /// config's `[backbone] augment = { views = N }`, whose other fields give the ranges).
+    #[arg(long, value_name = "N")]
+    augment_views: Option<usize>,
     /// Backbone weights (safetensors or a PyTorch .pth such as torchvision's resnet18-*.pth).
     #[arg(long)]
     backbone_weights: Option<PathBuf>,
@@ -592,6 +597,9 @@ fn train_human(args: &HumanArgs) -> anyhow::Result<ExitCode> {
     }
     if let Some(grid) = args.motion_grid {
         config.backbone.motion_grid = Some(grid);
+    }
+    if let Some(views) = args.augment_views {
+        config.backbone.augment.views = views;
     }
     if let Some(w) = &args.backbone_weights {
         config.backbone.weights = Some(w.clone());

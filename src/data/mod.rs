@@ -5,6 +5,7 @@
 //! frozen frame model's per-frame features and batches them as sequences. [`source`] parses
 //! `--data` values (alignsim folders or `rh20t:ROOT[:labels=DIR]...`) and `--mix` weights.
 
+pub mod augment;
 pub mod batch;
 pub mod cache;
 pub mod features;

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use candle_core::Device;
 
 use super::{FEATURE_CACHE_DIR, image_features, motion_features};
+use crate::data::augment::Augmentation;
 use crate::data::features::FeatureCache;
 use crate::data::{Sample, SampleIndex};
 use crate::formats::episode::manifest::sha256_hex;
@@ -188,6 +189,20 @@ impl ImageBackbone {
         index: &SampleIndex,
         samples: &[Sample],
         cache: Option<(&Path, &str)>,
+        on_batch: impl FnMut(usize, usize),
+    ) -> Result<Vec<f32>, RunError> {
+        self.features_augmented(index, samples, None, cache, on_batch)
+    }
+
+    /// [`ImageBackbone::features`] with `augmentations[i]` (if given) applied to sample i's
+    /// frames in every view before the backbone; the motion features stay those of the
+    /// stored frames.
+    pub fn features_augmented(
+        &self,
+        index: &SampleIndex,
+        samples: &[Sample],
+        augmentations: Option<&[Augmentation]>,
+        cache: Option<(&Path, &str)>,
         mut on_batch: impl FnMut(usize, usize),
     ) -> Result<Vec<f32>, RunError> {
         let motion_cache = cache.and_then(|(dir, _)| self.motion_cache(dir));
@@ -215,6 +230,7 @@ impl ImageBackbone {
                 self,
                 view_index,
                 view_samples,
+                augmentations,
                 image_batch,
                 cache.as_ref(),
                 |batch, _| on_batch(done + batch, total),

@@ -13,6 +13,7 @@ pub const FEATURE_CACHE_DIR: &str = "features";
 
 use candle_core::Tensor;
 
+use crate::data::augment::Augmentation;
 use crate::data::cache::VoxelCache;
 use crate::data::features::{FeatureCache, SequenceBatch, sequences};
 use crate::data::{RobotInputs, Sample, SampleIndex};
@@ -256,12 +257,14 @@ pub fn motion_features(
 }
 
 /// A frozen image backbone's features, pooled by its pool (row-major, `samples.len()` x dim x
-/// the pool's factor), of every sample's colour frame, resized to its image size and
+/// the pool's factor), of every sample's colour frame (with `augmentations`, each sample's
+/// drawn augmentation applied: crop, resize, colour), resized to its image size and
 /// ImageNet-normalised; read from `features` where it holds them and stored there otherwise.
 pub fn image_features(
     extractor: &ImageBackbone,
     index: &SampleIndex,
     samples: &[Sample],
+    augmentations: Option<&[Augmentation]>,
     batch_size: usize,
     features: Option<&FeatureCache>,
     on_batch: impl FnMut(usize, usize),
@@ -269,21 +272,40 @@ pub fn image_features(
     use rayon::prelude::*;
     let (backbone, pool, image_size) = (&extractor.backbone, extractor.pool, extractor.image_size);
     let side = image_size as usize;
+    let augmentation = |i: usize| augmentations.map(|a| a[i]);
     cached_rows(
         samples.len(),
         backbone.dim() * pool.factor(),
         batch_size,
         features,
-        |i| crate::data::features::color_digest(index, &samples[i]),
+        |i| {
+            let digest = crate::data::features::color_digest(index, &samples[i])?;
+            Ok(match augmentation(i) {
+                // An augmented view is keyed by the frame and the drawn parameters.
+                Some(a) => {
+                    use sha2::Digest;
+                    let mut hash = sha2::Sha256::new();
+                    hash.update(digest);
+                    hash.update(b"augment");
+                    hash.update(a.key_bytes());
+                    hash.finalize().into()
+                }
+                None => digest,
+            })
+        },
         |wanted| {
             let images: Vec<Vec<f32>> = wanted
                 .par_iter()
                 .map(|&i| -> Result<Vec<f32>, RunError> {
+                    let resized = match augmentation(i) {
+                        Some(a) => {
+                            let frame = crate::data::images::color_frame(index, &samples[i])?;
+                            a.apply(&frame.color_rgb, frame.width, frame.height, image_size)?
+                        }
+                        None => crate::data::images::resized_frame(index, &samples[i], image_size)?,
+                    };
                     let mut out = Vec::new();
-                    crate::data::images::normalize_into(
-                        &crate::data::images::resized_frame(index, &samples[i], image_size)?,
-                        &mut out,
-                    );
+                    crate::data::images::normalize_into(&resized, &mut out);
                     Ok(out)
                 })
                 .collect::<Result<_, _>>()?;

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::RunError;
+use crate::data::augment::AugmentConfig;
 use crate::data::index::IndexOptions;
 use crate::data::pairs::AlignmentMethod;
 use crate::data::{RobotInputs, SamplerKind, SplitConfig};
@@ -392,6 +393,13 @@ pub struct BackboneConfig {
     /// trained backbone's output before the head.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub motion_grid: Option<[u32; 2]>,
+    /// Image augmentation of the train frames (`crate::data::augment`): `views` augmented
+    /// copies of every train episode (a random crop and colour jitter, one draw per episode
+    /// and view), their frozen features cached like the clean ones; each epoch trains on the
+    /// clean or one augmented view. Validation and evaluation read clean frames. Frozen
+    /// backbones in `train human` only. Default off.
+    #[serde(skip_serializing_if = "AugmentConfig::is_off")]
+    pub augment: AugmentConfig,
 }
 
 fn is_average(pool: &Pool) -> bool {
@@ -408,6 +416,7 @@ impl Default for BackboneConfig {
             pool: Pool::Average,
             precise_bn: false,
             motion_grid: None,
+            augment: AugmentConfig::default(),
         }
     }
 }
@@ -467,6 +476,20 @@ impl BackboneConfig {
                 "motion_grid",
                 format!("[{cols}, {rows}]"),
                 "[cols, rows], each 1 to 64 cells",
+            );
+        }
+        if let Some((field, value, expected)) = self.augment.invalid() {
+            return bad(&format!("augment.{field}"), value, expected);
+        }
+        if !self.augment.is_off() && self.kind.end_to_end() {
+            return bad(
+                "augment.views",
+                self.augment.views.to_string(),
+                &format!(
+                    "0 with kind {} (augmentation is built for frozen backbones: mobilenet_v2, \
+                     resnet18)",
+                    self.kind.name()
+                ),
             );
         }
         for (k, serial) in self.extra_cameras.iter().enumerate() {
@@ -752,6 +775,14 @@ impl JointConfig {
                  backbone is then frozen",
                 self.human.backbone.kind.name(),
                 self.human.backbone.kind.name().replace('_', "-")
+            )));
+        }
+        if !self.human.backbone.augment.is_off() {
+            return Err(RunError::Config(format!(
+                "human.backbone.augment.views = {}: a joint run reads the clean frames' frozen \
+                 features; train the human branch with augmentation (`train human`, [backbone] \
+                 augment) and give that run as init_human",
+                self.human.backbone.augment.views
             )));
         }
         for (name, head) in [

@@ -166,6 +166,58 @@ fn fixed_motion(
     Ok(Some([rows(parts[0])?, rows(parts[1])?]))
 }
 
+/// The run's first line: (frames, episodes) of the train and val parts, parameters and what
+/// trains.
+fn start_line(
+    [(train, train_episodes), (val, val_episodes)]: [(usize, usize); 2],
+    parameters: usize,
+    backbone: &ImageBackbone,
+    config: &HumanConfig,
+) -> Progress {
+    let views = config.backbone.augment.views;
+    let augmented = if views == 0 {
+        String::new()
+    } else {
+        format!(", and {views} augmented views of each train episode")
+    };
+    Progress::Info(format!(
+        "{train} train frames ({train_episodes} episodes), {val} val frames ({val_episodes} \
+         episodes); {parameters} parameters: {}{augmented}",
+        backbone.what_trains()
+    ))
+}
+
+/// The frozen features of the train then val samples (through the cache under `cache_dir`),
+/// and the train samples' under each augmented view of `[backbone] augment` (none when it is
+/// off): view k draws one augmentation per episode from the run's seed.
+fn frozen_features(
+    index: &SampleIndex,
+    backbone: &ImageBackbone,
+    config: &HumanConfig,
+    [train, val]: [&[Sample]; 2],
+    cache_dir: Option<&Path>,
+    on_batch: &mut dyn FnMut(usize, usize),
+) -> Result<(Vec<f32>, Vec<Vec<f32>>), TrainError> {
+    let cache = cache_dir.map(|d| (d, backbone.weights_sha256.as_str()));
+    let all = [train, val].concat();
+    let features = backbone.features(index, &all, cache, &mut *on_batch)?;
+    let augment = &config.backbone.augment;
+    let augmented = (1..=augment.views)
+        .map(|view| {
+            let draws: Vec<_> = train
+                .iter()
+                .map(|s| {
+                    let dir = &index.episodes[s.episode as usize].episode.dir;
+                    let name = dir.file_name().unwrap_or(dir.as_os_str());
+                    augment.draw(config.train.seed, &name.to_string_lossy(), view)
+                })
+                .collect();
+            backbone.features_augmented(index, train, Some(&draws), cache, &mut *on_batch)
+        })
+        .collect::<Result<_, _>>()?;
+    Ok((features, augmented))
+}
+
 /// With `[head] standardize`, fits the head's input statistics on the train rows (`dims` =
 /// (leading features that pass as they are, standardised features after them)) when the run
 /// starts; a resumed run keeps the statistics its checkpoint holds.
@@ -269,15 +321,11 @@ pub fn train_human(
     if epochs::already_done(&mut state, &config.train) {
         return Ok(state);
     }
-    progress(Progress::Info(format!(
-        "{} train frames ({} episodes), {} val frames ({} episodes); {} parameters: {}",
-        train_samples.len(),
-        train_episodes.len(),
-        val_samples.len(),
-        val_episodes.len(),
-        run_config.parameters,
-        backbone.what_trains()
-    )));
+    let sizes = [
+        (train_samples.len(), train_episodes.len()),
+        (val_samples.len(), val_episodes.len()),
+    ];
+    progress(start_line(sizes, run_config.parameters, &backbone, &config));
     let train_kinds = index.kinds_of(&train_samples);
     let mut on_batch = |batch, batches| progress(Progress::Features { batch, batches });
     let fit =
@@ -328,16 +376,23 @@ pub fn train_human(
         };
         fit(inputs, &mut adam, &mut state, progress)?;
     } else {
-        let all = [train_samples.as_slice(), val_samples.as_slice()].concat();
-        let cache = request
-            .cache_dir
-            .as_deref()
-            .map(|d| (d, backbone.weights_sha256.as_str()));
-        let features = backbone.features(&index, &all, cache, &mut on_batch)?;
+        let (features, augmented) = frozen_features(
+            &index,
+            &backbone,
+            &config,
+            [&train_samples, &val_samples],
+            request.cache_dir.as_deref(),
+            &mut on_batch,
+        )?;
+        let augmented = augmented.as_slice();
         let (train, val) = features.split_at(train_samples.len() * backbone.dim());
         fit_input_norm(&head, &state, train, (0, backbone.dim()), &train_samples)?;
         fit(
-            FrameInputs::Features { train, val },
+            FrameInputs::Features {
+                train,
+                val,
+                augmented,
+            },
             &mut adam,
             &mut state,
             progress,

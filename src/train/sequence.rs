@@ -235,6 +235,7 @@ pub fn train_robot_sequence(
             inputs: FrameInputs::Features {
                 train: train_features,
                 val: val_features,
+                augmented: &[],
             },
             mix: mix_of(&config.data, &train_kinds),
         },
@@ -274,8 +275,13 @@ pub fn mix_of<'a>(
 /// Where a sequence head's per-frame inputs come from.
 pub enum FrameInputs<'a> {
     /// Frozen features computed beforehand, row-major (samples, head input), aligned with the
-    /// train and val samples.
-    Features { train: &'a [f32], val: &'a [f32] },
+    /// train and val samples; `augmented`: the train samples' features under each augmented
+    /// view (`[backbone] augment`), of which each epoch trains on the clean or one.
+    Features {
+        train: &'a [f32],
+        val: &'a [f32],
+        augmented: &'a [Vec<f32>],
+    },
     /// Images (aligned with the samples) through a backbone trained with the head: each step
     /// runs it in train mode (batch-statistics BatchNorm) on the batch's real frames;
     /// validation runs it in eval mode.
@@ -434,10 +440,24 @@ impl FrameInputs<'_> {
         Ok(())
     }
 
-    fn train_features(&self) -> &[f32] {
+    /// The train features of `view` (0: the clean frames, k: augmented view k).
+    fn train_features(&self, view: usize) -> &[f32] {
         match self {
-            FrameInputs::Features { train, .. } => train,
+            FrameInputs::Features {
+                train, augmented, ..
+            } => match view.checked_sub(1) {
+                Some(k) => &augmented[k],
+                None => train,
+            },
             FrameInputs::Images { .. } => &[],
+        }
+    }
+
+    /// Augmented views of the train features (0 without augmentation).
+    fn augmented_views(&self) -> usize {
+        match self {
+            FrameInputs::Features { augmented, .. } => augmented.len(),
+            FrameInputs::Images { .. } => 0,
         }
     }
 }
@@ -491,6 +511,7 @@ pub fn fit_head(
         weights: weights_tensor(class_weights, &device)?,
         device,
         rng: ChaCha8Rng::seed_from_u64(0),
+        view: 0,
     };
     fit(
         &mut step,
@@ -522,6 +543,8 @@ struct HeadStep<'a> {
     device: Device,
     /// The epoch's random stream: its order, then its dropout masks.
     rng: ChaCha8Rng,
+    /// The epoch's view of the train features (0: clean; see [`FrameInputs::Features`]).
+    view: usize,
 }
 
 impl Step for HeadStep<'_> {
@@ -530,6 +553,14 @@ impl Step for HeadStep<'_> {
             self.train.seed,
             0x5E0_0000 + epoch as u64,
         ));
+        // Its own stream, so a run without augmentation keeps its order and dropout.
+        let views = self.inputs.augmented_views();
+        self.view = if views == 0 {
+            0
+        } else {
+            let pick = crate::vocab::seed::derive(self.train.seed, 0xA06_0000 + epoch as u64);
+            (pick % (views as u64 + 1)) as usize
+        };
         Ok(match &self.mix_weights {
             Some(weights) => mixed_order(
                 &self.sequence_kinds,
@@ -546,7 +577,7 @@ impl Step for HeadStep<'_> {
     }
 
     fn loss(&mut self, items: &[usize]) -> Result<StepLoss, TrainError> {
-        let train_features = self.inputs.train_features();
+        let train_features = self.inputs.train_features(self.view);
         let dim = self.head.config.input;
         let feature_dim = if train_features.is_empty() { 0 } else { dim };
         let refs: Vec<&[usize]> = items

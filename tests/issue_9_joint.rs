@@ -917,3 +917,75 @@ fn a_fresh_joint_run_fits_each_standardised_heads_statistics_on_its_train_pairs(
     let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
     assert!(report["human"]["frames"].as_u64().unwrap() > 0);
 }
+
+/// `init_human` may be a human run on another dataset (more human episodes than the pairs
+/// hold): its episodes are provably not the joint run's (their folder's manifest is no joint
+/// root's), so the leak check passes them over instead of asking for them in `--data`.
+#[test]
+fn a_joint_run_starts_from_a_human_run_on_another_dataset() {
+    let dir = common::RemovedAfter(common::temp_dir("joint-init-elsewhere"));
+    let s = setup(&dir);
+    let other = dataset::fabricate(
+        &dir.join("other"),
+        &Spec {
+            episodes: 4,
+            frames: 12,
+            human: true,
+            users: vec![1],
+        },
+    );
+    // A manifest (no entries needed) makes the folder a dataset told apart by its hash.
+    let manifest = alignsim::formats::episode::manifest::Manifest {
+        format_version: 1,
+        alignsim_version: "test".into(),
+        job: alignsim::formats::episode::manifest::JobSettings {
+            scene_file: "other.toml".into(),
+            scene_name: "other".into(),
+            scene_sha256: String::new(),
+            generator_seed: 5,
+            episodes: 4,
+            embodiments: vec![alignsim::scene::Embodiment::Human],
+            image_format: "png".into(),
+            oversample: Default::default(),
+            retry_failed: false,
+        },
+        shard: None,
+        episodes: Vec::new(),
+        files: Default::default(),
+    };
+    std::fs::write(other.join("manifest.json"), manifest.to_json()).unwrap();
+    let human_config = dir.join("human.toml");
+    std::fs::write(
+        &human_config,
+        "[backbone]\nkind = \"resnet18\"\nimage_size = 32\n\n[head]\nhidden = 16\n\n\
+         [train]\nbatch_size = 4\n",
+    )
+    .unwrap();
+    let human = dir.join("human");
+    common::assert_success(&alignsim(
+        &["train", "human", "--epochs", "1"],
+        &[
+            ("--data", &other),
+            ("--out", &human),
+            ("--config", &human_config),
+            ("--backbone-weights", &s.weights),
+        ],
+    ));
+    let out = dir.join("run");
+    common::assert_success(&alignsim(
+        &["train", "joint", "--epochs", "1"],
+        &[
+            ("--data", &s.data),
+            ("--out", &out),
+            ("--config", &s.config),
+            ("--frames-run", &s.frames),
+            ("--init-human", &human),
+        ],
+    ));
+    let rc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap()).unwrap();
+    assert_eq!(
+        rc["joint"]["config"]["init_human"].as_str().map(Path::new),
+        Some(human.as_path())
+    );
+}

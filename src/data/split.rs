@@ -208,7 +208,29 @@ impl Split {
     /// where both have one, else by path. An episode of the split that the index lacks is an
     /// error, so an evaluation never silently shrinks.
     pub fn episodes_in(&self, index: &SampleIndex, name: SplitName) -> Result<Vec<u32>, DataError> {
+        self.resolve(index, name, false)
+    }
+
+    /// [`Split::episodes_in`], leaving out the episodes of the split's roots that are provably
+    /// not in `index`: their manifest hash differs from every root of the index (another
+    /// dataset, so none of its episodes can be one of the index's). A root without a manifest
+    /// (real RH20T) cannot be told apart from moved data and is still an error when absent.
+    pub fn episodes_in_shared_roots(
+        &self,
+        index: &SampleIndex,
+        name: SplitName,
+    ) -> Result<Vec<u32>, DataError> {
+        self.resolve(index, name, true)
+    }
+
+    fn resolve(
+        &self,
+        index: &SampleIndex,
+        name: SplitName,
+        skip_other_datasets: bool,
+    ) -> Result<Vec<u32>, DataError> {
         let mut root_map = BTreeMap::new();
+        let mut other_datasets = BTreeSet::new();
         for (r, root) in self.roots.iter().enumerate() {
             let found = index.roots.iter().position(|other| {
                 match (&root.manifest_sha256, &other.manifest_sha256) {
@@ -219,8 +241,14 @@ impl Split {
                     }
                 }
             });
-            if let Some(found) = found {
-                root_map.insert(r, found);
+            match found {
+                Some(found) => {
+                    root_map.insert(r, found);
+                }
+                None if root.manifest_sha256.is_some() => {
+                    other_datasets.insert(r);
+                }
+                None => {}
             }
         }
         let by_id: BTreeMap<String, u32> = index
@@ -232,6 +260,13 @@ impl Split {
         let mut out = Vec::new();
         for id in self.part(name) {
             let (root, episode_name) = id.split_once('/').unwrap_or(("", id));
+            if skip_other_datasets
+                && root
+                    .parse::<usize>()
+                    .is_ok_and(|r| other_datasets.contains(&r))
+            {
+                continue;
+            }
             let mapped = root
                 .parse::<usize>()
                 .ok()

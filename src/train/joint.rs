@@ -274,7 +274,9 @@ fn joint_index(
 }
 
 /// Refuses a joint split whose test pairs a source run (frames run, init runs) trained or
-/// validated on: their models would have seen the joint run's test episodes.
+/// validated on: their models would have seen the joint run's test episodes. A source run's
+/// episodes of another dataset (a manifest none of the joint data's roots has) cannot be
+/// among them and are not looked up.
 fn check_no_leak(
     index: &SampleIndex,
     split: &Split,
@@ -284,7 +286,7 @@ fn check_no_leak(
     let theirs: Split = run::read_json(source, run::SPLIT_FILE)?;
     let mut seen = std::collections::BTreeSet::new();
     for part in [SplitName::Train, SplitName::Val] {
-        for e in theirs.episodes_in(index, part).map_err(|e| {
+        for e in theirs.episodes_in_shared_roots(index, part).map_err(|e| {
             run_error(
                 source,
                 format!("{what}: its split does not match the joint data ({e})"),

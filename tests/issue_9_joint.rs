@@ -962,8 +962,9 @@ fn a_joint_run_starts_from_a_human_run_on_another_dataset() {
     )
     .unwrap();
     let human = dir.join("human");
+    // With augmentation, which the joint run leaves to the human run (it reads clean frames).
     common::assert_success(&alignsim(
-        &["train", "human", "--epochs", "1"],
+        &["train", "human", "--epochs", "1", "--augment-views", "1"],
         &[
             ("--data", &other),
             ("--out", &human),
@@ -987,5 +988,11 @@ fn a_joint_run_starts_from_a_human_run_on_another_dataset() {
     assert_eq!(
         rc["joint"]["config"]["init_human"].as_str().map(Path::new),
         Some(human.as_path())
+    );
+    assert!(
+        rc["joint"]["config"]["human"]["backbone"]
+            .get("augment")
+            .is_none(),
+        "{rc}"
     );
 }

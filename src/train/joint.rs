@@ -23,6 +23,7 @@ use super::sequence::{FrameModel, load_sequence_model, real_row_loss};
 use super::{TrainError, inverse_frequency_weights};
 use crate::align::soft::soft_alignment;
 use crate::align::{self, Scores};
+use crate::data::augment::AugmentConfig;
 use crate::data::features::SequenceBatch;
 use crate::data::index::IndexOptions;
 use crate::data::pairs::{AlignedPair, AlignmentMethod, aligned_pairs};
@@ -33,7 +34,7 @@ use crate::infer::ImageBackbone;
 use crate::infer::predict_sequence;
 use crate::model::{Adam, ModelError, Params, SequenceHead};
 use crate::run::config::{
-    HeadSettings, HumanConfig, JointConfig, JointHuman, JointRecord, JointRobot,
+    BackboneConfig, HeadSettings, HumanConfig, JointConfig, JointHuman, JointRecord, JointRobot,
 };
 use crate::run::{self, Branch, RunConfig, RunState};
 use crate::vocab::phase::Phase;
@@ -65,7 +66,12 @@ impl JointModel {
                 }
                 let h = rc.human_config(run_h)?;
                 config.human = JointHuman {
-                    backbone: h.backbone.clone(),
+                    // The init run's augmentation was for its own training: the joint run
+                    // reads the clean frames.
+                    backbone: BackboneConfig {
+                        augment: AugmentConfig::default(),
+                        ..h.backbone.clone()
+                    },
                     head: h.head.clone(),
                 };
                 config.validate()?;

@@ -80,9 +80,9 @@ impl AugmentConfig {
 
     /// The draw of view `view` (1-based) of the episode named `episode` under run seed `seed`.
     pub fn draw(&self, seed: u64, episode: &str, view: usize) -> Augmentation {
-        let name = episode.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
-            (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
-        });
+        use sha2::Digest;
+        let digest = sha2::Sha256::digest(episode.as_bytes());
+        let name = u64::from_le_bytes(digest[..8].try_into().expect("8 bytes"));
         let stream =
             crate::vocab::seed::derive(crate::vocab::seed::derive(seed, name), view as u64);
         let mut rng = ChaCha8Rng::seed_from_u64(stream);
@@ -157,12 +157,7 @@ impl Augmentation {
         height: u32,
         size: u32,
     ) -> Result<Vec<u8>, DataError> {
-        let image = image::RgbImage::from_raw(width, height, rgb.to_vec()).ok_or_else(|| {
-            DataError::Invalid(format!(
-                "colour buffer of {} bytes is not {width}x{height} RGB",
-                rgb.len()
-            ))
-        })?;
+        let image = super::images::rgb_image(rgb, width, height)?;
         let px = |fraction: f64, side: u32| (fraction * f64::from(side)).round() as u32;
         let (x, y) = (px(self.crop[0], width), px(self.crop[1], height));
         let w = px(self.crop[2], width).clamp(1, width - x.min(width - 1));
@@ -200,10 +195,8 @@ fn hue_rotation(turns: f64) -> [[f32; 3]; 3] {
         [0.595_716, -0.274_453, -0.321_263],
         [0.211_456, -0.522_591, 0.311_135],
     ];
-    let inverse = nalgebra::Matrix3::from_row_slice(&TO_YIQ.concat())
-        .try_inverse()
-        .expect("the YIQ matrix is invertible");
     let to_yiq = nalgebra::Matrix3::from_row_slice(&TO_YIQ.concat());
+    let inverse = to_yiq.try_inverse().expect("the YIQ matrix is invertible");
     let (sin, cos) = (turns * std::f64::consts::TAU).sin_cos();
     let turn = nalgebra::Matrix3::new(1.0, 0.0, 0.0, 0.0, cos, -sin, 0.0, sin, cos);
     let m = inverse * turn * to_yiq;

@@ -12,16 +12,21 @@ pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
 /// RGB bytes (H, W, 3) resized (aspect squashed, bilinear) to `size` x `size`, still bytes.
 pub fn resize_rgb(rgb: &[u8], width: u32, height: u32, size: u32) -> Result<Vec<u8>, DataError> {
-    let image = image::RgbImage::from_raw(width, height, rgb.to_vec()).ok_or_else(|| {
-        DataError::Invalid(format!(
-            "colour buffer of {} bytes is not {width}x{height} RGB",
-            rgb.len()
-        ))
-    })?;
+    let image = rgb_image(rgb, width, height)?;
     Ok(
         image::imageops::resize(&image, size, size, image::imageops::FilterType::Triangle)
             .into_raw(),
     )
+}
+
+/// RGB bytes (H, W, 3) as an image; an error naming the sizes when they do not match.
+pub fn rgb_image(rgb: &[u8], width: u32, height: u32) -> Result<image::RgbImage, DataError> {
+    image::RgbImage::from_raw(width, height, rgb.to_vec()).ok_or_else(|| {
+        DataError::Invalid(format!(
+            "colour buffer of {} bytes is not {width}x{height} RGB",
+            rgb.len()
+        ))
+    })
 }
 
 /// ImageNet normalisation of square RGB bytes (S, S, 3) into the planar tensor (3, S, S),

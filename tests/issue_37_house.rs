@@ -78,6 +78,55 @@ fn every_relative_link_in_the_docs_resolves() {
     assert!(broken.is_empty(), "broken links:\n{}", broken.join("\n"));
 }
 
+/// The fenced blocks of a markdown text in `lang`, with the line each starts on.
+fn fenced_blocks<'a>(text: &'a str, lang: &str) -> Vec<(usize, &'a str)> {
+    let open = format!("```{lang}\n");
+    let mut out = Vec::new();
+    let mut offset = 0;
+    while let Some(i) = text[offset..].find(&open) {
+        let start = offset + i + open.len();
+        let end = start
+            + text[start..]
+                .find("```")
+                .unwrap_or_else(|| panic!("unclosed ```{lang} block"));
+        out.push((text[..start].lines().count() + 1, &text[start..end]));
+        offset = end + 3;
+    }
+    out
+}
+
+#[test]
+fn fenced_blocks_are_found_with_their_lines() {
+    let text = "a\n```toml\nx = 1\n```\nb\n```toml\n[t]\n```\n";
+    assert_eq!(
+        fenced_blocks(text, "toml"),
+        vec![(3, "x = 1\n"), (7, "[t]\n")]
+    );
+}
+
+/// A config shown in the docs is one a user copies: each must be TOML the tools accept (a table
+/// given twice, say, is refused).
+#[test]
+fn every_toml_block_in_the_docs_parses() {
+    let mut blocks = 0;
+    let mut broken = Vec::new();
+    for file in markdown_files() {
+        let text = std::fs::read_to_string(&file).unwrap();
+        for (line, block) in fenced_blocks(&text, "toml") {
+            blocks += 1;
+            if let Err(e) = block.parse::<toml::Table>() {
+                broken.push(format!("{}:{line}: {e}", file.display()));
+            }
+        }
+    }
+    assert!(blocks > 0, "no toml blocks found in the docs");
+    assert!(
+        broken.is_empty(),
+        "TOML blocks that do not parse:\n{}",
+        broken.join("\n")
+    );
+}
+
 #[test]
 fn every_results_page_states_its_provenance_and_is_linked() {
     let pages = walk(&root().join("docs/results"));

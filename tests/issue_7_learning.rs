@@ -717,7 +717,10 @@ fn a_run_killed_with_sigkill_resumes_to_the_same_curve_and_eval_is_consistent() 
     }
     let accuracy = report["frame_accuracy"].as_f64().unwrap();
     assert!(
-        text.contains(&format!("| frame accuracy | {accuracy:.3} | 0.760 |")),
+        text.contains(&format!(
+            "| frame accuracy | {accuracy:.3} | 0.760 (selected config, 10 test samples per \
+             class; 0.696 on 2,084 frame-split val frames) |"
+        )),
         "{text}"
     );
     // The split file lists the test episodes and train never contains them.

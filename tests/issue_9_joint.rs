@@ -107,34 +107,7 @@ fn train_joint_fits_both_branches_aligns_resumes_and_evaluates() {
         assert_eq!(report[branch]["frames"], 16);
     }
     assert!(straight.join("plots/confusion_human_test.png").exists());
-    // The report: headline numbers from this evaluation, the paper's next to them, and every
-    // picture it links (side-by-side confusions, mean softmax, per-class bars, curves, the
-    // test pair's alignment trace).
-    let (text, linked) = common::assert_report(&straight);
-    let names: Vec<String> = linked
-        .iter()
-        .map(|p| p.file_name().unwrap().to_string_lossy().to_string())
-        .collect();
-    for expected in [
-        "confusion_pair_test.png",
-        "probabilities_human_test.png",
-        "probabilities_robot_test.png",
-        "class_accuracy_test.png",
-        "curves.png",
-        "alignment_test_1.png",
-    ] {
-        assert!(names.iter().any(|n| n == expected), "{expected}: {names:?}");
-    }
-    let s = report["alignment_score"].as_f64().unwrap();
-    assert!(
-        text.contains(&format!("| alignment score S | {s:.3} |")),
-        "{text}"
-    );
-    let h = report["human"]["frame_accuracy"].as_f64().unwrap();
-    assert!(
-        text.contains(&format!("| human frame accuracy | {h:.3} | 0.639 |")),
-        "{text}"
-    );
+    assert_joint_report(&straight, &report);
     // Each branch's figures within episodes: one episode per pair, and a prediction right
     // on its own frame is right within a frame.
     for branch in ["human", "robot"] {
@@ -995,4 +968,47 @@ fn a_joint_run_starts_from_a_human_run_on_another_dataset() {
             .is_none(),
         "{rc}"
     );
+}
+
+/// The joint report of `run`: headline numbers from this evaluation, the paper's next to them,
+/// and every picture it links (side-by-side confusions, mean softmax, per-class bars, curves,
+/// the test pair's alignment trace).
+fn assert_joint_report(run: &Path, report: &serde_json::Value) {
+    let (text, linked) = common::assert_report(run);
+    let names: Vec<String> = linked
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().to_string())
+        .collect();
+    for expected in [
+        "confusion_pair_test.png",
+        "probabilities_human_test.png",
+        "probabilities_robot_test.png",
+        "class_accuracy_test.png",
+        "curves.png",
+        "alignment_test_1.png",
+    ] {
+        assert!(names.iter().any(|n| n == expected), "{expected}: {names:?}");
+    }
+    let s = report["alignment_score"].as_f64().unwrap();
+    assert!(
+        text.contains(&format!("| alignment score S | {s:.3} |")),
+        "{text}"
+    );
+    let h = report["human"]["frame_accuracy"].as_f64().unwrap();
+    assert!(
+        text.contains(&format!(
+            "| human frame accuracy | {h:.3} | 0.639 (selected config, 233 test frames) |"
+        )),
+        "{text}"
+    );
+    // The paper's robot figure comes with its protocol, and no frame count beside ours.
+    let r = report["robot"]["frame_accuracy"].as_f64().unwrap();
+    assert!(
+        text.contains(&format!(
+            "| robot frame accuracy | {r:.3} | 0.760 (selected config, 10 test samples per \
+             class; 0.696 on 2,084 frame-split val frames) |"
+        )),
+        "{text}"
+    );
+    assert!(!text.contains("2084"), "{text}");
 }

@@ -21,8 +21,34 @@ pub const PAPER_HUMAN_PER_CLASS: [f64; Phase::COUNT] =
 /// The paper's per-class accuracy of the robot model, canonical class order.
 pub const PAPER_ROBOT_PER_CLASS: [f64; Phase::COUNT] =
     [0.50, 0.83, 1.00, 1.00, 0.67, 0.56, 0.75, 0.80];
-/// The paper's selected configurations' test accuracy: human, robot.
-pub const PAPER_ACCURACY: (f64, f64) = (0.6395, 0.760);
+/// One accuracy the paper reports, with what it was measured on (reference.md, "Numbers
+/// reported upstream"): the paper's figures come from different protocols, so a report shows
+/// each with its own.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PaperFigure {
+    pub accuracy: f64,
+    /// What the figure was measured on, as a report prints it beside the number.
+    pub measured_on: &'static str,
+}
+
+impl PaperFigure {
+    /// The report cell: the accuracy and, in brackets, what it was measured on.
+    fn cell(&self) -> String {
+        format!("{} ({})", cell(self.accuracy), self.measured_on)
+    }
+}
+
+/// The human model's selected configuration: 63.95 % on its 233 test frames.
+pub const PAPER_HUMAN_ACCURACY: PaperFigure = PaperFigure {
+    accuracy: 0.6395,
+    measured_on: "selected config, 233 test frames",
+};
+/// The robot model's selected configuration: 76.0 % on 10 test samples per class; its confusion
+/// matrix gives 69.6 % on 2,084 validation frames of a frame-level (leaky) split.
+pub const PAPER_ROBOT_ACCURACY: PaperFigure = PaperFigure {
+    accuracy: 0.760,
+    measured_on: "selected config, 10 test samples per class; 0.696 on 2,084 frame-split val frames",
+};
 
 /// Alignment traces drawn per report (the first pairs in pair-key order).
 pub const TRACES: usize = 3;
@@ -121,9 +147,9 @@ pub fn branch_report(
     let dir = plots_dir(run_dir)?;
     let what = format!("{} frames, {split} split", evaluation.frames);
     let (paper_classes, paper_accuracy) = if branch == "human" {
-        (&PAPER_HUMAN_PER_CLASS, PAPER_ACCURACY.0)
+        (&PAPER_HUMAN_PER_CLASS, PAPER_HUMAN_ACCURACY)
     } else {
-        (&PAPER_ROBOT_PER_CLASS, PAPER_ACCURACY.1)
+        (&PAPER_ROBOT_PER_CLASS, PAPER_ROBOT_ACCURACY)
     };
     let mut files = Vec::new();
     let path = dir.join(format!("confusion_{split}.png"));
@@ -164,7 +190,7 @@ pub fn branch_report(
          | macro accuracy | {} | |\n| epochs trained | {} | |\n",
         evaluation.frames,
         cell(evaluation.frame_accuracy),
-        cell(paper_accuracy),
+        paper_accuracy.cell(),
         cell(evaluation.macro_accuracy),
         history.len()
     )
@@ -304,15 +330,15 @@ pub fn joint_report(
          | agreement (argmax equal) | {} | |\n\
          | human frame accuracy | {} | {} |\n| human macro accuracy | {} | |\n\
          | robot frame accuracy | {} | {} |\n| robot macro accuracy | {} | |\n\
-         | human / robot frames | {} / {} | 233 / 2084 |\n| epochs trained | {} | |\n",
+         | human / robot frames | {} / {} | |\n| epochs trained | {} | |\n",
         cell(s.alignment_score),
         cell(s.alignment_soft),
         cell(s.agreement),
         cell(e.human.frame_accuracy),
-        cell(PAPER_ACCURACY.0),
+        PAPER_HUMAN_ACCURACY.cell(),
         cell(e.human.macro_accuracy),
         cell(e.robot.frame_accuracy),
-        cell(PAPER_ACCURACY.1),
+        PAPER_ROBOT_ACCURACY.cell(),
         cell(e.robot.macro_accuracy),
         e.human.frames,
         e.robot.frames,

@@ -85,6 +85,13 @@ fn train_joint_fits_both_branches_aligns_resumes_and_evaluates() {
     );
     common::assert_success(&output);
     let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    // The run's own test split of data generated without --oversample: nothing to warn of.
+    assert_eq!(report["warnings"], serde_json::json!([]), "{report}");
+    assert!(
+        !String::from_utf8_lossy(&output.stderr).contains("warning:"),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
     for key in ["alignment_score", "alignment_soft", "agreement"] {
         let v = report[key]
             .as_f64()
@@ -624,6 +631,7 @@ fn a_joint_run_from_a_small_cnn_with_motion_features_feeds_its_head_as_the_human
     );
     common::assert_success(&output);
     let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert_trained_on_warning(&output, &report);
     let joint_human = predicted(&joint_csv, Some("human"));
     let joint_robot = predicted(&joint_csv, Some("robot"));
     assert_eq!(
@@ -660,14 +668,16 @@ fn a_joint_run_from_a_small_cnn_with_motion_features_feeds_its_head_as_the_human
     );
     candle_core::safetensors::save(&swapped, human.join("model.safetensors")).unwrap();
     let human_csv = dir.join("human.csv");
-    common::assert_success(&alignsim(
-        &["eval", "--split", "all"],
+    let output = alignsim(
+        &["eval", "--split", "all", "--json"],
         &[
             ("--run", &human),
             ("--data", &s.data),
             ("--predictions", &human_csv),
         ],
-    ));
+    );
+    common::assert_success(&output);
+    assert_trained_on_warning(&output, &serde_json::from_slice(&output.stdout).unwrap());
     let alone = predicted(&human_csv, None);
     assert_eq!(
         alone.keys().collect::<Vec<_>>(),
@@ -682,6 +692,75 @@ fn a_joint_run_from_a_small_cnn_with_motion_features_feeds_its_head_as_the_human
     assert!(
         worst <= 2e-5,
         "the two paths' probabilities differ by {worst}"
+    );
+    assert_oversampled_warning(&human, &s.data);
+}
+
+/// `eval --split all` on the run's own data: a warning (stderr and the JSON) that the scored
+/// episodes hold the run's training split, with how many: every episode of the fabricated
+/// data is scored, and the run trained on 60 % of the pairs.
+fn assert_trained_on_warning(output: &std::process::Output, report: &serde_json::Value) {
+    let warnings = report["warnings"].as_array().unwrap();
+    assert_eq!(warnings.len(), 1, "{report}");
+    let text = warnings[0].as_str().unwrap();
+    assert!(
+        text.contains("episodes scored are in the run's training split"),
+        "{text}"
+    );
+    let (trained, scored): (usize, usize) = {
+        let words: Vec<&str> = text.split_whitespace().collect();
+        (words[0].parse().unwrap(), words[3].parse().unwrap())
+    };
+    assert!(trained > 0 && trained < scored, "{text}");
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains(&format!("warning: {text}")), "{stderr}");
+}
+
+/// Data whose manifest says it was generated with `--oversample` makes `eval` warn, naming
+/// the folder and the factors, on any split.
+fn assert_oversampled_warning(run: &Path, data: &Path) {
+    use alignsim::formats::episode::manifest::{JobSettings, Manifest};
+    let manifest = Manifest {
+        format_version: 1,
+        alignsim_version: "test".into(),
+        job: JobSettings {
+            scene_file: "scenes/pick_place.toml".into(),
+            scene_name: "pick_place".into(),
+            scene_sha256: String::new(),
+            generator_seed: 1,
+            episodes: 0,
+            embodiments: Vec::new(),
+            image_format: "png".into(),
+            oversample: [("grasping".to_string(), 3.0), ("lifting".to_string(), 2.0)].into(),
+            retry_failed: false,
+        },
+        shard: None,
+        episodes: Vec::new(),
+        files: Default::default(),
+    };
+    let path = data.join("manifest.json");
+    std::fs::write(&path, serde_json::to_vec(&manifest).unwrap()).unwrap();
+    let output = alignsim(
+        &["eval", "--split", "test", "--json"],
+        &[("--run", run), ("--data", data)],
+    );
+    std::fs::remove_file(&path).unwrap();
+    common::assert_success(&output);
+    let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let warnings = report["warnings"].as_array().unwrap();
+    assert_eq!(warnings.len(), 1, "{report}");
+    let text = warnings[0].as_str().unwrap();
+    let folder = data.file_name().unwrap().to_string_lossy();
+    assert!(
+        text.contains(&format!(
+            "{folder} was generated with --oversample grasping=3,lifting=2: "
+        )),
+        "{text}"
+    );
+    assert!(
+        String::from_utf8_lossy(&output.stderr).contains(text),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
     );
 }
 

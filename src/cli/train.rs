@@ -774,6 +774,9 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
     let evaluation = evaluate::evaluate(&request, &mut report)?;
     drop(report);
     bar.finish_and_clear();
+    for warning in evaluation.warnings() {
+        eprintln!("warning: {warning}");
+    }
     let split_name = args.split.choice_name();
     match evaluation {
         RunEvaluation::Branch { json, .. } | RunEvaluation::Joint { json, .. } if args.json => {

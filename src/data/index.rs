@@ -1,12 +1,14 @@
 //! The sample index: every labelled frame of the chosen camera of every episode under one or
 //! more dataset roots, with where it came from.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
 use super::DataError;
 use super::source::{DataSource, Mix, kind_index};
+use crate::formats::episode::manifest::Manifest;
 use crate::formats::episode::{Dataset, Episode, FrameSource, layout};
 use crate::scene::Embodiment;
 use crate::vocab::phase::Phase;
@@ -66,6 +68,14 @@ pub struct RootInfo {
     pub path: PathBuf,
     /// SHA-256 of its `manifest.json` (absent for folders without one, such as real RH20T).
     pub manifest_sha256: Option<String>,
+}
+
+/// A root generated with `--oversample` ([`SampleIndex::oversampled_roots`]).
+#[derive(Clone, Debug)]
+pub struct OversampledRoot<'a> {
+    pub path: &'a Path,
+    /// Phase name -> frame factor, or why its manifest could not be read.
+    pub factors: Result<BTreeMap<String, f64>, String>,
 }
 
 /// Which frames to index.
@@ -282,6 +292,34 @@ impl SampleIndex {
             }
         }
         Ok(index)
+    }
+
+    /// The roots generated with `--oversample` (their `manifest.json` lists phase frame
+    /// factors), with those factors: their frame spacing follows the true phase, so a frame
+    /// accuracy over them weighs the oversampled phases up. A manifest that cannot be read is
+    /// returned as an error string in place of the factors.
+    pub fn oversampled_roots(&self) -> Vec<OversampledRoot<'_>> {
+        self.roots
+            .iter()
+            .filter(|root| root.manifest_sha256.is_some())
+            .filter_map(|root| {
+                let path = root.path.join(layout::MANIFEST_FILE);
+                if !path.is_file() {
+                    return None;
+                }
+                match Manifest::read(&path) {
+                    Ok(m) if m.job.oversample.is_empty() => None,
+                    Ok(m) => Some(OversampledRoot {
+                        path: &root.path,
+                        factors: Ok(m.job.oversample),
+                    }),
+                    Err(e) => Some(OversampledRoot {
+                        path: &root.path,
+                        factors: Err(e.to_string()),
+                    }),
+                }
+            })
+            .collect()
     }
 
     /// Samples of the given episodes (by index), in index order.

@@ -88,6 +88,17 @@ impl Default for SplitConfig {
     }
 }
 
+/// What resolving a split's part does with an episode the index lacks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Absent {
+    /// An error naming it.
+    Error,
+    /// Left out when its root is another dataset (manifest hashes differ); else an error.
+    OtherDatasets,
+    /// Left out.
+    Any,
+}
+
 /// A split: episode ids ("ROOT_INDEX/NAME") per part, and the roots they refer to.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Split {
@@ -208,7 +219,7 @@ impl Split {
     /// where both have one, else by path. An episode of the split that the index lacks is an
     /// error, so an evaluation never silently shrinks.
     pub fn episodes_in(&self, index: &SampleIndex, name: SplitName) -> Result<Vec<u32>, DataError> {
-        self.resolve(index, name, false)
+        self.resolve(index, name, Absent::Error)
     }
 
     /// [`Split::episodes_in`], leaving out the episodes of the split's roots that are provably
@@ -220,14 +231,21 @@ impl Split {
         index: &SampleIndex,
         name: SplitName,
     ) -> Result<Vec<u32>, DataError> {
-        self.resolve(index, name, true)
+        self.resolve(index, name, Absent::OtherDatasets)
+    }
+
+    /// The episodes of a part that `index` holds, leaving out every one it lacks (what an
+    /// evaluation on other data checks: which of the episodes it scores the run trained on).
+    pub fn episodes_present(&self, index: &SampleIndex, name: SplitName) -> Vec<u32> {
+        self.resolve(index, name, Absent::Any)
+            .expect("resolving without errors for absent episodes")
     }
 
     fn resolve(
         &self,
         index: &SampleIndex,
         name: SplitName,
-        skip_other_datasets: bool,
+        absent: Absent,
     ) -> Result<Vec<u32>, DataError> {
         let mut root_map = BTreeMap::new();
         let mut other_datasets = BTreeSet::new();
@@ -260,7 +278,7 @@ impl Split {
         let mut out = Vec::new();
         for id in self.part(name) {
             let (root, episode_name) = id.split_once('/').unwrap_or(("", id));
-            if skip_other_datasets
+            if absent == Absent::OtherDatasets
                 && root
                     .parse::<usize>()
                     .is_ok_and(|r| other_datasets.contains(&r))
@@ -274,6 +292,7 @@ impl Split {
                 .map(|r| format!("{r}/{episode_name}"));
             match mapped.as_ref().and_then(|m| by_id.get(m)) {
                 Some(&e) => out.push(e),
+                None if absent == Absent::Any => {}
                 None => {
                     let root_path = root
                         .parse::<usize>()

@@ -7,8 +7,9 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use crate::data::SplitName;
 use crate::data::cache::VoxelCache;
+use crate::data::index::{IndexOptions, SampleIndex};
+use crate::data::{Split, SplitName};
 use crate::eval::joint::{JointEvaluation, JointResult, PairTrace};
 use crate::eval::metrics::argmax;
 use crate::eval::report::{ReportFiles, branch_report, joint_report};
@@ -97,6 +98,8 @@ pub struct BranchReport {
     pub evaluation: Evaluation,
     /// Within-episode figures: one-frame-tolerant accuracy, edit score, segmental F1.
     pub segments: SegmentMetrics,
+    /// Why the figures may not be what they seem (see [`eval_warnings`]); empty when none.
+    pub warnings: Vec<String>,
 }
 
 /// `RUN/eval_SPLIT.json` of a joint run.
@@ -106,6 +109,7 @@ struct JointReport<'a> {
     split: &'a str,
     #[serde(flatten)]
     evaluation: &'a JointEvaluation,
+    warnings: &'a [String],
 }
 
 /// What an evaluation found and wrote.
@@ -120,7 +124,75 @@ pub enum RunEvaluation {
         result: Box<JointResult>,
         files: ReportFiles,
         json: String,
+        /// Why the figures may not be what they seem (see [`eval_warnings`]).
+        warnings: Vec<String>,
     },
+}
+
+impl RunEvaluation {
+    /// Why the figures may not be what they seem (see [`eval_warnings`]); empty when none.
+    pub fn warnings(&self) -> &[String] {
+        match self {
+            RunEvaluation::Branch { report, .. } => &report.warnings,
+            RunEvaluation::Joint { warnings, .. } => warnings,
+        }
+    }
+}
+
+/// Why an evaluation's figures may not be what they seem: data generated with `--oversample`
+/// (frames spaced by the true phase, so a frame accuracy weighs the oversampled phases up),
+/// and, when it scores all of the data (`split` all), episodes the run trained on.
+pub fn eval_warnings(
+    run_dir: &Path,
+    index: &SampleIndex,
+    split: EvalSplit,
+    scored: &[u32],
+) -> Result<Vec<String>, TrainError> {
+    let mut warnings = Vec::new();
+    for root in index.oversampled_roots() {
+        warnings.push(match root.factors {
+            Ok(factors) => {
+                let factors: Vec<String> =
+                    factors.iter().map(|(p, f)| format!("{p}={f}")).collect();
+                format!(
+                    "{} was generated with --oversample {}: its frames are spaced by the true \
+                     phase, so frame accuracy over it weighs those phases up; score data \
+                     generated without --oversample",
+                    root.path.display(),
+                    factors.join(",")
+                )
+            }
+            Err(e) => format!(
+                "{}: cannot tell whether it was oversampled: {e}",
+                root.path.display()
+            ),
+        });
+    }
+    if split == EvalSplit::All {
+        let split_file: Split = run::read_json(run_dir, run::SPLIT_FILE)?;
+        let trained: std::collections::BTreeSet<u32> = split_file
+            .episodes_present(index, SplitName::Train)
+            .into_iter()
+            .collect();
+        let seen: Vec<u32> = scored
+            .iter()
+            .copied()
+            .filter(|e| trained.contains(e))
+            .collect();
+        if let Some(&first) = seen.first() {
+            let episode = &index.episodes[first as usize];
+            warnings.push(format!(
+                "{} of the {} episodes scored are in the run's training split (such as {} of \
+                 {}): these figures are not held out; use --split test, or data the run never \
+                 saw",
+                seen.len(),
+                scored.len(),
+                episode.name,
+                index.roots[episode.root].path.display()
+            ));
+        }
+    }
+    Ok(warnings)
 }
 
 /// The data an evaluation of `run` reads: `data` as given, or the run's own data roots.
@@ -142,12 +214,18 @@ pub fn evaluate(
     let config: RunConfig = run::read_json(&request.run, run::CONFIG_FILE)?;
     if config.branch == Branch::Joint {
         let split = request.split;
-        let (result, files, json) = evaluate_joint_run(
+        let warnings = {
+            let index = SampleIndex::build(&request.data, &IndexOptions::default())?;
+            let all: Vec<u32> = (0..index.episodes.len() as u32).collect();
+            eval_warnings(&request.run, &index, split, &all)?
+        };
+        let (result, files, json) = evaluate_joint_run_warned(
             &request.run,
             &request.data,
             split.split_name(),
             split.choice_name(),
             request.cache.as_deref(),
+            &warnings,
             progress,
         )?;
         if let Some(path) = &request.predictions {
@@ -157,6 +235,7 @@ pub fn evaluate(
             result: Box::new(result),
             files,
             json,
+            warnings,
         });
     }
     evaluate_branch(request, &config, progress)
@@ -248,6 +327,7 @@ fn evaluate_branch(
         episodes: episodes.len(),
         evaluation,
         segments: segment_metrics(&samples, &argmax_phases(&probs), 1),
+        warnings: eval_warnings(run_dir, &index, request.split, &episodes)?,
     };
     let json = write_report(run_dir, split_name, &report)?;
     Ok(RunEvaluation::Branch {
@@ -279,6 +359,19 @@ pub fn evaluate_joint_run(
     cache: Option<&Path>,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<(JointResult, ReportFiles, String), TrainError> {
+    evaluate_joint_run_warned(run_dir, data, split, split_name, cache, &[], progress)
+}
+
+/// [`evaluate_joint_run`], with `warnings` written into `RUN/eval_SPLIT.json`.
+fn evaluate_joint_run_warned(
+    run_dir: &Path,
+    data: &[PathBuf],
+    split: Option<SplitName>,
+    split_name: &str,
+    cache: Option<&Path>,
+    warnings: &[String],
+    progress: &mut dyn FnMut(Progress),
+) -> Result<(JointResult, ReportFiles, String), TrainError> {
     let result = crate::train::joint::evaluate_joint(run_dir, data, split, cache, progress)?;
     let config: RunConfig = run::read_json(run_dir, run::CONFIG_FILE)?;
     let describe = config
@@ -294,6 +387,7 @@ pub fn evaluate_joint_run(
             run: run_dir.display().to_string(),
             split: split_name,
             evaluation: &result.evaluation,
+            warnings,
         },
     )?;
     Ok((result, files, json))

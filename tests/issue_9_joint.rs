@@ -204,6 +204,7 @@ fn experiment_joint_vs_independent_tabulates_both_variants_over_seeds() {
         .unwrap();
         let expected = if run["variant"] == "joint" { 2.0 } else { 0.0 };
         assert_eq!(rc["joint"]["config"]["lambda"], expected, "{path}");
+        assert_baselines(&run["evaluation"]);
     }
     let md = std::fs::read_to_string(out.join("joint_vs_independent.md")).unwrap();
     assert!(
@@ -1090,4 +1091,79 @@ fn assert_joint_report(run: &Path, report: &serde_json::Value) {
         "{text}"
     );
     assert!(!text.contains("2084"), "{text}");
+    // The sanity rows and the calibration of both heads.
+    let prior = &report["baselines"]["prior"];
+    assert!(
+        text.contains(&format!(
+            "| prior | {:.3} | {:.3} | {:.3} |",
+            prior["alignment_score"].as_f64().unwrap(),
+            prior["alignment_soft"].as_f64().unwrap(),
+            prior["agreement"].as_f64().unwrap()
+        )),
+        "{text}"
+    );
+    assert!(text.contains("| labels | "), "{text}");
+    assert!(
+        text.contains(&format!(
+            "Expected calibration error (top class, 15 bins): human {:.3}, robot {:.3}.",
+            report["human"]["calibration_error"].as_f64().unwrap(),
+            report["robot"]["calibration_error"].as_f64().unwrap()
+        )),
+        "{text}"
+    );
+    assert_baselines(report);
+}
+
+/// The sanity rows of a joint evaluation (JSON) against their definitions: the prior heads'
+/// constant argmax agrees on every step or none, its S is that agreement times the two
+/// majority shares, and its accuracy is the majority share of the confusion matrix; perfect
+/// heads score 1 and S equal to their agreement; calibration errors lie in [0, 1].
+fn assert_baselines(evaluation: &serde_json::Value) {
+    let f = |v: &serde_json::Value| v.as_f64().unwrap_or_else(|| panic!("{evaluation}"));
+    let majority = |branch: &str| {
+        let rows: Vec<u64> = evaluation[branch]["confusion"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|row| {
+                row.as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|c| c.as_u64().unwrap())
+                    .sum()
+            })
+            .collect();
+        *rows.iter().max().unwrap() as f64 / rows.iter().sum::<u64>() as f64
+    };
+    let prior = &evaluation["baselines"]["prior"];
+    let agreement = f(&prior["agreement"]);
+    assert!(agreement == 0.0 || agreement == 1.0, "{prior}");
+    let (h, r) = (majority("human"), majority("robot"));
+    assert!(
+        (f(&prior["human_frame_accuracy"]) - h).abs() < 1e-9,
+        "{prior}"
+    );
+    assert!(
+        (f(&prior["robot_frame_accuracy"]) - r).abs() < 1e-9,
+        "{prior}"
+    );
+    assert!(
+        (f(&prior["alignment_score"]) - agreement * h * r).abs() < 1e-6,
+        "{prior}"
+    );
+    let labels = &evaluation["baselines"]["labels"];
+    for key in [
+        "human_frame_accuracy",
+        "human_macro_accuracy",
+        "robot_frame_accuracy",
+        "robot_macro_accuracy",
+    ] {
+        assert_eq!(f(&labels[key]), 1.0, "{key}: {labels}");
+    }
+    assert_eq!(f(&labels["alignment_score"]), f(&labels["agreement"]));
+    assert!(f(&labels["agreement"]) > 0.0, "{labels}");
+    for branch in ["human", "robot"] {
+        let ece = f(&evaluation[branch]["calibration_error"]);
+        assert!((0.0..=1.0).contains(&ece), "{branch}: {ece}");
+    }
 }

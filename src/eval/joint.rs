@@ -25,6 +25,55 @@ pub struct JointEvaluation {
     /// Each branch's figures within episodes (one-frame tolerance, edit score, F1@k).
     pub human_segments: SegmentMetrics,
     pub robot_segments: SegmentMetrics,
+    /// What trivial predictions score on the same pairs and timelines.
+    pub baselines: Baselines,
+}
+
+/// The sanity rows beside an alignment figure, on the same pairs and timelines: a gain in S
+/// from confidence alone or from both heads collapsing onto one class shows against them.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct Baselines {
+    /// Each head predicting its branch's class frequencies over the evaluated frames (a
+    /// constant distribution; its argmax is the majority phase, so its frame accuracy is the
+    /// majority share).
+    pub prior: Baseline,
+    /// Both heads perfect and certain (one-hot true labels): S and agreement are then the
+    /// share of timeline steps whose two labels agree, the most any two heads can reach.
+    pub labels: Baseline,
+}
+
+/// One baseline's figures.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct Baseline {
+    #[serde(flatten)]
+    pub scores: Scores,
+    pub human_frame_accuracy: f64,
+    pub human_macro_accuracy: f64,
+    pub robot_frame_accuracy: f64,
+    pub robot_macro_accuracy: f64,
+}
+
+/// The class frequencies of `labels`, as every frame's probabilities.
+pub fn prior_probabilities(labels: &[Phase]) -> Vec<[f32; Phase::COUNT]> {
+    let mut counts = [0usize; Phase::COUNT];
+    for label in labels {
+        counts[label.index()] += 1;
+    }
+    let n = labels.len().max(1) as f32;
+    let prior = counts.map(|c| c as f32 / n);
+    vec![prior; labels.len()]
+}
+
+/// One-hot probabilities of `labels`.
+pub fn label_probabilities(labels: &[Phase]) -> Vec<[f32; Phase::COUNT]> {
+    labels
+        .iter()
+        .map(|label| {
+            let mut p = [0.0f32; Phase::COUNT];
+            p[label.index()] = 1.0;
+            p
+        })
+        .collect()
 }
 
 /// DTW timelines (from predictions) against the label-based ones, in robot frames: per
@@ -62,4 +111,40 @@ pub struct PairTrace {
 pub struct JointResult {
     pub evaluation: JointEvaluation,
     pub traces: Vec<PairTrace>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn prior_and_label_probabilities() {
+        let labels = [
+            Phase::Reaching,
+            Phase::Reaching,
+            Phase::Grasping,
+            Phase::Nothing,
+        ];
+        let prior = prior_probabilities(&labels);
+        assert_eq!(prior.len(), 4);
+        assert!(prior.iter().all(|p| *p == prior[0]));
+        assert_eq!(prior[0][Phase::Reaching.index()], 0.5);
+        assert_eq!(prior[0][Phase::Grasping.index()], 0.25);
+        assert_eq!(prior[0][Phase::Nothing.index()], 0.25);
+        assert_eq!(prior[0].iter().sum::<f32>(), 1.0);
+        let one_hot = label_probabilities(&labels);
+        assert_eq!(super::super::argmax_phases(&one_hot), labels);
+        assert!(one_hot.iter().all(|p| p.iter().sum::<f32>() == 1.0));
+        // Perfect heads on a timeline whose labels agree on 3 of 4 steps: S = agreement = 0.75.
+        let robot = [
+            Phase::Reaching,
+            Phase::Grasping,
+            Phase::Grasping,
+            Phase::Nothing,
+        ];
+        let timeline = [(0, 0), (1, 1), (2, 2), (3, 3)];
+        let scores = Scores::new(&one_hot, &label_probabilities(&robot), &timeline);
+        assert_eq!(scores.agreement, 0.75);
+        assert_eq!(scores.alignment_score, 0.75);
+    }
 }

@@ -23,6 +23,40 @@ pub struct Evaluation {
     pub mean_probability: Vec<Vec<f64>>,
     /// Weighted cross-entropy with the given class weights (the training objective).
     pub loss: f64,
+    /// Expected calibration error of the top class: frames binned by their largest
+    /// probability into [`CALIBRATION_BINS`] equal bins of (0, 1], the frame-weighted mean over
+    /// bins of |accuracy - mean confidence|. 0 for a head whose confidence is its accuracy; a
+    /// head that is confident where it is wrong scores high.
+    #[serde(default)]
+    pub calibration_error: f64,
+}
+
+/// Confidence bins of [`Evaluation::calibration_error`] (Guo et al. 2017 use 15).
+pub const CALIBRATION_BINS: usize = 15;
+
+/// Expected calibration error of (true label, probabilities) pairs (see
+/// [`Evaluation::calibration_error`]).
+pub fn calibration_error(labels: &[Phase], probs: &[[f32; Phase::COUNT]]) -> f64 {
+    let mut count = [0usize; CALIBRATION_BINS];
+    let mut correct = [0usize; CALIBRATION_BINS];
+    let mut confidence = [0.0f64; CALIBRATION_BINS];
+    for (label, p) in labels.iter().zip(probs) {
+        let predicted = argmax(p);
+        let c = f64::from(p[predicted]).clamp(0.0, 1.0);
+        // Bin b holds confidences in (b/B, (b+1)/B]; 0 goes to the first.
+        let bin = ((c * CALIBRATION_BINS as f64).ceil() as usize).clamp(1, CALIBRATION_BINS) - 1;
+        count[bin] += 1;
+        correct[bin] += usize::from(predicted == label.index());
+        confidence[bin] += c;
+    }
+    let frames = labels.len().max(1) as f64;
+    (0..CALIBRATION_BINS)
+        .filter(|&b| count[b] > 0)
+        .map(|b| {
+            let n = count[b] as f64;
+            n / frames * (correct[b] as f64 / n - confidence[b] / n).abs()
+        })
+        .sum()
 }
 
 impl Evaluation {
@@ -65,6 +99,7 @@ impl Evaluation {
             } else {
                 0.0
             },
+            calibration_error(labels, probs),
         )
     }
 
@@ -72,6 +107,7 @@ impl Evaluation {
         confusion: Vec<Vec<usize>>,
         probability_sum: Vec<Vec<f64>>,
         loss: f64,
+        calibration_error: f64,
     ) -> Evaluation {
         let frames: usize = confusion.iter().flatten().sum();
         let correct: usize = (0..Phase::COUNT).map(|i| confusion[i][i]).sum();
@@ -108,6 +144,7 @@ impl Evaluation {
             class_order: Phase::ALL.iter().map(|p| p.name().to_string()).collect(),
             mean_probability,
             loss,
+            calibration_error,
         }
     }
 }
@@ -154,5 +191,37 @@ mod tests {
         assert_eq!(e.confusion[0][1], 1);
         assert!((e.mean_probability[0][0] - 0.45).abs() < 1e-7);
         assert!(!e.per_class_accuracy.contains_key("lifting"));
+        // Bins: 0.9 (right) in bin 13, 0.6 (wrong) in bin 8, 0.7 (right) in bin 10, 1.0
+        // (right) in bin 14: |1 - 0.9| + |0 - 0.6| + |1 - 0.7| + 0, over 4 frames.
+        assert!((e.calibration_error - (0.1 + 0.6 + 0.3) / 4.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn calibration_error_averages_accuracy_against_confidence_per_bin() {
+        let mut p = [0.0f32; Phase::COUNT];
+        p[0] = 0.75;
+        p[7] = 0.25;
+        // Four frames at confidence 0.75, three right: calibrated.
+        let labels = [
+            Phase::Reaching,
+            Phase::Reaching,
+            Phase::Reaching,
+            Phase::Nothing,
+        ];
+        assert!(calibration_error(&labels, &[p; 4]).abs() < 1e-7);
+        // All four right at 0.75: under-confident by 0.25.
+        assert!((calibration_error(&[Phase::Reaching; 4], &[p; 4]) - 0.25).abs() < 1e-7);
+        // Two bins, weighted by their frames: 2 frames all wrong at 0.75 (0.75), 2 frames right
+        // at 1.0 (0).
+        let mut q = [0.0f32; Phase::COUNT];
+        q[7] = 1.0;
+        let labels = [Phase::Nothing; 4];
+        let e = calibration_error(&labels, &[p, p, q, q]);
+        assert!((e - 0.5 * 0.75).abs() < 1e-7, "{e}");
+        // Uniform probabilities (confidence 1/8, bin 1): accuracy 1 on label 0 (argmax ties
+        // pick the first class).
+        let u = [1.0 / Phase::COUNT as f32; Phase::COUNT];
+        let e = calibration_error(&[Phase::Reaching], &[u]);
+        assert!((e - (1.0 - 0.125)).abs() < 1e-7, "{e}");
     }
 }

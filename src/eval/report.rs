@@ -136,6 +136,58 @@ fn class_table(out: &mut String, branches: &[(&str, &Evaluation, &[f64; Phase::C
     out.push('\n');
 }
 
+/// The run beside trivial predictions on the same pairs and timelines, and each head's
+/// calibration.
+fn baselines_table(out: &mut String, e: &crate::eval::joint::JointEvaluation) {
+    out.push_str(
+        "Beside trivial predictions on the same pairs and timelines (prior: each head predicts \
+         its branch's class frequencies over these frames, so its accuracy is the majority \
+         share; labels: both heads perfect, the most S and agreement can reach):\n\n\
+         | | S | S_soft | agreement | human frame / macro | robot frame / macro |\n\
+         |---|---|---|---|---|---|\n",
+    );
+    let s = &e.scores;
+    let mut row = |name: &str, s: &crate::align::Scores, h: (f64, f64), r: (f64, f64)| {
+        writeln!(
+            out,
+            "| {name} | {} | {} | {} | {} / {} | {} / {} |",
+            cell(s.alignment_score),
+            cell(s.alignment_soft),
+            cell(s.agreement),
+            cell(h.0),
+            cell(h.1),
+            cell(r.0),
+            cell(r.1)
+        )
+        .expect("write to String");
+    };
+    row(
+        "this run",
+        s,
+        (e.human.frame_accuracy, e.human.macro_accuracy),
+        (e.robot.frame_accuracy, e.robot.macro_accuracy),
+    );
+    for (name, b) in [
+        ("prior", &e.baselines.prior),
+        ("labels", &e.baselines.labels),
+    ] {
+        row(
+            name,
+            &b.scores,
+            (b.human_frame_accuracy, b.human_macro_accuracy),
+            (b.robot_frame_accuracy, b.robot_macro_accuracy),
+        );
+    }
+    writeln!(
+        out,
+        "\nExpected calibration error (top class, {} bins): human {}, robot {}.\n",
+        crate::eval::metrics::CALIBRATION_BINS,
+        cell(e.human.calibration_error),
+        cell(e.robot.calibration_error)
+    )
+    .expect("write to String");
+}
+
 /// The report of a single-branch run (`branch` "robot" or "human") on `split`.
 pub fn branch_report(
     run_dir: &Path,
@@ -187,11 +239,14 @@ pub fn branch_report(
     writeln!(
         out,
         "| | this run | paper |\n|---|---|---|\n| frames | {} | |\n| frame accuracy | {} | {} |\n\
-         | macro accuracy | {} | |\n| epochs trained | {} | |\n",
+         | macro accuracy | {} | |\n| calibration error (ECE, {} bins) | {} | |\n\
+         | epochs trained | {} | |\n",
         evaluation.frames,
         cell(evaluation.frame_accuracy),
         paper_accuracy.cell(),
         cell(evaluation.macro_accuracy),
+        crate::eval::metrics::CALIBRATION_BINS,
+        cell(evaluation.calibration_error),
         history.len()
     )
     .expect("write to String");
@@ -345,6 +400,7 @@ pub fn joint_report(
         history.len()
     )
     .expect("write to String");
+    baselines_table(&mut out, e);
     if let Some(d) = &e.dtw_error {
         writeln!(
             out,

@@ -143,6 +143,30 @@ pub(super) fn metric_rows() -> Vec<(String, Metric)> {
             "robot macro_accuracy".into(),
             Box::new(|e| e.robot.macro_accuracy),
         ),
+        (
+            "human calibration_error".into(),
+            Box::new(|e| e.human.calibration_error),
+        ),
+        (
+            "robot calibration_error".into(),
+            Box::new(|e| e.robot.calibration_error),
+        ),
+        (
+            "prior alignment_score".into(),
+            Box::new(|e| e.baselines.prior.scores.alignment_score),
+        ),
+        (
+            "prior agreement".into(),
+            Box::new(|e| e.baselines.prior.scores.agreement),
+        ),
+        (
+            "labels alignment_score".into(),
+            Box::new(|e| e.baselines.labels.scores.alignment_score),
+        ),
+        (
+            "labels agreement".into(),
+            Box::new(|e| e.baselines.labels.scores.agreement),
+        ),
     ];
     for branch in ["human", "robot"] {
         for phase in Phase::ALL {

@@ -28,7 +28,10 @@ use crate::data::features::SequenceBatch;
 use crate::data::index::IndexOptions;
 use crate::data::pairs::{AlignedPair, AlignmentMethod, aligned_pairs};
 use crate::data::{Sample, SampleIndex, Split, SplitName};
-use crate::eval::joint::{DtwError, JointEvaluation, JointResult, PairTrace};
+use crate::eval::joint::{
+    Baseline, Baselines, DtwError, JointEvaluation, JointResult, PairTrace, label_probabilities,
+    prior_probabilities,
+};
 use crate::eval::{Evaluation, argmax_phases, segment_metrics};
 use crate::infer::ImageBackbone;
 use crate::infer::predict_sequence;
@@ -750,8 +753,38 @@ fn evaluate_pairs(
         robot: Evaluation::new(&labels(&robot), &probs.robot, &weights.robot),
         human_segments: segment_metrics(&human, &argmax_phases(&probs.human), 1),
         robot_segments: segment_metrics(&robot, &argmax_phases(&probs.robot), 1),
+        baselines: Baselines {
+            prior: baseline(pairs, prior_probabilities, &human, &robot),
+            labels: baseline(pairs, label_probabilities, &human, &robot),
+        },
     };
     Ok((evaluation, probs))
+}
+
+/// What heads predicting `predict(labels)` score on `pairs` (their concatenated samples
+/// `human` and `robot`).
+fn baseline(
+    pairs: &[AlignedPair],
+    predict: fn(&[Phase]) -> Vec<[f32; Phase::COUNT]>,
+    human: &[Sample],
+    robot: &[Sample],
+) -> Baseline {
+    let labels = |s: &[Sample]| s.iter().map(|x| x.label).collect::<Vec<Phase>>();
+    let (human_labels, robot_labels) = (labels(human), labels(robot));
+    let probs = Branches {
+        human: predict(&human_labels),
+        robot: predict(&robot_labels),
+    };
+    let unit = [1.0; Phase::COUNT];
+    let h = Evaluation::new(&human_labels, &probs.human, &unit);
+    let r = Evaluation::new(&robot_labels, &probs.robot, &unit);
+    Baseline {
+        scores: pair_scores(pairs, &probs),
+        human_frame_accuracy: h.frame_accuracy,
+        human_macro_accuracy: h.macro_accuracy,
+        robot_frame_accuracy: r.frame_accuracy,
+        robot_macro_accuracy: r.macro_accuracy,
+    }
 }
 
 fn joint_record<'a>(run_dir: &Path, rc: &'a RunConfig) -> Result<&'a JointRecord, TrainError> {

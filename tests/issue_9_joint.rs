@@ -211,6 +211,23 @@ fn experiment_joint_vs_independent_tabulates_both_variants_over_seeds() {
         md.contains("| alignment_score |") && md.contains("| human reaching |"),
         "{md}"
     );
+    // Its provenance: when, the commit, the machine, the exact command, the data and seeds.
+    let provenance: Vec<String> = serde_json::from_value(table["provenance"].clone()).unwrap();
+    assert_provenance(&provenance, &md, "experiment joint-vs-independent");
+    assert!(
+        provenance.contains(&format!(
+            "data (train and test): `{}`: no manifest.json (real RH20T, imported or hand-made \
+             data)",
+            s.data.display()
+        )),
+        "{provenance:?}"
+    );
+    assert!(
+        provenance
+            .iter()
+            .any(|l| l.starts_with("seeds: 2 (train seeds 0..=1), split seed ")),
+        "{provenance:?}"
+    );
     assert!(out.join("per_class_accuracy.png").exists());
     // Run again: every run is already finished and is only re-evaluated.
     let again = experiment();
@@ -250,6 +267,18 @@ fn experiment_joint_vs_independent_tabulates_both_variants_over_seeds() {
         serde_json::from_str(&std::fs::read_to_string(out.join("cross_scene.json")).unwrap())
             .unwrap();
     assert_eq!(cross["experiment"], "cross-scene");
+    let provenance: Vec<String> = serde_json::from_value(cross["provenance"].clone()).unwrap();
+    assert_provenance(
+        &provenance,
+        &std::fs::read_to_string(out.join("cross_scene.md")).unwrap(),
+        "experiment cross-scene",
+    );
+    assert!(
+        provenance
+            .iter()
+            .any(|l| l.starts_with(&format!("data (other scene): `{}`: ", other.display()))),
+        "{provenance:?}"
+    );
     let columns: Vec<String> = serde_json::from_value(cross["columns"].clone()).unwrap();
     assert_eq!(
         columns,
@@ -1166,4 +1195,26 @@ fn assert_baselines(evaluation: &serde_json::Value) {
         let ece = f(&evaluation[branch]["calibration_error"]);
         assert!((0.0..=1.0).contains(&ece), "{branch}: {ece}");
     }
+}
+
+/// A results page's provenance (its JSON lines and the Markdown): date, commit, machine (with
+/// its core count) and the exact command, each also a bullet of the page.
+fn assert_provenance(provenance: &[String], md: &str, command: &str) {
+    for key in ["date: ", "commit: ", "machine: ", "command: "] {
+        let line = provenance
+            .iter()
+            .find(|l| l.starts_with(key))
+            .unwrap_or_else(|| panic!("{key}: {provenance:?}"));
+        assert!(md.contains(&format!("- {line}\n")), "{line}: {md}");
+    }
+    let machine = provenance
+        .iter()
+        .find(|l| l.starts_with("machine: "))
+        .unwrap();
+    assert!(machine.contains(" cores, "), "{machine}");
+    let line = provenance
+        .iter()
+        .find(|l| l.starts_with("command: "))
+        .unwrap();
+    assert!(line.contains(command), "{line}");
 }

@@ -123,6 +123,15 @@ fn provenance() -> Vec<String> {
     };
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
     let host = std::fs::read_to_string("/etc/hostname").unwrap_or_default();
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|info| {
+            info.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, v)| v.trim().to_string())
+        })
+        .unwrap_or_else(|| "CPU model unknown".into());
     let command: Vec<String> = std::env::args().collect();
     vec![
         format!(
@@ -131,7 +140,7 @@ fn provenance() -> Vec<String> {
         ),
         format!("commit: {commit}"),
         format!(
-            "machine: {} ({cores} cores, {} {})",
+            "machine: {} ({cpu}, {cores} cores, {} {})",
             host.trim(),
             std::env::consts::OS,
             std::env::consts::ARCH
@@ -188,6 +197,7 @@ impl ExperimentFlags {
             config: joint_config(&self.flags)?,
             seeds: self.seeds,
             cache_dir: self.flags.run.cache.clone(),
+            provenance: provenance(),
         })
     }
 }
@@ -298,6 +308,7 @@ pub fn experiment(args: &ExperimentArgs) -> anyhow::Result<ExitCode> {
                 robot,
                 seeds: variants.seeds,
                 cache_dir: variants.cache_dir,
+                provenance: variants.provenance,
             };
             let table = experiment::augment(&request, &mut report)?;
             drop(report);
@@ -312,7 +323,6 @@ pub fn experiment(args: &ExperimentArgs) -> anyhow::Result<ExitCode> {
             let request = alignsim::train::generalise::Generalise {
                 train: a.experiment.variants(&a.train)?,
                 held_out,
-                provenance: provenance(),
             };
             let table = alignsim::train::generalise::generalise(&request, &mut report)?;
             drop(report);

@@ -34,6 +34,9 @@ pub struct JointVsIndependent {
     pub config: JointConfig,
     pub seeds: usize,
     pub cache_dir: Option<PathBuf>,
+    /// Lines stating when, where and how the table was made (date, commit, machine, command),
+    /// written at the top of its page; the experiment adds its data and seeds.
+    pub provenance: Vec<String>,
 }
 
 /// A cross-scene request: both variants trained on `train` (one scene), evaluated on the
@@ -83,9 +86,69 @@ pub struct ExperimentTable {
     pub lambda: f64,
     /// Test pairs of the first column (the held-out pairs of the training data).
     pub test_pairs: usize,
+    /// When, where and how it was made, and from which data and seeds.
+    pub provenance: Vec<String>,
     pub columns: Vec<String>,
     pub metrics: BTreeMap<String, BTreeMap<String, Spread>>,
     pub runs: Vec<ExperimentRun>,
+}
+
+/// The provenance lines of an experiment's data: per root its `manifest.json` digest (as runs
+/// record it), scene file and hash, generator seed and pair count, or that it has none.
+fn data_provenance(role: &str, roots: &[PathBuf]) -> Vec<String> {
+    use crate::formats::episode::{layout, manifest};
+    roots
+        .iter()
+        .map(|root| {
+            let path = root.join(layout::MANIFEST_FILE);
+            let what = match std::fs::read(&path) {
+                Err(_) => "no manifest.json (real RH20T, imported or hand-made data)".to_string(),
+                Ok(bytes) => match manifest::Manifest::read(&path) {
+                    Ok(m) => format!(
+                        "manifest sha256 {}, scene `{}` (sha256 {}), generator seed {}, {} pairs",
+                        &manifest::sha256_hex(&bytes)[..12],
+                        m.job.scene_file,
+                        m.job.scene_sha256.get(..12).unwrap_or(&m.job.scene_sha256),
+                        m.job.generator_seed,
+                        m.episodes.len()
+                    ),
+                    Err(e) => format!("unreadable manifest.json: {e}"),
+                },
+            };
+            format!("data ({role}): `{}`: {what}", root.display())
+        })
+        .collect()
+}
+
+/// An experiment's provenance: the caller's lines (date, commit, machine, command), each data
+/// role's roots and the seeds.
+pub fn experiment_provenance(
+    base: &[String],
+    data: &[(&str, &[PathBuf])],
+    config: &JointConfig,
+    seeds: usize,
+) -> Vec<String> {
+    let mut lines = base.to_vec();
+    for (role, roots) in data {
+        lines.extend(data_provenance(role, roots));
+    }
+    lines.push(seeds_provenance(config, seeds));
+    lines
+}
+
+/// The provenance line of an experiment's seeds and split.
+fn seeds_provenance(config: &JointConfig, seeds: usize) -> String {
+    let first = config.train.seed;
+    let split = &config.split;
+    format!(
+        "seeds: {seeds} (train seeds {first}..={}), split seed {} by {:?}, fractions {} / {} / {}",
+        first + seeds.max(1) as u64 - 1,
+        split.seed,
+        split.split_by,
+        split.train_fraction,
+        split.val_fraction,
+        split.test_fraction
+    )
 }
 
 impl ExperimentTable {
@@ -96,6 +159,7 @@ impl ExperimentTable {
         lambda: f64,
         columns: &[&str],
         runs: Vec<ExperimentRun>,
+        provenance: Vec<String>,
     ) -> ExperimentTable {
         let columns: Vec<String> = columns.iter().map(|c| c.to_string()).collect();
         ExperimentTable {
@@ -103,6 +167,7 @@ impl ExperimentTable {
             seeds,
             lambda,
             test_pairs: runs.first().map_or(0, |r| r.evaluation.pairs),
+            provenance,
             metrics: tabulate(&runs, &columns),
             columns,
             runs,
@@ -283,12 +348,19 @@ pub fn joint_vs_independent(
             evaluation,
         });
     }
+    let provenance = experiment_provenance(
+        &request.provenance,
+        &[("train and test", &request.data)],
+        &request.config,
+        request.seeds,
+    );
     let table = ExperimentTable::new(
         "joint-vs-independent",
         request.seeds,
         request.config.lambda,
         &VARIANTS,
         runs,
+        provenance,
     );
     write_table(
         &table,
@@ -351,12 +423,19 @@ pub fn cross_scene(
             .collect::<Vec<_>>()
             .join(", ")
     };
+    let provenance = experiment_provenance(
+        &train.provenance,
+        &[("train", &train.data), ("other scene", &request.test)],
+        &train.config,
+        train.seeds,
+    );
     let table = ExperimentTable::new(
         "cross-scene",
         train.seeds,
         train.config.lambda,
         &CROSS_COLUMNS,
         runs,
+        provenance,
     );
     write_table(
         &table,
@@ -399,7 +478,13 @@ fn write_table(
     } else {
         format!("{stem}_per_class.png")
     };
-    let mut md = format!("{intro}\n| metric |");
+    let mut md = String::new();
+    let (title, rest) = intro.split_once("\n\n").unwrap_or((intro, ""));
+    writeln!(md, "{title}\n").expect("write to String");
+    for line in &table.provenance {
+        writeln!(md, "- {line}").expect("write to String");
+    }
+    write!(md, "\n{rest}\n| metric |").expect("write to String");
     for c in &table.columns {
         write!(md, " {c} |").expect("write to String");
     }
@@ -449,6 +534,8 @@ pub struct Augment {
     pub robot: RobotConfig,
     pub seeds: usize,
     pub cache_dir: Option<PathBuf>,
+    /// As [`JointVsIndependent::provenance`].
+    pub provenance: Vec<String>,
 }
 
 /// The augment columns.
@@ -491,14 +578,8 @@ fn manifest_scenes(roots: &[PathBuf]) -> (Vec<String>, Vec<String>) {
     (scenes, oversample)
 }
 
-/// Trains, per variant, a per-frame robot model on that variant's data, then joint runs over
-/// the seeds; evaluates every run on the target's held-out test pairs (the same pairs for both
-/// variants: the synthetic roots are train-only) and writes `out/augment.{json,md}` and
-/// `out/augment_per_class.png`.
-pub fn augment(
-    request: &Augment,
-    progress: &mut dyn FnMut(Progress),
-) -> Result<ExperimentTable, TrainError> {
+/// What `augment` refuses: no seeds, no data, or runs it would not train itself.
+fn check_augment(request: &Augment) -> Result<(), TrainError> {
     if request.seeds == 0 {
         return Err(TrainError::Config("--seeds must be at least 1".into()));
     }
@@ -515,6 +596,19 @@ pub fn augment(
                 .into(),
         ));
     }
+    Ok(())
+}
+
+/// Trains, per variant, a per-frame robot model on that variant's data, then joint runs over
+/// the seeds; evaluates every run on the target's held-out test pairs (the same pairs for both
+/// variants: the synthetic roots are train-only) and writes `out/augment.{json,md}` and
+/// `out/augment_per_class.png`.
+pub fn augment(
+    request: &Augment,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<ExperimentTable, TrainError> {
+    check_augment(request)?;
+    let c = &request.config;
     let mut runs = Vec::new();
     let mut notes = Vec::new();
     let mut test_sets = Vec::new();
@@ -608,7 +702,23 @@ pub fn augment(
     }
     let (target_scenes, _) = manifest_scenes(&request.target);
     let (synthetic_scenes, oversample) = manifest_scenes(&request.synthetic);
-    let table = ExperimentTable::new("augment", request.seeds, c.lambda, &AUGMENT_COLUMNS, runs);
+    let provenance = experiment_provenance(
+        &request.provenance,
+        &[
+            ("target", &request.target),
+            ("synthetic, train only", &request.synthetic),
+        ],
+        c,
+        request.seeds,
+    );
+    let table = ExperimentTable::new(
+        "augment",
+        request.seeds,
+        c.lambda,
+        &AUGMENT_COLUMNS,
+        runs,
+        provenance,
+    );
     let mut intro = format!(
         "# Augment: a small target set alone vs target + synthetic\n\nTarget: {}. Until real \
          RH20T frames are read, the target is itself synthetic: a domain-shifted scene (other \

@@ -13,7 +13,8 @@ use serde::Serialize;
 use super::TrainError;
 use super::epochs::Progress;
 use super::experiment::{
-    ExperimentRun, JointVsIndependent, Spread, metric_rows, spread, train_variants,
+    ExperimentRun, JointVsIndependent, Spread, experiment_provenance, metric_rows, spread,
+    train_variants,
 };
 use super::joint::evaluate_joint;
 use crate::data::SplitName;
@@ -32,9 +33,6 @@ pub struct Generalise {
     /// The training data (a scene or a family) and what both variants share.
     pub train: JointVsIndependent,
     pub held_out: Vec<HeldOut>,
-    /// Lines stating when, where and how the table was made (date, commit, machine, command),
-    /// written at the top of the page.
-    pub provenance: Vec<String>,
 }
 
 /// One row: one variant on one evaluation set.
@@ -187,7 +185,18 @@ pub fn generalise(
     let table = GeneraliseTable {
         seeds: train.seeds,
         lambda: train.config.lambda,
-        provenance: request.provenance.clone(),
+        provenance: {
+            let roles: Vec<String> = request
+                .held_out
+                .iter()
+                .map(|h| format!("held out, {}", h.name))
+                .collect();
+            let mut data = vec![("train", train.data.as_slice())];
+            for (role, held) in roles.iter().zip(&request.held_out) {
+                data.push((role, &held.data));
+            }
+            experiment_provenance(&train.provenance, &data, &train.config, train.seeds)
+        },
         train: train.data.clone(),
         held_out: request.held_out.clone(),
         rows,

@@ -195,17 +195,7 @@ fn experiment_joint_vs_independent_tabulates_both_variants_over_seeds() {
         assert!(agreement["std"].as_f64().unwrap() >= 0.0, "{variant}");
         assert!(table["metrics"]["robot grasping"][variant]["mean"].is_number());
     }
-    // The independent variant really ran with lambda 0, the joint one with the config's 2.
-    for run in table["runs"].as_array().unwrap() {
-        let path = run["run"].as_str().unwrap();
-        let rc: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(Path::new(path).join("config.json")).unwrap(),
-        )
-        .unwrap();
-        let expected = if run["variant"] == "joint" { 2.0 } else { 0.0 };
-        assert_eq!(rc["joint"]["config"]["lambda"], expected, "{path}");
-        assert_baselines(&run["evaluation"]);
-    }
+    assert_runs(&table, &out, &s.frames);
     let md = std::fs::read_to_string(out.join("joint_vs_independent.md")).unwrap();
     assert!(
         md.contains("| alignment_score |") && md.contains("| human reaching |"),
@@ -223,9 +213,9 @@ fn experiment_joint_vs_independent_tabulates_both_variants_over_seeds() {
         "{provenance:?}"
     );
     assert!(
-        provenance
-            .iter()
-            .any(|l| l.starts_with("seeds: 2 (train seeds 0..=1), split seed ")),
+        provenance.iter().any(
+            |l| l.starts_with("seeds: 2 (train seeds 0..=1), split seeds 0..=1 (one per seed)")
+        ),
         "{provenance:?}"
     );
     assert!(out.join("per_class_accuracy.png").exists());
@@ -236,7 +226,14 @@ fn experiment_joint_vs_independent_tabulates_both_variants_over_seeds() {
         &std::fs::read_to_string(out.join("joint_vs_independent.json")).unwrap(),
     )
     .unwrap();
-    assert_eq!(again, table, "the same table");
+    // The same table; only its provenance's date may differ (a minute may have passed).
+    let undated = |t: &serde_json::Value| {
+        let mut t = t.clone();
+        let lines = t["provenance"].as_array_mut().unwrap();
+        lines.retain(|l| !l.as_str().unwrap().starts_with("date: "));
+        t
+    };
+    assert_eq!(undated(&again), undated(&table), "the same table");
 
     // Cross-scene in the same folder: the trained runs are reused (no further epoch), the
     // train-scene columns are the table above, and the other scene is evaluated whole.
@@ -1217,4 +1214,53 @@ fn assert_provenance(provenance: &[String], md: &str, command: &str) {
         .find(|l| l.starts_with("command: "))
         .unwrap();
     assert!(line.contains(command), "{line}");
+}
+
+/// The experiment's runs: the independent variant really ran with lambda 0 and the joint one
+/// with the config's 2; seed k split with split seed k, the second from a per-frame robot model
+/// trained on its own split.
+fn assert_runs(table: &serde_json::Value, out: &Path, frames: &Path) {
+    // The independent variant really ran with lambda 0, the joint one with the config's 2.
+    for run in table["runs"].as_array().unwrap() {
+        let path = run["run"].as_str().unwrap();
+        let rc: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(Path::new(path).join("config.json")).unwrap(),
+        )
+        .unwrap();
+        let expected = if run["variant"] == "joint" { 2.0 } else { 0.0 };
+        assert_eq!(rc["joint"]["config"]["lambda"], expected, "{path}");
+        assert_baselines(&run["evaluation"]);
+        // Seed k splits with split seed k, the second from a per-frame robot model trained
+        // on its own split (the first keeps the given frames run).
+        let seed = run["seed"].as_u64().unwrap();
+        assert_eq!(rc["joint"]["config"]["split"]["seed"], seed, "{path}");
+        let used = rc["joint"]["config"]["robot"]["frames_run"]
+            .as_str()
+            .unwrap();
+        if seed == 0 {
+            assert_eq!(Path::new(used), frames);
+        } else {
+            assert_eq!(Path::new(used), out.join("frames-split-1").as_path());
+            let split: serde_json::Value = serde_json::from_str(
+                &std::fs::read_to_string(out.join("frames-split-1/split.json")).unwrap(),
+            )
+            .unwrap();
+            assert_eq!(split["config"]["seed"], 1);
+        }
+    }
+    // The two splits differ, so the spread covers the choice of test pairs.
+    let test_of = |seed: u64| {
+        let split: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(out.join(format!("seed-{seed}-joint/split.json"))).unwrap(),
+        )
+        .unwrap();
+        split["test"].clone()
+    };
+    assert_ne!(test_of(0), test_of(1));
+    // Cells with an interval from two seeds on.
+    assert!(
+        table["metrics"]["agreement"]["joint"]["ci95"].is_array(),
+        "{}",
+        table["metrics"]["agreement"]
+    );
 }

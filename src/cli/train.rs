@@ -180,9 +180,15 @@ struct JointVsIndependentArgs {
 struct ExperimentFlags {
     #[command(flatten)]
     flags: JointFlags,
-    /// Seeds per variant (seed, seed + 1, ...; default 3).
+    /// Seeds per variant (seed, seed + 1, ...; default 3). Seed k also splits with split seed
+    /// `[split] seed + k`, and trains its own per-frame robot model on that split
+    /// (`OUT/frames-split-SEED`, from the frames run's configuration).
     #[arg(long, default_value_t = 3)]
     seeds: usize,
+    /// Keep one split (the config's) for every seed: only initialisation, order and dropout
+    /// vary. Needed with init_human or init_robot runs, which were trained on one split.
+    #[arg(long)]
+    same_split: bool,
 }
 
 impl ExperimentFlags {
@@ -198,6 +204,7 @@ impl ExperimentFlags {
             seeds: self.seeds,
             cache_dir: self.flags.run.cache.clone(),
             provenance: provenance(),
+            vary_split: !self.same_split,
         })
     }
 }
@@ -230,9 +237,9 @@ fn print_table(table: &alignsim::train::experiment::ExperimentTable, file: &std:
             .columns
             .iter()
             .map(|c| {
-                table.metrics[name].get(c).map_or(format!("{c} -"), |s| {
-                    format!("{c} {:.3} ± {:.3}", s.mean, s.std)
-                })
+                table.metrics[name]
+                    .get(c)
+                    .map_or(format!("{c} -"), |s| format!("{c} {}", s.cell()))
             })
             .collect();
         println!("  {name:<22} {}", cells.join("  "));

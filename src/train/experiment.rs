@@ -37,6 +37,10 @@ pub struct JointVsIndependent {
     /// Lines stating when, where and how the table was made (date, commit, machine, command),
     /// written at the top of its page; the experiment adds its data and seeds.
     pub provenance: Vec<String>,
+    /// Whether seed k also splits with split seed `split.seed + k` (so the spread over seeds
+    /// covers the choice of test pairs too); false keeps one split for every seed (runs
+    /// started from init runs need the split those were trained on).
+    pub vary_split: bool,
 }
 
 /// A cross-scene request: both variants trained on `train` (one scene), evaluated on the
@@ -57,14 +61,33 @@ pub struct ExperimentRun {
     pub evaluation: JointEvaluation,
 }
 
-/// Mean and sample standard deviation over seeds.
+/// Mean, sample standard deviation and 95 % interval of the mean over seeds (each seed its own
+/// split and initialisation).
 #[derive(Clone, Copy, Debug, Serialize)]
 pub struct Spread {
     pub mean: f64,
     pub std: f64,
+    /// Values it summarises.
+    pub count: usize,
+    /// Student t interval of the mean, mean ± t(0.975, n - 1) std / sqrt(n); absent (null)
+    /// for a single value.
+    pub ci95: Option<[f64; 2]>,
+}
+
+impl Spread {
+    /// The table cell: `mean ± std`, with `[low, high]` (the 95 % interval) from two values on.
+    pub fn cell(&self) -> String {
+        match self.ci95 {
+            Some([low, high]) => {
+                format!("{:.3} ± {:.3} [{low:.3}, {high:.3}]", self.mean, self.std)
+            }
+            None => format!("{:.3} ± {:.3}", self.mean, self.std),
+        }
+    }
 }
 
 pub(super) fn spread(values: &[f64]) -> Spread {
+    use statrs::distribution::{ContinuousCDF, StudentsT};
     let n = values.len().max(1) as f64;
     let mean = values.iter().sum::<f64>() / n;
     let var = if values.len() > 1 {
@@ -72,9 +95,19 @@ pub(super) fn spread(values: &[f64]) -> Spread {
     } else {
         0.0
     };
+    let std = var.sqrt();
+    let ci95 = (values.len() > 1).then(|| {
+        let t = StudentsT::new(0.0, 1.0, n - 1.0)
+            .expect("n - 1 >= 1 degrees of freedom")
+            .inverse_cdf(0.975);
+        let half = t * std / n.sqrt();
+        [mean - half, mean + half]
+    });
     Spread {
         mean,
-        std: var.sqrt(),
+        std,
+        count: values.len(),
+        ci95,
     }
 }
 
@@ -127,27 +160,34 @@ pub fn experiment_provenance(
     data: &[(&str, &[PathBuf])],
     config: &JointConfig,
     seeds: usize,
+    vary_split: bool,
 ) -> Vec<String> {
     let mut lines = base.to_vec();
     for (role, roots) in data {
         lines.extend(data_provenance(role, roots));
     }
-    lines.push(seeds_provenance(config, seeds));
+    lines.push(seeds_provenance(config, seeds, vary_split));
     lines
 }
 
 /// The provenance line of an experiment's seeds and split.
-fn seeds_provenance(config: &JointConfig, seeds: usize) -> String {
+fn seeds_provenance(config: &JointConfig, seeds: usize, vary_split: bool) -> String {
     let first = config.train.seed;
     let split = &config.split;
+    let last = first + seeds.max(1) as u64 - 1;
+    let split_seeds = if vary_split {
+        format!(
+            "split seeds {}..={} (one per seed)",
+            split.seed,
+            split.seed + seeds.max(1) as u64 - 1
+        )
+    } else {
+        format!("split seed {} for every seed", split.seed)
+    };
     format!(
-        "seeds: {seeds} (train seeds {first}..={}), split seed {} by {:?}, fractions {} / {} / {}",
-        first + seeds.max(1) as u64 - 1,
-        split.seed,
-        split.split_by,
-        split.train_fraction,
-        split.val_fraction,
-        split.test_fraction
+        "seeds: {seeds} (train seeds {first}..={last}), {split_seeds}, split by {:?}, fractions \
+         {} / {} / {}",
+        split.split_by, split.train_fraction, split.val_fraction, split.test_fraction
     )
 }
 
@@ -270,12 +310,30 @@ pub(super) fn train_variants(
             "lambda = 0: the joint variant needs lambda > 0 (the independent one uses 0)".into(),
         ));
     }
+    let varied = request.vary_split && request.seeds > 1;
+    if varied && (request.config.init_human.is_some() || request.config.init_robot.is_some()) {
+        return Err(TrainError::Config(
+            "init_human and init_robot runs were trained on one split, so seeds cannot vary the \
+             split: pass --same-split (or start the heads fresh)"
+                .into(),
+        ));
+    }
     let mut runs = Vec::new();
     for s in 0..request.seeds as u64 {
         let seed = request.config.train.seed + s;
+        let mut split = request.config.split.clone();
+        let mut frames_run = request.config.robot.frames_run.clone();
+        if varied && s > 0 {
+            split.seed += s;
+            if let Some(source) = &frames_run {
+                frames_run = Some(split_frames_run(request, source, &split, progress)?);
+            }
+        }
         for variant in VARIANTS {
             let mut config = request.config.clone();
             config.train.seed = seed;
+            config.split = split.clone();
+            config.robot.frames_run.clone_from(&frames_run);
             config.lambda = if variant == "joint" { lambda } else { 0.0 };
             let run = request.out.join(format!("seed-{seed}-{variant}"));
             progress(Progress::Info(format!(
@@ -297,6 +355,45 @@ pub(super) fn train_variants(
         }
     }
     Ok(runs)
+}
+
+/// The per-frame robot model of `source`'s configuration trained on `split` (under
+/// `out/frames-split-SEED`, or continued there): a joint run on another split must not start
+/// from a frames run that saw its test pairs.
+fn split_frames_run(
+    request: &JointVsIndependent,
+    source: &Path,
+    split: &crate::data::SplitConfig,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<PathBuf, TrainError> {
+    let rc: super::RunConfig = crate::run::read_json(source, crate::run::CONFIG_FILE)?;
+    let mut robot = rc.robot_config(source)?.clone();
+    if robot.sequence.is_some() {
+        return Err(crate::run::run_error(
+            source,
+            "robot.frames_run must be a per-frame robot run, not a sequence run",
+        )
+        .into());
+    }
+    robot.split = split.clone();
+    let out = request.out.join(format!("frames-split-{}", split.seed));
+    progress(Progress::Info(format!(
+        "split seed {}: per-frame robot model {} (as {})",
+        split.seed,
+        out.display(),
+        source.display()
+    )));
+    super::train_robot(
+        &super::robot::RobotRequest {
+            data: request.data.clone(),
+            out: out.clone(),
+            config: robot,
+            resume: true,
+            cache_dir: request.cache_dir.clone(),
+        },
+        progress,
+    )?;
+    Ok(out)
 }
 
 /// Metric name -> column -> spread over the runs of that column.
@@ -353,6 +450,7 @@ pub fn joint_vs_independent(
         &[("train and test", &request.data)],
         &request.config,
         request.seeds,
+        request.vary_split,
     );
     let table = ExperimentTable::new(
         "joint-vs-independent",
@@ -428,6 +526,7 @@ pub fn cross_scene(
         &[("train", &train.data), ("other scene", &request.test)],
         &train.config,
         train.seeds,
+        train.vary_split,
     );
     let table = ExperimentTable::new(
         "cross-scene",
@@ -498,7 +597,7 @@ fn write_table(
         for c in &table.columns {
             let cell = table.metrics[&name]
                 .get(c)
-                .map_or("-".to_string(), |s| format!("{:.3} ± {:.3}", s.mean, s.std));
+                .map_or("-".to_string(), Spread::cell);
             write!(md, " {cell} |").expect("write to String");
         }
         md.push('\n');
@@ -710,6 +809,8 @@ pub fn augment(
         ],
         c,
         request.seeds,
+        // One per-frame robot model per variant, so one split for every seed.
+        false,
     );
     let table = ExperimentTable::new(
         "augment",
@@ -749,4 +850,34 @@ pub fn augment(
         ),
     )?;
     Ok(table)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Against Student t tables: t(0.975; 2) = 4.302653, t(0.975; 9) = 2.262157.
+    #[test]
+    fn spreads_give_the_student_t_interval_of_the_mean() {
+        let s = spread(&[0.5, 0.7, 0.6]);
+        assert!((s.mean - 0.6).abs() < 1e-12);
+        assert!((s.std - 0.1).abs() < 1e-12);
+        assert_eq!(s.count, 3);
+        let [low, high] = s.ci95.unwrap();
+        let half = 4.302_653 * 0.1 / 3f64.sqrt();
+        assert!((low - (0.6 - half)).abs() < 1e-6, "{low}");
+        assert!((high - (0.6 + half)).abs() < 1e-6, "{high}");
+        assert_eq!(
+            s.cell(),
+            format!("0.600 ± 0.100 [{:.3}, {:.3}]", 0.6 - half, 0.6 + half)
+        );
+        let ten: Vec<f64> = (0..10).map(f64::from).collect();
+        let s = spread(&ten);
+        let half = 2.262_157 * s.std / 10f64.sqrt();
+        assert!((s.ci95.unwrap()[1] - (4.5 + half)).abs() < 1e-6);
+        // One value: no interval, and the cell says so by leaving it out.
+        let one = spread(&[0.25]);
+        assert_eq!((one.std, one.ci95, one.count), (0.0, None, 1));
+        assert_eq!(one.cell(), "0.250 ± 0.000");
+    }
 }

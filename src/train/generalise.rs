@@ -195,7 +195,13 @@ pub fn generalise(
             for (role, held) in roles.iter().zip(&request.held_out) {
                 data.push((role, &held.data));
             }
-            experiment_provenance(&train.provenance, &data, &train.config, train.seeds)
+            experiment_provenance(
+                &train.provenance,
+                &data,
+                &train.config,
+                train.seeds,
+                train.vary_split,
+            )
         },
         train: train.data.clone(),
         held_out: request.held_out.clone(),
@@ -257,7 +263,7 @@ fn write_page(table: &GeneraliseTable, out: &std::path::Path) -> Result<(), Trai
             for (_, metric) in COLUMNS {
                 let cell = row.metrics.get(metric).map_or("-".to_string(), |s| {
                     if table.seeds > 1 {
-                        format!("{:.3} ± {:.3}", s.mean, s.std)
+                        s.cell()
                     } else {
                         format!("{:.3}", s.mean)
                     }

@@ -721,6 +721,23 @@ fn a_joint_run_from_a_small_cnn_with_motion_features_feeds_its_head_as_the_human
         "the two paths' probabilities differ by {worst}"
     );
     assert_oversampled_warning(&human, &s.data);
+
+    // An init run was trained on one split: seeds that vary the split are refused before any
+    // training, naming the way out.
+    let refused = alignsim(
+        &["experiment", "joint-vs-independent", "--seeds", "2"],
+        &[
+            ("--data", &s.data),
+            ("--out", &dir.join("experiment")),
+            ("--config", &s.config),
+            ("--frames-run", &s.frames),
+            ("--init-human", &human),
+        ],
+    );
+    assert!(!refused.status.success());
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(stderr.contains("pass --same-split"), "{stderr}");
+    assert!(!dir.join("experiment/seed-0-joint").exists());
 }
 
 /// `eval --split all` on the run's own data: a warning (stderr and the JSON) that the scored

@@ -1221,6 +1221,26 @@ fn assert_provenance(provenance: &[String], md: &str, command: &str) {
             .unwrap_or_else(|| panic!("{key}: {provenance:?}"));
         assert!(md.contains(&format!("- {line}\n")), "{line}: {md}");
     }
+    // The commit is the one the binary was built from (tools/build.rs): in a checkout, HEAD's
+    // (the test and the binary are built from the same tree).
+    let commit = provenance
+        .iter()
+        .find(|l| l.starts_with("commit: "))
+        .unwrap();
+    let head = std::process::Command::new("git")
+        .args(["rev-parse", "--short=12", "HEAD"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string());
+    match head {
+        Some(head) => assert!(
+            commit == &format!("commit: {head}") || commit == &format!("commit: {head} +changes"),
+            "{commit} (HEAD {head})"
+        ),
+        None => assert_eq!(commit, "commit: unknown"),
+    }
     let machine = provenance
         .iter()
         .find(|l| l.starts_with("machine: "))

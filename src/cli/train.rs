@@ -101,26 +101,11 @@ fn held_out_sets(values: &[String]) -> anyhow::Result<Vec<alignsim::train::gener
     Ok(sets)
 }
 
-/// When, where and how a results table was made: the date (UTC), the commit of the working
-/// tree (with `+changes` when it differs from it), the machine and the exact command.
+/// When, where and how a results table was made: the date (UTC), the commit the binary was
+/// built from (with `+changes` when its sources differed from it; `tools/build.rs`), the
+/// machine and the exact command.
 fn provenance() -> Vec<String> {
-    let git = |args: &[&str]| {
-        std::process::Command::new("git")
-            .args(args)
-            .current_dir(env!("CARGO_MANIFEST_DIR"))
-            .output()
-            .ok()
-            .filter(|o| o.status.success())
-            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-    };
-    let commit = match git(&["rev-parse", "--short=12", "HEAD"]) {
-        Some(commit) => {
-            let dirty = git(&["status", "--porcelain", "--untracked-files=no"])
-                .is_some_and(|s| !s.is_empty());
-            format!("{commit}{}", if dirty { " +changes" } else { "" })
-        }
-        None => format!("unknown (alignsim {})", env!("CARGO_PKG_VERSION")),
-    };
+    let commit = env!("ALIGNSIM_BUILD_COMMIT");
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
     let host = std::fs::read_to_string("/etc/hostname").unwrap_or_default();
     let cpu = std::fs::read_to_string("/proc/cpuinfo")

@@ -322,12 +322,18 @@ fn sweep_trains_every_grid_point_tabulates_and_continues() {
             .all(|r| r["val_macro_accuracy"].as_f64().unwrap() <= best_macro)
     );
     assert_eq!(report["best_run"], rows[best]["run"]);
-    for r in rows {
+    for (i, r) in rows.iter().enumerate() {
         let name = r["run"].as_str().unwrap();
         assert_eq!(r["epochs"].as_u64(), Some(2));
         assert!(out.join(name).join("model.safetensors").exists());
-        let t = r["test_frame_accuracy"].as_f64().unwrap();
-        assert!((0.0..=1.0).contains(&t));
+        // Only the configuration chosen on validation is scored on test.
+        if i == best {
+            let t = r["test_frame_accuracy"].as_f64().unwrap();
+            assert!((0.0..=1.0).contains(&t));
+        } else {
+            assert!(r["test_frame_accuracy"].is_null(), "{r}");
+            assert!(r["test_macro_accuracy"].is_null(), "{r}");
+        }
     }
     let md = std::fs::read_to_string(out.join("sweep.md")).unwrap();
     assert!(md.contains(&format!("**{}**", report["best_run"].as_str().unwrap())));
@@ -338,7 +344,62 @@ fn sweep_trains_every_grid_point_tabulates_and_continues() {
     assert_eq!(common::curve(&out.join("run-001")), before);
     let again = read_json(&out.join("sweep.json"));
     assert_eq!(again, report);
+    assert_selection_ignores_the_test_split(&dir, &data, &file, &report);
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Selection never reads the test split: with every test episode relabelled `nothing`, a fresh
+/// sweep trains the same curves, keeps the same best epochs, validation figures and best
+/// configuration; only the chosen row's test figures may move.
+fn assert_selection_ignores_the_test_split(
+    dir: &Path,
+    data: &Path,
+    file: &Path,
+    report: &serde_json::Value,
+) {
+    let split = read_json(&dir.join("sweep/run-001/split.json"));
+    let test: Vec<String> = serde_json::from_value(split["test"].clone()).unwrap();
+    assert!(!test.is_empty());
+    for id in &test {
+        let name = id.split_once('/').unwrap().1;
+        let labels = data.join(name).join("labels.csv");
+        let text = std::fs::read_to_string(&labels).unwrap();
+        let relabelled: Vec<String> = text
+            .lines()
+            .enumerate()
+            .map(|(i, line)| match line.split_once(',') {
+                Some((ts, _)) if i > 0 => format!("{ts},nothing"),
+                _ => line.to_string(),
+            })
+            .collect();
+        std::fs::write(&labels, relabelled.join("\n") + "\n").unwrap();
+    }
+    let out = dir.join("sweep-relabelled");
+    common::assert_success(
+        &common::alignsim()
+            .args(["sweep", "--config"])
+            .arg(file)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap(),
+    );
+    let other = read_json(&out.join("sweep.json"));
+    assert_eq!(other["best"], report["best"]);
+    let rows = |r: &serde_json::Value| {
+        let mut rows = r["rows"].as_array().unwrap().clone();
+        for row in &mut rows {
+            let row = row.as_object_mut().unwrap();
+            row.remove("test_frame_accuracy");
+            row.remove("test_macro_accuracy");
+        }
+        rows
+    };
+    assert_eq!(rows(&other), rows(report), "selection read the test split");
+    assert_eq!(
+        common::curve(&out.join("run-001")),
+        common::curve(&dir.join("sweep/run-001"))
+    );
 }
 
 #[test]

@@ -1,8 +1,10 @@
 //! Hyperparameter sweeps of the human branch (the paper's table: LSTM hidden size, learning
 //! rate, batch size, LSTM layers): every combination of the grid is a run folder
-//! `OUT/run-NNN` trained from the base configuration, evaluated on its val and test splits,
-//! and tabulated in `OUT/sweep.json` and `OUT/sweep.md` with the best configuration (highest
-//! val macro accuracy, ties to the lower val loss) named. A sweep that is run again skips the
+//! `OUT/run-NNN` trained from the base configuration and evaluated on its val split, and
+//! tabulated in `OUT/sweep.json` and `OUT/sweep.md` with the best configuration (highest val
+//! macro accuracy, ties to the lower val loss) named. Only that configuration is evaluated on
+//! the test split, once, after the choice: no other row has test figures, so the grid cannot be
+//! compared on test. A sweep that is run again skips the
 //! finished runs (each run resumes), so an interrupted sweep continues.
 //!
 //! ```toml
@@ -114,8 +116,9 @@ pub struct SweepRow {
     pub val_loss: f64,
     pub val_frame_accuracy: f64,
     pub val_macro_accuracy: f64,
-    pub test_frame_accuracy: f64,
-    pub test_macro_accuracy: f64,
+    /// The test split's figures: only on the chosen row (`None`, null, on every other).
+    pub test_frame_accuracy: Option<f64>,
+    pub test_macro_accuracy: Option<f64>,
 }
 
 /// `OUT/sweep.json`.
@@ -158,7 +161,6 @@ pub fn run_sweep(
         let state = train_human(&request, progress)?;
         let cache = config.cache.as_deref();
         let val = evaluate_human(&run, &config.data, SplitName::Val, cache)?;
-        let test = evaluate_human(&run, &config.data, SplitName::Test, cache)?;
         rows.push(SweepRow {
             run: name,
             hidden: c.head.hidden,
@@ -170,8 +172,8 @@ pub fn run_sweep(
             val_loss: val.loss,
             val_frame_accuracy: val.frame_accuracy,
             val_macro_accuracy: val.macro_accuracy,
-            test_frame_accuracy: test.frame_accuracy,
-            test_macro_accuracy: test.macro_accuracy,
+            test_frame_accuracy: None,
+            test_macro_accuracy: None,
         });
     }
     let best = (0..rows.len())
@@ -182,6 +184,15 @@ pub fn run_sweep(
                 .then(rb.val_loss.total_cmp(&ra.val_loss))
         })
         .ok_or_else(|| TrainError::Config("the grid is empty".into()))?;
+    // The test split, once, for the configuration chosen on validation.
+    let test = evaluate_human(
+        &out.join(&rows[best].run),
+        &config.data,
+        SplitName::Test,
+        config.cache.as_deref(),
+    )?;
+    rows[best].test_frame_accuracy = Some(test.frame_accuracy);
+    rows[best].test_macro_accuracy = Some(test.macro_accuracy);
     let report = SweepReport {
         best_run: rows[best].run.clone(),
         best,
@@ -200,9 +211,10 @@ pub fn markdown(report: &SweepReport) -> String {
     );
     for (i, r) in report.rows.iter().enumerate() {
         let b = if i == report.best { "**" } else { "" };
+        let test = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
         s.push_str(&format!(
-            "| {b}{}{b} | {} | {:e} | {} | {} | {} ({}) | {:.4} | {:.4} | {b}{:.4}{b} | {:.4} | \
-             {:.4} |\n",
+            "| {b}{}{b} | {} | {:e} | {} | {} | {} ({}) | {:.4} | {:.4} | {b}{:.4}{b} | {} | {} \
+             |\n",
             r.run,
             r.hidden,
             r.lr,
@@ -213,12 +225,13 @@ pub fn markdown(report: &SweepReport) -> String {
             r.val_loss,
             r.val_frame_accuracy,
             r.val_macro_accuracy,
-            r.test_frame_accuracy,
-            r.test_macro_accuracy
+            test(r.test_frame_accuracy),
+            test(r.test_macro_accuracy)
         ));
     }
     s.push_str(&format!(
-        "\nBest configuration (val macro accuracy): {}\n",
+        "\nBest configuration (val macro accuracy): {}; the test split is scored for it alone, \
+         after the choice.\n",
         report.best_run
     ));
     s

@@ -744,40 +744,39 @@ fn evaluate_pairs(
     };
     let (human, robot) = concat(pairs);
     let labels = |s: &[Sample]| s.iter().map(|x| x.label).collect::<Vec<Phase>>();
+    let (human_labels, robot_labels) = (labels(&human), labels(&robot));
     let evaluation = JointEvaluation {
         pairs: pairs.len(),
         alignment: config.alignment,
         scores: pair_scores(pairs, &probs),
         dtw_error,
-        human: Evaluation::new(&labels(&human), &probs.human, &weights.human),
-        robot: Evaluation::new(&labels(&robot), &probs.robot, &weights.robot),
+        human: Evaluation::new(&human_labels, &probs.human, &weights.human),
+        robot: Evaluation::new(&robot_labels, &probs.robot, &weights.robot),
         human_segments: segment_metrics(&human, &argmax_phases(&probs.human), 1),
         robot_segments: segment_metrics(&robot, &argmax_phases(&probs.robot), 1),
         baselines: Baselines {
-            prior: baseline(pairs, prior_probabilities, &human, &robot),
-            labels: baseline(pairs, label_probabilities, &human, &robot),
+            prior: baseline(pairs, prior_probabilities, &human_labels, &robot_labels),
+            labels: baseline(pairs, label_probabilities, &human_labels, &robot_labels),
         },
     };
     Ok((evaluation, probs))
 }
 
-/// What heads predicting `predict(labels)` score on `pairs` (their concatenated samples
-/// `human` and `robot`).
+/// What heads predicting `predict(labels)` score on `pairs` (the labels of their concatenated
+/// human and robot samples).
 fn baseline(
     pairs: &[AlignedPair],
     predict: fn(&[Phase]) -> Vec<[f32; Phase::COUNT]>,
-    human: &[Sample],
-    robot: &[Sample],
+    human_labels: &[Phase],
+    robot_labels: &[Phase],
 ) -> Baseline {
-    let labels = |s: &[Sample]| s.iter().map(|x| x.label).collect::<Vec<Phase>>();
-    let (human_labels, robot_labels) = (labels(human), labels(robot));
     let probs = Branches {
-        human: predict(&human_labels),
-        robot: predict(&robot_labels),
+        human: predict(human_labels),
+        robot: predict(robot_labels),
     };
     let unit = [1.0; Phase::COUNT];
-    let h = Evaluation::new(&human_labels, &probs.human, &unit);
-    let r = Evaluation::new(&robot_labels, &probs.robot, &unit);
+    let h = Evaluation::new(human_labels, &probs.human, &unit);
+    let r = Evaluation::new(robot_labels, &probs.robot, &unit);
     Baseline {
         scores: pair_scores(pairs, &probs),
         human_frame_accuracy: h.frame_accuracy,

@@ -216,6 +216,7 @@ fn every_choice_table_matches_its_serde_names() {
     check_choice::<alignsim::model::DeviceChoice>();
     check_choice::<alignsim::Embodiment>();
     check_choice::<alignsim::pipeline::evaluate::EvalSplit>();
+    check_choice::<alignsim::train::experiment::JointStart>();
 }
 
 /// The flags built from the tables take every spelling the old clap enums took (kebab-case

@@ -311,7 +311,51 @@ fn experiment_joint_vs_independent_tabulates_both_variants_over_seeds() {
     assert!(out.join("cross_scene_per_class.png").exists());
 
     check_generalise(&dir, &s, &out, &other, &cross, &curves_before);
+
+    check_joint_start_independent(&dir, &s);
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `--joint-start independent`: the joint variant starts from the independent variant's two
+/// single-branch runs of its seed and split, and trains on from there.
+fn check_joint_start_independent(dir: &Path, s: &Setup) {
+    let fine = dir.join("fine-tuned");
+    let output = alignsim(
+        &[
+            "experiment",
+            "joint-vs-independent",
+            "--seeds",
+            "1",
+            "--epochs",
+            "3",
+            "--joint-start",
+            "independent",
+        ],
+        &[
+            ("--data", &s.data),
+            ("--out", &fine),
+            ("--config", &s.config),
+            ("--frames-run", &s.frames),
+            ("--backbone-weights", &s.weights),
+        ],
+    );
+    common::assert_success(&output);
+    let rc: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(fine.join("seed-0-joint/config.json")).unwrap(),
+    )
+    .unwrap();
+    let config = &rc["joint"]["config"];
+    assert_eq!(
+        Path::new(config["init_human"].as_str().unwrap()),
+        fine.join("seed-0-independent-human")
+    );
+    assert_eq!(
+        Path::new(config["init_robot"].as_str().unwrap()),
+        fine.join("seed-0-independent-robot")
+    );
+    assert_eq!(common::curve(&fine.join("seed-0-joint")).len(), 3);
+    let md = std::fs::read_to_string(fine.join("joint_vs_independent.md")).unwrap();
+    assert!(md.contains("fine-tuned from the independent runs"), "{md}");
 }
 
 #[test]
@@ -1253,6 +1297,45 @@ fn assert_provenance(provenance: &[String], md: &str, command: &str) {
     assert!(line.contains(command), "{line}");
 }
 
+/// The independent variant is two single-branch runs beside it, each with its own curve and
+/// best epoch, assembled without a joint epoch; the human run's test episodes are the joint
+/// split's human test episodes.
+fn assert_independent(run: &Path, rc: &serde_json::Value) {
+    let name = run.file_name().unwrap().to_str().unwrap();
+    let human = run.with_file_name(format!("{name}-human"));
+    let robot = run.with_file_name(format!("{name}-robot"));
+    assert_eq!(rc["joint"]["assembled"], true, "{rc}");
+    let config = &rc["joint"]["config"];
+    assert_eq!(Path::new(config["init_human"].as_str().unwrap()), human);
+    assert_eq!(Path::new(config["init_robot"].as_str().unwrap()), robot);
+    assert!(common::curve(run).is_empty(), "no joint epoch");
+    let read = |dir: &Path, file: &str| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(dir.join(file)).unwrap()).unwrap()
+    };
+    assert_eq!(read(&human, "config.json")["branch"], "human");
+    assert!(read(&robot, "config.json")["sequence"].is_object());
+    for single in [&human, &robot] {
+        assert!(!common::curve(single).is_empty(), "{}", single.display());
+        let state = read(single, "checkpoint/state.json");
+        assert!(state["best_epoch"].as_u64().unwrap() >= 1, "{state}");
+    }
+    let tests = |dir: &Path| -> std::collections::BTreeSet<String> {
+        read(dir, "split.json")["test"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e.as_str().unwrap().to_string())
+            .collect()
+    };
+    let joint_tests = tests(run);
+    let human_tests = tests(&human);
+    assert!(!human_tests.is_empty());
+    assert!(
+        human_tests.is_subset(&joint_tests),
+        "{human_tests:?} {joint_tests:?}"
+    );
+}
+
 /// The experiment's runs: the independent variant really ran with lambda 0 and the joint one
 /// with the config's 2; seed k split with split seed k, the second from a per-frame robot model
 /// trained on its own split.
@@ -1267,6 +1350,9 @@ fn assert_runs(table: &serde_json::Value, out: &Path, frames: &Path) {
         let expected = if run["variant"] == "joint" { 2.0 } else { 0.0 };
         assert_eq!(rc["joint"]["config"]["lambda"], expected, "{path}");
         assert_baselines(&run["evaluation"]);
+        if run["variant"] == "independent" {
+            assert_independent(Path::new(path), &rc);
+        }
         // Seed k splits with split seed k, the second from a per-frame robot model trained
         // on its own split (the first keeps the given frames run).
         let seed = run["seed"].as_u64().unwrap();

@@ -1,7 +1,9 @@
-//! Issue 9: `alignsim quickstart` end to end on the tiny scene: paired data, the robot frames
-//! run, joint and independent runs on one split, the held-out evaluation, the report and
-//! `summary.json`; a second run reuses everything. Without pretrained weights it trains a small
-//! CNN first, says so, and the joint run freezes that trained backbone.
+//! Issue 9 (issue 39: the best recipe, the independent baseline as two single-branch runs):
+//! `alignsim quickstart` end to end on the tiny scene: paired data, the robot frames run, the
+//! human and robot sequence runs assembled as the independent baseline, the joint run
+//! fine-tuned from them on one split, the held-out evaluation beside the prior baseline, the
+//! report and `summary.json`; a second run reuses everything. Without pretrained weights it
+//! trains a small CNN first, says so, and the joint run freezes that trained backbone.
 
 #![cfg(feature = "render")]
 
@@ -56,9 +58,27 @@ fn have_mobilenet() -> bool {
     false
 }
 
+/// A `--json` evaluation of `run` on its test split.
+fn eval_json(run: &Path, cache: Option<&Path>) -> serde_json::Value {
+    let mut cmd = common::alignsim();
+    cmd.args(["eval", "--json", "--run"]).arg(run);
+    if let Some(dir) = cache {
+        cmd.env("ALIGNSIM_CACHE", dir);
+    }
+    let output = cmd.output().unwrap();
+    common::assert_success(&output);
+    serde_json::from_slice(&output.stdout).unwrap()
+}
+
 /// What both variants must hold: summary, evaluation and report agree; both runs share the
-/// split and the frames run.
-fn check_outputs(out: &Path, stdout: &str) -> serde_json::Value {
+/// split and the frames run; the independent run is the two single-branch runs exactly, the
+/// joint run fine-tuned from them.
+fn check_outputs(
+    out: &Path,
+    stdout: &str,
+    human_run: &Path,
+    cache: Option<&Path>,
+) -> serde_json::Value {
     let summary = json(&out.join("summary.json"));
     assert!(summary["test_pairs"].as_u64().unwrap() >= 1, "{summary}");
     assert_eq!(summary["joint"]["lambda"], 1.0);
@@ -75,6 +95,8 @@ fn check_outputs(out: &Path, stdout: &str) -> serde_json::Value {
             h["human_frame_accuracy"], eval["human"]["frame_accuracy"],
             "{variant}"
         );
+        assert_eq!(summary["test_human_frames"], eval["human"]["frames"]);
+        assert_eq!(summary["test_robot_frames"], eval["robot"]["frames"]);
         for key in [
             "alignment_score",
             "alignment_soft",
@@ -96,6 +118,15 @@ fn check_outputs(out: &Path, stdout: &str) -> serde_json::Value {
             ),
             out.join("robot_frames")
         );
+        // Both variants start from the same two single-branch runs.
+        assert_eq!(
+            Path::new(rc["joint"]["config"]["init_human"].as_str().unwrap()),
+            human_run
+        );
+        assert_eq!(
+            Path::new(rc["joint"]["config"]["init_robot"].as_str().unwrap()),
+            out.join("robot_sequence")
+        );
         assert_eq!(
             std::fs::read(run.join("split.json")).unwrap(),
             std::fs::read(out.join("joint/split.json")).unwrap(),
@@ -113,17 +144,46 @@ fn check_outputs(out: &Path, stdout: &str) -> serde_json::Value {
             h["alignment_score"].as_f64().unwrap()
         )));
     }
-    // The joint objective falls over its epochs.
-    let curve = common::curve(&out.join("joint"));
-    let loss = |e: &serde_json::Value| e["train_loss"].as_f64().unwrap();
-    assert!(
-        loss(curve.last().unwrap()) < loss(&curve[0]),
-        "{:?}",
-        curve.iter().map(loss).collect::<Vec<_>>()
+    // The prior baseline: each head predicting its class frequencies scores the majority
+    // share, below both trained variants on the robot branch.
+    let prior = &summary["prior"];
+    let eval = json(&out.join("joint/eval_test.json"));
+    assert_eq!(
+        prior["robot_frame_accuracy"],
+        eval["baselines"]["prior"]["robot_frame_accuracy"]
     );
+    assert!(prior.get("run").is_none(), "{prior}");
+    // The independent baseline is the two single-branch runs as they were selected: no joint
+    // epoch, and each branch scores on the test pairs exactly what its own run scores alone.
+    let independent = out.join("independent");
+    assert!(
+        std::fs::read_to_string(independent.join("metrics.jsonl"))
+            .unwrap()
+            .trim()
+            .is_empty()
+    );
+    let state = json(&independent.join("checkpoint/state.json"));
+    assert!(
+        state["stop_reason"].as_str().unwrap().contains("assembled"),
+        "{state}"
+    );
+    let human_alone = eval_json(human_run, cache);
+    let robot_alone = eval_json(&out.join("robot_sequence"), cache);
+    let i = &summary["independent"];
+    assert_eq!(
+        i["human_frame_accuracy"], human_alone["frame_accuracy"],
+        "{human_alone}"
+    );
+    assert_eq!(
+        i["robot_frame_accuracy"], robot_alone["frame_accuracy"],
+        "{robot_alone}"
+    );
+    // The joint run trained: at least one epoch from the independent heads.
+    assert!(!common::curve(&out.join("joint")).is_empty());
     let manifest = json(&out.join("data/manifest.json"));
     assert_eq!(manifest["episodes"].as_array().unwrap().len(), 10);
     assert!(stdout.contains("quickstart done"), "{stdout}");
+    assert!(stdout.contains("prior (class frequencies):"), "{stdout}");
     assert!(
         stdout.contains(&format!(
             "report: {}",
@@ -144,7 +204,8 @@ fn quickstart_runs_end_to_end_on_the_tiny_scene_and_reuses_its_work() {
     let output = quickstart(&out, None);
     common::assert_success(&output);
     let stdout = String::from_utf8_lossy(&output.stdout).to_string();
-    let summary = check_outputs(&out.canonicalize().unwrap(), &stdout);
+    let out = out.canonicalize().unwrap();
+    let summary = check_outputs(&out, &stdout, &out.join("human"), None);
     assert!(
         summary["human_backbone"]
             .as_str()
@@ -152,18 +213,22 @@ fn quickstart_runs_end_to_end_on_the_tiny_scene_and_reuses_its_work() {
             .starts_with("mobilenet_v2"),
         "{summary}"
     );
-    assert!(
-        !out.join("human").exists(),
-        "no small CNN with pretrained weights"
+    // The best human recipe: pretrained appearance and motion features of both fixed
+    // cameras, standardised, with frame-to-frame changes.
+    let human = json(&out.join("human/config.json"));
+    let backbone = &human["human"]["backbone"];
+    assert_eq!(backbone["kind"], "mobilenet_v2", "{human}");
+    assert_eq!(backbone["motion_grid"], serde_json::json!([16, 9]));
+    assert_eq!(
+        backbone["extra_cameras"],
+        serde_json::json!(["036422060215"])
     );
+    assert_eq!(human["human"]["head"]["standardize"], true);
 
     // A second run generates nothing, trains no further epoch and reports the same numbers.
     let metrics = |run: &str| std::fs::read(out.join(run).join("metrics.jsonl")).unwrap();
-    let before = [
-        metrics("robot_frames"),
-        metrics("joint"),
-        metrics("independent"),
-    ];
+    let runs = ["robot_frames", "human", "robot_sequence", "joint"];
+    let before = runs.map(metrics);
     let again = quickstart(&out, None);
     common::assert_success(&again);
     let stderr = String::from_utf8_lossy(&again.stderr);
@@ -171,14 +236,7 @@ fn quickstart_runs_end_to_end_on_the_tiny_scene_and_reuses_its_work() {
         stderr.contains("0 camera frames written this time"),
         "{stderr}"
     );
-    assert_eq!(
-        before,
-        [
-            metrics("robot_frames"),
-            metrics("joint"),
-            metrics("independent")
-        ]
-    );
+    assert_eq!(before, runs.map(metrics));
     let second = json(&out.join("summary.json"));
     assert_eq!(second["joint"], summary["joint"]);
     std::fs::remove_dir_all(&dir).ok();
@@ -194,7 +252,7 @@ fn quickstart_without_pretrained_weights_trains_a_small_cnn_and_the_joint_run_fr
     common::assert_success(&output);
     let stdout = String::from_utf8_lossy(&output.stdout).to_string();
     let out = out.canonicalize().unwrap();
-    let summary = check_outputs(&out, &stdout);
+    let summary = check_outputs(&out, &stdout, &out.join("human"), Some(&empty_cache));
     assert!(
         stdout.contains("human backbone: small_cnn trained end to end"),
         "{stdout}"

@@ -39,8 +39,9 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// The main job end to end: generate a paired dataset, train both branches jointly (and
-    /// independently, the baseline), evaluate on held-out pairs and write the report.
+    /// The main job end to end: generate a paired dataset, train each branch alone (the
+    /// independent baseline), fine-tune both jointly, evaluate on held-out pairs beside the
+    /// prior baseline and write the report.
     #[cfg(feature = "render")]
     Quickstart(quickstart::QuickstartArgs),
     /// Run scripted demonstrations without rendering and report success and label quality.

@@ -1,5 +1,6 @@
 //! `alignsim quickstart`: the main job end to end on one machine (`pipeline::quickstart`):
-//! paired data, the robot frames run, the joint run and its independent baseline, the report.
+//! paired data, the robot frames run, the independent baseline (two single-branch runs), the
+//! joint run fine-tuned from them, the report.
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -22,7 +23,7 @@ pub struct QuickstartArgs {
     #[arg(long, default_value = "scenes/pick_place.toml")]
     scene: PathBuf,
     /// Episode pairs (a robot demonstration and its human twin each).
-    #[arg(long, default_value_t = 30)]
+    #[arg(long, default_value_t = 32)]
     episodes: u64,
     /// Generator seed (the data) and training seed.
     #[arg(long, default_value_t = 0)]
@@ -33,8 +34,9 @@ pub struct QuickstartArgs {
     /// Epochs of the per-frame robot model.
     #[arg(long, default_value_t = 4)]
     robot_epochs: usize,
-    /// Epochs (at most; early stopping) of the joint and the independent run.
-    #[arg(long, default_value_t = 60)]
+    /// Epochs (at most; early stopping) of each branch's single-branch head (the independent
+    /// baseline); the joint fine-tuning takes at most 30.
+    #[arg(long, default_value_t = 100)]
     joint_epochs: usize,
     /// Parallel generator workers (default: one per core).
     #[arg(long)]
@@ -42,7 +44,7 @@ pub struct QuickstartArgs {
 }
 
 /// The closing lines on the terminal.
-fn print_summary(summary: &Summary, evaluation: &alignsim::eval::joint::JointEvaluation) {
+fn print_summary(summary: &Summary) {
     println!(
         "\nquickstart done in {:.1} min: {}",
         summary.seconds / 60.0,
@@ -51,17 +53,16 @@ fn print_summary(summary: &Summary, evaluation: &alignsim::eval::joint::JointEva
     println!("  human backbone: {}", summary.human_backbone);
     println!(
         "  {} held-out test pairs ({} human, {} robot frames)",
-        summary.test_pairs, evaluation.human.frames, evaluation.robot.frames
+        summary.test_pairs, summary.test_human_frames, summary.test_robot_frames
     );
-    for h in [&summary.joint, &summary.independent] {
+    for (name, h) in [
+        ("joint (lambda 1):", &summary.joint),
+        ("independent (two runs):", &summary.independent),
+        ("prior (class frequencies):", &summary.prior),
+    ] {
         println!(
-            "  {:<28} S {:.3}  agreement {:.3}  human acc {:.3} (macro {:.3})  robot acc {:.3} \
+            "  {name:<28} S {:.3}  agreement {:.3}  human acc {:.3} (macro {:.3})  robot acc {:.3} \
              (macro {:.3})",
-            if h.lambda > 0.0 {
-                format!("joint (lambda {}):", h.lambda)
-            } else {
-                "independent (lambda 0):".to_string()
-            },
             h.alignment_score,
             h.agreement,
             h.human_frame_accuracy,
@@ -93,6 +94,6 @@ pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
     let mut report = reporter(&bar, std::io::stderr().is_terminal());
     let done = quickstart(&request, &on_generate, &mut report)?;
     drop(report);
-    print_summary(&done.summary, &done.joint);
+    print_summary(&done.summary);
     Ok(ExitCode::SUCCESS)
 }

@@ -14,6 +14,7 @@ use alignsim::pipeline::evaluate::{self, EvalRequest, EvalSplit, RunEvaluation};
 use alignsim::run::config::BackboneKind;
 use alignsim::run::config::{HumanConfig, RobotConfig};
 use alignsim::train::Progress;
+use alignsim::train::experiment::JointStart;
 use alignsim::train::human::HumanRequest;
 use alignsim::train::robot::RobotRequest;
 use alignsim::vocab::choice::Choice;
@@ -46,8 +47,9 @@ pub struct ExperimentArgs {
 
 #[derive(Subcommand)]
 enum ExperimentCommand {
-    /// The same data, split and seeds: independently trained branches (lambda 0) vs joint
-    /// training; per-class accuracy of both branches, S and agreement on the test pairs.
+    /// The same data, split and seeds: independently trained branches (two single-branch
+    /// runs) vs joint training; per-class accuracy of both branches, S and agreement on the
+    /// test pairs.
     JointVsIndependent(JointVsIndependentArgs),
     /// Both variants trained on one scene, evaluated on its test pairs and on another scene.
     CrossScene(CrossSceneArgs),
@@ -174,6 +176,10 @@ struct ExperimentFlags {
     /// vary. Needed with init_human or init_robot runs, which were trained on one split.
     #[arg(long)]
     same_split: bool,
+    /// Where the joint variant's heads start: `fresh` seeded heads, or the `independent`
+    /// variant's two single-branch runs of the same seed and split, fine-tuned jointly.
+    #[arg(long, value_parser = choice::<JointStart>(), default_value = "fresh")]
+    joint_start: JointStart,
 }
 
 impl ExperimentFlags {
@@ -190,6 +196,7 @@ impl ExperimentFlags {
             cache_dir: self.flags.run.cache.clone(),
             provenance: provenance(),
             vary_split: !self.same_split,
+            joint_start: self.joint_start,
         })
     }
 }

@@ -1,8 +1,10 @@
 //! The main job end to end on one machine (`alignsim quickstart`): generates a paired dataset,
-//! trains the robot branch's per-frame model, trains both branches jointly (and, as the
-//! baseline, independently: lambda 0) on the same split, evaluates on held-out pairs and writes
-//! the report and `OUT/summary.json`. Every stage resumes: a second run reuses the data, the
-//! caches and finished runs.
+//! trains the robot branch's per-frame model, trains each branch alone with its best recipe
+//! (the independent baseline: a human run over frozen appearance and motion features, a robot
+//! sequence run over the per-frame model, each selected on its own val loss), fine-tunes both
+//! jointly from there, evaluates both on the held-out test pairs beside the prior baseline and
+//! writes the report and `OUT/summary.json`. Every stage resumes: a second run reuses the
+//! data, the caches and finished runs.
 
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
@@ -14,11 +16,13 @@ use super::PipelineError;
 use super::evaluate::evaluate_joint_run;
 use crate::data::{SplitConfig, SplitName};
 use crate::eval::joint::JointEvaluation;
+use crate::formats::episode::layout::OVERHEAD_SERIAL;
 use crate::formats::episode::{ImageFormat, manifest::sha256_hex};
 use crate::generate::{self, GenerateOptions};
 use crate::run::config::{HumanConfig, JointConfig, RobotConfig};
 use crate::train::Progress;
 use crate::train::human::{HumanRequest, train_human};
+use crate::train::independent::{IndependentRuns, train_independent};
 use crate::train::joint::{JointRequest, train_joint};
 use crate::train::robot::RobotRequest;
 use crate::vocab::fsio::write_atomic;
@@ -39,7 +43,7 @@ pub struct QuickstartRequest {
     pub robot_samples: usize,
     /// Epochs of the per-frame robot model.
     pub robot_epochs: usize,
-    /// Epochs (at most; early stopping) of the joint and the independent run.
+    /// Epochs (at most; early stopping) of each single-branch head and of the joint run.
     pub joint_epochs: usize,
     /// Parallel generator workers.
     pub workers: usize,
@@ -52,10 +56,12 @@ pub struct Stage {
     pub seconds: f64,
 }
 
-/// Headline numbers of one variant on the test pairs.
+/// Headline numbers of one variant (or baseline) on the test pairs.
 #[derive(Clone, Debug, Serialize)]
 pub struct Headline {
-    pub run: PathBuf,
+    /// The run folder; absent for a baseline.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub run: Option<PathBuf>,
     pub lambda: f64,
     pub alignment_score: f64,
     pub alignment_soft: f64,
@@ -69,7 +75,7 @@ pub struct Headline {
 impl Headline {
     fn new(run: &Path, lambda: f64, e: &JointEvaluation) -> Headline {
         Headline {
-            run: run.to_path_buf(),
+            run: Some(run.to_path_buf()),
             lambda,
             alignment_score: e.scores.alignment_score,
             alignment_soft: e.scores.alignment_soft,
@@ -78,6 +84,23 @@ impl Headline {
             human_macro_accuracy: e.human.macro_accuracy,
             robot_frame_accuracy: e.robot.frame_accuracy,
             robot_macro_accuracy: e.robot.macro_accuracy,
+        }
+    }
+
+    /// The prior baseline of an evaluation: each head predicting its branch's class
+    /// frequencies over the test frames.
+    fn prior(e: &JointEvaluation) -> Headline {
+        let b = &e.baselines.prior;
+        Headline {
+            run: None,
+            lambda: 0.0,
+            alignment_score: b.scores.alignment_score,
+            alignment_soft: b.scores.alignment_soft,
+            agreement: b.scores.agreement,
+            human_frame_accuracy: b.human_frame_accuracy,
+            human_macro_accuracy: b.human_macro_accuracy,
+            robot_frame_accuracy: b.robot_frame_accuracy,
+            robot_macro_accuracy: b.robot_macro_accuracy,
         }
     }
 }
@@ -91,8 +114,14 @@ pub struct Summary {
     pub seed: u64,
     pub human_backbone: String,
     pub test_pairs: usize,
+    /// Test frames scored per branch.
+    pub test_human_frames: usize,
+    pub test_robot_frames: usize,
     pub joint: Headline,
+    /// Two single-branch runs, each selected on its own validation split.
     pub independent: Headline,
+    /// Each head predicting its branch's class frequencies over the test frames.
+    pub prior: Headline,
     pub report: PathBuf,
     pub stages: Vec<Stage>,
     pub seconds: f64,
@@ -104,13 +133,14 @@ pub struct Quickstart {
     pub joint: JointEvaluation,
 }
 
-/// The split every stage shares: 60/20/20 by episode pair, so a small dataset still holds a
-/// few test pairs, and the joint runs' test pairs are never seen by the robot frames run.
+/// The split every stage shares: half the pairs train, a sixth validate (model selection)
+/// and a third test, so the default 32 pairs hold 11 test pairs, and no run of any stage
+/// trains or validates on them.
 fn split() -> SplitConfig {
     SplitConfig {
-        train_fraction: 0.6,
-        val_fraction: 0.2,
-        test_fraction: 0.2,
+        train_fraction: 0.5,
+        val_fraction: 0.17,
+        test_fraction: 0.33,
         ..SplitConfig::default()
     }
 }
@@ -123,10 +153,10 @@ fn robot_config(request: &QuickstartRequest) -> RobotConfig {
     config
 }
 
-/// How the joint runs get their human branch.
+/// How the runs get their human branch.
 enum HumanSource {
-    /// The pretrained MobileNetV2, frozen.
-    Pretrained,
+    /// The pretrained MobileNetV2, frozen, viewing these extra cameras too.
+    Pretrained { extra_cameras: Vec<String> },
     /// An end-to-end human run (small CNN), its trained backbone frozen.
     Run(PathBuf),
 }
@@ -151,32 +181,75 @@ fn human_toml(request: &QuickstartRequest) -> String {
     )
 }
 
-fn joint_toml(
-    request: &QuickstartRequest,
-    frames_run: &Path,
-    human: &HumanSource,
-    lambda: f64,
-) -> String {
+/// The fixed cameras of `scene` other than the one the runs label (the overhead RH20T camera
+/// where the scene has it, else its first camera by name): the human branch's extra views.
+fn extra_cameras(scene: &Scene) -> Vec<String> {
+    let fixed: Vec<&str> = scene
+        .cameras
+        .iter()
+        .filter(|c| c.tcp_to_camera.is_none())
+        .map(|c| c.name.as_str())
+        .collect();
+    let labelled = scene
+        .cameras
+        .iter()
+        .map(|c| c.name.as_str())
+        .find(|&n| n == OVERHEAD_SERIAL)
+        .or_else(|| scene.cameras.iter().map(|c| c.name.as_str()).min());
+    fixed
+        .into_iter()
+        .filter(|&n| Some(n) != labelled)
+        .map(str::to_string)
+        .collect()
+}
+
+/// The configuration of the independent baseline (both branches' recipes, the shared split):
+/// each branch's single-branch run trains on it alone.
+fn independent_toml(request: &QuickstartRequest, frames_run: &Path, human: &HumanSource) -> String {
     let path = |p: &Path| toml::Value::String(p.display().to_string());
     let (top, table) = match human {
-        HumanSource::Pretrained => (
+        HumanSource::Pretrained { extra_cameras } => (
             String::new(),
-            "[human]\nbackbone = { kind = \"mobilenet_v2\" }\n\
-             head = { bidirectional = true, dropout = 0.5 }\n"
-                .to_string(),
+            format!(
+                "[human]\nbackbone = {{ kind = \"mobilenet_v2\", extra_cameras = {}, \
+                 motion_grid = [16, 9] }}\n\
+                 head = {{ bidirectional = true, dropout = 0.5, deltas = true, standardize = true }}\n",
+                toml::Value::Array(
+                    extra_cameras
+                        .iter()
+                        .map(|c| toml::Value::String(c.clone()))
+                        .collect()
+                )
+            ),
         ),
         HumanSource::Run(run) => (format!("init_human = {}\n", path(run)), String::new()),
     };
     format!(
-        "# alignsim quickstart: both branches as LSTM heads over frozen features, trained \
-         together on aligned pairs (loss CE_h + CE_r - lambda S_soft).\n\
-         lambda = {lambda:?}\nalignment = \"progress\"\n{top}{split}{table}\
+        "# alignsim quickstart: the independent baseline. The human branch (LSTM head over \
+         frozen appearance and motion features, standardised) and the robot branch (LSTM head \
+         over the frozen Perceiver features) each trained alone and selected on its own val \
+         loss.\n\
+         {top}{split}{table}\
          [robot]\nframes_run = {}\nhead = {{ hidden = 256, bidirectional = true, dropout = 0.3 }}\n\
-         [train]\nseed = {}\nepochs = {}\nearly_stopping_patience = 30\noptimizer = {{ lr = 0.001 }}\n",
+         [train]\nseed = {}\nepochs = {}\nbatch_size = 4\nearly_stopping_patience = 25\n\
+         plateau_factor = 0.5\nplateau_patience = 5\noptimizer = {{ lr = 0.001 }}\n",
         path(frames_run),
         request.seed,
         request.joint_epochs,
         split = split_toml()
+    )
+}
+
+/// The joint run's training: both heads start from the independent runs and are fine-tuned
+/// together on the pairs (loss CE_h + CE_r - lambda S_soft), at a tenth of their rate.
+fn joint_train_toml(request: &QuickstartRequest) -> String {
+    format!(
+        "# alignsim quickstart: the joint run, both heads from the independent runs, fine-tuned \
+         together (loss CE_h + CE_r - lambda S_soft).\n\
+         lambda = 1.0\n[train]\nseed = {}\nepochs = {}\nbatch_size = 4\n\
+         early_stopping_patience = 10\noptimizer = {{ lr = 0.0001 }}\n",
+        request.seed,
+        request.joint_epochs.min(30),
     )
 }
 
@@ -207,11 +280,159 @@ pub fn quickstart(
         })?;
     let data = out.join("data");
     let cache = out.join("cache");
+    let scene = Scene::load(&request.scene)?;
 
     // 1. Data: both embodiments of every episode, one folder.
-    stages.push(generate_data(request, &data, on_generate, progress)?);
+    stages.push(generate_data(
+        request,
+        &scene,
+        &data,
+        on_generate,
+        progress,
+    )?);
 
     // 2. The robot branch's per-frame model (its frozen features feed the robot head).
+    let frames_run = out.join("robot_frames");
+    stages.push(robot_frames(request, &out, &data, &cache, progress)?);
+
+    // 3. The human backbone: the pretrained one if tools/setup.sh fetched it, else a small CNN
+    // trained end to end (then frozen).
+    let (human, human_backbone) =
+        human_branch(request, &scene, &out, &data, &cache, &mut stages, progress)?;
+    progress(Progress::Info(format!("human backbone: {human_backbone}")));
+
+    // 4. The independent baseline: each branch alone, selected on its own val loss.
+    let t = Instant::now();
+    let runs = IndependentRuns {
+        human: match &human {
+            HumanSource::Run(run) => run.clone(),
+            HumanSource::Pretrained { .. } => out.join("human"),
+        },
+        robot: out.join("robot_sequence"),
+        assembled: out.join("independent"),
+    };
+    stage(
+        progress,
+        &format!(
+            "4/5 independent baseline: the human run {}, the robot sequence run {}, side by side \
+             in {}",
+            runs.human.display(),
+            runs.robot.display(),
+            runs.assembled.display()
+        ),
+    );
+    let config_path = out.join("independent.toml");
+    write_atomic(
+        &config_path,
+        independent_toml(request, &frames_run, &human).as_bytes(),
+    )?;
+    let config = JointConfig::load(&config_path).map_err(crate::train::TrainError::from)?;
+    let independent_config = train_independent(
+        std::slice::from_ref(&data),
+        &config,
+        &runs,
+        Some(&cache),
+        progress,
+    )?;
+    let (independent, _) = evaluate(&runs.assembled, &data, &cache, progress)?;
+    stages.push(Stage {
+        stage: "independent runs",
+        seconds: t.elapsed().as_secs_f64(),
+    });
+
+    // 5. The joint run: both heads from the independent runs, fine-tuned together.
+    let t = Instant::now();
+    let joint_run = out.join("joint");
+    stage(
+        progress,
+        &format!(
+            "5/5 joint run (lambda 1, from the independent runs): {}",
+            joint_run.display()
+        ),
+    );
+    let config_path = out.join("joint.toml");
+    write_atomic(&config_path, joint_train_toml(request).as_bytes())?;
+    let joint_settings = JointConfig::load(&config_path).map_err(crate::train::TrainError::from)?;
+    train_joint(
+        &JointRequest {
+            data: vec![data.clone()],
+            out: joint_run.clone(),
+            config: JointConfig {
+                lambda: joint_settings.lambda,
+                train: joint_settings.train,
+                ..independent_config
+            },
+            resume: true,
+            cache_dir: Some(cache.clone()),
+        },
+        progress,
+    )?;
+    let (joint, files) = evaluate(&joint_run, &data, &cache, progress)?;
+    stages.push(Stage {
+        stage: "joint run",
+        seconds: t.elapsed().as_secs_f64(),
+    });
+    let e = &joint.evaluation;
+    let summary = Summary {
+        out: out.clone(),
+        scene: request.scene.clone(),
+        episodes: request.episodes,
+        seed: request.seed,
+        human_backbone,
+        test_pairs: e.pairs,
+        test_human_frames: e.human.frames,
+        test_robot_frames: e.robot.frames,
+        joint: Headline::new(&joint_run, 1.0, e),
+        independent: Headline::new(&runs.assembled, 0.0, &independent.evaluation),
+        prior: Headline::prior(e),
+        report: files.report,
+        stages,
+        seconds: started.elapsed().as_secs_f64(),
+    };
+    write_atomic(
+        &out.join("summary.json"),
+        serde_json::to_string_pretty(&summary)
+            .expect("a summary serialises")
+            .as_bytes(),
+    )?;
+    Ok(Quickstart {
+        summary,
+        joint: joint.evaluation,
+    })
+}
+
+/// A run's test evaluation (its `eval_test.json` and report written as `alignsim eval` does).
+fn evaluate(
+    run: &Path,
+    data: &Path,
+    cache: &Path,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<
+    (
+        crate::eval::joint::JointResult,
+        crate::eval::report::ReportFiles,
+    ),
+    PipelineError,
+> {
+    let (result, files, _) = evaluate_joint_run(
+        run,
+        std::slice::from_ref(&data.to_path_buf()),
+        Some(SplitName::Test),
+        "test",
+        Some(cache),
+        progress,
+    )?;
+    Ok((result, files))
+}
+
+/// Stage 2: the robot branch's per-frame model (`OUT/robot_frames`).
+fn robot_frames(
+    request: &QuickstartRequest,
+    out: &Path,
+    data: &Path,
+    cache: &Path,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<Stage, PipelineError> {
     let t = Instant::now();
     let frames_run = out.join("robot_frames");
     stage(
@@ -229,103 +450,17 @@ pub fn quickstart(
     )?;
     crate::train::train_robot(
         &RobotRequest {
-            data: vec![data.clone()],
-            out: frames_run.clone(),
+            data: vec![data.to_path_buf()],
+            out: frames_run,
             config: robot_config,
             resume: true,
-            cache_dir: Some(cache.clone()),
+            cache_dir: Some(cache.to_path_buf()),
         },
         progress,
     )?;
-    stages.push(Stage {
+    Ok(Stage {
         stage: "robot frames run",
         seconds: t.elapsed().as_secs_f64(),
-    });
-
-    // 3. The human branch: the pretrained backbone if tools/setup.sh fetched it, else a small
-    // CNN trained end to end (then frozen).
-    let (human, human_backbone) =
-        human_branch(request, &out, &data, &cache, &mut stages, progress)?;
-    progress(Progress::Info(format!("human backbone: {human_backbone}")));
-
-    // 4 and 5. The joint run and the independent baseline on the same split, each evaluated
-    // on the test pairs.
-    let mut variants = Vec::new();
-    for (k, (name, lambda)) in [("joint", 1.0), ("independent", 0.0)]
-        .into_iter()
-        .enumerate()
-    {
-        let t = Instant::now();
-        let run_dir = out.join(name);
-        stage(
-            progress,
-            &format!(
-                "{}/5 {name} run (lambda {lambda}): {}",
-                4 + k,
-                run_dir.display()
-            ),
-        );
-        let config_path = out.join(format!("{name}.toml"));
-        write_atomic(
-            &config_path,
-            joint_toml(request, &frames_run, &human, lambda).as_bytes(),
-        )?;
-        train_joint(
-            &JointRequest {
-                data: vec![data.clone()],
-                out: run_dir.clone(),
-                config: JointConfig::load(&config_path).map_err(crate::train::TrainError::from)?,
-                resume: true,
-                cache_dir: Some(cache.clone()),
-            },
-            progress,
-        )?;
-        let (result, files, _) = evaluate_joint_run(
-            &run_dir,
-            std::slice::from_ref(&data),
-            Some(SplitName::Test),
-            "test",
-            Some(&cache),
-            progress,
-        )?;
-        stages.push(Stage {
-            stage: if k == 0 {
-                "joint run"
-            } else {
-                "independent run"
-            },
-            seconds: t.elapsed().as_secs_f64(),
-        });
-        variants.push((
-            Headline::new(&run_dir, lambda, &result.evaluation),
-            files,
-            result,
-        ));
-    }
-    let (independent, _, _) = variants.pop().expect("two runs");
-    let (joint, files, result) = variants.pop().expect("two runs");
-    let summary = Summary {
-        out: out.clone(),
-        scene: request.scene.clone(),
-        episodes: request.episodes,
-        seed: request.seed,
-        human_backbone,
-        test_pairs: result.evaluation.pairs,
-        joint,
-        independent,
-        report: files.report,
-        stages,
-        seconds: started.elapsed().as_secs_f64(),
-    };
-    write_atomic(
-        &out.join("summary.json"),
-        serde_json::to_string_pretty(&summary)
-            .expect("a summary serialises")
-            .as_bytes(),
-    )?;
-    Ok(Quickstart {
-        summary,
-        joint: result.evaluation,
     })
 }
 
@@ -333,6 +468,7 @@ pub fn quickstart(
 /// unfinished one resumed).
 fn generate_data(
     request: &QuickstartRequest,
+    scene: &Scene,
     data: &Path,
     on_generate: &(dyn Fn(generate::Progress) + Sync),
     progress: &mut dyn FnMut(Progress),
@@ -360,7 +496,7 @@ fn generate_data(
         source,
     })?;
     let options = GenerateOptions {
-        scene: Scene::load(&request.scene)?,
+        scene: scene.clone(),
         scene_file: request.scene.display().to_string(),
         scene_sha256: sha256_hex(&bytes),
         episodes: request.episodes,
@@ -390,9 +526,11 @@ fn generate_data(
 }
 
 /// Stage 3: the human branch's backbone, and how the report names it: the ImageNet-pretrained
-/// MobileNetV2 when `tools/setup.sh` fetched it, else a small CNN trained end to end here.
+/// MobileNetV2 when `tools/setup.sh` fetched it (its head trains with the independent runs),
+/// else a small CNN trained end to end here (the human run of the independent baseline).
 fn human_branch(
     request: &QuickstartRequest,
+    scene: &Scene,
     out: &Path,
     data: &Path,
     cache: &Path,
@@ -401,14 +539,25 @@ fn human_branch(
 ) -> Result<(HumanSource, String), PipelineError> {
     let weights = crate::infer::default_mobilenet_weights().filter(|p| p.exists());
     if let Some(w) = weights {
+        let extra_cameras = extra_cameras(scene);
         stage(
             progress,
-            "3/5 human branch: the ImageNet-pretrained MobileNetV2, frozen",
+            &format!(
+                "3/5 human branch: the ImageNet-pretrained MobileNetV2, frozen, with motion \
+                 features; extra views: {}",
+                if extra_cameras.is_empty() {
+                    "none".to_string()
+                } else {
+                    extra_cameras.join(", ")
+                }
+            ),
         );
-        return Ok((
-            HumanSource::Pretrained,
-            format!("mobilenet_v2 (ImageNet-pretrained, {})", w.display()),
-        ));
+        let described = format!(
+            "mobilenet_v2 (ImageNet-pretrained, {}), motion features, {} view(s)",
+            w.display(),
+            1 + extra_cameras.len()
+        );
+        return Ok((HumanSource::Pretrained { extra_cameras }, described));
     }
     let t = Instant::now();
     let human_run = out.join("human");
@@ -461,8 +610,9 @@ mod tests {
         }
     }
 
-    /// The configs the stages write read back as the recipe: the shared 60/20/20 split, the
-    /// seed and epochs of the request, and the frames run or human run named.
+    /// The configs the stages write read back as the recipe: the shared split, the seed and
+    /// epochs of the request, the frames run or human run named, the human branch's motion
+    /// features and extra views, and the joint run's fine-tuning settings.
     #[test]
     fn the_stage_configs_read_back_with_the_shared_split() {
         let request = request();
@@ -476,19 +626,56 @@ mod tests {
         let human = HumanConfig::load(&load("human.toml", human_toml(&request))).unwrap();
         assert_eq!(human.split, split());
         assert_eq!((human.train.seed, human.train.epochs), (7, 3));
-        for source in [HumanSource::Pretrained, HumanSource::Run("h".into())] {
-            let text = joint_toml(&request, Path::new("frames"), &source, 0.0);
-            let joint = JointConfig::load(&load("joint.toml", text)).unwrap();
-            assert_eq!(joint.split, split());
-            assert_eq!(joint.lambda, 0.0);
-            assert_eq!(joint.robot.frames_run.as_deref(), Some(Path::new("frames")));
-            let init = joint.init_human.as_deref().map(Path::to_path_buf);
+        let pretrained = HumanSource::Pretrained {
+            extra_cameras: vec!["side".into()],
+        };
+        for source in [pretrained, HumanSource::Run("h".into())] {
+            let text = independent_toml(&request, Path::new("frames"), &source);
+            let config = JointConfig::load(&load("independent.toml", text)).unwrap();
+            config.validate().unwrap();
+            assert_eq!(config.split, split());
+            assert_eq!((config.train.seed, config.train.epochs), (7, 3));
+            assert_eq!(
+                config.robot.frames_run.as_deref(),
+                Some(Path::new("frames"))
+            );
+            let init = config.init_human.as_deref().map(Path::to_path_buf);
             match source {
-                HumanSource::Pretrained => assert_eq!(init, None),
+                HumanSource::Pretrained { .. } => {
+                    assert_eq!(init, None);
+                    let b = &config.human.backbone;
+                    assert_eq!(b.extra_cameras, ["side"]);
+                    assert_eq!(b.motion_grid, Some([16, 9]));
+                    assert!(config.human.head.standardize && config.human.head.deltas);
+                }
                 HumanSource::Run(run) => assert_eq!(init, Some(run)),
             }
         }
+        let joint = JointConfig::load(&load("joint.toml", joint_train_toml(&request))).unwrap();
+        assert_eq!(joint.lambda, 1.0);
+        assert_eq!((joint.train.seed, joint.train.optimizer.lr), (7, 1e-4));
         assert_eq!(robot_config(&request).split, split());
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// The default scene's human branch labels the overhead camera and views the side camera
+    /// too; the in-hand camera (riding on the gripper) is not a view of the person.
+    #[test]
+    fn the_extra_views_are_the_other_fixed_cameras() {
+        let scene = Scene::load(Path::new("scenes/pick_place.toml")).unwrap();
+        assert_eq!(extra_cameras(&scene), ["036422060215"]);
+        let tiny = Scene::load(Path::new("scenes/tiny.toml")).unwrap();
+        assert_eq!(extra_cameras(&tiny), ["036422060215"]);
+    }
+
+    /// The default split holds at least 10 test pairs of the default 32 and trains or
+    /// validates on none of them.
+    #[test]
+    fn the_default_split_holds_ten_test_pairs() {
+        let s = split();
+        let test = (s.test_fraction * 32.0).round() as usize;
+        let val = (s.val_fraction * 32.0).round() as usize;
+        assert!(test >= 10 && val >= 5, "{test} test, {val} val");
+        assert!((s.train_fraction + s.val_fraction + s.test_fraction - 1.0).abs() < 1e-9);
     }
 }

@@ -821,12 +821,31 @@ pub struct JointRecord {
     pub robot_class_counts: Vec<usize>,
     pub train_pairs: usize,
     pub val_pairs: usize,
+    /// True for the independent baseline: the heads of two single-branch runs (`init_human`,
+    /// `init_robot`), each trained and selected on its own validation split, put side by side
+    /// without a joint epoch (`train::joint::assemble_independent`).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub assembled: bool,
 }
 
 impl JointRecord {
     /// One line on how the run was trained, for reports.
     pub fn describe(&self) -> String {
         let c = &self.config;
+        if self.assembled {
+            let name = |p: &Option<PathBuf>| {
+                p.as_deref()
+                    .map_or_else(String::new, |p| p.display().to_string())
+            };
+            return format!(
+                "Two single-branch runs, each trained and selected on its own validation split \
+                 and put side by side (no joint epoch): the human run `{}` and the robot \
+                 sequence run `{}` (over the frozen Perceiver of `{}`).",
+                name(&c.init_human),
+                name(&c.init_robot),
+                name(&c.robot.frames_run),
+            );
+        }
         format!(
             "Trained jointly with lambda {} ({:?} timelines) on {} train / {} val pairs: an LSTM \
              head ({} hidden{}) over frozen {} features for the human branch, an LSTM head ({} \

@@ -1,9 +1,9 @@
 //! Experiments over joint runs, each written as a Markdown + JSON table and PNGs.
 //!
 //! `joint-vs-independent`: on the same data, split and seeds, the two branches trained
-//! independently (a joint run with lambda 0: the loss is the sum of the two cross-entropies,
-//! whose parameters are disjoint, so each head gets exactly its own branch's gradient) against
-//! joint training (lambda > 0). Both are evaluated on the held-out test pairs; the table holds
+//! independently (two single-branch runs, each trained and selected on its own validation
+//! split, assembled side by side: [`super::independent`]) against joint training (lambda > 0,
+//! from fresh heads or fine-tuned from the independent runs: [`JointStart`]). Both are evaluated on the held-out test pairs; the table holds
 //! each branch's per-class accuracy, S and the agreement, as mean and spread over seeds.
 //!
 //! `cross-scene`: the same two variants trained on one scene, evaluated on its held-out test
@@ -19,11 +19,13 @@ use serde::Serialize;
 
 use super::TrainError;
 use super::epochs::Progress;
+use super::independent::{IndependentRuns, train_independent};
 use super::joint::{JointRequest, evaluate_joint, train_joint};
 use crate::data::SplitName;
 use crate::eval::joint::JointEvaluation;
 use crate::eval::plots;
 use crate::run::config::{JointConfig, RobotConfig};
+use crate::vocab::choice::Choice;
 use crate::vocab::phase::Phase;
 
 /// A joint-vs-independent request.
@@ -41,6 +43,35 @@ pub struct JointVsIndependent {
     /// covers the choice of test pairs too); false keeps one split for every seed (runs
     /// started from init runs need the split those were trained on).
     pub vary_split: bool,
+    /// Where the joint variant's heads start.
+    pub joint_start: JointStart,
+}
+
+/// Where the joint variant's heads start: fresh seeded heads (the default), or the independent
+/// variant's two single-branch runs of the same seed and split, fine-tuned jointly.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum JointStart {
+    #[default]
+    Fresh,
+    Independent,
+}
+
+impl crate::vocab::choice::Choice for JointStart {
+    const CHOICES: &'static [crate::vocab::choice::Named<Self>] = &[
+        crate::vocab::choice::Named {
+            value: JointStart::Fresh,
+            name: "fresh",
+            aliases: &[],
+            help: "Seeded heads, trained jointly from the start (the default)",
+        },
+        crate::vocab::choice::Named {
+            value: JointStart::Independent,
+            name: "independent",
+            aliases: &[],
+            help: "The independent variant's two single-branch runs, fine-tuned jointly",
+        },
+    ];
 }
 
 /// A cross-scene request: both variants trained on `train` (one scene), evaluated on the
@@ -168,6 +199,18 @@ pub fn experiment_provenance(
     }
     lines.push(seeds_provenance(config, seeds, vary_split));
     lines
+}
+
+/// How the page names its two variants.
+pub(super) fn variants_sentence(lambda: f64, start: JointStart) -> String {
+    let start = match start {
+        JointStart::Fresh => "from fresh heads",
+        JointStart::Independent => "fine-tuned from the independent runs",
+    };
+    format!(
+        "Joint: lambda {lambda}, {start}; independent: two single-branch runs (a human run and a \
+         robot sequence run), each trained and selected on its own validation split"
+    )
 }
 
 /// The provenance line of an experiment's seeds and split.
@@ -329,30 +372,45 @@ pub(super) fn train_variants(
                 frames_run = Some(split_frames_run(request, source, &split, progress)?);
             }
         }
-        for variant in VARIANTS {
-            let mut config = request.config.clone();
-            config.train.seed = seed;
-            config.split = split.clone();
-            config.robot.frames_run.clone_from(&frames_run);
-            config.lambda = if variant == "joint" { lambda } else { 0.0 };
-            let run = request.out.join(format!("seed-{seed}-{variant}"));
-            progress(Progress::Info(format!(
-                "{variant} (lambda {}), seed {seed}: {}",
-                config.lambda,
-                run.display()
-            )));
-            train_joint(
-                &JointRequest {
-                    data: request.data.clone(),
-                    out: run.clone(),
-                    config,
-                    resume: true,
-                    cache_dir: request.cache_dir.clone(),
-                },
-                progress,
-            )?;
-            runs.push((variant, seed, run));
+        let mut config = request.config.clone();
+        config.train.seed = seed;
+        config.split = split.clone();
+        config.robot.frames_run.clone_from(&frames_run);
+        // The independent variant: two single-branch runs, each selected on its own val split.
+        let run = request.out.join(format!("seed-{seed}-independent"));
+        progress(Progress::Info(format!(
+            "independent (two single-branch runs), seed {seed}: {}",
+            run.display()
+        )));
+        let independent = train_independent(
+            &request.data,
+            &config,
+            &IndependentRuns::beside(&run),
+            request.cache_dir.as_deref(),
+            progress,
+        )?;
+        runs.push(("independent", seed, run));
+        if request.joint_start == JointStart::Independent {
+            config.init_human.clone_from(&independent.init_human);
+            config.init_robot.clone_from(&independent.init_robot);
         }
+        let run = request.out.join(format!("seed-{seed}-joint"));
+        progress(Progress::Info(format!(
+            "joint (lambda {lambda}, {} heads), seed {seed}: {}",
+            request.joint_start.choice_name(),
+            run.display()
+        )));
+        train_joint(
+            &JointRequest {
+                data: request.data.clone(),
+                out: run.clone(),
+                config,
+                resume: true,
+                cache_dir: request.cache_dir.clone(),
+            },
+            progress,
+        )?;
+        runs.push(("joint", seed, run));
     }
     Ok(runs)
 }
@@ -465,10 +523,11 @@ pub fn joint_vs_independent(
         &request.out,
         "joint_vs_independent",
         &format!(
-            "# Joint vs independent training\n\n{} seed(s), lambda {} for the joint variant (0 \
-             for the independent one), {} held-out test pairs. Mean ± standard deviation over \
-             seeds.\n",
-            table.seeds, table.lambda, table.test_pairs
+            "# Joint vs independent training\n\n{} seed(s), {} held-out test pairs. {}. Mean ± \
+             standard deviation over seeds.\n",
+            table.seeds,
+            table.test_pairs,
+            variants_sentence(table.lambda, request.joint_start)
         ),
         &format!(
             "Per-class test accuracy, mean over {} seed(s): independent vs joint (lambda {})",
@@ -543,14 +602,13 @@ pub fn cross_scene(
         &format!(
             "# Cross-scene: trained on one scene, evaluated on another\n\nTrained on {} \
              ({} held-out test pairs: \"train scene\"); evaluated as well on every pair of {} \
-             ({other_pairs} pairs, never seen in training: \"other scene\"). {} seed(s), lambda \
-             {} for the joint variant, 0 for the independent one. Mean ± standard deviation \
-             over seeds.\n",
+             ({other_pairs} pairs, never seen in training: \"other scene\"). {} seed(s). {}. \
+             Mean ± standard deviation over seeds.\n",
             names(&train.data),
             table.test_pairs,
             names(&request.test),
             table.seeds,
-            table.lambda
+            variants_sentence(table.lambda, train.joint_start)
         ),
         &format!(
             "Per-class accuracy on the other scene, mean over {} seed(s): independent vs joint",

@@ -13,8 +13,8 @@ use serde::Serialize;
 use super::TrainError;
 use super::epochs::Progress;
 use super::experiment::{
-    ExperimentRun, JointVsIndependent, Spread, experiment_provenance, metric_rows, spread,
-    train_variants,
+    ExperimentRun, JointStart, JointVsIndependent, Spread, experiment_provenance, metric_rows,
+    spread, train_variants, variants_sentence,
 };
 use super::joint::evaluate_joint;
 use crate::data::SplitName;
@@ -51,6 +51,8 @@ pub struct GeneraliseRow {
 pub struct GeneraliseTable {
     pub seeds: usize,
     pub lambda: f64,
+    /// Where the joint variant's heads started.
+    pub joint_start: JointStart,
     pub provenance: Vec<String>,
     pub train: Vec<PathBuf>,
     pub held_out: Vec<HeldOut>,
@@ -185,6 +187,7 @@ pub fn generalise(
     let table = GeneraliseTable {
         seeds: train.seeds,
         lambda: train.config.lambda,
+        joint_start: train.joint_start,
         provenance: {
             let roles: Vec<String> = request
                 .held_out
@@ -229,8 +232,8 @@ fn write_page(table: &GeneraliseTable, out: &std::path::Path) -> Result<(), Trai
     writeln!(
         md,
         "\nTrained on {} (\"{OWN_TEST}\": its held-out test pairs); evaluated as well on every \
-         pair of each held-out scene, never trained on: {}. {} seed(s), lambda {} for the joint \
-         variant, 0 for the independent one. Mean ± standard deviation over seeds; frame \
+         pair of each held-out scene, never trained on: {}. {} seed(s). {}. Mean ± standard \
+         deviation over seeds; frame \
          accuracy counts every frame, macro accuracy averages the classes present, majority is \
          the share of the most frequent class (what one constant prediction scores).\n",
         names(&table.train),
@@ -241,7 +244,7 @@ fn write_page(table: &GeneraliseTable, out: &std::path::Path) -> Result<(), Trai
             .collect::<Vec<_>>()
             .join(", "),
         table.seeds,
-        table.lambda
+        variants_sentence(table.lambda, table.joint_start)
     )
     .expect("write to String");
     for variant in ["independent", "joint"] {

@@ -379,6 +379,122 @@ fn pair_mix(
     })
 }
 
+/// The class weights of both branches (from the train pairs' labels) and the run's record.
+fn new_record(
+    config: &JointConfig,
+    model: &JointModel,
+    train_pairs: &[AlignedPair],
+    val_pairs: &[AlignedPair],
+) -> (Branches<Vec<f64>>, JointRecord) {
+    let (train_h, train_r) = concat(train_pairs);
+    let counts_h = SampleIndex::class_counts(&train_h);
+    let counts_r = SampleIndex::class_counts(&train_r);
+    let weights = Branches {
+        human: human_class_weights(&counts_h),
+        robot: inverse_frequency_weights(&counts_r),
+    };
+    let record = JointRecord {
+        config: config.clone(),
+        human_head: model.human_head.config.clone(),
+        robot_head: model.robot_head.config.clone(),
+        human_backbone_sha256: model.backbone.weights_sha256.clone(),
+        robot_frames_sha256: model.frames.model_sha256.clone(),
+        human_class_weights: weights.human.clone(),
+        robot_class_weights: weights.robot.clone(),
+        human_class_counts: counts_h.to_vec(),
+        robot_class_counts: counts_r.to_vec(),
+        train_pairs: train_pairs.len(),
+        val_pairs: val_pairs.len(),
+        assembled: false,
+    };
+    (weights, record)
+}
+
+/// A new joint run's `config.json` record.
+fn joint_run_config(record: JointRecord, index: &SampleIndex, model: &JointModel) -> RunConfig {
+    RunConfig {
+        joint: Some(record),
+        ..RunConfig::new(
+            Branch::Joint,
+            index.roots.clone(),
+            Vec::new(),
+            &[],
+            model.params.count(),
+        )
+    }
+}
+
+/// The independent baseline as a joint run: the heads of `config.init_human` (a human run) and
+/// `config.init_robot` (a robot sequence run), each trained and selected on its own validation
+/// split, written side by side into `request.out` without a joint epoch (lambda 0), so `eval`
+/// scores both branches and their alignment on the same pairs as a trained joint run. The
+/// init runs must not have seen the split's test pairs. An existing assembled run is returned
+/// as it is; the state file comes last, so an interrupted assembly starts again.
+pub fn assemble_independent(
+    request: &JointRequest,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<RunState, TrainError> {
+    let out = &request.out;
+    if let Some((rc, _, state)) = epochs::open(out, request.resume, Branch::Joint)? {
+        if !joint_record(out, &rc)?.assembled {
+            return Err(run_error(
+                out,
+                "is a trained joint run, not an independent baseline assembled from two \
+                 single-branch runs; choose another --out",
+            ));
+        }
+        return Ok(state);
+    }
+    let mut config = request.config.clone();
+    if config.init_human.is_none() || config.init_robot.is_none() {
+        return Err(TrainError::Config(
+            "the independent baseline needs both single-branch runs: init_human (a human run) \
+             and init_robot (a robot sequence run)"
+                .into(),
+        ));
+    }
+    config.lambda = 0.0;
+    config.validate()?;
+    let device = config.train.device.device()?;
+    let model = JointModel::build(&mut config, true, &device)?;
+    let index = joint_index(&request.data, &config, &model.frames)?;
+    let split = Split::new(&index, &config.split)?;
+    check_sources(&index, &split, &config)?;
+    let (train_pairs, val_pairs) = train_and_val_pairs(&index, &split, &config)?;
+    let (_, mut record) = new_record(&config, &model, &train_pairs, &val_pairs);
+    record.assembled = true;
+    let rc = joint_run_config(record, &index, &model);
+    let mut state = epochs::create(out, &split, &rc, config.train.optimizer.lr)?;
+    model.params.save(&out.join(run::MODEL_FILE))?;
+    run::write_metrics(out, &[])?;
+    state.finished = true;
+    // No epoch was scored: the largest finite loss stands for none (JSON has no infinity).
+    state.best_val_loss = f64::MAX;
+    state.plateau_best = f64::MAX;
+    state.stop_reason = Some(format!(
+        "assembled from the single-branch runs {} and {} (no joint epoch)",
+        config
+            .init_human
+            .as_deref()
+            .unwrap_or(Path::new(""))
+            .display(),
+        config
+            .init_robot
+            .as_deref()
+            .unwrap_or(Path::new(""))
+            .display(),
+    ));
+    run::write_json(out, run::STATE_FILE, &state)?;
+    progress(Progress::Info(format!(
+        "independent baseline: {} train / {} val pairs, the heads of the two single-branch runs \
+         in {}",
+        train_pairs.len(),
+        val_pairs.len(),
+        out.display()
+    )));
+    Ok(state)
+}
+
 /// Trains (or resumes) a joint run; returns its final state.
 pub fn train_joint(
     request: &JointRequest,
@@ -386,6 +502,12 @@ pub fn train_joint(
 ) -> Result<RunState, TrainError> {
     let out = &request.out;
     let existing = epochs::open(out, request.resume, Branch::Joint)?;
+    if let Some((rc, _, state)) = &existing
+        && joint_record(out, rc)?.assembled
+    {
+        // An independent baseline has no joint epochs to continue.
+        return Ok(state.clone());
+    }
     let mut config = match &existing {
         Some((rc, _, _)) => {
             let mut c = joint_record(out, rc)?.config.clone();
@@ -417,26 +539,8 @@ pub fn train_joint(
     check_sources(&index, &split, &config)?;
     let (mut train_pairs, mut val_pairs) = train_and_val_pairs(&index, &split, &config)?;
     let (train_h, train_r) = concat(&train_pairs);
-    let counts_h = SampleIndex::class_counts(&train_h);
-    let counts_r = SampleIndex::class_counts(&train_r);
-    let weights = Branches {
-        human: human_class_weights(&counts_h),
-        robot: inverse_frequency_weights(&counts_r),
-    };
+    let (weights, record) = new_record(&config, &model, &train_pairs, &val_pairs);
     let mut adam = Adam::new(&model.params, config.train.optimizer.clone())?;
-    let record = JointRecord {
-        config: config.clone(),
-        human_head: model.human_head.config.clone(),
-        robot_head: model.robot_head.config.clone(),
-        human_backbone_sha256: model.backbone.weights_sha256.clone(),
-        robot_frames_sha256: model.frames.model_sha256.clone(),
-        human_class_weights: weights.human.clone(),
-        robot_class_weights: weights.robot.clone(),
-        human_class_counts: counts_h.to_vec(),
-        robot_class_counts: counts_r.to_vec(),
-        train_pairs: train_pairs.len(),
-        val_pairs: val_pairs.len(),
-    };
     let (run_config, mut state) = epochs::resume_or_create(
         out,
         existing.map(|(rc, _, s)| (rc, s)),
@@ -444,16 +548,7 @@ pub fn train_joint(
         &mut adam,
         &split,
         config.train.optimizer.lr,
-        || RunConfig {
-            joint: Some(record),
-            ..RunConfig::new(
-                Branch::Joint,
-                index.roots.clone(),
-                Vec::new(),
-                &[],
-                model.params.count(),
-            )
-        },
+        || joint_run_config(record, &index, &model),
         progress,
     )?;
     if epochs::already_done(&mut state, &config.train) {

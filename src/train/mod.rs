@@ -9,6 +9,7 @@ pub mod experiment;
 pub mod fit;
 pub mod generalise;
 pub mod human;
+pub mod independent;
 pub mod joint;
 pub mod robot;
 pub mod sequence;

@@ -230,7 +230,8 @@ fn independent_toml(request: &QuickstartRequest, frames_run: &Path, human: &Huma
          over the frozen Perceiver features) each trained alone and selected on its own val \
          loss.\n\
          {top}{split}{table}\
-         [robot]\nframes_run = {}\nhead = {{ hidden = 256, bidirectional = true, dropout = 0.3 }}\n\
+         [robot]\nframes_run = {}\n\
+         head = {{ hidden = 256, layers = 2, bidirectional = true, dropout = 0.3 }}\n\
          [train]\nseed = {}\nepochs = {}\nbatch_size = 4\nearly_stopping_patience = 25\n\
          plateau_factor = 0.5\nplateau_patience = 5\noptimizer = {{ lr = 0.001 }}\n",
         path(frames_run),
@@ -638,6 +639,10 @@ mod tests {
             assert_eq!(
                 config.robot.frames_run.as_deref(),
                 Some(Path::new("frames"))
+            );
+            assert_eq!(
+                (config.robot.head.layers, config.robot.head.hidden),
+                (2, 256)
             );
             let init = config.init_human.as_deref().map(Path::to_path_buf);
             match source {

@@ -167,6 +167,47 @@ fn every_results_page_states_its_provenance_and_is_linked() {
     }
 }
 
+/// Issue 39: the README's headline table is the results pages' own headline rows
+/// (`tools/headlines.py` rebuilds it), so no figure there is typed by hand; and the tool fails
+/// on a page whose headline is not in the README.
+#[test]
+fn the_readme_headlines_are_the_results_pages_own() {
+    let output = std::process::Command::new("python3")
+        .arg(root().join("tools/headlines.py"))
+        .arg("--check")
+        .output()
+        .expect("python3 runs (tools/setup.sh installs it)");
+    assert!(
+        output.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let readme = std::fs::read_to_string(root().join("README.md")).unwrap();
+    let block = readme
+        .split("<!-- headlines:begin -->")
+        .nth(1)
+        .and_then(|rest| rest.split("<!-- headlines:end -->").next())
+        .expect("the README's headline block");
+    // Every row comes from a page that says so, and every results page row is there.
+    let rows = block
+        .lines()
+        .filter(|l| l.starts_with("| ") && !l.starts_with("| what"))
+        .count();
+    let marked: usize = walk(&root().join("docs/results"))
+        .iter()
+        .chain(std::iter::once(&root().join("docs/benchmarks.md")))
+        .map(|p| {
+            std::fs::read_to_string(p)
+                .unwrap()
+                .matches("<!-- headline ")
+                .count()
+        })
+        .sum();
+    assert!(rows >= 10, "{rows} headline rows");
+    assert_eq!(rows, marked, "{block}");
+}
+
 /// Every name and alias of a [`Choice`] table is what serde writes and reads for its value, so
 /// a flag takes exactly what a config file takes.
 fn check_choice<T>()

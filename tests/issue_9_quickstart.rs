@@ -178,6 +178,51 @@ fn check_outputs(
         i["robot_frame_accuracy"], robot_alone["frame_accuracy"],
         "{robot_alone}"
     );
+    // The results page: its provenance (when, which commit, the machine, the command, the
+    // data's manifest, the split) and the table of summary.json.
+    let page = std::fs::read_to_string(out.join("quickstart.md")).unwrap();
+    let provenance: Vec<String> = serde_json::from_value(summary["provenance"].clone()).unwrap();
+    for start in [
+        "date: ",
+        "commit: ",
+        "machine: ",
+        "command: ",
+        "data (train, val and test): ",
+        "split: by episode pair",
+    ] {
+        let line = provenance
+            .iter()
+            .find(|l| l.starts_with(start))
+            .unwrap_or_else(|| panic!("no {start:?} line: {provenance:?}"));
+        assert!(page.contains(&format!("- {line}\n")), "{page}");
+    }
+    assert!(
+        provenance
+            .iter()
+            .any(|l| l.starts_with("command: ") && l.contains("quickstart")),
+        "{provenance:?}"
+    );
+    let manifest_sha = alignsim::formats::episode::manifest::sha256_hex(
+        &std::fs::read(out.join("data/manifest.json")).unwrap(),
+    );
+    assert!(
+        provenance.iter().any(|l| l.contains(&manifest_sha[..12])),
+        "{provenance:?}"
+    );
+    let j = &summary["joint"];
+    let f = |v: &serde_json::Value| format!("{:.3}", v.as_f64().unwrap());
+    assert!(
+        page.contains(&format!(
+            "| joint | {} | {} | {} / {} |",
+            f(&j["alignment_score"]),
+            f(&j["agreement"]),
+            f(&j["human_frame_accuracy"]),
+            f(&j["human_macro_accuracy"])
+        )),
+        "{page}"
+    );
+    assert!(page.contains("| prior | "), "{page}");
+    assert!(stdout.contains("results page: "), "{stdout}");
     // The joint run trained: at least one epoch from the independent heads.
     assert!(!common::curve(&out.join("joint")).is_empty());
     let manifest = json(&out.join("data/manifest.json"));

@@ -73,6 +73,13 @@ fn print_summary(summary: &Summary) {
     }
     println!("  report: {}", summary.report.display());
     println!("  summary: {}", summary.out.join("summary.json").display());
+    println!(
+        "  results page: {}",
+        summary
+            .out
+            .join(alignsim::pipeline::quickstart::PAGE_FILE)
+            .display()
+    );
 }
 
 pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
@@ -87,6 +94,7 @@ pub fn run(args: &QuickstartArgs) -> anyhow::Result<ExitCode> {
         workers: args
             .workers
             .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get())),
+        provenance: super::train::provenance(),
     };
     let generation_bar = ProgressBar::new(0);
     let on_generate = generation_reporter(&generation_bar);

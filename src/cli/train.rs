@@ -106,7 +106,7 @@ fn held_out_sets(values: &[String]) -> anyhow::Result<Vec<alignsim::train::gener
 /// When, where and how a results table was made: the date (UTC), the commit the binary was
 /// built from (with `+changes` when its sources differed from it; `tools/build.rs`), the
 /// machine and the exact command.
-fn provenance() -> Vec<String> {
+pub(super) fn provenance() -> Vec<String> {
     let commit = env!("ALIGNSIM_BUILD_COMMIT");
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
     let host = std::fs::read_to_string("/etc/hostname").unwrap_or_default();

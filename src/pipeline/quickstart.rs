@@ -47,6 +47,9 @@ pub struct QuickstartRequest {
     pub joint_epochs: usize,
     /// Parallel generator workers.
     pub workers: usize,
+    /// When, where and how it was run (date, commit, machine, command), written at the top of
+    /// `OUT/quickstart.md` and into `summary.json`; the quickstart adds its data and split.
+    pub provenance: Vec<String>,
 }
 
 /// One stage's wall time.
@@ -108,6 +111,8 @@ impl Headline {
 /// `OUT/summary.json`.
 #[derive(Clone, Debug, Serialize)]
 pub struct Summary {
+    /// When, where and how: the request's lines, the data's manifest and the split.
+    pub provenance: Vec<String>,
     pub out: PathBuf,
     pub scene: PathBuf,
     pub episodes: u64,
@@ -374,7 +379,19 @@ pub fn quickstart(
         seconds: t.elapsed().as_secs_f64(),
     });
     let e = &joint.evaluation;
+    let mut provenance = request.provenance.clone();
+    provenance.extend(crate::train::experiment::data_provenance(
+        "train, val and test",
+        std::slice::from_ref(&data),
+    ));
+    let sp = split();
+    provenance.push(format!(
+        "split: by episode pair, seed {}, fractions {} / {} / {} (train / val / test), one split \
+         for every stage; training seed {}",
+        sp.seed, sp.train_fraction, sp.val_fraction, sp.test_fraction, request.seed
+    ));
     let summary = Summary {
+        provenance,
         out: out.clone(),
         scene: request.scene.clone(),
         episodes: request.episodes,
@@ -396,10 +413,106 @@ pub fn quickstart(
             .expect("a summary serialises")
             .as_bytes(),
     )?;
+    write_atomic(
+        &out.join(PAGE_FILE),
+        page(&summary, &joint.evaluation, &independent.evaluation).as_bytes(),
+    )?;
     Ok(Quickstart {
         summary,
         joint: joint.evaluation,
     })
+}
+
+/// The results page the quickstart writes into its folder.
+pub const PAGE_FILE: &str = "quickstart.md";
+
+/// `OUT/quickstart.md`: the summary as a results page under its provenance: both variants and
+/// the prior baseline on the test pairs, the scarce classes, each head's calibration and the
+/// stages' wall time.
+fn page(summary: &Summary, joint: &JointEvaluation, independent: &JointEvaluation) -> String {
+    use std::fmt::Write as _;
+    let mut md = String::from("# Quickstart\n\n");
+    for line in &summary.provenance {
+        writeln!(md, "- {line}").expect("write to String");
+    }
+    writeln!(
+        md,
+        "\n{} episode pairs of `{}`; scored on {} held-out test pairs ({} human, {} robot \
+         frames). Human backbone: {}. Joint: both heads fine-tuned together from the \
+         independent runs (lambda 1); independent: a human run and a robot sequence run, each \
+         selected on its own val split; prior: each head predicting its branch's class \
+         frequencies over the test frames.\n",
+        summary.episodes,
+        summary.scene.display(),
+        summary.test_pairs,
+        summary.test_human_frames,
+        summary.test_robot_frames,
+        summary.human_backbone
+    )
+    .expect("write to String");
+    md.push_str(
+        "| | S | agreement | human frame / macro | robot frame / macro | human / robot ECE |\n\
+         |---|---|---|---|---|---|\n",
+    );
+    let row = |md: &mut String, name: &str, h: &Headline, ece: Option<&JointEvaluation>| {
+        writeln!(
+            md,
+            "| {name} | {:.3} | {:.3} | {:.3} / {:.3} | {:.3} / {:.3} | {} |",
+            h.alignment_score,
+            h.agreement,
+            h.human_frame_accuracy,
+            h.human_macro_accuracy,
+            h.robot_frame_accuracy,
+            h.robot_macro_accuracy,
+            ece.map_or("-".to_string(), |e| format!(
+                "{:.3} / {:.3}",
+                e.human.calibration_error, e.robot.calibration_error
+            ))
+        )
+        .expect("write to String");
+    };
+    row(&mut md, "joint", &summary.joint, Some(joint));
+    row(
+        &mut md,
+        "independent",
+        &summary.independent,
+        Some(independent),
+    );
+    row(&mut md, "prior", &summary.prior, None);
+    md.push_str(
+        "\nPer-class test accuracy of the scarce phases (joint / independent):\n\n\
+         | | human | robot |\n|---|---|---|\n",
+    );
+    for phase in ["grasping", "lifting", "placing", "releasing"] {
+        let cell = |e: &crate::eval::Evaluation| {
+            e.per_class_accuracy
+                .get(phase)
+                .map_or("-".to_string(), |a| format!("{a:.3}"))
+        };
+        writeln!(
+            md,
+            "| {phase} | {} / {} | {} / {} |",
+            cell(&joint.human),
+            cell(&independent.human),
+            cell(&joint.robot),
+            cell(&independent.robot)
+        )
+        .expect("write to String");
+    }
+    let stages: Vec<String> = summary
+        .stages
+        .iter()
+        .map(|s| format!("{} {:.0} s", s.stage, s.seconds))
+        .collect();
+    writeln!(
+        md,
+        "\nWall time {:.1} min ({}); a run that reuses finished stages counts only what it \
+         did.",
+        summary.seconds / 60.0,
+        stages.join(", ")
+    )
+    .expect("write to String");
+    md
 }
 
 /// A run's test evaluation (its `eval_test.json` and report written as `alignsim eval` does).
@@ -608,6 +721,7 @@ mod tests {
             robot_epochs: 2,
             joint_epochs: 3,
             workers: 1,
+            provenance: Vec::new(),
         }
     }
 

@@ -159,7 +159,7 @@ pub struct ExperimentTable {
 
 /// The provenance lines of an experiment's data: per root its `manifest.json` digest (as runs
 /// record it), scene file and hash, generator seed and pair count, or that it has none.
-fn data_provenance(role: &str, roots: &[PathBuf]) -> Vec<String> {
+pub fn data_provenance(role: &str, roots: &[PathBuf]) -> Vec<String> {
     use crate::formats::episode::{layout, manifest};
     roots
         .iter()

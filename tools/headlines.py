@@ -42,6 +42,8 @@ def rows():
             if not m:
                 sys.exit(f"{page}:{line_no}: a headline comment must read "
                          "`<!-- headline N: what | figure -->`")
+            if "|" in m.group(3):
+                sys.exit(f"{page}:{line_no}: a headline has two cells, what | figure")
             found.append((int(m.group(1)), m.group(2), m.group(3),
                           page.relative_to(DOCS).as_posix()))
     orders = [r[0] for r in found]

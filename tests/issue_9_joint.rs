@@ -403,7 +403,7 @@ fn experiment_augment_adds_train_only_synthetic_pairs_and_tests_on_the_target() 
     );
     let out = dir.join("augment");
     let output = alignsim(
-        &["experiment", "augment", "--seeds", "1", "--epochs", "2"],
+        &["experiment", "augment", "--seeds", "2", "--epochs", "2"],
         &[
             ("--target", &s.data),
             ("--synthetic", &synthetic),
@@ -421,7 +421,7 @@ fn experiment_augment_adds_train_only_synthetic_pairs_and_tests_on_the_target() 
         serde_json::json!(["target only", "target + synthetic"])
     );
     let runs = table["runs"].as_array().unwrap();
-    assert_eq!(runs.len(), 2);
+    assert_eq!(runs.len(), 4);
     let json = |p: &Path| -> serde_json::Value {
         serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
     };
@@ -476,10 +476,39 @@ fn experiment_augment_adds_train_only_synthetic_pairs_and_tests_on_the_target() 
         "| metric | target only | target + synthetic |",
         "domain-shifted scene",
         "train-only",
-        "target + synthetic: 13 train pairs",
+        "target + synthetic, seed 0: 13 train pairs, 1 test pairs",
     ] {
         assert!(md.contains(expected), "{expected}: {md}");
     }
+    // Seed 1 splits the target with split seed 1, both variants alike, and each variant
+    // trains its per-frame robot model on that split.
+    for slug in ["target", "augmented"] {
+        let split = json(&out.join(format!("seed-1-{slug}/split.json")));
+        assert_eq!(split["config"]["seed"], 1, "{slug}");
+        let frames = out.join(format!("frames-{slug}-split-1"));
+        assert_eq!(json(&frames.join("split.json"))["config"]["seed"], 1);
+        let rc = json(&out.join(format!("seed-1-{slug}/config.json")));
+        assert_eq!(
+            Path::new(
+                rc["joint"]["config"]["robot"]["frames_run"]
+                    .as_str()
+                    .unwrap()
+            ),
+            frames
+        );
+    }
+    assert_eq!(
+        json(&out.join("seed-1-target/split.json"))["test"],
+        json(&out.join("seed-1-augmented/split.json"))["test"]
+    );
+    assert!(
+        table["provenance"].as_array().unwrap().iter().any(|l| l
+            .as_str()
+            .unwrap()
+            .contains("split seeds 0..=1 (one per seed)")),
+        "{}",
+        table["provenance"]
+    );
     assert!(out.join("augment_per_class.png").exists());
     // The frames run must come from the experiment itself.
     let output = alignsim(

@@ -308,6 +308,7 @@ pub fn experiment(args: &ExperimentArgs) -> anyhow::Result<ExitCode> {
                 seeds: variants.seeds,
                 cache_dir: variants.cache_dir,
                 provenance: variants.provenance,
+                vary_split: variants.vary_split,
             };
             let table = experiment::augment(&request, &mut report)?;
             drop(report);

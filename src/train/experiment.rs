@@ -693,6 +693,10 @@ pub struct Augment {
     pub cache_dir: Option<PathBuf>,
     /// As [`JointVsIndependent::provenance`].
     pub provenance: Vec<String>,
+    /// As [`JointVsIndependent::vary_split`]: seed k splits the target with split seed
+    /// `split.seed + k`, and each variant trains its per-frame robot model on that split
+    /// (`out/frames-VARIANT-split-SEED`; the first split's is `out/frames-VARIANT`).
+    pub vary_split: bool,
 }
 
 /// The augment columns.
@@ -756,10 +760,107 @@ fn check_augment(request: &Augment) -> Result<(), TrainError> {
     Ok(())
 }
 
-/// Trains, per variant, a per-frame robot model on that variant's data, then joint runs over
-/// the seeds; evaluates every run on the target's held-out test pairs (the same pairs for both
-/// variants: the synthetic roots are train-only) and writes `out/augment.{json,md}` and
-/// `out/augment_per_class.png`.
+/// One augment run: variant `k` (0 target only, 1 target + synthetic) of `seed` on
+/// `target_split`: its per-frame robot model, its joint run and the run's test evaluation, with
+/// the note on its train data and its test pairs' keys.
+fn augment_run(
+    request: &Augment,
+    seed: u64,
+    k: usize,
+    target_split: &crate::data::SplitConfig,
+    varied: bool,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<(ExperimentRun, Option<String>, Vec<String>), TrainError> {
+    let column = AUGMENT_COLUMNS[k];
+    let slug = if k == 0 { "target" } else { "augmented" };
+    let mut data = request.target.clone();
+    let mut split = target_split.clone();
+    if k == 1 {
+        data.extend(request.synthetic.iter().cloned());
+        split.train_only_roots = (request.target.len()..data.len()).collect();
+    }
+    let frames_run = request.out.join(if varied {
+        format!("frames-{slug}-split-{}", split.seed)
+    } else {
+        format!("frames-{slug}")
+    });
+    progress(Progress::Info(format!(
+        "{column}, split seed {}: per-frame robot model {}",
+        split.seed,
+        frames_run.display()
+    )));
+    let mut robot = request.robot.clone();
+    robot.split = split.clone();
+    super::train_robot(
+        &super::robot::RobotRequest {
+            data: data.clone(),
+            out: frames_run.clone(),
+            config: robot,
+            resume: true,
+            cache_dir: request.cache_dir.clone(),
+        },
+        progress,
+    )?;
+    let mut config = request.config.clone();
+    config.train.seed = seed;
+    config.split = split;
+    config.robot.frames_run = Some(frames_run);
+    let run = request.out.join(format!("seed-{seed}-{slug}"));
+    progress(Progress::Info(format!(
+        "{column}, seed {seed}: {}",
+        run.display()
+    )));
+    train_joint(
+        &JointRequest {
+            data: data.clone(),
+            out: run.clone(),
+            config,
+            resume: true,
+            cache_dir: request.cache_dir.clone(),
+        },
+        progress,
+    )?;
+    let result = evaluate_joint(
+        &run,
+        &data,
+        Some(SplitName::Test),
+        request.cache_dir.as_deref(),
+        progress,
+    )?;
+    let rc: super::RunConfig = crate::run::read_json(&run, crate::run::CONFIG_FILE)?;
+    let note = rc.joint.as_ref().map(|j| {
+        let count = |counts: &[usize], p: Phase| counts[p.index()];
+        format!(
+            "{column}, seed {seed}: {} train pairs, {} test pairs; train frames grasping / \
+             lifting: human {} / {}, robot {} / {}",
+            j.train_pairs,
+            result.evaluation.pairs,
+            count(&j.human_class_counts, Phase::Grasping),
+            count(&j.human_class_counts, Phase::Lifting),
+            count(&j.robot_class_counts, Phase::Grasping),
+            count(&j.robot_class_counts, Phase::Lifting),
+        )
+    });
+    let mut keys: Vec<String> = result.traces.iter().map(|t| t.key.clone()).collect();
+    keys.sort();
+    Ok((
+        ExperimentRun {
+            variant: column.to_string(),
+            seed,
+            run,
+            column: column.to_string(),
+            evaluation: result.evaluation,
+        },
+        note,
+        keys,
+    ))
+}
+
+/// Trains, per seed and variant, a per-frame robot model on that variant's data and the seed's
+/// split (seed k splits with split seed `split.seed + k` unless `vary_split` is off), then the
+/// joint run; evaluates every run on the target's held-out test pairs of its split (the same
+/// pairs for both variants: the synthetic roots are train-only) and writes
+/// `out/augment.{json,md}` and `out/augment_per_class.png`.
 pub fn augment(
     request: &Augment,
     progress: &mut dyn FnMut(Progress),
@@ -768,94 +869,28 @@ pub fn augment(
     let c = &request.config;
     let mut runs = Vec::new();
     let mut notes = Vec::new();
-    let mut test_sets = Vec::new();
-    for (k, column) in AUGMENT_COLUMNS.iter().enumerate() {
-        let slug = if k == 0 { "target" } else { "augmented" };
-        let mut data = request.target.clone();
-        let mut split = c.split.clone();
-        if k == 1 {
-            data.extend(request.synthetic.iter().cloned());
-            split.train_only_roots = (request.target.len()..data.len()).collect();
+    for s in 0..request.seeds as u64 {
+        let seed = c.train.seed + s;
+        let varied = request.vary_split && s > 0;
+        let mut target_split = c.split.clone();
+        if varied {
+            target_split.seed += s;
         }
-        let frames_run = request.out.join(format!("frames-{slug}"));
-        progress(Progress::Info(format!(
-            "{column}: per-frame robot model {}",
-            frames_run.display()
-        )));
-        let mut robot = request.robot.clone();
-        robot.split = split.clone();
-        super::train_robot(
-            &super::robot::RobotRequest {
-                data: data.clone(),
-                out: frames_run.clone(),
-                config: robot,
-                resume: true,
-                cache_dir: request.cache_dir.clone(),
-            },
-            progress,
-        )?;
-        for s in 0..request.seeds as u64 {
-            let seed = c.train.seed + s;
-            let mut config = c.clone();
-            config.train.seed = seed;
-            config.split = split.clone();
-            config.robot.frames_run = Some(frames_run.clone());
-            let run = request.out.join(format!("seed-{seed}-{slug}"));
-            progress(Progress::Info(format!(
-                "{column}, seed {seed}: {}",
-                run.display()
+        let mut test_sets = Vec::new();
+        for k in 0..AUGMENT_COLUMNS.len() {
+            let (run, note, keys) = augment_run(request, seed, k, &target_split, varied, progress)?;
+            notes.extend(note);
+            test_sets.push(keys);
+            runs.push(run);
+        }
+        if test_sets[0] != test_sets[1] {
+            return Err(TrainError::Config(format!(
+                "seed {seed}: the two variants' test pairs differ ({} vs {}): the synthetic \
+                 roots must be train-only and the target listed first",
+                test_sets[0].len(),
+                test_sets[1].len()
             )));
-            train_joint(
-                &JointRequest {
-                    data: data.clone(),
-                    out: run.clone(),
-                    config,
-                    resume: true,
-                    cache_dir: request.cache_dir.clone(),
-                },
-                progress,
-            )?;
-            let result = evaluate_joint(
-                &run,
-                &data,
-                Some(SplitName::Test),
-                request.cache_dir.as_deref(),
-                progress,
-            )?;
-            let rc: super::RunConfig = crate::run::read_json(&run, crate::run::CONFIG_FILE)?;
-            if s == 0
-                && let Some(j) = &rc.joint
-            {
-                let count = |counts: &[usize], p: Phase| counts[p.index()];
-                notes.push(format!(
-                    "{column}: {} train pairs; train frames grasping / lifting: human {} / {}, \
-                     robot {} / {}",
-                    j.train_pairs,
-                    count(&j.human_class_counts, Phase::Grasping),
-                    count(&j.human_class_counts, Phase::Lifting),
-                    count(&j.robot_class_counts, Phase::Grasping),
-                    count(&j.robot_class_counts, Phase::Lifting),
-                ));
-                let mut keys: Vec<String> = result.traces.iter().map(|t| t.key.clone()).collect();
-                keys.sort();
-                test_sets.push(keys);
-            }
-            runs.push(ExperimentRun {
-                variant: column.to_string(),
-                seed,
-                run,
-                column: column.to_string(),
-                evaluation: result.evaluation,
-            });
         }
-    }
-    if test_sets.len() == 2 && test_sets[0] != test_sets[1] {
-        return Err(TrainError::Config(format!(
-            "the two variants' test pairs differ ({} vs {}): the synthetic roots must be \
-             train-only and the target listed first",
-            test_sets[0].len(),
-            test_sets[1].len()
-        )));
     }
     let (target_scenes, _) = manifest_scenes(&request.target);
     let (synthetic_scenes, oversample) = manifest_scenes(&request.synthetic);
@@ -867,8 +902,7 @@ pub fn augment(
         ],
         c,
         request.seeds,
-        // One per-frame robot model per variant, so one split for every seed.
-        false,
+        request.vary_split,
     );
     let table = ExperimentTable::new(
         "augment",
@@ -883,9 +917,9 @@ pub fn augment(
          RH20T frames are read, the target is itself synthetic: a domain-shifted scene (other \
          objects, colours, distractors), standing in for the real data. Synthetic: {} \
          (generator oversampling: {}), train-only: never validated or tested on. Both variants \
-         are evaluated on the same {} held-out target test pairs; each trains its own per-frame \
-         robot model and both heads (lambda {}) on its own data. {} seed(s); mean ± standard \
-         deviation over seeds.\n\n",
+         are evaluated on the same {} held-out target test pairs (of the first split); each \
+         trains its own per-frame robot model and both heads (lambda {}) on its own data and \
+         split. {} seed(s); mean ± standard deviation over seeds.\n\n",
         target_scenes.join(", "),
         synthetic_scenes.join(", "),
         oversample.join("; "),

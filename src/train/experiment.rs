@@ -228,9 +228,12 @@ fn seeds_provenance(config: &JointConfig, seeds: usize, vary_split: bool) -> Str
         format!("split seed {} for every seed", split.seed)
     };
     format!(
-        "seeds: {seeds} (train seeds {first}..={last}), {split_seeds}, split by {:?}, fractions \
+        "seeds: {seeds} (train seeds {first}..={last}), {split_seeds}, split by {}, fractions \
          {} / {} / {}",
-        split.split_by, split.train_fraction, split.val_fraction, split.test_fraction
+        split.split_by.choice_name(),
+        split.train_fraction,
+        split.val_fraction,
+        split.test_fraction
     )
 }
 

@@ -1107,5 +1107,13 @@ fn held_out_scenes_differ_from_the_default_only_as_named() {
             assert!((a.center() - b.center()).norm() > 0.5, "{}", a.name);
         }
     }
+    // Issue 39's augment target: the everyday scene seen by the side rig, nothing else.
+    let side_cameras = side.cameras.clone();
     same_but(side, "cameras");
+    let mut both = load("everyday_side_rig");
+    assert_eq!(both.cameras, side_cameras);
+    let everyday = crate::common::load("everyday");
+    both.cameras = everyday.cameras.clone();
+    both.name = everyday.name.clone();
+    assert_eq!(both, everyday);
 }

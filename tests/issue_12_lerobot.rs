@@ -497,7 +497,7 @@ if drop_subtasks:
 #[test]
 fn data_lerobot_reads_a_dataset_through_a_cached_import() {
     use alignsim::data::{SampleIndex, index::IndexOptions};
-    let root = common::temp_dir("lerobot-data");
+    let root = common::RemovedAfter(common::temp_dir("lerobot-data"));
     let dir = root.join("episodes");
     let job = common::tiny_job(4, 5, ImageFormat::Jpg, FrameSampling::default());
     generate::generate(&dir, &job, &|_| {}).unwrap();

@@ -4,7 +4,9 @@
 
 use alignsim::Phase;
 use alignsim::align::soft::soft_alignment;
-use alignsim::align::{AlignError, Scores, dtw_probabilities, progress_timeline, timeline_error};
+use alignsim::align::{
+    AlignError, Scores, dtw_probabilities, progress_timeline, temper, timeline_error,
+};
 use candle_core::{Device, Tensor, Var};
 
 fn probs(values: &[f32]) -> [f32; 8] {
@@ -62,6 +64,68 @@ impl Tiny {
         )
         .unwrap()
     }
+}
+
+/// `alignment_temperature`: training takes S_soft of softmax(logits / T), selection tempers the
+/// predicted probabilities; both must be the same number. Against a hand value, candle's
+/// softmax of scaled logits, and the training term itself.
+#[test]
+fn tempered_probabilities_are_the_softmax_of_scaled_logits_in_training_and_selection() {
+    // q proportional to p^(1/2): sqrt(0.8) : sqrt(0.2) = 2 : 1.
+    let q = temper(&probs(&[0.8, 0.2]), 2.0);
+    assert!(
+        (q[0] - 2.0 / 3.0).abs() < 1e-6 && (q[1] - 1.0 / 3.0).abs() < 1e-6,
+        "{q:?}"
+    );
+    assert!(q[2..].iter().all(|&v| v < 1e-12), "{q:?}");
+    let p = probs(&[0.5, 0.3, 0.2]);
+    assert_eq!(temper(&p, 1.0), p);
+    // Colder than 1 sharpens: 0.5^2 : 0.3^2 : 0.2^2 = 25 : 9 : 4.
+    let sharp = temper(&p, 0.5);
+    assert!((sharp[0] - 25.0 / 38.0).abs() < 1e-6, "{sharp:?}");
+
+    let (zh, zr) = (ramp(6, 8, 0.3) * 4.0, ramp(5, 8, 1.1) * 4.0);
+    let (zh, zr) = (zh.unwrap(), zr.unwrap());
+    let rows = |z: &Tensor| -> Vec<[f32; 8]> {
+        let p = candle_nn::ops::softmax(z, 1)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
+        p.into_iter().map(|r| r.try_into().unwrap()).collect()
+    };
+    let timeline = [(0, 0), (1, 1), (2, 1), (3, 2), (4, 3), (5, 4)];
+    for t in [1.0, 2.0, 4.0] {
+        let scaled = rows(&(&zh / t).unwrap());
+        let tempered: Vec<[f32; 8]> = rows(&zh).iter().map(|p| temper(p, t)).collect();
+        for (a, b) in scaled.iter().zip(&tempered) {
+            for (x, y) in a.iter().zip(b) {
+                assert!((x - y).abs() < 1e-5, "T {t}: {a:?} vs {b:?}");
+            }
+        }
+        let train = soft_alignment(&(&zh / t).unwrap(), &(&zr / t).unwrap(), &timeline)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        let robot: Vec<[f32; 8]> = rows(&zr).iter().map(|p| temper(p, t)).collect();
+        let select = Scores::new(&tempered, &robot, &timeline).alignment_soft;
+        assert!(
+            (f64::from(train) - select).abs() < 1e-5,
+            "T {t}: {train} vs {select}"
+        );
+    }
+    // Two heads confidently agreeing: a higher temperature lowers what agreement pays.
+    let sure = [probs(&[0.96, 0.02, 0.02])];
+    let at = |t: f64| {
+        let q = [temper(&sure[0], t)];
+        Scores::new(&q, &q, &[(0, 0)]).alignment_soft
+    };
+    assert!(
+        at(1.0) > at(2.0) && at(2.0) > at(4.0),
+        "{} {} {}",
+        at(1.0),
+        at(2.0),
+        at(4.0)
+    );
 }
 
 /// Deterministic inputs and weights.

@@ -184,6 +184,19 @@ fn argmax(p: &[f32; Phase::COUNT]) -> usize {
     best
 }
 
+/// `p` at temperature `t`: softmax(log p / t), i.e. q_c proportional to p_c^(1/t), the
+/// distribution softmax(logits / t) of the logits that gave p. t = 1 returns p.
+pub fn temper(p: &[f32; Phase::COUNT], t: f64) -> [f32; Phase::COUNT] {
+    if t == 1.0 {
+        return *p;
+    }
+    let logs = p.map(|v| f64::from(v).max(1e-30).ln() / t);
+    let top = logs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let exps = logs.map(|l| (l - top).exp());
+    let sum: f64 = exps.iter().sum();
+    exps.map(|e| (e / sum) as f32)
+}
+
 /// The alignment figures of one pair (or, summed with [`Scores::merge`], of many) on a common
 /// timeline.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]

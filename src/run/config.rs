@@ -714,6 +714,15 @@ pub struct JointConfig {
     pub alignment: AlignmentMethod,
     /// Weight of the alignment term. Default 1.
     pub lambda: f64,
+    /// Temperature T of the alignment term in training and selection: S on softmax(logits / T)
+    /// of both heads. T > 1 flattens both distributions, so the term pays for agreeing on a
+    /// class more than for being sure of it. Default 1 (the paper's S; reports always give S
+    /// at T = 1).
+    pub alignment_temperature: f64,
+    /// Epochs over which the alignment weight ramps up linearly, lambda k / N in epoch k of N
+    /// (then lambda), so the heads learn their labels before they are pulled together.
+    /// Selection always uses the full lambda. Default 0 (lambda from the first epoch).
+    pub lambda_warmup_epochs: usize,
     pub init_human: Option<PathBuf>,
     pub init_robot: Option<PathBuf>,
     /// Defaults: the human branch's (Adam lr 1e-4, weight decay 1e-3, 16 pairs per step, up to
@@ -730,6 +739,8 @@ impl Default for JointConfig {
             robot: JointRobot::default(),
             alignment: AlignmentMethod::Progress,
             lambda: 1.0,
+            alignment_temperature: 1.0,
+            lambda_warmup_epochs: 0,
             init_human: None,
             init_robot: None,
             train: HumanConfig::default().train,
@@ -757,6 +768,12 @@ impl JointConfig {
             return Err(RunError::Config(format!(
                 "lambda = {}: expected a finite value >= 0",
                 self.lambda
+            )));
+        }
+        if !self.alignment_temperature.is_finite() || self.alignment_temperature <= 0.0 {
+            return Err(RunError::Config(format!(
+                "alignment_temperature = {}: expected a finite value > 0",
+                self.alignment_temperature
             )));
         }
         if self.robot.frames_run.is_none() && self.init_robot.is_none() {

@@ -920,9 +920,9 @@ pub fn augment(
          RH20T frames are read, the target is itself synthetic: a domain-shifted scene (other \
          objects, colours, distractors), standing in for the real data. Synthetic: {} \
          (generator oversampling: {}), train-only: never validated or tested on. Both variants \
-         are evaluated on the same {} held-out target test pairs (of the first split); each \
-         trains its own per-frame robot model and both heads (lambda {}) on its own data and \
-         split. {} seed(s); mean ± standard deviation over seeds.\n\n",
+         are evaluated on the same held-out target test pairs of each split ({} pairs in the \
+         first); each trains its own per-frame robot model and both heads (lambda {}) on its \
+         own data and split. {} seed(s); mean ± standard deviation over seeds.\n\n",
         target_scenes.join(", "),
         synthetic_scenes.join(", "),
         oversample.join("; "),

@@ -555,12 +555,13 @@ pub fn train_joint(
         return Ok(state);
     }
     progress(Progress::Info(format!(
-        "{} train pairs, {} val pairs ({:?} alignment, lambda {}); {} parameters: heads over \
+        "{} train pairs, {} val pairs ({:?} alignment, lambda {}{}); {} parameters: heads over \
          frozen {} features and the Perceiver features of {}",
         train_pairs.len(),
         val_pairs.len(),
         config.alignment,
         config.lambda,
+        objective_note(&config),
         run_config.parameters,
         model.backbone.kind.name(),
         model
@@ -612,6 +613,7 @@ pub fn train_joint(
         val_features: &val_features,
         mix,
         rng: ChaCha8Rng::seed_from_u64(0),
+        epoch: 0,
     };
     fit(
         &mut step,
@@ -647,6 +649,39 @@ struct JointStep<'a> {
     mix: Option<(Vec<usize>, Vec<f64>)>,
     /// The epoch's random stream: its order, then both heads' dropout masks.
     rng: ChaCha8Rng,
+    /// The epoch being trained (0-based), for the lambda warm-up.
+    epoch: usize,
+}
+
+impl JointStep<'_> {
+    /// The alignment weight of the current epoch: lambda, ramped up over
+    /// `lambda_warmup_epochs`.
+    fn lambda(&self) -> f64 {
+        lambda_at(self.config, self.epoch)
+    }
+}
+
+/// The alignment term's settings beyond lambda, for the log: `", S at T 2, warm-up 5 epochs"`.
+fn objective_note(config: &JointConfig) -> String {
+    let mut note = String::new();
+    if config.alignment_temperature != 1.0 {
+        note.push_str(&format!(", S at T {}", config.alignment_temperature));
+    }
+    if config.lambda_warmup_epochs > 0 {
+        note.push_str(&format!(", warm-up {} epochs", config.lambda_warmup_epochs));
+    }
+    note
+}
+
+/// Lambda in (0-based) epoch `epoch`: lambda (k + 1) / N during the first N =
+/// `lambda_warmup_epochs` epochs, then lambda.
+fn lambda_at(config: &JointConfig, epoch: usize) -> f64 {
+    let n = config.lambda_warmup_epochs;
+    if epoch >= n {
+        config.lambda
+    } else {
+        config.lambda * (epoch + 1) as f64 / n as f64
+    }
 }
 
 /// One branch's padded batch and its flat logits (batch * steps, classes).
@@ -683,6 +718,7 @@ fn branch_step(
 impl Step for JointStep<'_> {
     fn order(&mut self, epoch: usize) -> Result<Vec<usize>, TrainError> {
         let t = &self.config.train;
+        self.epoch = epoch;
         if self.config.alignment == AlignmentMethod::Dtw {
             let probs = predict(
                 self.model,
@@ -747,8 +783,13 @@ impl Step for JointStep<'_> {
                     .map(move |&(i, j)| (k * sh + i, k * sr + j))
             })
             .collect();
-        let soft = soft_alignment(&h.logits, &r.logits, &timeline)?;
-        let loss = ((&ce_h + &ce_r)? - (&soft * self.config.lambda)?)?;
+        let t = self.config.alignment_temperature;
+        let soft = if t == 1.0 {
+            soft_alignment(&h.logits, &r.logits, &timeline)?
+        } else {
+            soft_alignment(&(&h.logits / t)?, &(&r.logits / t)?, &timeline)?
+        };
+        let loss = ((&ce_h + &ce_r)? - (&soft * self.lambda())?)?;
         Ok(StepLoss {
             loss,
             branches: vec![(ok_h, n_h), (ok_r, n_r)],
@@ -756,15 +797,28 @@ impl Step for JointStep<'_> {
     }
 
     fn validate(&mut self, _progress: &mut dyn FnMut(Progress)) -> Result<ValSummary, TrainError> {
-        let (val, _) = evaluate_pairs(
+        let (val, probs) = evaluate_pairs(
             self.model,
             self.val_features,
             self.val_pairs,
             self.config,
             self.weights,
         )?;
+        let t = self.config.alignment_temperature;
+        let soft = if t == 1.0 {
+            val.scores.alignment_soft
+        } else {
+            let temper = |p: &[[f32; Phase::COUNT]]| -> Vec<[f32; Phase::COUNT]> {
+                p.iter().map(|q| align::temper(q, t)).collect()
+            };
+            let tempered = Branches {
+                human: temper(&probs.human),
+                robot: temper(&probs.robot),
+            };
+            pair_scores(self.val_pairs, &tempered).alignment_soft
+        };
         Ok(ValSummary {
-            loss: val.human.loss + val.robot.loss - self.config.lambda * val.scores.alignment_soft,
+            loss: val.human.loss + val.robot.loss - self.config.lambda * soft,
             accuracy: 0.5 * (val.human.frame_accuracy + val.robot.frame_accuracy),
             macro_accuracy: 0.5 * (val.human.macro_accuracy + val.robot.macro_accuracy),
             frames: val.human.frames + val.robot.frames,
@@ -973,4 +1027,36 @@ fn evaluate_joint_where(
         evaluation,
         traces: traces(&index, &pairs, &probs),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lambda_ramps_up_over_the_warm_up_epochs_then_stays() {
+        let mut config = JointConfig {
+            lambda: 2.0,
+            ..JointConfig::default()
+        };
+        assert_eq!(lambda_at(&config, 0), 2.0);
+        config.lambda_warmup_epochs = 4;
+        let ramp: Vec<f64> = (0..6).map(|e| lambda_at(&config, e)).collect();
+        assert_eq!(ramp, [0.5, 1.0, 1.5, 2.0, 2.0, 2.0]);
+    }
+
+    #[test]
+    fn a_temperature_that_is_not_positive_is_refused_by_name() {
+        for t in [0.0, -1.0, f64::NAN] {
+            let config = JointConfig {
+                alignment_temperature: t,
+                ..JointConfig::default()
+            };
+            let e = config.validate().unwrap_err().to_string();
+            assert!(
+                e.contains("alignment_temperature") && e.contains("> 0"),
+                "{e}"
+            );
+        }
+    }
 }

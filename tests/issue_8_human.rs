@@ -343,9 +343,115 @@ fn sweep_trains_every_grid_point_tabulates_and_continues() {
     common::assert_success(&run());
     assert_eq!(common::curve(&out.join("run-001")), before);
     let again = read_json(&out.join("sweep.json"));
-    assert_eq!(again, report);
+    for key in ["rows", "best", "best_run"] {
+        assert_eq!(again[key], report[key], "{key}");
+    }
+    // The page opens with its provenance: the command and the data folder (with its manifest
+    // when it has one).
+    let provenance: Vec<String> = serde_json::from_value(report["provenance"].clone()).unwrap();
+    assert!(
+        provenance
+            .iter()
+            .any(|l| l.starts_with("command: ") && l.contains("sweep --config")),
+        "{provenance:?}"
+    );
+    assert!(
+        provenance
+            .iter()
+            .any(|l| l.starts_with("data (sweep): ") && l.contains(&data.display().to_string())),
+        "{provenance:?}"
+    );
+    assert!(md.contains(&format!("- {}", provenance[0])), "{md}");
     assert_selection_ignores_the_test_split(&dir, &data, &file, &report);
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `[[variants]]`: each is laid over `[base]` and crossed with the grid, in order, named in
+/// its rows; the page gets a variant column; a repeated name or a bad key is refused, naming it.
+#[test]
+fn sweep_variants_overlay_the_base_and_cross_the_grid() {
+    use alignsim::train::sweep::{SweepConfig, SweepReport, SweepRow, markdown};
+    let dir = common::RemovedAfter(common::temp_dir("sweep-variants"));
+    std::fs::create_dir_all(&*dir).unwrap();
+    let file = dir.join("sweep.toml");
+    let write = |variants: &str| {
+        std::fs::write(
+            &file,
+            format!(
+                "data = [\"d\"]\n[base]\nbackbone = {{ kind = \"mobilenet_v2\" }}\n\
+                 head = {{ dropout = 0.5 }}\n[grid]\nhidden = [8, 16]\n{variants}"
+            ),
+        )
+        .unwrap();
+    };
+    write(
+        "[[variants]]\nname = \"frozen\"\n[[variants]]\nname = \"motion\"\n\
+         backbone = { motion_grid = [16, 9] }\nhead = { standardize = true }\n",
+    );
+    let config = SweepConfig::load(&file).unwrap();
+    let combos = config.combinations().unwrap();
+    type Point<'a> = (Option<&'a str>, usize, Option<[u32; 2]>, bool, f64);
+    let seen: Vec<Point> = combos
+        .iter()
+        .map(|(name, c)| {
+            (
+                name.as_deref(),
+                c.head.hidden,
+                c.backbone.motion_grid,
+                c.head.standardize,
+                c.head.dropout,
+            )
+        })
+        .collect();
+    assert_eq!(
+        seen,
+        [
+            (Some("frozen"), 8, None, false, 0.5),
+            (Some("frozen"), 16, None, false, 0.5),
+            (Some("motion"), 8, Some([16, 9]), true, 0.5),
+            (Some("motion"), 16, Some([16, 9]), true, 0.5),
+        ]
+    );
+    write("[[variants]]\nname = \"a\"\n[[variants]]\nname = \"a\"\n");
+    let e = SweepConfig::load(&file).unwrap_err().to_string();
+    assert!(e.contains("\"a\" is used twice"), "{e}");
+    write("[[variants]]\nname = \"bad\"\nhead = { hiden = 4 }\n");
+    let e = SweepConfig::load(&file)
+        .unwrap()
+        .combinations()
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("variant \"bad\"") && e.contains("hiden"), "{e}");
+
+    let row = |run: &str, variant: &str| SweepRow {
+        run: run.into(),
+        variant: Some(variant.into()),
+        hidden: 8,
+        lr: 1e-3,
+        batch_size: 4,
+        layers: 1,
+        epochs: 3,
+        best_epoch: 2,
+        val_loss: 0.5,
+        val_frame_accuracy: 0.8,
+        val_macro_accuracy: 0.7,
+        test_frame_accuracy: None,
+        test_macro_accuracy: None,
+    };
+    let md = markdown(&SweepReport {
+        rows: vec![row("run-001", "frozen"), row("run-002", "motion")],
+        best: 1,
+        best_run: "run-002".into(),
+        provenance: vec!["commit: abc".into()],
+    });
+    assert!(md.contains("- commit: abc\n"), "{md}");
+    assert!(md.contains("| run | variant | hidden |"), "{md}");
+    assert!(md.contains("| **run-002** | motion | 8 |"), "{md}");
+    let table: Vec<&str> = md.lines().filter(|l| l.starts_with('|')).collect();
+    assert!(
+        table.iter().all(|l| l.matches('|').count() == 13),
+        "{table:?}"
+    );
 }
 
 /// Selection never reads the test split: with every test episode relabelled `nothing`, a fresh

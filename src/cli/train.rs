@@ -857,8 +857,9 @@ fn print_joint(evaluation: &alignsim::eval::joint::JointEvaluation, split_name: 
 
 #[derive(Args)]
 pub struct SweepArgs {
-    /// Sweep file: `data = [...]`, optional `cache`, a `[base]` human configuration and a
-    /// `[grid]` of hidden / lr / batch_size / layers lists.
+    /// Sweep file: `data = [...]`, optional `cache`, a `[base]` human configuration, a
+    /// `[grid]` of hidden / lr / batch_size / layers lists and optional `[[variants]]` (a
+    /// `name` and any keys laid over `[base]`).
     #[arg(long)]
     config: PathBuf,
     /// Folder for the runs (`run-NNN`), `sweep.json` and `sweep.md`; run again to continue.
@@ -871,7 +872,7 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<ExitCode> {
     let terminal = std::io::stderr().is_terminal();
     let bar = ProgressBar::hidden();
     let mut report = reporter(&bar, terminal);
-    let result = alignsim::train::sweep::run_sweep(&config, &args.out, &mut report)?;
+    let result = alignsim::train::sweep::run_sweep(&config, &args.out, &provenance(), &mut report)?;
     print!("{}", alignsim::train::sweep::markdown(&result));
     eprintln!(
         "table in {} and {}",

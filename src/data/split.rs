@@ -118,6 +118,25 @@ fn group_key(index: &SampleIndex, e: usize, by: SplitBy) -> String {
     }
 }
 
+impl SplitConfig {
+    /// How many of `n` groups go to [train, val, test]: every part with a positive fraction
+    /// gets at least one group (when `n` allows), test and val their rounded shares, train the
+    /// rest.
+    pub fn part_sizes(&self, n: usize) -> [usize; 3] {
+        let count = |f: f64| {
+            if f > 0.0 {
+                ((f * n as f64).round() as usize).max(1)
+            } else {
+                0
+            }
+        };
+        let n_test = count(self.test_fraction).min(n);
+        let n_val = count(self.val_fraction)
+            .min((n - n_test).saturating_sub(usize::from(self.train_fraction > 0.0)));
+        [n - n_test - n_val, n_val, n_test]
+    }
+}
+
 impl Split {
     /// Splits the index's episodes by groups, seeded.
     pub fn new(index: &SampleIndex, config: &SplitConfig) -> Result<Split, DataError> {
@@ -171,17 +190,7 @@ impl Split {
             )));
         }
         keys.shuffle(&mut ChaCha8Rng::seed_from_u64(config.seed));
-        // Every part with a positive fraction gets at least one group; train takes the rest.
-        let count = |f: f64| {
-            if f > 0.0 {
-                ((f * n as f64).round() as usize).max(1)
-            } else {
-                0
-            }
-        };
-        let n_test = count(config.test_fraction);
-        let n_val =
-            count(config.val_fraction).min(n - n_test - usize::from(config.train_fraction > 0.0));
+        let [_, n_val, n_test] = config.part_sizes(n);
         let ids = |range: &[String]| -> Vec<String> {
             let mut out: Vec<String> = range
                 .iter()

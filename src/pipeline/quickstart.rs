@@ -787,14 +787,12 @@ mod tests {
         assert_eq!(extra_cameras(&tiny), ["036422060215"]);
     }
 
-    /// The default split holds at least 10 test pairs of the default 32 and trains or
-    /// validates on none of them.
+    /// The default split gives the default 32 pairs 16 / 5 / 11 (train / val / test), as the
+    /// splitter itself sizes the parts: at least 10 test pairs.
     #[test]
     fn the_default_split_holds_ten_test_pairs() {
         let s = split();
-        let test = (s.test_fraction * 32.0).round() as usize;
-        let val = (s.val_fraction * 32.0).round() as usize;
-        assert!(test >= 10 && val >= 5, "{test} test, {val} val");
+        assert_eq!(s.part_sizes(32), [16, 5, 11]);
         assert!((s.train_fraction + s.val_fraction + s.test_fraction - 1.0).abs() < 1e-9);
     }
 }

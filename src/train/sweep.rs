@@ -1,5 +1,6 @@
 //! Hyperparameter sweeps of the human branch (the paper's table: LSTM hidden size, learning
-//! rate, batch size, LSTM layers): every combination of the grid is a run folder
+//! rate, batch size, LSTM layers; and named variants of any other key, such as the backbone):
+//! every combination of the variants and the grid is a run folder
 //! `OUT/run-NNN` trained from the base configuration and evaluated on its val split, and
 //! tabulated in `OUT/sweep.json` and `OUT/sweep.md` with the best configuration (highest val
 //! macro accuracy, ties to the lower val loss) named. Only that configuration is evaluated on
@@ -17,7 +18,15 @@
 //! lr = [1e-4, 1e-3]
 //! batch_size = [8, 16]
 //! layers = [1, 2]
+//! [[variants]]              # optional: each laid over [base], then crossed with the grid
+//! name = "mobilenet_v2"
+//! [[variants]]
+//! name = "mobilenet_v2 + motion"
+//! backbone = { motion_grid = [16, 9] }
 //! ```
+//!
+//! `OUT/sweep.md` opens with the provenance lines (date, commit, machine, command, each data
+//! folder's manifest).
 
 use std::path::{Path, PathBuf};
 
@@ -39,6 +48,14 @@ pub struct Grid {
     pub layers: Vec<usize>,
 }
 
+/// A named overlay of `[base]`: any `train human --config` keys.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Variant {
+    pub name: String,
+    #[serde(flatten)]
+    pub overlay: toml::Table,
+}
+
 /// A sweep file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -51,6 +68,9 @@ pub struct SweepConfig {
     pub base: toml::Table,
     #[serde(default)]
     pub grid: Grid,
+    /// Laid over `[base]` one at a time; none: `[base]` alone.
+    #[serde(default)]
+    pub variants: Vec<Variant>,
 }
 
 impl SweepConfig {
@@ -65,14 +85,52 @@ impl SweepConfig {
                 path.display()
             )));
         }
+        let mut names = std::collections::BTreeSet::new();
+        if let Some(v) = config
+            .variants
+            .iter()
+            .find(|v| !names.insert(v.name.as_str()))
+        {
+            return Err(TrainError::Config(format!(
+                "{}: variants: the name {:?} is used twice",
+                path.display(),
+                v.name
+            )));
+        }
         Ok(config)
     }
 
-    /// Every combination, in grid order (hidden slowest, layers fastest), validated.
-    pub fn combinations(&self) -> Result<Vec<HumanConfig>, TrainError> {
+    /// Every combination, in order (variants slowest, then hidden, lr, batch size; layers
+    /// fastest), validated, each with its variant's name.
+    pub fn combinations(&self) -> Result<Vec<(Option<String>, HumanConfig)>, TrainError> {
+        let bases: Vec<(Option<String>, toml::Table)> = if self.variants.is_empty() {
+            vec![(None, self.base.clone())]
+        } else {
+            self.variants
+                .iter()
+                .map(|v| {
+                    let mut table = self.base.clone();
+                    crate::run::config::overlay(&mut table, v.overlay.clone());
+                    (Some(v.name.clone()), table)
+                })
+                .collect()
+        };
+        let mut out = Vec::new();
+        for (name, table) in bases {
+            let b = HumanConfig::from_table(table).map_err(|e| match &name {
+                None => TrainError::Config(format!("[base]: {e}")),
+                Some(n) => TrainError::Config(format!("variant {n:?} (over [base]): {e}")),
+            })?;
+            for c in self.grid_points(&b)? {
+                out.push((name.clone(), c));
+            }
+        }
+        Ok(out)
+    }
+
+    /// The grid over one base configuration, in grid order (hidden slowest, layers fastest).
+    fn grid_points(&self, b: &HumanConfig) -> Result<Vec<HumanConfig>, TrainError> {
         let or = |v: &Vec<usize>, base: usize| if v.is_empty() { vec![base] } else { v.clone() };
-        let b = &HumanConfig::from_table(self.base.clone())
-            .map_err(|e| TrainError::Config(format!("[base]: {e}")))?;
         let lrs = if self.grid.lr.is_empty() {
             vec![b.train.optimizer.lr]
         } else {
@@ -107,6 +165,9 @@ impl SweepConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SweepRow {
     pub run: String,
+    /// The variant's name (absent without `[[variants]]`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub variant: Option<String>,
     pub hidden: usize,
     pub lr: f64,
     pub batch_size: usize,
@@ -128,24 +189,30 @@ pub struct SweepReport {
     /// Index into `rows` of the best configuration (by val macro accuracy, then val loss).
     pub best: usize,
     pub best_run: String,
+    /// Date, commit, machine, command and each data folder's manifest.
+    #[serde(default)]
+    pub provenance: Vec<String>,
 }
 
-/// Runs (or continues) the sweep into `out`.
+/// Runs (or continues) the sweep into `out`; `provenance` (date, commit, machine, command)
+/// opens its page, followed by the data folders' manifests.
 pub fn run_sweep(
     config: &SweepConfig,
     out: &Path,
+    provenance: &[String],
     progress: &mut dyn FnMut(Progress),
 ) -> Result<SweepReport, TrainError> {
     let combos = config.combinations()?;
     std::fs::create_dir_all(out).map_err(|e| super::epochs::run_error(out, e.to_string()))?;
     let mut rows = Vec::new();
-    for (i, c) in combos.iter().enumerate() {
+    for (i, (variant, c)) in combos.iter().enumerate() {
         let name = format!("run-{:03}", i + 1);
         let run = out.join(&name);
         progress(Progress::Info(format!(
-            "sweep {}/{}: {name}: hidden {}, lr {:e}, batch {}, layers {}",
+            "sweep {}/{}: {name}: {}hidden {}, lr {:e}, batch {}, layers {}",
             i + 1,
             combos.len(),
+            variant.as_ref().map_or(String::new(), |v| format!("{v}, ")),
             c.head.hidden,
             c.train.optimizer.lr,
             c.train.batch_size,
@@ -163,6 +230,7 @@ pub fn run_sweep(
         let val = evaluate_human(&run, &config.data, SplitName::Val, cache)?;
         rows.push(SweepRow {
             run: name,
+            variant: variant.clone(),
             hidden: c.head.hidden,
             lr: c.train.optimizer.lr,
             batch_size: c.train.batch_size,
@@ -193,28 +261,49 @@ pub fn run_sweep(
     )?;
     rows[best].test_frame_accuracy = Some(test.frame_accuracy);
     rows[best].test_macro_accuracy = Some(test.macro_accuracy);
+    let mut lines = provenance.to_vec();
+    lines.extend(super::experiment::data_provenance("sweep", &config.data));
     let report = SweepReport {
         best_run: rows[best].run.clone(),
         best,
         rows,
+        provenance: lines,
     };
     crate::run::write_json(out, "sweep.json", &report)?;
     crate::vocab::fsio::write_atomic(&out.join("sweep.md"), markdown(&report).as_bytes())?;
     Ok(report)
 }
 
-/// The table as Markdown, the best row in bold.
+/// The page as Markdown: the provenance lines, then the table with the best row in bold.
 pub fn markdown(report: &SweepReport) -> String {
-    let mut s = String::from(
-        "| run | hidden | lr | batch | layers | epochs (best) | val loss | val frame | val macro | \
-         test frame | test macro |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
-    );
+    let mut s = String::from("# Sweep of the human branch\n\n");
+    for line in &report.provenance {
+        s.push_str(&format!("- {line}\n"));
+    }
+    if !report.provenance.is_empty() {
+        s.push('\n');
+    }
+    let variants = report.rows.iter().any(|r| r.variant.is_some());
+    let (head, rule) = if variants {
+        ("| variant ", "|---")
+    } else {
+        ("", "")
+    };
+    s.push_str(&format!(
+        "| run {head}| hidden | lr | batch | layers | epochs (best) | val loss | val frame | val \
+         macro | test frame | test macro |\n{rule}|---|---|---|---|---|---|---|---|---|---|---|\n"
+    ));
     for (i, r) in report.rows.iter().enumerate() {
         let b = if i == report.best { "**" } else { "" };
         let test = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
+        let variant = if variants {
+            format!("| {} ", r.variant.as_deref().unwrap_or(""))
+        } else {
+            String::new()
+        };
         s.push_str(&format!(
-            "| {b}{}{b} | {} | {:e} | {} | {} | {} ({}) | {:.4} | {:.4} | {b}{:.4}{b} | {} | {} \
-             |\n",
+            "| {b}{}{b} {variant}| {} | {:e} | {} | {} | {} ({}) | {:.4} | {:.4} | {b}{:.4}{b} | {} \
+             | {} |\n",
             r.run,
             r.hidden,
             r.lr,

@@ -28,7 +28,8 @@ pub struct StepLoss {
 /// What a branch's training defines; [`fit`] does the rest.
 pub trait Step {
     /// The epoch's order of train items (indices into what [`Step::loss`] takes), drawn from
-    /// the run's seed and the epoch alone, so a resumed run sees the same order.
+    /// the run's seed and the epoch alone, so a resumed run sees the same order. Epochs are
+    /// counted from 1 (the first epoch is `order(1)`, as the log and `metrics.jsonl` number it).
     fn order(&mut self, epoch: usize) -> Result<Vec<usize>, TrainError>;
 
     /// The loss of one batch (consecutive items of the order).

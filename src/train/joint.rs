@@ -649,7 +649,7 @@ struct JointStep<'a> {
     mix: Option<(Vec<usize>, Vec<f64>)>,
     /// The epoch's random stream: its order, then both heads' dropout masks.
     rng: ChaCha8Rng,
-    /// The epoch being trained (0-based), for the lambda warm-up.
+    /// The epoch being trained (from 1, as `fit` counts), for the lambda warm-up.
     epoch: usize,
 }
 
@@ -673,14 +673,14 @@ fn objective_note(config: &JointConfig) -> String {
     note
 }
 
-/// Lambda in (0-based) epoch `epoch`: lambda (k + 1) / N during the first N =
-/// `lambda_warmup_epochs` epochs, then lambda.
+/// Lambda in epoch `epoch` (counted from 1, as `fit` counts): lambda k / N in epoch k of the
+/// first N = `lambda_warmup_epochs`, then lambda.
 fn lambda_at(config: &JointConfig, epoch: usize) -> f64 {
     let n = config.lambda_warmup_epochs;
     if epoch >= n {
         config.lambda
     } else {
-        config.lambda * (epoch + 1) as f64 / n as f64
+        config.lambda * epoch as f64 / n as f64
     }
 }
 
@@ -1039,9 +1039,10 @@ mod tests {
             lambda: 2.0,
             ..JointConfig::default()
         };
-        assert_eq!(lambda_at(&config, 0), 2.0);
+        assert_eq!(lambda_at(&config, 1), 2.0);
         config.lambda_warmup_epochs = 4;
-        let ramp: Vec<f64> = (0..6).map(|e| lambda_at(&config, e)).collect();
+        // Epochs as `fit` numbers them, from 1.
+        let ramp: Vec<f64> = (1..=6).map(|e| lambda_at(&config, e)).collect();
         assert_eq!(ramp, [0.5, 1.0, 1.5, 2.0, 2.0, 2.0]);
     }
 

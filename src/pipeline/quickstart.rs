@@ -432,9 +432,9 @@ pub const PAGE_FILE: &str = "quickstart.md";
 fn page(summary: &Summary, joint: &JointEvaluation, independent: &JointEvaluation) -> String {
     use std::fmt::Write as _;
     let mut md = String::from("# Quickstart\n\n");
-    for line in &summary.provenance {
-        writeln!(md, "- {line}").expect("write to String");
-    }
+    md.push_str(&crate::train::experiment::provenance_markdown(
+        &summary.provenance,
+    ));
     writeln!(
         md,
         "\n{} episode pairs of `{}`; scored on {} held-out test pairs ({} human, {} robot \

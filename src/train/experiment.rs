@@ -184,6 +184,12 @@ pub fn data_provenance(role: &str, roots: &[PathBuf]) -> Vec<String> {
         .collect()
 }
 
+/// A results page's provenance block: one `- line` per provenance line (date, commit,
+/// machine, command, data, seeds), as every page written by a command opens.
+pub fn provenance_markdown(lines: &[String]) -> String {
+    lines.iter().map(|line| format!("- {line}\n")).collect()
+}
+
 /// An experiment's provenance: the caller's lines (date, commit, machine, command), each data
 /// role's roots and the seeds.
 pub fn experiment_provenance(
@@ -641,9 +647,7 @@ fn write_table(
     let mut md = String::new();
     let (title, rest) = intro.split_once("\n\n").unwrap_or((intro, ""));
     writeln!(md, "{title}\n").expect("write to String");
-    for line in &table.provenance {
-        writeln!(md, "- {line}").expect("write to String");
-    }
+    md.push_str(&provenance_markdown(&table.provenance));
     write!(md, "\n{rest}\n| metric |").expect("write to String");
     for c in &table.columns {
         write!(md, " {c} |").expect("write to String");

@@ -277,9 +277,7 @@ pub fn run_sweep(
 /// The page as Markdown: the provenance lines, then the table with the best row in bold.
 pub fn markdown(report: &SweepReport) -> String {
     let mut s = String::from("# Sweep of the human branch\n\n");
-    for line in &report.provenance {
-        s.push_str(&format!("- {line}\n"));
-    }
+    s.push_str(&super::experiment::provenance_markdown(&report.provenance));
     if !report.provenance.is_empty() {
         s.push('\n');
     }
